@@ -1,0 +1,205 @@
+//! Command line: `scan`, `reconstruct`, `check-profile`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use tokio_util::sync::CancellationToken;
+
+use crate::capture::CaptureEvent;
+use crate::profile::Profile;
+use crate::worker::Report;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "reflectd",
+    version,
+    about = "Capture daemon for museum reflectance imaging"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Run a whole scan session: capture every light, merge HDR, reconstruct.
+    Scan {
+        /// Rig profile (TOML). Default: the embedded simulated 16-LED rig.
+        #[arg(long)]
+        profile: Option<PathBuf>,
+        /// Session folder to create. Default: <output.root>/<time>-<profile name>.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Reconstruct normal and albedo maps from a folder holding stack.json and its frames.
+    Reconstruct {
+        dir: PathBuf,
+        /// Reconstruction method.
+        #[arg(long, value_enum, default_value_t = Method::Ps)]
+        method: Method,
+    },
+    /// Validate rig profiles and print every problem found.
+    CheckProfile {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Method {
+    /// Near-light photometric stereo with the paper's outlier rule.
+    Ps,
+}
+
+pub fn main() -> ExitCode {
+    init_tracing();
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_tracing() {
+    use tracing_subscriber::filter::{LevelFilter, Targets};
+    use tracing_subscriber::prelude::*;
+    let filter: Targets = std::env::var("RUST_LOG")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| Targets::new().with_default(LevelFilter::INFO));
+    tracing_subscriber::registry()
+        .with(
+            tracing_subscriber::fmt::layer()
+                .with_writer(std::io::stderr)
+                .with_target(false),
+        )
+        .with(filter)
+        .init();
+}
+
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Command::CheckProfile { files } => Ok(check_profiles(&files)),
+        Command::Reconstruct { dir, method: _ } => {
+            let report = crate::worker::reconstruct_dir(&dir)
+                .with_context(|| format!("reconstructing {}", dir.display()))?;
+            print_report(&dir, &report);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Scan { profile, out } => {
+            let profile = match profile {
+                Some(path) => Profile::load(&path)?,
+                None => Profile::embedded_default(),
+            };
+            let dir = out.unwrap_or_else(|| crate::scan::default_session_dir(&profile));
+            let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+            runtime.block_on(scan(profile, dir))
+        }
+    }
+}
+
+fn check_profiles(files: &[PathBuf]) -> ExitCode {
+    let mut ok = true;
+    for file in files {
+        match Profile::load(file) {
+            Ok(p) => println!(
+                "{}: ok ({}, {} lights)",
+                file.display(),
+                p.name,
+                p.lights.leds.len()
+            ),
+            Err(e) => {
+                ok = false;
+                println!("{e}");
+            }
+        }
+    }
+    if ok {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    }
+}
+
+async fn scan(profile: Profile, dir: PathBuf) -> anyhow::Result<ExitCode> {
+    tracing::info!(profile = %profile.name, dir = %dir.display(), "scan starting");
+    let cancel = CancellationToken::new();
+    {
+        let cancel = cancel.clone();
+        tokio::spawn(async move {
+            if tokio::signal::ctrl_c().await.is_ok() {
+                tracing::warn!("interrupted: turning the lights off and stopping");
+                cancel.cancel();
+            }
+        });
+    }
+    let bar = ProgressBar::new(profile.lights.leds.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} lights {msg}",
+        )
+        .expect("valid template"),
+    );
+    let mut on_event = |event: CaptureEvent| match event {
+        CaptureEvent::LightStarted { led, .. } => bar.set_message(format!("LED {led}")),
+        CaptureEvent::FrameWritten {
+            frame,
+            saturated_fraction,
+            ..
+        } => {
+            bar.inc(1);
+            tracing::debug!(frame, saturated_fraction, "frame written");
+        }
+    };
+    let outcome = crate::scan::scan_simulated(&profile, &dir, &mut on_event, &cancel).await;
+    bar.finish_and_clear();
+    let outcome = outcome.with_context(|| format!("scan into {}", dir.display()))?;
+    tracing::info!(
+        frames = outcome.capture.frames,
+        exposures = outcome.capture.exposures,
+        "capture complete"
+    );
+    print_report(&outcome.dir, &outcome.report);
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_report(dir: &std::path::Path, report: &Report) {
+    let results = dir.join(crate::store::results::RESULTS_DIR);
+    println!(
+        "{}: {}x{} px, {} lights, method {} ({} valid px, fit {:.2} s on {} threads)",
+        dir.display(),
+        report.width,
+        report.height,
+        report.lights,
+        report.method,
+        report.valid_pixels,
+        report.timings.fit_s,
+        report.threads
+    );
+    if let Some(gt) = &report.ground_truth {
+        let line = |name: &str, r: &crate::reconstruct::evaluate::RegionErrors| {
+            println!(
+                "  normal error {name:>6}: mean {:.2} deg, median {:.2}, p95 {:.2} ({} px); albedo median ratio {:.3}",
+                r.normal.mean_deg,
+                r.normal.median_deg,
+                r.normal.p95_deg,
+                r.normal.pixels,
+                r.albedo.median_ratio[1]
+            )
+        };
+        line("all", &gt.all);
+        if let Some(m) = &gt.matte {
+            line("matte", m);
+        }
+        if let Some(g) = &gt.glossy {
+            line("glossy", g);
+        }
+    }
+    println!("  maps and report.json in {}", results.display());
+}

@@ -1,0 +1,85 @@
+//! Devices behind small async traits. Only this module opens ports or cameras; capture and
+//! everything above it talk to [`LightSource`], [`Positioner`] and [`Camera`]. Every device
+//! has a simulated twin in [`sim`].
+
+pub mod sim;
+
+use async_trait::async_trait;
+
+/// Why a device command failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DeviceError {
+    #[error("{device}: {message}")]
+    Refused { device: String, message: String },
+    #[error("{device} did not answer within {timeout_ms} ms")]
+    Timeout { device: String, timeout_ms: u64 },
+    #[error("{device} is not connected: {message}")]
+    Disconnected { device: String, message: String },
+    #[error("{device}: {message}")]
+    Failed { device: String, message: String },
+}
+
+/// What a light source says about itself.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LightInfo {
+    pub model: String,
+    pub firmware: String,
+    pub count: usize,
+    pub max_current_ma: u16,
+}
+
+/// The lights' state now.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LightStatus {
+    /// The light that is on, with its drive current; None when all are off.
+    pub lit: Option<(usize, u16)>,
+    /// Accumulated on-time per light, milliseconds.
+    pub on_time_ms: Vec<u32>,
+    /// The last safety action the controller took on its own, if any.
+    pub last_fault: Option<String>,
+}
+
+/// An addressable set of lights, one on at a time (an LED panel, or the lamp on an arm).
+#[async_trait]
+pub trait LightSource: Send {
+    async fn identify(&mut self) -> Result<LightInfo, DeviceError>;
+    /// Turn light `index` on at `current_ma`, and every other light off.
+    async fn set(&mut self, index: usize, current_ma: u16) -> Result<(), DeviceError>;
+    async fn all_off(&mut self) -> Result<(), DeviceError>;
+    async fn status(&mut self) -> Result<LightStatus, DeviceError>;
+}
+
+/// Where a positioner holds its lamp: angles around the object's centre, and distance.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LampPose {
+    pub azimuth_deg: f64,
+    pub zenith_deg: f64,
+    pub distance_m: f64,
+}
+
+/// A motorised arm or light ring that carries a lamp.
+#[async_trait]
+pub trait Positioner: Send {
+    async fn home(&mut self) -> Result<(), DeviceError>;
+    async fn move_to(&mut self, pose: LampPose) -> Result<(), DeviceError>;
+    async fn pose(&mut self) -> Result<LampPose, DeviceError>;
+    /// Move to the safe resting pose.
+    async fn park(&mut self) -> Result<(), DeviceError>;
+}
+
+/// One raw exposure from a camera: DN per channel, RGB interleaved, row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RawFrame {
+    pub width: u32,
+    pub height: u32,
+    /// The exposure the frame was actually taken at, seconds.
+    pub exposure_s: f64,
+    pub data: Vec<u16>,
+}
+
+#[async_trait]
+pub trait Camera: Send {
+    fn resolution(&self) -> (u32, u32);
+    /// Take one exposure of `exposure_s` seconds.
+    async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, DeviceError>;
+}

@@ -1,0 +1,226 @@
+//! Rig profiles: one TOML file per rig (`rig-profiles/`). A profile is parsed (unknown keys
+//! and wrong types are errors), then validated (ranges and physical geometry), and only
+//! then are devices opened from it. Every message names the file, the key and what is
+//! allowed.
+
+mod validate;
+
+use std::path::{Path, PathBuf};
+
+use glam::DVec3;
+use serde::Deserialize;
+
+use crate::geometry::{CameraModel, Intrinsics, Plane, Pose};
+
+pub use validate::Violation;
+
+/// The embedded default rig: the simulated 16-LED panel.
+pub const DEFAULT_PROFILE_NAME: &str = "sim-led16.toml";
+const DEFAULT_PROFILE_TOML: &str = include_str!("../../rig-profiles/sim-led16.toml");
+
+/// A validated rig profile.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Profile {
+    /// Short name, used in session folder names: lowercase letters, digits, `-` and `_`.
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    /// The plane the artwork lies in.
+    pub surface: Plane,
+    pub camera: CameraConfig,
+    pub bracket: Bracket,
+    pub lights: Lights,
+    pub output: Output,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    pub width: u32,
+    pub height: u32,
+    pub intrinsics: Intrinsics,
+    pub pose: Pose,
+    pub sensor: SensorConfig,
+    pub device: CameraDevice,
+}
+
+/// What the HDR merge must know about the sensor, real or simulated.
+#[derive(Clone, Copy, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// ADC bit depth: raw codes are 0 ..= 2^bits - 1.
+    pub bits: u8,
+    /// Raw DN of a dark pixel.
+    pub black_level: u16,
+    /// Raw DN at and above which a sample counts as saturated.
+    pub saturation: u16,
+    /// Electrons per DN.
+    pub gain: f64,
+    /// Read noise, electrons RMS.
+    pub read_noise: f64,
+    /// DN per second per unit radiance (W sr^-1 m^-2): turns a merged frame into radiance.
+    pub radiometric_scale: f64,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(tag = "backend", rename_all = "lowercase", deny_unknown_fields)]
+pub enum CameraDevice {
+    /// The simulated camera looking at a synthetic painting.
+    Sim {
+        full_well: f64,
+        #[serde(default)]
+        vignetting: f64,
+        seed: u64,
+        scene: SimScene,
+    },
+}
+
+#[derive(Clone, Copy, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimScene {
+    pub seed: u64,
+    /// Painting size in metres, centred on the world origin in the plane z = 0.
+    pub width: f64,
+    pub height: f64,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Bracket {
+    /// Exposure times in seconds, shortest first.
+    pub exposures: Vec<f64>,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Lights {
+    /// Radiant intensity (W/sr) of an LED at `drive_current_ma`, before its gain.
+    pub nominal_intensity: f64,
+    pub drive_current_ma: u16,
+    pub leds: Vec<Led>,
+    pub device: LightDevice,
+}
+
+#[derive(Clone, Copy, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Led {
+    /// Position in the world frame, metres.
+    pub position: DVec3,
+    /// Calibrated relative intensity of this LED (1.0 = nominal).
+    #[serde(default = "unit_gain")]
+    pub gain: f64,
+}
+
+fn unit_gain() -> f64 {
+    1.0
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(tag = "backend", rename_all = "lowercase", deny_unknown_fields)]
+pub enum LightDevice {
+    /// The simulated LED panel, running the firmware's state machine in-process.
+    Sim {
+        /// The simulated LEDs' true intensities differ from nominal by up to this fraction.
+        #[serde(default)]
+        intensity_spread: f64,
+        seed: u64,
+        max_current_ma: u16,
+        max_on_time_ms: u32,
+        watchdog_ms: u32,
+    },
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Output {
+    /// Folder that session folders are created in (relative to the working directory).
+    pub root: PathBuf,
+}
+
+/// Why a profile could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ProfileError {
+    #[error("cannot read rig profile {}: {source}", file.display())]
+    Read {
+        file: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("rig profile {}: {message}", file.display())]
+    Parse { file: PathBuf, message: String },
+    #[error("rig profile {} is invalid:\n{}", file.display(), list(violations))]
+    Invalid {
+        file: PathBuf,
+        violations: Vec<Violation>,
+    },
+}
+
+fn list(violations: &[Violation]) -> String {
+    violations
+        .iter()
+        .map(|v| format!("  - {v}"))
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+impl Profile {
+    /// The embedded default profile (`rig-profiles/sim-led16.toml`).
+    pub fn embedded_default() -> Profile {
+        Profile::from_toml(DEFAULT_PROFILE_TOML, Path::new(DEFAULT_PROFILE_NAME))
+            .expect("the embedded default profile is valid (tested)")
+    }
+
+    pub fn load(file: &Path) -> Result<Profile, ProfileError> {
+        let text = std::fs::read_to_string(file).map_err(|source| ProfileError::Read {
+            file: file.to_owned(),
+            source,
+        })?;
+        Profile::from_toml(&text, file)
+    }
+
+    /// Parse and validate; `file` is only used in messages.
+    pub fn from_toml(text: &str, file: &Path) -> Result<Profile, ProfileError> {
+        let deserializer = toml::Deserializer::new(text);
+        let profile: Profile =
+            serde_path_to_error::deserialize(deserializer).map_err(|e| ProfileError::Parse {
+                file: file.to_owned(),
+                message: parse_message(&e),
+            })?;
+        let violations = validate::check(&profile);
+        if violations.is_empty() {
+            Ok(profile)
+        } else {
+            Err(ProfileError::Invalid {
+                file: file.to_owned(),
+                violations,
+            })
+        }
+    }
+
+    /// The camera as a stack manifest describes it.
+    pub fn camera_model(&self) -> CameraModel {
+        CameraModel {
+            width: self.camera.width,
+            height: self.camera.height,
+            intrinsics: self.camera.intrinsics,
+            pose: self.camera.pose,
+        }
+    }
+
+    /// Radiant intensity of LED `index` as the reconstruction is told it (nominal x gain).
+    pub fn led_intensity(&self, index: usize) -> f64 {
+        self.lights.nominal_intensity * self.lights.leds[index].gain
+    }
+}
+
+/// A toml error with the dotted key path in front, e.g. `camera.sensor.gain: invalid type ...`.
+fn parse_message(e: &serde_path_to_error::Error<toml::de::Error>) -> String {
+    let path = e.path().to_string();
+    let inner = e.inner().to_string();
+    let inner = inner.trim_end();
+    if path.is_empty() || path == "." {
+        inner.to_string()
+    } else {
+        format!("key `{path}`: {inner}")
+    }
+}

@@ -1,0 +1,320 @@
+//! Range and geometry checks on a parsed profile. Each check adds a [`Violation`] naming
+//! the key and what is allowed; all of them are reported at once.
+
+use std::fmt;
+
+use glam::DVec3;
+
+use super::{CameraDevice, LightDevice, Profile};
+use crate::geometry::CameraModel;
+
+/// One problem with a profile: the key and what is wrong, including the allowed range.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Violation {
+    pub key: String,
+    pub problem: String,
+}
+
+impl fmt::Display for Violation {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.key, self.problem)
+    }
+}
+
+/// LEDs must sit at least this far in front of the surface plane.
+const MIN_LED_HEIGHT_M: f64 = 0.02;
+/// The optical axis may be at most this far from the surface's inward normal.
+const MAX_VIEW_TILT_DEG: f64 = 60.0;
+
+#[derive(Default)]
+struct Checks(Vec<Violation>);
+
+impl Checks {
+    fn fail(&mut self, key: impl Into<String>, problem: impl Into<String>) {
+        self.0.push(Violation {
+            key: key.into(),
+            problem: problem.into(),
+        });
+    }
+
+    /// `lo <= value <= hi`, and finite.
+    fn range(&mut self, key: &str, value: f64, lo: f64, hi: f64, unit: &str) {
+        if !(value.is_finite() && (lo..=hi).contains(&value)) {
+            self.fail(
+                key,
+                format!("is {value}{unit}; allowed range is {lo}{unit} to {hi}{unit}"),
+            );
+        }
+    }
+
+    fn finite_vec(&mut self, key: &str, v: DVec3) -> bool {
+        let ok = v.is_finite();
+        if !ok {
+            self.fail(
+                key,
+                format!("is {v}; every component must be a finite number"),
+            );
+        }
+        ok
+    }
+}
+
+pub(super) fn check(p: &Profile) -> Vec<Violation> {
+    let mut c = Checks::default();
+
+    if p.name.is_empty()
+        || !p
+            .name
+            .chars()
+            .all(|ch| ch.is_ascii_lowercase() || ch.is_ascii_digit() || ch == '-' || ch == '_')
+    {
+        c.fail(
+            "name",
+            format!(
+                "is {:?}; use 1 or more lowercase letters, digits, '-' or '_' (it names session folders)",
+                p.name
+            ),
+        );
+    }
+
+    let surface_ok = c.finite_vec("surface.point", p.surface.point)
+        & c.finite_vec("surface.normal", p.surface.normal);
+    if surface_ok && p.surface.normal.length() < 1e-9 {
+        c.fail(
+            "surface.normal",
+            "is the zero vector; give the plane's normal, e.g. [0, 0, 1]",
+        );
+    }
+    let surface_ok = surface_ok && p.surface.normal.length() >= 1e-9;
+
+    check_camera(&mut c, p, surface_ok);
+    check_bracket(&mut c, p);
+    check_lights(&mut c, p, surface_ok);
+
+    if p.output.root.as_os_str().is_empty() {
+        c.fail(
+            "output.root",
+            "is empty; give a folder for session folders, e.g. \"sessions\"",
+        );
+    }
+    c.0
+}
+
+fn check_camera(c: &mut Checks, p: &Profile, surface_ok: bool) {
+    let cam = &p.camera;
+    c.range("camera.width", cam.width as f64, 16.0, 20000.0, " px");
+    c.range("camera.height", cam.height as f64, 16.0, 20000.0, " px");
+    let k = &cam.intrinsics;
+    c.range("camera.intrinsics.fx", k.fx, 10.0, 1e6, " px");
+    c.range("camera.intrinsics.fy", k.fy, 10.0, 1e6, " px");
+    c.range("camera.intrinsics.cx", k.cx, 0.0, cam.width as f64, " px");
+    c.range("camera.intrinsics.cy", k.cy, 0.0, cam.height as f64, " px");
+
+    let pose_ok = c.finite_vec("camera.pose.position", cam.pose.position)
+        & c.finite_vec("camera.pose.look_at", cam.pose.look_at)
+        & c.finite_vec("camera.pose.up", cam.pose.up);
+    let model: CameraModel = p.camera_model();
+    match (pose_ok, model.basis()) {
+        (false, _) => {}
+        (true, None) => c.fail(
+            "camera.pose",
+            "is degenerate: look_at must differ from position, and up must not be parallel to the viewing direction",
+        ),
+        (true, Some(basis)) if surface_ok => {
+            let height = p.surface.signed_distance(cam.pose.position);
+            if height <= 0.05 {
+                c.fail(
+                    "camera.pose.position",
+                    format!(
+                        "is {height:.3} m from the surface plane on its front side; the camera must be at least 0.05 m in front of the surface"
+                    ),
+                );
+            }
+            let inward = -p.surface.normal.normalize();
+            let tilt = basis.forward.dot(inward).clamp(-1.0, 1.0).acos().to_degrees();
+            if tilt > MAX_VIEW_TILT_DEG {
+                c.fail(
+                    "camera.pose.look_at",
+                    format!(
+                        "points the camera {tilt:.1} deg away from the surface; the optical axis must be within {MAX_VIEW_TILT_DEG} deg of facing it (the camera is not looking at the painting)"
+                    ),
+                );
+            }
+        }
+        _ => {}
+    }
+
+    let s = &cam.sensor;
+    c.range("camera.sensor.bits", s.bits as f64, 8.0, 16.0, " bits");
+    let max_code = if (8..=16).contains(&s.bits) {
+        ((1u32 << s.bits) - 1) as f64
+    } else {
+        65535.0
+    };
+    c.range(
+        "camera.sensor.black_level",
+        s.black_level as f64,
+        0.0,
+        max_code / 2.0,
+        " DN",
+    );
+    c.range(
+        "camera.sensor.saturation",
+        s.saturation as f64,
+        s.black_level as f64 + 16.0,
+        max_code,
+        " DN",
+    );
+    c.range("camera.sensor.gain", s.gain, 1e-3, 1e3, " e-/DN");
+    c.range("camera.sensor.read_noise", s.read_noise, 0.0, 1e3, " e-");
+    c.range(
+        "camera.sensor.radiometric_scale",
+        s.radiometric_scale,
+        1e-12,
+        1e15,
+        " DN/s per radiance unit",
+    );
+
+    match &cam.device {
+        CameraDevice::Sim {
+            full_well,
+            vignetting,
+            scene,
+            ..
+        } => {
+            c.range("camera.device.full_well", *full_well, 100.0, 1e7, " e-");
+            c.range("camera.device.vignetting", *vignetting, 0.0, 0.9, "");
+            c.range("camera.device.scene.width", scene.width, 0.01, 2.0, " m");
+            c.range("camera.device.scene.height", scene.height, 0.01, 2.0, " m");
+        }
+    }
+}
+
+fn check_bracket(c: &mut Checks, p: &Profile) {
+    let e = &p.bracket.exposures;
+    if e.is_empty() || e.len() > 16 {
+        c.fail(
+            "bracket.exposures",
+            format!("has {} exposures; allowed is 1 to 16", e.len()),
+        );
+    }
+    for (i, t) in e.iter().enumerate() {
+        c.range(&format!("bracket.exposures[{i}]"), *t, 1e-6, 60.0, " s");
+    }
+    if e.windows(2).any(|w| w[1] <= w[0]) {
+        c.fail(
+            "bracket.exposures",
+            format!("is {e:?}; exposure times must increase strictly, shortest first"),
+        );
+    }
+}
+
+fn check_lights(c: &mut Checks, p: &Profile, surface_ok: bool) {
+    let l = &p.lights;
+    c.range(
+        "lights.nominal_intensity",
+        l.nominal_intensity,
+        1e-9,
+        1e6,
+        " W/sr",
+    );
+    let max_current = match &l.device {
+        LightDevice::Sim {
+            intensity_spread,
+            max_current_ma,
+            max_on_time_ms,
+            watchdog_ms,
+            ..
+        } => {
+            c.range(
+                "lights.device.intensity_spread",
+                *intensity_spread,
+                0.0,
+                0.5,
+                "",
+            );
+            c.range(
+                "lights.device.max_current_ma",
+                *max_current_ma as f64,
+                1.0,
+                5000.0,
+                " mA",
+            );
+            c.range(
+                "lights.device.max_on_time_ms",
+                *max_on_time_ms as f64,
+                100.0,
+                600_000.0,
+                " ms",
+            );
+            c.range(
+                "lights.device.watchdog_ms",
+                *watchdog_ms as f64,
+                50.0,
+                10_000.0,
+                " ms",
+            );
+            *max_current_ma
+        }
+    };
+    c.range(
+        "lights.drive_current_ma",
+        l.drive_current_ma as f64,
+        1.0,
+        max_current as f64,
+        " mA (the device's max_current_ma)",
+    );
+
+    let max_leds = reflectd_firmware::MAX_LEDS;
+    if l.leds.len() < 3 || l.leds.len() > max_leds {
+        c.fail(
+            "lights.leds",
+            format!(
+                "lists {} LEDs; allowed is 3 to {max_leds} (photometric stereo needs at least 3)",
+                l.leds.len()
+            ),
+        );
+    }
+    let mut directions = Vec::new();
+    for (i, led) in l.leds.iter().enumerate() {
+        let key = format!("lights.leds[{i}]");
+        c.range(&format!("{key}.gain"), led.gain, 0.5, 2.0, "");
+        if !c.finite_vec(&format!("{key}.position"), led.position) || !surface_ok {
+            continue;
+        }
+        let height = p.surface.signed_distance(led.position);
+        if height < MIN_LED_HEIGHT_M {
+            let side = if height < 0.0 {
+                "behind"
+            } else {
+                "in front of"
+            };
+            c.fail(
+                format!("{key}.position"),
+                format!(
+                    "is {:.3} m {side} the surface plane; LEDs must be in front of the painting, at least {MIN_LED_HEIGHT_M} m from its plane",
+                    height.abs()
+                ),
+            );
+            continue;
+        }
+        let distance = (led.position - p.surface.point).length();
+        c.range(
+            &format!("{key}.position"),
+            distance,
+            0.05,
+            5.0,
+            " m from surface.point",
+        );
+        directions.push((led.position - p.surface.point).normalize());
+    }
+    if directions.len() >= 3
+        && directions.len() == l.leds.len()
+        && !crate::geometry::directions_span_3d(&directions)
+    {
+        c.fail(
+            "lights.leds",
+            "light directions from surface.point all lie in one plane (or line); photometric stereo needs at least three LEDs that are not coplanar with the surface point",
+        );
+    }
+}

@@ -1,0 +1,214 @@
+//! Reconstruction: synchronous numeric code (rayon, no tokio). Frames are added to an
+//! [`Accumulator`] as they arrive (each is normalised to the paper's sensor responses at
+//! once), and the per-pixel fit runs when the last one lands.
+//!
+//! Methods: [`ps`] near-light photometric stereo with the paintings paper's §4.3 outlier
+//! rule. [`evaluate`] compares maps with a simulated scene's ground truth.
+
+pub mod evaluate;
+pub mod ps;
+
+use glam::DVec3;
+use rayon::prelude::*;
+
+use crate::geometry::{CameraModel, Plane, surface_points};
+use crate::image::Image;
+use crate::store::manifest::{LightSpec, StackManifest};
+
+/// What the fit needs to know about a stack: where the camera and lights are.
+#[derive(Clone, Debug)]
+pub struct StackGeometry {
+    pub camera: CameraModel,
+    pub surface: Plane,
+    pub lights: Vec<LightSpec>,
+    pub white_reflectance: Option<f64>,
+}
+
+impl StackGeometry {
+    pub fn from_manifest(m: &StackManifest) -> StackGeometry {
+        StackGeometry {
+            camera: m.camera,
+            surface: m.surface,
+            lights: m.frames.iter().map(|f| f.light).collect(),
+            white_reflectance: m.white_reflectance,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReconstructError {
+    #[error("the camera pose is degenerate; check camera.pose in the manifest")]
+    BadCamera,
+    #[error("frame {index} does not exist: the stack has {count} lights")]
+    NoSuchLight { index: usize, count: usize },
+    #[error("frame {index} is {found:?} but the camera is {expected:?}")]
+    FrameSize {
+        index: usize,
+        expected: (u32, u32),
+        found: (u32, u32),
+    },
+    #[error("frame {index} was added twice")]
+    Duplicate { index: usize },
+    #[error("frames {missing:?} never arrived; the fit needs every light")]
+    Incomplete { missing: Vec<usize> },
+}
+
+/// How each frame's irradiance is known, for the report.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Irradiance {
+    /// Every light has a radiant intensity (or a flat field): albedo is absolute.
+    Absolute,
+    /// Some light has neither: those are taken as intensity 1, so albedo is relative.
+    Relative,
+}
+
+/// Normalised sensor responses of every pixel under every light, pixel-major:
+/// `responses[(pixel * lights + light) * 3 + channel]` is the paper's p_{c,n} (§4.1):
+/// pi * radiance / irradiance-facing-the-light, so a Lambertian surface gives albedo * (n.l).
+pub struct Accumulator {
+    geometry: StackGeometry,
+    /// Each pixel's point on the surface plane (None where its ray misses the plane).
+    points: Vec<Option<DVec3>>,
+    responses: Vec<f32>,
+    received: Vec<bool>,
+    irradiance: Irradiance,
+}
+
+impl Accumulator {
+    pub fn new(geometry: StackGeometry) -> Result<Accumulator, ReconstructError> {
+        let points = surface_points(&geometry.camera, &geometry.surface)
+            .ok_or(ReconstructError::BadCamera)?;
+        let n = geometry.lights.len();
+        Ok(Accumulator {
+            responses: vec![0.0; points.len() * n * 3],
+            received: vec![false; n],
+            points,
+            irradiance: Irradiance::Absolute,
+            geometry,
+        })
+    }
+
+    pub fn geometry(&self) -> &StackGeometry {
+        &self.geometry
+    }
+
+    pub fn is_complete(&self) -> bool {
+        self.received.iter().all(|r| *r)
+    }
+
+    pub fn received_count(&self) -> usize {
+        self.received.iter().filter(|r| **r).count()
+    }
+
+    pub fn irradiance(&self) -> Irradiance {
+        self.irradiance
+    }
+
+    /// Normalise one light's radiance frame (and its white-board frame, if any) into the
+    /// response buffer.
+    pub fn add_frame(
+        &mut self,
+        index: usize,
+        frame: &Image,
+        flat_field: Option<&Image>,
+    ) -> Result<(), ReconstructError> {
+        let count = self.geometry.lights.len();
+        if index >= count {
+            return Err(ReconstructError::NoSuchLight { index, count });
+        }
+        if self.received[index] {
+            return Err(ReconstructError::Duplicate { index });
+        }
+        let expected = (self.geometry.camera.width, self.geometry.camera.height);
+        for image in std::iter::once(frame).chain(flat_field) {
+            if (image.width, image.height) != expected || image.channels != 3 {
+                return Err(ReconstructError::FrameSize {
+                    index,
+                    expected,
+                    found: (image.width, image.height),
+                });
+            }
+        }
+        let light = self.geometry.lights[index];
+        let plane_normal = self.geometry.surface.normal.normalize();
+        let white = self.geometry.white_reflectance.unwrap_or(1.0);
+        let intensity = match light {
+            LightSpec::Point { intensity, .. } | LightSpec::Directional { intensity, .. } => {
+                intensity
+            }
+        };
+        if flat_field.is_none() && intensity.is_none() {
+            self.irradiance = Irradiance::Relative;
+        }
+        let intensity = intensity.unwrap_or(1.0);
+        let points = &self.points;
+        self.responses
+            .par_chunks_mut(count * 3)
+            .enumerate()
+            .for_each(|(pixel, out)| {
+                let out = &mut out[index * 3..index * 3 + 3];
+                let Some(x) = points[pixel] else {
+                    out.fill(0.0);
+                    return;
+                };
+                let radiance = frame.pixel(pixel);
+                // Irradiance on a surface facing the light, per channel.
+                let facing: [f64; 3] = match (flat_field, light) {
+                    (Some(flat), _) => {
+                        // The board's radiance is white/pi * E_facing * (plane normal . l).
+                        let cos = light.direction_from(x).dot(plane_normal).max(1e-3);
+                        let w = flat.pixel(pixel);
+                        std::array::from_fn(|c| std::f64::consts::PI * w[c] as f64 / (white * cos))
+                    }
+                    (None, LightSpec::Point { position, .. }) => {
+                        [intensity / (position - x).length_squared(); 3]
+                    }
+                    (None, LightSpec::Directional { .. }) => [intensity; 3],
+                };
+                for c in 0..3 {
+                    out[c] = if facing[c] > 0.0 {
+                        (std::f64::consts::PI * radiance[c] as f64 / facing[c]) as f32
+                    } else {
+                        0.0
+                    };
+                }
+            });
+        self.received[index] = true;
+        Ok(())
+    }
+
+    fn check_complete(&self) -> Result<(), ReconstructError> {
+        let missing: Vec<usize> = (0..self.received.len())
+            .filter(|i| !self.received[*i])
+            .collect();
+        if missing.is_empty() {
+            Ok(())
+        } else {
+            Err(ReconstructError::Incomplete { missing })
+        }
+    }
+
+    /// Unit directions from pixel `pixel`'s surface point toward every light.
+    fn light_directions(&self, x: DVec3, out: &mut Vec<DVec3>) {
+        out.clear();
+        out.extend(self.geometry.lights.iter().map(|l| l.direction_from(x)));
+    }
+}
+
+/// Maps recovered per pixel (row-major, top-left first).
+#[derive(Clone, Debug)]
+pub struct Maps {
+    pub width: u32,
+    pub height: u32,
+    /// Unit normals in the world frame.
+    pub normal: Vec<[f32; 3]>,
+    /// Diffuse albedo, linear RGB.
+    pub albedo: Vec<[f32; 3]>,
+    /// RMS misfit of the model on the responses it used.
+    pub residual: Vec<f32>,
+    /// How many lights the fit used at each pixel (after outlier rejection).
+    pub lights_used: Vec<u8>,
+    /// False where no fit was possible (ray missed the surface, too few usable lights).
+    pub valid: Vec<bool>,
+}

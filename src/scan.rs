@@ -1,0 +1,149 @@
+//! A whole scan session on a simulated rig: build the rig from the profile, create the
+//! session folder (with the scene's ground truth), capture every light while the
+//! reconstruction worker accumulates, then fit and report. The CLI's `scan` and the tests
+//! drive it the same way.
+
+use std::path::{Path, PathBuf};
+
+use serde_json::json;
+use tokio_util::sync::CancellationToken;
+
+use crate::capture::{self, CaptureError, CaptureEvent, CaptureSummary};
+use crate::device::sim::SimRig;
+use crate::image::Image;
+use crate::profile::Profile;
+use crate::reconstruct::StackGeometry;
+use crate::store::StoreError;
+use crate::store::manifest::GroundTruthFiles;
+use crate::store::session::{SessionWriter, now_rfc3339};
+use crate::store::{exr_io, png_io};
+use crate::worker::{self, PipelineError, Report};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ScanError {
+    #[error(transparent)]
+    Capture(#[from] CaptureError),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("reconstruction: {0}")]
+    Reconstruct(#[from] PipelineError),
+}
+
+#[derive(Debug)]
+pub struct ScanOutcome {
+    pub dir: PathBuf,
+    pub capture: CaptureSummary,
+    pub report: Report,
+}
+
+/// The default session folder: `<output.root>/<UTC time>-<profile name>`.
+pub fn default_session_dir(profile: &Profile) -> PathBuf {
+    let stamp: String = now_rfc3339()
+        .chars()
+        .take(19)
+        .map(|c| if c == ':' { '-' } else { c })
+        .collect();
+    profile
+        .output
+        .root
+        .join(format!("{stamp}-{}", profile.name))
+}
+
+/// Run a scan on the simulated rig described by `profile`, into `dir`.
+pub async fn scan_simulated(
+    profile: &Profile,
+    dir: &Path,
+    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
+    cancel: &CancellationToken,
+) -> Result<ScanOutcome, ScanError> {
+    let rig = {
+        let profile = profile.clone();
+        tokio::task::spawn_blocking(move || SimRig::from_profile(&profile))
+            .await
+            .map_err(|e| PipelineError::Panicked(format!("building the simulated rig: {e}")))?
+    };
+    let mut session = SessionWriter::create(
+        dir,
+        profile.camera_model(),
+        profile.surface,
+        json!({
+            "software": concat!("reflectd ", env!("CARGO_PKG_VERSION")),
+            "profile": profile.name,
+            "rig": "simulated",
+            "started": now_rfc3339(),
+        }),
+    )?;
+    write_ground_truth(&rig, &mut session)?;
+
+    let steps = capture::plan(profile, None);
+    let geometry = StackGeometry {
+        camera: profile.camera_model(),
+        surface: profile.surface,
+        lights: capture::planned_lights(profile, &steps),
+        white_reflectance: None,
+    };
+    let (frames, worker) = worker::spawn(dir.to_owned(), geometry);
+    let mut lights = rig.lights();
+    let mut camera = rig.camera();
+    let captured = capture::run(
+        profile,
+        &steps,
+        &mut lights,
+        &mut camera,
+        &mut session,
+        Some(frames),
+        on_event,
+        cancel,
+    )
+    .await;
+    // Capture dropped its sender: the worker finishes (or fails on missing frames).
+    let report = tokio::task::spawn_blocking(move || worker::join(worker))
+        .await
+        .map_err(|e| PipelineError::Panicked(e.to_string()))?;
+    let capture = captured?;
+    Ok(ScanOutcome {
+        dir: dir.to_owned(),
+        capture,
+        report: report?,
+    })
+}
+
+/// The simulator's maps go beside the frames, so any later `reconstruct` can score itself.
+fn write_ground_truth(rig: &SimRig, session: &mut SessionWriter) -> Result<(), StoreError> {
+    let truth = rig.ground_truth();
+    let dir = session.dir().join("truth");
+    std::fs::create_dir_all(&dir).map_err(|source| StoreError::Write {
+        path: dir.clone(),
+        source,
+    })?;
+    let (w, h) = (truth.width, truth.height);
+    let scalar = |data: &[f32]| Image {
+        width: w,
+        height: h,
+        channels: 1,
+        data: data.to_vec(),
+    };
+    exr_io::write(
+        &dir.join("normal.exr"),
+        &Image::from_rgb(w, h, &truth.normal),
+    )?;
+    exr_io::write(
+        &dir.join("albedo.exr"),
+        &Image::from_rgb(w, h, &truth.albedo),
+    )?;
+    exr_io::write(&dir.join("f0.exr"), &scalar(&truth.f0))?;
+    exr_io::write(&dir.join("roughness.exr"), &scalar(&truth.roughness))?;
+    let mask: Vec<u8> = truth
+        .glossy
+        .iter()
+        .map(|g| if *g { 255 } else { 0 })
+        .collect();
+    png_io::write(&dir.join("glossy.png"), w, h, 1, &mask)?;
+    session.set_ground_truth(GroundTruthFiles {
+        normal: "truth/normal.exr".into(),
+        albedo: "truth/albedo.exr".into(),
+        f0: Some("truth/f0.exr".into()),
+        roughness: Some("truth/roughness.exr".into()),
+        glossy_mask: Some("truth/glossy.png".into()),
+    })
+}

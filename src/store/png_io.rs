@@ -1,0 +1,77 @@
+//! 8-bit PNG previews (sRGB-encoded for viewing) and grey masks.
+
+use std::path::Path;
+
+use super::{StoreError, write_atomic};
+
+/// Write 8-bit pixels with 1 (grey) or 3 (RGB) channels.
+pub fn write(
+    path: &Path,
+    width: u32,
+    height: u32,
+    channels: usize,
+    pixels: &[u8],
+) -> Result<(), StoreError> {
+    let encode = |e: png::EncodingError| StoreError::Encode {
+        path: path.to_owned(),
+        message: e.to_string(),
+    };
+    let mut bytes = Vec::new();
+    {
+        let mut encoder = png::Encoder::new(&mut bytes, width, height);
+        encoder.set_color(if channels == 3 {
+            png::ColorType::Rgb
+        } else {
+            png::ColorType::Grayscale
+        });
+        encoder.set_depth(png::BitDepth::Eight);
+        let mut writer = encoder.write_header().map_err(encode)?;
+        writer.write_image_data(pixels).map_err(encode)?;
+    }
+    write_atomic(path, &bytes)
+}
+
+/// Read an 8-bit grey (or RGB, taking the first channel) PNG, e.g. a region mask.
+pub fn read_gray(path: &Path) -> Result<(u32, u32, Vec<u8>), StoreError> {
+    let decode = |message: String| StoreError::Decode {
+        path: path.to_owned(),
+        message,
+    };
+    let file = std::fs::File::open(path).map_err(|source| StoreError::Read {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .map_err(|e| decode(e.to_string()))?;
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| decode(e.to_string()))?;
+    if info.bit_depth != png::BitDepth::Eight {
+        return Err(decode("only 8-bit masks are supported".into()));
+    }
+    let step = info.color_type.samples();
+    let gray = buf[..info.buffer_size()]
+        .iter()
+        .step_by(step)
+        .copied()
+        .collect();
+    Ok((info.width, info.height, gray))
+}
+
+/// Linear value in [0, 1] to an sRGB-encoded byte.
+pub fn srgb8(linear: f32) -> u8 {
+    let x = linear.clamp(0.0, 1.0);
+    let s = if x <= 0.003_130_8 {
+        12.92 * x
+    } else {
+        1.055 * x.powf(1.0 / 2.4) - 0.055
+    };
+    (s * 255.0 + 0.5) as u8
+}
+
+/// Value in [0, 1] to a byte, no transfer curve (for normals and parameter maps).
+pub fn unorm8(x: f32) -> u8 {
+    (x.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
+}

@@ -1,0 +1,75 @@
+//! Reconstruction outputs under `<stack>/results/`: maps as linear f32 EXR, PNG previews
+//! (normals coloured as the paintings paper's Fig. 4(b): RGB = XYZ mapped from [-1, 1]),
+//! and `report.json`.
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use super::png_io::{self, srgb8, unorm8};
+use super::{StoreError, exr_io, write_atomic};
+use crate::image::Image;
+use crate::reconstruct::Maps;
+
+pub const RESULTS_DIR: &str = "results";
+pub const REPORT_FILE: &str = "report.json";
+
+/// Write every map and its preview; returns the file names written.
+pub fn write_maps(dir: &Path, maps: &Maps) -> Result<Vec<String>, StoreError> {
+    std::fs::create_dir_all(dir).map_err(|source| StoreError::Write {
+        path: dir.to_owned(),
+        source,
+    })?;
+    let (w, h) = (maps.width, maps.height);
+    let mut written = Vec::new();
+    let mut put_exr = |name: &str, image: &Image| -> Result<(), StoreError> {
+        exr_io::write(&dir.join(name), image)?;
+        written.push(name.to_string());
+        Ok(())
+    };
+    put_exr("normal.exr", &Image::from_rgb(w, h, &maps.normal))?;
+    put_exr("albedo.exr", &Image::from_rgb(w, h, &maps.albedo))?;
+    put_exr(
+        "residual.exr",
+        &Image {
+            width: w,
+            height: h,
+            channels: 1,
+            data: maps.residual.clone(),
+        },
+    )?;
+
+    let normal_png: Vec<u8> = maps
+        .normal
+        .iter()
+        .flat_map(|n| n.map(|x| unorm8(0.5 * (x + 1.0))))
+        .collect();
+    let albedo_png: Vec<u8> = maps.albedo.iter().flat_map(|a| a.map(srgb8)).collect();
+    // Residuals are small; stretch so the 99th percentile is white.
+    let mut finite: Vec<f64> = maps
+        .residual
+        .iter()
+        .filter(|r| r.is_finite())
+        .map(|r| *r as f64)
+        .collect();
+    let top = crate::reconstruct::evaluate::quantile(&mut finite, 0.99).max(1e-12) as f32;
+    let residual_png: Vec<u8> = maps
+        .residual
+        .iter()
+        .map(|r| if r.is_finite() { unorm8(r / top) } else { 255 })
+        .collect();
+    for (name, channels, pixels) in [
+        ("normal.png", 3, &normal_png),
+        ("albedo.png", 3, &albedo_png),
+        ("residual.png", 1, &residual_png),
+    ] {
+        png_io::write(&dir.join(name), w, h, channels, pixels)?;
+        written.push(name.to_string());
+    }
+    Ok(written)
+}
+
+pub fn write_report(dir: &Path, report: &impl Serialize) -> Result<(), StoreError> {
+    let json = serde_json::to_string_pretty(report).expect("reports serialise");
+    write_atomic(&dir.join(REPORT_FILE), json.as_bytes())
+}

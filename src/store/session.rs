@@ -1,0 +1,135 @@
+//! A session folder as capture writes it: frames first (fsynced), then a journal line
+//! (fsynced), then the manifest rewritten atomically. Only after that is anyone told that
+//! a frame exists, so a crash never leaves a manifest pointing at a missing frame.
+//!
+//! ```text
+//! <session>/
+//!   stack.json          the manifest (frames so far)
+//!   journal.jsonl       one line per event, append-only
+//!   frames/light_00.exr linear f32 RGB radiance per light
+//!   truth/              ground-truth maps (simulated scenes only)
+//!   results/            written by reconstruction
+//! ```
+
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde_json::json;
+
+use super::manifest::{FORMAT, FrameEntry, GroundTruthFiles, MANIFEST_FILE, StackManifest};
+use super::{StoreError, exr_io, write_atomic};
+use crate::geometry::{CameraModel, Plane};
+use crate::image::Image;
+
+pub const JOURNAL_FILE: &str = "journal.jsonl";
+
+pub struct SessionWriter {
+    dir: PathBuf,
+    manifest: StackManifest,
+    journal: File,
+}
+
+impl SessionWriter {
+    /// Create the folder (it must not exist yet, or be empty) and an empty manifest.
+    pub fn create(
+        dir: &Path,
+        camera: CameraModel,
+        surface: Plane,
+        capture: serde_json::Value,
+    ) -> Result<SessionWriter, StoreError> {
+        let write_err = |source| StoreError::Write {
+            path: dir.to_owned(),
+            source,
+        };
+        if dir.exists() && std::fs::read_dir(dir).map_err(write_err)?.next().is_some() {
+            return Err(StoreError::Write {
+                path: dir.to_owned(),
+                source: std::io::Error::new(
+                    std::io::ErrorKind::AlreadyExists,
+                    "the session folder exists and is not empty; choose another --out",
+                ),
+            });
+        }
+        std::fs::create_dir_all(dir.join("frames")).map_err(write_err)?;
+        let journal_path = dir.join(JOURNAL_FILE);
+        let journal = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&journal_path)
+            .map_err(|source| StoreError::Write {
+                path: journal_path,
+                source,
+            })?;
+        let mut session = SessionWriter {
+            dir: dir.to_owned(),
+            manifest: StackManifest {
+                format: FORMAT.to_string(),
+                camera,
+                surface,
+                white_reflectance: None,
+                frames: Vec::new(),
+                ground_truth: None,
+                capture: Some(capture),
+            },
+            journal,
+        };
+        session.write_manifest()?;
+        session.journal(json!({ "event": "session-created" }))?;
+        Ok(session)
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn manifest(&self) -> &StackManifest {
+        &self.manifest
+    }
+
+    /// Put a merged frame on disk and list it. Returns its path once it is durable.
+    pub fn add_frame(&mut self, image: &Image, entry: FrameEntry) -> Result<PathBuf, StoreError> {
+        let path = self.dir.join(&entry.image);
+        exr_io::write(&path, image)?;
+        self.journal(json!({
+            "event": "frame",
+            "index": self.manifest.frames.len(),
+            "image": entry.image,
+            "at": now_rfc3339(),
+        }))?;
+        self.manifest.frames.push(entry);
+        self.write_manifest()?;
+        Ok(path)
+    }
+
+    pub fn set_ground_truth(&mut self, files: GroundTruthFiles) -> Result<(), StoreError> {
+        self.manifest.ground_truth = Some(files);
+        self.write_manifest()
+    }
+
+    /// Append one event line and fsync it.
+    pub fn journal(&mut self, mut event: serde_json::Value) -> Result<(), StoreError> {
+        if let Some(obj) = event.as_object_mut() {
+            obj.entry("at").or_insert_with(|| now_rfc3339().into());
+        }
+        let err = |source| StoreError::Write {
+            path: self.dir.join(JOURNAL_FILE),
+            source,
+        };
+        let mut line = event.to_string();
+        line.push('\n');
+        self.journal.write_all(line.as_bytes()).map_err(err)?;
+        self.journal.sync_data().map_err(err)
+    }
+
+    fn write_manifest(&mut self) -> Result<(), StoreError> {
+        write_atomic(
+            &self.dir.join(MANIFEST_FILE),
+            self.manifest.to_json().as_bytes(),
+        )
+    }
+}
+
+pub fn now_rfc3339() -> String {
+    humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string()
+}

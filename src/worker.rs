@@ -1,0 +1,245 @@
+//! The reconstruction worker: the bridge between async capture and the synchronous
+//! [`reconstruct`](crate::reconstruct) code. It runs on its own thread with its own rayon
+//! pool, takes frames from a bounded channel as they land, normalises each at once, fits
+//! when the last one has arrived, and writes maps, previews and `report.json`.
+//! [`reconstruct_dir`] does the same for a stack folder already on disk.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+use tokio::sync::mpsc;
+
+use crate::capture::FrameReady;
+use crate::image::Image;
+use crate::reconstruct::evaluate::{self, Truth, TruthComparison};
+use crate::reconstruct::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry, ps};
+use crate::store::manifest::{Stack, StackError};
+use crate::store::results::{RESULTS_DIR, write_maps, write_report};
+use crate::store::{StoreError, exr_io, png_io};
+
+/// Frames waiting for the worker before capture has to wait: a few frames of memory.
+pub const FRAME_QUEUE: usize = 4;
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Stack(#[from] StackError),
+    #[error(transparent)]
+    Reconstruct(#[from] ReconstructError),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("the reconstruction worker panicked: {0}")]
+    Panicked(String),
+    #[error("cannot start the reconstruction thread pool: {0}")]
+    Pool(String),
+}
+
+/// `report.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub format: &'static str,
+    pub method: &'static str,
+    pub method_detail: &'static str,
+    pub width: u32,
+    pub height: u32,
+    pub lights: usize,
+    pub irradiance: Irradiance,
+    pub valid_pixels: usize,
+    pub mean_lights_used: f64,
+    pub threads: usize,
+    pub timings: Timings,
+    pub files: Vec<String>,
+    /// Present for simulated scenes (the manifest lists ground truth).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ground_truth: Option<TruthComparison>,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Timings {
+    /// Reading frames from disk (zero when frames came from capture).
+    pub read_s: f64,
+    /// Normalising frames into responses as they arrived.
+    pub normalise_s: f64,
+    pub fit_s: f64,
+    pub evaluate_s: f64,
+    pub write_s: f64,
+}
+
+/// Reconstruct a stack folder that holds `stack.json` and its frames.
+pub fn reconstruct_dir(dir: &Path) -> Result<Report, PipelineError> {
+    let stack = Stack::open(dir)?;
+    let pool = pool()?;
+    let mut acc = Accumulator::new(StackGeometry::from_manifest(&stack.manifest))?;
+    let mut timings = Timings::default();
+    for (index, entry) in stack.manifest.frames.iter().enumerate() {
+        let t = Instant::now();
+        let frame = read_frame(&stack, &entry.image, &acc)?;
+        let flat = match &entry.flat_field {
+            Some(name) => Some(read_frame(&stack, name, &acc)?),
+            None => None,
+        };
+        timings.read_s += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        pool.install(|| acc.add_frame(index, &frame, flat.as_ref()))?;
+        timings.normalise_s += t.elapsed().as_secs_f64();
+    }
+    pool.install(|| finish(&stack, &acc, timings))
+}
+
+/// Start the worker for a capture into `dir`; `geometry` lists every light the capture
+/// will take, in order. Send frames as they land, drop the sender when capture is done,
+/// then join the handle for the report.
+pub fn spawn(
+    dir: PathBuf,
+    geometry: StackGeometry,
+) -> (
+    mpsc::Sender<FrameReady>,
+    std::thread::JoinHandle<Result<Report, PipelineError>>,
+) {
+    let (tx, mut rx) = mpsc::channel::<FrameReady>(FRAME_QUEUE);
+    let handle = std::thread::Builder::new()
+        .name("reconstruct".into())
+        .spawn(move || {
+            let pool = pool()?;
+            let mut acc = Accumulator::new(geometry)?;
+            let mut timings = Timings::default();
+            while let Some(frame) = rx.blocking_recv() {
+                let t = Instant::now();
+                pool.install(|| acc.add_frame(frame.index, &frame.radiance, None))?;
+                timings.normalise_s += t.elapsed().as_secs_f64();
+            }
+            // The manifest on disk is now complete (it is written before frames are sent).
+            let stack = Stack::open(&dir)?;
+            pool.install(|| finish(&stack, &acc, timings))
+        })
+        .expect("spawning a thread");
+    (tx, handle)
+}
+
+/// Join a worker thread, turning a panic into an error.
+pub fn join(
+    handle: std::thread::JoinHandle<Result<Report, PipelineError>>,
+) -> Result<Report, PipelineError> {
+    handle.join().unwrap_or_else(|panic| {
+        let message = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown panic".into());
+        Err(PipelineError::Panicked(message))
+    })
+}
+
+fn pool() -> Result<rayon::ThreadPool, PipelineError> {
+    rayon::ThreadPoolBuilder::new()
+        .thread_name(|i| format!("reconstruct-{i}"))
+        .build()
+        .map_err(|e| PipelineError::Pool(e.to_string()))
+}
+
+fn read_frame(stack: &Stack, name: &str, acc: &Accumulator) -> Result<Image, StackError> {
+    let path = stack.resolve(name);
+    let image = exr_io::read_rgb(&path)?;
+    let cam = &acc.geometry().camera;
+    if (image.width, image.height) != (cam.width, cam.height) {
+        return Err(StackError::FrameSize {
+            file: path,
+            expected: (cam.width, cam.height),
+            found: (image.width, image.height),
+        });
+    }
+    if let Some(pixel) = image.first_non_finite() {
+        return Err(StackError::NonFinite {
+            file: path,
+            x: pixel as u32 % image.width,
+            y: pixel as u32 / image.width,
+        });
+    }
+    Ok(image)
+}
+
+fn finish(stack: &Stack, acc: &Accumulator, mut timings: Timings) -> Result<Report, PipelineError> {
+    let t = Instant::now();
+    let maps = ps::photometric_stereo(acc)?;
+    timings.fit_s = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let ground_truth = match load_truth(stack, &maps)? {
+        Some(truth) => Some(evaluate::compare(&maps, &truth)),
+        None => None,
+    };
+    timings.evaluate_s = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let results = stack.dir.join(RESULTS_DIR);
+    let mut files = write_maps(&results, &maps)?;
+    files.push(crate::store::results::REPORT_FILE.to_string());
+    timings.write_s = t.elapsed().as_secs_f64();
+
+    let valid = maps.valid.iter().filter(|v| **v).count();
+    let used: usize = maps.lights_used.iter().map(|n| *n as usize).sum();
+    let report = Report {
+        format: "reflectd-report/1",
+        method: "ps",
+        method_detail: "near-light photometric stereo, inverse-square compensated, responses outside m±2s dropped (paintings paper §4.3)",
+        width: maps.width,
+        height: maps.height,
+        lights: acc.geometry().lights.len(),
+        irradiance: acc.irradiance(),
+        valid_pixels: valid,
+        mean_lights_used: used as f64 / valid.max(1) as f64,
+        threads: rayon::current_num_threads(),
+        timings,
+        files,
+        ground_truth,
+    };
+    write_report(&results, &report)?;
+    Ok(report)
+}
+
+/// Ground truth listed in the manifest, if any, checked against the maps' size.
+fn load_truth(stack: &Stack, maps: &Maps) -> Result<Option<Truth>, PipelineError> {
+    let Some(files) = &stack.manifest.ground_truth else {
+        return Ok(None);
+    };
+    let size = (maps.width, maps.height);
+    let rgb = |name: &str| -> Result<Vec<[f32; 3]>, PipelineError> {
+        let path = stack.resolve(name);
+        let image = exr_io::read_rgb(&path)?;
+        if (image.width, image.height) != size {
+            return Err(StackError::FrameSize {
+                file: path,
+                expected: size,
+                found: (image.width, image.height),
+            }
+            .into());
+        }
+        Ok(image
+            .data
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect())
+    };
+    let glossy = match &files.glossy_mask {
+        Some(name) => {
+            let path = stack.resolve(name);
+            let (w, h, mask) = png_io::read_gray(&path)?;
+            if (w, h) != size {
+                return Err(StackError::FrameSize {
+                    file: path,
+                    expected: size,
+                    found: (w, h),
+                }
+                .into());
+            }
+            Some(mask.iter().map(|m| *m > 127).collect())
+        }
+        None => None,
+    };
+    Ok(Some(Truth {
+        normal: rgb(&files.normal)?,
+        albedo: rgb(&files.albedo)?,
+        glossy,
+    }))
+}

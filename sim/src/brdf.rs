@@ -153,7 +153,7 @@ mod tests {
             assert!((fresnel_dielectric(1.0, f0) - f0).abs() < 1e-12);
             assert!(fresnel_dielectric(1e-9, f0) > 0.999_99);
             assert!((fresnel_dielectric(0.0, f0) - 1.0).abs() < 1e-12);
-            // Monotone from normal to grazing, and nearly constant below 60°
+            // Monotone from normal to grazing, and nearly constant up to 45°
             // (the paper's argument for its constant-F0 simplification).
             let mut last = 0.0;
             for k in 0..=100 {
@@ -161,7 +161,7 @@ mod tests {
                 assert!(f >= last - 1e-15);
                 last = f;
             }
-            assert!(fresnel_dielectric(0.5, f0) < 2.0 * f0);
+            assert!(fresnel_dielectric(0.5f64.sqrt(), f0) < 1.5 * f0);
         }
         // Glass (η = 1.5): known value at 60° incidence, ≈ 0.0892.
         let f0_glass = (0.5f64 / 2.5).powi(2);

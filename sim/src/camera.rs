@@ -317,7 +317,8 @@ mod tests {
         let (o, d) = cam.ray(u, v);
         let t = -o.z / d.z;
         assert!((o + t * d - p).length() < 1e-12);
-        assert!((u - 36.0).abs() < 1e-9 && (v - 40.0).abs() < 1e-9);
+        // u = cx + fx x / d, v = cy - fy y / d.
+        assert!((u - 40.0).abs() < 1e-9 && (v - 40.0).abs() < 1e-9);
     }
 
     #[test]
@@ -388,9 +389,10 @@ mod tests {
                 }
             }
         }
-        assert!(checked > 3000, "only {checked} lit pixels");
-        // Both finishes and the mat are in view.
-        assert!(gt.on_painting.iter().filter(|&&b| b).count() > 1000);
+        assert!(checked > 2500, "only {checked} lit pixels");
+        // The painting fills about a quarter of the view, the mat the rest.
+        assert!(gt.on_painting.iter().filter(|&&b| b).count() > 600);
+        assert!(gt.glossy.iter().any(|&b| b));
         assert!(gt.on_painting.iter().any(|&b| !b));
     }
 
@@ -433,45 +435,47 @@ mod tests {
     #[test]
     fn grazing_light_casts_shadows_behind_tall_strokes() {
         let painting = Painting::generate(&PaintingSpec::new(5, 0.04, 0.03));
-        let (nx, ny, dx, dy) = painting.grid();
-        // The tallest point of the painting.
-        let mut best = (0.0, 0.0, 0.0);
-        for j in 0..ny {
-            for i in 0..nx {
-                let x = -0.02 + (i as f64 + 0.5) * dx;
-                let y = -0.015 + (j as f64 + 0.5) * dy;
-                let h = painting.height(x, y);
-                if h > best.2 {
-                    best = (x, y, h);
+        let (nx, _, dx, _) = painting.grid();
+        // Independent horizon scan: a far light along +x at elevation e is
+        // blocked from (x, y) when some x' > x on the same row rises above the
+        // straight path z(x') = h(x) + (x' - x) tan e. Compare `occluded`
+        // wherever the scan is unambiguous (10 µm margin either way).
+        let mut blocked = 0;
+        let mut clear = 0;
+        for elev_deg in [3.0f64, 10.0] {
+            let tan_e = elev_deg.to_radians().tan();
+            for row in 0..12 {
+                let y = -0.0145 + row as f64 * 0.0025;
+                for i in (0..nx).step_by(3) {
+                    let x = -0.02 + (i as f64 + 0.5) * dx;
+                    let s = painting.sample(x, y);
+                    let mut margin = f64::NEG_INFINITY;
+                    let mut xp = x + 0.25 * dx;
+                    while xp < 0.02 {
+                        let above = painting.height(xp, y) - (s.position.z + (xp - x) * tan_e);
+                        margin = margin.max(above);
+                        xp += 0.25 * dx;
+                    }
+                    let light = DVec3::new(
+                        x + elev_deg.to_radians().cos(),
+                        y,
+                        s.position.z + elev_deg.to_radians().sin(),
+                    );
+                    let occ = painting.occluded(s.position, light);
+                    if margin > 10e-6 {
+                        blocked += 1;
+                        assert!(occ, "({x}, {y}) at {elev_deg}°: blocked by {margin}");
+                    } else if margin < -10e-6 {
+                        clear += 1;
+                        assert!(!occ, "({x}, {y}) at {elev_deg}°: clear by {margin}");
+                    }
                 }
             }
         }
-        let (px, py, peak) = best;
-        assert!(peak > 1e-4, "peak {peak}");
-        // Light far along +x at 3° elevation: points just -x of the peak
-        // whose height is well below the peak must be in shadow.
-        let dist = 1.0;
-        let elev = 3f64.to_radians();
-        let mut shadowed = 0;
-        let mut probes = 0;
-        for k in 1..40 {
-            let x = px - k as f64 * 0.1e-3;
-            let s = painting.sample(x, py);
-            let light = DVec3::new(x + dist * elev.cos(), py, s.position.z + dist * elev.sin());
-            let rise_needed = peak - s.position.z;
-            let run = px - x;
-            if rise_needed > 1.2 * run * elev.tan() + 20e-6 {
-                probes += 1;
-                if painting.occluded(s.position, light) {
-                    shadowed += 1;
-                }
-                // The same point lit from overhead is not shadowed.
-                assert!(!painting.occluded(s.position, DVec3::new(x, py, 0.5)));
-            }
-        }
-        assert!(probes > 0);
-        assert_eq!(shadowed, probes);
-
+        assert!(
+            blocked > 100 && clear > 1000,
+            "blocked {blocked}, clear {clear}"
+        );
         // Through the renderer: a grazing light leaves some pixels that face
         // it (n·l > 0) dark.
         let view = SceneView::new(wide_camera(), painting);

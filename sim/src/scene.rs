@@ -49,14 +49,18 @@ pub const MAT_ROUGHNESS: f64 = 0.5;
 
 const MM: f64 = 1.0e-3;
 const UM: f64 = 1.0e-6;
-/// Strokes per square metre of painting (about 50 on a 0.20 x 0.15 m patch).
-const STROKE_DENSITY: f64 = 1700.0;
+/// Strokes per square metre of painting (78 on a 0.20 x 0.15 m patch).
+const STROKE_DENSITY: f64 = 2600.0;
 /// Paint this thick hides the canvas weave by a factor e.
-const WEAVE_HIDING_M: f64 = 100.0 * UM;
+const WEAVE_HIDING_M: f64 = 150.0 * UM;
 /// Paint this thick hides what lies below by a factor e (optical depth).
 const OPACITY_DEPTH_M: f64 = 12.0 * UM;
 /// Tile edge (cells) of the max-height acceleration grid used by `occluded`.
 const TILE: usize = 8;
+/// Height of the bands in which each stroke's x extent is recorded.
+const SPAN_M: f64 = 1.0e-3;
+/// Sinusoids summed into the bristle-groove pattern of a stroke.
+const GROOVES: usize = 6;
 
 /// What to generate: the seed fixes every random choice.
 #[derive(Clone, Debug)]
@@ -149,15 +153,28 @@ struct Stroke {
     length: f64,
     half_width: f64,
     height: f64,
+    /// Weight of the side ridges in the cross profile.
     ridge: f64,
+    /// Edge sharpness: the plateau falls as `(1 - |u|^k)²`.
+    edge_k: f64,
     taper: f64,
-    grooves: [(f64, f64, f64); 3],
-    groove_frac: f64,
+    /// (weight, period, phase) of the bristle grooves; squared weights sum
+    /// to 1, so the groove signal has the RMS of one sine of amplitude 1.
+    grooves: [(f64, f64, f64); GROOVES],
+    /// Sum of the groove weights: the largest the groove signal can be.
+    groove_peak: f64,
+    /// Groove depth (m), limited by the paint thickness where it is thin.
+    groove_amp: f64,
+    /// Along-stroke modulation of the groove depth: (fraction, period, phase).
+    groove_mod: (f64, f64, f64),
     wobble: (f64, f64, f64),
     colour: [f64; 3],
     streak: f64,
     bbox_min: DVec2,
     bbox_max: DVec2,
+    /// x extent of the stroke within each horizontal band of `SPAN_M`,
+    /// bands counted up from `bbox_min.y`: culls cells far from the stroke.
+    spans: Vec<(f64, f64)>,
 }
 
 fn smoothstep(e0: f64, e1: f64, x: f64) -> f64 {
@@ -189,7 +206,7 @@ impl Stroke {
         Some((self.radius * th, s))
     }
 
-    /// Paint thickness (m) and the normalised groove signal in [-1, 1] at `p`.
+    /// Paint thickness (m) and the groove signal, scaled to [-1, 1], at `p`.
     fn eval(&self, p: DVec2) -> Option<(f64, f64)> {
         let (t, s) = self.local(p)?;
         let hw = self.half_width;
@@ -207,10 +224,7 @@ impl Stroke {
         if u >= 1.0 {
             return None;
         }
-        let u2 = u * u;
-        let base = (1.0 - u2) * (1.0 - u2);
-        // Side ridges where the brush pushed paint aside (peak at u = 1/√2).
-        let prof = base * (1.0 - self.ridge) + self.ridge * 4.0 * u2 * (1.0 - u2);
+        let prof = self.profile(u);
         // Loaded brush at the start, running dry toward the end.
         let load = 1.0 + 0.3 * (-t.max(0.0) / (4.0 * MM)).exp();
         let (wa, wp, wph) = self.wobble;
@@ -219,8 +233,25 @@ impl Stroke {
         for &(b, period, phase) in &self.grooves {
             g += b * (2.0 * PI * s_w / period + phase).sin();
         }
-        let thickness = self.height * load * (1.0 - tail) * prof * (1.0 + self.groove_frac * g);
-        Some((thickness, g))
+        let body = self.height * load * (1.0 - tail) * prof;
+        // Bristle marks come and go along the stroke and grow as the brush
+        // runs dry; in thin paint they cannot be deeper than the paint.
+        let (ma, mp, mph) = self.groove_mod;
+        let depth = self.groove_amp
+            * (1.0 + ma * (2.0 * PI * t / mp + mph).sin())
+            * (1.0 + 0.5 * t.max(0.0) / self.length);
+        let depth = depth * body / (body + depth);
+        let thickness = (body + g * depth).max(0.0);
+        Some((thickness, g / self.groove_peak))
+    }
+
+    /// Cross profile at `u = s / half_width` in [0, 1]: a plateau with edges
+    /// of sharpness `edge_k`, plus side ridges where the brush pushed paint
+    /// aside (peaking at `u = 1/√2`).
+    fn profile(&self, u: f64) -> f64 {
+        let u2 = u * u;
+        let base = (1.0 - u.powf(self.edge_k)).powi(2);
+        base * (1.0 - self.ridge) + self.ridge * 4.0 * u2 * (1.0 - u2)
     }
 }
 
@@ -377,8 +408,15 @@ impl Painting {
                     if y < st.bbox_min.y || y > st.bbox_max.y {
                         continue;
                     }
-                    let i0 = (((st.bbox_min.x - origin.x) / dx).floor().max(0.0)) as usize;
-                    let i1 = ((((st.bbox_max.x - origin.x) / dx).ceil()) as usize).min(nx);
+                    let band = ((y - st.bbox_min.y) / SPAN_M) as usize;
+                    let Some(&(x0, x1)) = st.spans.get(band) else {
+                        continue;
+                    };
+                    if x0 > x1 {
+                        continue;
+                    }
+                    let i0 = (((x0 - origin.x) / dx).floor().max(0.0)) as usize;
+                    let i1 = ((((x1 - origin.x) / dx).ceil()) as usize).min(nx);
                     for i in i0..i1 {
                         let x = origin.x + (i as f64 + 0.5) * dx;
                         let Some((thick, g)) = st.eval(DVec2::new(x, y)) else {
@@ -496,8 +534,8 @@ impl Painting {
         }
         let (length, half_width, mut height) = if broad {
             (
-                rng.random_range(30.0..90.0) * MM,
-                rng.random_range(4.0..7.5) * MM,
+                rng.random_range(50.0..110.0) * MM,
+                rng.random_range(5.0..7.5) * MM,
                 rng.random_range(40.0..120.0) * UM,
             )
         } else {
@@ -513,8 +551,7 @@ impl Painting {
             height = rng.random_range(150.0..400.0) * UM;
             ridge = rng.random_range(0.2..0.6);
         }
-        // Keep ridge slopes to what brushes make (mostly under ~25°).
-        height = height.min(0.2 * half_width);
+        let edge_k = rng.random_range(2.0..6.0);
         // Gentle curvature: at most ~60° of turn and a radius over 60 mm.
         let kmax = (1.0 / (60.0 * MM)).min(1.0 / length);
         let mut curvature = rng.random_range(-1.0..1.0) * kmax;
@@ -539,19 +576,19 @@ impl Painting {
         } else {
             (p0, f64::INFINITY)
         };
-        let mut grooves = [(0.0, 1.0, 0.0); 3];
-        let mut total = 0.0;
+        let mut grooves = [(0.0, 1.0, 0.0); GROOVES];
         for gr in &mut grooves {
             *gr = (
                 rng.random_range(0.3..1.0),
-                rng.random_range(0.6..1.5) * MM,
+                rng.random_range(0.4..1.5) * MM,
                 rng.random_range(0.0..2.0 * PI),
             );
-            total += gr.0;
         }
+        let norm = grooves.iter().map(|g| g.0 * g.0).sum::<f64>().sqrt();
         for gr in &mut grooves {
-            gr.0 /= total;
+            gr.0 /= norm;
         }
+        let groove_peak = grooves.iter().map(|g| g.0).sum();
         let mut st = Stroke {
             p0,
             d0,
@@ -563,9 +600,16 @@ impl Painting {
             half_width,
             height,
             ridge,
+            edge_k,
             taper: rng.random_range(0.2..0.5),
             grooves,
-            groove_frac: rng.random_range(0.04..0.1),
+            groove_peak,
+            groove_amp: rng.random_range(10.0..30.0) * UM,
+            groove_mod: (
+                rng.random_range(0.2..0.5),
+                rng.random_range(4.0..12.0) * MM,
+                rng.random_range(0.0..2.0 * PI),
+            ),
             wobble: (
                 rng.random_range(0.05..0.2) * MM,
                 rng.random_range(5.0..20.0) * MM,
@@ -575,18 +619,47 @@ impl Painting {
             streak: rng.random_range(0.02..0.06),
             bbox_min: DVec2::splat(f64::INFINITY),
             bbox_max: DVec2::splat(f64::NEG_INFINITY),
+            spans: Vec::new(),
         };
-        for k in 0..=32 {
-            let t = length * k as f64 / 32.0;
-            let p = if curvature == 0.0 {
-                p0 + d0 * t
-            } else {
-                let th = t * curvature.abs();
-                let e0 = -n0 * curvature.signum();
-                centre + radius * (e0 * th.cos() + d0 * th.sin())
-            };
-            st.bbox_min = st.bbox_min.min(p - DVec2::splat(half_width));
-            st.bbox_max = st.bbox_max.max(p + DVec2::splat(half_width));
+        // Keep the profile's steepest slope (with the loaded start) within
+        // what brushes leave, about 27°, before grooves and overlaps add theirs.
+        let steepest = (0..200)
+            .map(|k| {
+                let (a, b) = (k as f64 / 200.0, (k + 1) as f64 / 200.0);
+                (st.profile(a) - st.profile(b)).abs() * 200.0
+            })
+            .fold(0.0, f64::max);
+        st.height = st.height.min(0.5 * half_width / (1.3 * steepest));
+        // Every point of the stroke lies within half a width of the centre
+        // line (the start cap too); sample the line densely and pad by half
+        // the sample spacing.
+        let samples = ((length / (0.25 * MM)).ceil() as usize).max(1);
+        let reach = half_width + 0.5 * length / samples as f64;
+        let centre_line: Vec<DVec2> = (0..=samples)
+            .map(|k| {
+                let t = length * k as f64 / samples as f64;
+                if curvature == 0.0 {
+                    p0 + d0 * t
+                } else {
+                    let th = t * curvature.abs();
+                    let e0 = -n0 * curvature.signum();
+                    centre + radius * (e0 * th.cos() + d0 * th.sin())
+                }
+            })
+            .collect();
+        for &p in &centre_line {
+            st.bbox_min = st.bbox_min.min(p - DVec2::splat(reach));
+            st.bbox_max = st.bbox_max.max(p + DVec2::splat(reach));
+        }
+        let bands = ((st.bbox_max.y - st.bbox_min.y) / SPAN_M) as usize + 1;
+        st.spans = vec![(f64::INFINITY, f64::NEG_INFINITY); bands];
+        for &p in &centre_line {
+            let b0 = ((p.y - reach - st.bbox_min.y) / SPAN_M).max(0.0) as usize;
+            let b1 = (((p.y + reach - st.bbox_min.y) / SPAN_M) as usize).min(bands - 1);
+            for span in &mut st.spans[b0..=b1] {
+                span.0 = span.0.min(p.x - reach);
+                span.1 = span.1.max(p.x + reach);
+            }
         }
         st
     }
@@ -963,7 +1036,7 @@ mod tests {
             "max height {} m",
             p.max_height()
         );
-        assert!((40..70).contains(&p.stroke_count()));
+        assert!((60..100).contains(&p.stroke_count()));
         assert_eq!(p.height(0.5, 0.0), 0.0);
     }
 
@@ -1027,5 +1100,45 @@ mod tests {
         // A light below the mat plane is always hidden.
         let s = p.sample(0.0, 0.0);
         assert!(p.occluded(s.position, DVec3::new(1.0, 0.0, -0.05)));
+    }
+}
+#[cfg(test)]
+mod debug_dump {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn dump() {
+        let p = Painting::generate(&PaintingSpec::new(42, 0.20, 0.15));
+        let covered = p.layer.iter().filter(|&&l| l != 0).count() as f64 / p.layer.len() as f64;
+        println!("covered {covered}");
+        let (nx, ny) = (p.nx, p.ny);
+        let mut out = format!("P5 {} {} 255\n", nx / 2, ny / 2).into_bytes();
+        for j in (0..ny / 2).rev() {
+            for i in 0..nx / 2 {
+                out.push((p.height[2 * j * nx + 2 * i] / p.max_height as f32 * 255.0) as u8);
+            }
+        }
+        std::fs::write("/tmp/height.pgm", out).unwrap();
+        let mut out = format!("P6 {} {} 255\n", nx / 2, ny / 2).into_bytes();
+        for j in (0..ny / 2).rev() {
+            for i in 0..nx / 2 {
+                let a = p.albedo[2 * j * nx + 2 * i];
+                for c in a {
+                    out.push((c.powf(1.0 / 2.2) * 255.0) as u8);
+                }
+            }
+        }
+        std::fs::write("/tmp/albedo.ppm", out).unwrap();
+        let mut out = format!("P6 {} {} 255\n", 800, 600).into_bytes();
+        for j in (0..600).rev() {
+            for i in 0..800 {
+                let g = p.grad[(j + 300) * nx + i + 400];
+                let n = DVec3::new(-g[0] as f64, -g[1] as f64, 1.0).normalize();
+                for c in [n.x, n.y, n.z] {
+                    out.push(((c * 0.5 + 0.5) * 255.0) as u8);
+                }
+            }
+        }
+        std::fs::write("/tmp/normal.ppm", out).unwrap();
     }
 }

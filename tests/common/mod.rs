@@ -1,0 +1,43 @@
+//! Shared helpers for the integration tests.
+#![allow(dead_code)]
+
+use std::path::Path;
+
+use reflectd::profile::Profile;
+
+pub const DEFAULT_PROFILE: &str = include_str!("../../rig-profiles/sim-led16.toml");
+
+/// The default profile as a TOML table, to edit before parsing.
+pub fn default_table() -> toml::Table {
+    DEFAULT_PROFILE.parse().unwrap()
+}
+
+pub fn parse(table: &toml::Table) -> Result<Profile, reflectd::profile::ProfileError> {
+    Profile::from_toml(&toml::to_string(table).unwrap(), Path::new("test.toml"))
+}
+
+/// The default rig with the camera scaled down to `width` pixels (same field of view), so
+/// tests stay quick; everything else is the embedded default.
+pub fn small_profile(width: u32) -> Profile {
+    let mut t = default_table();
+    let scale = width as f64 / 800.0;
+    let cam = t["camera"].as_table_mut().unwrap();
+    cam.insert("width".into(), (width as i64).into());
+    cam.insert("height".into(), ((600.0 * scale).round() as i64).into());
+    let k = cam["intrinsics"].as_table_mut().unwrap();
+    for (key, base) in [("fx", 3600.0), ("fy", 3600.0), ("cx", 400.0), ("cy", 300.0)] {
+        k.insert(key.into(), (base * scale).into());
+    }
+    parse(&t).unwrap()
+}
+
+/// Set `key` (dotted path of tables) in a table to `value`.
+pub fn set(table: &mut toml::Table, path: &str, value: toml::Value) {
+    let mut keys: Vec<&str> = path.split('.').collect();
+    let last = keys.pop().unwrap();
+    let mut t = table;
+    for k in keys {
+        t = t.get_mut(k).unwrap().as_table_mut().unwrap();
+    }
+    t.insert(last.into(), value);
+}

@@ -1,0 +1,211 @@
+//! End to end on the simulated 16-LED rig: capture, HDR, photometric stereo, checked
+//! against the scene's ground truth; and the lights are off whatever ends a capture.
+
+mod common;
+
+use async_trait::async_trait;
+use reflectd::capture::{self, CaptureError, CaptureEvent};
+use reflectd::device::sim::{SimCamera, SimRig};
+use reflectd::device::{Camera, DeviceError, RawFrame};
+use reflectd::store::manifest::Stack;
+use reflectd::store::session::SessionWriter;
+use tokio_util::sync::CancellationToken;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_scan_writes_sixteen_frames_and_maps_within_three_degrees_off_the_varnish() {
+    let profile = common::small_profile(400);
+    let dir = tempfile::tempdir().unwrap();
+    let session = dir.path().join("session");
+    let mut events = Vec::new();
+    let outcome = reflectd::scan::scan_simulated(
+        &profile,
+        &session,
+        &mut |e| events.push(e),
+        &CancellationToken::new(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(outcome.capture.frames, 16);
+    assert_eq!(outcome.capture.exposures, 16 * 4);
+    let written = events
+        .iter()
+        .filter(|e| matches!(e, CaptureEvent::FrameWritten { .. }))
+        .count();
+    assert_eq!(written, 16);
+
+    // Frames on disk, listed in the manifest, which reads back as a valid stack.
+    let stack = Stack::open(&session).unwrap();
+    assert_eq!(stack.manifest.frames.len(), 16);
+    for (k, f) in stack.manifest.frames.iter().enumerate() {
+        assert_eq!(f.image, format!("frames/light_{k:02}.exr"));
+        assert!(session.join(&f.image).is_file());
+        assert_eq!(f.exposures_s.as_ref().unwrap().len(), 4);
+    }
+    let journal = std::fs::read_to_string(session.join("journal.jsonl")).unwrap();
+    assert_eq!(journal.matches("\"event\":\"frame\"").count(), 16);
+    for f in [
+        "normal.exr",
+        "albedo.exr",
+        "normal.png",
+        "albedo.png",
+        "report.json",
+    ] {
+        assert!(session.join("results").join(f).is_file(), "{f}");
+    }
+
+    let gt = outcome
+        .report
+        .ground_truth
+        .expect("simulated scenes carry ground truth");
+    let matte = gt.matte.expect("the scene has a matte region");
+    let glossy = gt.glossy.expect("the scene has a glossy region");
+    eprintln!(
+        "normal error: all {:.2} deg (median {:.2}, p95 {:.2}); matte {:.2}; glossy {:.2}",
+        gt.all.normal.mean_deg,
+        gt.all.normal.median_deg,
+        gt.all.normal.p95_deg,
+        matte.normal.mean_deg,
+        glossy.normal.mean_deg
+    );
+    assert!(
+        matte.normal.mean_deg < 3.0,
+        "matte mean {:.2} deg",
+        matte.normal.mean_deg
+    );
+    assert!(matte.normal.median_deg < 3.0);
+    assert!(
+        gt.all.normal.mean_deg < 5.0,
+        "all {:.2} deg",
+        gt.all.normal.mean_deg
+    );
+    assert_eq!(gt.invalid_pixels, 0);
+    // The Fresnel-attenuated diffuse and the unknown LED spread bias albedo by a few percent, no more.
+    for r in matte.albedo.median_ratio {
+        assert!((0.8..1.1).contains(&r), "albedo ratio {r}");
+    }
+}
+
+/// A camera that fails (or panics) at its `fail_at`-th exposure.
+struct Faulty {
+    inner: SimCamera,
+    taken: usize,
+    fail_at: usize,
+    panic: bool,
+}
+
+#[async_trait]
+impl Camera for Faulty {
+    fn resolution(&self) -> (u32, u32) {
+        self.inner.resolution()
+    }
+
+    async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, DeviceError> {
+        self.taken += 1;
+        if self.taken == self.fail_at {
+            if self.panic {
+                panic!("the camera driver crashed");
+            }
+            return Err(DeviceError::Disconnected {
+                device: "test camera".into(),
+                message: "USB cable pulled".into(),
+            });
+        }
+        self.inner.capture(exposure_s).await
+    }
+}
+
+async fn capture_with(
+    rig: &SimRig,
+    camera: &mut dyn Camera,
+    cancel_at_light: Option<usize>,
+) -> (
+    Result<capture::CaptureSummary, CaptureError>,
+    Option<(usize, u16)>,
+    tempfile::TempDir,
+) {
+    let profile = common::small_profile(64);
+    let dir = tempfile::tempdir().unwrap();
+    let mut session = SessionWriter::create(
+        &dir.path().join("s"),
+        profile.camera_model(),
+        profile.surface,
+        serde_json::json!({}),
+    )
+    .unwrap();
+    let steps = capture::plan(&profile, None);
+    let cancel = CancellationToken::new();
+    let mut lights = rig.lights();
+    let trigger = cancel.clone();
+    let mut on_event = move |e: CaptureEvent| {
+        if let (CaptureEvent::LightStarted { frame, .. }, Some(at)) = (e, cancel_at_light) {
+            if frame == at {
+                trigger.cancel();
+            }
+        }
+    };
+    let result = capture::run(
+        &profile,
+        &steps,
+        &mut lights,
+        camera,
+        &mut session,
+        None,
+        &mut on_event,
+        &cancel,
+    )
+    .await;
+    (result, rig.lit(), dir)
+}
+
+#[tokio::test]
+async fn lights_are_off_after_a_camera_error_mid_bracket() {
+    let rig = SimRig::from_profile(&common::small_profile(64));
+    let mut camera = Faulty {
+        inner: rig.camera(),
+        taken: 0,
+        fail_at: 7,
+        panic: false,
+    };
+    let (result, lit, dir) = capture_with(&rig, &mut camera, None).await;
+    let err = result.unwrap_err();
+    assert!(matches!(err, CaptureError::Device { .. }), "{err}");
+    assert!(err.to_string().contains("USB cable pulled"), "{err}");
+    assert_eq!(lit, None, "a light was left on");
+    // Exposure 7 is in the second light's bracket: only the first frame landed.
+    let stack: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("s/stack.json")).unwrap())
+            .unwrap();
+    assert_eq!(stack["frames"].as_array().unwrap().len(), 1);
+}
+
+#[tokio::test]
+async fn lights_are_off_after_a_panic_in_a_device() {
+    let rig = SimRig::from_profile(&common::small_profile(64));
+    let mut camera = Faulty {
+        inner: rig.camera(),
+        taken: 0,
+        fail_at: 3,
+        panic: true,
+    };
+    let (result, lit, _dir) = capture_with(&rig, &mut camera, None).await;
+    match result {
+        Err(CaptureError::Panicked(message)) => assert!(message.contains("camera driver crashed")),
+        other => panic!("expected a panic to be caught, got {other:?}"),
+    }
+    assert_eq!(lit, None, "a light was left on");
+}
+
+#[tokio::test]
+async fn lights_are_off_after_cancellation_mid_light() {
+    let rig = SimRig::from_profile(&common::small_profile(64));
+    let mut camera = rig.camera();
+    let (result, lit, dir) = capture_with(&rig, &mut camera, Some(5)).await;
+    assert!(matches!(result, Err(CaptureError::Cancelled)), "{result:?}");
+    assert_eq!(lit, None, "a light was left on");
+    let journal = std::fs::read_to_string(dir.path().join("s/journal.jsonl")).unwrap();
+    assert!(
+        journal.contains("capture-failed") && journal.contains("cancelled"),
+        "{journal}"
+    );
+    assert_eq!(journal.matches("\"event\":\"frame\"").count(), 5);
+}

@@ -21,7 +21,7 @@ fn main() {
     let mut glossy = 0;
     for b in 0..m {
         for a in 0..n {
-            let x = (-0.5 + (a as f64 + 0.318) / n as f64) * spec.width_m;
+            let x = (-0.5 + (a as f64 + 0.29) / n as f64) * spec.width_m;
             let y = (-0.5 + (b as f64 + 0.618) / m as f64) * spec.height_m;
             let s = painting.sample(x, y);
             tilts.push(s.normal.z.acos().to_degrees());

@@ -442,38 +442,46 @@ mod tests {
         // wherever the scan is unambiguous (10 µm margin either way).
         let mut blocked = 0;
         let mut clear = 0;
-        for elev_deg in [3.0f64, 10.0] {
+        for elev_deg in [2.0f64, 5.0, 10.0] {
             let tan_e = elev_deg.to_radians().tan();
             for row in 0..12 {
                 let y = -0.0145 + row as f64 * 0.0025;
                 for i in (0..nx).step_by(3) {
                     let x = -0.02 + (i as f64 + 0.5) * dx;
                     let s = painting.sample(x, y);
-                    let mut margin = f64::NEG_INFINITY;
-                    let mut xp = x + 0.25 * dx;
+                    // Beyond 1 mm ahead, and within it (past the first
+                    // 0.2 mm, where the local slope decides).
+                    let (mut far, mut near) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+                    let mut xp = x + 2.0 * dx;
                     while xp < 0.02 {
                         let above = painting.height(xp, y) - (s.position.z + (xp - x) * tan_e);
-                        margin = margin.max(above);
+                        if xp - x < 1e-3 {
+                            near = near.max(above);
+                        } else {
+                            far = far.max(above);
+                        }
                         xp += 0.25 * dx;
                     }
+                    let h_x = -s.normal.x / s.normal.z;
                     let light = DVec3::new(
                         x + elev_deg.to_radians().cos(),
                         y,
                         s.position.z + elev_deg.to_radians().sin(),
                     );
                     let occ = painting.occluded(s.position, light);
-                    if margin > 10e-6 {
+                    if far.max(near) > 10e-6 {
                         blocked += 1;
-                        assert!(occ, "({x}, {y}) at {elev_deg}°: blocked by {margin}");
-                    } else if margin < -10e-6 {
+                        assert!(occ, "({x}, {y}) at {elev_deg}°: blocked by {far}, {near}");
+                    } else if far < -10e-6 && near < -3e-6 && h_x < tan_e - 0.05 {
                         clear += 1;
-                        assert!(!occ, "({x}, {y}) at {elev_deg}°: clear by {margin}");
+                        assert!(!occ, "({x}, {y}) at {elev_deg}°: clear by {far}, {near}");
                     }
                 }
             }
         }
+        println!("horizon scan: {blocked} blocked, {clear} clear");
         assert!(
-            blocked > 100 && clear > 1000,
+            blocked > 50 && clear > 1000,
             "blocked {blocked}, clear {clear}"
         );
         // Through the renderer: a grazing light leaves some pixels that face

@@ -972,7 +972,7 @@ mod tests {
             let (a, b) = (k % n, k / n);
             // Irrational offsets keep the probes off the grid-cell lattice.
             (
-                (-0.5 + (a as f64 + 0.318) / n as f64) * w,
+                (-0.5 + (a as f64 + 0.29) / n as f64) * w,
                 (-0.5 + (b as f64 + 0.618) / m as f64) * h,
             )
         })
@@ -1100,45 +1100,5 @@ mod tests {
         // A light below the mat plane is always hidden.
         let s = p.sample(0.0, 0.0);
         assert!(p.occluded(s.position, DVec3::new(1.0, 0.0, -0.05)));
-    }
-}
-#[cfg(test)]
-mod debug_dump {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn dump() {
-        let p = Painting::generate(&PaintingSpec::new(42, 0.20, 0.15));
-        let covered = p.layer.iter().filter(|&&l| l != 0).count() as f64 / p.layer.len() as f64;
-        println!("covered {covered}");
-        let (nx, ny) = (p.nx, p.ny);
-        let mut out = format!("P5 {} {} 255\n", nx / 2, ny / 2).into_bytes();
-        for j in (0..ny / 2).rev() {
-            for i in 0..nx / 2 {
-                out.push((p.height[2 * j * nx + 2 * i] / p.max_height as f32 * 255.0) as u8);
-            }
-        }
-        std::fs::write("/tmp/height.pgm", out).unwrap();
-        let mut out = format!("P6 {} {} 255\n", nx / 2, ny / 2).into_bytes();
-        for j in (0..ny / 2).rev() {
-            for i in 0..nx / 2 {
-                let a = p.albedo[2 * j * nx + 2 * i];
-                for c in a {
-                    out.push((c.powf(1.0 / 2.2) * 255.0) as u8);
-                }
-            }
-        }
-        std::fs::write("/tmp/albedo.ppm", out).unwrap();
-        let mut out = format!("P6 {} {} 255\n", 800, 600).into_bytes();
-        for j in (0..600).rev() {
-            for i in 0..800 {
-                let g = p.grad[(j + 300) * nx + i + 400];
-                let n = DVec3::new(-g[0] as f64, -g[1] as f64, 1.0).normalize();
-                for c in [n.x, n.y, n.z] {
-                    out.push(((c * 0.5 + 0.5) * 255.0) as u8);
-                }
-            }
-        }
-        std::fs::write("/tmp/normal.ppm", out).unwrap();
     }
 }

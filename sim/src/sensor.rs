@@ -171,7 +171,8 @@ impl Sensor {
     }
 
     fn shot(&self, mean: f64, rng: &mut ChaCha8Rng) -> f64 {
-        if !(mean > 0.0) {
+        // NaN compares false everywhere and reads as dark too.
+        if mean.is_nan() || mean <= 0.0 {
             0.0
         } else if mean > GAUSSIAN_SHOT_ABOVE_E {
             let z: f64 = rng.sample(StandardNormal);

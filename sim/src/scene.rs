@@ -9,7 +9,8 @@
 //!
 //! * **Canvas weave** under the paint (period 1–1.5 mm, 20–40 µm deep), hidden
 //!   progressively where the paint is thick.
-//! * **Brush strokes**: a few dozen per 0.03 m², each a gently curved arc
+//! * **Brush strokes**: about 80 on a 0.20 x 0.15 m patch (the count scales
+//!   with the area), each a gently curved arc
 //!   3–15 mm wide with a ridge profile (side ridges where the brush pushed the
 //!   paint aside), a loaded start, a tapering tail and bristle grooves running
 //!   along it. Broad thin blocking-in strokes go down first; the later, narrower
@@ -379,7 +380,8 @@ impl Painting {
         let weave = Weave::draw(&mut rng);
 
         let area = spec.width_m * spec.height_m;
-        let count = ((area * STROKE_DENSITY).round() as usize).max(6);
+        // Layer ids are u16, id 0 being the ground.
+        let count = ((area * STROKE_DENSITY).round() as usize).clamp(6, u16::MAX as usize - 1);
         let dominant = rng.random_range(0.0..PI);
         let mut strokes = Vec::with_capacity(count);
         for k in 0..count {
@@ -986,6 +988,15 @@ mod tests {
         let c = Painting::generate(&PaintingSpec::new(10, 0.05, 0.04));
         assert_eq!(a.height, b.height);
         assert_eq!(a.albedo, b.albedo);
+        // Whatever the thread count.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let d = pool.install(|| Painting::generate(&spec));
+        assert_eq!(a.height, d.height);
+        assert_eq!(a.grad, d.grad);
+        assert_eq!(a.layer, d.layer);
         let mut differ = 0;
         for (x, y) in grid_points(&a, 40) {
             let (sa, sb, sc) = (a.sample(x, y), b.sample(x, y), c.sample(x, y));

@@ -13,7 +13,9 @@ use reflectd_sim::panel::SimLedPanel;
 use reflectd_sim::scene::{Painting, PaintingSpec};
 use reflectd_sim::sensor::Sensor;
 
-use super::{Camera, DeviceError, LightInfo, LightSource, LightStatus, RawFrame};
+use super::{
+    Camera, DeviceError, LampPose, LightInfo, LightSource, LightStatus, Positioner, RawFrame,
+};
 use crate::profile::{CameraDevice, LightDevice, Profile};
 
 /// Simulated time each command to the panel takes, ms.
@@ -25,6 +27,8 @@ struct World {
     sensor: Sensor,
     clock_ms: u64,
     exposures_taken: u64,
+    /// A simulated arm or light ring carrying one lamp, where the rig has one.
+    arm: Option<Arm>,
     /// The last render and the lights it was made under: a bracket renders once.
     cache: Option<(Vec<(glam::DVec3, f64)>, Arc<RadianceImage>)>,
 }
@@ -43,7 +47,8 @@ impl World {
     }
 
     fn radiance(&mut self) -> Arc<RadianceImage> {
-        let lights: Vec<PointLight> = self.panel.emitting();
+        let mut lights: Vec<PointLight> = self.panel.emitting();
+        lights.extend(self.arm.as_ref().and_then(Arm::emitting));
         let key: Vec<(glam::DVec3, f64)> =
             lights.iter().map(|l| (l.position, l.intensity)).collect();
         if let Some((cached, image)) = &self.cache {
@@ -151,6 +156,7 @@ impl SimRig {
                 sensor,
                 clock_ms: 0,
                 exposures_taken: 0,
+                arm: None,
                 cache: None,
             })),
             led_count: profile.lights.leds.len(),
@@ -165,6 +171,28 @@ impl SimRig {
 
     pub fn camera(&self) -> SimCamera {
         SimCamera { rig: self.clone() }
+    }
+
+    /// Mount a simulated arm carrying one lamp (see [`SimArm`]); its devices are
+    /// [`SimRig::positioner`] and [`SimRig::lamp`].
+    pub fn with_arm(self, arm: SimArm) -> SimRig {
+        self.lock().arm = Some(Arm {
+            config: arm,
+            pose: arm.park,
+            homed: false,
+            lamp_ma: None,
+            lamp_on_ms: 0,
+            lamp_since_ms: 0,
+        });
+        self
+    }
+
+    pub fn positioner(&self) -> SimPositioner {
+        SimPositioner { rig: self.clone() }
+    }
+
+    pub fn lamp(&self) -> SimLamp {
+        SimLamp { rig: self.clone() }
     }
 
     pub fn ground_truth(&self) -> GroundTruth {
@@ -286,5 +314,215 @@ impl Camera for SimCamera {
                 device: "simulated camera".into(),
                 message: format!("render task failed: {e}"),
             })
+    }
+}
+
+/// A simulated arm or motorised ring that carries one lamp over azimuth x zenith around
+/// `centre`, moving at `speed_deg_per_s` on each axis. Zenith is measured from the surface
+/// normal (+z); azimuth from +x toward +y.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SimArm {
+    pub centre: glam::DVec3,
+    /// Largest zenith the mechanics allow, degrees.
+    pub max_zenith_deg: f64,
+    /// The lamp may come no closer to the artwork than this (keep-out), metres.
+    pub min_distance_m: f64,
+    pub max_distance_m: f64,
+    pub speed_deg_per_s: f64,
+    /// Radiant intensity of the lamp at `reference_current_ma`, W/sr.
+    pub lamp_intensity: f64,
+    pub reference_current_ma: u16,
+    pub max_current_ma: u16,
+    /// Where homing and parking leave the lamp.
+    pub park: LampPose,
+}
+
+struct Arm {
+    config: SimArm,
+    pose: LampPose,
+    homed: bool,
+    lamp_ma: Option<u16>,
+    /// Accumulated lamp on-time, and when the lamp last went on (simulated clock).
+    lamp_on_ms: u64,
+    lamp_since_ms: u64,
+}
+
+impl Arm {
+    fn lamp_position(&self) -> glam::DVec3 {
+        let (a, z) = (
+            self.pose.azimuth_deg.to_radians(),
+            self.pose.zenith_deg.to_radians(),
+        );
+        self.config.centre
+            + self.pose.distance_m * glam::DVec3::new(z.sin() * a.cos(), z.sin() * a.sin(), z.cos())
+    }
+
+    fn emitting(&self) -> Option<PointLight> {
+        let ma = self.lamp_ma?;
+        Some(PointLight {
+            position: self.lamp_position(),
+            intensity: self.config.lamp_intensity * ma as f64
+                / self.config.reference_current_ma.max(1) as f64,
+        })
+    }
+
+    fn switch_lamp(&mut self, current_ma: Option<u16>, now_ms: u64) {
+        match (self.lamp_ma, current_ma) {
+            (None, Some(_)) => self.lamp_since_ms = now_ms,
+            (Some(_), None) => self.lamp_on_ms += now_ms.saturating_sub(self.lamp_since_ms),
+            _ => {}
+        }
+        self.lamp_ma = current_ma;
+    }
+
+    fn on_time_ms(&self, now_ms: u64) -> u64 {
+        let running = match self.lamp_ma {
+            Some(_) => now_ms.saturating_sub(self.lamp_since_ms),
+            None => 0,
+        };
+        self.lamp_on_ms + running
+    }
+
+    /// Simulated time a move takes: both axes together, at the arm's speed.
+    fn travel_ms(&self, to: LampPose) -> u64 {
+        let degrees = (to.azimuth_deg - self.pose.azimuth_deg)
+            .abs()
+            .max((to.zenith_deg - self.pose.zenith_deg).abs());
+        (degrees / self.config.speed_deg_per_s * 1000.0).ceil() as u64
+    }
+}
+
+fn arm_error(message: String) -> DeviceError {
+    DeviceError::Refused {
+        device: "simulated arm".into(),
+        message,
+    }
+}
+
+impl SimRig {
+    fn with_arm_state<T>(
+        &self,
+        f: impl FnOnce(&mut Arm, &mut u64) -> Result<T, DeviceError>,
+    ) -> Result<T, DeviceError> {
+        let mut world = self.lock();
+        let world = &mut *world;
+        let arm = world
+            .arm
+            .as_mut()
+            .ok_or_else(|| DeviceError::Disconnected {
+                device: "simulated arm".into(),
+                message: "this simulated rig has no arm".into(),
+            })?;
+        let result = f(arm, &mut world.clock_ms);
+        // Moves take simulated time: the panel's firmware sees it pass.
+        world.panel.tick(world.clock_ms);
+        result
+    }
+}
+
+pub struct SimPositioner {
+    rig: SimRig,
+}
+
+#[async_trait]
+impl Positioner for SimPositioner {
+    async fn home(&mut self) -> Result<(), DeviceError> {
+        self.rig.with_arm_state(|arm, clock| {
+            *clock += arm.travel_ms(arm.config.park);
+            arm.pose = arm.config.park;
+            arm.homed = true;
+            Ok(())
+        })
+    }
+
+    async fn move_to(&mut self, pose: LampPose) -> Result<(), DeviceError> {
+        self.rig.with_arm_state(|arm, clock| {
+            let c = arm.config;
+            if !arm.homed {
+                return Err(arm_error("not homed: home the arm before moving it".into()));
+            }
+            if !(0.0..=c.max_zenith_deg).contains(&pose.zenith_deg) || !pose.azimuth_deg.is_finite()
+            {
+                return Err(arm_error(format!(
+                    "zenith {} deg is outside 0 to {} deg",
+                    pose.zenith_deg, c.max_zenith_deg
+                )));
+            }
+            if !(c.min_distance_m..=c.max_distance_m).contains(&pose.distance_m) {
+                return Err(arm_error(format!(
+                    "distance {} m is outside the keep-out limits {} to {} m",
+                    pose.distance_m, c.min_distance_m, c.max_distance_m
+                )));
+            }
+            *clock += arm.travel_ms(pose);
+            arm.pose = pose;
+            Ok(())
+        })
+    }
+
+    async fn pose(&mut self) -> Result<LampPose, DeviceError> {
+        self.rig.with_arm_state(|arm, _| Ok(arm.pose))
+    }
+
+    async fn park(&mut self) -> Result<(), DeviceError> {
+        self.rig.with_arm_state(|arm, clock| {
+            *clock += arm.travel_ms(arm.config.park);
+            arm.pose = arm.config.park;
+            Ok(())
+        })
+    }
+}
+
+/// The arm's lamp as a light source with one light (index 0).
+pub struct SimLamp {
+    rig: SimRig,
+}
+
+#[async_trait]
+impl LightSource for SimLamp {
+    async fn identify(&mut self) -> Result<LightInfo, DeviceError> {
+        self.rig.with_arm_state(|arm, _| {
+            Ok(LightInfo {
+                model: "simulated arm lamp".into(),
+                firmware: "sim".into(),
+                count: 1,
+                max_current_ma: arm.config.max_current_ma,
+            })
+        })
+    }
+
+    async fn set(&mut self, index: usize, current_ma: u16) -> Result<(), DeviceError> {
+        self.rig.with_arm_state(|arm, clock| {
+            if index != 0 {
+                return Err(arm_error(format!(
+                    "no light {index}: the arm carries one lamp"
+                )));
+            }
+            if current_ma > arm.config.max_current_ma {
+                return Err(arm_error(format!(
+                    "{current_ma} mA is above the lamp's limit of {} mA",
+                    arm.config.max_current_ma
+                )));
+            }
+            arm.switch_lamp((current_ma > 0).then_some(current_ma), *clock);
+            Ok(())
+        })
+    }
+
+    async fn all_off(&mut self) -> Result<(), DeviceError> {
+        self.rig.with_arm_state(|arm, clock| {
+            arm.switch_lamp(None, *clock);
+            Ok(())
+        })
+    }
+
+    async fn status(&mut self) -> Result<LightStatus, DeviceError> {
+        self.rig.with_arm_state(|arm, clock| {
+            Ok(LightStatus {
+                lit: arm.lamp_ma.map(|ma| (0, ma)),
+                on_time_ms: vec![arm.on_time_ms(*clock).min(u32::MAX as u64) as u32],
+                last_fault: None,
+            })
+        })
     }
 }

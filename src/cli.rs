@@ -133,10 +133,9 @@ async fn scan(profile: Profile, dir: PathBuf) -> anyhow::Result<ExitCode> {
     {
         let cancel = cancel.clone();
         tokio::spawn(async move {
-            if tokio::signal::ctrl_c().await.is_ok() {
-                tracing::warn!("interrupted: turning the lights off and stopping");
-                cancel.cancel();
-            }
+            shutdown_signal().await;
+            tracing::warn!("interrupted: turning the lights off and stopping");
+            cancel.cancel();
         });
     }
     let bar = ProgressBar::new(profile.lights.leds.len() as u64);
@@ -167,6 +166,29 @@ async fn scan(profile: Profile, dir: PathBuf) -> anyhow::Result<ExitCode> {
     );
     print_report(&outcome.dir, &outcome.report);
     Ok(ExitCode::SUCCESS)
+}
+
+/// Ctrl-C, or SIGTERM from a service manager.
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
 }
 
 fn print_report(dir: &std::path::Path, report: &Report) {

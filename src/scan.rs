@@ -112,9 +112,9 @@ pub async fn scan_simulated(
 fn write_ground_truth(rig: &SimRig, session: &mut SessionWriter) -> Result<(), StoreError> {
     let truth = rig.ground_truth();
     let dir = session.dir().join("truth");
-    std::fs::create_dir_all(&dir).map_err(|source| StoreError::Write {
+    std::fs::create_dir_all(&dir).map_err(|error| StoreError::Write {
         path: dir.clone(),
-        source,
+        error,
     })?;
     let (w, h) = (truth.width, truth.height);
     let scalar = |data: &[f32]| Image {

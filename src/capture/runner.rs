@@ -52,17 +52,15 @@ pub struct CaptureSummary {
 
 #[derive(Debug, thiserror::Error)]
 pub enum CaptureError {
-    #[error("{step}: {source}")]
+    #[error("{step}: {error}")]
     Device {
         step: String,
-        #[source]
-        source: DeviceError,
+        error: DeviceError,
     },
-    #[error("merging the bracket of LED {led}: {source}")]
+    #[error("merging the bracket of LED {led}: {error}")]
     Hdr {
         led: usize,
-        #[source]
-        source: HdrError,
+        error: HdrError,
     },
     #[error(transparent)]
     Store(#[from] StoreError),
@@ -159,7 +157,7 @@ async fn walk(
     };
     let device = |step: &Step| {
         let step = format!("{step:?}");
-        move |source| CaptureError::Device { step, source }
+        move |error| CaptureError::Device { step, error }
     };
     for (index, step) in steps.iter().enumerate() {
         if cancel.is_cancelled() {
@@ -202,7 +200,7 @@ async fn walk(
                     return Err(bad_plan("merge while a light is on"));
                 }
                 let merged = hdr::merge(&bracket, &profile.camera.sensor)
-                    .map_err(|source| CaptureError::Hdr { led: light, source })?;
+                    .map_err(|error| CaptureError::Hdr { led: light, error })?;
                 let frame_index = session.manifest().frames.len();
                 let entry = FrameEntry {
                     image: format!("frames/light_{light:02}.exr"),

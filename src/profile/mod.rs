@@ -141,10 +141,10 @@ pub struct Output {
 /// Why a profile could not be used.
 #[derive(Debug, thiserror::Error)]
 pub enum ProfileError {
-    #[error("cannot read rig profile {}: {source}", file.display())]
+    #[error("cannot read rig profile {}: {error}", file.display())]
     Read {
         file: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("rig profile {}: {message}", file.display())]
     Parse { file: PathBuf, message: String },
@@ -171,9 +171,9 @@ impl Profile {
     }
 
     pub fn load(file: &Path) -> Result<Profile, ProfileError> {
-        let text = std::fs::read_to_string(file).map_err(|source| ProfileError::Read {
+        let text = std::fs::read_to_string(file).map_err(|error| ProfileError::Read {
             file: file.to_owned(),
-            source,
+            error,
         })?;
         Profile::from_toml(&text, file)
     }

@@ -47,9 +47,9 @@ pub fn read_rgb(path: &Path) -> std::result::Result<Image, StoreError> {
         path: path.to_owned(),
         message,
     };
-    let bytes = std::fs::read(path).map_err(|source| StoreError::Read {
+    let bytes = std::fs::read(path).map_err(|error| StoreError::Read {
         path: path.to_owned(),
-        source,
+        error,
     })?;
     let image = read()
         .no_deep_data()

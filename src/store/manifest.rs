@@ -148,9 +148,9 @@ impl Stack {
                 dir: dir.to_owned(),
             });
         }
-        let text = std::fs::read_to_string(&path).map_err(|source| StoreError::Read {
+        let text = std::fs::read_to_string(&path).map_err(|error| StoreError::Read {
             path: path.clone(),
-            source,
+            error,
         })?;
         let mut de = serde_json::Deserializer::from_str(&text);
         let manifest: StackManifest =

@@ -12,15 +12,15 @@ use std::path::PathBuf;
 /// A file that could not be read or written.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
-    #[error("cannot read {}: {source}", path.display())]
+    #[error("cannot read {}: {error}", path.display())]
     Read {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
-    #[error("cannot write {}: {source}", path.display())]
+    #[error("cannot write {}: {error}", path.display())]
     Write {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{} is not a readable image: {message}", path.display())]
     Decode { path: PathBuf, message: String },
@@ -33,9 +33,9 @@ pub enum StoreError {
 /// new one, never half of one.
 pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<(), StoreError> {
     use std::io::Write;
-    let err = |source| StoreError::Write {
+    let err = |error| StoreError::Write {
         path: path.to_owned(),
-        source,
+        error,
     };
     let tmp = path.with_extension(format!(
         "{}.tmp",

@@ -37,9 +37,9 @@ pub fn read_gray(path: &Path) -> Result<(u32, u32, Vec<u8>), StoreError> {
         path: path.to_owned(),
         message,
     };
-    let file = std::fs::File::open(path).map_err(|source| StoreError::Read {
+    let file = std::fs::File::open(path).map_err(|error| StoreError::Read {
         path: path.to_owned(),
-        source,
+        error,
     })?;
     let mut reader = png::Decoder::new(std::io::BufReader::new(file))
         .read_info()

@@ -16,9 +16,9 @@ pub const REPORT_FILE: &str = "report.json";
 
 /// Write every map and its preview; returns the file names written.
 pub fn write_maps(dir: &Path, maps: &Maps) -> Result<Vec<String>, StoreError> {
-    std::fs::create_dir_all(dir).map_err(|source| StoreError::Write {
+    std::fs::create_dir_all(dir).map_err(|error| StoreError::Write {
         path: dir.to_owned(),
-        source,
+        error,
     })?;
     let (w, h) = (maps.width, maps.height);
     let mut written = Vec::new();

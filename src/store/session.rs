@@ -38,14 +38,14 @@ impl SessionWriter {
         surface: Plane,
         capture: serde_json::Value,
     ) -> Result<SessionWriter, StoreError> {
-        let write_err = |source| StoreError::Write {
+        let write_err = |error| StoreError::Write {
             path: dir.to_owned(),
-            source,
+            error,
         };
         if dir.exists() && std::fs::read_dir(dir).map_err(write_err)?.next().is_some() {
             return Err(StoreError::Write {
                 path: dir.to_owned(),
-                source: std::io::Error::new(
+                error: std::io::Error::new(
                     std::io::ErrorKind::AlreadyExists,
                     "the session folder exists and is not empty; choose another --out",
                 ),
@@ -57,9 +57,9 @@ impl SessionWriter {
             .create(true)
             .append(true)
             .open(&journal_path)
-            .map_err(|source| StoreError::Write {
+            .map_err(|error| StoreError::Write {
                 path: journal_path,
-                source,
+                error,
             })?;
         let mut session = SessionWriter {
             dir: dir.to_owned(),
@@ -112,9 +112,9 @@ impl SessionWriter {
         if let Some(obj) = event.as_object_mut() {
             obj.entry("at").or_insert_with(|| now_rfc3339().into());
         }
-        let err = |source| StoreError::Write {
+        let err = |error| StoreError::Write {
             path: self.dir.join(JOURNAL_FILE),
-            source,
+            error,
         };
         let mut line = event.to_string();
         line.push('\n');

@@ -219,6 +219,59 @@ fn directional_lights() {
     assert!(ratio < 1e-4, "worst albedo error {ratio}");
 }
 
+/// The white board under a light: a flat Lambertian plane of reflectance `white`.
+fn render_white_board(light: TestLight, white: f64) -> Image {
+    let mut img = Image::new(W, H, 3);
+    for j in 0..H {
+        for i in 0..W {
+            let x = point_on_plane(i, j);
+            let TestLight::Point(p, intensity) = light else {
+                unreachable!()
+            };
+            let l = (p - x).normalize();
+            let v = white / std::f64::consts::PI * intensity / (p - x).length_squared() * l.z;
+            for c in 0..3 {
+                img.data[((j * W + i) * 3) as usize + c] = v as f32;
+            }
+        }
+    }
+    img
+}
+
+#[test]
+fn flat_field_frames_give_absolute_albedo_without_intensities() {
+    let dir = tempfile::tempdir().unwrap();
+    let lights = lights_point();
+    let mut m = write_stack(dir.path(), &lights, false);
+    for (k, l) in lights.iter().enumerate() {
+        let name = format!("white_{k}.exr");
+        exr_io::write(&dir.path().join(&name), &render_white_board(*l, 0.9)).unwrap();
+        m["frames"][k]["flat_field"] = json!(name);
+    }
+    m["white_reflectance"] = json!(0.9);
+    std::fs::write(dir.path().join("stack.json"), m.to_string()).unwrap();
+    let out = reconstruct(dir.path());
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (deg, ratio) = errors(dir.path(), 1.0);
+    assert!(deg < 0.01, "worst normal error {deg} deg");
+    assert!(ratio < 1e-4, "worst albedo error {ratio}");
+    let report: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("results/report.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(report["irradiance"], "absolute");
+
+    // Flat fields without the board's reflectance cannot be used.
+    m.as_object_mut().unwrap().remove("white_reflectance");
+    std::fs::write(dir.path().join("stack.json"), m.to_string()).unwrap();
+    std::fs::remove_dir_all(dir.path().join("results")).unwrap();
+    fails_with(dir.path(), "white_reflectance: is missing");
+}
+
 /// Run reconstruct on a broken stack: non-zero exit (not a panic), and the message.
 fn fails_with(dir: &Path, needle: &str) {
     let out = reconstruct(dir);

@@ -53,15 +53,9 @@ pub struct CaptureSummary {
 #[derive(Debug, thiserror::Error)]
 pub enum CaptureError {
     #[error("{step}: {error}")]
-    Device {
-        step: String,
-        error: DeviceError,
-    },
+    Device { step: String, error: DeviceError },
     #[error("merging the bracket of LED {led}: {error}")]
-    Hdr {
-        led: usize,
-        error: HdrError,
-    },
+    Hdr { led: usize, error: HdrError },
     #[error(transparent)]
     Store(#[from] StoreError),
     #[error("capture was cancelled")]

@@ -165,10 +165,7 @@ fn finish(stack: &Stack, acc: &Accumulator, mut timings: Timings) -> Result<Repo
     timings.fit_s = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let ground_truth = match load_truth(stack, &maps)? {
-        Some(truth) => Some(evaluate::compare(&maps, &truth)),
-        None => None,
-    };
+    let ground_truth = load_truth(stack, &maps)?.map(|truth| evaluate::compare(&maps, &truth));
     timings.evaluate_s = t.elapsed().as_secs_f64();
 
     let t = Instant::now();

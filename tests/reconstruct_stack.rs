@@ -58,8 +58,9 @@ fn render(light: TestLight) -> Image {
                 TestLight::Directional(d, e) => (d.normalize(), e),
             };
             let shade = n.dot(l).max(0.0) * e / std::f64::consts::PI;
-            for c in 0..3 {
-                img.data[((j * W + i) * 3) as usize + c] = (albedo[c] * shade) as f32;
+            let k = ((j * W + i) * 3) as usize;
+            for (out, a) in img.data[k..k + 3].iter_mut().zip(albedo) {
+                *out = (a * shade) as f32;
             }
         }
     }
@@ -230,9 +231,8 @@ fn render_white_board(light: TestLight, white: f64) -> Image {
             };
             let l = (p - x).normalize();
             let v = white / std::f64::consts::PI * intensity / (p - x).length_squared() * l.z;
-            for c in 0..3 {
-                img.data[((j * W + i) * 3) as usize + c] = v as f32;
-            }
+            let k = ((j * W + i) * 3) as usize;
+            img.data[k..k + 3].fill(v as f32);
         }
     }
     img

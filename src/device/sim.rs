@@ -30,8 +30,11 @@ struct World {
     /// A simulated arm or light ring carrying one lamp, where the rig has one.
     arm: Option<Arm>,
     /// The last render and the lights it was made under: a bracket renders once.
-    cache: Option<(Vec<(glam::DVec3, f64)>, Arc<RadianceImage>)>,
+    cache: Option<(Vec<LightKey>, Arc<RadianceImage>)>,
 }
+
+/// A light as the render cache compares it: position and intensity.
+type LightKey = (glam::DVec3, f64);
 
 impl World {
     fn advance(&mut self, ms: u64) {
@@ -49,8 +52,7 @@ impl World {
     fn radiance(&mut self) -> Arc<RadianceImage> {
         let mut lights: Vec<PointLight> = self.panel.emitting();
         lights.extend(self.arm.as_ref().and_then(Arm::emitting));
-        let key: Vec<(glam::DVec3, f64)> =
-            lights.iter().map(|l| (l.position, l.intensity)).collect();
+        let key: Vec<LightKey> = lights.iter().map(|l| (l.position, l.intensity)).collect();
         if let Some((cached, image)) = &self.cache {
             if *cached == key {
                 return image.clone();

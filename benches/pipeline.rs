@@ -1,0 +1,84 @@
+//! Throughput of the capture and reconstruction kernels on the default rig's frame size
+//! (800 x 600, 16 lights, 4-exposure bracket). `cargo bench` prints pixels per second.
+
+use divan::counter::ItemsCount;
+use reflectd::capture::{hdr, plan, planned_lights};
+use reflectd::device::RawFrame;
+use reflectd::image::Image;
+use reflectd::profile::Profile;
+use reflectd::reconstruct::{Accumulator, StackGeometry, ps};
+
+fn main() {
+    divan::main();
+}
+
+fn geometry(p: &Profile) -> StackGeometry {
+    StackGeometry {
+        camera: p.camera_model(),
+        surface: p.surface,
+        lights: planned_lights(p, &plan(p, None)),
+        white_reflectance: None,
+    }
+}
+
+/// A stack of smoothly varying frames (content does not change the work done).
+fn accumulator(p: &Profile) -> Accumulator {
+    let mut acc = Accumulator::new(geometry(p)).unwrap();
+    let (w, h) = (p.camera.width, p.camera.height);
+    for light in 0..p.lights.leds.len() {
+        let mut frame = Image::new(w, h, 3);
+        for (k, v) in frame.data.iter_mut().enumerate() {
+            *v = 0.3 + 0.1 * ((k as f32 * 0.001 + light as f32).sin());
+        }
+        acc.add_frame(light, &frame, None).unwrap();
+    }
+    acc
+}
+
+#[divan::bench]
+fn photometric_stereo(bencher: divan::Bencher) {
+    let p = Profile::embedded_default();
+    let acc = accumulator(&p);
+    bencher
+        .counter(ItemsCount::new(
+            p.camera.width as usize * p.camera.height as usize,
+        ))
+        .bench(|| ps::photometric_stereo(&acc).unwrap());
+}
+
+#[divan::bench]
+fn normalise_one_frame(bencher: divan::Bencher) {
+    let p = Profile::embedded_default();
+    let (w, h) = (p.camera.width, p.camera.height);
+    let frame = Image::new(w, h, 3);
+    bencher
+        .counter(ItemsCount::new(w as usize * h as usize))
+        .with_inputs(|| Accumulator::new(geometry(&p)).unwrap())
+        .bench_local_values(|mut acc| {
+            acc.add_frame(0, &frame, None).unwrap();
+            acc
+        });
+}
+
+#[divan::bench]
+fn hdr_merge_bracket(bencher: divan::Bencher) {
+    let p = Profile::embedded_default();
+    let (w, h) = (p.camera.width, p.camera.height);
+    let n = w as usize * h as usize * 3;
+    let bracket: Vec<RawFrame> = p
+        .bracket
+        .exposures
+        .iter()
+        .map(|&t| RawFrame {
+            width: w,
+            height: h,
+            exposure_s: t,
+            data: (0..n)
+                .map(|k| (256.0 + (k % 997) as f64 * t * 2000.0).min(4095.0) as u16)
+                .collect(),
+        })
+        .collect();
+    bencher
+        .counter(ItemsCount::new(w as usize * h as usize))
+        .bench(|| hdr::merge(&bracket, &p.camera.sensor).unwrap());
+}

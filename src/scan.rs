@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
-use crate::capture::{self, CaptureError, CaptureEvent, CaptureSummary};
+use crate::capture::{self, Capture, CaptureError, CaptureEvent, CaptureSummary};
 use crate::device::sim::SimRig;
 use crate::image::Image;
 use crate::profile::Profile;
@@ -85,16 +85,16 @@ pub async fn scan_simulated(
     let (frames, worker) = worker::spawn(dir.to_owned(), geometry);
     let mut lights = rig.lights();
     let mut camera = rig.camera();
-    let captured = capture::run(
+    let captured = capture::run(Capture {
         profile,
-        &steps,
-        &mut lights,
-        &mut camera,
-        &mut session,
-        Some(frames),
+        steps: &steps,
+        lights: &mut lights,
+        camera: &mut camera,
+        session: &mut session,
+        frames_out: Some(frames),
         on_event,
         cancel,
-    )
+    })
     .await;
     // Capture dropped its sender: the worker finishes (or fails on missing frames).
     let report = tokio::task::spawn_blocking(move || worker::join(worker))

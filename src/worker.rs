@@ -122,12 +122,9 @@ pub fn join(
     handle: std::thread::JoinHandle<Result<Report, PipelineError>>,
 ) -> Result<Report, PipelineError> {
     handle.join().unwrap_or_else(|panic| {
-        let message = panic
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| panic.downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "unknown panic".into());
-        Err(PipelineError::Panicked(message))
+        Err(PipelineError::Panicked(
+            crate::capture::runner::panic_message(&*panic),
+        ))
     })
 }
 

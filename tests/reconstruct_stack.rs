@@ -117,6 +117,11 @@ fn reconstruct(dir: &Path) -> std::process::Output {
         .unwrap()
 }
 
+fn read_report(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("results/report.json")).unwrap())
+        .unwrap()
+}
+
 fn read_rgb(path: &Path) -> Vec<[f32; 3]> {
     let img = exr_io::read_rgb(path).unwrap();
     img.data.chunks(3).map(|c| [c[0], c[1], c[2]]).collect()
@@ -158,10 +163,7 @@ fn point_lights_with_intensity_give_absolute_maps() {
     for f in ["normal.png", "albedo.png", "residual.exr", "report.json"] {
         assert!(dir.path().join("results").join(f).is_file(), "{f}");
     }
-    let report: Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.path().join("results/report.json")).unwrap(),
-    )
-    .unwrap();
+    let report = read_report(dir.path());
     assert_eq!(report["method"], "ps");
     assert_eq!(report["irradiance"], "absolute");
     assert_eq!(report["lights"], 8);
@@ -188,10 +190,7 @@ fn point_lights_without_intensity_give_true_normals_and_relative_albedo() {
     let (deg, ratio) = errors(dir.path(), 2.0);
     assert!(deg < 0.01, "worst normal error {deg} deg");
     assert!(ratio < 1e-4, "worst albedo error {ratio}");
-    let report: Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.path().join("results/report.json")).unwrap(),
-    )
-    .unwrap();
+    let report = read_report(dir.path());
     assert_eq!(report["irradiance"], "relative");
 }
 
@@ -259,10 +258,7 @@ fn flat_field_frames_give_absolute_albedo_without_intensities() {
     let (deg, ratio) = errors(dir.path(), 1.0);
     assert!(deg < 0.01, "worst normal error {deg} deg");
     assert!(ratio < 1e-4, "worst albedo error {ratio}");
-    let report: Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.path().join("results/report.json")).unwrap(),
-    )
-    .unwrap();
+    let report = read_report(dir.path());
     assert_eq!(report["irradiance"], "absolute");
 
     // Flat fields without the board's reflectance cannot be used.

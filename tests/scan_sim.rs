@@ -4,7 +4,7 @@
 mod common;
 
 use async_trait::async_trait;
-use reflectd::capture::{self, CaptureError, CaptureEvent};
+use reflectd::capture::{self, Capture, CaptureError, CaptureEvent};
 use reflectd::device::sim::{SimCamera, SimRig};
 use reflectd::device::{Camera, DeviceError, RawFrame};
 use reflectd::store::manifest::Stack;
@@ -143,16 +143,16 @@ async fn capture_with(
             }
         }
     };
-    let result = capture::run(
-        &profile,
-        &steps,
-        &mut lights,
+    let result = capture::run(Capture {
+        profile: &profile,
+        steps: &steps,
+        lights: &mut lights,
         camera,
-        &mut session,
-        None,
-        &mut on_event,
-        &cancel,
-    )
+        session: &mut session,
+        frames_out: None,
+        on_event: &mut on_event,
+        cancel: &cancel,
+    })
     .await;
     (result, rig.lit(), dir)
 }

@@ -70,28 +70,28 @@ pub enum CaptureError {
     LightsNotOff(String),
 }
 
-/// Walk `steps`, then turn every light off and check that they are. The first error wins;
-/// a failure to turn the lights off is reported even after an earlier error (in the log).
-#[allow(clippy::too_many_arguments)]
-pub async fn run(
-    profile: &Profile,
-    steps: &[Step],
-    lights: &mut dyn LightSource,
-    camera: &mut dyn Camera,
-    session: &mut SessionWriter,
-    frames_out: Option<mpsc::Sender<FrameReady>>,
-    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
-    cancel: &CancellationToken,
-) -> Result<CaptureSummary, CaptureError> {
-    let walked = AssertUnwindSafe(walk(
-        profile, steps, lights, camera, session, frames_out, on_event, cancel,
-    ))
-    .catch_unwind()
-    .await;
-    let off = lights_off(lights).await;
+/// One capture: what to do, on which devices, where frames go.
+pub struct Capture<'a> {
+    pub profile: &'a Profile,
+    pub steps: &'a [Step],
+    pub lights: &'a mut dyn LightSource,
+    pub camera: &'a mut dyn Camera,
+    pub session: &'a mut SessionWriter,
+    /// The reconstruction worker's queue, if one is listening.
+    pub frames_out: Option<mpsc::Sender<FrameReady>>,
+    pub on_event: &'a mut (dyn FnMut(CaptureEvent) + Send),
+    pub cancel: &'a CancellationToken,
+}
+
+/// Walk the steps, then turn every light off and check that they are. The first error
+/// wins; a failure to turn the lights off is reported even after an earlier error (in the
+/// log).
+pub async fn run(mut capture: Capture<'_>) -> Result<CaptureSummary, CaptureError> {
+    let walked = AssertUnwindSafe(walk(&mut capture)).catch_unwind().await;
+    let off = lights_off(capture.lights).await;
     let result = match walked {
         Ok(result) => result,
-        Err(panic) => Err(CaptureError::Panicked(panic_message(&panic))),
+        Err(panic) => Err(CaptureError::Panicked(panic_message(&*panic))),
     };
     match (&result, off) {
         (_, Ok(())) => {}
@@ -102,7 +102,7 @@ pub async fn run(
         Ok(s) => serde_json::json!({ "event": "capture-finished", "frames": s.frames }),
         Err(e) => serde_json::json!({ "event": "capture-failed", "error": e.to_string() }),
     };
-    if let Err(e) = session.journal(event) {
+    if let Err(e) = capture.session.journal(event) {
         tracing::warn!("cannot journal the end of capture: {e}");
     }
     result
@@ -119,7 +119,8 @@ async fn lights_off(lights: &mut dyn LightSource) -> Result<(), CaptureError> {
     }
 }
 
-fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> String {
+/// The message of a caught panic, where it has one.
+pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
     panic
         .downcast_ref::<&str>()
         .map(|s| s.to_string())
@@ -127,17 +128,17 @@ fn panic_message(panic: &Box<dyn std::any::Any + Send>) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
-#[allow(clippy::too_many_arguments)]
-async fn walk(
-    profile: &Profile,
-    steps: &[Step],
-    lights: &mut dyn LightSource,
-    camera: &mut dyn Camera,
-    session: &mut SessionWriter,
-    frames_out: Option<mpsc::Sender<FrameReady>>,
-    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
-    cancel: &CancellationToken,
-) -> Result<CaptureSummary, CaptureError> {
+async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
+    let Capture {
+        profile,
+        steps,
+        lights,
+        camera,
+        session,
+        frames_out,
+        on_event,
+        cancel,
+    } = c;
     let total = steps
         .iter()
         .filter(|s| matches!(s, Step::Merge { .. }))

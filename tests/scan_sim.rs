@@ -209,3 +209,47 @@ async fn lights_are_off_after_cancellation_mid_light() {
     );
     assert_eq!(journal.matches("\"event\":\"frame\"").count(), 5);
 }
+
+#[test]
+fn the_scan_command_writes_a_session_and_refuses_to_overwrite_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut table = common::default_table();
+    common::set(&mut table, "camera.width", 96.into());
+    common::set(&mut table, "camera.height", 72.into());
+    for (key, value) in [("fx", 432.0), ("fy", 432.0), ("cx", 48.0), ("cy", 36.0)] {
+        common::set(
+            &mut table,
+            &format!("camera.intrinsics.{key}"),
+            value.into(),
+        );
+    }
+    let profile = dir.path().join("small.toml");
+    std::fs::write(&profile, toml::to_string(&table).unwrap()).unwrap();
+    let session = dir.path().join("session");
+    let scan = || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_reflectd"))
+            .args(["scan", "--profile"])
+            .arg(&profile)
+            .arg("--out")
+            .arg(&session)
+            .output()
+            .unwrap()
+    };
+    let out = scan();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("normal error  matte: mean"), "{stdout}");
+    let frames = std::fs::read_dir(session.join("frames")).unwrap().count();
+    assert_eq!(frames, 16);
+    let before = std::fs::read(session.join("stack.json")).unwrap();
+
+    let again = scan();
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert_eq!(again.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("exists and is not empty"), "{stderr}");
+    assert_eq!(std::fs::read(session.join("stack.json")).unwrap(), before);
+}

@@ -10,7 +10,8 @@ use tokio_util::sync::CancellationToken;
 
 use crate::capture::CaptureEvent;
 use crate::profile::Profile;
-use crate::worker::Report;
+use crate::reconstruct::model::Model;
+use crate::worker::{Method, Recipe, Report};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -33,25 +34,28 @@ pub enum Command {
         /// Session folder to create. Default: <output.root>/<time>-<profile name>.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Reconstruction method.
+        #[arg(long, value_enum, default_value_t = Method::Fit)]
+        method: Method,
+        /// Reflectance model for the fit.
+        #[arg(long, value_enum, default_value_t = Model::Paper)]
+        model: Model,
     },
     /// Reconstruct normal and albedo maps from a folder holding stack.json and its frames.
     Reconstruct {
         dir: PathBuf,
         /// Reconstruction method.
-        #[arg(long, value_enum, default_value_t = Method::Ps)]
+        #[arg(long, value_enum, default_value_t = Method::Fit)]
         method: Method,
+        /// Reflectance model for the fit.
+        #[arg(long, value_enum, default_value_t = Model::Paper)]
+        model: Model,
     },
     /// Validate rig profiles and print every problem found.
     CheckProfile {
         #[arg(required = true)]
         files: Vec<PathBuf>,
     },
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Method {
-    /// Near-light photometric stereo with the paper's outlier rule.
-    Ps,
 }
 
 pub fn main() -> ExitCode {
@@ -86,20 +90,25 @@ fn init_tracing() {
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::CheckProfile { files } => Ok(check_profiles(&files)),
-        Command::Reconstruct { dir, method: _ } => {
-            let report = crate::worker::reconstruct_dir(&dir)
+        Command::Reconstruct { dir, method, model } => {
+            let report = crate::worker::reconstruct_dir(&dir, &Recipe { method, model })
                 .with_context(|| format!("reconstructing {}", dir.display()))?;
             print_report(&dir, &report);
             Ok(ExitCode::SUCCESS)
         }
-        Command::Scan { profile, out } => {
+        Command::Scan {
+            profile,
+            out,
+            method,
+            model,
+        } => {
             let profile = match profile {
                 Some(path) => Profile::load(&path)?,
                 None => Profile::embedded_default(),
             };
             let dir = out.unwrap_or_else(|| crate::scan::default_session_dir(&profile));
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-            runtime.block_on(scan(profile, dir))
+            runtime.block_on(scan(profile, dir, Recipe { method, model }))
         }
     }
 }
@@ -127,7 +136,7 @@ fn check_profiles(files: &[PathBuf]) -> ExitCode {
     }
 }
 
-async fn scan(profile: Profile, dir: PathBuf) -> anyhow::Result<ExitCode> {
+async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<ExitCode> {
     tracing::info!(profile = %profile.name, dir = %dir.display(), "scan starting");
     let cancel = CancellationToken::new();
     {
@@ -156,7 +165,8 @@ async fn scan(profile: Profile, dir: PathBuf) -> anyhow::Result<ExitCode> {
             tracing::debug!(frame, saturated_fraction, "frame written");
         }
     };
-    let outcome = crate::scan::scan_simulated(&profile, &dir, &mut on_event, &cancel).await;
+    let outcome =
+        crate::scan::scan_simulated(&profile, &dir, &recipe, &mut on_event, &cancel).await;
     bar.finish_and_clear();
     let outcome = outcome.with_context(|| format!("scan into {}", dir.display()))?;
     tracing::info!(
@@ -194,12 +204,13 @@ async fn shutdown_signal() {
 fn print_report(dir: &std::path::Path, report: &Report) {
     let results = dir.join(crate::store::results::RESULTS_DIR);
     println!(
-        "{}: {}x{} px, {} lights, method {} ({} valid px, fit {:.2} s on {} threads)",
+        "{}: {}x{} px, {} lights, method {:?} {} ({} valid px, fit {:.2} s on {} threads)",
         dir.display(),
         report.width,
         report.height,
         report.lights,
         report.method,
+        report.model.map(|m| m.name()).unwrap_or(""),
         report.valid_pixels,
         report.timings.fit_s,
         report.threads

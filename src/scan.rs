@@ -17,7 +17,7 @@ use crate::store::StoreError;
 use crate::store::manifest::GroundTruthFiles;
 use crate::store::session::{SessionWriter, now_rfc3339};
 use crate::store::{exr_io, png_io};
-use crate::worker::{self, PipelineError, Report};
+use crate::worker::{self, PipelineError, Recipe, Report};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ScanError {
@@ -53,6 +53,7 @@ pub fn default_session_dir(profile: &Profile) -> PathBuf {
 pub async fn scan_simulated(
     profile: &Profile,
     dir: &Path,
+    recipe: &Recipe,
     on_event: &mut (dyn FnMut(CaptureEvent) + Send),
     cancel: &CancellationToken,
 ) -> Result<ScanOutcome, ScanError> {
@@ -82,7 +83,7 @@ pub async fn scan_simulated(
         lights: capture::planned_lights(profile, &steps),
         white_reflectance: None,
     };
-    let (frames, worker) = worker::spawn(dir.to_owned(), geometry);
+    let (frames, worker) = worker::spawn(dir.to_owned(), geometry, *recipe);
     let mut lights = rig.lights();
     let mut camera = rig.camera();
     let captured = capture::run(Capture {

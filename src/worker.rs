@@ -13,6 +13,8 @@ use tokio::sync::mpsc;
 use crate::capture::FrameReady;
 use crate::image::Image;
 use crate::reconstruct::evaluate::{self, Truth, TruthComparison};
+use crate::reconstruct::fit::{self, FitOptions};
+use crate::reconstruct::model::Model;
 use crate::reconstruct::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry, ps};
 use crate::store::manifest::{Stack, StackError};
 use crate::store::results::{RESULTS_DIR, write_maps, write_report};
@@ -35,12 +37,71 @@ pub enum PipelineError {
     Pool(String),
 }
 
+/// How to reconstruct a stack.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Near-light photometric stereo only (normal and albedo).
+    Ps,
+    /// The paintings paper's per-pixel fit: normal, albedo, F0 and roughness.
+    Fit,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Recipe {
+    pub method: Method,
+    pub model: Model,
+}
+
+impl Default for Recipe {
+    fn default() -> Self {
+        Recipe {
+            method: Method::Fit,
+            model: Model::Paper,
+        }
+    }
+}
+
+const PS_DETAIL: &str = "near-light photometric stereo, inverse-square compensated, responses outside m±2s dropped (paintings paper §4.3)";
+const FIT_DETAIL: &str = "per-pixel Nelder–Mead over normal, F0 and sigma with closed-form albedo and the Eq. 16 penalty (paintings paper §4.2), photometric-stereo start with the 3 brightest responses dropped, cast shadows rejected and refitted";
+
+/// What the per-pixel fit did, for the report.
+#[derive(Clone, Debug, Serialize)]
+pub struct FitSummary {
+    pub pixels: usize,
+    pub mean_evaluations: f64,
+    pub mean_cost: f64,
+    /// Median F0 and roughness over the fitted pixels.
+    pub median_f0: f64,
+    pub median_roughness: f64,
+}
+
+impl FitSummary {
+    fn of(stack_fit: &fit::StackFit) -> FitSummary {
+        let fits: Vec<&fit::PixelFit> = stack_fit.fits.iter().flatten().collect();
+        let n = fits.len().max(1) as f64;
+        let mut f0: Vec<f64> = fits.iter().map(|f| f.f0).collect();
+        let mut sigma: Vec<f64> = fits.iter().map(|f| f.sigma).collect();
+        FitSummary {
+            pixels: fits.len(),
+            mean_evaluations: fits.iter().map(|f| f.evals as f64).sum::<f64>() / n,
+            mean_cost: fits.iter().map(|f| f.cost).sum::<f64>() / n,
+            median_f0: evaluate::quantile(&mut f0, 0.5),
+            median_roughness: evaluate::quantile(&mut sigma, 0.5),
+        }
+    }
+}
+
 /// `report.json`.
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
     pub format: &'static str,
-    pub method: &'static str,
+    pub method: Method,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model: Option<Model>,
     pub method_detail: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fit: Option<FitSummary>,
     pub width: u32,
     pub height: u32,
     pub lights: usize,
@@ -67,7 +128,7 @@ pub struct Timings {
 }
 
 /// Reconstruct a stack folder that holds `stack.json` and its frames.
-pub fn reconstruct_dir(dir: &Path) -> Result<Report, PipelineError> {
+pub fn reconstruct_dir(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
     let stack = Stack::open(dir)?;
     let pool = pool()?;
     let mut acc = Accumulator::new(StackGeometry::from_manifest(&stack.manifest))?;
@@ -84,7 +145,7 @@ pub fn reconstruct_dir(dir: &Path) -> Result<Report, PipelineError> {
         pool.install(|| acc.add_frame(index, &frame, flat.as_ref()))?;
         timings.normalise_s += t.elapsed().as_secs_f64();
     }
-    pool.install(|| finish(&stack, &acc, timings))
+    pool.install(|| finish(&stack, &acc, recipe, timings))
 }
 
 /// Start the worker for a capture into `dir`; `geometry` lists every light the capture
@@ -93,6 +154,7 @@ pub fn reconstruct_dir(dir: &Path) -> Result<Report, PipelineError> {
 pub fn spawn(
     dir: PathBuf,
     geometry: StackGeometry,
+    recipe: Recipe,
 ) -> (
     mpsc::Sender<FrameReady>,
     std::thread::JoinHandle<Result<Report, PipelineError>>,
@@ -111,7 +173,7 @@ pub fn spawn(
             }
             // The manifest on disk is now complete (it is written before frames are sent).
             let stack = Stack::open(&dir)?;
-            pool.install(|| finish(&stack, &acc, timings))
+            pool.install(|| finish(&stack, &acc, &recipe, timings))
         })
         .expect("spawning a thread");
     (tx, handle)
@@ -156,9 +218,25 @@ fn read_frame(stack: &Stack, name: &str, acc: &Accumulator) -> Result<Image, Sta
     Ok(image)
 }
 
-fn finish(stack: &Stack, acc: &Accumulator, mut timings: Timings) -> Result<Report, PipelineError> {
+fn finish(
+    stack: &Stack,
+    acc: &Accumulator,
+    recipe: &Recipe,
+    mut timings: Timings,
+) -> Result<Report, PipelineError> {
     let t = Instant::now();
-    let maps = ps::photometric_stereo(acc)?;
+    let (maps, method_detail, fit) = match recipe.method {
+        Method::Ps => (ps::photometric_stereo(acc)?, PS_DETAIL, None),
+        Method::Fit => {
+            let options = FitOptions {
+                model: recipe.model,
+                ..FitOptions::default()
+            };
+            let stack_fit = fit::fit_stack(acc, &options)?;
+            let summary = FitSummary::of(&stack_fit);
+            (stack_fit.maps(acc), FIT_DETAIL, Some(summary))
+        }
+    };
     timings.fit_s = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
@@ -175,8 +253,10 @@ fn finish(stack: &Stack, acc: &Accumulator, mut timings: Timings) -> Result<Repo
     let used: usize = maps.lights_used.iter().map(|n| *n as usize).sum();
     let report = Report {
         format: "reflectd-report/1",
-        method: "ps",
-        method_detail: "near-light photometric stereo, inverse-square compensated, responses outside m±2s dropped (paintings paper §4.3)",
+        method: recipe.method,
+        model: (recipe.method == Method::Fit).then_some(recipe.model),
+        method_detail,
+        fit,
         width: maps.width,
         height: maps.height,
         lights: acc.geometry().lights.len(),

@@ -17,9 +17,14 @@ async fn a_scan_writes_sixteen_frames_and_maps_within_three_degrees_off_the_varn
     let dir = tempfile::tempdir().unwrap();
     let session = dir.path().join("session");
     let mut events = Vec::new();
+    let ps = reflectd::worker::Recipe {
+        method: reflectd::worker::Method::Ps,
+        ..Default::default()
+    };
     let outcome = reflectd::scan::scan_simulated(
         &profile,
         &session,
+        &ps,
         &mut |e| events.push(e),
         &CancellationToken::new(),
     )

@@ -6,6 +6,10 @@
 //! rule. [`evaluate`] compares maps with a simulated scene's ground truth.
 
 pub mod evaluate;
+pub mod fit;
+pub mod height;
+pub mod model;
+pub mod nelder_mead;
 pub mod ps;
 
 use glam::DVec3;
@@ -49,6 +53,8 @@ pub enum ReconstructError {
     },
     #[error("frame {index} was added twice")]
     Duplicate { index: usize },
+    #[error("the stack has {count} lights; the per-pixel fit takes at most {max}")]
+    TooManyLights { count: usize, max: usize },
     #[error("frames {missing:?} never arrived; the fit needs every light")]
     Incomplete { missing: Vec<usize> },
 }
@@ -178,7 +184,7 @@ impl Accumulator {
         Ok(())
     }
 
-    fn check_complete(&self) -> Result<(), ReconstructError> {
+    pub(crate) fn check_complete(&self) -> Result<(), ReconstructError> {
         let missing: Vec<usize> = (0..self.received.len())
             .filter(|i| !self.received[*i])
             .collect();
@@ -211,4 +217,26 @@ pub struct Maps {
     pub lights_used: Vec<u8>,
     /// False where no fit was possible (ray missed the surface, too few usable lights).
     pub valid: Vec<bool>,
+    /// Fresnel reflectance at normal incidence, where the method estimates it.
+    pub f0: Option<Vec<f32>>,
+    /// Roughness σ (the paper's; the Beckmann slope spread for the microfacet model).
+    pub roughness: Option<Vec<f32>>,
+}
+
+impl Maps {
+    /// Empty maps with room for every pixel.
+    pub fn empty(width: u32, height: u32) -> Maps {
+        let n = width as usize * height as usize;
+        Maps {
+            width,
+            height,
+            normal: Vec::with_capacity(n),
+            albedo: Vec::with_capacity(n),
+            residual: Vec::with_capacity(n),
+            lights_used: Vec::with_capacity(n),
+            valid: Vec::with_capacity(n),
+            f0: None,
+            roughness: None,
+        }
+    }
 }

@@ -71,7 +71,11 @@ pub fn fit_pixel(responses: &[f32], directions: &[DVec3]) -> Option<PixelFit> {
 }
 
 /// Least-squares g = argmin sum (l.g - v)^2 over the chosen lights; normal = g/|g|.
-fn solve(values: &[f64], directions: &[DVec3], chosen: &[usize]) -> Option<(Vec<usize>, DVec3)> {
+pub(crate) fn solve(
+    values: &[f64],
+    directions: &[DVec3],
+    chosen: &[usize],
+) -> Option<(Vec<usize>, DVec3)> {
     if chosen.len() < MIN_LIGHTS {
         return None;
     }
@@ -110,15 +114,7 @@ pub fn photometric_stereo(acc: &Accumulator) -> Result<Maps, ReconstructError> {
             )
         })
         .collect();
-    let mut maps = Maps {
-        width: cam.width,
-        height: cam.height,
-        normal: Vec::with_capacity(pixels),
-        albedo: Vec::with_capacity(pixels),
-        residual: Vec::with_capacity(pixels),
-        lights_used: Vec::with_capacity(pixels),
-        valid: Vec::with_capacity(pixels),
-    };
+    let mut maps = Maps::empty(cam.width, cam.height);
     for fit in fits {
         let fit = fit.unwrap_or(PixelFit {
             normal: acc.geometry.surface.normal.normalize(),

@@ -29,15 +29,7 @@ pub fn write_maps(dir: &Path, maps: &Maps) -> Result<Vec<String>, StoreError> {
     };
     put_exr("normal.exr", &Image::from_rgb(w, h, &maps.normal))?;
     put_exr("albedo.exr", &Image::from_rgb(w, h, &maps.albedo))?;
-    put_exr(
-        "residual.exr",
-        &Image {
-            width: w,
-            height: h,
-            channels: 1,
-            data: maps.residual.clone(),
-        },
-    )?;
+    put_exr("residual.exr", &scalar(w, h, &maps.residual))?;
 
     let normal_png: Vec<u8> = maps
         .normal
@@ -66,7 +58,25 @@ pub fn write_maps(dir: &Path, maps: &Maps) -> Result<Vec<String>, StoreError> {
         png_io::write(&dir.join(name), w, h, channels, pixels)?;
         written.push(name.to_string());
     }
+    // Scalar parameter maps: [0, 1] to grey as the paper's Fig. 4(c), (d).
+    for (stem, map) in [("f0", &maps.f0), ("roughness", &maps.roughness)] {
+        let Some(map) = map else { continue };
+        exr_io::write(&dir.join(format!("{stem}.exr")), &scalar(w, h, map))?;
+        let grey: Vec<u8> = map.iter().map(|v| unorm8(*v)).collect();
+        png_io::write(&dir.join(format!("{stem}.png")), w, h, 1, &grey)?;
+        written.push(format!("{stem}.exr"));
+        written.push(format!("{stem}.png"));
+    }
     Ok(written)
+}
+
+fn scalar(width: u32, height: u32, values: &[f32]) -> Image {
+    Image {
+        width,
+        height,
+        channels: 1,
+        data: values.to_vec(),
+    }
 }
 
 pub fn write_report(dir: &Path, report: &impl Serialize) -> Result<(), StoreError> {

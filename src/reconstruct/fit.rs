@@ -1,0 +1,435 @@
+//! The paintings paper's per-pixel fit (§4.2, Fig. 1): Nelder–Mead over the normal (two
+//! degrees of freedom), F0 and σ; for every candidate the specular response is computed
+//! (step 2), subtracted (step 3), the RGB albedo solved in closed form (step 4, Eq. 15),
+//! the diffuse response predicted (step 5), and the cost of Eq. 16 formed (step 6), with
+//! the range penalty that keeps albedo in [0, 1].
+//!
+//! Starting values (§4.3): photometric stereo on the channel with the largest response,
+//! F0 = 0.05, σ = 0.4. The photometric-stereo start drops the brightest responses first
+//! (see [`Start`]): a start contaminated by a highlight can fall into a false minimum with
+//! F0 near 0.65. After the fit, responses far darker than the model predicts (cast
+//! shadows, which the model cannot produce) are dropped and the pixel refitted.
+
+use glam::DVec3;
+use rayon::prelude::*;
+
+use super::model::{Model, terms};
+use super::nelder_mead::{self, Tolerances};
+use super::{Accumulator, Maps, ReconstructError, ps};
+
+/// Lights used at one pixel, one bit per light.
+pub type LightMask = u64;
+/// The most lights one fit can take (bits in a [`LightMask`]).
+pub const MAX_LIGHTS: usize = 64;
+
+pub const F0_RANGE: (f64, f64) = (1e-4, 0.95);
+pub const SIGMA_RANGE: (f64, f64) = (0.01, 1.5);
+
+/// How the normal is started.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Start {
+    /// The paper's §4.3 start: photometric stereo after the m ± 2s rule.
+    Paper,
+    /// Drop the `k` brightest responses, then the m ± 2s rule, then photometric stereo.
+    DropBrightest(usize),
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct FitOptions {
+    pub model: Model,
+    pub start: Start,
+    pub f0_start: f64,
+    pub sigma_start: f64,
+    /// Drop responses far below the model (cast shadows) and refit.
+    pub reject_shadows: bool,
+    pub tolerances: Tolerances,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        FitOptions {
+            model: Model::Paper,
+            start: Start::DropBrightest(3),
+            f0_start: 0.05,
+            sigma_start: 0.4,
+            reject_shadows: true,
+            tolerances: Tolerances {
+                x_tol: 1e-5,
+                f_tol: 1e-12,
+                max_evals: 1500,
+            },
+        }
+    }
+}
+
+/// The plane's frame: the normal is parametrised as normalize(a t1 + b t2 + n).
+#[derive(Clone, Copy, Debug)]
+pub struct SurfaceFrame {
+    pub t1: DVec3,
+    pub t2: DVec3,
+    pub n: DVec3,
+}
+
+impl SurfaceFrame {
+    pub fn new(normal: DVec3) -> SurfaceFrame {
+        let n = normal.normalize();
+        let t1 = n.any_orthonormal_vector();
+        SurfaceFrame {
+            t1,
+            t2: n.cross(t1),
+            n,
+        }
+    }
+
+    fn normal(&self, a: f64, b: f64) -> DVec3 {
+        (a * self.t1 + b * self.t2 + self.n).normalize()
+    }
+
+    /// (a, b) of a normal; normals at or beyond 90 degrees from the plane's are pulled in.
+    fn slopes(&self, normal: DVec3) -> (f64, f64) {
+        let z = normal.dot(self.n).max(0.05);
+        (normal.dot(self.t1) / z, normal.dot(self.t2) / z)
+    }
+}
+
+/// One pixel's observations: `responses[n * 3 + c]` = p_{c,n}; unit directions to each
+/// light and to the camera.
+#[derive(Clone, Copy, Debug)]
+pub struct Observation<'a> {
+    pub responses: &'a [f32],
+    pub lights: &'a [DVec3],
+    pub view: DVec3,
+}
+
+/// The cost of Eq. 16 for a normal, F0 and σ, with the albedo of Eq. 15, over `mask`.
+pub fn cost(
+    model: Model,
+    obs: &Observation<'_>,
+    mask: LightMask,
+    normal: DVec3,
+    f0: f64,
+    sigma: f64,
+) -> (f64, [f64; 3]) {
+    let mut residual2 = [0.0f64; 3];
+    let mut cross = [0.0f64; 3];
+    let mut dd = 0.0f64;
+    for (n, l) in obs.lights.iter().enumerate() {
+        if mask & (1 << n) == 0 {
+            continue;
+        }
+        let t = terms(model, normal, *l, obs.view, f0, sigma);
+        for c in 0..3 {
+            // Step 3: the observed response less the modelled specular.
+            let r = obs.responses[n * 3 + c] as f64 - t.specular;
+            residual2[c] += r * r;
+            cross[c] += r * t.diffuse;
+        }
+        dd += t.diffuse * t.diffuse;
+    }
+    if dd <= 1e-12 {
+        // No light reaches this normal: nothing to explain the data with.
+        return (residual2.iter().sum::<f64>() + 1.0, [0.0; 3]);
+    }
+    let albedo = cross.map(|x| x / dd);
+    // Least squares in closed form: sum (r - d t)^2 = sum r^2 - (sum r d)^2 / sum d^2.
+    let fit: f64 = (0..3)
+        .map(|c| (residual2[c] - cross[c] * cross[c] / dd).max(0.0))
+        .sum();
+    let penalty: f64 = albedo
+        .iter()
+        .map(|t| ((t - 0.5).abs() - 0.5).max(0.0).powi(2))
+        .sum();
+    (fit + penalty, albedo)
+}
+
+/// One pixel's fitted parameters.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PixelFit {
+    pub normal: DVec3,
+    pub albedo: [f64; 3],
+    pub f0: f64,
+    pub sigma: f64,
+    pub cost: f64,
+    pub mask: LightMask,
+    pub evals: usize,
+}
+
+impl PixelFit {
+    pub fn lights_used(&self) -> u32 {
+        self.mask.count_ones()
+    }
+
+    /// The largest modelled specular response over the lights used.
+    pub fn specular_peak(&self, model: Model, obs: &Observation<'_>) -> f64 {
+        obs.lights
+            .iter()
+            .enumerate()
+            .filter(|(n, _)| self.mask & (1 << n) != 0)
+            .map(|(_, l)| terms(model, self.normal, *l, obs.view, self.f0, self.sigma).specular)
+            .fold(0.0, f64::max)
+    }
+}
+
+fn all_lights(n: usize) -> LightMask {
+    if n >= 64 { u64::MAX } else { (1u64 << n) - 1 }
+}
+
+/// Penalised cost for the optimiser: parameters outside their range are evaluated at
+/// the range's edge plus a steep quadratic wall.
+fn bounded(value: f64, (lo, hi): (f64, f64)) -> (f64, f64) {
+    let clamped = value.clamp(lo, hi);
+    (clamped, 1e4 * (value - clamped).powi(2))
+}
+
+/// The normal that starts the fit.
+pub fn start_normal(obs: &Observation<'_>, start: Start) -> Option<DVec3> {
+    match start {
+        Start::Paper => ps::fit_pixel(obs.responses, obs.lights).map(|f| f.normal),
+        Start::DropBrightest(k) => {
+            let n = obs.lights.len();
+            let channel = brightest_channel(obs.responses, n);
+            let values: Vec<f64> = (0..n)
+                .map(|l| obs.responses[l * 3 + channel] as f64)
+                .collect();
+            let mut order: Vec<usize> = (0..n).collect();
+            order.sort_by(|a, b| values[*b].total_cmp(&values[*a]));
+            let kept: Vec<usize> = order[k.min(n.saturating_sub(3))..].to_vec();
+            let mean = kept.iter().map(|l| values[*l]).sum::<f64>() / kept.len() as f64;
+            let std = (kept
+                .iter()
+                .map(|l| (values[*l] - mean).powi(2))
+                .sum::<f64>()
+                / kept.len() as f64)
+                .sqrt();
+            let inliers: Vec<usize> = kept
+                .iter()
+                .copied()
+                .filter(|l| (values[*l] - mean).abs() <= 2.0 * std)
+                .collect();
+            ps::solve(&values, obs.lights, &inliers)
+                .or_else(|| ps::solve(&values, obs.lights, &kept))
+                .map(|(_, normal)| normal)
+        }
+    }
+}
+
+fn brightest_channel(responses: &[f32], n: usize) -> usize {
+    let sum = |c: usize| (0..n).map(|l| responses[l * 3 + c] as f64).sum::<f64>();
+    (0..3)
+        .max_by(|a, b| sum(*a).total_cmp(&sum(*b)))
+        .unwrap_or(0)
+}
+
+/// Fit one pixel (§4.2) from the §4.3 start; None when no start exists.
+pub fn fit_pixel(
+    obs: &Observation<'_>,
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+) -> Option<PixelFit> {
+    let n = obs.lights.len().min(MAX_LIGHTS);
+    let normal = start_normal(obs, options.start)?;
+    let mut fit = minimise(
+        obs,
+        frame,
+        options,
+        all_lights(n),
+        normal,
+        options.f0_start,
+        options.sigma_start,
+    );
+    if options.reject_shadows {
+        let shadows = shadowed(obs, &fit, options.model);
+        if shadows != 0 && (fit.mask & !shadows).count_ones() >= 4 {
+            let refit = minimise(
+                obs,
+                frame,
+                options,
+                fit.mask & !shadows,
+                fit.normal,
+                fit.f0,
+                fit.sigma,
+            );
+            fit = PixelFit {
+                evals: fit.evals + refit.evals,
+                ..refit
+            };
+        }
+    }
+    Some(fit)
+}
+
+fn minimise(
+    obs: &Observation<'_>,
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+    mask: LightMask,
+    normal: DVec3,
+    f0: f64,
+    sigma: f64,
+) -> PixelFit {
+    let model = options.model;
+    let (a, b) = frame.slopes(normal);
+    let objective = |x: &[f64; 4]| {
+        let (f0, wall_f0) = bounded(x[2], F0_RANGE);
+        let (sigma, wall_sigma) = bounded(x[3], SIGMA_RANGE);
+        cost(model, obs, mask, frame.normal(x[0], x[1]), f0, sigma).0 + wall_f0 + wall_sigma
+    };
+    let m = nelder_mead::minimize::<4, 5>(
+        objective,
+        [a, b, f0, sigma],
+        [0.05, 0.05, 0.02, 0.1],
+        options.tolerances,
+    );
+    let normal = frame.normal(m.x[0], m.x[1]);
+    let (f0, sigma) = (
+        m.x[2].clamp(F0_RANGE.0, F0_RANGE.1),
+        m.x[3].clamp(SIGMA_RANGE.0, SIGMA_RANGE.1),
+    );
+    let (cost, albedo) = cost(model, obs, mask, normal, f0, sigma);
+    PixelFit {
+        normal,
+        albedo,
+        f0,
+        sigma,
+        cost,
+        mask,
+        evals: m.evals,
+    }
+}
+
+/// Lights whose response is far below the fitted model: the model has no cast shadows.
+fn shadowed(obs: &Observation<'_>, fit: &PixelFit, model: Model) -> LightMask {
+    let channel = brightest_channel(obs.responses, obs.lights.len());
+    let mut mask = 0;
+    for (n, l) in obs.lights.iter().enumerate() {
+        if fit.mask & (1 << n) == 0 {
+            continue;
+        }
+        let t = terms(model, fit.normal, *l, obs.view, fit.f0, fit.sigma);
+        let predicted = t.diffuse * fit.albedo[channel] + t.specular;
+        let observed = obs.responses[n * 3 + channel] as f64;
+        if predicted > 0.02 && observed < 0.6 * predicted {
+            mask |= 1 << n;
+        }
+    }
+    mask
+}
+
+/// Refit the normal with F0 and σ held (the paper's §5.3 second pass).
+pub fn refit_normal(
+    obs: &Observation<'_>,
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+    previous: &PixelFit,
+    f0: f64,
+    sigma: f64,
+) -> PixelFit {
+    let model = options.model;
+    let mask = previous.mask;
+    let (a, b) = frame.slopes(previous.normal);
+    let m = nelder_mead::minimize::<2, 3>(
+        |x| cost(model, obs, mask, frame.normal(x[0], x[1]), f0, sigma).0,
+        [a, b],
+        [0.03, 0.03],
+        options.tolerances,
+    );
+    let normal = frame.normal(m.x[0], m.x[1]);
+    let (cost, albedo) = cost(model, obs, mask, normal, f0, sigma);
+    PixelFit {
+        normal,
+        albedo,
+        f0,
+        sigma,
+        cost,
+        mask,
+        evals: m.evals,
+    }
+}
+
+/// Per-pixel fits over a whole stack, and the maps they make.
+pub struct StackFit {
+    pub fits: Vec<Option<PixelFit>>,
+    pub model: Model,
+}
+
+impl Accumulator {
+    /// Run `f` for every pixel's observation, in parallel; None where the ray misses.
+    pub fn map_pixels<T: Send>(
+        &self,
+        f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
+    ) -> Vec<Option<T>> {
+        let n = self.geometry.lights.len();
+        let camera = self.geometry.camera.pose.position;
+        (0..self.points.len())
+            .into_par_iter()
+            .map_init(Vec::new, |dirs, pixel| {
+                let x = self.points[pixel]?;
+                self.light_directions(x, dirs);
+                let obs = Observation {
+                    responses: &self.responses[pixel * n * 3..(pixel + 1) * n * 3],
+                    lights: dirs,
+                    view: (camera - x).normalize(),
+                };
+                f(pixel, &obs)
+            })
+            .collect()
+    }
+
+    pub fn surface_frame(&self) -> SurfaceFrame {
+        SurfaceFrame::new(self.geometry.surface.normal)
+    }
+}
+
+/// Fit every pixel of a complete stack.
+pub fn fit_stack(acc: &Accumulator, options: &FitOptions) -> Result<StackFit, ReconstructError> {
+    acc.check_complete()?;
+    if acc.geometry.lights.len() > MAX_LIGHTS {
+        return Err(ReconstructError::TooManyLights {
+            count: acc.geometry.lights.len(),
+            max: MAX_LIGHTS,
+        });
+    }
+    let frame = acc.surface_frame();
+    Ok(StackFit {
+        fits: acc.map_pixels(|_, obs| fit_pixel(obs, &frame, options)),
+        model: options.model,
+    })
+}
+
+impl StackFit {
+    /// The maps of these fits (F0 and roughness included).
+    pub fn maps(&self, acc: &Accumulator) -> Maps {
+        let cam = &acc.geometry.camera;
+        let fallback = acc.geometry.surface.normal.normalize();
+        let mut maps = Maps::empty(cam.width, cam.height);
+        let mut f0 = Vec::with_capacity(self.fits.len());
+        let mut roughness = Vec::with_capacity(self.fits.len());
+        for fit in &self.fits {
+            match fit {
+                Some(fit) => {
+                    maps.normal.push(fit.normal.as_vec3().to_array());
+                    maps.albedo.push(fit.albedo.map(|a| a as f32));
+                    let used = fit.lights_used().max(1) as f64;
+                    maps.residual.push((fit.cost / (3.0 * used)).sqrt() as f32);
+                    maps.lights_used.push(fit.lights_used().min(255) as u8);
+                    maps.valid.push(true);
+                    f0.push(fit.f0 as f32);
+                    roughness.push(fit.sigma as f32);
+                }
+                None => {
+                    maps.normal.push(fallback.as_vec3().to_array());
+                    maps.albedo.push([0.0; 3]);
+                    maps.residual.push(f32::NAN);
+                    maps.lights_used.push(0);
+                    maps.valid.push(false);
+                    f0.push(0.0);
+                    roughness.push(0.0);
+                }
+            }
+        }
+        maps.f0 = Some(f0);
+        maps.roughness = Some(roughness);
+        maps
+    }
+}

@@ -11,7 +11,7 @@ use tokio_util::sync::CancellationToken;
 use crate::capture::CaptureEvent;
 use crate::profile::Profile;
 use crate::reconstruct::model::Model;
-use crate::worker::{Method, Recipe, Report};
+use crate::worker::{GlossyRegion, Method, Recipe, Report};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -24,6 +24,34 @@ pub struct Cli {
     pub command: Command,
 }
 
+/// How to reconstruct, shared by `scan` and `reconstruct`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct RecipeArgs {
+    /// Reconstruction method.
+    #[arg(long, value_enum, default_value_t = Method::Fit)]
+    method: Method,
+    /// Reflectance model for the fit.
+    #[arg(long, value_enum, default_value_t = Model::Paper)]
+    model: Model,
+    /// 8-bit PNG mask of the varnished region (non-zero inside) for the uniform-specular
+    /// correction (paintings paper §5.3); relative paths are taken from the stack folder.
+    #[arg(long, value_name = "PNG")]
+    glossy_mask: Option<PathBuf>,
+}
+
+impl RecipeArgs {
+    fn recipe(&self) -> Recipe {
+        Recipe {
+            method: self.method,
+            model: self.model,
+            glossy: match &self.glossy_mask {
+                Some(path) => GlossyRegion::Mask(path.clone()),
+                None => GlossyRegion::None,
+            },
+        }
+    }
+}
+
 #[derive(Subcommand, Debug)]
 pub enum Command {
     /// Run a whole scan session: capture every light, merge HDR, reconstruct.
@@ -34,22 +62,14 @@ pub enum Command {
         /// Session folder to create. Default: <output.root>/<time>-<profile name>.
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Reconstruction method.
-        #[arg(long, value_enum, default_value_t = Method::Fit)]
-        method: Method,
-        /// Reflectance model for the fit.
-        #[arg(long, value_enum, default_value_t = Model::Paper)]
-        model: Model,
+        #[command(flatten)]
+        recipe: RecipeArgs,
     },
     /// Reconstruct normal and albedo maps from a folder holding stack.json and its frames.
     Reconstruct {
         dir: PathBuf,
-        /// Reconstruction method.
-        #[arg(long, value_enum, default_value_t = Method::Fit)]
-        method: Method,
-        /// Reflectance model for the fit.
-        #[arg(long, value_enum, default_value_t = Model::Paper)]
-        model: Model,
+        #[command(flatten)]
+        recipe: RecipeArgs,
     },
     /// Validate rig profiles and print every problem found.
     CheckProfile {
@@ -90,8 +110,8 @@ fn init_tracing() {
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::CheckProfile { files } => Ok(check_profiles(&files)),
-        Command::Reconstruct { dir, method, model } => {
-            let report = crate::worker::reconstruct_dir(&dir, &Recipe { method, model })
+        Command::Reconstruct { dir, recipe } => {
+            let report = crate::worker::reconstruct_dir(&dir, &recipe.recipe())
                 .with_context(|| format!("reconstructing {}", dir.display()))?;
             print_report(&dir, &report);
             Ok(ExitCode::SUCCESS)
@@ -99,8 +119,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Scan {
             profile,
             out,
-            method,
-            model,
+            recipe,
         } => {
             let profile = match profile {
                 Some(path) => Profile::load(&path)?,
@@ -108,7 +127,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             };
             let dir = out.unwrap_or_else(|| crate::scan::default_session_dir(&profile));
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-            runtime.block_on(scan(profile, dir, Recipe { method, model }))
+            runtime.block_on(scan(profile, dir, recipe.recipe()))
         }
     }
 }
@@ -147,10 +166,11 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
             cancel.cancel();
         });
     }
-    let bar = ProgressBar::new(profile.lights.leds.len() as u64);
+    let passes = 1 + profile.calibration.white_board.is_some() as u64;
+    let bar = ProgressBar::new(passes * profile.lights.leds.len() as u64);
     bar.set_style(
         ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} lights {msg}",
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames {msg}",
         )
         .expect("valid template"),
     );
@@ -215,6 +235,12 @@ fn print_report(dir: &std::path::Path, report: &Report) {
         report.timings.fit_s,
         report.threads
     );
+    if let Some(c) = &report.correction {
+        println!(
+            "  uniform specular (§5.3) over {} px from {} px: F0 {:.5}, roughness {:.5}",
+            c.region_pixels, c.selected_pixels, c.f0, c.sigma
+        );
+    }
     if let Some(gt) = &report.ground_truth {
         let line = |name: &str, r: &crate::reconstruct::evaluate::RegionErrors| {
             println!(
@@ -224,7 +250,13 @@ fn print_report(dir: &std::path::Path, report: &Report) {
                 r.normal.p95_deg,
                 r.normal.pixels,
                 r.albedo.median_ratio[1]
-            )
+            );
+            if let Some(s) = &r.specular {
+                println!(
+                    "  {name:>19}: F0 {:.4} (true {:.4}), roughness {:.4} (true {:.4})",
+                    s.f0_mean, s.f0_true_mean, s.roughness_mean, s.roughness_true_mean
+                );
+            }
         };
         line("all", &gt.all);
         if let Some(m) = &gt.matte {

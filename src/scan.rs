@@ -1,6 +1,7 @@
 //! A whole scan session on a simulated rig: build the rig from the profile, create the
-//! session folder (with the scene's ground truth), capture every light while the
-//! reconstruction worker accumulates, then fit and report. The CLI's `scan` and the tests
+//! session folder (with the scene's ground truth), capture the white board under every
+//! light where the profile asks for flat fields, then capture every light on the painting
+//! while the reconstruction worker accumulates, then fit and report. The CLI's `scan` and the tests
 //! drive it the same way.
 
 use std::path::{Path, PathBuf};
@@ -8,7 +9,7 @@ use std::path::{Path, PathBuf};
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
-use crate::capture::{self, Capture, CaptureError, CaptureEvent, CaptureSummary};
+use crate::capture::{self, Capture, CaptureError, CaptureEvent, CaptureSummary, Target};
 use crate::device::sim::SimRig;
 use crate::image::Image;
 use crate::profile::Profile;
@@ -77,17 +78,37 @@ pub async fn scan_simulated(
     write_ground_truth(&rig, &mut session)?;
 
     let steps = capture::plan(profile, None);
+    let white_board = profile.calibration.white_board;
     let geometry = StackGeometry {
         camera: profile.camera_model(),
         surface: profile.surface,
         lights: capture::planned_lights(profile, &steps),
-        white_reflectance: None,
+        white_reflectance: white_board,
     };
-    let (frames, worker) = worker::spawn(dir.to_owned(), geometry, *recipe);
     let mut lights = rig.lights();
     let mut camera = rig.camera();
+    if let Some(reflectance) = white_board {
+        // Flat fields first, as an operator would: board in, every light, board out.
+        rig.place_white_board(Some(reflectance));
+        let calibrated = capture::run(Capture {
+            profile,
+            target: Target::WhiteBoard(reflectance),
+            steps: &steps,
+            lights: &mut lights,
+            camera: &mut camera,
+            session: &mut session,
+            frames_out: None,
+            on_event: &mut *on_event,
+            cancel,
+        })
+        .await;
+        rig.place_white_board(None);
+        calibrated?;
+    }
+    let (frames, worker) = worker::spawn(dir.to_owned(), geometry, recipe.clone());
     let captured = capture::run(Capture {
         profile,
+        target: Target::Object,
         steps: &steps,
         lights: &mut lights,
         camera: &mut camera,

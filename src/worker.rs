@@ -14,6 +14,7 @@ use crate::capture::FrameReady;
 use crate::image::Image;
 use crate::reconstruct::evaluate::{self, Truth, TruthComparison};
 use crate::reconstruct::fit::{self, FitOptions};
+use crate::reconstruct::{correct, height};
 use crate::reconstruct::model::Model;
 use crate::reconstruct::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry, ps};
 use crate::store::manifest::{Stack, StackError};
@@ -47,10 +48,12 @@ pub enum Method {
     Fit,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Recipe {
     pub method: Method,
     pub model: Model,
+    /// Where the §5.3 correction applies.
+    pub glossy: GlossyRegion,
 }
 
 impl Default for Recipe {
@@ -58,6 +61,41 @@ impl Default for Recipe {
         Recipe {
             method: Method::Fit,
             model: Model::Paper,
+            glossy: GlossyRegion::None,
+        }
+    }
+}
+
+/// The varnished region that the uniform-specular correction (§5.3) is applied to.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum GlossyRegion {
+    /// No correction.
+    None,
+    /// An 8-bit PNG the size of the frames, non-zero inside the region (the paper's Fig. 2(d)).
+    Mask(PathBuf),
+}
+
+/// The region as a per-pixel mask, or None when there is to be no correction.
+fn glossy_region(
+    stack: &Stack,
+    acc: &Accumulator,
+    region: &GlossyRegion,
+) -> Result<Option<Vec<bool>>, PipelineError> {
+    match region {
+        GlossyRegion::None => Ok(None),
+        GlossyRegion::Mask(path) => {
+            let path = if path.is_absolute() { path.clone() } else { stack.dir.join(path) };
+            let (w, h, grey) = png_io::read_gray(&path)?;
+            let cam = &acc.geometry().camera;
+            if (w, h) != (cam.width, cam.height) {
+                return Err(StackError::FrameSize {
+                    file: path,
+                    expected: (cam.width, cam.height),
+                    found: (w, h),
+                }
+                .into());
+            }
+            Ok(Some(grey.iter().map(|g| *g > 127).collect()))
         }
     }
 }
@@ -102,6 +140,9 @@ pub struct Report {
     pub method_detail: &'static str,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fit: Option<FitSummary>,
+    /// The §5.3 uniform-specular correction, where a glossy region was given or found.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub correction: Option<correct::Correction>,
     pub width: u32,
     pub height: u32,
     pub lights: usize,
@@ -168,7 +209,14 @@ pub fn spawn(
             let mut timings = Timings::default();
             while let Some(frame) = rx.blocking_recv() {
                 let t = Instant::now();
-                pool.install(|| acc.add_frame(frame.index, &frame.radiance, None))?;
+                // The white-board frame is durable on disk; read it only when needed.
+                let flat = match &frame.flat_field {
+                    Some(path) => Some(exr_io::read_rgb(path)?),
+                    None => None,
+                };
+                timings.read_s += t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                pool.install(|| acc.add_frame(frame.index, &frame.radiance, flat.as_ref()))?;
                 timings.normalise_s += t.elapsed().as_secs_f64();
             }
             // The manifest on disk is now complete (it is written before frames are sent).
@@ -225,18 +273,32 @@ fn finish(
     mut timings: Timings,
 ) -> Result<Report, PipelineError> {
     let t = Instant::now();
-    let (maps, method_detail, fit) = match recipe.method {
+    let mut correction = None;
+    let (mut maps, method_detail, fit) = match recipe.method {
         Method::Ps => (ps::photometric_stereo(acc)?, PS_DETAIL, None),
         Method::Fit => {
             let options = FitOptions {
                 model: recipe.model,
                 ..FitOptions::default()
             };
-            let stack_fit = fit::fit_stack(acc, &options)?;
+            let mut stack_fit = fit::fit_stack(acc, &options)?;
             let summary = FitSummary::of(&stack_fit);
+            if let Some(region) = glossy_region(stack, acc, &recipe.glossy)? {
+                correction = correct::joint(acc, &stack_fit, &region, &options);
+                if let Some(c) = &correction {
+                    correct::apply(acc, &mut stack_fit, &region, c, &options);
+                }
+            }
             (stack_fit.maps(acc), FIT_DETAIL, Some(summary))
         }
     };
+    maps.height_map = Some(height::integrate_normals(
+        &maps.normal,
+        &maps.valid,
+        maps.width as usize,
+        maps.height as usize,
+        acc.geometry().pixel_pitch(),
+    ));
     timings.fit_s = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
@@ -245,7 +307,7 @@ fn finish(
 
     let t = Instant::now();
     let results = stack.dir.join(RESULTS_DIR);
-    let mut files = write_maps(&results, &maps)?;
+    let mut files = write_maps(&results, &maps, acc.geometry().pixel_pitch())?;
     files.push(crate::store::results::REPORT_FILE.to_string());
     timings.write_s = t.elapsed().as_secs_f64();
 
@@ -257,6 +319,7 @@ fn finish(
         model: (recipe.method == Method::Fit).then_some(recipe.model),
         method_detail,
         fit,
+        correction,
         width: maps.width,
         height: maps.height,
         lights: acc.geometry().lights.len(),
@@ -311,9 +374,16 @@ fn load_truth(stack: &Stack, maps: &Maps) -> Result<Option<Truth>, PipelineError
         }
         None => None,
     };
+    let scalar = |name: &Option<String>| -> Result<Option<Vec<f32>>, PipelineError> {
+        name.as_ref()
+            .map(|n| Ok(rgb(n)?.into_iter().map(|p| p[0]).collect()))
+            .transpose()
+    };
     Ok(Some(Truth {
         normal: rgb(&files.normal)?,
         albedo: rgb(&files.albedo)?,
         glossy,
+        f0: scalar(&files.f0)?,
+        roughness: scalar(&files.roughness)?,
     }))
 }

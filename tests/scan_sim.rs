@@ -4,7 +4,7 @@
 mod common;
 
 use async_trait::async_trait;
-use reflectd::capture::{self, Capture, CaptureError, CaptureEvent};
+use reflectd::capture::{self, Capture, CaptureError, CaptureEvent, Target};
 use reflectd::device::sim::{SimCamera, SimRig};
 use reflectd::device::{Camera, DeviceError, RawFrame};
 use reflectd::store::manifest::Stack;
@@ -150,6 +150,7 @@ async fn capture_with(
     };
     let result = capture::run(Capture {
         profile: &profile,
+        target: Target::Object,
         steps: &steps,
         lights: &mut lights,
         camera,

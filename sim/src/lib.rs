@@ -15,6 +15,7 @@
 //! All geometry is in the shared world frame: metres, x to the right of the
 //! image, y up the image, z toward the camera, the painting in `z = 0`.
 
+pub mod board;
 pub mod brdf;
 pub mod camera;
 pub mod panel;

@@ -6,4 +6,4 @@ pub mod plan;
 pub mod runner;
 
 pub use plan::{Step, plan, planned_lights};
-pub use runner::{Capture, CaptureError, CaptureEvent, CaptureSummary, FrameReady, run};
+pub use runner::{Capture, CaptureError, CaptureEvent, CaptureSummary, FrameReady, Target, run};

@@ -27,6 +27,8 @@ pub struct FrameReady {
     pub index: usize,
     pub path: PathBuf,
     pub radiance: Arc<Image>,
+    /// The white-board frame under the same light, on disk, if one was captured.
+    pub flat_field: Option<PathBuf>,
 }
 
 /// What happened, for progress bars and logs.
@@ -70,9 +72,19 @@ pub enum CaptureError {
     LightsNotOff(String),
 }
 
+/// What the camera is looking at during a capture.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Target {
+    /// The artwork: frames go into the manifest and to the worker.
+    Object,
+    /// A white board of this reflectance over the artwork: flat-field frames.
+    WhiteBoard(f64),
+}
+
 /// One capture: what to do, on which devices, where frames go.
 pub struct Capture<'a> {
     pub profile: &'a Profile,
+    pub target: Target,
     pub steps: &'a [Step],
     pub lights: &'a mut dyn LightSource,
     pub camera: &'a mut dyn Camera,
@@ -131,6 +143,7 @@ pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
 async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
     let Capture {
         profile,
+        target,
         steps,
         lights,
         camera,
@@ -196,11 +209,22 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 }
                 let merged = hdr::merge(&bracket, &profile.camera.sensor)
                     .map_err(|error| CaptureError::Hdr { led: light, error })?;
+                if let Target::WhiteBoard(reflectance) = *target {
+                    session.add_flat_field(light, &merged.radiance, reflectance)?;
+                    summary.frames += 1;
+                    on_event(CaptureEvent::FrameWritten {
+                        frame: summary.frames - 1,
+                        of: total,
+                        saturated_fraction: merged.saturated_fraction,
+                    });
+                    continue;
+                }
                 let frame_index = session.manifest().frames.len();
+                let flat_field = session.flat_field(light).map(str::to_string);
                 let entry = FrameEntry {
                     image: format!("frames/light_{light:02}.exr"),
                     light: super::plan::light_spec(profile, light),
-                    flat_field: None,
+                    flat_field: flat_field.clone(),
                     exposures_s: Some(bracket.iter().map(|f| f.exposure_s).collect()),
                     led: Some(light as u32),
                     current_ma: Some(profile.lights.drive_current_ma),
@@ -220,6 +244,7 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                         index: frame_index,
                         path,
                         radiance: Arc::new(merged.radiance),
+                        flat_field: flat_field.map(|name| session.dir().join(name)),
                     };
                     tokio::select! {
                         sent = tx.send(ready) => sent.map_err(|_| CaptureError::WorkerGone)?,

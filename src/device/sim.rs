@@ -8,6 +8,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use async_trait::async_trait;
 use reflectd_firmware::{Command, PanelLimits, Response};
+use reflectd_sim::board::render_white_board;
 use reflectd_sim::camera::{GroundTruth, PointLight, RadianceImage, SceneView};
 use reflectd_sim::panel::SimLedPanel;
 use reflectd_sim::scene::{Painting, PaintingSpec};
@@ -27,11 +28,16 @@ struct World {
     sensor: Sensor,
     clock_ms: u64,
     exposures_taken: u64,
+    /// Reflectance of the white board when one lies over the painting (calibration).
+    white_board: Option<f64>,
     /// A simulated arm or light ring carrying one lamp, where the rig has one.
     arm: Option<Arm>,
     /// The last render and the lights it was made under: a bracket renders once.
-    cache: Option<(Vec<LightKey>, Arc<RadianceImage>)>,
+    cache: Option<(RenderKey, Arc<RadianceImage>)>,
 }
+
+/// What a render depends on: the lights and whether the board hides the painting.
+type RenderKey = (Vec<LightKey>, Option<f64>);
 
 /// A light as the render cache compares it: position and intensity.
 type LightKey = (glam::DVec3, f64);
@@ -52,13 +58,19 @@ impl World {
     fn radiance(&mut self) -> Arc<RadianceImage> {
         let mut lights: Vec<PointLight> = self.panel.emitting();
         lights.extend(self.arm.as_ref().and_then(Arm::emitting));
-        let key: Vec<LightKey> = lights.iter().map(|l| (l.position, l.intensity)).collect();
+        let key: RenderKey = (
+            lights.iter().map(|l| (l.position, l.intensity)).collect(),
+            self.white_board,
+        );
         if let Some((cached, image)) = &self.cache {
             if *cached == key {
                 return image.clone();
             }
         }
-        let image = Arc::new(self.view.render(&lights));
+        let image = Arc::new(match self.white_board {
+            Some(reflectance) => render_white_board(self.view.camera(), &lights, reflectance),
+            None => self.view.render(&lights),
+        });
         self.cache = Some((key, image.clone()));
         image
     }
@@ -159,6 +171,7 @@ impl SimRig {
                 clock_ms: 0,
                 exposures_taken: 0,
                 arm: None,
+                white_board: None,
                 cache: None,
             })),
             led_count: profile.lights.leds.len(),
@@ -187,6 +200,12 @@ impl SimRig {
             lamp_since_ms: 0,
         });
         self
+    }
+
+    /// Lay a white board of `reflectance` over the painting (Some), or take it away (None):
+    /// what an operator does for the flat-field captures.
+    pub fn place_white_board(&self, reflectance: Option<f64>) {
+        self.lock().white_board = reflectance;
     }
 
     pub fn positioner(&self) -> SimPositioner {

@@ -31,7 +31,21 @@ pub struct Profile {
     pub camera: CameraConfig,
     pub bracket: Bracket,
     pub lights: Lights,
+    /// Calibration captures taken with each session.
+    #[serde(default)]
+    pub calibration: Calibration,
     pub output: Output,
+}
+
+/// Flat-field calibration (paintings paper §5.1): before the painting, a white board of
+/// known reflectance in the painting's plane is captured under every light, so the
+/// reconstruction knows each light's true per-pixel irradiance (LED differences,
+/// beam shape and vignetting included).
+#[derive(Clone, Copy, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    /// Reflectance of the white board; absent = no flat-field capture.
+    pub white_board: Option<f64>,
 }
 
 #[derive(Clone, Debug, Deserialize)]

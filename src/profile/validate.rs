@@ -91,6 +91,9 @@ pub(super) fn check(p: &Profile) -> Vec<Violation> {
     check_bracket(&mut c, p);
     check_lights(&mut c, p, surface_ok);
 
+    if let Some(r) = p.calibration.white_board {
+        c.range("calibration.white_board", r, 0.05, 1.0, "");
+    }
     if p.output.root.as_os_str().is_empty() {
         c.fail(
             "output.root",

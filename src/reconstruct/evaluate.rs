@@ -12,6 +12,8 @@ pub struct Truth {
     pub albedo: Vec<[f32; 3]>,
     /// True where the surface is varnished (glossy); None when the stack has no mask.
     pub glossy: Option<Vec<bool>>,
+    pub f0: Option<Vec<f32>>,
+    pub roughness: Option<Vec<f32>>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -38,6 +40,21 @@ pub struct AlbedoStats {
 pub struct RegionErrors {
     pub normal: AngularStats,
     pub albedo: AlbedoStats,
+    /// Where both the maps and the truth have F0 and roughness.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub specular: Option<SpecularStats>,
+}
+
+/// Region means of the fitted and true specular parameters.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SpecularStats {
+    pub f0_mean: f64,
+    pub f0_true_mean: f64,
+    /// (fitted mean - true mean) / true mean.
+    pub f0_relative_error: f64,
+    pub roughness_mean: f64,
+    pub roughness_true_mean: f64,
+    pub roughness_relative_error: f64,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -89,7 +106,25 @@ fn region_errors(maps: &Maps, truth: &Truth, pixels: &[usize]) -> RegionErrors {
         }
     }
     let n = pixels.len().max(1) as f64;
+    let mean = |v: &[f32]| pixels.iter().map(|&i| v[i] as f64).sum::<f64>() / n;
+    let specular = match (&maps.f0, &maps.roughness, &truth.f0, &truth.roughness) {
+        (Some(f0), Some(r), Some(tf0), Some(tr)) => {
+            let (f0_mean, f0_true_mean) = (mean(f0), mean(tf0));
+            let (roughness_mean, roughness_true_mean) = (mean(r), mean(tr));
+            Some(SpecularStats {
+                f0_mean,
+                f0_true_mean,
+                f0_relative_error: (f0_mean - f0_true_mean) / f0_true_mean,
+                roughness_mean,
+                roughness_true_mean,
+                roughness_relative_error: (roughness_mean - roughness_true_mean)
+                    / roughness_true_mean,
+            })
+        }
+        _ => None,
+    };
     RegionErrors {
+        specular,
         normal: angular_stats(&mut angles),
         albedo: AlbedoStats {
             mean_abs_error: abs.map(|a| a / n),

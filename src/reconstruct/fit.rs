@@ -160,14 +160,20 @@ impl PixelFit {
         self.mask.count_ones()
     }
 
-    /// The largest modelled specular response over the lights used.
-    pub fn specular_peak(&self, model: Model, obs: &Observation<'_>) -> f64 {
+    /// The largest modelled specular response over the lights used, and its share of the
+    /// modelled response under that light (brightest channel).
+    pub fn specular_peak(&self, model: Model, obs: &Observation<'_>) -> (f64, f64) {
+        let channel = brightest_channel(obs.responses, obs.lights.len());
         obs.lights
             .iter()
             .enumerate()
             .filter(|(n, _)| self.mask & (1 << n) != 0)
-            .map(|(_, l)| terms(model, self.normal, *l, obs.view, self.f0, self.sigma).specular)
-            .fold(0.0, f64::max)
+            .map(|(_, l)| {
+                let t = terms(model, self.normal, *l, obs.view, self.f0, self.sigma);
+                let total = t.specular + t.diffuse * self.albedo[channel].max(0.0);
+                (t.specular, t.specular / total.max(1e-12))
+            })
+            .fold((0.0, 0.0), |best, x| if x.0 > best.0 { x } else { best })
     }
 }
 
@@ -359,11 +365,21 @@ impl Accumulator {
         &self,
         f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
     ) -> Vec<Option<T>> {
+        let pixels: Vec<usize> = (0..self.points.len()).collect();
+        self.map_some_pixels(&pixels, f)
+    }
+
+    /// Like [`Accumulator::map_pixels`], for the listed pixels only (results in that order).
+    pub fn map_some_pixels<T: Send>(
+        &self,
+        pixels: &[usize],
+        f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
+    ) -> Vec<Option<T>> {
         let n = self.geometry.lights.len();
         let camera = self.geometry.camera.pose.position;
-        (0..self.points.len())
-            .into_par_iter()
-            .map_init(Vec::new, |dirs, pixel| {
+        pixels
+            .par_iter()
+            .map_init(Vec::new, |dirs, &pixel| {
                 let x = self.points[pixel]?;
                 self.light_directions(x, dirs);
                 let obs = Observation {

@@ -150,7 +150,7 @@ impl Gradients<'_> {
     /// (Δh to the next column, Δh to the next row) at pixel `k`, or None if it is unusable.
     fn at(&self, k: usize) -> Option<(f64, f64)> {
         let [nx, ny, nz] = self.normals[k];
-        if !self.valid[k] || !(nx.is_finite() && ny.is_finite() && nz > MIN_NZ) {
+        if !(self.valid[k] && nx.is_finite() && ny.is_finite() && nz > MIN_NZ) {
             return None;
         }
         let gi = -(nx as f64) / nz as f64 * self.dx;
@@ -162,7 +162,7 @@ impl Gradients<'_> {
     /// component along the edge.
     fn edge(&self, a: usize, b: usize, pick: fn((f64, f64)) -> f64) -> f64 {
         match (self.at(a).map(pick), self.at(b).map(pick)) {
-            (Some(ga), Some(_)) => ga,
+            (Some(ga), Some(gb)) => 0.5 * (ga + gb),
             (Some(g), None) | (None, Some(g)) => g,
             (None, None) => 0.0,
         }

@@ -5,6 +5,7 @@
 //! Methods: [`ps`] near-light photometric stereo with the paintings paper's §4.3 outlier
 //! rule. [`evaluate`] compares maps with a simulated scene's ground truth.
 
+pub mod correct;
 pub mod evaluate;
 pub mod fit;
 pub mod height;
@@ -29,6 +30,13 @@ pub struct StackGeometry {
 }
 
 impl StackGeometry {
+    /// The size of one pixel on the surface plane at the image centre, metres (x, y).
+    pub fn pixel_pitch(&self) -> (f64, f64) {
+        let distance = self.surface.signed_distance(self.camera.pose.position).abs();
+        let k = &self.camera.intrinsics;
+        (distance / k.fx, distance / k.fy)
+    }
+
     pub fn from_manifest(m: &StackManifest) -> StackGeometry {
         StackGeometry {
             camera: m.camera,
@@ -221,6 +229,8 @@ pub struct Maps {
     pub f0: Option<Vec<f32>>,
     /// Roughness σ (the paper's; the Beckmann slope spread for the microfacet model).
     pub roughness: Option<Vec<f32>>,
+    /// Height in metres integrated from the normals, plane-flattened.
+    pub height_map: Option<Vec<f32>>,
 }
 
 impl Maps {
@@ -237,6 +247,7 @@ impl Maps {
             valid: Vec::with_capacity(n),
             f0: None,
             roughness: None,
+            height_map: None,
         }
     }
 }

@@ -15,7 +15,8 @@ pub const RESULTS_DIR: &str = "results";
 pub const REPORT_FILE: &str = "report.json";
 
 /// Write every map and its preview; returns the file names written.
-pub fn write_maps(dir: &Path, maps: &Maps) -> Result<Vec<String>, StoreError> {
+/// `pitch` is one pixel's size on the surface (metres), for the shaded height preview.
+pub fn write_maps(dir: &Path, maps: &Maps, pitch: (f64, f64)) -> Result<Vec<String>, StoreError> {
     std::fs::create_dir_all(dir).map_err(|error| StoreError::Write {
         path: dir.to_owned(),
         error,
@@ -66,6 +67,13 @@ pub fn write_maps(dir: &Path, maps: &Maps) -> Result<Vec<String>, StoreError> {
         png_io::write(&dir.join(format!("{stem}.png")), w, h, 1, &grey)?;
         written.push(format!("{stem}.exr"));
         written.push(format!("{stem}.png"));
+    }
+    if let Some(height) = &maps.height_map {
+        exr_io::write(&dir.join("height.exr"), &scalar(w, h, height))?;
+        let shaded = crate::reconstruct::height::shaded_preview(height, w as usize, h as usize, pitch);
+        png_io::write(&dir.join("height.png"), w, h, 1, &shaded)?;
+        written.push("height.exr".into());
+        written.push("height.png".into());
     }
     Ok(written)
 }

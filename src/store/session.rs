@@ -7,6 +7,7 @@
 //!   stack.json          the manifest (frames so far)
 //!   journal.jsonl       one line per event, append-only
 //!   frames/light_00.exr linear f32 RGB radiance per light
+//!   flat/white_00.exr   the white board under each light (flat-field calibration)
 //!   truth/              ground-truth maps (simulated scenes only)
 //!   results/            written by reconstruction
 //! ```
@@ -28,6 +29,8 @@ pub struct SessionWriter {
     dir: PathBuf,
     manifest: StackManifest,
     journal: File,
+    /// White-board frames captured so far, by LED: later frames under that LED list them.
+    flat_fields: std::collections::BTreeMap<usize, String>,
 }
 
 impl SessionWriter {
@@ -73,6 +76,7 @@ impl SessionWriter {
                 capture: Some(capture),
             },
             journal,
+            flat_fields: Default::default(),
         };
         session.write_manifest()?;
         session.journal(json!({ "event": "session-created" }))?;
@@ -100,6 +104,35 @@ impl SessionWriter {
         self.manifest.frames.push(entry);
         self.write_manifest()?;
         Ok(path)
+    }
+
+    /// Put a white-board frame under LED `led` on disk (`flat/white_NN.exr`); frames added
+    /// later under the same LED list it as their `flat_field`.
+    pub fn add_flat_field(
+        &mut self,
+        led: usize,
+        image: &Image,
+        white_reflectance: f64,
+    ) -> Result<PathBuf, StoreError> {
+        let name = format!("flat/white_{led:02}.exr");
+        let path = self.dir.join(&name);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|error| StoreError::Write {
+                path: parent.to_owned(),
+                error,
+            })?;
+        }
+        exr_io::write(&path, image)?;
+        self.journal(json!({ "event": "flat-field", "led": led, "image": name }))?;
+        self.flat_fields.insert(led, name);
+        self.manifest.white_reflectance = Some(white_reflectance);
+        self.write_manifest()?;
+        Ok(path)
+    }
+
+    /// The white-board frame captured under LED `led`, if any.
+    pub fn flat_field(&self, led: usize) -> Option<&str> {
+        self.flat_fields.get(&led).map(String::as_str)
     }
 
     pub fn set_ground_truth(&mut self, files: GroundTruthFiles) -> Result<(), StoreError> {

@@ -1,0 +1,174 @@
+//! The paintings paper's parameter correction (§5.3): on a varnished region the specular
+//! lobe is narrow, so sparse lights leave most pixels without a highlight and their F0 and
+//! σ undetermined. Assuming the varnish is uniform, one F̄0 and σ̄ are found for the region,
+//! then every pixel of it is refitted with them fixed (only the normal free) and its
+//! albedo re-derived.
+//!
+//! Two estimates of F̄0 and σ̄:
+//! - [`paper_band`]: the paper's, the mean of the per-pixel F0 and σ over the region's
+//!   pixels ranked between the top 0.5 % and the top 5 % by modelled specular magnitude.
+//!   Measured on the simulated painting it is biased (F̄0 about 2.5x, σ̄ about 7x the truth):
+//!   where fewer than 5 % of the region's pixels see a highlight, the band fills with
+//!   pixels whose broad lobes only absorb diffuse model error, and even highlight pixels
+//!   seen under one light cannot separate F0 from σ.
+//! - [`joint`] (used): the pixels whose fitted response under their brightest highlight is
+//!   mostly specular are pooled, and F̄0 and σ̄ minimise the sum of their Eq. 16 costs, each
+//!   pixel's normal refitted for every candidate (F̄0, σ̄). Pooling many highlights seen
+//!   under different lights determines both parameters.
+
+use serde::Serialize;
+
+use super::Accumulator;
+use super::evaluate::quantile;
+use super::fit::{F0_RANGE, FitOptions, PixelFit, SIGMA_RANGE, StackFit, refit_normal};
+use super::nelder_mead::{self, Tolerances};
+
+/// The paper's band of pixels by specular magnitude: from the top 0.5 % to the top 5 %.
+pub const PAPER_BAND: (f64, f64) = (0.005, 0.05);
+/// A pixel joins the joint estimate when its brightest modelled highlight is at least
+/// this share of its modelled response there.
+const HIGHLIGHT_SHARE: f64 = 0.5;
+/// The brightest highlights (by modelled peak) left out, as the paper does: HDR errors and
+/// hot pixels look like highlights.
+const TOP_EXCLUDED: f64 = 0.005;
+/// At most this many pixels enter the joint estimate (evenly spread over the candidates).
+const JOINT_PIXELS: usize = 1500;
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Correction {
+    /// How F̄0 and σ̄ were found: "joint" or "paper-band".
+    pub method: &'static str,
+    pub region_pixels: usize,
+    /// Pixels the estimate used.
+    pub selected_pixels: usize,
+    pub f0: f64,
+    pub sigma: f64,
+    /// The paper's band average, for comparison (where the region has enough pixels).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub paper_band: Option<(f64, f64)>,
+}
+
+/// Each fitted region pixel's (specular peak, its share, pixel).
+fn highlights(acc: &Accumulator, fit: &StackFit, region: &[bool]) -> Vec<(f64, f64, usize)> {
+    acc.map_pixels(|pixel, obs| {
+        let f = fit.fits[pixel].as_ref()?;
+        region[pixel].then(|| {
+            let (peak, share) = f.specular_peak(fit.model, obs);
+            (peak, share, pixel)
+        })
+    })
+    .into_iter()
+    .flatten()
+    .collect()
+}
+
+/// The paper's estimate: mean F0 and σ of the pixels ranked in `band` by specular peak.
+pub fn paper_band(fit: &StackFit, ranked: &mut [(f64, f64, usize)], band: (f64, f64)) -> Option<(f64, f64)> {
+    let n = ranked.len();
+    let (from, to) = ((band.0 * n as f64).floor() as usize, ((band.1 * n as f64).ceil() as usize).min(n));
+    if to <= from + 2 {
+        return None;
+    }
+    ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let params: Vec<&PixelFit> = ranked[from..to]
+        .iter()
+        .filter_map(|(_, _, p)| fit.fits[*p].as_ref())
+        .collect();
+    let k = params.len() as f64;
+    Some((
+        params.iter().map(|f| f.f0).sum::<f64>() / k,
+        params.iter().map(|f| f.sigma).sum::<f64>() / k,
+    ))
+}
+
+/// The joint estimate over the region's highlight pixels (see the module doc).
+pub fn joint(
+    acc: &Accumulator,
+    fit: &StackFit,
+    region: &[bool],
+    options: &FitOptions,
+) -> Option<Correction> {
+    let mut all = highlights(acc, fit, region);
+    let region_pixels = all.len();
+    let paper = paper_band(fit, &mut all, PAPER_BAND);
+    // `all` is now sorted by peak, brightest first.
+    let skip = (TOP_EXCLUDED * region_pixels as f64).ceil() as usize;
+    let candidates: Vec<usize> = all
+        .iter()
+        .skip(skip)
+        .filter(|(_, share, _)| *share >= HIGHLIGHT_SHARE)
+        .map(|(_, _, p)| *p)
+        .collect();
+    if candidates.len() < 20 {
+        return paper.map(|(f0, sigma)| Correction {
+            method: "paper-band",
+            region_pixels,
+            selected_pixels: ((PAPER_BAND.1 - PAPER_BAND.0) * region_pixels as f64) as usize,
+            f0,
+            sigma,
+            paper_band: paper,
+        });
+    }
+    let stride = candidates.len().div_ceil(JOINT_PIXELS);
+    let mut pooled: Vec<usize> = candidates.iter().step_by(stride).copied().collect();
+    pooled.sort_unstable();
+    let mut f0s: Vec<f64> = pooled.iter().filter_map(|p| fit.fits[*p].map(|f| f.f0)).collect();
+    let mut sigmas: Vec<f64> = pooled.iter().filter_map(|p| fit.fits[*p].map(|f| f.sigma)).collect();
+    let start = [quantile(&mut f0s, 0.5), quantile(&mut sigmas, 0.5)];
+    let frame = acc.surface_frame();
+    let total_cost = |f0: f64, sigma: f64| -> f64 {
+        acc.map_some_pixels(&pooled, |pixel, obs| {
+            let previous = fit.fits[pixel].as_ref()?;
+            Some(refit_normal(obs, &frame, options, previous, f0, sigma).cost)
+        })
+        .into_iter()
+        .flatten()
+        .sum()
+    };
+    let scale = total_cost(start[0], start[1]).max(1e-30);
+    let m = nelder_mead::minimize::<2, 3>(
+        |x| {
+            let (f0, sigma) = (x[0], x[1]);
+            if !(F0_RANGE.0..=F0_RANGE.1).contains(&f0) || !(SIGMA_RANGE.0..=SIGMA_RANGE.1).contains(&sigma) {
+                return f64::MAX;
+            }
+            total_cost(f0, sigma) / scale
+        },
+        start,
+        [0.25 * start[0], 0.25 * start[1]],
+        Tolerances {
+            x_tol: 1e-6,
+            f_tol: 1e-9,
+            max_evals: 150,
+        },
+    );
+    Some(Correction {
+        method: "joint",
+        region_pixels,
+        selected_pixels: pooled.len(),
+        f0: m.x[0],
+        sigma: m.x[1],
+        paper_band: paper,
+    })
+}
+
+/// Refit every pixel of `region` with the uniform F0 and σ fixed.
+pub fn apply(
+    acc: &Accumulator,
+    fit: &mut StackFit,
+    region: &[bool],
+    correction: &Correction,
+    options: &FitOptions,
+) {
+    let frame = acc.surface_frame();
+    let refits = acc.map_pixels(|pixel, obs| {
+        let previous = fit.fits[pixel].as_ref()?;
+        region[pixel]
+            .then(|| refit_normal(obs, &frame, options, previous, correction.f0, correction.sigma))
+    });
+    for (slot, refit) in fit.fits.iter_mut().zip(refits) {
+        if let Some(refit) = refit {
+            *slot = Some(refit);
+        }
+    }
+}

@@ -10,8 +10,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::capture::CaptureEvent;
 use crate::profile::Profile;
-use crate::reconstruct::model::Model;
-use crate::worker::{GlossyRegion, Method, Recipe, Report};
+use crate::worker::{GlossyRegion, Method, ModelChoice, Recipe, Report};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -31,8 +30,8 @@ pub struct RecipeArgs {
     #[arg(long, value_enum, default_value_t = Method::Fit)]
     method: Method,
     /// Reflectance model for the fit.
-    #[arg(long, value_enum, default_value_t = Model::Paper)]
-    model: Model,
+    #[arg(long, value_enum, default_value_t = ModelChoice::Auto)]
+    model: ModelChoice,
     /// 8-bit PNG mask of the varnished region (non-zero inside) for the uniform-specular
     /// correction (paintings paper §5.3); relative paths are taken from the stack folder.
     #[arg(long, value_name = "PNG")]

@@ -14,9 +14,9 @@ use crate::capture::FrameReady;
 use crate::image::Image;
 use crate::reconstruct::evaluate::{self, Truth, TruthComparison};
 use crate::reconstruct::fit::{self, FitOptions};
-use crate::reconstruct::{correct, height};
 use crate::reconstruct::model::Model;
 use crate::reconstruct::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry, ps};
+use crate::reconstruct::{correct, height};
 use crate::store::manifest::{Stack, StackError};
 use crate::store::results::{RESULTS_DIR, write_maps, write_report};
 use crate::store::{StoreError, exr_io, png_io};
@@ -38,6 +38,21 @@ pub enum PipelineError {
     Pool(String),
 }
 
+/// Which reflectance model the fit uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelChoice {
+    /// The paintings paper's simplified Torrance–Sparrow model (Eq. 7).
+    Paper,
+    /// Beckmann + dielectric Fresnel + Smith shadowing, Fresnel-attenuated diffuse.
+    Microfacet,
+    /// Fit both on a sample of pixels and use the one with the lower residual.
+    Auto,
+}
+
+/// Pixels sampled to choose a model automatically.
+const MODEL_SELECTION_PIXELS: usize = 4000;
+
 /// How to reconstruct a stack.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -51,7 +66,7 @@ pub enum Method {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Recipe {
     pub method: Method,
-    pub model: Model,
+    pub model: ModelChoice,
     /// Where the §5.3 correction applies.
     pub glossy: GlossyRegion,
 }
@@ -60,7 +75,7 @@ impl Default for Recipe {
     fn default() -> Self {
         Recipe {
             method: Method::Fit,
-            model: Model::Paper,
+            model: ModelChoice::Auto,
             glossy: GlossyRegion::None,
         }
     }
@@ -84,7 +99,11 @@ fn glossy_region(
     match region {
         GlossyRegion::None => Ok(None),
         GlossyRegion::Mask(path) => {
-            let path = if path.is_absolute() { path.clone() } else { stack.dir.join(path) };
+            let path = if path.is_absolute() {
+                path.clone()
+            } else {
+                stack.dir.join(path)
+            };
             let (w, h, grey) = png_io::read_gray(&path)?;
             let cam = &acc.geometry().camera;
             if (w, h) != (cam.width, cam.height) {
@@ -137,6 +156,9 @@ pub struct Report {
     pub method: Method,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub model: Option<Model>,
+    /// How the model was chosen, where `--model auto` chose it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model_selection: Option<fit::ModelSelection>,
     pub method_detail: &'static str,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fit: Option<FitSummary>,
@@ -170,8 +192,14 @@ pub struct Timings {
 
 /// Reconstruct a stack folder that holds `stack.json` and its frames.
 pub fn reconstruct_dir(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
-    let stack = Stack::open(dir)?;
     let pool = pool()?;
+    let (stack, acc, timings) = pool.install(|| load_stack(dir))?;
+    pool.install(|| finish(&stack, &acc, recipe, timings))
+}
+
+/// Open a stack folder and normalise every frame into an accumulator, ready to fit.
+pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineError> {
+    let stack = Stack::open(dir)?;
     let mut acc = Accumulator::new(StackGeometry::from_manifest(&stack.manifest))?;
     let mut timings = Timings::default();
     for (index, entry) in stack.manifest.frames.iter().enumerate() {
@@ -183,10 +211,10 @@ pub fn reconstruct_dir(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineEr
         };
         timings.read_s += t.elapsed().as_secs_f64();
         let t = Instant::now();
-        pool.install(|| acc.add_frame(index, &frame, flat.as_ref()))?;
+        acc.add_frame(index, &frame, flat.as_ref())?;
         timings.normalise_s += t.elapsed().as_secs_f64();
     }
-    pool.install(|| finish(&stack, &acc, recipe, timings))
+    Ok((stack, acc, timings))
 }
 
 /// Start the worker for a capture into `dir`; `geometry` lists every light the capture
@@ -274,13 +302,28 @@ fn finish(
 ) -> Result<Report, PipelineError> {
     let t = Instant::now();
     let mut correction = None;
+    let mut model = None;
+    let mut model_selection = None;
     let (mut maps, method_detail, fit) = match recipe.method {
         Method::Ps => (ps::photometric_stereo(acc)?, PS_DETAIL, None),
         Method::Fit => {
-            let options = FitOptions {
-                model: recipe.model,
-                ..FitOptions::default()
+            let mut options = FitOptions::default();
+            options.model = match recipe.model {
+                ModelChoice::Paper => Model::Paper,
+                ModelChoice::Microfacet => Model::Microfacet,
+                ModelChoice::Auto => {
+                    let selection = fit::choose_model(
+                        acc,
+                        &options,
+                        &[Model::Paper, Model::Microfacet],
+                        MODEL_SELECTION_PIXELS,
+                    )?;
+                    let chosen = selection.chosen;
+                    model_selection = Some(selection);
+                    chosen
+                }
             };
+            model = Some(options.model);
             let mut stack_fit = fit::fit_stack(acc, &options)?;
             let summary = FitSummary::of(&stack_fit);
             if let Some(region) = glossy_region(stack, acc, &recipe.glossy)? {
@@ -316,7 +359,8 @@ fn finish(
     let report = Report {
         format: "reflectd-report/1",
         method: recipe.method,
-        model: (recipe.method == Method::Fit).then_some(recipe.model),
+        model,
+        model_selection,
         method_detail,
         fit,
         correction,

@@ -8,7 +8,11 @@ use rayon::prelude::*;
 use crate::camera::{Pinhole, PointLight, RadianceImage};
 
 /// Render the board under `lights` as `camera` sees it.
-pub fn render_white_board(camera: &Pinhole, lights: &[PointLight], reflectance: f64) -> RadianceImage {
+pub fn render_white_board(
+    camera: &Pinhole,
+    lights: &[PointLight],
+    reflectance: f64,
+) -> RadianceImage {
     let w = camera.width as usize;
     let mut img = RadianceImage::zeros(camera.width, camera.height);
     img.data
@@ -52,7 +56,10 @@ mod tests {
         // The centre pixel sees the point under the light (to within half a pixel).
         let centre = img.pixel(16, 12)[1] as f64;
         let expected = 0.9 / std::f64::consts::PI * 2.0 / 0.16;
-        assert!((centre / expected - 1.0).abs() < 1e-3, "{centre} vs {expected}");
+        assert!(
+            (centre / expected - 1.0).abs() < 1e-3,
+            "{centre} vs {expected}"
+        );
         // Off-centre pixels receive less (distance and angle).
         assert!((img.pixel(0, 0)[1] as f64) < centre);
     }

@@ -63,9 +63,16 @@ fn highlights(acc: &Accumulator, fit: &StackFit, region: &[bool]) -> Vec<(f64, f
 }
 
 /// The paper's estimate: mean F0 and σ of the pixels ranked in `band` by specular peak.
-pub fn paper_band(fit: &StackFit, ranked: &mut [(f64, f64, usize)], band: (f64, f64)) -> Option<(f64, f64)> {
+pub fn paper_band(
+    fit: &StackFit,
+    ranked: &mut [(f64, f64, usize)],
+    band: (f64, f64),
+) -> Option<(f64, f64)> {
     let n = ranked.len();
-    let (from, to) = ((band.0 * n as f64).floor() as usize, ((band.1 * n as f64).ceil() as usize).min(n));
+    let (from, to) = (
+        (band.0 * n as f64).floor() as usize,
+        ((band.1 * n as f64).ceil() as usize).min(n),
+    );
     if to <= from + 2 {
         return None;
     }
@@ -112,8 +119,14 @@ pub fn joint(
     let stride = candidates.len().div_ceil(JOINT_PIXELS);
     let mut pooled: Vec<usize> = candidates.iter().step_by(stride).copied().collect();
     pooled.sort_unstable();
-    let mut f0s: Vec<f64> = pooled.iter().filter_map(|p| fit.fits[*p].map(|f| f.f0)).collect();
-    let mut sigmas: Vec<f64> = pooled.iter().filter_map(|p| fit.fits[*p].map(|f| f.sigma)).collect();
+    let mut f0s: Vec<f64> = pooled
+        .iter()
+        .filter_map(|p| fit.fits[*p].map(|f| f.f0))
+        .collect();
+    let mut sigmas: Vec<f64> = pooled
+        .iter()
+        .filter_map(|p| fit.fits[*p].map(|f| f.sigma))
+        .collect();
     let start = [quantile(&mut f0s, 0.5), quantile(&mut sigmas, 0.5)];
     let frame = acc.surface_frame();
     let total_cost = |f0: f64, sigma: f64| -> f64 {
@@ -129,7 +142,9 @@ pub fn joint(
     let m = nelder_mead::minimize::<2, 3>(
         |x| {
             let (f0, sigma) = (x[0], x[1]);
-            if !(F0_RANGE.0..=F0_RANGE.1).contains(&f0) || !(SIGMA_RANGE.0..=SIGMA_RANGE.1).contains(&sigma) {
+            if !(F0_RANGE.0..=F0_RANGE.1).contains(&f0)
+                || !(SIGMA_RANGE.0..=SIGMA_RANGE.1).contains(&sigma)
+            {
                 return f64::MAX;
             }
             total_cost(f0, sigma) / scale
@@ -163,8 +178,16 @@ pub fn apply(
     let frame = acc.surface_frame();
     let refits = acc.map_pixels(|pixel, obs| {
         let previous = fit.fits[pixel].as_ref()?;
-        region[pixel]
-            .then(|| refit_normal(obs, &frame, options, previous, correction.f0, correction.sigma))
+        region[pixel].then(|| {
+            refit_normal(
+                obs,
+                &frame,
+                options,
+                previous,
+                correction.f0,
+                correction.sigma,
+            )
+        })
     });
     for (slot, refit) in fit.fits.iter_mut().zip(refits) {
         if let Some(refit) = refit {

@@ -233,28 +233,41 @@ pub fn fit_pixel(
     frame: &SurfaceFrame,
     options: &FitOptions,
 ) -> Option<PixelFit> {
-    let n = obs.lights.len().min(MAX_LIGHTS);
     let normal = start_normal(obs, options.start)?;
-    let mut fit = minimise(
+    Some(fit_from(
         obs,
         frame,
         options,
-        all_lights(n),
         normal,
         options.f0_start,
         options.sigma_start,
-    );
+    ))
+}
+
+/// Fit one pixel from the given starting values (then drop cast shadows and refit).
+pub fn fit_from(
+    obs: &Observation<'_>,
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+    normal: DVec3,
+    f0: f64,
+    sigma: f64,
+) -> PixelFit {
+    let n = obs.lights.len().min(MAX_LIGHTS);
+    let mut fit = minimise(obs, frame, options, all_lights(n), normal, f0, sigma);
     if options.reject_shadows {
         let shadows = shadowed(obs, &fit, options.model);
         if shadows != 0 && (fit.mask & !shadows).count_ones() >= 4 {
+            // From the first fit's normal but fresh specular values: the shadow may have
+            // dragged F0 and σ anywhere.
             let refit = minimise(
                 obs,
                 frame,
                 options,
                 fit.mask & !shadows,
                 fit.normal,
-                fit.f0,
-                fit.sigma,
+                options.f0_start,
+                options.sigma_start,
             );
             fit = PixelFit {
                 evals: fit.evals + refit.evals,
@@ -262,7 +275,7 @@ pub fn fit_pixel(
             };
         }
     }
-    Some(fit)
+    fit
 }
 
 fn minimise(
@@ -397,6 +410,52 @@ impl Accumulator {
     }
 }
 
+/// Mean fit cost of each model on an evenly spread sample of pixels, and the one that fits
+/// best ("chosen automatically by residual").
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ModelSelection {
+    pub chosen: Model,
+    pub sample_pixels: usize,
+    pub mean_cost: Vec<(Model, f64)>,
+}
+
+pub fn choose_model(
+    acc: &Accumulator,
+    options: &FitOptions,
+    candidates: &[Model],
+    sample_pixels: usize,
+) -> Result<ModelSelection, ReconstructError> {
+    acc.check_complete()?;
+    let total = acc.points.len();
+    let stride = total.div_ceil(sample_pixels.max(1)).max(1);
+    let sample: Vec<usize> = (0..total).step_by(stride).collect();
+    let frame = acc.surface_frame();
+    let mean_cost: Vec<(Model, f64)> = candidates
+        .iter()
+        .map(|&model| {
+            let options = FitOptions { model, ..*options };
+            let costs: Vec<f64> = acc
+                .map_some_pixels(&sample, |_, obs| {
+                    fit_pixel(obs, &frame, &options).map(|f| f.cost)
+                })
+                .into_iter()
+                .flatten()
+                .collect();
+            (model, costs.iter().sum::<f64>() / costs.len().max(1) as f64)
+        })
+        .collect();
+    let chosen = mean_cost
+        .iter()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|m| m.0)
+        .unwrap_or(options.model);
+    Ok(ModelSelection {
+        chosen,
+        sample_pixels: sample.len(),
+        mean_cost,
+    })
+}
+
 /// Fit every pixel of a complete stack.
 pub fn fit_stack(acc: &Accumulator, options: &FitOptions) -> Result<StackFit, ReconstructError> {
     acc.check_complete()?;
@@ -447,5 +506,171 @@ impl StackFit {
         maps.f0 = Some(f0);
         maps.roughness = Some(roughness);
         maps
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Directions of the default rig's 16 LEDs from the patch centre.
+    fn rig_lights() -> Vec<DVec3> {
+        let p = crate::profile::Profile::embedded_default();
+        p.lights
+            .leds
+            .iter()
+            .map(|l| l.position.normalize())
+            .collect()
+    }
+
+    fn render(
+        model: Model,
+        normal: DVec3,
+        albedo: [f64; 3],
+        f0: f64,
+        sigma: f64,
+        lights: &[DVec3],
+    ) -> Vec<f32> {
+        lights
+            .iter()
+            .flat_map(|l| {
+                let t = terms(model, normal, *l, DVec3::Z, f0, sigma);
+                albedo.map(|a| (a * t.diffuse + t.specular) as f32)
+            })
+            .collect()
+    }
+
+    fn tight() -> FitOptions {
+        FitOptions {
+            tolerances: Tolerances {
+                x_tol: 1e-8,
+                f_tol: 1e-16,
+                max_evals: 4000,
+            },
+            ..FitOptions::default()
+        }
+    }
+
+    #[test]
+    fn recovers_the_parameters_of_data_from_its_own_model() {
+        let lights = rig_lights();
+        let frame = SurfaceFrame::new(DVec3::Z);
+        for model in [Model::Paper, Model::Microfacet] {
+            // A broad lobe the rig's lights sample well.
+            let normal = DVec3::new(0.12, -0.08, 1.0).normalize();
+            let responses = render(model, normal, [0.6, 0.35, 0.15], 0.06, 0.3, &lights);
+            let obs = Observation {
+                responses: &responses,
+                lights: &lights,
+                view: DVec3::Z,
+            };
+            let fit = fit_pixel(&obs, &frame, &FitOptions { model, ..tight() }).unwrap();
+            let err = fit.normal.angle_between(normal).to_degrees();
+            assert!(err < 0.01, "{model:?}: normal off by {err} deg");
+            assert!(
+                (fit.f0 / 0.06 - 1.0).abs() < 0.01,
+                "{model:?}: F0 {}",
+                fit.f0
+            );
+            assert!(
+                (fit.sigma / 0.3 - 1.0).abs() < 0.01,
+                "{model:?}: sigma {}",
+                fit.sigma
+            );
+            assert!((fit.albedo[0] - 0.6).abs() < 1e-3 && (fit.albedo[2] - 0.15).abs() < 1e-3);
+            assert_eq!(fit.lights_used(), 16);
+        }
+    }
+
+    #[test]
+    fn a_cast_shadow_is_dropped_and_the_pixel_refitted() {
+        let lights = rig_lights();
+        let frame = SurfaceFrame::new(DVec3::Z);
+        let normal = DVec3::new(-0.1, 0.05, 1.0).normalize();
+        let mut responses = render(Model::Paper, normal, [0.5, 0.5, 0.5], 0.05, 0.35, &lights);
+        // Light 2 is blocked by a brush ridge: its response is ambient-dark.
+        for c in 0..3 {
+            responses[2 * 3 + c] *= 0.05;
+        }
+        let obs = Observation {
+            responses: &responses,
+            lights: &lights,
+            view: DVec3::Z,
+        };
+        let fit = fit_pixel(&obs, &frame, &tight()).unwrap();
+        assert_eq!(
+            fit.mask & (1 << 2),
+            0,
+            "the shadowed light should be dropped"
+        );
+        assert_eq!(fit.lights_used(), 15);
+        let err = fit.normal.angle_between(normal).to_degrees();
+        assert!(err < 0.05, "normal off by {err} deg");
+        let without = fit_pixel(
+            &obs,
+            &frame,
+            &FitOptions {
+                reject_shadows: false,
+                ..tight()
+            },
+        )
+        .unwrap();
+        assert!(
+            without.normal.angle_between(normal).to_degrees() > 1.0,
+            "the shadow should matter"
+        );
+    }
+
+    #[test]
+    fn the_albedo_penalty_of_eq_16_is_added() {
+        let lights = rig_lights();
+        let normal = DVec3::Z;
+        // Albedo 1.3 in red: beyond [0, 1] by 0.3, penalty 0.09.
+        let responses = render(Model::Paper, normal, [1.3, 0.5, 0.5], 0.05, 0.3, &lights);
+        let obs = Observation {
+            responses: &responses,
+            lights: &lights,
+            view: DVec3::Z,
+        };
+        let (c, albedo) = cost(Model::Paper, &obs, all_lights(16), normal, 0.05, 0.3);
+        assert!((albedo[0] - 1.3).abs() < 1e-6);
+        assert!((c - 0.09).abs() < 1e-6, "cost {c}");
+    }
+
+    #[test]
+    fn fixed_specular_refit_moves_only_the_normal() {
+        let lights = rig_lights();
+        let frame = SurfaceFrame::new(DVec3::Z);
+        let normal = DVec3::new(0.2, 0.1, 1.0).normalize();
+        let responses = render(
+            Model::Microfacet,
+            normal,
+            [0.4, 0.4, 0.4],
+            0.05,
+            0.05,
+            &lights,
+        );
+        let obs = Observation {
+            responses: &responses,
+            lights: &lights,
+            view: DVec3::Z,
+        };
+        let start = PixelFit {
+            normal: DVec3::new(0.15, 0.12, 1.0).normalize(),
+            albedo: [0.0; 3],
+            f0: 0.5,
+            sigma: 0.9,
+            cost: 1.0,
+            mask: all_lights(16),
+            evals: 0,
+        };
+        let opts = FitOptions {
+            model: Model::Microfacet,
+            ..tight()
+        };
+        let refit = refit_normal(&obs, &frame, &opts, &start, 0.05, 0.05);
+        assert_eq!((refit.f0, refit.sigma), (0.05, 0.05));
+        assert!(refit.normal.angle_between(normal).to_degrees() < 0.01);
+        assert!((refit.albedo[1] - 0.4).abs() < 1e-4);
     }
 }

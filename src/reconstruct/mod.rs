@@ -32,7 +32,10 @@ pub struct StackGeometry {
 impl StackGeometry {
     /// The size of one pixel on the surface plane at the image centre, metres (x, y).
     pub fn pixel_pitch(&self) -> (f64, f64) {
-        let distance = self.surface.signed_distance(self.camera.pose.position).abs();
+        let distance = self
+            .surface
+            .signed_distance(self.camera.pose.position)
+            .abs();
         let k = &self.camera.intrinsics;
         (distance / k.fx, distance / k.fy)
     }

@@ -169,8 +169,8 @@ mod tests {
             [0.1; 4],
             TIGHT,
         );
-        for k in 0..4 {
-            assert!((m.x[k] - target[k]).abs() < 1e-7, "{m:?}");
+        for (x, t) in m.x.iter().zip(target) {
+            assert!((x - t).abs() < 1e-7, "{m:?}");
         }
     }
 

@@ -70,7 +70,8 @@ pub fn write_maps(dir: &Path, maps: &Maps, pitch: (f64, f64)) -> Result<Vec<Stri
     }
     if let Some(height) = &maps.height_map {
         exr_io::write(&dir.join("height.exr"), &scalar(w, h, height))?;
-        let shaded = crate::reconstruct::height::shaded_preview(height, w as usize, h as usize, pitch);
+        let shaded =
+            crate::reconstruct::height::shaded_preview(height, w as usize, h as usize, pitch);
         png_io::write(&dir.join("height.png"), w, h, 1, &shaded)?;
         written.push("height.exr".into());
         written.push("height.png".into());

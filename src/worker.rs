@@ -307,7 +307,11 @@ fn finish(
     let (mut maps, method_detail, fit) = match recipe.method {
         Method::Ps => (ps::photometric_stereo(acc)?, PS_DETAIL, None),
         Method::Fit => {
-            let mut options = FitOptions::default();
+            let mut options = FitOptions {
+                // Albedo on a relative scale can exceed 1 without being wrong.
+                albedo_penalty: acc.irradiance() == Irradiance::Absolute,
+                ..FitOptions::default()
+            };
             options.model = match recipe.model {
                 ModelChoice::Paper => Model::Paper,
                 ModelChoice::Microfacet => Model::Microfacet,

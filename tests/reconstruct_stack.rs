@@ -109,12 +109,31 @@ fn write_stack(dir: &Path, lights: &[TestLight], with_intensity: bool) -> Value 
     m
 }
 
-fn reconstruct(dir: &Path) -> std::process::Output {
+fn reconstruct(dir: &Path, args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_reflectd"))
         .arg("reconstruct")
         .arg(dir)
+        .args(args)
         .output()
         .unwrap()
+}
+
+/// Both methods recover the analytic surface: photometric stereo exactly (the data is
+/// Lambertian); the default per-pixel fit to a tenth of a degree, its albedo within 3 %
+/// (with 6 to 8 lights a broad, faint specular lobe trades against (1 - F0) t).
+fn recovers_the_surface(dir: &Path, albedo_scale: f64) {
+    for (args, max_deg, max_ratio) in [(&["--method", "ps"][..], 0.01, 1e-4), (&[][..], 0.1, 3e-2)]
+    {
+        let out = reconstruct(dir, args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let (deg, ratio) = errors(dir, albedo_scale);
+        assert!(deg < max_deg, "{args:?}: worst normal error {deg} deg");
+        assert!(ratio < max_ratio, "{args:?}: worst albedo error {ratio}");
+    }
 }
 
 fn read_report(dir: &Path) -> Value {
@@ -151,20 +170,12 @@ fn errors(dir: &Path, albedo_scale: f64) -> (f64, f64) {
 fn point_lights_with_intensity_give_absolute_maps() {
     let dir = tempfile::tempdir().unwrap();
     write_stack(dir.path(), &lights_point(), true);
-    let out = reconstruct(dir.path());
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let (deg, ratio) = errors(dir.path(), 1.0);
-    assert!(deg < 0.01, "worst normal error {deg} deg");
-    assert!(ratio < 1e-4, "worst albedo error {ratio}");
+    recovers_the_surface(dir.path(), 1.0);
     for f in ["normal.png", "albedo.png", "residual.exr", "report.json"] {
         assert!(dir.path().join("results").join(f).is_file(), "{f}");
     }
     let report = read_report(dir.path());
-    assert_eq!(report["method"], "ps");
+    assert_eq!(report["method"], "fit");
     assert_eq!(report["irradiance"], "absolute");
     assert_eq!(report["lights"], 8);
 }
@@ -181,15 +192,7 @@ fn point_lights_without_intensity_give_true_normals_and_relative_albedo() {
         })
         .collect();
     write_stack(dir.path(), &lights, false);
-    let out = reconstruct(dir.path());
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let (deg, ratio) = errors(dir.path(), 2.0);
-    assert!(deg < 0.01, "worst normal error {deg} deg");
-    assert!(ratio < 1e-4, "worst albedo error {ratio}");
+    recovers_the_surface(dir.path(), 2.0);
     let report = read_report(dir.path());
     assert_eq!(report["irradiance"], "relative");
 }
@@ -208,15 +211,7 @@ fn directional_lights() {
         })
         .collect();
     write_stack(dir.path(), &lights, true);
-    let out = reconstruct(dir.path());
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let (deg, ratio) = errors(dir.path(), 1.0);
-    assert!(deg < 0.01, "worst normal error {deg} deg");
-    assert!(ratio < 1e-4, "worst albedo error {ratio}");
+    recovers_the_surface(dir.path(), 1.0);
 }
 
 /// The white board under a light: a flat Lambertian plane of reflectance `white`.
@@ -249,15 +244,7 @@ fn flat_field_frames_give_absolute_albedo_without_intensities() {
     }
     m["white_reflectance"] = json!(0.9);
     std::fs::write(dir.path().join("stack.json"), m.to_string()).unwrap();
-    let out = reconstruct(dir.path());
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let (deg, ratio) = errors(dir.path(), 1.0);
-    assert!(deg < 0.01, "worst normal error {deg} deg");
-    assert!(ratio < 1e-4, "worst albedo error {ratio}");
+    recovers_the_surface(dir.path(), 1.0);
     let report = read_report(dir.path());
     assert_eq!(report["irradiance"], "absolute");
 
@@ -270,7 +257,7 @@ fn flat_field_frames_give_absolute_albedo_without_intensities() {
 
 /// Run reconstruct on a broken stack: non-zero exit (not a panic), and the message.
 fn fails_with(dir: &Path, needle: &str) {
-    let out = reconstruct(dir);
+    let out = reconstruct(dir, &[]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");

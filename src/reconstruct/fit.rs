@@ -22,7 +22,7 @@ pub type LightMask = u64;
 /// The most lights one fit can take (bits in a [`LightMask`]).
 pub const MAX_LIGHTS: usize = 64;
 
-pub const F0_RANGE: (f64, f64) = (1e-4, 0.95);
+pub const F0_RANGE: (f64, f64) = (0.0, 0.95);
 pub const SIGMA_RANGE: (f64, f64) = (0.01, 1.5);
 
 /// How the normal is started.
@@ -43,6 +43,8 @@ pub struct FitOptions {
     pub sigma_start: f64,
     /// Drop responses far below the model (cast shadows) and refit.
     pub reject_shadows: bool,
+    /// Eq. 16's penalty on albedo outside [0, 1]; off where irradiance is only relative.
+    pub albedo_penalty: bool,
     pub tolerances: Tolerances,
 }
 
@@ -54,6 +56,7 @@ impl Default for FitOptions {
             f0_start: 0.05,
             sigma_start: 0.4,
             reject_shadows: true,
+            albedo_penalty: true,
             tolerances: Tolerances {
                 x_tol: 1e-5,
                 f_tol: 1e-12,
@@ -111,6 +114,19 @@ pub fn cost(
     f0: f64,
     sigma: f64,
 ) -> (f64, [f64; 3]) {
+    cost_with(model, obs, mask, normal, f0, sigma, true)
+}
+
+/// [`cost`], with Eq. 16's albedo range penalty on or off.
+pub fn cost_with(
+    model: Model,
+    obs: &Observation<'_>,
+    mask: LightMask,
+    normal: DVec3,
+    f0: f64,
+    sigma: f64,
+    albedo_penalty: bool,
+) -> (f64, [f64; 3]) {
     let mut residual2 = [0.0f64; 3];
     let mut cross = [0.0f64; 3];
     let mut dd = 0.0f64;
@@ -136,10 +152,14 @@ pub fn cost(
     let fit: f64 = (0..3)
         .map(|c| (residual2[c] - cross[c] * cross[c] / dd).max(0.0))
         .sum();
-    let penalty: f64 = albedo
-        .iter()
-        .map(|t| ((t - 0.5).abs() - 0.5).max(0.0).powi(2))
-        .sum();
+    let penalty: f64 = if albedo_penalty {
+        albedo
+            .iter()
+            .map(|t| ((t - 0.5).abs() - 0.5).max(0.0).powi(2))
+            .sum()
+    } else {
+        0.0
+    };
     (fit + penalty, albedo)
 }
 
@@ -292,7 +312,17 @@ fn minimise(
     let objective = |x: &[f64; 4]| {
         let (f0, wall_f0) = bounded(x[2], F0_RANGE);
         let (sigma, wall_sigma) = bounded(x[3], SIGMA_RANGE);
-        cost(model, obs, mask, frame.normal(x[0], x[1]), f0, sigma).0 + wall_f0 + wall_sigma
+        cost_with(
+            model,
+            obs,
+            mask,
+            frame.normal(x[0], x[1]),
+            f0,
+            sigma,
+            options.albedo_penalty,
+        )
+        .0 + wall_f0
+            + wall_sigma
     };
     let m = nelder_mead::minimize::<4, 5>(
         objective,
@@ -348,13 +378,24 @@ pub fn refit_normal(
     let mask = previous.mask;
     let (a, b) = frame.slopes(previous.normal);
     let m = nelder_mead::minimize::<2, 3>(
-        |x| cost(model, obs, mask, frame.normal(x[0], x[1]), f0, sigma).0,
+        |x| {
+            cost_with(
+                model,
+                obs,
+                mask,
+                frame.normal(x[0], x[1]),
+                f0,
+                sigma,
+                options.albedo_penalty,
+            )
+            .0
+        },
         [a, b],
         [0.03, 0.03],
         options.tolerances,
     );
     let normal = frame.normal(m.x[0], m.x[1]);
-    let (cost, albedo) = cost(model, obs, mask, normal, f0, sigma);
+    let (cost, albedo) = cost_with(model, obs, mask, normal, f0, sigma, options.albedo_penalty);
     PixelFit {
         normal,
         albedo,

@@ -70,6 +70,34 @@ pub enum Command {
         #[command(flatten)]
         recipe: RecipeArgs,
     },
+    /// Render a reconstructed stack under a new light (PNG preview and linear EXR).
+    Relight {
+        /// A stack folder with results/ from `reconstruct` or `scan`.
+        dir: PathBuf,
+        /// Light position in metres, world frame (x right, y up, z toward the camera),
+        /// or with --directional the direction toward the light.
+        #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
+        light: glam::DVec3,
+        /// Radiant intensity of the light (default 1, or the mean of the stack's lights).
+        #[arg(long)]
+        intensity: Option<f64>,
+        /// Treat --light as a direction (a distant light).
+        #[arg(long)]
+        directional: bool,
+        /// Output PNG; the EXR goes beside it. Default: DIR/results/relit.png.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Leave-one-out test (paintings paper §5.3): fit without each light in turn, predict
+    /// it, report the image error per light and the spread of F0 and roughness.
+    Evaluate {
+        dir: PathBuf,
+        #[command(flatten)]
+        recipe: RecipeArgs,
+        /// Evaluate every N-th pixel in each direction.
+        #[arg(long, default_value_t = 4)]
+        stride: usize,
+    },
     /// Validate rig profiles and print every problem found.
     CheckProfile {
         #[arg(required = true)]
@@ -109,6 +137,57 @@ fn init_tracing() {
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::CheckProfile { files } => Ok(check_profiles(&files)),
+        Command::Evaluate {
+            dir,
+            recipe,
+            stride,
+        } => {
+            let (model, loo) = crate::worker::evaluate_dir(&dir, &recipe.recipe(), stride)
+                .with_context(|| format!("evaluating {}", dir.display()))?;
+            println!(
+                "{}: leave-one-out with the {} model on {} px",
+                dir.display(),
+                model.name(),
+                loo.sample_pixels
+            );
+            for l in &loo.per_light {
+                let spec = match (l.f0, l.sigma) {
+                    (Some(f0), Some(s)) => format!("  F0 {f0:.5}  roughness {s:.5}"),
+                    _ => String::new(),
+                };
+                println!(
+                    "  light {:2}: image error {:.2} %{spec}",
+                    l.light,
+                    100.0 * l.rms_relative_error
+                );
+            }
+            println!(
+                "  mean image error {:.2} %",
+                100.0 * loo.mean_rms_relative_error
+            );
+            if let (Some(f0), Some(s)) = (&loo.f0, &loo.sigma) {
+                println!(
+                    "  F0: mean {:.5} min {:.5} max {:.5} std {:.5}; roughness: mean {:.5} min {:.5} max {:.5} std {:.5}",
+                    f0.mean, f0.min, f0.max, f0.std, s.mean, s.min, s.max, s.std
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Relight {
+            dir,
+            light,
+            intensity,
+            directional,
+            out,
+        } => {
+            let out = out.unwrap_or_else(|| dir.join("results/relit.png"));
+            let written = crate::worker::relight(&dir, light, intensity, directional, &out)
+                .with_context(|| format!("relighting {}", dir.display()))?;
+            for path in written {
+                println!("{}", path.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Reconstruct { dir, recipe } => {
             let report = crate::worker::reconstruct_dir(&dir, &recipe.recipe())
                 .with_context(|| format!("reconstructing {}", dir.display()))?;
@@ -128,6 +207,22 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(scan(profile, dir, recipe.recipe()))
         }
+    }
+}
+
+fn parse_vec3(text: &str) -> Result<glam::DVec3, String> {
+    let parts: Vec<f64> = text
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("{text:?}: {e}; give three numbers, e.g. 0.3,0.1,0.4"))?;
+    match parts[..] {
+        [x, y, z] if x.is_finite() && y.is_finite() && z.is_finite() => {
+            Ok(glam::DVec3::new(x, y, z))
+        }
+        _ => Err(format!(
+            "{text:?}: give three finite numbers x,y,z, e.g. 0.3,0.1,0.4"
+        )),
     }
 }
 

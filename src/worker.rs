@@ -14,11 +14,13 @@ use crate::capture::FrameReady;
 use crate::image::Image;
 use crate::reconstruct::evaluate::{self, Truth, TruthComparison};
 use crate::reconstruct::fit::{self, FitOptions};
+use crate::reconstruct::loo::{self, LeaveOneOut};
 use crate::reconstruct::model::Model;
 use crate::reconstruct::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry, ps};
 use crate::reconstruct::{correct, height};
+use crate::store::manifest::LightSpec;
 use crate::store::manifest::{Stack, StackError};
-use crate::store::results::{RESULTS_DIR, write_maps, write_report};
+use crate::store::results::{REPORT_FILE, RESULTS_DIR, read_maps, write_maps, write_report};
 use crate::store::{StoreError, exr_io, png_io};
 
 /// Frames waiting for the worker before capture has to wait: a few frames of memory.
@@ -88,6 +90,64 @@ pub enum GlossyRegion {
     None,
     /// An 8-bit PNG the size of the frames, non-zero inside the region (the paper's Fig. 2(d)).
     Mask(PathBuf),
+}
+
+/// Fit options for a stack, with the model chosen as asked (and how, for `auto`).
+fn fit_options(
+    acc: &Accumulator,
+    choice: ModelChoice,
+) -> Result<(FitOptions, Option<fit::ModelSelection>), PipelineError> {
+    let mut options = FitOptions {
+        // Albedo on a relative scale can exceed 1 without being wrong.
+        albedo_penalty: acc.irradiance() == Irradiance::Absolute,
+        ..FitOptions::default()
+    };
+    let mut selection = None;
+    options.model = match choice {
+        ModelChoice::Paper => Model::Paper,
+        ModelChoice::Microfacet => Model::Microfacet,
+        ModelChoice::Auto => {
+            let s = fit::choose_model(
+                acc,
+                &options,
+                &[Model::Paper, Model::Microfacet],
+                MODEL_SELECTION_PIXELS,
+            )?;
+            let chosen = s.chosen;
+            selection = Some(s);
+            chosen
+        }
+    };
+    Ok((options, selection))
+}
+
+/// The leave-one-out evaluation of a stack on every `stride`-th pixel (both directions);
+/// writes `results/evaluate.json`.
+pub fn evaluate_dir(
+    dir: &Path,
+    recipe: &Recipe,
+    stride: usize,
+) -> Result<(Model, LeaveOneOut), PipelineError> {
+    let pool = pool()?;
+    pool.install(|| {
+        let (stack, acc, _) = load_stack(dir)?;
+        let (options, _) = fit_options(&acc, recipe.model)?;
+        let region = glossy_region(&stack, &acc, &recipe.glossy)?;
+        let cam = &acc.geometry().camera;
+        let pixels = loo::sample(cam.width, cam.height, stride);
+        let result = loo::leave_one_out(&acc, &options, region.as_deref(), &pixels)?;
+        let results = dir.join(RESULTS_DIR);
+        std::fs::create_dir_all(&results).map_err(|error| StoreError::Write {
+            path: results.clone(),
+            error,
+        })?;
+        let json = serde_json::json!({ "model": options.model, "stride": stride, "leave_one_out": result });
+        crate::store::write_atomic(
+            &results.join("evaluate.json"),
+            serde_json::to_string_pretty(&json).expect("serialises").as_bytes(),
+        )?;
+        Ok((options.model, result))
+    })
 }
 
 /// The region as a per-pixel mask, or None when there is to be no correction.
@@ -307,26 +367,8 @@ fn finish(
     let (mut maps, method_detail, fit) = match recipe.method {
         Method::Ps => (ps::photometric_stereo(acc)?, PS_DETAIL, None),
         Method::Fit => {
-            let mut options = FitOptions {
-                // Albedo on a relative scale can exceed 1 without being wrong.
-                albedo_penalty: acc.irradiance() == Irradiance::Absolute,
-                ..FitOptions::default()
-            };
-            options.model = match recipe.model {
-                ModelChoice::Paper => Model::Paper,
-                ModelChoice::Microfacet => Model::Microfacet,
-                ModelChoice::Auto => {
-                    let selection = fit::choose_model(
-                        acc,
-                        &options,
-                        &[Model::Paper, Model::Microfacet],
-                        MODEL_SELECTION_PIXELS,
-                    )?;
-                    let chosen = selection.chosen;
-                    model_selection = Some(selection);
-                    chosen
-                }
-            };
+            let (options, selection) = fit_options(acc, recipe.model)?;
+            model_selection = selection;
             model = Some(options.model);
             let mut stack_fit = fit::fit_stack(acc, &options)?;
             let summary = FitSummary::of(&stack_fit);
@@ -381,6 +423,86 @@ fn finish(
     };
     write_report(&results, &report)?;
     Ok(report)
+}
+
+/// Render a reconstructed stack under a new light: `out` (PNG, exposure scaled so the
+/// 99.5th percentile is near white, sRGB) and the linear EXR beside it.
+pub fn relight(
+    dir: &Path,
+    light: glam::DVec3,
+    intensity: Option<f64>,
+    directional: bool,
+    out: &Path,
+) -> Result<Vec<PathBuf>, PipelineError> {
+    let stack = Stack::open(dir)?;
+    let geometry = StackGeometry::from_manifest(&stack.manifest);
+    let results = dir.join(RESULTS_DIR);
+    let maps = read_maps(&results)?;
+    let report: serde_json::Value = std::fs::read_to_string(results.join(REPORT_FILE))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    let model = match report["model"].as_str() {
+        Some("microfacet") => Model::Microfacet,
+        _ => Model::Paper,
+    };
+    let spec = if directional {
+        if light.z <= 0.0 {
+            return Err(StackError::Invalid {
+                path: out.to_owned(),
+                key: "--light".into(),
+                problem: "a directional light must come from in front of the surface (z > 0)"
+                    .into(),
+            }
+            .into());
+        }
+        LightSpec::Directional {
+            direction: light,
+            intensity,
+        }
+    } else {
+        if geometry.surface.signed_distance(light) <= 0.0 {
+            return Err(StackError::Invalid {
+                path: out.to_owned(),
+                key: "--light".into(),
+                problem: "the light is behind the surface plane; give a position in front of it"
+                    .into(),
+            }
+            .into());
+        }
+        // Default to the stack's own lights' mean intensity, so the render is exposed like them.
+        let known: Vec<f64> = geometry
+            .lights
+            .iter()
+            .filter_map(|l| match l {
+                LightSpec::Point { intensity, .. } => *intensity,
+                _ => None,
+            })
+            .collect();
+        let mean = (!known.is_empty()).then(|| known.iter().sum::<f64>() / known.len() as f64);
+        LightSpec::Point {
+            position: light,
+            intensity: intensity.or(mean),
+        }
+    };
+    let image = crate::reconstruct::relight::render(&geometry, &maps, model, &spec);
+    if let Some(parent) = out.parent() {
+        std::fs::create_dir_all(parent).map_err(|error| StoreError::Write {
+            path: parent.to_owned(),
+            error,
+        })?;
+    }
+    let exr = out.with_extension("exr");
+    exr_io::write(&exr, &image)?;
+    let mut values: Vec<f64> = image.data.iter().map(|v| *v as f64).collect();
+    let white = evaluate::quantile(&mut values, 0.995).max(1e-12) as f32;
+    let pixels: Vec<u8> = image
+        .data
+        .iter()
+        .map(|v| png_io::srgb8(v / white))
+        .collect();
+    png_io::write(out, image.width, image.height, 3, &pixels)?;
+    Ok(vec![out.to_owned(), exr])
 }
 
 /// Ground truth listed in the manifest, if any, checked against the maps' size.

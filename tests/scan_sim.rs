@@ -36,14 +36,20 @@ async fn a_scan_writes_sixteen_frames_and_maps_within_three_degrees_off_the_varn
         .iter()
         .filter(|e| matches!(e, CaptureEvent::FrameWritten { .. }))
         .count();
-    assert_eq!(written, 32, "16 white-board frames, then 16 of the painting");
+    assert_eq!(
+        written, 32,
+        "16 white-board frames, then 16 of the painting"
+    );
 
     // Frames on disk, listed in the manifest, which reads back as a valid stack.
     let stack = Stack::open(&session).unwrap();
     assert_eq!(stack.manifest.frames.len(), 16);
     for (k, f) in stack.manifest.frames.iter().enumerate() {
         assert_eq!(f.image, format!("frames/light_{k:02}.exr"));
-        let flat = f.flat_field.as_ref().expect("the default rig takes flat fields");
+        let flat = f
+            .flat_field
+            .as_ref()
+            .expect("the default rig takes flat fields");
         assert_eq!(flat, &format!("flat/white_{k:02}.exr"));
         assert!(session.join(flat).is_file());
         assert!(session.join(&f.image).is_file());

@@ -45,6 +45,8 @@ pub struct FitOptions {
     pub reject_shadows: bool,
     /// Eq. 16's penalty on albedo outside [0, 1]; off where irradiance is only relative.
     pub albedo_penalty: bool,
+    /// Lights the fit may use (all by default; leave-one-out clears one).
+    pub lights: LightMask,
     pub tolerances: Tolerances,
 }
 
@@ -57,6 +59,7 @@ impl Default for FitOptions {
             sigma_start: 0.4,
             reject_shadows: true,
             albedo_penalty: true,
+            lights: LightMask::MAX,
             tolerances: Tolerances {
                 x_tol: 1e-5,
                 f_tol: 1e-12,
@@ -274,7 +277,15 @@ pub fn fit_from(
     sigma: f64,
 ) -> PixelFit {
     let n = obs.lights.len().min(MAX_LIGHTS);
-    let mut fit = minimise(obs, frame, options, all_lights(n), normal, f0, sigma);
+    let mut fit = minimise(
+        obs,
+        frame,
+        options,
+        all_lights(n) & options.lights,
+        normal,
+        f0,
+        sigma,
+    );
     if options.reject_shadows {
         let shadows = shadowed(obs, &fit, options.model);
         if shadows != 0 && (fit.mask & !shadows).count_ones() >= 4 {

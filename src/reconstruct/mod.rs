@@ -9,9 +9,11 @@ pub mod correct;
 pub mod evaluate;
 pub mod fit;
 pub mod height;
+pub mod loo;
 pub mod model;
 pub mod nelder_mead;
 pub mod ps;
+pub mod relight;
 
 use glam::DVec3;
 use rayon::prelude::*;

@@ -88,6 +88,50 @@ fn scalar(width: u32, height: u32, values: &[f32]) -> Image {
     }
 }
 
+/// Read back the maps a reconstruction wrote (normal, albedo, and F0 / roughness where
+/// present), for relighting.
+pub fn read_maps(dir: &Path) -> Result<Maps, StoreError> {
+    let rgb = |name: &str| -> Result<(u32, u32, Vec<[f32; 3]>), StoreError> {
+        let image = exr_io::read_rgb(&dir.join(name))?;
+        let px = image
+            .data
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect();
+        Ok((image.width, image.height, px))
+    };
+    let optional = |name: &str| -> Result<Option<Vec<f32>>, StoreError> {
+        let path = dir.join(name);
+        if !path.is_file() {
+            return Ok(None);
+        }
+        Ok(Some(rgb(name)?.2.into_iter().map(|p| p[0]).collect()))
+    };
+    let (w, h, normal) = rgb("normal.exr")?;
+    let (aw, ah, albedo) = rgb("albedo.exr")?;
+    if (aw, ah) != (w, h) {
+        return Err(StoreError::Decode {
+            path: dir.join("albedo.exr"),
+            message: format!("is {aw}x{ah} but normal.exr is {w}x{h}"),
+        });
+    }
+    let valid = normal
+        .iter()
+        .zip(&albedo)
+        .map(|(n, a)| {
+            let len2: f32 = n.iter().map(|x| x * x).sum();
+            len2.is_finite() && len2 > 0.25 && a.iter().all(|x| x.is_finite())
+        })
+        .collect();
+    let mut maps = Maps::empty(w, h);
+    maps.normal = normal;
+    maps.albedo = albedo;
+    maps.valid = valid;
+    maps.f0 = optional("f0.exr")?;
+    maps.roughness = optional("roughness.exr")?;
+    Ok(maps)
+}
+
 pub fn write_report(dir: &Path, report: &impl Serialize) -> Result<(), StoreError> {
     let json = serde_json::to_string_pretty(report).expect("reports serialise");
     write_atomic(&dir.join(REPORT_FILE), json.as_bytes())

@@ -25,6 +25,12 @@ pub enum Model {
     Microfacet,
 }
 
+impl std::fmt::Display for Model {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl Model {
     pub fn name(self) -> &'static str {
         match self {

@@ -1,0 +1,70 @@
+//! The paintings paper's frame size: a seeded simulated 1121 x 1130, 16-light stack
+//! (captured once through the simulated rig, 1 % noise, flat fields). Reports pixels per
+//! second for the photometric-stereo start over the whole frame, and for the full
+//! per-pixel fit (paper and microfacet models) on an evenly spread sample of pixels.
+//! Run with `cargo bench --bench fit`; threads = the machine's cores.
+
+use std::sync::OnceLock;
+
+use divan::counter::ItemsCount;
+use reflectd::reconstruct::fit::{FitOptions, fit_pixel};
+use reflectd::reconstruct::model::Model;
+use reflectd::reconstruct::{Accumulator, loo, ps};
+use reflectd::worker::{Method, Recipe};
+
+const WIDTH: u32 = 1121;
+const HEIGHT: u32 = 1130;
+/// Every 12th pixel each way: about 8,800 pixels per fit sample.
+const FIT_STRIDE: usize = 12;
+
+fn main() {
+    eprintln!("threads: {}", rayon::current_num_threads());
+    divan::main();
+}
+
+fn stack() -> &'static Accumulator {
+    static ACC: OnceLock<(tempfile::TempDir, Accumulator)> = OnceLock::new();
+    &ACC.get_or_init(|| {
+        let text = include_str!("../rig-profiles/sim-led16.toml")
+            .replace("width = 800\nheight = 600", &format!("width = {WIDTH}\nheight = {HEIGHT}"))
+            .replace("fx = 3600.0", "fx = 5000.0")
+            .replace("fy = 3600.0", "fy = 5000.0")
+            .replace("cx = 400.0", &format!("cx = {}", WIDTH as f64 / 2.0))
+            .replace("cy = 300.0", &format!("cy = {}", HEIGHT as f64 / 2.0));
+        let profile = reflectd::profile::Profile::from_toml(&text, "bench.toml".as_ref()).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let ps = Recipe { method: Method::Ps, ..Default::default() };
+        tokio::runtime::Runtime::new()
+            .unwrap()
+            .block_on(reflectd::scan::scan_simulated(
+                &profile,
+                &dir.path().join("s"),
+                &ps,
+                &mut |_| {},
+                &tokio_util::sync::CancellationToken::new(),
+            ))
+            .unwrap();
+        let (_, acc, _) = reflectd::worker::load_stack(&dir.path().join("s")).unwrap();
+        (dir, acc)
+    })
+    .1
+}
+
+#[divan::bench(sample_count = 5, sample_size = 1)]
+fn photometric_stereo_start(bencher: divan::Bencher) {
+    let acc = stack();
+    bencher
+        .counter(ItemsCount::new((WIDTH * HEIGHT) as usize))
+        .bench(|| ps::photometric_stereo(acc).unwrap());
+}
+
+#[divan::bench(args = [Model::Paper, Model::Microfacet], sample_count = 3, sample_size = 1)]
+fn full_fit(bencher: divan::Bencher, model: Model) {
+    let acc = stack();
+    let pixels = loo::sample(WIDTH, HEIGHT, FIT_STRIDE);
+    let options = FitOptions { model, ..FitOptions::default() };
+    let frame = acc.surface_frame();
+    bencher
+        .counter(ItemsCount::new(pixels.len()))
+        .bench(|| acc.map_some_pixels(&pixels, |_, obs| fit_pixel(obs, &frame, &options)));
+}

@@ -197,3 +197,67 @@ fn dropping_the_brightest_responses_keeps_the_start_out_of_false_minima() {
         }
     }
 }
+
+#[test]
+fn leave_one_out_predicts_each_light_and_the_specular_stays_put() {
+    let dir = copy_of_session();
+    let recipe = Recipe {
+        method: Method::Fit,
+        model: ModelChoice::Microfacet,
+        glossy: GlossyRegion::Mask("truth/glossy.png".into()),
+    };
+    let (model, loo) = reflectd::worker::evaluate_dir(dir.path(), &recipe, 2).unwrap();
+    assert_eq!(model, Model::Microfacet);
+    assert_eq!(loo.per_light.len(), 16);
+    eprintln!(
+        "leave-one-out: mean image error {:.4}",
+        loo.mean_rms_relative_error
+    );
+    // 1 % sensor noise plus cast shadows the model cannot predict.
+    assert!(loo.mean_rms_relative_error < 0.04, "{loo:?}");
+    assert!(
+        loo.per_light.iter().all(|l| l.rms_relative_error < 0.15),
+        "{loo:?}"
+    );
+    let (f0, sigma) = (loo.f0.unwrap(), loo.sigma.unwrap());
+    eprintln!("F0 spread {f0:?}; roughness spread {sigma:?}");
+    assert!(f0.std < 0.005 && sigma.std < 0.002, "{f0:?} {sigma:?}");
+    assert!(dir.path().join("results/evaluate.json").is_file());
+}
+
+#[test]
+fn relight_renders_the_fitted_maps_under_a_new_light() {
+    let dir = copy_of_session();
+    reflectd::worker::reconstruct_dir(dir.path(), &Recipe::default()).unwrap();
+    let out = dir.path().join("relit.png");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_reflectd"))
+        .arg("relight")
+        .arg(dir.path())
+        .args(["--light=-0.3,0.1,0.3", "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let exr = reflectd::store::exr_io::read_rgb(&out.with_extension("exr")).unwrap();
+    assert_eq!((exr.width, exr.height), (200, 150));
+    // Lit from the left: the left half is brighter than the right.
+    let mean = |from: u32, to: u32| {
+        let mut sum = 0.0;
+        for j in 0..exr.height {
+            for i in from..to {
+                sum += exr.pixel((j * exr.width + i) as usize)[1] as f64;
+            }
+        }
+        sum
+    };
+    assert!(mean(0, 100) > 1.1 * mean(100, 200));
+    // A light behind the painting is refused.
+    let refused = std::process::Command::new(env!("CARGO_BIN_EXE_reflectd"))
+        .arg("relight")
+        .arg(dir.path())
+        .args(["--light", "0,0,-0.5"])
+        .output()
+        .unwrap();
+    assert_eq!(refused.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("behind the surface"));
+}

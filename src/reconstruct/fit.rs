@@ -61,7 +61,7 @@ impl Default for FitOptions {
             albedo_penalty: true,
             lights: LightMask::MAX,
             tolerances: Tolerances {
-                x_tol: 1e-5,
+                x_tol: 1e-4,
                 f_tol: 1e-12,
                 max_evals: 1500,
             },

@@ -37,9 +37,9 @@ pub fn render(geometry: &StackGeometry, maps: &Maps, model: Model, light: &Light
             let (l, irradiance) = incidence(light, *x);
             let v = (camera - *x).normalize();
             let t = terms(model, n, l, v, f0, sigma);
-            for c in 0..3 {
-                let p = t.diffuse * maps.albedo[pixel][c] as f64 + t.specular;
-                out[c] = (p * irradiance / std::f64::consts::PI) as f32;
+            for (value, albedo) in out.iter_mut().zip(maps.albedo[pixel]) {
+                let p = t.diffuse * albedo as f64 + t.specular;
+                *value = (p * irradiance / std::f64::consts::PI) as f32;
             }
         });
     image

@@ -34,8 +34,12 @@ pub struct RecipeArgs {
     model: ModelChoice,
     /// 8-bit PNG mask of the varnished region (non-zero inside) for the uniform-specular
     /// correction (paintings paper §5.3); relative paths are taken from the stack folder.
-    #[arg(long, value_name = "PNG")]
+    /// Without a mask, reflectd finds the varnished region from the first fit.
+    #[arg(long, value_name = "PNG", conflicts_with = "no_correction")]
     glossy_mask: Option<PathBuf>,
+    /// Skip the uniform-specular correction.
+    #[arg(long)]
+    no_correction: bool,
 }
 
 impl RecipeArgs {
@@ -43,9 +47,10 @@ impl RecipeArgs {
         Recipe {
             method: self.method,
             model: self.model,
-            glossy: match &self.glossy_mask {
-                Some(path) => GlossyRegion::Mask(path.clone()),
-                None => GlossyRegion::None,
+            glossy: match (&self.glossy_mask, self.no_correction) {
+                (Some(path), _) => GlossyRegion::Mask(path.clone()),
+                (None, true) => GlossyRegion::None,
+                (None, false) => GlossyRegion::Detect,
             },
         }
     }

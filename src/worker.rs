@@ -78,7 +78,7 @@ impl Default for Recipe {
         Recipe {
             method: Method::Fit,
             model: ModelChoice::Auto,
-            glossy: GlossyRegion::None,
+            glossy: GlossyRegion::Detect,
         }
     }
 }
@@ -90,6 +90,8 @@ pub enum GlossyRegion {
     None,
     /// An 8-bit PNG the size of the frames, non-zero inside the region (the paper's Fig. 2(d)).
     Mask(PathBuf),
+    /// Found from the first fit (see `correct::detect_glossy`).
+    Detect,
 }
 
 /// Fit options for a stack, with the model chosen as asked (and how, for `auto`).
@@ -157,7 +159,7 @@ fn glossy_region(
     region: &GlossyRegion,
 ) -> Result<Option<Vec<bool>>, PipelineError> {
     match region {
-        GlossyRegion::None => Ok(None),
+        GlossyRegion::None | GlossyRegion::Detect => Ok(None),
         GlossyRegion::Mask(path) => {
             let path = if path.is_absolute() {
                 path.clone()
@@ -225,6 +227,9 @@ pub struct Report {
     /// The §5.3 uniform-specular correction, where a glossy region was given or found.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub correction: Option<correct::Correction>,
+    /// How the glossy region was found, where reflectd detected it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub glossy_detection: Option<correct::Detection>,
     pub width: u32,
     pub height: u32,
     pub lights: usize,
@@ -364,6 +369,7 @@ fn finish(
     let mut correction = None;
     let mut model = None;
     let mut model_selection = None;
+    let mut detection = None;
     let (mut maps, method_detail, fit) = match recipe.method {
         Method::Ps => (ps::photometric_stereo(acc)?, PS_DETAIL, None),
         Method::Fit => {
@@ -372,7 +378,31 @@ fn finish(
             model = Some(options.model);
             let mut stack_fit = fit::fit_stack(acc, &options)?;
             let summary = FitSummary::of(&stack_fit);
-            if let Some(region) = glossy_region(stack, acc, &recipe.glossy)? {
+            let region = match &recipe.glossy {
+                GlossyRegion::Detect => {
+                    correct::detect_glossy(acc, &stack_fit, &options).map(|(region, found)| {
+                        detection = Some(found);
+                        region
+                    })
+                }
+                given => glossy_region(stack, acc, given)?,
+            };
+            if let Some(region) = region {
+                // The region the correction used, for the operator to check.
+                let results = stack.dir.join(RESULTS_DIR);
+                std::fs::create_dir_all(&results).map_err(|error| StoreError::Write {
+                    path: results.clone(),
+                    error,
+                })?;
+                let cam = &acc.geometry().camera;
+                let mask: Vec<u8> = region.iter().map(|r| if *r { 255 } else { 0 }).collect();
+                png_io::write(
+                    &results.join("glossy_region.png"),
+                    cam.width,
+                    cam.height,
+                    1,
+                    &mask,
+                )?;
                 correction = correct::joint(acc, &stack_fit, &region, &options);
                 if let Some(c) = &correction {
                     correct::apply(acc, &mut stack_fit, &region, c, &options);
@@ -410,6 +440,7 @@ fn finish(
         method_detail,
         fit,
         correction,
+        glossy_detection: detection,
         width: maps.width,
         height: maps.height,
         lights: acc.geometry().lights.len(),

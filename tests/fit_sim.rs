@@ -84,9 +84,8 @@ fn the_microfacet_fit_with_correction_meets_the_accuracy_goals() {
         "glossy: F0 {:+.3} rel, roughness {:+.3} rel",
         spec.f0_relative_error, spec.roughness_relative_error
     );
-    // The issue's goal is 2 %; reached for roughness, not yet for F0 (see the issue notes).
-    assert!(spec.f0_relative_error.abs() < 0.08, "{spec:?}");
-    assert!(spec.roughness_relative_error.abs() < 0.05, "{spec:?}");
+    assert!(spec.f0_relative_error.abs() < 0.02, "{spec:?}");
+    assert!(spec.roughness_relative_error.abs() < 0.02, "{spec:?}");
     for r in glossy.albedo.median_ratio {
         assert!((r - 1.0).abs() < 0.02, "glossy albedo ratio {r}");
     }

@@ -11,8 +11,8 @@
 //!   where fewer than 5 % of the region's pixels see a highlight, the band fills with
 //!   pixels whose broad lobes only absorb diffuse model error, and even highlight pixels
 //!   seen under one light cannot separate F0 from σ.
-//! - [`joint`] (used): the pixels whose fitted response under their brightest highlight is
-//!   mostly specular are pooled, and F̄0 and σ̄ minimise the sum of their Eq. 16 costs, each
+//! - [`joint`] (used): the pixels whose free fit found a narrow lobe that makes up most of
+//!   the response under their brightest highlight are pooled, and F̄0 and σ̄ minimise the sum of their Eq. 16 costs, each
 //!   pixel's normal refitted for every candidate (F̄0, σ̄). Pooling many highlights seen
 //!   under different lights determines both parameters.
 
@@ -28,8 +28,9 @@ pub const PAPER_BAND: (f64, f64) = (0.005, 0.05);
 /// A pixel joins the joint estimate when its brightest modelled highlight is at least
 /// this share of its modelled response there.
 const HIGHLIGHT_SHARE: f64 = 0.5;
-/// The brightest highlights (by modelled peak) left out, as the paper does: HDR errors and
-/// hot pixels look like highlights.
+/// The brightest of the highlight pixels (by modelled peak) left out, as the paper does:
+/// HDR errors and hot pixels look like highlights. (A share of the highlights, not of the
+/// region: where few pixels see a highlight, 0.5 % of the region would remove the best.)
 const TOP_EXCLUDED: f64 = 0.005;
 /// At most this many pixels enter the joint estimate (evenly spread over the candidates).
 const JOINT_PIXELS: usize = 1500;
@@ -99,13 +100,15 @@ pub fn joint(
     let region_pixels = all.len();
     let paper = paper_band(fit, &mut all, PAPER_BAND);
     // `all` is now sorted by peak, brightest first.
-    let skip = (TOP_EXCLUDED * region_pixels as f64).ceil() as usize;
-    let candidates: Vec<usize> = all
+    let highlights: Vec<usize> = all
         .iter()
-        .skip(skip)
-        .filter(|(_, share, _)| *share >= HIGHLIGHT_SHARE)
+        .filter(|(_, share, p)| {
+            *share >= HIGHLIGHT_SHARE && fit.fits[*p].is_some_and(|f| f.sigma < SEED_MAX_SIGMA)
+        })
         .map(|(_, _, p)| *p)
         .collect();
+    let skip = (TOP_EXCLUDED * highlights.len() as f64).ceil() as usize;
+    let candidates = &highlights[skip.min(highlights.len())..];
     if candidates.len() < 20 {
         return paper.map(|(f0, sigma)| Correction {
             method: "paper-band",
@@ -194,4 +197,160 @@ pub fn apply(
             *slot = Some(refit);
         }
     }
+}
+
+/// How the varnished region was found.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Detection {
+    /// Pixels with a clear narrow highlight in the free fit (they start the search).
+    pub seed_pixels: usize,
+    /// The provisional varnish lobe fitted to the seeds.
+    pub f0: f64,
+    pub sigma: f64,
+    /// Pixels in the detected region.
+    pub region_pixels: usize,
+}
+
+/// A seed has a fitted lobe this narrow (σ) and at least [`HIGHLIGHT_SHARE`] specular.
+const SEED_MAX_SIGMA: f64 = 0.15;
+/// Fewer seeds than this and no varnish is reported.
+const MIN_SEEDS: usize = 50;
+/// A pixel is varnish-like when holding the varnish lobe raises its cost by at most this
+/// factor over its free fit (plus a noise floor, per light and channel).
+const COST_RATIO: f64 = 1.2;
+const COST_FLOOR: f64 = 2e-5;
+/// Side of the majority filter that cleans the region, as a fraction of the image's
+/// shorter side.
+const MAJORITY_WINDOW: f64 = 0.05;
+
+/// Find the varnished region without a mask: seed it with the clear narrow highlights,
+/// fit their common lobe, then take every pixel whose data that lobe explains about as
+/// well as its own free fit does (a matte pixel's broad lobe cannot be replaced by the
+/// varnish's narrow one), cleaned by a majority filter.
+pub fn detect_glossy(
+    acc: &Accumulator,
+    fit: &StackFit,
+    options: &FitOptions,
+) -> Option<(Vec<bool>, Detection)> {
+    let cam = &acc.geometry().camera;
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let everywhere = vec![true; w * h];
+    let seeds: Vec<bool> = {
+        let mut seeds = vec![false; w * h];
+        for (peak, share, pixel) in highlights(acc, fit, &everywhere) {
+            let f = fit.fits[pixel].as_ref();
+            if share >= HIGHLIGHT_SHARE && peak > 0.0 && f.is_some_and(|f| f.sigma < SEED_MAX_SIGMA)
+            {
+                seeds[pixel] = true;
+            }
+        }
+        seeds
+    };
+    let seed_pixels = seeds.iter().filter(|s| **s).count();
+    if seed_pixels < MIN_SEEDS {
+        return None;
+    }
+    let lobe = joint(acc, fit, &seeds, options)?;
+    let frame = acc.surface_frame();
+    let compatible: Vec<bool> = acc
+        .map_pixels(|pixel, obs| {
+            let free = fit.fits[pixel].as_ref()?;
+            let held = refit_normal(obs, &frame, options, free, lobe.f0, lobe.sigma);
+            let floor = COST_FLOOR * 3.0 * free.lights_used() as f64;
+            Some(held.cost <= COST_RATIO * free.cost + floor)
+        })
+        .into_iter()
+        .map(|c| c.unwrap_or(false))
+        .collect();
+    let cleaned = majority(
+        &compatible,
+        w,
+        h,
+        ((MAJORITY_WINDOW * w.min(h) as f64) as usize) | 1,
+    );
+    // Matte paint with a faint lobe is as well explained by the varnish's; only patches
+    // where the varnish shows itself (seeded with highlights) count.
+    let region = seeded_components(&cleaned, &seeds, w, h, (seed_pixels / 200).max(5));
+    let region_pixels = region.iter().filter(|r| **r).count();
+    Some((
+        region,
+        Detection {
+            seed_pixels,
+            f0: lobe.f0,
+            sigma: lobe.sigma,
+            region_pixels,
+        },
+    ))
+}
+
+/// The 4-connected components of `mask` holding at least `min_seeds` seeds.
+fn seeded_components(
+    mask: &[bool],
+    seeds: &[bool],
+    w: usize,
+    h: usize,
+    min_seeds: usize,
+) -> Vec<bool> {
+    let mut label = vec![u32::MAX; w * h];
+    let mut keep = vec![false; w * h];
+    let mut stack = Vec::new();
+    let mut members = Vec::new();
+    for start in 0..w * h {
+        if !mask[start] || label[start] != u32::MAX {
+            continue;
+        }
+        label[start] = start as u32;
+        stack.push(start);
+        members.clear();
+        let mut seeded = 0;
+        while let Some(k) = stack.pop() {
+            members.push(k);
+            seeded += seeds[k] as usize;
+            let (i, j) = (k % w, k / w);
+            let neighbours = [
+                (i > 0).then(|| k - 1),
+                (i + 1 < w).then(|| k + 1),
+                (j > 0).then(|| k - w),
+                (j + 1 < h).then(|| k + w),
+            ];
+            for n in neighbours.into_iter().flatten() {
+                if mask[n] && label[n] == u32::MAX {
+                    label[n] = start as u32;
+                    stack.push(n);
+                }
+            }
+        }
+        if seeded >= min_seeds {
+            for &k in &members {
+                keep[k] = true;
+            }
+        }
+    }
+    keep
+}
+
+/// True where more than half of the `window` x `window` neighbourhood is true.
+fn majority(mask: &[bool], w: usize, h: usize, window: usize) -> Vec<bool> {
+    // Summed-area table.
+    let mut sat = vec![0u32; (w + 1) * (h + 1)];
+    for j in 0..h {
+        let mut row = 0u32;
+        for i in 0..w {
+            row += mask[j * w + i] as u32;
+            sat[(j + 1) * (w + 1) + i + 1] = sat[j * (w + 1) + i + 1] + row;
+        }
+    }
+    let r = window / 2;
+    (0..w * h)
+        .map(|k| {
+            let (i, j) = (k % w, k / w);
+            let (i0, i1) = (i.saturating_sub(r), (i + r + 1).min(w));
+            let (j0, j1) = (j.saturating_sub(r), (j + r + 1).min(h));
+            let count = sat[j1 * (w + 1) + i1] + sat[j0 * (w + 1) + i0]
+                - sat[j0 * (w + 1) + i1]
+                - sat[j1 * (w + 1) + i0];
+            let area = ((i1 - i0) * (j1 - j0)) as u32;
+            2 * count > area
+        })
+        .collect()
 }

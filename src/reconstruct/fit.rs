@@ -108,62 +108,64 @@ pub struct Observation<'a> {
     pub view: DVec3,
 }
 
-/// The cost of Eq. 16 for a normal, F0 and σ, with the albedo of Eq. 15, over `mask`.
-pub fn cost(
-    model: Model,
-    obs: &Observation<'_>,
-    mask: LightMask,
-    normal: DVec3,
-    f0: f64,
-    sigma: f64,
-) -> (f64, [f64; 3]) {
-    cost_with(model, obs, mask, normal, f0, sigma, true)
+/// What one pixel's fit minimises: Eq. 16 over the lights in `mask`.
+#[derive(Clone, Copy, Debug)]
+pub struct Problem<'a> {
+    pub model: Model,
+    pub obs: &'a Observation<'a>,
+    pub mask: LightMask,
+    /// Eq. 16's penalty on albedo outside [0, 1].
+    pub albedo_penalty: bool,
 }
 
-/// [`cost`], with Eq. 16's albedo range penalty on or off.
-pub fn cost_with(
-    model: Model,
-    obs: &Observation<'_>,
-    mask: LightMask,
-    normal: DVec3,
-    f0: f64,
-    sigma: f64,
-    albedo_penalty: bool,
-) -> (f64, [f64; 3]) {
-    let mut residual2 = [0.0f64; 3];
-    let mut cross = [0.0f64; 3];
-    let mut dd = 0.0f64;
-    for (n, l) in obs.lights.iter().enumerate() {
-        if mask & (1 << n) == 0 {
-            continue;
+impl Problem<'_> {
+    fn new<'a>(obs: &'a Observation<'a>, options: &FitOptions, mask: LightMask) -> Problem<'a> {
+        Problem {
+            model: options.model,
+            obs,
+            mask,
+            albedo_penalty: options.albedo_penalty,
         }
-        let t = terms(model, normal, *l, obs.view, f0, sigma);
-        for c in 0..3 {
-            // Step 3: the observed response less the modelled specular.
-            let r = obs.responses[n * 3 + c] as f64 - t.specular;
-            residual2[c] += r * r;
-            cross[c] += r * t.diffuse;
+    }
+
+    /// The cost of Eq. 16 for a normal, F0 and σ, and the albedo of Eq. 15.
+    pub fn cost(&self, normal: DVec3, f0: f64, sigma: f64) -> (f64, [f64; 3]) {
+        let (model, obs, mask) = (self.model, self.obs, self.mask);
+        let mut residual2 = [0.0f64; 3];
+        let mut cross = [0.0f64; 3];
+        let mut dd = 0.0f64;
+        for (n, l) in obs.lights.iter().enumerate() {
+            if mask & (1 << n) == 0 {
+                continue;
+            }
+            let t = terms(model, normal, *l, obs.view, f0, sigma);
+            for c in 0..3 {
+                // Step 3: the observed response less the modelled specular.
+                let r = obs.responses[n * 3 + c] as f64 - t.specular;
+                residual2[c] += r * r;
+                cross[c] += r * t.diffuse;
+            }
+            dd += t.diffuse * t.diffuse;
         }
-        dd += t.diffuse * t.diffuse;
+        if dd <= 1e-12 {
+            // No light reaches this normal: nothing to explain the data with.
+            return (residual2.iter().sum::<f64>() + 1.0, [0.0; 3]);
+        }
+        let albedo = cross.map(|x| x / dd);
+        // Least squares in closed form: sum (r - d t)^2 = sum r^2 - (sum r d)^2 / sum d^2.
+        let fit: f64 = (0..3)
+            .map(|c| (residual2[c] - cross[c] * cross[c] / dd).max(0.0))
+            .sum();
+        let penalty: f64 = if self.albedo_penalty {
+            albedo
+                .iter()
+                .map(|t| ((t - 0.5).abs() - 0.5).max(0.0).powi(2))
+                .sum()
+        } else {
+            0.0
+        };
+        (fit + penalty, albedo)
     }
-    if dd <= 1e-12 {
-        // No light reaches this normal: nothing to explain the data with.
-        return (residual2.iter().sum::<f64>() + 1.0, [0.0; 3]);
-    }
-    let albedo = cross.map(|x| x / dd);
-    // Least squares in closed form: sum (r - d t)^2 = sum r^2 - (sum r d)^2 / sum d^2.
-    let fit: f64 = (0..3)
-        .map(|c| (residual2[c] - cross[c] * cross[c] / dd).max(0.0))
-        .sum();
-    let penalty: f64 = if albedo_penalty {
-        albedo
-            .iter()
-            .map(|t| ((t - 0.5).abs() - 0.5).max(0.0).powi(2))
-            .sum()
-    } else {
-        0.0
-    };
-    (fit + penalty, albedo)
 }
 
 /// One pixel's fitted parameters.
@@ -318,22 +320,12 @@ fn minimise(
     f0: f64,
     sigma: f64,
 ) -> PixelFit {
-    let model = options.model;
+    let problem = Problem::new(obs, options, mask);
     let (a, b) = frame.slopes(normal);
     let objective = |x: &[f64; 4]| {
         let (f0, wall_f0) = bounded(x[2], F0_RANGE);
         let (sigma, wall_sigma) = bounded(x[3], SIGMA_RANGE);
-        cost_with(
-            model,
-            obs,
-            mask,
-            frame.normal(x[0], x[1]),
-            f0,
-            sigma,
-            options.albedo_penalty,
-        )
-        .0 + wall_f0
-            + wall_sigma
+        problem.cost(frame.normal(x[0], x[1]), f0, sigma).0 + wall_f0 + wall_sigma
     };
     let m = nelder_mead::minimize::<4, 5>(
         objective,
@@ -346,7 +338,7 @@ fn minimise(
         m.x[2].clamp(F0_RANGE.0, F0_RANGE.1),
         m.x[3].clamp(SIGMA_RANGE.0, SIGMA_RANGE.1),
     );
-    let (cost, albedo) = cost(model, obs, mask, normal, f0, sigma);
+    let (cost, albedo) = problem.cost(normal, f0, sigma);
     PixelFit {
         normal,
         albedo,
@@ -385,28 +377,17 @@ pub fn refit_normal(
     f0: f64,
     sigma: f64,
 ) -> PixelFit {
-    let model = options.model;
     let mask = previous.mask;
+    let problem = Problem::new(obs, options, mask);
     let (a, b) = frame.slopes(previous.normal);
     let m = nelder_mead::minimize::<2, 3>(
-        |x| {
-            cost_with(
-                model,
-                obs,
-                mask,
-                frame.normal(x[0], x[1]),
-                f0,
-                sigma,
-                options.albedo_penalty,
-            )
-            .0
-        },
+        |x| problem.cost(frame.normal(x[0], x[1]), f0, sigma).0,
         [a, b],
         [0.03, 0.03],
         options.tolerances,
     );
     let normal = frame.normal(m.x[0], m.x[1]);
-    let (cost, albedo) = cost_with(model, obs, mask, normal, f0, sigma, options.albedo_penalty);
+    let (cost, albedo) = problem.cost(normal, f0, sigma);
     PixelFit {
         normal,
         albedo,
@@ -684,7 +665,13 @@ mod tests {
             lights: &lights,
             view: DVec3::Z,
         };
-        let (c, albedo) = cost(Model::Paper, &obs, all_lights(16), normal, 0.05, 0.3);
+        let problem = Problem {
+            model: Model::Paper,
+            obs: &obs,
+            mask: all_lights(16),
+            albedo_penalty: true,
+        };
+        let (c, albedo) = problem.cost(normal, 0.05, 0.3);
         assert!((albedo[0] - 1.3).abs() < 1e-6);
         assert!((c - 0.09).abs() < 1e-6, "cost {c}");
     }

@@ -7,7 +7,7 @@
 use std::sync::OnceLock;
 
 use divan::counter::ItemsCount;
-use reflectd::reconstruct::fit::{FitOptions, fit_pixel};
+use reflectd::reconstruct::fit::{FitOptions, Solver, fit_pixel};
 use reflectd::reconstruct::model::Model;
 use reflectd::reconstruct::{Accumulator, loo, ps};
 use reflectd::worker::{Method, Recipe};
@@ -66,10 +66,21 @@ fn photometric_stereo_start(bencher: divan::Bencher) {
 
 #[divan::bench(args = [Model::Paper, Model::Microfacet], sample_count = 3, sample_size = 1)]
 fn full_fit(bencher: divan::Bencher, model: Model) {
+    fit_with(bencher, model, Solver::NelderMead);
+}
+
+/// The fast path in progress, for comparison.
+#[divan::bench(sample_count = 3, sample_size = 1)]
+fn full_fit_levenberg_marquardt(bencher: divan::Bencher) {
+    fit_with(bencher, Model::Microfacet, Solver::LevenbergMarquardt);
+}
+
+fn fit_with(bencher: divan::Bencher, model: Model, solver: Solver) {
     let acc = stack();
     let pixels = loo::sample(WIDTH, HEIGHT, FIT_STRIDE);
     let options = FitOptions {
         model,
+        solver,
         ..FitOptions::default()
     };
     let frame = acc.surface_frame();

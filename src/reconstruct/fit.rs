@@ -13,7 +13,8 @@
 use glam::DVec3;
 use rayon::prelude::*;
 
-use super::model::{Model, terms};
+use super::lm;
+use super::model::{Model, Terms, terms};
 use super::nelder_mead::{self, Tolerances};
 use super::{Accumulator, Maps, ReconstructError, ps};
 
@@ -24,6 +25,17 @@ pub const MAX_LIGHTS: usize = 64;
 
 pub const F0_RANGE: (f64, f64) = (0.0, 0.95);
 pub const SIGMA_RANGE: (f64, f64) = (0.01, 1.5);
+
+/// The optimiser of the free fit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Solver {
+    /// The paper's downhill simplex (the reference).
+    NelderMead,
+    /// Levenberg–Marquardt on the Eq. 16 residuals, albedo eliminated: the fast path in
+    /// progress (a third of the evaluations; not yet as reliable, so not the default).
+    LevenbergMarquardt,
+}
 
 /// How the normal is started.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -47,6 +59,7 @@ pub struct FitOptions {
     pub albedo_penalty: bool,
     /// Lights the fit may use (all by default; leave-one-out clears one).
     pub lights: LightMask,
+    pub solver: Solver,
     pub tolerances: Tolerances,
 }
 
@@ -60,6 +73,7 @@ impl Default for FitOptions {
             reject_shadows: true,
             albedo_penalty: true,
             lights: LightMask::MAX,
+            solver: Solver::NelderMead,
             tolerances: Tolerances {
                 x_tol: 1e-4,
                 f_tol: 1e-12,
@@ -126,6 +140,64 @@ impl Problem<'_> {
             mask,
             albedo_penalty: options.albedo_penalty,
         }
+    }
+
+    /// The residuals whose squares sum to [`Problem::cost`]: per used light and channel
+    /// p - s - d t (step 6), then the three albedo penalties. Returns how many.
+    pub fn residuals(
+        &self,
+        normal: DVec3,
+        f0: f64,
+        sigma: f64,
+        out: &mut [f64; lm::MAX_RESIDUALS],
+    ) -> usize {
+        let obs = self.obs;
+        let mut terms_used = [Terms {
+            diffuse: 0.0,
+            specular: 0.0,
+        }; MAX_LIGHTS];
+        let mut lights = [0usize; MAX_LIGHTS];
+        let mut used = 0;
+        let (mut cross, mut dd) = ([0.0f64; 3], 0.0f64);
+        for (n, l) in obs.lights.iter().enumerate().take(MAX_LIGHTS) {
+            if self.mask & (1 << n) == 0 {
+                continue;
+            }
+            let t = terms(self.model, normal, *l, obs.view, f0, sigma);
+            for (c, x) in cross.iter_mut().enumerate() {
+                *x += (obs.responses[n * 3 + c] as f64 - t.specular) * t.diffuse;
+            }
+            dd += t.diffuse * t.diffuse;
+            terms_used[used] = t;
+            lights[used] = n;
+            used += 1;
+        }
+        let albedo = if dd > 1e-12 {
+            cross.map(|x| x / dd)
+        } else {
+            [0.0; 3]
+        };
+        let mut k = 0;
+        for (t, n) in terms_used[..used].iter().zip(&lights[..used]) {
+            for (c, a) in albedo.iter().enumerate() {
+                out[k] = obs.responses[n * 3 + c] as f64 - t.specular - t.diffuse * a;
+                k += 1;
+            }
+        }
+        for a in albedo {
+            out[k] = if self.albedo_penalty {
+                ((a - 0.5).abs() - 0.5).max(0.0)
+            } else {
+                0.0
+            };
+            k += 1;
+        }
+        if dd <= 1e-12 {
+            // Nothing lit: match cost()'s constant.
+            out[k] = 1.0;
+            k += 1;
+        }
+        k
     }
 
     /// The cost of Eq. 16 for a normal, F0 and σ, and the albedo of Eq. 15.
@@ -327,16 +399,31 @@ fn minimise(
         let (sigma, wall_sigma) = bounded(x[3], SIGMA_RANGE);
         problem.cost(frame.normal(x[0], x[1]), f0, sigma).0 + wall_f0 + wall_sigma
     };
-    let m = nelder_mead::minimize::<4, 5>(
-        objective,
-        [a, b, f0, sigma],
-        [0.05, 0.05, 0.02, 0.1],
-        options.tolerances,
-    );
-    let normal = frame.normal(m.x[0], m.x[1]);
+    let (x, evals) = match options.solver {
+        Solver::NelderMead => {
+            let m = nelder_mead::minimize::<4, 5>(
+                objective,
+                [a, b, f0, sigma],
+                [0.05, 0.05, 0.02, 0.1],
+                options.tolerances,
+            );
+            (m.x, m.evals)
+        }
+        Solver::LevenbergMarquardt => {
+            let m = lm::minimize::<4>(
+                |x, out| problem.residuals(frame.normal(x[0], x[1]), x[2], x[3], out),
+                [a, b, f0, sigma],
+                [-20.0, -20.0, F0_RANGE.0, SIGMA_RANGE.0],
+                [20.0, 20.0, F0_RANGE.1, SIGMA_RANGE.1],
+                LM_ITERATIONS,
+            );
+            (m.x, m.evals)
+        }
+    };
+    let normal = frame.normal(x[0], x[1]);
     let (f0, sigma) = (
-        m.x[2].clamp(F0_RANGE.0, F0_RANGE.1),
-        m.x[3].clamp(SIGMA_RANGE.0, SIGMA_RANGE.1),
+        x[2].clamp(F0_RANGE.0, F0_RANGE.1),
+        x[3].clamp(SIGMA_RANGE.0, SIGMA_RANGE.1),
     );
     let (cost, albedo) = problem.cost(normal, f0, sigma);
     PixelFit {
@@ -346,9 +433,12 @@ fn minimise(
         sigma,
         cost,
         mask,
-        evals: m.evals,
+        evals,
     }
 }
+
+/// Iterations of the Levenberg–Marquardt fast path.
+const LM_ITERATIONS: usize = 60;
 
 /// Lights whose response is far below the fitted model: the model has no cast shadows.
 fn shadowed(obs: &Observation<'_>, fit: &PixelFit, model: Model) -> LightMask {
@@ -612,6 +702,96 @@ mod tests {
             );
             assert!((fit.albedo[0] - 0.6).abs() < 1e-3 && (fit.albedo[2] - 0.15).abs() < 1e-3);
             assert_eq!(fit.lights_used(), 16);
+        }
+    }
+
+    #[test]
+    fn residuals_square_to_the_cost() {
+        let lights = rig_lights();
+        let normal = DVec3::new(0.1, 0.2, 1.0).normalize();
+        let responses = render(
+            Model::Microfacet,
+            normal,
+            [1.2, 0.4, 0.3],
+            0.05,
+            0.2,
+            &lights,
+        );
+        let obs = Observation {
+            responses: &responses,
+            lights: &lights,
+            view: DVec3::Z,
+        };
+        let problem = Problem {
+            model: Model::Microfacet,
+            obs: &obs,
+            mask: all_lights(16) & !0b100,
+            albedo_penalty: true,
+        };
+        let guess = DVec3::new(0.0, 0.15, 1.0).normalize();
+        let mut r = [0.0; lm::MAX_RESIDUALS];
+        let m = problem.residuals(guess, 0.08, 0.3, &mut r);
+        assert_eq!(m, 15 * 3 + 3);
+        let sum: f64 = r[..m].iter().map(|x| x * x).sum();
+        let (cost, _) = problem.cost(guess, 0.08, 0.3);
+        assert!(
+            (sum - cost).abs() < 1e-12 * cost.max(1.0),
+            "{sum} vs {cost}"
+        );
+    }
+
+    #[test]
+    fn the_levenberg_marquardt_path_agrees_with_nelder_mead() {
+        let lights = rig_lights();
+        let frame = SurfaceFrame::new(DVec3::Z);
+        for (normal, f0, sigma) in [
+            (DVec3::new(0.12, -0.08, 1.0), 0.06, 0.3),
+            (DVec3::new(-0.2, 0.1, 1.0), 0.04, 0.45),
+        ] {
+            let normal = normal.normalize();
+            let responses = render(
+                Model::Microfacet,
+                normal,
+                [0.5, 0.4, 0.3],
+                f0,
+                sigma,
+                &lights,
+            );
+            let obs = Observation {
+                responses: &responses,
+                lights: &lights,
+                view: DVec3::Z,
+            };
+            let nm = fit_pixel(
+                &obs,
+                &frame,
+                &FitOptions {
+                    model: Model::Microfacet,
+                    ..tight()
+                },
+            )
+            .unwrap();
+            let lm = fit_pixel(
+                &obs,
+                &frame,
+                &FitOptions {
+                    model: Model::Microfacet,
+                    solver: Solver::LevenbergMarquardt,
+                    ..tight()
+                },
+            )
+            .unwrap();
+            assert!(lm.normal.angle_between(nm.normal).to_degrees() < 0.01);
+            assert!(
+                (lm.f0 - nm.f0).abs() < 1e-3 && (lm.sigma - nm.sigma).abs() < 1e-3,
+                "{lm:?} {nm:?}"
+            );
+            assert!(
+                lm.evals * 2 < nm.evals,
+                "LM {} evaluations, NM {}",
+                lm.evals,
+                nm.evals
+            );
         }
     }
 

@@ -69,7 +69,7 @@ fn full_fit(bencher: divan::Bencher, model: Model) {
     fit_with(bencher, model, Solver::NelderMead);
 }
 
-/// The fast path in progress, for comparison.
+/// The fast path in progress (opt-in), against the simplex above.
 #[divan::bench(sample_count = 3, sample_size = 1)]
 fn full_fit_levenberg_marquardt(bencher: divan::Bencher) {
     fit_with(bencher, Model::Microfacet, Solver::LevenbergMarquardt);

@@ -33,7 +33,10 @@ pub enum Solver {
     /// The paper's downhill simplex (the reference).
     NelderMead,
     /// Levenberg–Marquardt on the Eq. 16 residuals, albedo eliminated: the fast path in
-    /// progress (a third of the evaluations; not yet as reliable, so not the default).
+    /// progress, about 2.2x the simplex's speed at the same mean accuracy on the simulated
+    /// painting, falling back to the simplex where it drives σ (or F0) to a bound. Not the
+    /// default yet: on about 0.4 % of pixels it settles in a worse minimum than the
+    /// simplex, and on relative-irradiance stacks it can miss badly.
     LevenbergMarquardt,
 }
 
@@ -417,7 +420,27 @@ fn minimise(
                 [20.0, 20.0, F0_RANGE.1, SIGMA_RANGE.1],
                 LM_ITERATIONS,
             );
-            (m.x, m.evals)
+            // A lobe driven to a σ bound has left the lights behind (or F0 to its top, where
+            // the diffuse vanishes): no gradient brings it back. The simplex, from the same
+            // start, does better there.
+            let at_bound = m.x[3] <= SIGMA_RANGE.0 * 1.0001
+                || m.x[3] >= SIGMA_RANGE.1 * 0.9999
+                || m.x[2] >= F0_RANGE.1 * 0.9999;
+            if at_bound {
+                let n = nelder_mead::minimize::<4, 5>(
+                    objective,
+                    [a, b, f0, sigma],
+                    [0.05, 0.05, 0.02, 0.1],
+                    options.tolerances,
+                );
+                if n.f < m.cost {
+                    (n.x, m.evals + n.evals)
+                } else {
+                    (m.x, m.evals + n.evals)
+                }
+            } else {
+                (m.x, m.evals)
+            }
         }
     };
     let normal = frame.normal(x[0], x[1]);
@@ -767,6 +790,7 @@ mod tests {
                 &frame,
                 &FitOptions {
                     model: Model::Microfacet,
+                    solver: Solver::NelderMead,
                     ..tight()
                 },
             )

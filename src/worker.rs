@@ -38,6 +38,8 @@ pub enum PipelineError {
     Panicked(String),
     #[error("cannot start the reconstruction thread pool: {0}")]
     Pool(String),
+    #[error("--light: {0}")]
+    BadLight(String),
 }
 
 /// Which reflectance model the fit uses.
@@ -479,13 +481,9 @@ pub fn relight(
     };
     let spec = if directional {
         if light.z <= 0.0 {
-            return Err(StackError::Invalid {
-                path: out.to_owned(),
-                key: "--light".into(),
-                problem: "a directional light must come from in front of the surface (z > 0)"
-                    .into(),
-            }
-            .into());
+            return Err(PipelineError::BadLight(
+                "a directional light must come from in front of the surface (z > 0)".into(),
+            ));
         }
         LightSpec::Directional {
             direction: light,
@@ -493,13 +491,9 @@ pub fn relight(
         }
     } else {
         if geometry.surface.signed_distance(light) <= 0.0 {
-            return Err(StackError::Invalid {
-                path: out.to_owned(),
-                key: "--light".into(),
-                problem: "the light is behind the surface plane; give a position in front of it"
-                    .into(),
-            }
-            .into());
+            return Err(PipelineError::BadLight(
+                "the light is behind the surface plane; give a position in front of it".into(),
+            ));
         }
         // Default to the stack's own lights' mean intensity, so the render is exposed like them.
         let known: Vec<f64> = geometry

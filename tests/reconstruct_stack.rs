@@ -306,6 +306,21 @@ fn bad_stacks_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     fails_with(dir.path(), "no stack.json");
 
+    // Three lights reconstruct, but cannot be evaluated leaving one out.
+    let dir = tempfile::tempdir().unwrap();
+    write_stack(dir.path(), &lights[..3], true);
+    let out = Command::new(env!("CARGO_BIN_EXE_reflectd"))
+        .arg("evaluate")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("3 lights; this needs at least 4"),
+        "{stderr}"
+    );
+
     let dir = tempfile::tempdir().unwrap();
     let mut m = write_stack(dir.path(), &lights, true);
     m["frames"][0]["light"]["intensty"] = json!(2.0);

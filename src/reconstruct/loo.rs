@@ -83,6 +83,13 @@ pub fn leave_one_out(
 ) -> Result<LeaveOneOut, ReconstructError> {
     acc.check_complete()?;
     let n = acc.geometry().lights.len();
+    if n < 4 {
+        // Leaving one out must leave the three a normal needs.
+        return Err(ReconstructError::TooFewLights {
+            count: n,
+            needed: 4,
+        });
+    }
     let frame = acc.surface_frame();
     let mut in_sample = vec![false; acc.geometry().camera.pixel_count()];
     for p in pixels {

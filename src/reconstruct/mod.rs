@@ -67,6 +67,8 @@ pub enum ReconstructError {
     },
     #[error("frame {index} was added twice")]
     Duplicate { index: usize },
+    #[error("the stack has {count} lights; this needs at least {needed}")]
+    TooFewLights { count: usize, needed: usize },
     #[error("the stack has {count} lights; the per-pixel fit takes at most {max}")]
     TooManyLights { count: usize, max: usize },
     #[error("frames {missing:?} never arrived; the fit needs every light")]

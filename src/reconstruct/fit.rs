@@ -36,7 +36,9 @@ pub enum Solver {
     /// progress, about 2.2x the simplex's speed at the same mean accuracy on the simulated
     /// painting, falling back to the simplex where it drives σ (or F0) to a bound. Not the
     /// default yet: on about 0.4 % of pixels it settles in a worse minimum than the
-    /// simplex, and on relative-irradiance stacks it can miss badly.
+    /// simplex, and where no light falls in the lobe, F0 and the albedo trade freely
+    /// (the data fixes only (1 - F0) t) and it wanders along that valley further than the
+    /// simplex does (43 % albedo error at a pixel of a relative-irradiance test stack).
     LevenbergMarquardt,
 }
 
@@ -426,7 +428,14 @@ fn minimise(
             let at_bound = m.x[3] <= SIGMA_RANGE.0 * 1.0001
                 || m.x[3] >= SIGMA_RANGE.1 * 0.9999
                 || m.x[2] >= F0_RANGE.1 * 0.9999;
-            if at_bound {
+            // Or it stopped at a misfit well above the noise: perhaps a worse minimum.
+            let signal: f64 = (0..obs.lights.len())
+                .filter(|n| mask & (1 << n) != 0)
+                .flat_map(|n| obs.responses[n * 3..n * 3 + 3].iter())
+                .map(|p| (*p as f64).powi(2))
+                .sum();
+            let poor = m.cost > LM_POOR_FIT * signal;
+            if at_bound || poor {
                 let n = nelder_mead::minimize::<4, 5>(
                     objective,
                     [a, b, f0, sigma],
@@ -459,6 +468,10 @@ fn minimise(
         evals,
     }
 }
+
+/// A Levenberg–Marquardt fit whose cost exceeds this share of the squared responses is
+/// checked with the simplex (1 % noise gives about 1e-4).
+const LM_POOR_FIT: f64 = 2e-3;
 
 /// Iterations of the Levenberg–Marquardt fast path.
 const LM_ITERATIONS: usize = 60;

@@ -25,16 +25,10 @@ fn main() {
 fn stack() -> &'static Accumulator {
     static ACC: OnceLock<(tempfile::TempDir, Accumulator)> = OnceLock::new();
     &ACC.get_or_init(|| {
-        let text = include_str!("../rig-profiles/sim-led16.toml")
-            .replace(
-                "width = 800\nheight = 600",
-                &format!("width = {WIDTH}\nheight = {HEIGHT}"),
-            )
-            .replace("fx = 3600.0", "fx = 5000.0")
-            .replace("fy = 3600.0", "fy = 5000.0")
-            .replace("cx = 400.0", &format!("cx = {}", WIDTH as f64 / 2.0))
-            .replace("cy = 300.0", &format!("cy = {}", HEIGHT as f64 / 2.0));
-        let profile = reflectd::profile::Profile::from_toml(&text, "bench.toml".as_ref()).unwrap();
+        let text = include_str!("../rig-profiles/sim-led16-paper-size.toml");
+        let profile =
+            reflectd::profile::Profile::from_toml(text, "sim-led16-paper-size.toml".as_ref())
+                .unwrap();
         let dir = tempfile::tempdir().unwrap();
         let ps = Recipe {
             method: Method::Ps,

@@ -372,6 +372,7 @@ fn finish(
     let mut model = None;
     let mut model_selection = None;
     let mut detection = None;
+    let mut glossy = None;
     let (mut maps, method_detail, fit) = match recipe.method {
         Method::Ps => (ps::photometric_stereo(acc)?, PS_DETAIL, None),
         Method::Fit => {
@@ -389,27 +390,13 @@ fn finish(
                 }
                 given => glossy_region(stack, acc, given)?,
             };
-            if let Some(region) = region {
-                // The region the correction used, for the operator to check.
-                let results = stack.dir.join(RESULTS_DIR);
-                std::fs::create_dir_all(&results).map_err(|error| StoreError::Write {
-                    path: results.clone(),
-                    error,
-                })?;
-                let cam = &acc.geometry().camera;
-                let mask: Vec<u8> = region.iter().map(|r| if *r { 255 } else { 0 }).collect();
-                png_io::write(
-                    &results.join("glossy_region.png"),
-                    cam.width,
-                    cam.height,
-                    1,
-                    &mask,
-                )?;
-                correction = correct::joint(acc, &stack_fit, &region, &options);
+            if let Some(region) = &region {
+                correction = correct::joint(acc, &stack_fit, region, &options);
                 if let Some(c) = &correction {
-                    correct::apply(acc, &mut stack_fit, &region, c, &options);
+                    correct::apply(acc, &mut stack_fit, region, c, &options);
                 }
             }
+            glossy = region;
             (stack_fit.maps(acc), FIT_DETAIL, Some(summary))
         }
     };
@@ -429,6 +416,18 @@ fn finish(
     let t = Instant::now();
     let results = stack.dir.join(RESULTS_DIR);
     let mut files = write_maps(&results, &maps, acc.geometry().pixel_pitch())?;
+    if let Some(region) = &glossy {
+        // The region the correction used, for the operator to check.
+        let mask: Vec<u8> = region.iter().map(|r| if *r { 255 } else { 0 }).collect();
+        png_io::write(
+            &results.join("glossy_region.png"),
+            maps.width,
+            maps.height,
+            1,
+            &mask,
+        )?;
+        files.push("glossy_region.png".to_string());
+    }
     files.push(crate::store::results::REPORT_FILE.to_string());
     timings.write_s = t.elapsed().as_secs_f64();
 

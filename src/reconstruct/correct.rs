@@ -46,7 +46,15 @@ pub struct Correction {
     pub sigma: f64,
     /// The paper's band average, for comparison (where the region has enough pixels).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub paper_band: Option<(f64, f64)>,
+    pub paper_band: Option<PaperBand>,
+}
+
+/// The paper's estimate: mean F0 and σ of the pixels in the band.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct PaperBand {
+    pub f0: f64,
+    pub sigma: f64,
+    pub pixels: usize,
 }
 
 /// Each fitted region pixel's (specular peak, its share, pixel).
@@ -68,7 +76,7 @@ pub fn paper_band(
     fit: &StackFit,
     ranked: &mut [(f64, f64, usize)],
     band: (f64, f64),
-) -> Option<(f64, f64)> {
+) -> Option<PaperBand> {
     let n = ranked.len();
     let (from, to) = (
         (band.0 * n as f64).floor() as usize,
@@ -83,10 +91,11 @@ pub fn paper_band(
         .filter_map(|(_, _, p)| fit.fits[*p].as_ref())
         .collect();
     let k = params.len() as f64;
-    Some((
-        params.iter().map(|f| f.f0).sum::<f64>() / k,
-        params.iter().map(|f| f.sigma).sum::<f64>() / k,
-    ))
+    Some(PaperBand {
+        f0: params.iter().map(|f| f.f0).sum::<f64>() / k,
+        sigma: params.iter().map(|f| f.sigma).sum::<f64>() / k,
+        pixels: params.len(),
+    })
 }
 
 /// The joint estimate over the region's highlight pixels (see the module doc).
@@ -110,13 +119,13 @@ pub fn joint(
     let skip = (TOP_EXCLUDED * highlights.len() as f64).ceil() as usize;
     let candidates = &highlights[skip.min(highlights.len())..];
     if candidates.len() < 20 {
-        return paper.map(|(f0, sigma)| Correction {
+        return paper.map(|band| Correction {
             method: "paper-band",
             region_pixels,
-            selected_pixels: ((PAPER_BAND.1 - PAPER_BAND.0) * region_pixels as f64) as usize,
-            f0,
-            sigma,
-            paper_band: paper,
+            selected_pixels: band.pixels,
+            f0: band.f0,
+            sigma: band.sigma,
+            paper_band: Some(band),
         });
     }
     let stride = candidates.len().div_ceil(JOINT_PIXELS);

@@ -699,6 +699,15 @@ mod tests {
             .collect()
     }
 
+    /// A pixel seen by a camera straight above it.
+    fn seen_from_above<'a>(responses: &'a [f32], lights: &'a [DVec3]) -> Observation<'a> {
+        Observation {
+            responses,
+            lights,
+            view: DVec3::Z,
+        }
+    }
+
     fn tight() -> FitOptions {
         FitOptions {
             tolerances: Tolerances {
@@ -718,11 +727,7 @@ mod tests {
             // A broad lobe the rig's lights sample well.
             let normal = DVec3::new(0.12, -0.08, 1.0).normalize();
             let responses = render(model, normal, [0.6, 0.35, 0.15], 0.06, 0.3, &lights);
-            let obs = Observation {
-                responses: &responses,
-                lights: &lights,
-                view: DVec3::Z,
-            };
+            let obs = seen_from_above(&responses, &lights);
             let fit = fit_pixel(&obs, &frame, &FitOptions { model, ..tight() }).unwrap();
             let err = fit.normal.angle_between(normal).to_degrees();
             assert!(err < 0.01, "{model:?}: normal off by {err} deg");
@@ -753,11 +758,7 @@ mod tests {
             0.2,
             &lights,
         );
-        let obs = Observation {
-            responses: &responses,
-            lights: &lights,
-            view: DVec3::Z,
-        };
+        let obs = seen_from_above(&responses, &lights);
         let problem = Problem {
             model: Model::Microfacet,
             obs: &obs,
@@ -793,11 +794,7 @@ mod tests {
                 sigma,
                 &lights,
             );
-            let obs = Observation {
-                responses: &responses,
-                lights: &lights,
-                view: DVec3::Z,
-            };
+            let obs = seen_from_above(&responses, &lights);
             let nm = fit_pixel(
                 &obs,
                 &frame,
@@ -842,11 +839,7 @@ mod tests {
         for c in 0..3 {
             responses[2 * 3 + c] *= 0.05;
         }
-        let obs = Observation {
-            responses: &responses,
-            lights: &lights,
-            view: DVec3::Z,
-        };
+        let obs = seen_from_above(&responses, &lights);
         let fit = fit_pixel(&obs, &frame, &tight()).unwrap();
         assert_eq!(
             fit.mask & (1 << 2),
@@ -877,11 +870,7 @@ mod tests {
         let normal = DVec3::Z;
         // Albedo 1.3 in red: beyond [0, 1] by 0.3, penalty 0.09.
         let responses = render(Model::Paper, normal, [1.3, 0.5, 0.5], 0.05, 0.3, &lights);
-        let obs = Observation {
-            responses: &responses,
-            lights: &lights,
-            view: DVec3::Z,
-        };
+        let obs = seen_from_above(&responses, &lights);
         let problem = Problem {
             model: Model::Paper,
             obs: &obs,
@@ -906,11 +895,7 @@ mod tests {
             0.05,
             &lights,
         );
-        let obs = Observation {
-            responses: &responses,
-            lights: &lights,
-            view: DVec3::Z,
-        };
+        let obs = seen_from_above(&responses, &lights);
         let start = PixelFit {
             normal: DVec3::new(0.15, 0.12, 1.0).normalize(),
             albedo: [0.0; 3],

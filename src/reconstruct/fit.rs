@@ -13,8 +13,8 @@
 use glam::DVec3;
 use rayon::prelude::*;
 
-use super::lm;
-use super::model::{Model, Terms, terms};
+use super::kernel;
+use super::model::{Model, terms};
 use super::nelder_mead::{self, Tolerances};
 use super::{Accumulator, Maps, ReconstructError, ps};
 
@@ -78,7 +78,7 @@ impl Default for FitOptions {
             reject_shadows: true,
             albedo_penalty: true,
             lights: LightMask::MAX,
-            solver: Solver::NelderMead,
+            solver: Solver::LevenbergMarquardt,
             tolerances: Tolerances {
                 x_tol: 1e-4,
                 f_tol: 1e-12,
@@ -145,64 +145,6 @@ impl Problem<'_> {
             mask,
             albedo_penalty: options.albedo_penalty,
         }
-    }
-
-    /// The residuals whose squares sum to [`Problem::cost`]: per used light and channel
-    /// p - s - d t (step 6), then the three albedo penalties. Returns how many.
-    pub fn residuals(
-        &self,
-        normal: DVec3,
-        f0: f64,
-        sigma: f64,
-        out: &mut [f64; lm::MAX_RESIDUALS],
-    ) -> usize {
-        let obs = self.obs;
-        let mut terms_used = [Terms {
-            diffuse: 0.0,
-            specular: 0.0,
-        }; MAX_LIGHTS];
-        let mut lights = [0usize; MAX_LIGHTS];
-        let mut used = 0;
-        let (mut cross, mut dd) = ([0.0f64; 3], 0.0f64);
-        for (n, l) in obs.lights.iter().enumerate().take(MAX_LIGHTS) {
-            if self.mask & (1 << n) == 0 {
-                continue;
-            }
-            let t = terms(self.model, normal, *l, obs.view, f0, sigma);
-            for (c, x) in cross.iter_mut().enumerate() {
-                *x += (obs.responses[n * 3 + c] as f64 - t.specular) * t.diffuse;
-            }
-            dd += t.diffuse * t.diffuse;
-            terms_used[used] = t;
-            lights[used] = n;
-            used += 1;
-        }
-        let albedo = if dd > 1e-12 {
-            cross.map(|x| x / dd)
-        } else {
-            [0.0; 3]
-        };
-        let mut k = 0;
-        for (t, n) in terms_used[..used].iter().zip(&lights[..used]) {
-            for (c, a) in albedo.iter().enumerate() {
-                out[k] = obs.responses[n * 3 + c] as f64 - t.specular - t.diffuse * a;
-                k += 1;
-            }
-        }
-        for a in albedo {
-            out[k] = if self.albedo_penalty {
-                ((a - 0.5).abs() - 0.5).max(0.0)
-            } else {
-                0.0
-            };
-            k += 1;
-        }
-        if dd <= 1e-12 {
-            // Nothing lit: match cost()'s constant.
-            out[k] = 1.0;
-            k += 1;
-        }
-        k
     }
 
     /// The cost of Eq. 16 for a normal, F0 and σ, and the albedo of Eq. 15.
@@ -415,13 +357,18 @@ fn minimise(
             (m.x, m.evals)
         }
         Solver::LevenbergMarquardt => {
-            let m = lm::minimize::<4>(
-                |x, out| problem.residuals(frame.normal(x[0], x[1]), x[2], x[3], out),
-                [a, b, f0, sigma],
-                [-20.0, -20.0, F0_RANGE.0, SIGMA_RANGE.0],
-                [20.0, 20.0, F0_RANGE.1, SIGMA_RANGE.1],
-                LM_ITERATIONS,
-            );
+            let pixel = kernel::Pixel::new(obs, mask);
+            let setup = kernel::Setup {
+                model: options.model,
+                albedo_penalty: options.albedo_penalty,
+                prior: Some(kernel::Prior {
+                    f0: options.f0_start,
+                    sigma: options.sigma_start,
+                    f0_weight: LM_PRIOR_WEIGHTS.0,
+                    sigma_weight: LM_PRIOR_WEIGHTS.1,
+                }),
+            };
+            let m = kernel::minimize::<4>(&setup, frame, &pixel, [a, b, f0, sigma], LM_MAX_EVALS);
             // A lobe driven to a σ bound has left the lights behind (or F0 to its top, where
             // the diffuse vanishes): no gradient brings it back. The simplex, from the same
             // start, does better there.
@@ -429,16 +376,13 @@ fn minimise(
                 || m.x[3] >= SIGMA_RANGE.1 * 0.9999
                 || m.x[2] >= F0_RANGE.1 * 0.9999;
             // Or it stopped at a misfit well above the noise: perhaps a worse minimum.
-            let signal: f64 = (0..obs.lights.len())
-                .filter(|n| mask & (1 << n) != 0)
-                .flat_map(|n| obs.responses[n * 3..n * 3 + 3].iter())
-                .map(|p| (*p as f64).powi(2))
-                .sum();
-            let poor = m.cost > LM_POOR_FIT * signal;
-            if at_bound || poor {
+            let poor = m.cost > LM_POOR_FIT * pixel.signal();
+            if at_bound || poor || !m.converged {
+                // From the start, or from where it stopped if it was still going.
+                let from = if m.converged { [a, b, f0, sigma] } else { m.x };
                 let n = nelder_mead::minimize::<4, 5>(
                     objective,
-                    [a, b, f0, sigma],
+                    from,
                     [0.05, 0.05, 0.02, 0.1],
                     options.tolerances,
                 );
@@ -473,8 +417,11 @@ fn minimise(
 /// checked with the simplex (1 % noise gives about 1e-4).
 const LM_POOR_FIT: f64 = 2e-3;
 
-/// Iterations of the Levenberg–Marquardt fast path.
-const LM_ITERATIONS: usize = 60;
+/// Evaluations (each with its Jacobian) the Levenberg–Marquardt fast path may take.
+const LM_MAX_EVALS: usize = 60;
+/// The fast path's weak pull of F0 and σ toward their starting values (see
+/// [`kernel::Setup::prior`]).
+const LM_PRIOR_WEIGHTS: (f64, f64) = (1e-2, 1e-3);
 
 /// Lights whose response is far below the fitted model: the model has no cast shadows.
 fn shadowed(obs: &Observation<'_>, fit: &PixelFit, model: Model) -> LightMask {
@@ -506,13 +453,41 @@ pub fn refit_normal(
     let mask = previous.mask;
     let problem = Problem::new(obs, options, mask);
     let (a, b) = frame.slopes(previous.normal);
-    let m = nelder_mead::minimize::<2, 3>(
-        |x| problem.cost(frame.normal(x[0], x[1]), f0, sigma).0,
-        [a, b],
-        [0.03, 0.03],
-        options.tolerances,
-    );
-    let normal = frame.normal(m.x[0], m.x[1]);
+    let simplex = |from: [f64; 2]| {
+        nelder_mead::minimize::<2, 3>(
+            |x| problem.cost(frame.normal(x[0], x[1]), f0, sigma).0,
+            from,
+            [0.03, 0.03],
+            options.tolerances,
+        )
+    };
+    let (x, evals) = match options.solver {
+        Solver::NelderMead => {
+            let m = simplex([a, b]);
+            (m.x, m.evals)
+        }
+        Solver::LevenbergMarquardt => {
+            let setup = kernel::Setup {
+                model: options.model,
+                albedo_penalty: options.albedo_penalty,
+                prior: None,
+            };
+            let pixel = kernel::Pixel::new(obs, mask);
+            let m = kernel::minimize::<2>(&setup, frame, &pixel, [a, b, f0, sigma], LM_MAX_EVALS);
+            if m.converged {
+                ([m.x[0], m.x[1]], m.evals)
+            } else {
+                // Still going along a curved valley: the simplex finishes from there.
+                let n = simplex([m.x[0], m.x[1]]);
+                if n.f < m.cost {
+                    (n.x, m.evals + n.evals)
+                } else {
+                    ([m.x[0], m.x[1]], m.evals + n.evals)
+                }
+            }
+        }
+    };
+    let normal = frame.normal(x[0], x[1]);
     let (cost, albedo) = problem.cost(normal, f0, sigma);
     PixelFit {
         normal,
@@ -521,7 +496,7 @@ pub fn refit_normal(
         sigma,
         cost,
         mask,
-        evals: m.evals,
+        evals,
     }
 }
 
@@ -744,37 +719,6 @@ mod tests {
             assert!((fit.albedo[0] - 0.6).abs() < 1e-3 && (fit.albedo[2] - 0.15).abs() < 1e-3);
             assert_eq!(fit.lights_used(), 16);
         }
-    }
-
-    #[test]
-    fn residuals_square_to_the_cost() {
-        let lights = rig_lights();
-        let normal = DVec3::new(0.1, 0.2, 1.0).normalize();
-        let responses = render(
-            Model::Microfacet,
-            normal,
-            [1.2, 0.4, 0.3],
-            0.05,
-            0.2,
-            &lights,
-        );
-        let obs = seen_from_above(&responses, &lights);
-        let problem = Problem {
-            model: Model::Microfacet,
-            obs: &obs,
-            mask: all_lights(16) & !0b100,
-            albedo_penalty: true,
-        };
-        let guess = DVec3::new(0.0, 0.15, 1.0).normalize();
-        let mut r = [0.0; lm::MAX_RESIDUALS];
-        let m = problem.residuals(guess, 0.08, 0.3, &mut r);
-        assert_eq!(m, 15 * 3 + 3);
-        let sum: f64 = r[..m].iter().map(|x| x * x).sum();
-        let (cost, _) = problem.cost(guess, 0.08, 0.3);
-        assert!(
-            (sum - cost).abs() < 1e-12 * cost.max(1.0),
-            "{sum} vs {cost}"
-        );
     }
 
     #[test]

@@ -9,7 +9,7 @@ pub mod correct;
 pub mod evaluate;
 pub mod fit;
 pub mod height;
-pub mod lm;
+pub mod kernel;
 pub mod loo;
 pub mod model;
 pub mod nelder_mead;

@@ -252,7 +252,13 @@ pub struct Timings {
     pub read_s: f64,
     /// Normalising frames into responses as they arrived.
     pub normalise_s: f64,
+    /// Fitting both models on a sample to choose one (`--model auto`).
+    pub model_selection_s: f64,
+    /// The per-pixel fit (or photometric stereo).
     pub fit_s: f64,
+    /// Finding the glossy region and the §5.3 correction.
+    pub correction_s: f64,
+    pub height_s: f64,
     pub evaluate_s: f64,
     pub write_s: f64,
 }
@@ -377,9 +383,13 @@ fn finish(
         Method::Ps => (ps::photometric_stereo(acc)?, PS_DETAIL, None),
         Method::Fit => {
             let (options, selection) = fit_options(acc, recipe.model)?;
+            timings.model_selection_s = t.elapsed().as_secs_f64();
             model_selection = selection;
             model = Some(options.model);
+            let t = Instant::now();
             let mut stack_fit = fit::fit_stack(acc, &options)?;
+            timings.fit_s = t.elapsed().as_secs_f64();
+            let t = Instant::now();
             let summary = FitSummary::of(&stack_fit);
             let region = match &recipe.glossy {
                 GlossyRegion::Detect => {
@@ -397,9 +407,14 @@ fn finish(
                 }
             }
             glossy = region;
+            timings.correction_s = t.elapsed().as_secs_f64();
             (stack_fit.maps(acc), FIT_DETAIL, Some(summary))
         }
     };
+    if recipe.method == Method::Ps {
+        timings.fit_s = t.elapsed().as_secs_f64();
+    }
+    let t = Instant::now();
     maps.height_map = Some(height::integrate_normals(
         &maps.normal,
         &maps.valid,
@@ -407,7 +422,7 @@ fn finish(
         maps.height as usize,
         acc.geometry().pixel_pitch(),
     ));
-    timings.fit_s = t.elapsed().as_secs_f64();
+    timings.height_s = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
     let ground_truth = load_truth(stack, &maps)?.map(|truth| evaluate::compare(&maps, &truth));

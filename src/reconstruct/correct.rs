@@ -20,8 +20,10 @@ use serde::Serialize;
 
 use super::Accumulator;
 use super::evaluate::quantile;
-use super::fit::{F0_RANGE, FitOptions, PixelFit, SIGMA_RANGE, StackFit, refit_normal};
-use super::nelder_mead::{self, Tolerances};
+use super::fit::{
+    F0_RANGE, FitOptions, PixelFit, SIGMA_RANGE, StackFit, refit_normal, start_normal,
+};
+use super::kernel;
 
 /// The paper's band of pixels by specular magnitude: from the top 0.5 % to the top 5 %.
 pub const PAPER_BAND: (f64, f64) = (0.005, 0.05);
@@ -140,43 +142,169 @@ pub fn joint(
         .filter_map(|p| fit.fits[*p].map(|f| f.sigma))
         .collect();
     let start = [quantile(&mut f0s, 0.5), quantile(&mut sigmas, 0.5)];
-    let frame = acc.surface_frame();
-    let total_cost = |f0: f64, sigma: f64| -> f64 {
-        acc.map_some_pixels(&pooled, |pixel, obs| {
-            let previous = fit.fits[pixel].as_ref()?;
-            Some(refit_normal(obs, &frame, options, previous, f0, sigma).cost)
-        })
-        .into_iter()
-        .flatten()
-        .sum()
-    };
-    let scale = total_cost(start[0], start[1]).max(1e-30);
-    let m = nelder_mead::minimize::<2, 3>(
-        |x| {
-            let (f0, sigma) = (x[0], x[1]);
-            if !(F0_RANGE.0..=F0_RANGE.1).contains(&f0)
-                || !(SIGMA_RANGE.0..=SIGMA_RANGE.1).contains(&sigma)
-            {
-                return f64::MAX;
-            }
-            total_cost(f0, sigma) / scale
-        },
-        start,
-        [0.25 * start[0], 0.25 * start[1]],
-        Tolerances {
-            x_tol: 1e-6,
-            f_tol: 1e-9,
-            max_evals: 150,
-        },
-    );
+    let lobe = pooled_lobe(acc, fit, &pooled, options, start);
     Some(Correction {
         method: "joint",
         region_pixels,
         selected_pixels: pooled.len(),
-        f0: m.x[0],
-        sigma: m.x[1],
+        f0: lobe[0],
+        sigma: lobe[1],
         paper_band: paper,
     })
+}
+
+/// The (F̄0, σ̄) that minimise the summed Eq. 16 cost of the `pooled` pixels, each
+/// pixel's normal refitted for every candidate. Levenberg–Marquardt over the two shared
+/// parameters: at each candidate every pixel's refit gives its cost, its gradient in
+/// (F0, σ) (its normal is at a minimum, so no term for the normal's move) and its
+/// Gauss–Newton curvature with the normal eliminated (the Schur complement of its 4 x 4
+/// normal equations), summed over the pool.
+fn pooled_lobe(
+    acc: &Accumulator,
+    fit: &StackFit,
+    pooled: &[usize],
+    options: &FitOptions,
+    start: [f64; 2],
+) -> [f64; 2] {
+    let frame = acc.surface_frame();
+    let options = &FitOptions {
+        lm_stop: kernel::Stop::TIGHT,
+        ..*options
+    };
+    let setup = kernel::Setup {
+        model: fit.model,
+        albedo_penalty: options.albedo_penalty,
+        prior: None,
+    };
+    // Each pixel is refitted from its free fit's normal and from its robust
+    // photometric-stereo start, and the better kept: with a narrow lobe every light's
+    // highlight makes a basin in the normal, and the free fit's normal (bent to suit its
+    // own lobe) can sit in the wrong one for the candidate's. Measured on the simulated
+    // varnish: F̄0 16 % high from the free normal alone, within 0.3 % from both.
+    let starts = acc.map_some_pixels(pooled, |_, obs| start_normal(obs, options.start));
+    let pass = |lobe: [f64; 2]| -> Pooled {
+        let per_pixel = acc.map_some_pixels(pooled, |pixel, obs| {
+            let previous = fit.fits[pixel].as_ref()?;
+            let mut best = refit_normal(obs, &frame, options, previous, lobe[0], lobe[1]);
+            let other = pooled.binary_search(&pixel).ok().and_then(|k| starts[k]);
+            if let Some(normal) = other {
+                let from = PixelFit {
+                    normal,
+                    ..*previous
+                };
+                let refit = refit_normal(obs, &frame, options, &from, lobe[0], lobe[1]);
+                if refit.cost < best.cost {
+                    best = refit;
+                }
+            }
+            let (a, b) = frame.slopes(best.normal);
+            let e = kernel::evaluate::<4>(
+                &setup,
+                &frame,
+                &kernel::Pixel::new(obs, best.mask),
+                &[a, b, lobe[0], lobe[1]],
+            );
+            Some(Pooled::of_pixel(&e))
+        });
+        per_pixel
+            .into_iter()
+            .flatten()
+            .fold(Pooled::default(), |sum, p| sum.add(&p))
+    };
+    let (lower, upper) = ([F0_RANGE.0, SIGMA_RANGE.0], [F0_RANGE.1, SIGMA_RANGE.1]);
+    let mut x = start;
+    let mut at = pass(x);
+    let mut lambda = 1e-3;
+    for _ in 1..JOINT_PASSES {
+        let mut h = at.hessian;
+        h[0][0] *= 1.0 + lambda;
+        h[1][1] *= 1.0 + lambda;
+        let det = h[0][0] * h[1][1] - h[0][1] * h[1][0];
+        if det.is_nan() || det.abs() < 1e-300 {
+            break;
+        }
+        let g = at.gradient;
+        let step = [
+            -(h[1][1] * g[0] - h[0][1] * g[1]) / det,
+            -(h[0][0] * g[1] - h[1][0] * g[0]) / det,
+        ];
+        // At most half the value per pass: the pool's cost is only piecewise smooth.
+        let shrink = (0..2)
+            .map(|k| 0.5 * x[k] / step[k].abs().max(1e-300))
+            .fold(1.0, f64::min);
+        let trial: [f64; 2] =
+            std::array::from_fn(|k| (x[k] + shrink * step[k]).clamp(lower[k], upper[k]));
+        let change = (0..2)
+            .map(|k| (trial[k] - x[k]).abs() / x[k].max(1e-6))
+            .fold(0.0, f64::max);
+        if change < JOINT_STEP {
+            break;
+        }
+        let next = pass(trial);
+        if next.cost < at.cost {
+            x = trial;
+            at = next;
+            lambda = (lambda / 3.0).max(1e-9);
+        } else {
+            lambda *= 4.0;
+        }
+    }
+    x
+}
+
+/// Passes of the pooled (F̄0, σ̄) search at most (it takes about a dozen).
+const JOINT_PASSES: usize = 30;
+/// It stops when a proposed step changes F̄0 and σ̄ by less than this (relative).
+const JOINT_STEP: f64 = 1e-4;
+
+/// Summed cost, gradient and curvature in (F0, σ) over the pooled pixels.
+#[derive(Clone, Copy, Default)]
+struct Pooled {
+    cost: f64,
+    gradient: [f64; 2],
+    hessian: [[f64; 2]; 2],
+}
+
+impl Pooled {
+    /// One pixel's share, its normal eliminated: H = A_ss - A_sn A_nn⁻¹ A_ns.
+    fn of_pixel(e: &kernel::Evaluation) -> Pooled {
+        let a = &e.jtj;
+        let det = a[0][0] * a[1][1] - a[0][1] * a[1][0];
+        let mut hessian = [[a[2][2], a[2][3]], [a[3][2], a[3][3]]];
+        if det.abs() > 1e-300 {
+            let inv = [
+                [a[1][1] / det, -a[0][1] / det],
+                [-a[1][0] / det, a[0][0] / det],
+            ];
+            for p in 0..2 {
+                for q in 0..2 {
+                    let mut sum = 0.0;
+                    for i in 0..2 {
+                        for j in 0..2 {
+                            sum += a[p + 2][i] * inv[i][j] * a[j][q + 2];
+                        }
+                    }
+                    hessian[p][q] -= sum;
+                }
+            }
+        }
+        Pooled {
+            cost: e.cost,
+            gradient: [e.jtr[2], e.jtr[3]],
+            hessian,
+        }
+    }
+
+    fn add(mut self, other: &Pooled) -> Pooled {
+        self.cost += other.cost;
+        for p in 0..2 {
+            self.gradient[p] += other.gradient[p];
+            for q in 0..2 {
+                self.hessian[p][q] += other.hessian[p][q];
+            }
+        }
+        self
+    }
 }
 
 /// Refit every pixel of `region` with the uniform F0 and σ fixed.

@@ -65,7 +65,10 @@ pub struct FitOptions {
     /// Lights the fit may use (all by default; leave-one-out clears one).
     pub lights: LightMask,
     pub solver: Solver,
+    /// The simplex's stop.
     pub tolerances: Tolerances,
+    /// The Levenberg–Marquardt fast path's stop.
+    pub lm_stop: kernel::Stop,
 }
 
 impl Default for FitOptions {
@@ -84,6 +87,7 @@ impl Default for FitOptions {
                 f_tol: 1e-12,
                 max_evals: 1500,
             },
+            lm_stop: kernel::Stop::PIXEL,
         }
     }
 }
@@ -112,7 +116,7 @@ impl SurfaceFrame {
     }
 
     /// (a, b) of a normal; normals at or beyond 90 degrees from the plane's are pulled in.
-    fn slopes(&self, normal: DVec3) -> (f64, f64) {
+    pub fn slopes(&self, normal: DVec3) -> (f64, f64) {
         let z = normal.dot(self.n).max(0.05);
         (normal.dot(self.t1) / z, normal.dot(self.t2) / z)
     }
@@ -368,7 +372,8 @@ fn minimise(
                     sigma_weight: LM_PRIOR_WEIGHTS.1,
                 }),
             };
-            let m = kernel::minimize::<4>(&setup, frame, &pixel, [a, b, f0, sigma], LM_MAX_EVALS);
+            let m =
+                kernel::minimize::<4>(&setup, frame, &pixel, [a, b, f0, sigma], options.lm_stop);
             // A lobe driven to a σ bound has left the lights behind (or F0 to its top, where
             // the diffuse vanishes): no gradient brings it back. The simplex, from the same
             // start, does better there.
@@ -417,8 +422,6 @@ fn minimise(
 /// checked with the simplex (1 % noise gives about 1e-4).
 const LM_POOR_FIT: f64 = 2e-3;
 
-/// Evaluations (each with its Jacobian) the Levenberg–Marquardt fast path may take.
-const LM_MAX_EVALS: usize = 60;
 /// The fast path's weak pull of F0 and σ toward their starting values (see
 /// [`kernel::Setup::prior`]).
 const LM_PRIOR_WEIGHTS: (f64, f64) = (1e-2, 1e-3);
@@ -473,7 +476,8 @@ pub fn refit_normal(
                 prior: None,
             };
             let pixel = kernel::Pixel::new(obs, mask);
-            let m = kernel::minimize::<2>(&setup, frame, &pixel, [a, b, f0, sigma], LM_MAX_EVALS);
+            let m =
+                kernel::minimize::<2>(&setup, frame, &pixel, [a, b, f0, sigma], options.lm_stop);
             if m.converged {
                 ([m.x[0], m.x[1]], m.evals)
             } else {

@@ -108,44 +108,57 @@ fn normal_at(frame: &SurfaceFrame, a: f64, b: f64) -> Normal {
 }
 
 /// The unpolarised dielectric Fresnel reflectance at cosine `c` for index of refraction
-/// `eta`, and its derivatives in `c` and in `eta` (the same formula as
-/// [`super::model::dielectric`]).
-fn fresnel(c: f64, eta: f64) -> (f64, f64, f64) {
+/// `eta` (η² - 1 given as `eta2m1`), and its derivatives in `c` and in `eta` (the same
+/// formula as [`super::model::dielectric`]; three divisions, the kernel's bottleneck).
+#[inline(always)]
+fn fresnel(c: f64, eta: f64, eta2m1: f64) -> (f64, f64, f64) {
     let c = c.clamp(0.0, 1.0);
-    let g = (eta * eta - 1.0 + c * c).sqrt();
+    let g = (eta2m1 + c * c).sqrt();
+    let inv_g = 1.0 / g;
     let (gp, gm) = (g + c, g - c);
-    let a = gm / gp;
+    let inv_gp = 1.0 / gp;
+    let a = gm * inv_gp;
     let (num, den) = (c * gp - 1.0, c * gm + 1.0);
-    let b = num / den;
+    let inv_den = 1.0 / den;
+    let b = num * inv_den;
     let f = 0.5 * a * a * (1.0 + b * b);
-    let da_dc = -2.0 * a / g;
-    let da_de = 2.0 * c * eta / (g * gp * gp);
-    let k = g + c * c / g;
-    let db_dc = ((k + 2.0 * c) * den - num * (k - 2.0 * c)) / (den * den);
-    let db_de = c * eta / g * (den - num) / (den * den);
+    let da_dc = -2.0 * a * inv_g;
+    let da_de = 2.0 * c * eta * inv_g * inv_gp * inv_gp;
+    let k = g + c * c * inv_g;
+    let inv_den2 = inv_den * inv_den;
+    let db_dc = ((k + 2.0 * c) * den - num * (k - 2.0 * c)) * inv_den2;
+    let db_de = c * eta * inv_g * (den - num) * inv_den2;
     let (wa, wb) = (a * (1.0 + b * b), a * a * b);
     (f, wa * da_dc + wb * db_dc, wa * da_de + wb * db_de)
 }
 
 /// Smith G1 (Walter et al.'s rational approximation, as [`super::model::smith_g1`]) and
-/// its derivatives in the cosine and in the roughness.
-fn smith(c: f64, m: f64) -> (f64, f64, f64) {
+/// its derivatives in the cosine and in the roughness `m` (1/m given as `inv_m`).
+#[inline(always)]
+fn smith(c: f64, _m: f64, inv_m: f64) -> (f64, f64, f64) {
     let s2 = 1.0 - c * c;
     if s2 <= 0.0 {
         return (1.0, 0.0, 0.0);
     }
     let sin = s2.sqrt();
-    let a = c / (m * sin);
+    let inv_sin = 1.0 / sin;
+    let a = c * inv_m * inv_sin;
     if a >= 1.6 {
         return (1.0, 0.0, 0.0);
     }
     let num = 3.535 * a + 2.181 * a * a;
     let den = 1.0 + 2.276 * a + 2.577 * a * a;
-    let dg_da = ((3.535 + 4.362 * a) * den - num * (2.276 + 5.154 * a)) / (den * den);
-    (num / den, dg_da / (m * sin * s2), -dg_da * a / m)
+    let inv_den = 1.0 / den;
+    let dg_da = ((3.535 + 4.362 * a) * den - num * (2.276 + 5.154 * a)) * inv_den * inv_den;
+    (
+        num * inv_den,
+        dg_da * inv_m * inv_sin * inv_sin * inv_sin,
+        -dg_da * a * inv_m,
+    )
 }
 
-/// What a model needs per evaluation, light-independent.
+/// What a model needs per evaluation, light-independent (reciprocals included: the
+/// per-light work is bound by divisions).
 struct AtParams {
     normal: Normal,
     cos_v: f64,
@@ -153,8 +166,14 @@ struct AtParams {
     dcos_v: [f64; 2],
     f0: f64,
     sigma: f64,
-    /// Microfacet only: index of refraction and dη/dF0.
+    inv_sigma: f64,
+    /// 1 / (1 - F0).
+    inv_transmit: f64,
+    /// 1 / (4 σ² cos_v) (paper) or π / (4 cos_v) (microfacet): the lobe's scale.
+    lobe_scale: f64,
+    /// Microfacet only: index of refraction, η² - 1 and dη/dF0.
     eta: f64,
+    eta2m1: f64,
     deta: f64,
     /// Microfacet only: the view's Fresnel term and its derivatives (cos, η), and its
     /// shadowing term and derivatives (cos, σ).
@@ -168,28 +187,37 @@ impl AtParams {
         let cos_v = normal.n.dot(view);
         let dcos_v = [view.dot(normal.dn[0]), view.dot(normal.dn[1])];
         let (f0, sigma) = (x[2], x[3]);
-        let (mut eta, mut deta, mut fv, mut gv) = (1.0, 0.0, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0));
-        if model == Model::Microfacet {
-            // F0 = 0 makes η = 1, where dη/dF0 is infinite (and F stays linear in F0).
-            let r = f0.clamp(1e-10, 0.999_999).sqrt();
-            eta = (1.0 + r) / (1.0 - r);
-            deta = 1.0 / (r * (1.0 - r) * (1.0 - r));
-            fv = fresnel(cos_v, eta);
-            gv = smith(cos_v, sigma);
-        }
-        AtParams {
+        let inv_sigma = 1.0 / sigma;
+        let mut at = AtParams {
             normal,
             cos_v,
             dcos_v,
             f0,
             sigma,
-            eta,
-            deta,
-            fv,
-            gv,
+            inv_sigma,
+            inv_transmit: 1.0 / (1.0 - f0),
+            lobe_scale: 0.25 * inv_sigma * inv_sigma / cos_v,
+            eta: 1.0,
+            eta2m1: 0.0,
+            deta: 0.0,
+            fv: (0.0, 0.0, 0.0),
+            gv: (1.0, 0.0, 0.0),
+        };
+        if model == Model::Microfacet {
+            // F0 = 0 makes η = 1, where dη/dF0 is infinite (and F stays linear in F0).
+            let r = f0.clamp(1e-10, 0.999_999).sqrt();
+            let eta = (1.0 + r) / (1.0 - r);
+            at.eta = eta;
+            at.eta2m1 = eta * eta - 1.0;
+            at.deta = 1.0 / (r * (1.0 - r) * (1.0 - r));
+            at.fv = fresnel(cos_v, eta, at.eta2m1);
+            at.gv = smith(cos_v, sigma, inv_sigma);
+            at.lobe_scale = 0.25 * std::f64::consts::PI / cos_v;
         }
+        at
     }
 
+    #[inline(always)]
     fn light(&self, model: Model, l: DVec3, h: DVec3, view_half: f64) -> LightTerms {
         let cos_l = self.normal.n.dot(l);
         let cos_v = self.cos_v;
@@ -200,7 +228,7 @@ impl AtParams {
         let dcos_l = [l.dot(dn[0]), l.dot(dn[1])];
         let cos_h = self.normal.n.dot(h).clamp(-1.0, 1.0);
         let dcos_h = [h.dot(dn[0]), h.dot(dn[1])];
-        let (f0, sigma) = (self.f0, self.sigma);
+        let (f0, inv_sigma) = (self.f0, self.inv_sigma);
         // Partial derivatives in (cos_l, cos_v, cos_h, F0, σ), then chained to (a, b).
         let (d, d_l, d_v, d_f0);
         let (s, s_l, s_v, s_h, s_f0, s_sigma);
@@ -209,20 +237,21 @@ impl AtParams {
                 d = (1.0 - f0) * cos_l;
                 (d_l, d_v, d_f0) = (1.0 - f0, 0.0, -cos_l);
                 let alpha = cos_h.acos();
-                let lobe = (-(alpha / sigma).powi(2)).exp() / (4.0 * sigma * sigma * cos_v);
+                let x = alpha * inv_sigma;
+                let lobe = (-x * x).exp() * self.lobe_scale;
                 s = f0 * lobe;
                 s_f0 = lobe;
-                s_sigma = s * (2.0 * alpha * alpha / (sigma * sigma * sigma) - 2.0 / sigma);
+                s_sigma = s * inv_sigma * (2.0 * x * x - 2.0);
                 s_v = -s / cos_v;
                 s_l = 0.0;
                 let sin = (1.0 - cos_h * cos_h).max(0.0).sqrt();
                 let alpha_over_sin = if sin > 1e-8 { alpha / sin } else { 1.0 };
-                s_h = s * 2.0 * alpha_over_sin / (sigma * sigma);
+                s_h = s * 2.0 * alpha_over_sin * inv_sigma * inv_sigma;
             }
             Model::Microfacet => {
-                let (fl, fl_c, fl_e) = fresnel(cos_l, self.eta);
+                let (fl, fl_c, fl_e) = fresnel(cos_l, self.eta, self.eta2m1);
                 let (fv, fv_c, fv_e) = self.fv;
-                let t = 1.0 / (1.0 - f0);
+                let t = self.inv_transmit;
                 let shade = (1.0 - fl) * (1.0 - fv) * t;
                 d = shade * cos_l;
                 d_l = (1.0 - fv) * t * ((1.0 - fl) - cos_l * fl_c);
@@ -231,20 +260,26 @@ impl AtParams {
                     * (-(fl_e * self.deta) * (1.0 - fv) * t - (1.0 - fl) * fv_e * self.deta * t
                         + shade * t);
                 if cos_h > 0.0 {
-                    let (fh, _, fh_e) = fresnel(view_half, self.eta);
-                    let (gl, gl_c, gl_m) = smith(cos_l, sigma);
+                    let (fh, _, fh_e) = fresnel(view_half, self.eta, self.eta2m1);
+                    let (gl, gl_c, gl_m) = smith(cos_l, self.sigma, inv_sigma);
                     let (gv, gv_c, gv_m) = self.gv;
+                    let inv_cos_h = 1.0 / cos_h;
+                    let inv_c2 = inv_cos_h * inv_cos_h;
                     let c2 = cos_h * cos_h;
-                    let tan2 = (1.0 - c2) / c2;
-                    let m2 = sigma * sigma;
-                    let dist = (-tan2 / m2).exp() / (std::f64::consts::PI * m2 * c2 * c2);
+                    let tan2 = (1.0 - c2) * inv_c2;
+                    let inv_m2 = inv_sigma * inv_sigma;
                     // π D / (4 cos_v): the specular response without F and G.
-                    let base = std::f64::consts::PI * dist / (4.0 * cos_v);
+                    let base = (-tan2 * inv_m2).exp()
+                        * inv_m2
+                        * inv_c2
+                        * inv_c2
+                        * std::f64::consts::FRAC_1_PI
+                        * self.lobe_scale;
                     s = base * fh * gl * gv;
-                    s_h = s * (2.0 / (cos_h * c2 * m2) - 4.0 / cos_h);
+                    s_h = s * (2.0 * inv_cos_h * inv_c2 * inv_m2 - 4.0 * inv_cos_h);
                     s_l = base * fh * gv * gl_c;
                     s_v = base * fh * gl * (gv_c - gv / cos_v);
-                    s_sigma = s * (2.0 * tan2 / (m2 * sigma) - 2.0 / sigma)
+                    s_sigma = s * inv_sigma * (2.0 * tan2 * inv_m2 - 2.0)
                         + base * fh * (gl_m * gv + gl * gv_m);
                     s_f0 = base * gl * gv * fh_e * self.deta;
                 } else {
@@ -415,6 +450,32 @@ pub const LOWER: Params = [-20.0, -20.0, F0_RANGE.0, SIGMA_RANGE.0];
 pub const UPPER: Params = [20.0, 20.0, F0_RANGE.1, SIGMA_RANGE.1];
 
 pub static TRACE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+/// When a Levenberg–Marquardt fit stops: after an accepted step that lowered the cost by
+/// less than `gain` (relative) or moved no parameter by more than `step`, or after
+/// `max_evals` evaluations.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Stop {
+    pub gain: f64,
+    pub step: f64,
+    pub max_evals: usize,
+}
+
+impl Stop {
+    /// Enough for one pixel's maps: a slope step of 1e-5 is 0.0006°.
+    pub const PIXEL: Stop = Stop {
+        gain: 1e-6,
+        step: 1e-5,
+        max_evals: 60,
+    };
+    /// For costs that are summed and compared across candidates (§5.3's pooled lobe),
+    /// where a loose stop makes the sum jagged.
+    pub const TIGHT: Stop = Stop {
+        gain: 1e-12,
+        step: 1e-9,
+        max_evals: 100,
+    };
+}
+
 /// The largest step in each parameter per iteration.
 const MAX_STEP: Params = [0.1, 0.1, 0.05, 0.1];
 
@@ -426,8 +487,9 @@ pub fn minimize<const K: usize>(
     frame: &SurfaceFrame,
     pixel: &Pixel,
     x0: Params,
-    max_evals: usize,
+    stop: Stop,
 ) -> Minimum {
+    let max_evals = stop.max_evals;
     let clamp = |mut x: Params| {
         for k in 0..4 {
             x[k] = x[k].clamp(LOWER[k], UPPER[k]);
@@ -480,7 +542,7 @@ pub fn minimize<const K: usize>(
                 x = xn;
                 e = en;
                 lambda = (lambda / 3.0).max(1e-9);
-                accepted = gain > 1e-6 * e.cost.max(1e-20) && moved > 1e-5;
+                accepted = gain > stop.gain * e.cost.max(1e-20) && moved > stop.step;
                 break;
             }
             lambda *= 4.0;
@@ -677,22 +739,24 @@ mod tests {
     fn fresnel_and_smith_derivatives() {
         let h = 1e-7;
         for (c, eta) in [(0.3, 1.5), (0.9, 1.2), (0.05, 1.01)] {
-            let (f, dc, de) = fresnel(c, eta);
+            let f_at = |c: f64, eta: f64| fresnel(c, eta, eta * eta - 1.0);
+            let (f, dc, de) = f_at(c, eta);
             assert!(
                 (f - crate::reconstruct::model::dielectric(c, ((eta - 1.0) / (eta + 1.0)).powi(2)))
                     .abs()
                     < 1e-12
             );
-            let nc = (fresnel(c + h, eta).0 - fresnel(c - h, eta).0) / (2.0 * h);
-            let ne = (fresnel(c, eta + h).0 - fresnel(c, eta - h).0) / (2.0 * h);
+            let nc = (f_at(c + h, eta).0 - f_at(c - h, eta).0) / (2.0 * h);
+            let ne = (f_at(c, eta + h).0 - f_at(c, eta - h).0) / (2.0 * h);
             assert!((dc - nc).abs() < 1e-6 * nc.abs().max(1.0), "{dc} {nc}");
             assert!((de - ne).abs() < 1e-6 * ne.abs().max(1.0), "{de} {ne}");
         }
         for (c, m) in [(0.3, 0.2), (0.1, 0.5), (0.5, 0.9)] {
-            let (g, dc, dm) = smith(c, m);
-            assert_eq!(g, crate::reconstruct::model::smith_g1(c, m));
-            let nc = (smith(c + h, m).0 - smith(c - h, m).0) / (2.0 * h);
-            let nm = (smith(c, m + h).0 - smith(c, m - h).0) / (2.0 * h);
+            let g_at = |c: f64, m: f64| smith(c, m, 1.0 / m);
+            let (g, dc, dm) = g_at(c, m);
+            assert!((g - crate::reconstruct::model::smith_g1(c, m)).abs() < 1e-14);
+            let nc = (g_at(c + h, m).0 - g_at(c - h, m).0) / (2.0 * h);
+            let nm = (g_at(c, m + h).0 - g_at(c, m - h).0) / (2.0 * h);
             assert!((dc - nc).abs() < 1e-6 * nc.abs().max(1.0), "{dc} {nc}");
             assert!((dm - nm).abs() < 1e-6 * nm.abs().max(1.0), "{dm} {nm}");
         }
@@ -723,7 +787,7 @@ mod tests {
                 albedo_penalty: true,
                 prior: None,
             };
-            let m = minimize::<4>(&setup, &frame, &pixel, [0.1, -0.05, 0.05, 0.4], 100);
+            let m = minimize::<4>(&setup, &frame, &pixel, [0.1, -0.05, 0.05, 0.4], Stop::PIXEL);
             let n = (m.x[0] * frame.t1 + m.x[1] * frame.t2 + frame.n).normalize();
             assert!(
                 n.angle_between(truth).to_degrees() < 1e-3,

@@ -401,7 +401,9 @@ fn finish(
                 given => glossy_region(stack, acc, given)?,
             };
             if let Some(region) = &region {
-                correction = correct::joint(acc, &stack_fit, region, &options);
+                // Detection's provisional lobe is a close start.
+                let start = detection.as_ref().map(|d| [d.f0, d.sigma]);
+                correction = correct::joint(acc, &stack_fit, region, &options, start);
                 if let Some(c) = &correction {
                     correct::apply(acc, &mut stack_fit, region, c, &options);
                 }

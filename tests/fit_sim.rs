@@ -5,7 +5,7 @@ mod common;
 
 use std::sync::OnceLock;
 
-use reflectd::reconstruct::fit::{self, FitOptions, Start};
+use reflectd::reconstruct::fit::{self, FitOptions, Solver, Start};
 use reflectd::reconstruct::model::Model;
 use reflectd::worker::{GlossyRegion, Method, ModelChoice, Recipe};
 use tokio_util::sync::CancellationToken;
@@ -129,13 +129,22 @@ fn the_paper_model_is_reported_beside_it() {
     );
 }
 
-/// Pixels whose fit from `start` ends above the cost of the same fit started at the truth:
-/// false minima.
+/// What fits from `start` found, against the same fits started at the truth.
+#[derive(Debug, Default)]
+struct FalseMinima {
+    /// Fits that end above the cost of the truth-started fit (off and on the varnish).
+    matte: usize,
+    glossy: usize,
+    /// Of those, fits that end with F0 above 0.5: the lobe swallowing a highlight.
+    high_f0: usize,
+}
+
 fn false_minima(
     acc: &reflectd::reconstruct::Accumulator,
     model: Model,
+    solver: Solver,
     start: Start,
-) -> (usize, usize) {
+) -> FalseMinima {
     let (_, _, glossy) =
         reflectd::store::png_io::read_gray(&session().join("s/truth/glossy.png")).unwrap();
     let truth = |name: &str| {
@@ -144,6 +153,7 @@ fn false_minima(
     let (normal, f0, sigma) = (truth("normal.exr"), truth("f0.exr"), truth("roughness.exr"));
     let options = FitOptions {
         model,
+        solver,
         start,
         ..FitOptions::default()
     };
@@ -160,39 +170,52 @@ fn false_minima(
             f0.pixel(pixel)[0] as f64,
             sigma.pixel(pixel)[0] as f64,
         );
-        (fitted.cost > best.cost * 1.05 + 1e-7).then_some(glossy[pixel] > 127)
+        let worse = fitted.cost > best.cost * 1.05 + 1e-7;
+        Some((worse, glossy[pixel] > 127, fitted.f0 > 0.5))
     })
     .into_iter()
     .flatten()
-    .fold((0, 0), |(matte, glossy), g| {
-        if g {
-            (matte, glossy + 1)
-        } else {
-            (matte + 1, glossy)
-        }
-    })
+    .fold(
+        FalseMinima::default(),
+        |mut m, (worse, on_varnish, high)| {
+            m.matte += (worse && !on_varnish) as usize;
+            m.glossy += (worse && on_varnish) as usize;
+            m.high_f0 += (worse && high) as usize;
+            m
+        },
+    )
 }
 
 #[test]
 fn dropping_the_brightest_responses_keeps_the_start_out_of_false_minima() {
     let (_, acc, _) = reflectd::worker::load_stack(&session().join("s")).unwrap();
-    for model in [Model::Paper, Model::Microfacet] {
-        let plain = false_minima(&acc, model, Start::Paper);
-        let robust = false_minima(&acc, model, Start::DropBrightest(3));
-        eprintln!(
-            "{model:?}: false minima (matte, glossy) from the plain start {plain:?}, from the robust start {robust:?} (of 30000 px)"
-        );
-        // Where the free fit is the answer (off the varnish), false minima are rare from
-        // either start. On the varnish most fits settle on a broad lobe instead of the
-        // narrow truth: that is what the §5.3 correction is for (see the accuracy test);
-        // with the paper's model, dropping the brightest responses first avoids some.
-        assert!(
-            robust.0 * 1000 < 30000,
-            "{model:?}: {} matte false minima",
-            robust.0
-        );
-        if model == Model::Paper {
-            assert!(robust.1 < plain.1, "{model:?}: {robust:?} vs {plain:?}");
+    for solver in [Solver::NelderMead, Solver::LevenbergMarquardt] {
+        for model in [Model::Paper, Model::Microfacet] {
+            let plain = false_minima(&acc, model, solver, Start::Paper);
+            let robust = false_minima(&acc, model, solver, Start::DropBrightest(3));
+            eprintln!(
+                "{solver:?} {model:?}: from the plain start {plain:?}, from the robust start {robust:?} (of 30000 px)"
+            );
+            // Where the free fit is the answer (off the varnish), false minima are rare
+            // from either start. On the varnish most fits settle on a broad lobe instead of
+            // the narrow truth: that is what the §5.3 correction is for (see the accuracy
+            // test).
+            assert!(
+                robust.matte * 1000 < 30000,
+                "{solver:?} {model:?}: {robust:?}"
+            );
+            // The false minimum the issue names (F0 near 0.65, 0.5 % of pixels from a plain
+            // start) stays below 0.05 % from the robust start on this scene (measured: one
+            // pixel from the plain start with the simplex, none from the robust one).
+            assert!(
+                robust.high_f0 <= plain.high_f0 && robust.high_f0 * 2000 < 30000,
+                "{solver:?} {model:?}: {robust:?} vs {plain:?}"
+            );
+            if model == Model::Paper && solver == Solver::NelderMead {
+                // With the paper's model the simplex, dropping the brightest responses
+                // first avoids some of the varnish's false minima.
+                assert!(robust.glossy < plain.glossy, "{robust:?} vs {plain:?}");
+            }
         }
     }
 }

@@ -21,7 +21,7 @@ use serde::Serialize;
 use super::Accumulator;
 use super::evaluate::quantile;
 use super::fit::{
-    F0_RANGE, FitOptions, PixelFit, SIGMA_RANGE, StackFit, refit_normal, start_normal,
+    F0_RANGE, FitOptions, PixelFit, Problem, SIGMA_RANGE, StackFit, refit_normal, start_normal,
 };
 use super::kernel;
 
@@ -101,11 +101,14 @@ pub fn paper_band(
 }
 
 /// The joint estimate over the region's highlight pixels (see the module doc).
+/// The search starts at `start` where given (a provisional lobe), else at the median free
+/// fit of the pooled pixels.
 pub fn joint(
     acc: &Accumulator,
     fit: &StackFit,
     region: &[bool],
     options: &FitOptions,
+    start: Option<[f64; 2]>,
 ) -> Option<Correction> {
     let mut all = highlights(acc, fit, region);
     let region_pixels = all.len();
@@ -141,7 +144,7 @@ pub fn joint(
         .iter()
         .filter_map(|p| fit.fits[*p].map(|f| f.sigma))
         .collect();
-    let start = [quantile(&mut f0s, 0.5), quantile(&mut sigmas, 0.5)];
+    let start = start.unwrap_or([quantile(&mut f0s, 0.5), quantile(&mut sigmas, 0.5)]);
     let lobe = pooled_lobe(acc, fit, &pooled, options, start);
     Some(Correction {
         method: "joint",
@@ -387,14 +390,26 @@ pub fn detect_glossy(
     if seed_pixels < MIN_SEEDS {
         return None;
     }
-    let lobe = joint(acc, fit, &seeds, options)?;
+    let lobe = joint(acc, fit, &seeds, options, None)?;
     let frame = acc.surface_frame();
     let compatible: Vec<bool> = acc
         .map_pixels(|pixel, obs| {
             let free = fit.fits[pixel].as_ref()?;
-            let held = refit_normal(obs, &frame, options, free, lobe.f0, lobe.sigma);
             let floor = COST_FLOOR * 3.0 * free.lights_used() as f64;
-            Some(held.cost <= COST_RATIO * free.cost + floor)
+            let threshold = COST_RATIO * free.cost + floor;
+            // Where the varnish lobe already explains the data at the free normal, the
+            // refit could only lower the cost: no need for it.
+            let problem = Problem {
+                model: fit.model,
+                obs,
+                mask: free.mask,
+                albedo_penalty: options.albedo_penalty,
+            };
+            if problem.cost(free.normal, lobe.f0, lobe.sigma).0 <= threshold {
+                return Some(true);
+            }
+            let held = refit_normal(obs, &frame, options, free, lobe.f0, lobe.sigma);
+            Some(held.cost <= threshold)
         })
         .into_iter()
         .map(|c| c.unwrap_or(false))

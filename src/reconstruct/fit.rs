@@ -424,7 +424,7 @@ const LM_POOR_FIT: f64 = 2e-3;
 
 /// The fast path's weak pull of F0 and σ toward their starting values (see
 /// [`kernel::Setup::prior`]).
-const LM_PRIOR_WEIGHTS: (f64, f64) = (1e-2, 1e-3);
+const LM_PRIOR_WEIGHTS: (f64, f64) = (1e-3, 1e-4);
 
 /// Lights whose response is far below the fitted model: the model has no cast shadows.
 fn shadowed(obs: &Observation<'_>, fit: &PixelFit, model: Model) -> LightMask {
@@ -504,6 +504,9 @@ pub fn refit_normal(
     }
 }
 
+/// The smallest run of pixels one pool task takes.
+const PIXELS_PER_TASK: usize = 256;
+
 /// Per-pixel fits over a whole stack, and the maps they make.
 pub struct StackFit {
     pub fits: Vec<Option<PixelFit>>,
@@ -530,6 +533,8 @@ impl Accumulator {
         let camera = self.geometry.camera.pose.position;
         pixels
             .par_iter()
+            // Pixels in runs: fewer, larger tasks for the pool to hand out.
+            .with_min_len(PIXELS_PER_TASK)
             .map_init(Vec::new, |dirs, &pixel| {
                 let x = self.points[pixel]?;
                 self.light_directions(x, dirs);

@@ -449,7 +449,6 @@ pub struct Minimum {
 pub const LOWER: Params = [-20.0, -20.0, F0_RANGE.0, SIGMA_RANGE.0];
 pub const UPPER: Params = [20.0, 20.0, F0_RANGE.1, SIGMA_RANGE.1];
 
-pub static TRACE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 /// When a Levenberg–Marquardt fit stops: after an accepted step that lowered the cost by
 /// less than `gain` (relative) or moved no parameter by more than `step`, or after
 /// `max_evals` evaluations.
@@ -507,9 +506,7 @@ pub fn minimize<const K: usize>(
             let mut a = [[0.0; K]; K];
             let mut g = [0.0; K];
             for p in 0..K {
-                for q in 0..K {
-                    a[p][q] = e.jtj[p][q];
-                }
+                a[p].copy_from_slice(&e.jtj[p][..K]);
                 a[p][p] += lambda * e.jtj[p][p] + 1e-18;
                 g[p] = -e.jtr[p];
             }
@@ -530,12 +527,6 @@ pub fn minimize<const K: usize>(
             let xn = clamp(xn);
             let en = evaluate::<K>(setup, frame, pixel, &xn);
             evals += 1;
-            if TRACE.load(std::sync::atomic::Ordering::Relaxed) {
-                eprintln!(
-                    "x {x:?} c {:.6e} lambda {lambda:.1e} -> xn {xn:?} c {:.6e} g {:?}",
-                    e.cost, en.cost, e.jtr
-                );
-            }
             if en.cost < e.cost {
                 let gain = e.cost - en.cost;
                 let moved = (0..K).map(|k| (xn[k] - x[k]).abs()).fold(0.0, f64::max);
@@ -569,10 +560,7 @@ fn cholesky_solve<const K: usize>(a: [[f64; K]; K], b: [f64; K]) -> Option<[f64;
     let mut l = [[0.0; K]; K];
     for i in 0..K {
         for j in 0..=i {
-            let mut sum = a[i][j];
-            for k in 0..j {
-                sum -= l[i][k] * l[j][k];
-            }
+            let sum = a[i][j] - (0..j).map(|k| l[i][k] * l[j][k]).sum::<f64>();
             if i == j {
                 if sum <= 0.0 || !sum.is_finite() {
                     return None;
@@ -677,8 +665,8 @@ mod tests {
                     "{model:?} {x:?}: {} vs {cost}",
                     e.cost
                 );
-                for c in 0..3 {
-                    assert!((e.albedo[c] - albedo[c]).abs() < 1e-9);
+                for (fast, slow) in e.albedo.iter().zip(albedo) {
+                    assert!((fast - slow).abs() < 1e-9);
                 }
             }
         }

@@ -99,16 +99,46 @@ impl CameraModel {
 /// Per-pixel surface points: each pixel centre's ray intersected with the surface plane.
 /// Pixels whose ray misses the plane get `None`.
 pub fn surface_points(camera: &CameraModel, surface: &Plane) -> Option<Vec<Option<DVec3>>> {
-    let basis = camera.basis()?;
-    let origin = camera.pose.position;
-    let mut points = Vec::with_capacity(camera.pixel_count());
-    for j in 0..camera.height {
-        for i in 0..camera.width {
-            let dir = camera.ray_direction(&basis, i as f64 + 0.5, j as f64 + 0.5);
-            points.push(surface.intersect(origin, dir));
-        }
+    let rays = SurfacePoints::new(camera, surface)?;
+    Some((0..rays.len()).map(|pixel| rays.get(pixel)).collect())
+}
+
+/// Each pixel's point on the surface plane, computed when asked (a stored frame of them
+/// would cost 32 bytes a pixel).
+#[derive(Clone, Copy, Debug)]
+pub struct SurfacePoints {
+    camera: CameraModel,
+    basis: CameraBasis,
+    surface: Plane,
+}
+
+impl SurfacePoints {
+    /// None when the camera pose is degenerate.
+    pub fn new(camera: &CameraModel, surface: &Plane) -> Option<SurfacePoints> {
+        Some(SurfacePoints {
+            camera: *camera,
+            basis: camera.basis()?,
+            surface: *surface,
+        })
     }
-    Some(points)
+
+    pub fn len(&self) -> usize {
+        self.camera.pixel_count()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Where pixel `pixel`'s centre ray meets the plane (None if it misses).
+    pub fn get(&self, pixel: usize) -> Option<DVec3> {
+        let w = self.camera.width as usize;
+        let (i, j) = (pixel % w, pixel / w);
+        let dir = self
+            .camera
+            .ray_direction(&self.basis, i as f64 + 0.5, j as f64 + 0.5);
+        self.surface.intersect(self.camera.pose.position, dir)
+    }
 }
 
 /// Whether unit light directions span 3-D well enough for a least-squares normal: the

@@ -319,24 +319,19 @@ pub fn apply(
     options: &FitOptions,
 ) {
     let frame = acc.surface_frame();
-    let refits = acc.map_pixels(|pixel, obs| {
-        let previous = fit.fits[pixel].as_ref()?;
-        region[pixel].then(|| {
-            refit_normal(
+    // In place: a second frame of fits would be a third of the stack's size again.
+    acc.update_pixels(&mut fit.fits, |pixel, obs, slot| {
+        if let Some(previous) = slot.as_mut().filter(|_| region[pixel]) {
+            *previous = refit_normal(
                 obs,
                 &frame,
                 options,
                 previous,
                 correction.f0,
                 correction.sigma,
-            )
-        })
-    });
-    for (slot, refit) in fit.fits.iter_mut().zip(refits) {
-        if let Some(refit) = refit {
-            *slot = Some(refit);
+            );
         }
-    }
+    });
 }
 
 /// How the varnished region was found.

@@ -536,7 +536,7 @@ impl Accumulator {
             // Pixels in runs: fewer, larger tasks for the pool to hand out.
             .with_min_len(PIXELS_PER_TASK)
             .map_init(Vec::new, |dirs, &pixel| {
-                let x = self.points[pixel]?;
+                let x = self.points.get(pixel)?;
                 self.light_directions(x, dirs);
                 let obs = Observation {
                     responses: &self.responses[pixel * n * 3..(pixel + 1) * n * 3],
@@ -546,6 +546,33 @@ impl Accumulator {
                 f(pixel, &obs)
             })
             .collect()
+    }
+
+    /// Run `f` on every pixel's observation and its slot of `values` (one per pixel), in
+    /// parallel and in place; pixels whose ray misses the surface are skipped.
+    pub fn update_pixels<T: Send>(
+        &self,
+        values: &mut [T],
+        f: impl Fn(usize, &Observation<'_>, &mut T) + Sync + Send,
+    ) {
+        let n = self.geometry.lights.len();
+        let camera = self.geometry.camera.pose.position;
+        values
+            .par_iter_mut()
+            .enumerate()
+            .with_min_len(PIXELS_PER_TASK)
+            .for_each_init(Vec::new, |dirs, (pixel, value)| {
+                let Some(x) = self.points.get(pixel) else {
+                    return;
+                };
+                self.light_directions(x, dirs);
+                let obs = Observation {
+                    responses: &self.responses[pixel * n * 3..(pixel + 1) * n * 3],
+                    lights: dirs,
+                    view: (camera - x).normalize(),
+                };
+                f(pixel, &obs, value)
+            });
     }
 
     pub fn surface_frame(&self) -> SurfaceFrame {

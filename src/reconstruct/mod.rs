@@ -19,7 +19,7 @@ pub mod relight;
 use glam::DVec3;
 use rayon::prelude::*;
 
-use crate::geometry::{CameraModel, Plane, surface_points};
+use crate::geometry::{CameraModel, Plane, SurfacePoints};
 use crate::image::Image;
 use crate::store::manifest::{LightSpec, StackManifest};
 
@@ -91,7 +91,7 @@ pub enum Irradiance {
 pub struct Accumulator {
     geometry: StackGeometry,
     /// Each pixel's point on the surface plane (None where its ray misses the plane).
-    points: Vec<Option<DVec3>>,
+    points: SurfacePoints,
     responses: Vec<f32>,
     received: Vec<bool>,
     irradiance: Irradiance,
@@ -99,7 +99,7 @@ pub struct Accumulator {
 
 impl Accumulator {
     pub fn new(geometry: StackGeometry) -> Result<Accumulator, ReconstructError> {
-        let points = surface_points(&geometry.camera, &geometry.surface)
+        let points = SurfacePoints::new(&geometry.camera, &geometry.surface)
             .ok_or(ReconstructError::BadCamera)?;
         let n = geometry.lights.len();
         Ok(Accumulator {
@@ -170,7 +170,7 @@ impl Accumulator {
             .enumerate()
             .for_each(|(pixel, out)| {
                 let out = &mut out[index * 3..index * 3 + 3];
-                let Some(x) = points[pixel] else {
+                let Some(x) = points.get(pixel) else {
                     out.fill(0.0);
                     return;
                 };

@@ -106,7 +106,7 @@ pub fn photometric_stereo(acc: &Accumulator) -> Result<Maps, ReconstructError> {
     let fits: Vec<Option<PixelFit>> = (0..pixels)
         .into_par_iter()
         .map_init(Vec::new, |dirs, pixel| {
-            let x = acc.points[pixel]?;
+            let x = acc.points.get(pixel)?;
             acc.light_directions(x, dirs);
             fit_pixel(
                 &acc.responses[pixel * lights * 3..(pixel + 1) * lights * 3],

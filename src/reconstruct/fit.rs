@@ -241,14 +241,17 @@ pub fn start_normal(obs: &Observation<'_>, start: Start) -> Option<DVec3> {
     match start {
         Start::Paper => ps::fit_pixel(obs.responses, obs.lights).map(|f| f.normal),
         Start::DropBrightest(k) => {
-            let n = obs.lights.len();
+            // On stack arrays: this runs once per pixel.
+            let n = obs.lights.len().min(MAX_LIGHTS);
             let channel = brightest_channel(obs.responses, n);
-            let values: Vec<f64> = (0..n)
-                .map(|l| obs.responses[l * 3 + channel] as f64)
-                .collect();
-            let mut order: Vec<usize> = (0..n).collect();
-            order.sort_by(|a, b| values[*b].total_cmp(&values[*a]));
-            let kept: Vec<usize> = order[k.min(n.saturating_sub(3))..].to_vec();
+            let mut values = [0.0; MAX_LIGHTS];
+            let mut order = [0usize; MAX_LIGHTS];
+            for l in 0..n {
+                values[l] = obs.responses[l * 3 + channel] as f64;
+                order[l] = l;
+            }
+            order[..n].sort_unstable_by(|a, b| values[*b].total_cmp(&values[*a]));
+            let kept = &order[k.min(n.saturating_sub(3))..n];
             let mean = kept.iter().map(|l| values[*l]).sum::<f64>() / kept.len() as f64;
             let std = (kept
                 .iter()
@@ -256,14 +259,17 @@ pub fn start_normal(obs: &Observation<'_>, start: Start) -> Option<DVec3> {
                 .sum::<f64>()
                 / kept.len() as f64)
                 .sqrt();
-            let inliers: Vec<usize> = kept
-                .iter()
-                .copied()
-                .filter(|l| (values[*l] - mean).abs() <= 2.0 * std)
-                .collect();
-            ps::solve(&values, obs.lights, &inliers)
-                .or_else(|| ps::solve(&values, obs.lights, &kept))
-                .map(|(_, normal)| normal)
+            let mut inliers = [0usize; MAX_LIGHTS];
+            let mut count = 0;
+            for &l in kept {
+                if (values[l] - mean).abs() <= 2.0 * std {
+                    inliers[count] = l;
+                    count += 1;
+                }
+            }
+            let values = &values[..n];
+            ps::solve(values, obs.lights, &inliers[..count])
+                .or_else(|| ps::solve(values, obs.lights, kept))
         }
     }
 }

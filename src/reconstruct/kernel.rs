@@ -157,6 +157,10 @@ fn smith(c: f64, _m: f64, inv_m: f64) -> (f64, f64, f64) {
     )
 }
 
+/// Beyond exp(-200) (1e-87) a lobe is taken as zero: its squares in the normal equations
+/// would be subnormal numbers, which cost the CPU a hundred times a normal operation.
+const LOBE_CUTOFF: f64 = 200.0;
+
 /// What a model needs per evaluation, light-independent (reciprocals included: the
 /// per-light work is bound by divisions).
 struct AtParams {
@@ -238,7 +242,11 @@ impl AtParams {
                 (d_l, d_v, d_f0) = (1.0 - f0, 0.0, -cos_l);
                 let alpha = cos_h.acos();
                 let x = alpha * inv_sigma;
-                let lobe = (-x * x).exp() * self.lobe_scale;
+                let lobe = if x * x < LOBE_CUTOFF {
+                    (-x * x).exp() * self.lobe_scale
+                } else {
+                    0.0
+                };
                 s = f0 * lobe;
                 s_f0 = lobe;
                 s_sigma = s * inv_sigma * (2.0 * x * x - 2.0);
@@ -259,15 +267,16 @@ impl AtParams {
                 d_f0 = cos_l
                     * (-(fl_e * self.deta) * (1.0 - fv) * t - (1.0 - fl) * fv_e * self.deta * t
                         + shade * t);
-                if cos_h > 0.0 {
+                let c2 = cos_h * cos_h;
+                let inv_m2 = inv_sigma * inv_sigma;
+                let exponent = (1.0 - c2) * inv_m2;
+                if cos_h > 0.0 && exponent < LOBE_CUTOFF * c2 {
                     let (fh, _, fh_e) = fresnel(view_half, self.eta, self.eta2m1);
                     let (gl, gl_c, gl_m) = smith(cos_l, self.sigma, inv_sigma);
                     let (gv, gv_c, gv_m) = self.gv;
                     let inv_cos_h = 1.0 / cos_h;
                     let inv_c2 = inv_cos_h * inv_cos_h;
-                    let c2 = cos_h * cos_h;
                     let tan2 = (1.0 - c2) * inv_c2;
-                    let inv_m2 = inv_sigma * inv_sigma;
                     // π D / (4 cos_v): the specular response without F and G.
                     let base = (-tan2 * inv_m2).exp()
                         * inv_m2

@@ -39,10 +39,11 @@ pub fn fit_pixel(responses: &[f32], directions: &[DVec3]) -> Option<PixelFit> {
     // Above m + 2s: likely specular; below m - 2s: likely shadowed or grazing.
     let inlier = |v: f64| (v - mean).abs() <= 2.0 * std;
     let chosen: Vec<usize> = (0..n).filter(|l| inlier(values[*l])).collect();
+    let all: Vec<usize> = (0..n).collect();
     solve(&values, directions, &chosen)
-        .or_else(|| solve(&values, directions, &(0..n).collect::<Vec<_>>()))
-        .map(|normal| {
-            let (chosen, normal) = normal;
+        .map(|normal| (chosen, normal))
+        .or_else(|| solve(&values, directions, &all).map(|normal| (all, normal)))
+        .map(|(chosen, normal)| {
             let shading: Vec<f64> = chosen.iter().map(|l| normal.dot(directions[*l])).collect();
             let ss: f64 = shading.iter().map(|s| s * s).sum();
             let albedo = std::array::from_fn(|c| {
@@ -75,7 +76,7 @@ pub(crate) fn solve(
     values: &[f64],
     directions: &[DVec3],
     chosen: &[usize],
-) -> Option<(Vec<usize>, DVec3)> {
+) -> Option<DVec3> {
     if chosen.len() < MIN_LIGHTS {
         return None;
     }
@@ -93,8 +94,7 @@ pub(crate) fn solve(
     let g = a.inverse() * b;
     let normal = g.try_normalize()?;
     // A normal facing away from every light is noise, not a surface.
-    (normal.dot(chosen.iter().map(|l| directions[*l]).sum::<DVec3>()) > 0.0)
-        .then(|| (chosen.to_vec(), normal))
+    (normal.dot(chosen.iter().map(|l| directions[*l]).sum::<DVec3>()) > 0.0).then_some(normal)
 }
 
 /// Photometric stereo over the whole accumulated stack.
@@ -185,7 +185,7 @@ mod tests {
             assert_eq!(fit.lights_used, 11);
             // Without the rule the same data is degrees off.
             let values: Vec<f64> = (0..dirs.len()).map(|l| r[l * 3] as f64).collect();
-            let (_, naive) = solve(&values, &dirs, &all).unwrap();
+            let naive = solve(&values, &dirs, &all).unwrap();
             assert!(naive.angle_between(normal).to_degrees() > 1.0);
         }
     }

@@ -1,7 +1,8 @@
 //! The paintings paper's frame size: a seeded simulated 1121 x 1130, 16-light stack
 //! (captured once through the simulated rig, 1 % noise, flat fields). Reports pixels per
 //! second for the photometric-stereo start over the whole frame, and for the full
-//! per-pixel fit (paper and microfacet models) on an evenly spread sample of pixels.
+//! per-pixel fit (paper and microfacet models; the default fast path and the scalar
+//! Nelder–Mead reference) on an evenly spread sample of pixels.
 //! Run with `cargo bench --bench fit`; threads = the machine's cores.
 
 use std::sync::OnceLock;
@@ -14,8 +15,8 @@ use reflectd::worker::{Method, Recipe};
 
 const WIDTH: u32 = 1121;
 const HEIGHT: u32 = 1130;
-/// Every 12th pixel each way: about 8,800 pixels per fit sample.
-const FIT_STRIDE: usize = 12;
+/// Every 6th pixel each way: about 35,000 pixels per fit sample.
+const FIT_STRIDE: usize = 6;
 
 fn main() {
     eprintln!("threads: {}", rayon::current_num_threads());
@@ -58,15 +59,16 @@ fn photometric_stereo_start(bencher: divan::Bencher) {
         .bench(|| ps::photometric_stereo(acc).unwrap());
 }
 
+/// The default fit: Levenberg–Marquardt with the analytic Jacobian (simplex fallback).
 #[divan::bench(args = [Model::Paper, Model::Microfacet], sample_count = 3, sample_size = 1)]
 fn full_fit(bencher: divan::Bencher, model: Model) {
-    fit_with(bencher, model, Solver::NelderMead);
+    fit_with(bencher, model, Solver::LevenbergMarquardt);
 }
 
-/// The fast path in progress (opt-in), against the simplex above.
-#[divan::bench(sample_count = 3, sample_size = 1)]
-fn full_fit_levenberg_marquardt(bencher: divan::Bencher) {
-    fit_with(bencher, Model::Microfacet, Solver::LevenbergMarquardt);
+/// The plain scalar reference: the paper's Nelder–Mead on the same pixels.
+#[divan::bench(args = [Model::Paper, Model::Microfacet], sample_count = 3, sample_size = 1)]
+fn full_fit_reference_simplex(bencher: divan::Bencher, model: Model) {
+    fit_with(bencher, model, Solver::NelderMead);
 }
 
 fn fit_with(bencher: divan::Bencher, model: Model, solver: Solver) {

@@ -10,6 +10,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::capture::CaptureEvent;
 use crate::profile::Profile;
+use crate::reconstruct::fit::Solver;
 use crate::worker::{GlossyRegion, Method, ModelChoice, Recipe, Report};
 
 #[derive(Parser, Debug)]
@@ -40,6 +41,10 @@ pub struct RecipeArgs {
     /// Skip the uniform-specular correction.
     #[arg(long)]
     no_correction: bool,
+    /// Fit with the paper's Nelder–Mead simplex, the plain scalar reference (about 8x
+    /// slower), instead of Levenberg–Marquardt with the analytic Jacobian.
+    #[arg(long)]
+    reference_simplex: bool,
 }
 
 impl RecipeArgs {
@@ -51,6 +56,11 @@ impl RecipeArgs {
                 (Some(path), _) => GlossyRegion::Mask(path.clone()),
                 (None, true) => GlossyRegion::None,
                 (None, false) => GlossyRegion::Detect,
+            },
+            solver: if self.reference_simplex {
+                Solver::NelderMead
+            } else {
+                Solver::LevenbergMarquardt
             },
         }
     }

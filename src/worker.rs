@@ -13,7 +13,7 @@ use tokio::sync::mpsc;
 use crate::capture::FrameReady;
 use crate::image::Image;
 use crate::reconstruct::evaluate::{self, Truth, TruthComparison};
-use crate::reconstruct::fit::{self, FitOptions};
+use crate::reconstruct::fit::{self, FitOptions, Solver};
 use crate::reconstruct::loo::{self, LeaveOneOut};
 use crate::reconstruct::model::Model;
 use crate::reconstruct::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry, ps};
@@ -73,6 +73,8 @@ pub struct Recipe {
     pub model: ModelChoice,
     /// Where the §5.3 correction applies.
     pub glossy: GlossyRegion,
+    /// The optimiser of the per-pixel fit.
+    pub solver: Solver,
 }
 
 impl Default for Recipe {
@@ -81,6 +83,7 @@ impl Default for Recipe {
             method: Method::Fit,
             model: ModelChoice::Auto,
             glossy: GlossyRegion::Detect,
+            solver: Solver::LevenbergMarquardt,
         }
     }
 }
@@ -99,11 +102,13 @@ pub enum GlossyRegion {
 /// Fit options for a stack, with the model chosen as asked (and how, for `auto`).
 fn fit_options(
     acc: &Accumulator,
-    choice: ModelChoice,
+    recipe: &Recipe,
 ) -> Result<(FitOptions, Option<fit::ModelSelection>), PipelineError> {
+    let choice = recipe.model;
     let mut options = FitOptions {
         // Albedo on a relative scale can exceed 1 without being wrong.
         albedo_penalty: acc.irradiance() == Irradiance::Absolute,
+        solver: recipe.solver,
         ..FitOptions::default()
     };
     let mut selection = None;
@@ -135,7 +140,7 @@ pub fn evaluate_dir(
     let pool = pool()?;
     pool.install(|| {
         let (stack, acc, _) = load_stack(dir)?;
-        let (options, _) = fit_options(&acc, recipe.model)?;
+        let (options, _) = fit_options(&acc, recipe)?;
         let region = glossy_region(&stack, &acc, &recipe.glossy)?;
         let cam = &acc.geometry().camera;
         let pixels = loo::sample(cam.width, cam.height, stride);
@@ -184,7 +189,8 @@ fn glossy_region(
 }
 
 const PS_DETAIL: &str = "near-light photometric stereo, inverse-square compensated, responses outside m±2s dropped (paintings paper §4.3)";
-const FIT_DETAIL: &str = "per-pixel Nelder–Mead over normal, F0 and sigma with closed-form albedo and the Eq. 16 penalty (paintings paper §4.2), photometric-stereo start with the 3 brightest responses dropped, cast shadows rejected and refitted";
+const FIT_DETAIL_LM: &str = "per-pixel fit over normal, F0 and sigma with closed-form albedo and the Eq. 16 penalty (paintings paper §4.2) by Levenberg–Marquardt with the analytic Jacobian (the simplex finishes where it stalls, hits a bound or fits poorly), photometric-stereo start with the 3 brightest responses dropped, cast shadows rejected and refitted";
+const FIT_DETAIL_NM: &str = "per-pixel Nelder–Mead over normal, F0 and sigma with closed-form albedo and the Eq. 16 penalty (paintings paper §4.2), photometric-stereo start with the 3 brightest responses dropped, cast shadows rejected and refitted";
 
 /// What the per-pixel fit did, for the report.
 #[derive(Clone, Debug, Serialize)]
@@ -382,7 +388,7 @@ fn finish(
     let (mut maps, method_detail, fit) = match recipe.method {
         Method::Ps => (ps::photometric_stereo(acc)?, PS_DETAIL, None),
         Method::Fit => {
-            let (options, selection) = fit_options(acc, recipe.model)?;
+            let (options, selection) = fit_options(acc, recipe)?;
             timings.model_selection_s = t.elapsed().as_secs_f64();
             model_selection = selection;
             model = Some(options.model);
@@ -410,7 +416,11 @@ fn finish(
             }
             glossy = region;
             timings.correction_s = t.elapsed().as_secs_f64();
-            (stack_fit.maps(acc), FIT_DETAIL, Some(summary))
+            let detail = match options.solver {
+                Solver::LevenbergMarquardt => FIT_DETAIL_LM,
+                Solver::NelderMead => FIT_DETAIL_NM,
+            };
+            (stack_fit.maps(acc), detail, Some(summary))
         }
     };
     if recipe.method == Method::Ps {

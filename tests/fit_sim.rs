@@ -58,6 +58,7 @@ fn the_microfacet_fit_with_correction_meets_the_accuracy_goals() {
         method: Method::Fit,
         model: ModelChoice::Auto,
         glossy: GlossyRegion::Mask("truth/glossy.png".into()),
+        ..Recipe::default()
     };
     let report = reflectd::worker::reconstruct_dir(dir.path(), &recipe).unwrap();
     assert_eq!(
@@ -107,6 +108,73 @@ fn the_microfacet_fit_with_correction_meets_the_accuracy_goals() {
     }
 }
 
+/// The default fast path (Levenberg–Marquardt with the analytic Jacobian) against the
+/// plain scalar reference (the paper's Nelder–Mead) on the same seeded stack: maps as
+/// accurate, the same corrected F̄0 and σ̄, and per pixel no worse a minimum.
+#[test]
+fn the_fast_path_matches_the_scalar_reference() {
+    let run = |solver: Solver| {
+        let dir = copy_of_session();
+        let recipe = Recipe {
+            model: ModelChoice::Microfacet,
+            glossy: GlossyRegion::Mask("truth/glossy.png".into()),
+            solver,
+            ..Recipe::default()
+        };
+        reflectd::worker::reconstruct_dir(dir.path(), &recipe).unwrap()
+    };
+    let (fast, reference) = (run(Solver::LevenbergMarquardt), run(Solver::NelderMead));
+    let (f, r) = (
+        fast.ground_truth.unwrap().all.normal,
+        reference.ground_truth.unwrap().all.normal,
+    );
+    eprintln!(
+        "normal error: fast mean {:.3} deg, above 5 deg {:.5}; reference mean {:.3} deg, above 5 deg {:.5}",
+        f.mean_deg, f.fraction_above_5deg, r.mean_deg, r.fraction_above_5deg
+    );
+    assert!(f.mean_deg <= r.mean_deg + 0.01, "{f:?} vs {r:?}");
+    assert!(f.fraction_above_5deg <= r.fraction_above_5deg + 2e-4);
+    let (fc, rc) = (fast.correction.unwrap(), reference.correction.unwrap());
+    eprintln!(
+        "uniform lobe: fast F0 {:.5} sigma {:.5}; reference F0 {:.5} sigma {:.5}",
+        fc.f0, fc.sigma, rc.f0, rc.sigma
+    );
+    assert!((fc.f0 / rc.f0 - 1.0).abs() < 0.01 && (fc.sigma / rc.sigma - 1.0).abs() < 0.01);
+
+    // Pixel by pixel: the fast path's minimum is rarely above the simplex's.
+    let (_, acc, _) = reflectd::worker::load_stack(&session().join("s")).unwrap();
+    let frame = acc.surface_frame();
+    let options = |solver| FitOptions {
+        model: Model::Microfacet,
+        solver,
+        ..FitOptions::default()
+    };
+    let (lm, nm) = (
+        options(Solver::LevenbergMarquardt),
+        options(Solver::NelderMead),
+    );
+    let outcomes: Vec<(bool, bool)> = acc
+        .map_pixels(|_, obs| {
+            let f = fit::fit_pixel(obs, &frame, &lm)?;
+            let r = fit::fit_pixel(obs, &frame, &nm)?;
+            Some((f.cost > r.cost * 1.05 + 1e-7, r.cost > f.cost * 1.05 + 1e-7))
+        })
+        .into_iter()
+        .flatten()
+        .collect();
+    let worse = outcomes.iter().filter(|o| o.0).count();
+    let better = outcomes.iter().filter(|o| o.1).count();
+    eprintln!(
+        "fast path above the simplex's minimum at {worse} px, below it at {better} px (of {})",
+        outcomes.len()
+    );
+    assert!(
+        worse * 100 < outcomes.len(),
+        "{worse} of {}",
+        outcomes.len()
+    );
+}
+
 #[test]
 fn the_paper_model_is_reported_beside_it() {
     let dir = copy_of_session();
@@ -114,6 +182,7 @@ fn the_paper_model_is_reported_beside_it() {
         method: Method::Fit,
         model: ModelChoice::Paper,
         glossy: GlossyRegion::Mask("truth/glossy.png".into()),
+        ..Recipe::default()
     };
     let report = reflectd::worker::reconstruct_dir(dir.path(), &recipe).unwrap();
     let all = report.ground_truth.unwrap().all.normal;
@@ -227,6 +296,7 @@ fn leave_one_out_predicts_each_light_and_the_specular_stays_put() {
         method: Method::Fit,
         model: ModelChoice::Microfacet,
         glossy: GlossyRegion::Mask("truth/glossy.png".into()),
+        ..Recipe::default()
     };
     let (model, loo) = reflectd::worker::evaluate_dir(dir.path(), &recipe, 2).unwrap();
     assert_eq!(model, Model::Microfacet);

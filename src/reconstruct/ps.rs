@@ -72,11 +72,7 @@ pub fn fit_pixel(responses: &[f32], directions: &[DVec3]) -> Option<PixelFit> {
 }
 
 /// Least-squares g = argmin sum (l.g - v)^2 over the chosen lights; normal = g/|g|.
-pub(crate) fn solve(
-    values: &[f64],
-    directions: &[DVec3],
-    chosen: &[usize],
-) -> Option<DVec3> {
+pub(crate) fn solve(values: &[f64], directions: &[DVec3], chosen: &[usize]) -> Option<DVec3> {
     if chosen.len() < MIN_LIGHTS {
         return None;
     }

@@ -141,7 +141,14 @@ pub fn evaluate_dir(
     pool.install(|| {
         let (stack, acc, _) = load_stack(dir)?;
         let (options, _) = fit_options(&acc, recipe)?;
-        let region = glossy_region(&stack, &acc, &recipe.glossy)?;
+        let region = match &recipe.glossy {
+            // The region `reconstruct` would correct: found from a fit with every light.
+            GlossyRegion::Detect => {
+                let stack_fit = fit::fit_stack(&acc, &options)?;
+                correct::detect_glossy(&acc, &stack_fit, &options).map(|(region, _)| region)
+            }
+            given => glossy_region(&stack, &acc, given)?,
+        };
         let cam = &acc.geometry().camera;
         let pixels = loo::sample(cam.width, cam.height, stride);
         let result = loo::leave_one_out(&acc, &options, region.as_deref(), &pixels)?;

@@ -369,13 +369,16 @@ pub fn detect_glossy(
 ) -> Option<(Vec<bool>, Detection)> {
     let cam = &acc.geometry().camera;
     let (w, h) = (cam.width as usize, cam.height as usize);
-    let everywhere = vec![true; w * h];
     let seeds: Vec<bool> = {
+        // Only narrow free lobes can seed: look for highlights among those alone.
+        let narrow: Vec<bool> = fit
+            .fits
+            .iter()
+            .map(|f| f.is_some_and(|f| f.sigma < SEED_MAX_SIGMA))
+            .collect();
         let mut seeds = vec![false; w * h];
-        for (peak, share, pixel) in highlights(acc, fit, &everywhere) {
-            let f = fit.fits[pixel].as_ref();
-            if share >= HIGHLIGHT_SHARE && peak > 0.0 && f.is_some_and(|f| f.sigma < SEED_MAX_SIGMA)
-            {
+        for (peak, share, pixel) in highlights(acc, fit, &narrow) {
+            if share >= HIGHLIGHT_SHARE && peak > 0.0 {
                 seeds[pixel] = true;
             }
         }
@@ -387,28 +390,40 @@ pub fn detect_glossy(
     }
     let lobe = joint(acc, fit, &seeds, options, None)?;
     let frame = acc.surface_frame();
-    let compatible: Vec<bool> = acc
-        .map_pixels(|pixel, obs| {
-            let free = fit.fits[pixel].as_ref()?;
-            let floor = COST_FLOOR * 3.0 * free.lights_used() as f64;
-            let threshold = COST_RATIO * free.cost + floor;
-            // Where the varnish lobe already explains the data at the free normal, the
-            // refit could only lower the cost: no need for it.
-            let problem = Problem {
-                model: fit.model,
-                obs,
-                mask: free.mask,
-                albedo_penalty: options.albedo_penalty,
-            };
-            if problem.cost(free.normal, lobe.f0, lobe.sigma).0 <= threshold {
-                return Some(true);
-            }
-            let held = refit_normal(obs, &frame, options, free, lobe.f0, lobe.sigma);
-            Some(held.cost <= threshold)
-        })
-        .into_iter()
-        .map(|c| c.unwrap_or(false))
+    // Tested on one pixel of each 2 x 2 block and given to the block: the majority filter
+    // that follows votes over windows of thousands of pixels, so a quarter of the
+    // refits decide the same region.
+    let tested: Vec<usize> = (0..h)
+        .step_by(2)
+        .flat_map(|j| (0..w).step_by(2).map(move |i| j * w + i))
         .collect();
+    let verdicts = acc.map_some_pixels(&tested, |pixel, obs| {
+        let free = fit.fits[pixel].as_ref()?;
+        let floor = COST_FLOOR * 3.0 * free.lights_used() as f64;
+        let threshold = COST_RATIO * free.cost + floor;
+        // Where the varnish lobe already explains the data at the free normal, the
+        // refit could only lower the cost: no need for it.
+        let problem = Problem {
+            model: fit.model,
+            obs,
+            mask: free.mask,
+            albedo_penalty: options.albedo_penalty,
+        };
+        if problem.cost(free.normal, lobe.f0, lobe.sigma).0 <= threshold {
+            return Some(true);
+        }
+        let held = refit_normal(obs, &frame, options, free, lobe.f0, lobe.sigma);
+        Some(held.cost <= threshold)
+    });
+    let mut compatible = vec![false; w * h];
+    for (&pixel, verdict) in tested.iter().zip(verdicts) {
+        let (i, j) = (pixel % w, pixel / w);
+        for jj in j..(j + 2).min(h) {
+            for ii in i..(i + 2).min(w) {
+                compatible[jj * w + ii] = verdict.unwrap_or(false);
+            }
+        }
+    }
     let cleaned = majority(
         &compatible,
         w,

@@ -1,5 +1,6 @@
-//! The paintings paper's per-pixel fit (§4.2, Fig. 1): Nelder–Mead over the normal (two
-//! degrees of freedom), F0 and σ; for every candidate the specular response is computed
+//! The paintings paper's per-pixel fit (§4.2, Fig. 1): a search over the normal (two
+//! degrees of freedom), F0 and σ (the paper's Nelder–Mead, or by default
+//! Levenberg–Marquardt on the same cost, see [`Solver`]); for every candidate the specular response is computed
 //! (step 2), subtracted (step 3), the RGB albedo solved in closed form (step 4, Eq. 15),
 //! the diffuse response predicted (step 5), and the cost of Eq. 16 formed (step 6), with
 //! the range penalty that keeps albedo in [0, 1].
@@ -30,15 +31,13 @@ pub const SIGMA_RANGE: (f64, f64) = (0.01, 1.5);
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Solver {
-    /// The paper's downhill simplex (the reference).
+    /// The paper's downhill simplex: the plain scalar reference (through
+    /// [`Problem::cost`]), about 8x slower.
     NelderMead,
-    /// Levenberg–Marquardt on the Eq. 16 residuals, albedo eliminated: the fast path in
-    /// progress, about 2.2x the simplex's speed at the same mean accuracy on the simulated
-    /// painting, falling back to the simplex where it drives σ (or F0) to a bound. Not the
-    /// default yet: on about 0.4 % of pixels it settles in a worse minimum than the
-    /// simplex, and where no light falls in the lobe, F0 and the albedo trade freely
-    /// (the data fixes only (1 - F0) t) and it wanders along that valley further than the
-    /// simplex does (43 % albedo error at a pixel of a relative-irradiance test stack).
+    /// The default: Levenberg–Marquardt with the analytic Jacobian of [`kernel`], the
+    /// albedo eliminated. The simplex finishes a pixel where it stalls, drives σ (or F0)
+    /// to a bound, or stops at a misfit far above the noise. On the seeded simulated
+    /// stacks it is as accurate as the simplex (tested in `tests/fit_sim.rs`).
     LevenbergMarquardt,
 }
 

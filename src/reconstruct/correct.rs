@@ -136,15 +136,16 @@ pub fn joint(
     let stride = candidates.len().div_ceil(JOINT_PIXELS);
     let mut pooled: Vec<usize> = candidates.iter().step_by(stride).copied().collect();
     pooled.sort_unstable();
-    let mut f0s: Vec<f64> = pooled
-        .iter()
-        .filter_map(|p| fit.fits[*p].map(|f| f.f0))
-        .collect();
-    let mut sigmas: Vec<f64> = pooled
-        .iter()
-        .filter_map(|p| fit.fits[*p].map(|f| f.sigma))
-        .collect();
-    let start = start.unwrap_or([quantile(&mut f0s, 0.5), quantile(&mut sigmas, 0.5)]);
+    let start = start.unwrap_or_else(|| {
+        let median = |param: fn(&PixelFit) -> f64| {
+            let mut values: Vec<f64> = pooled
+                .iter()
+                .filter_map(|p| fit.fits[*p].as_ref().map(param))
+                .collect();
+            quantile(&mut values, 0.5)
+        };
+        [median(|f| f.f0), median(|f| f.sigma)]
+    });
     let lobe = pooled_lobe(acc, fit, &pooled, options, start);
     Some(Correction {
         method: "joint",
@@ -182,8 +183,9 @@ fn pooled_lobe(
     // Each pixel is refitted from its free fit's normal and from its robust
     // photometric-stereo start, and the better kept: with a narrow lobe every light's
     // highlight makes a basin in the normal, and the free fit's normal (bent to suit its
-    // own lobe) can sit in the wrong one for the candidate's. Measured on the simulated
-    // varnish: F̄0 16 % high from the free normal alone, within 0.3 % from both.
+    // own lobe) can sit in the wrong one for the candidate's. (Seen while this was
+    // written, on the paper-size simulated varnish: F̄0 16 % high from the free normal
+    // alone, within 0.3 % from both.)
     let starts = acc.map_some_pixels(pooled, |_, obs| start_normal(obs, options.start));
     let pass = |lobe: [f64; 2]| -> Pooled {
         let per_pixel = acc.map_some_pixels(pooled, |pixel, obs| {

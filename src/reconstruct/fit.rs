@@ -150,6 +150,20 @@ impl Problem<'_> {
         }
     }
 
+    /// The fit at these parameters: Eq. 16's cost (no prior) and Eq. 15's albedo.
+    fn fit_at(&self, normal: DVec3, f0: f64, sigma: f64, evals: usize) -> PixelFit {
+        let (cost, albedo) = self.cost(normal, f0, sigma);
+        PixelFit {
+            normal,
+            albedo,
+            f0,
+            sigma,
+            cost,
+            mask: self.mask,
+            evals,
+        }
+    }
+
     /// The cost of Eq. 16 for a normal, F0 and σ, and the albedo of Eq. 15.
     pub fn cost(&self, normal: DVec3, f0: f64, sigma: f64) -> (f64, [f64; 3]) {
         let (model, obs, mask) = (self.model, self.obs, self.mask);
@@ -350,19 +364,21 @@ fn minimise(
 ) -> PixelFit {
     let problem = Problem::new(obs, options, mask);
     let (a, b) = frame.slopes(normal);
-    let objective = |x: &[f64; 4]| {
-        let (f0, wall_f0) = bounded(x[2], F0_RANGE);
-        let (sigma, wall_sigma) = bounded(x[3], SIGMA_RANGE);
-        problem.cost(frame.normal(x[0], x[1]), f0, sigma).0 + wall_f0 + wall_sigma
+    let simplex = |from: [f64; 4]| {
+        nelder_mead::minimize::<4, 5>(
+            |x| {
+                let (f0, wall_f0) = bounded(x[2], F0_RANGE);
+                let (sigma, wall_sigma) = bounded(x[3], SIGMA_RANGE);
+                problem.cost(frame.normal(x[0], x[1]), f0, sigma).0 + wall_f0 + wall_sigma
+            },
+            from,
+            [0.05, 0.05, 0.02, 0.1],
+            options.tolerances,
+        )
     };
     let (x, evals) = match options.solver {
         Solver::NelderMead => {
-            let m = nelder_mead::minimize::<4, 5>(
-                objective,
-                [a, b, f0, sigma],
-                [0.05, 0.05, 0.02, 0.1],
-                options.tolerances,
-            );
+            let m = simplex([a, b, f0, sigma]);
             (m.x, m.evals)
         }
         Solver::LevenbergMarquardt => {
@@ -389,13 +405,7 @@ fn minimise(
             let poor = m.cost > LM_POOR_FIT * pixel.signal();
             if at_bound || poor || !m.converged {
                 // From the start, or from where it stopped if it was still going.
-                let from = if m.converged { [a, b, f0, sigma] } else { m.x };
-                let n = nelder_mead::minimize::<4, 5>(
-                    objective,
-                    from,
-                    [0.05, 0.05, 0.02, 0.1],
-                    options.tolerances,
-                );
+                let n = simplex(if m.converged { [a, b, f0, sigma] } else { m.x });
                 if n.f < m.cost {
                     (n.x, m.evals + n.evals)
                 } else {
@@ -406,21 +416,12 @@ fn minimise(
             }
         }
     };
-    let normal = frame.normal(x[0], x[1]);
-    let (f0, sigma) = (
+    problem.fit_at(
+        frame.normal(x[0], x[1]),
         x[2].clamp(F0_RANGE.0, F0_RANGE.1),
         x[3].clamp(SIGMA_RANGE.0, SIGMA_RANGE.1),
-    );
-    let (cost, albedo) = problem.cost(normal, f0, sigma);
-    PixelFit {
-        normal,
-        albedo,
-        f0,
-        sigma,
-        cost,
-        mask,
         evals,
-    }
+    )
 }
 
 /// A Levenberg–Marquardt fit whose cost exceeds this share of the squared responses is
@@ -496,17 +497,7 @@ pub fn refit_normal(
             }
         }
     };
-    let normal = frame.normal(x[0], x[1]);
-    let (cost, albedo) = problem.cost(normal, f0, sigma);
-    PixelFit {
-        normal,
-        albedo,
-        f0,
-        sigma,
-        cost,
-        mask,
-        evals,
-    }
+    problem.fit_at(frame.normal(x[0], x[1]), f0, sigma, evals)
 }
 
 /// The smallest run of pixels one pool task takes.

@@ -133,9 +133,9 @@ fn fresnel(c: f64, eta: f64, eta2m1: f64) -> (f64, f64, f64) {
 }
 
 /// Smith G1 (Walter et al.'s rational approximation, as [`super::model::smith_g1`]) and
-/// its derivatives in the cosine and in the roughness `m` (1/m given as `inv_m`).
+/// its derivatives in the cosine and in the roughness m (given as 1/m).
 #[inline(always)]
-fn smith(c: f64, _m: f64, inv_m: f64) -> (f64, f64, f64) {
+fn smith(c: f64, inv_m: f64) -> (f64, f64, f64) {
     let s2 = 1.0 - c * c;
     if s2 <= 0.0 {
         return (1.0, 0.0, 0.0);
@@ -169,7 +169,6 @@ struct AtParams {
     /// d cos_v / d(a, b).
     dcos_v: [f64; 2],
     f0: f64,
-    sigma: f64,
     inv_sigma: f64,
     /// 1 / (1 - F0).
     inv_transmit: f64,
@@ -190,14 +189,13 @@ impl AtParams {
         let normal = normal_at(frame, x[0], x[1]);
         let cos_v = normal.n.dot(view);
         let dcos_v = [view.dot(normal.dn[0]), view.dot(normal.dn[1])];
-        let (f0, sigma) = (x[2], x[3]);
-        let inv_sigma = 1.0 / sigma;
+        let f0 = x[2];
+        let inv_sigma = 1.0 / x[3];
         let mut at = AtParams {
             normal,
             cos_v,
             dcos_v,
             f0,
-            sigma,
             inv_sigma,
             inv_transmit: 1.0 / (1.0 - f0),
             lobe_scale: 0.25 * inv_sigma * inv_sigma / cos_v,
@@ -215,7 +213,7 @@ impl AtParams {
             at.eta2m1 = eta * eta - 1.0;
             at.deta = 1.0 / (r * (1.0 - r) * (1.0 - r));
             at.fv = fresnel(cos_v, eta, at.eta2m1);
-            at.gv = smith(cos_v, sigma, inv_sigma);
+            at.gv = smith(cos_v, inv_sigma);
             at.lobe_scale = 0.25 * std::f64::consts::PI / cos_v;
         }
         at
@@ -272,7 +270,7 @@ impl AtParams {
                 let exponent = (1.0 - c2) * inv_m2;
                 if cos_h > 0.0 && exponent < LOBE_CUTOFF * c2 {
                     let (fh, _, fh_e) = fresnel(view_half, self.eta, self.eta2m1);
-                    let (gl, gl_c, gl_m) = smith(cos_l, self.sigma, inv_sigma);
+                    let (gl, gl_c, gl_m) = smith(cos_l, inv_sigma);
                     let (gv, gv_c, gv_m) = self.gv;
                     let inv_cos_h = 1.0 / cos_h;
                     let inv_c2 = inv_cos_h * inv_cos_h;
@@ -749,7 +747,7 @@ mod tests {
             assert!((de - ne).abs() < 1e-6 * ne.abs().max(1.0), "{de} {ne}");
         }
         for (c, m) in [(0.3, 0.2), (0.1, 0.5), (0.5, 0.9)] {
-            let g_at = |c: f64, m: f64| smith(c, m, 1.0 / m);
+            let g_at = |c: f64, m: f64| smith(c, 1.0 / m);
             let (g, dc, dm) = g_at(c, m);
             assert!((g - crate::reconstruct::model::smith_g1(c, m)).abs() < 1e-14);
             let nc = (g_at(c + h, m).0 - g_at(c - h, m).0) / (2.0 * h);

@@ -62,16 +62,35 @@ fn photometric_stereo_start(bencher: divan::Bencher) {
 /// The default fit: Levenberg–Marquardt with the analytic Jacobian (simplex fallback).
 #[divan::bench(args = [Model::Paper, Model::Microfacet], sample_count = 3, sample_size = 1)]
 fn full_fit(bencher: divan::Bencher, model: Model) {
-    fit_with(bencher, model, Solver::LevenbergMarquardt);
+    fit_with(bencher, model, Solver::LevenbergMarquardt, None);
+}
+
+/// The default fit in the worker's own pool, where `reflectd reconstruct` runs it (on this
+/// 2-core machine it has measured about a fifth slower than in rayon's global pool above).
+#[divan::bench(sample_count = 3, sample_size = 1)]
+fn full_fit_in_the_worker_pool(bencher: divan::Bencher) {
+    let pool = reflectd::worker::pool().unwrap();
+    fit_with(
+        bencher,
+        Model::Microfacet,
+        Solver::LevenbergMarquardt,
+        Some(&pool),
+    );
 }
 
 /// The plain scalar reference: the paper's Nelder–Mead on the same pixels.
 #[divan::bench(args = [Model::Paper, Model::Microfacet], sample_count = 3, sample_size = 1)]
 fn full_fit_reference_simplex(bencher: divan::Bencher, model: Model) {
-    fit_with(bencher, model, Solver::NelderMead);
+    fit_with(bencher, model, Solver::NelderMead, None);
 }
 
-fn fit_with(bencher: divan::Bencher, model: Model, solver: Solver) {
+/// Fit the sample in `pool`, or in rayon's global pool.
+fn fit_with(
+    bencher: divan::Bencher,
+    model: Model,
+    solver: Solver,
+    pool: Option<&rayon::ThreadPool>,
+) {
     let acc = stack();
     let pixels = loo::sample(WIDTH, HEIGHT, FIT_STRIDE);
     let options = FitOptions {
@@ -80,7 +99,11 @@ fn fit_with(bencher: divan::Bencher, model: Model, solver: Solver) {
         ..FitOptions::default()
     };
     let frame = acc.surface_frame();
+    let fit = || acc.map_some_pixels(&pixels, |_, obs| fit_pixel(obs, &frame, &options));
     bencher
         .counter(ItemsCount::new(pixels.len()))
-        .bench(|| acc.map_some_pixels(&pixels, |_, obs| fit_pixel(obs, &frame, &options)));
+        .bench(|| match pool {
+            Some(pool) => pool.install(fit),
+            None => fit(),
+        });
 }

@@ -352,7 +352,8 @@ pub fn join(
     })
 }
 
-fn pool() -> Result<rayon::ThreadPool, PipelineError> {
+/// The reconstruction's own rayon pool (capture's HDR merge uses the global one).
+pub fn pool() -> Result<rayon::ThreadPool, PipelineError> {
     rayon::ThreadPoolBuilder::new()
         .thread_name(|i| format!("reconstruct-{i}"))
         .build()

@@ -65,8 +65,8 @@ fn full_fit(bencher: divan::Bencher, model: Model) {
     fit_with(bencher, model, Solver::LevenbergMarquardt, None);
 }
 
-/// The default fit in the worker's own pool, where `reflectd reconstruct` runs it (on this
-/// 2-core machine it has measured about a fifth slower than in rayon's global pool above).
+/// The default fit in the worker's own pool, where `reflectd reconstruct` runs it (it
+/// should match the global pool above: a gap means the pool's tasks are unbalanced).
 #[divan::bench(sample_count = 3, sample_size = 1)]
 fn full_fit_in_the_worker_pool(bencher: divan::Bencher) {
     let pool = reflectd::worker::pool().unwrap();

@@ -500,7 +500,10 @@ pub fn refit_normal(
     problem.fit_at(frame.normal(x[0], x[1]), f0, sigma, evals)
 }
 
-/// The smallest run of pixels one pool task takes.
+/// The run of pixels one pool task takes. Fixed, not left to rayon's adaptive split: a
+/// pixel's cost varies several-fold with its lobe, and the split's few large ranges left
+/// one of two threads idle for a fifth of the fit once the other's range held the glossy
+/// region (measured: 86k px/s against 103k with fixed runs).
 const PIXELS_PER_TASK: usize = 256;
 
 /// Per-pixel fits over a whole stack, and the maps they make.
@@ -529,8 +532,8 @@ impl Accumulator {
         let camera = self.geometry.camera.pose.position;
         pixels
             .par_iter()
-            // Pixels in runs: fewer, larger tasks for the pool to hand out.
             .with_min_len(PIXELS_PER_TASK)
+            .with_max_len(PIXELS_PER_TASK)
             .map_init(Vec::new, |dirs, &pixel| {
                 let x = self.points.get(pixel)?;
                 self.light_directions(x, dirs);
@@ -557,6 +560,7 @@ impl Accumulator {
             .par_iter_mut()
             .enumerate()
             .with_min_len(PIXELS_PER_TASK)
+            .with_max_len(PIXELS_PER_TASK)
             .for_each_init(Vec::new, |dirs, (pixel, value)| {
                 let Some(x) = self.points.get(pixel) else {
                     return;

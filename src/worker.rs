@@ -269,7 +269,9 @@ pub struct Timings {
     pub model_selection_s: f64,
     /// The per-pixel fit (or photometric stereo).
     pub fit_s: f64,
-    /// Finding the glossy region and the §5.3 correction.
+    /// Finding the glossy region (without a mask).
+    pub detection_s: f64,
+    /// The §5.3 correction: the region's F̄0 and σ̄, then its normals refitted.
     pub correction_s: f64,
     pub height_s: f64,
     pub evaluate_s: f64,
@@ -414,6 +416,8 @@ fn finish(
                 }
                 given => glossy_region(stack, acc, given)?,
             };
+            timings.detection_s = t.elapsed().as_secs_f64();
+            let t = Instant::now();
             if let Some(region) = &region {
                 // Detection's provisional lobe is a close start.
                 let start = detection.as_ref().map(|d| [d.f0, d.sigma]);

@@ -94,6 +94,19 @@ impl CameraModel {
     pub fn pixel_count(&self) -> usize {
         self.width as usize * self.height as usize
     }
+
+    /// The same camera seeing only image rows `rows` (a band of the frame): its pixel
+    /// (i, j) is this camera's (i, rows.start + j), on the same ray.
+    pub fn rows(&self, rows: std::ops::Range<u32>) -> CameraModel {
+        CameraModel {
+            height: rows.len() as u32,
+            intrinsics: Intrinsics {
+                cy: self.intrinsics.cy - rows.start as f64,
+                ..self.intrinsics
+            },
+            ..*self
+        }
+    }
 }
 
 /// Per-pixel surface points: each pixel centre's ray intersected with the surface plane.

@@ -12,6 +12,7 @@ use tokio::sync::mpsc;
 
 use crate::capture::FrameReady;
 use crate::image::Image;
+use crate::reconstruct::bands::Bands;
 use crate::reconstruct::evaluate::{self, Truth, TruthComparison};
 use crate::reconstruct::fit::{self, FitOptions, Solver};
 use crate::reconstruct::loo::{self, LeaveOneOut};
@@ -100,14 +101,17 @@ pub enum GlossyRegion {
 }
 
 /// Fit options for a stack, with the model chosen as asked (and how, for `auto`).
-fn fit_options(
-    acc: &Accumulator,
+fn fit_options<B: Bands + ?Sized>(
+    bands: &B,
     recipe: &Recipe,
-) -> Result<(FitOptions, Option<fit::ModelSelection>), PipelineError> {
+) -> Result<(FitOptions, Option<fit::ModelSelection>), PipelineError>
+where
+    PipelineError: From<B::Error>,
+{
     let choice = recipe.model;
     let mut options = FitOptions {
         // Albedo on a relative scale can exceed 1 without being wrong.
-        albedo_penalty: acc.irradiance() == Irradiance::Absolute,
+        albedo_penalty: bands.irradiance() == Irradiance::Absolute,
         solver: recipe.solver,
         ..FitOptions::default()
     };
@@ -117,7 +121,7 @@ fn fit_options(
         ModelChoice::Microfacet => Model::Microfacet,
         ModelChoice::Auto => {
             let s = fit::choose_model(
-                acc,
+                bands,
                 &options,
                 &[Model::Paper, Model::Microfacet],
                 MODEL_SELECTION_PIXELS,
@@ -145,9 +149,11 @@ pub fn evaluate_dir(
             // The region `reconstruct` would correct: found from a fit with every light.
             GlossyRegion::Detect => {
                 let stack_fit = fit::fit_stack(&acc, &options)?;
-                correct::detect_glossy(&acc, &stack_fit, &options).map(|(region, _)| region)
+                let highlights = correct::highlights(&acc, &stack_fit)?;
+                correct::detect_glossy(&acc, &stack_fit, &highlights, &options)?
+                    .map(|(region, _)| region)
             }
-            given => glossy_region(&stack, &acc, given)?,
+            given => glossy_region(&stack, acc.geometry(), given)?,
         };
         let cam = &acc.geometry().camera;
         let pixels = loo::sample(cam.width, cam.height, stride);
@@ -169,7 +175,7 @@ pub fn evaluate_dir(
 /// The region as a per-pixel mask, or None when there is to be no correction.
 fn glossy_region(
     stack: &Stack,
-    acc: &Accumulator,
+    geometry: &StackGeometry,
     region: &GlossyRegion,
 ) -> Result<Option<Vec<bool>>, PipelineError> {
     match region {
@@ -181,7 +187,7 @@ fn glossy_region(
                 stack.dir.join(path)
             };
             let (w, h, grey) = png_io::read_gray(&path)?;
-            let cam = &acc.geometry().camera;
+            let cam = &geometry.camera;
             if (w, h) != (cam.width, cam.height) {
                 return Err(StackError::FrameSize {
                     file: path,
@@ -383,12 +389,15 @@ fn read_frame(stack: &Stack, name: &str, acc: &Accumulator) -> Result<Image, Sta
     Ok(image)
 }
 
-fn finish(
+fn finish<B: Bands + ?Sized>(
     stack: &Stack,
-    acc: &Accumulator,
+    bands: &B,
     recipe: &Recipe,
     mut timings: Timings,
-) -> Result<Report, PipelineError> {
+) -> Result<Report, PipelineError>
+where
+    PipelineError: From<B::Error>,
+{
     let t = Instant::now();
     let mut correction = None;
     let mut model = None;
@@ -396,43 +405,53 @@ fn finish(
     let mut detection = None;
     let mut glossy = None;
     let (mut maps, method_detail, fit) = match recipe.method {
-        Method::Ps => (ps::photometric_stereo(acc)?, PS_DETAIL, None),
+        Method::Ps => (ps::photometric_stereo(bands)?, PS_DETAIL, None),
         Method::Fit => {
-            let (options, selection) = fit_options(acc, recipe)?;
+            let (options, selection) = fit_options(bands, recipe)?;
             timings.model_selection_s = t.elapsed().as_secs_f64();
             model_selection = selection;
             model = Some(options.model);
             let t = Instant::now();
-            let mut stack_fit = fit::fit_stack(acc, &options)?;
+            let mut stack_fit = fit::fit_stack(bands, &options)?;
             timings.fit_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
             let summary = FitSummary::of(&stack_fit);
             let region = match &recipe.glossy {
-                GlossyRegion::Detect => {
-                    correct::detect_glossy(acc, &stack_fit, &options).map(|(region, found)| {
-                        detection = Some(found);
-                        region
-                    })
+                GlossyRegion::None => None,
+                given => {
+                    let highlights = correct::highlights(bands, &stack_fit)?;
+                    let region = match given {
+                        GlossyRegion::Detect => {
+                            correct::detect_glossy(bands, &stack_fit, &highlights, &options)?.map(
+                                |(region, found)| {
+                                    detection = Some(found);
+                                    region
+                                },
+                            )
+                        }
+                        given => glossy_region(stack, bands.geometry(), given)?,
+                    };
+                    region.map(|region| (region, highlights))
                 }
-                given => glossy_region(stack, acc, given)?,
             };
             timings.detection_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
-            if let Some(region) = &region {
+            if let Some((region, highlights)) = &region {
                 // Detection's provisional lobe is a close start.
                 let start = detection.as_ref().map(|d| [d.f0, d.sigma]);
-                correction = correct::joint(acc, &stack_fit, region, &options, start);
+                correction =
+                    correct::joint(bands, &stack_fit, highlights, region, &options, start)?;
                 if let Some(c) = &correction {
-                    correct::apply(acc, &mut stack_fit, region, c, &options);
+                    correct::apply(bands, &mut stack_fit, region, c, &options)?;
                 }
             }
-            glossy = region;
+            glossy = region.map(|(region, _)| region);
             timings.correction_s = t.elapsed().as_secs_f64();
             let detail = match options.solver {
                 Solver::LevenbergMarquardt => FIT_DETAIL_LM,
                 Solver::NelderMead => FIT_DETAIL_NM,
             };
-            (stack_fit.maps(acc), detail, Some(summary))
+            (stack_fit.maps(bands.geometry()), detail, Some(summary))
         }
     };
     if recipe.method == Method::Ps {
@@ -444,7 +463,7 @@ fn finish(
         &maps.valid,
         maps.width as usize,
         maps.height as usize,
-        acc.geometry().pixel_pitch(),
+        bands.geometry().pixel_pitch(),
     ));
     timings.height_s = t.elapsed().as_secs_f64();
 
@@ -454,7 +473,7 @@ fn finish(
 
     let t = Instant::now();
     let results = stack.dir.join(RESULTS_DIR);
-    let mut files = write_maps(&results, &maps, acc.geometry().pixel_pitch())?;
+    let mut files = write_maps(&results, &maps, bands.geometry().pixel_pitch())?;
     if let Some(region) = &glossy {
         // The region the correction used, for the operator to check.
         let mask: Vec<u8> = region.iter().map(|r| if *r { 255 } else { 0 }).collect();
@@ -483,8 +502,8 @@ fn finish(
         glossy_detection: detection,
         width: maps.width,
         height: maps.height,
-        lights: acc.geometry().lights.len(),
-        irradiance: acc.irradiance(),
+        lights: bands.geometry().lights.len(),
+        irradiance: bands.irradiance(),
         valid_pixels: valid,
         mean_lights_used: used as f64 / valid.max(1) as f64,
         threads: rayon::current_num_threads(),

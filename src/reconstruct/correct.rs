@@ -18,7 +18,7 @@
 
 use serde::Serialize;
 
-use super::Accumulator;
+use super::bands::{self, Bands, PixelSet};
 use super::evaluate::quantile;
 use super::fit::{
     F0_RANGE, FitOptions, PixelFit, Problem, SIGMA_RANGE, StackFit, refit_normal, start_normal,
@@ -59,18 +59,41 @@ pub struct PaperBand {
     pub pixels: usize,
 }
 
-/// Each fitted region pixel's (specular peak, its share, pixel).
-fn highlights(acc: &Accumulator, fit: &StackFit, region: &[bool]) -> Vec<(f64, f64, usize)> {
-    acc.map_pixels(|pixel, obs| {
-        let f = fit.fits[pixel].as_ref()?;
-        region[pixel].then(|| {
-            let (peak, share) = f.specular_peak(fit.model, obs);
-            (peak, share, pixel)
+/// A fitted pixel's brightest modelled highlight: its specular response and that
+/// response's share of the modelled response there (see [`PixelFit::specular_peak`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Highlight {
+    pub peak: f32,
+    pub share: f32,
+}
+
+/// Every fitted pixel's highlight (one visit of the stack; detection and the pooled
+/// estimate both rank pixels by it).
+pub fn highlights<B: Bands + ?Sized>(
+    bands: &B,
+    fit: &StackFit,
+) -> Result<Vec<Option<Highlight>>, B::Error> {
+    bands::map_pixels(bands, |pixel, obs| {
+        let f = fit.fits.get(pixel)?.as_ref()?;
+        let (peak, share) = f.specular_peak(fit.model, obs);
+        Some(Highlight {
+            peak: peak as f32,
+            share: share as f32,
         })
     })
-    .into_iter()
-    .flatten()
-    .collect()
+}
+
+/// The (peak, share, pixel) of each pixel of `region` with a highlight.
+fn ranked(highlights: &[Option<Highlight>], region: &[bool]) -> Vec<(f64, f64, usize)> {
+    highlights
+        .iter()
+        .zip(region)
+        .enumerate()
+        .filter_map(|(pixel, (h, inside))| {
+            let h = h.filter(|_| *inside)?;
+            Some((h.peak as f64, h.share as f64, pixel))
+        })
+        .collect()
 }
 
 /// The paper's estimate: mean F0 and σ of the pixels ranked in `band` by specular peak.
@@ -100,17 +123,19 @@ pub fn paper_band(
     })
 }
 
-/// The joint estimate over the region's highlight pixels (see the module doc).
-/// The search starts at `start` where given (a provisional lobe), else at the median free
-/// fit of the pooled pixels.
-pub fn joint(
-    acc: &Accumulator,
+/// The joint estimate over the region's highlight pixels (see the module doc), ranked by
+/// `highlights` (of the free fit). The search starts at `start` where given (a
+/// provisional lobe), else at the median free fit of the pooled pixels. None where the
+/// region has too few pixels for either estimate.
+pub fn joint<B: Bands + ?Sized>(
+    bands: &B,
     fit: &StackFit,
+    highlights: &[Option<Highlight>],
     region: &[bool],
     options: &FitOptions,
     start: Option<[f64; 2]>,
-) -> Option<Correction> {
-    let mut all = highlights(acc, fit, region);
+) -> Result<Option<Correction>, B::Error> {
+    let mut all = ranked(highlights, region);
     let region_pixels = all.len();
     let paper = paper_band(fit, &mut all, PAPER_BAND);
     // `all` is now sorted by peak, brightest first.
@@ -124,14 +149,14 @@ pub fn joint(
     let skip = (TOP_EXCLUDED * highlights.len() as f64).ceil() as usize;
     let candidates = &highlights[skip.min(highlights.len())..];
     if candidates.len() < 20 {
-        return paper.map(|band| Correction {
+        return Ok(paper.map(|band| Correction {
             method: "paper-band",
             region_pixels,
             selected_pixels: band.pixels,
             f0: band.f0,
             sigma: band.sigma,
             paper_band: Some(band),
-        });
+        }));
     }
     let stride = candidates.len().div_ceil(JOINT_PIXELS);
     let mut pooled: Vec<usize> = candidates.iter().step_by(stride).copied().collect();
@@ -146,15 +171,16 @@ pub fn joint(
         };
         [median(|f| f.f0), median(|f| f.sigma)]
     });
-    let lobe = pooled_lobe(acc, fit, &pooled, options, start);
-    Some(Correction {
+    let set = PixelSet::gather(bands, &pooled)?;
+    let lobe = pooled_lobe(&set, &bands.surface_frame(), fit, options, start);
+    Ok(Some(Correction {
         method: "joint",
         region_pixels,
         selected_pixels: pooled.len(),
         f0: lobe[0],
         sigma: lobe[1],
         paper_band: paper,
-    })
+    }))
 }
 
 /// The (F̄0, σ̄) that minimise the summed Eq. 16 cost of the `pooled` pixels, each
@@ -164,13 +190,13 @@ pub fn joint(
 /// Gauss–Newton curvature with the normal eliminated (the Schur complement of its 4 x 4
 /// normal equations), summed over the pool.
 fn pooled_lobe(
-    acc: &Accumulator,
+    pooled: &PixelSet,
+    frame: &super::fit::SurfaceFrame,
     fit: &StackFit,
-    pooled: &[usize],
     options: &FitOptions,
     start: [f64; 2],
 ) -> [f64; 2] {
-    let frame = acc.surface_frame();
+    let frame = *frame;
     let options = &FitOptions {
         lm_stop: kernel::Stop::TIGHT,
         ..*options
@@ -186,12 +212,12 @@ fn pooled_lobe(
     // own lobe) can sit in the wrong one for the candidate's. (Seen while this was
     // written, on the paper-size simulated varnish: F̄0 16 % high from the free normal
     // alone, within 0.3 % from both.)
-    let starts = acc.map_some_pixels(pooled, |_, obs| start_normal(obs, options.start));
+    let starts = pooled.map(|_, obs| start_normal(obs, options.start));
     let pass = |lobe: [f64; 2]| -> Pooled {
-        let per_pixel = acc.map_some_pixels(pooled, |pixel, obs| {
+        let per_pixel = pooled.map(|pixel, obs| {
             let previous = fit.fits[pixel].as_ref()?;
             let mut best = refit_normal(obs, &frame, options, previous, lobe[0], lobe[1]);
-            let other = pooled.binary_search(&pixel).ok().and_then(|k| starts[k]);
+            let other = pooled.pixels().binary_search(&pixel).ok().and_then(|k| starts[k]);
             if let Some(normal) = other {
                 let from = PixelFit {
                     normal,
@@ -313,16 +339,16 @@ impl Pooled {
 }
 
 /// Refit every pixel of `region` with the uniform F0 and σ fixed.
-pub fn apply(
-    acc: &Accumulator,
+pub fn apply<B: Bands + ?Sized>(
+    bands: &B,
     fit: &mut StackFit,
     region: &[bool],
     correction: &Correction,
     options: &FitOptions,
-) {
-    let frame = acc.surface_frame();
+) -> Result<(), B::Error> {
+    let frame = bands.surface_frame();
     // In place: a second frame of fits would be a third of the stack's size again.
-    acc.update_pixels(&mut fit.fits, |pixel, obs, slot| {
+    bands::update_pixels(bands, &mut fit.fits, |pixel, obs, slot| {
         if let Some(previous) = slot.as_mut().filter(|_| region[pixel]) {
             *previous = refit_normal(
                 obs,
@@ -333,7 +359,7 @@ pub fn apply(
                 correction.sigma,
             );
         }
-    });
+    })
 }
 
 /// How the varnished region was found.
@@ -364,34 +390,32 @@ const MAJORITY_WINDOW: f64 = 0.05;
 /// fit their common lobe, then take every pixel whose data that lobe explains about as
 /// well as its own free fit does (a matte pixel's broad lobe cannot be replaced by the
 /// varnish's narrow one), cleaned by a majority filter.
-pub fn detect_glossy(
-    acc: &Accumulator,
+pub fn detect_glossy<B: Bands + ?Sized>(
+    bands: &B,
     fit: &StackFit,
+    highlights: &[Option<Highlight>],
     options: &FitOptions,
-) -> Option<(Vec<bool>, Detection)> {
-    let cam = &acc.geometry().camera;
+) -> Result<Option<(Vec<bool>, Detection)>, B::Error> {
+    let cam = &bands.geometry().camera;
     let (w, h) = (cam.width as usize, cam.height as usize);
-    let seeds: Vec<bool> = {
-        // Only narrow free lobes can seed: look for highlights among those alone.
-        let narrow: Vec<bool> = fit
-            .fits
-            .iter()
-            .map(|f| f.is_some_and(|f| f.sigma < SEED_MAX_SIGMA))
-            .collect();
-        let mut seeds = vec![false; w * h];
-        for (peak, share, pixel) in highlights(acc, fit, &narrow) {
-            if share >= HIGHLIGHT_SHARE && peak > 0.0 {
-                seeds[pixel] = true;
-            }
-        }
-        seeds
-    };
+    // Only narrow free lobes can seed.
+    let seeds: Vec<bool> = fit
+        .fits
+        .iter()
+        .zip(highlights)
+        .map(|(f, h)| {
+            f.is_some_and(|f| f.sigma < SEED_MAX_SIGMA)
+                && h.is_some_and(|h| h.share as f64 >= HIGHLIGHT_SHARE && h.peak > 0.0)
+        })
+        .collect();
     let seed_pixels = seeds.iter().filter(|s| **s).count();
     if seed_pixels < MIN_SEEDS {
-        return None;
+        return Ok(None);
     }
-    let lobe = joint(acc, fit, &seeds, options, None)?;
-    let frame = acc.surface_frame();
+    let Some(lobe) = joint(bands, fit, highlights, &seeds, options, None)? else {
+        return Ok(None);
+    };
+    let frame = bands.surface_frame();
     // Tested on one pixel of each 2 x 2 block and given to the block: the majority filter
     // that follows votes over windows of thousands of pixels, so a quarter of the
     // refits decide the same region.
@@ -399,7 +423,7 @@ pub fn detect_glossy(
         .step_by(2)
         .flat_map(|j| (0..w).step_by(2).map(move |i| j * w + i))
         .collect();
-    let verdicts = acc.map_some_pixels(&tested, |pixel, obs| {
+    let verdicts = bands::map_some_pixels(bands, &tested, |pixel, obs| {
         let free = fit.fits[pixel].as_ref()?;
         let floor = COST_FLOOR * 3.0 * free.lights_used() as f64;
         let threshold = COST_RATIO * free.cost + floor;
@@ -416,7 +440,7 @@ pub fn detect_glossy(
         }
         let held = refit_normal(obs, &frame, options, free, lobe.f0, lobe.sigma);
         Some(held.cost <= threshold)
-    });
+    })?;
     let mut compatible = vec![false; w * h];
     for (&pixel, verdict) in tested.iter().zip(verdicts) {
         let (i, j) = (pixel % w, pixel / w);
@@ -436,7 +460,7 @@ pub fn detect_glossy(
     // where the varnish shows itself (seeded with highlights) count.
     let region = seeded_components(&cleaned, &seeds, w, h, (seed_pixels / 200).max(5));
     let region_pixels = region.iter().filter(|r| **r).count();
-    Some((
+    Ok(Some((
         region,
         Detection {
             seed_pixels,
@@ -444,7 +468,7 @@ pub fn detect_glossy(
             sigma: lobe.sigma,
             region_pixels,
         },
-    ))
+    )))
 }
 
 /// The 4-connected components of `mask` holding at least `min_seeds` seeds.

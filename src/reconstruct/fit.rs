@@ -17,7 +17,8 @@ use rayon::prelude::*;
 use super::kernel;
 use super::model::{Model, terms};
 use super::nelder_mead::{self, Tolerances};
-use super::{Accumulator, Maps, ReconstructError, ps};
+use super::bands::{Bands, PixelSet};
+use super::{Accumulator, Maps, ReconstructError, StackGeometry, ps};
 
 /// Lights used at one pixel, one bit per light.
 pub type LightMask = u64;
@@ -589,25 +590,23 @@ pub struct ModelSelection {
     pub mean_cost: Vec<(Model, f64)>,
 }
 
-pub fn choose_model(
-    acc: &Accumulator,
+pub fn choose_model<B: Bands + ?Sized>(
+    bands: &B,
     options: &FitOptions,
     candidates: &[Model],
     sample_pixels: usize,
-) -> Result<ModelSelection, ReconstructError> {
-    acc.check_complete()?;
-    let total = acc.points.len();
+) -> Result<ModelSelection, B::Error> {
+    let total = bands.pixel_count();
     let stride = total.div_ceil(sample_pixels.max(1)).max(1);
     let sample: Vec<usize> = (0..total).step_by(stride).collect();
-    let frame = acc.surface_frame();
+    let set = PixelSet::gather(bands, &sample)?;
+    let frame = bands.surface_frame();
     let mean_cost: Vec<(Model, f64)> = candidates
         .iter()
         .map(|&model| {
             let options = FitOptions { model, ..*options };
-            let costs: Vec<f64> = acc
-                .map_some_pixels(&sample, |_, obs| {
-                    fit_pixel(obs, &frame, &options).map(|f| f.cost)
-                })
+            let costs: Vec<f64> = set
+                .map(|_, obs| fit_pixel(obs, &frame, &options).map(|f| f.cost))
                 .into_iter()
                 .flatten()
                 .collect();
@@ -627,26 +626,36 @@ pub fn choose_model(
 }
 
 /// Fit every pixel of a complete stack.
-pub fn fit_stack(acc: &Accumulator, options: &FitOptions) -> Result<StackFit, ReconstructError> {
-    acc.check_complete()?;
-    if acc.geometry.lights.len() > MAX_LIGHTS {
+pub fn fit_stack<B: Bands + ?Sized>(
+    bands: &B,
+    options: &FitOptions,
+) -> Result<StackFit, B::Error> {
+    let count = bands.geometry().lights.len();
+    if count > MAX_LIGHTS {
         return Err(ReconstructError::TooManyLights {
-            count: acc.geometry.lights.len(),
+            count,
             max: MAX_LIGHTS,
-        });
+        }
+        .into());
     }
-    let frame = acc.surface_frame();
+    let frame = bands.surface_frame();
+    let mut fits = Vec::with_capacity(bands.pixel_count());
+    bands.visit(&mut |band, _| {
+        band.check_complete()?;
+        fits.extend(band.map_pixels(|_, obs| fit_pixel(obs, &frame, options)));
+        Ok(())
+    })?;
     Ok(StackFit {
-        fits: acc.map_pixels(|_, obs| fit_pixel(obs, &frame, options)),
+        fits,
         model: options.model,
     })
 }
 
 impl StackFit {
     /// The maps of these fits (F0 and roughness included).
-    pub fn maps(&self, acc: &Accumulator) -> Maps {
-        let cam = &acc.geometry.camera;
-        let fallback = acc.geometry.surface.normal.normalize();
+    pub fn maps(&self, geometry: &StackGeometry) -> Maps {
+        let cam = &geometry.camera;
+        let fallback = geometry.surface.normal.normalize();
         let mut maps = Maps::empty(cam.width, cam.height);
         let mut f0 = Vec::with_capacity(self.fits.len());
         let mut roughness = Vec::with_capacity(self.fits.len());

@@ -119,9 +119,10 @@ pub fn leave_one_out(
                 .zip(&in_sample)
                 .map(|(r, s)| *r && *s)
                 .collect();
-            correction = correct::joint(acc, &stack_fit, &region, &opts, None);
+            let highlights = correct::highlights(acc, &stack_fit)?;
+            correction = correct::joint(acc, &stack_fit, &highlights, &region, &opts, None)?;
             if let Some(c) = &correction {
-                correct::apply(acc, &mut stack_fit, &region, c, &opts);
+                correct::apply(acc, &mut stack_fit, &region, c, &opts)?;
             }
         }
         let errors: Vec<(f64, f64)> = acc

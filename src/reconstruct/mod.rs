@@ -5,6 +5,7 @@
 //! Methods: [`ps`] near-light photometric stereo with the paintings paper's §4.3 outlier
 //! rule. [`evaluate`] compares maps with a simulated scene's ground truth.
 
+pub mod bands;
 pub mod correct;
 pub mod evaluate;
 pub mod fit;

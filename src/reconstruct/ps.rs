@@ -6,7 +6,8 @@
 use glam::{DMat3, DVec3};
 use rayon::prelude::*;
 
-use super::{Accumulator, Maps, ReconstructError};
+use super::Maps;
+use super::bands::Bands;
 
 /// Fewer usable lights than this and a pixel is left invalid.
 const MIN_LIGHTS: usize = 3;
@@ -94,36 +95,38 @@ pub(crate) fn solve(values: &[f64], directions: &[DVec3], chosen: &[usize]) -> O
 }
 
 /// Photometric stereo over the whole accumulated stack.
-pub fn photometric_stereo(acc: &Accumulator) -> Result<Maps, ReconstructError> {
-    acc.check_complete()?;
-    let cam = &acc.geometry.camera;
-    let lights = acc.geometry.lights.len();
-    let pixels = cam.pixel_count();
-    let fits: Vec<Option<PixelFit>> = (0..pixels)
-        .into_par_iter()
-        .map_init(Vec::new, |dirs, pixel| {
-            let x = acc.points.get(pixel)?;
-            acc.light_directions(x, dirs);
-            fit_pixel(
-                &acc.responses[pixel * lights * 3..(pixel + 1) * lights * 3],
-                dirs,
-            )
-        })
-        .collect();
+pub fn photometric_stereo<B: Bands + ?Sized>(bands: &B) -> Result<Maps, B::Error> {
+    let cam = &bands.geometry().camera;
     let mut maps = Maps::empty(cam.width, cam.height);
-    for fit in fits {
-        let fit = fit.unwrap_or(PixelFit {
-            normal: acc.geometry.surface.normal.normalize(),
-            albedo: [0.0; 3],
-            residual: f64::NAN,
-            lights_used: 0,
-        });
-        maps.valid.push(fit.lights_used >= MIN_LIGHTS);
-        maps.normal.push(fit.normal.as_vec3().to_array());
-        maps.albedo.push(fit.albedo.map(|a| a as f32));
-        maps.residual.push(fit.residual as f32);
-        maps.lights_used.push(fit.lights_used.min(255) as u8);
-    }
+    bands.visit(&mut |acc, _| {
+        acc.check_complete()?;
+        let lights = acc.geometry.lights.len();
+        let fits: Vec<Option<PixelFit>> = (0..acc.geometry.camera.pixel_count())
+            .into_par_iter()
+            .map_init(Vec::new, |dirs, pixel| {
+                let x = acc.points.get(pixel)?;
+                acc.light_directions(x, dirs);
+                fit_pixel(
+                    &acc.responses[pixel * lights * 3..(pixel + 1) * lights * 3],
+                    dirs,
+                )
+            })
+            .collect();
+        for fit in fits {
+            let fit = fit.unwrap_or(PixelFit {
+                normal: acc.geometry.surface.normal.normalize(),
+                albedo: [0.0; 3],
+                residual: f64::NAN,
+                lights_used: 0,
+            });
+            maps.valid.push(fit.lights_used >= MIN_LIGHTS);
+            maps.normal.push(fit.normal.as_vec3().to_array());
+            maps.albedo.push(fit.albedo.map(|a| a as f32));
+            maps.residual.push(fit.residual as f32);
+            maps.lights_used.push(fit.lights_used.min(255) as u8);
+        }
+        Ok(())
+    })?;
     Ok(maps)
 }
 

@@ -1,0 +1,190 @@
+//! Frames larger than memory: the reconstruction reaches a stack's pixels through
+//! [`Bands`], a band of image rows at a time. A band is an ordinary [`Accumulator`] whose
+//! camera is the frame's camera cropped to those rows ([`CameraModel::rows`]), so every
+//! per-pixel step runs on it unchanged; only the steps that need the whole frame (model
+//! choice, §5.3's pooled lobe, the glossy region's filters) look across bands, and those
+//! work on small gathered [`PixelSet`]s or on per-pixel summaries.
+//!
+//! An accumulator in memory is one band. A stack on disk can be read band by band
+//! (`worker::TiledStack`); each visit reads the frames' rows again, so the steps above are
+//! written to visit as few times as they can.
+
+use glam::DVec3;
+use rayon::prelude::*;
+
+use super::fit::{Observation, SurfaceFrame};
+use super::{Accumulator, Irradiance, ReconstructError, StackGeometry};
+use crate::store::manifest::LightSpec;
+
+/// A stack's pixels, visited a band of rows at a time.
+pub trait Bands {
+    type Error: From<ReconstructError>;
+
+    /// The whole frame's geometry.
+    fn geometry(&self) -> &StackGeometry;
+
+    /// Whether the responses are absolute (see [`Irradiance`]).
+    fn irradiance(&self) -> Irradiance;
+
+    /// Call `f` with each band's accumulator and the frame index of its first pixel, top
+    /// band first.
+    fn visit(
+        &self,
+        f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
+    ) -> Result<(), Self::Error>;
+
+    fn pixel_count(&self) -> usize {
+        self.geometry().camera.pixel_count()
+    }
+
+    fn surface_frame(&self) -> SurfaceFrame {
+        SurfaceFrame::new(self.geometry().surface.normal)
+    }
+}
+
+/// The whole stack in memory: one band.
+impl Bands for Accumulator {
+    type Error = ReconstructError;
+
+    fn geometry(&self) -> &StackGeometry {
+        Accumulator::geometry(self)
+    }
+
+    fn irradiance(&self) -> Irradiance {
+        Accumulator::irradiance(self)
+    }
+
+    fn visit(
+        &self,
+        f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
+    ) -> Result<(), ReconstructError> {
+        f(self, 0)
+    }
+}
+
+/// Run `f` on every pixel of every band (in parallel within a band); one value per pixel
+/// of the frame, None where the ray misses the surface or `f` gives none.
+pub fn map_pixels<B: Bands + ?Sized, T: Send>(
+    bands: &B,
+    f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
+) -> Result<Vec<Option<T>>, B::Error> {
+    let mut out = Vec::with_capacity(bands.pixel_count());
+    bands.visit(&mut |band, first| {
+        out.extend(band.map_pixels(|pixel, obs| f(first + pixel, obs)));
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// Run `f` on the listed pixels (frame indices, ascending) of every band; results in the
+/// list's order.
+pub fn map_some_pixels<B: Bands + ?Sized, T: Send>(
+    bands: &B,
+    pixels: &[usize],
+    f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
+) -> Result<Vec<Option<T>>, B::Error> {
+    debug_assert!(pixels.is_sorted());
+    let mut out = Vec::with_capacity(pixels.len());
+    bands.visit(&mut |band, first| {
+        let local = in_band(pixels, first, band);
+        out.extend(band.map_some_pixels(&local, |pixel, obs| f(first + pixel, obs)));
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// Run `f` on each pixel's observation and its slot of `values` (one per pixel of the
+/// frame), in place.
+pub fn update_pixels<B: Bands + ?Sized, T: Send>(
+    bands: &B,
+    values: &mut [T],
+    f: impl Fn(usize, &Observation<'_>, &mut T) + Sync + Send,
+) -> Result<(), B::Error> {
+    bands.visit(&mut |band, first| {
+        let slots = &mut values[first..first + band.geometry().camera.pixel_count()];
+        band.update_pixels(slots, |pixel, obs, slot| f(first + pixel, obs, slot));
+        Ok(())
+    })
+}
+
+/// The listed frame pixels that fall in `band` (starting at frame pixel `first`), as the
+/// band's own indices.
+fn in_band(pixels: &[usize], first: usize, band: &Accumulator) -> Vec<usize> {
+    let end = first + band.geometry().camera.pixel_count();
+    let from = pixels.partition_point(|p| *p < first);
+    let to = pixels.partition_point(|p| *p < end);
+    pixels[from..to].iter().map(|p| p - first).collect()
+}
+
+/// The observations of a few pixels, copied out of their bands so that a step can visit
+/// them many times (§5.3's pooled search, the model choice) without reading the frames
+/// again.
+pub struct PixelSet {
+    lights: Vec<LightSpec>,
+    camera: DVec3,
+    /// Frame indices, ascending; each has its surface point and its responses.
+    pixels: Vec<usize>,
+    points: Vec<DVec3>,
+    responses: Vec<f32>,
+}
+
+impl PixelSet {
+    /// Gather the listed pixels (frame indices); those whose ray misses the surface are
+    /// left out.
+    pub fn gather<B: Bands + ?Sized>(bands: &B, pixels: &[usize]) -> Result<PixelSet, B::Error> {
+        let mut sorted = pixels.to_vec();
+        sorted.sort_unstable();
+        sorted.dedup();
+        let geometry = bands.geometry();
+        let n = geometry.lights.len();
+        let mut set = PixelSet {
+            lights: geometry.lights.clone(),
+            camera: geometry.camera.pose.position,
+            pixels: Vec::with_capacity(sorted.len()),
+            points: Vec::with_capacity(sorted.len()),
+            responses: Vec::with_capacity(sorted.len() * n * 3),
+        };
+        bands.visit(&mut |band, first| {
+            band.check_complete()?;
+            for local in in_band(&sorted, first, band) {
+                let Some(point) = band.points.get(local) else {
+                    continue;
+                };
+                set.pixels.push(first + local);
+                set.points.push(point);
+                set.responses
+                    .extend_from_slice(&band.responses[local * n * 3..(local + 1) * n * 3]);
+            }
+            Ok(())
+        })?;
+        Ok(set)
+    }
+
+    /// The gathered pixels (frame indices, ascending).
+    pub fn pixels(&self) -> &[usize] {
+        &self.pixels
+    }
+
+    /// Run `f` on every gathered pixel, in parallel; results in [`PixelSet::pixels`]'s
+    /// order.
+    pub fn map<T: Send>(
+        &self,
+        f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
+    ) -> Vec<Option<T>> {
+        let n = self.lights.len();
+        (0..self.pixels.len())
+            .into_par_iter()
+            .map_init(Vec::new, |dirs: &mut Vec<DVec3>, k| {
+                let x = self.points[k];
+                dirs.clear();
+                dirs.extend(self.lights.iter().map(|l| l.direction_from(x)));
+                let obs = Observation {
+                    responses: &self.responses[k * n * 3..(k + 1) * n * 3],
+                    lights: dirs,
+                    view: (self.camera - x).normalize(),
+                };
+                f(self.pixels[k], &obs)
+            })
+            .collect()
+    }
+}

@@ -45,6 +45,10 @@ pub struct RecipeArgs {
     /// slower), instead of Levenberg–Marquardt with the analytic Jacobian.
     #[arg(long)]
     reference_simplex: bool,
+    /// Reconstruct from disk a band of this many image rows at a time (frames larger than
+    /// memory). Without it, bands are used only when the stack would not fit in memory.
+    #[arg(long, value_name = "ROWS", value_parser = clap::value_parser!(u32).range(1..))]
+    band_rows: Option<u32>,
 }
 
 impl RecipeArgs {
@@ -62,6 +66,7 @@ impl RecipeArgs {
             } else {
                 Solver::LevenbergMarquardt
             },
+            band_rows: self.band_rows,
         }
     }
 }

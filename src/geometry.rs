@@ -188,6 +188,19 @@ mod tests {
     }
 
     #[test]
+    fn a_band_of_rows_sees_the_same_rays() {
+        let cam = overhead();
+        let band = cam.rows(40..57);
+        assert_eq!((band.width, band.height), (200, 17));
+        let (b, bb) = (cam.basis().unwrap(), band.basis().unwrap());
+        for (i, j) in [(0, 0), (199, 16), (73, 5)] {
+            let (u, v) = (i as f64 + 0.5, j as f64 + 0.5);
+            let full = cam.ray_direction(&b, u, v + 40.0);
+            assert!((band.ray_direction(&bb, u, v) - full).length() < 1e-15);
+        }
+    }
+
+    #[test]
     fn image_axes_follow_the_world_frame() {
         let cam = overhead();
         let b = cam.basis().unwrap();

@@ -4,6 +4,7 @@
 //! when the last one has arrived, and writes maps, previews and `report.json`.
 //! [`reconstruct_dir`] does the same for a stack folder already on disk.
 
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -11,8 +12,9 @@ use serde::Serialize;
 use tokio::sync::mpsc;
 
 use crate::capture::FrameReady;
+use crate::geometry::CameraModel;
 use crate::image::Image;
-use crate::reconstruct::bands::Bands;
+use crate::reconstruct::bands::{Bands, Tiling};
 use crate::reconstruct::evaluate::{self, Truth, TruthComparison};
 use crate::reconstruct::fit::{self, FitOptions, Solver};
 use crate::reconstruct::loo::{self, LeaveOneOut};
@@ -23,6 +25,9 @@ use crate::store::manifest::LightSpec;
 use crate::store::manifest::{Stack, StackError};
 use crate::store::results::{REPORT_FILE, RESULTS_DIR, read_maps, write_maps, write_report};
 use crate::store::{StoreError, exr_io, png_io};
+
+mod tiles;
+pub use tiles::TiledStack;
 
 /// Frames waiting for the worker before capture has to wait: a few frames of memory.
 pub const FRAME_QUEUE: usize = 4;
@@ -76,6 +81,9 @@ pub struct Recipe {
     pub glossy: GlossyRegion,
     /// The optimiser of the per-pixel fit.
     pub solver: Solver,
+    /// Reconstruct a stack on disk a band of this many rows at a time; None: only when
+    /// the stack would not fit in memory (see [`auto_band_rows`]).
+    pub band_rows: Option<u32>,
 }
 
 impl Default for Recipe {
@@ -85,6 +93,7 @@ impl Default for Recipe {
             model: ModelChoice::Auto,
             glossy: GlossyRegion::Detect,
             solver: Solver::LevenbergMarquardt,
+            band_rows: None,
         }
     }
 }
@@ -258,6 +267,9 @@ pub struct Report {
     pub valid_pixels: usize,
     pub mean_lights_used: f64,
     pub threads: usize,
+    /// Where the stack was reconstructed from disk a band of rows at a time.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tiling: Option<Tiling>,
     pub timings: Timings,
     pub files: Vec<String>,
     /// Present for simulated scenes (the manifest lists ground truth).
@@ -284,12 +296,72 @@ pub struct Timings {
     pub write_s: f64,
 }
 
-/// Reconstruct a stack folder that holds `stack.json` and its frames.
+/// Reconstruct a stack folder that holds `stack.json` and its frames: in memory, or a
+/// band of rows at a time where the recipe asks or the stack would not fit.
 pub fn reconstruct_dir(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
     let pool = pool()?;
-    let (stack, acc, timings) = pool.install(|| load_stack(dir))?;
-    pool.install(|| finish(&stack, &acc, recipe, timings))
+    let stack = Stack::open(dir)?;
+    let geometry = StackGeometry::from_manifest(&stack.manifest);
+    match band_rows(&geometry, recipe) {
+        Some(rows) => finish_in_bands(&pool, stack, rows, recipe),
+        None => {
+            let (stack, acc, timings) = pool.install(|| load_stack(dir))?;
+            pool.install(|| finish(&stack, &acc, recipe, timings))
+        }
+    }
 }
+
+/// The band height a reconstruction uses, None for the whole frame in memory.
+fn band_rows(geometry: &StackGeometry, recipe: &Recipe) -> Option<u32> {
+    recipe
+        .band_rows
+        .or_else(|| auto_band_rows(geometry))
+        .filter(|rows| *rows < geometry.camera.height)
+}
+
+fn finish_in_bands(
+    pool: &rayon::ThreadPool,
+    stack: Stack,
+    rows: u32,
+    recipe: &Recipe,
+) -> Result<Report, PipelineError> {
+    let tiled = TiledStack::new(stack.clone(), rows);
+    pool.install(|| finish(&stack, &tiled, recipe, Timings::default()))
+}
+
+/// A band height that lets a stack's reconstruction fit in the memory available now, or
+/// None where the whole stack fits (or the available memory is unknown). The budget is
+/// three quarters of `MemAvailable`: the responses of a band, plus what every pixel keeps
+/// for the whole frame.
+pub fn auto_band_rows(geometry: &StackGeometry) -> Option<u32> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let available_kib: u64 = meminfo
+        .lines()
+        .find_map(|l| l.strip_prefix("MemAvailable:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    band_rows_within(geometry, available_kib * 1024 / 4 * 3)
+}
+
+/// The band height (None: the whole frame) whose reconstruction fits in `budget` bytes.
+pub fn band_rows_within(geometry: &StackGeometry, budget: u64) -> Option<u32> {
+    let cam = &geometry.camera;
+    let pixels = cam.pixel_count() as u64;
+    let row_bytes = cam.width as u64 * geometry.lights.len() as u64 * 3 * 4;
+    let kept = pixels * tiles::KEPT_BYTES_PER_PIXEL as u64;
+    if kept + row_bytes * cam.height as u64 <= budget {
+        return None;
+    }
+    // Too little even for the kept state: the smallest bands, and let the system decide.
+    let rows = budget.saturating_sub(kept) / row_bytes.max(1);
+    Some((rows as u32).clamp(MIN_BAND_ROWS, cam.height))
+}
+
+/// Bands are at least this tall: each costs a read of every frame's header and blocks.
+const MIN_BAND_ROWS: u32 = 16;
 
 /// Open a stack folder and normalise every frame into an accumulator, ready to fit.
 pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineError> {
@@ -298,9 +370,10 @@ pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineE
     let mut timings = Timings::default();
     for (index, entry) in stack.manifest.frames.iter().enumerate() {
         let t = Instant::now();
-        let frame = read_frame(&stack, &entry.image, &acc)?;
+        let cam = acc.geometry().camera;
+        let frame = read_frame(&stack, &entry.image, &cam, 0..cam.height)?;
         let flat = match &entry.flat_field {
-            Some(name) => Some(read_frame(&stack, name, &acc)?),
+            Some(name) => Some(read_frame(&stack, name, &cam, 0..cam.height)?),
             None => None,
         };
         timings.read_s += t.elapsed().as_secs_f64();
@@ -327,6 +400,12 @@ pub fn spawn(
         .name("reconstruct".into())
         .spawn(move || {
             let pool = pool()?;
+            if let Some(rows) = band_rows(&geometry, &recipe) {
+                // Too large for memory: every frame is durable on disk before it is sent,
+                // so let capture finish and read them back a band at a time.
+                while rx.blocking_recv().is_some() {}
+                return finish_in_bands(&pool, Stack::open(&dir)?, rows, &recipe);
+            }
             let mut acc = Accumulator::new(geometry)?;
             let mut timings = Timings::default();
             while let Some(frame) = rx.blocking_recv() {
@@ -368,22 +447,40 @@ pub fn pool() -> Result<rayon::ThreadPool, PipelineError> {
         .map_err(|e| PipelineError::Pool(e.to_string()))
 }
 
-fn read_frame(stack: &Stack, name: &str, acc: &Accumulator) -> Result<Image, StackError> {
+/// Read rows `rows` of a frame (all of them: the whole frame), checked against the
+/// camera and for non-finite values.
+fn read_frame(
+    stack: &Stack,
+    name: &str,
+    cam: &CameraModel,
+    rows: Range<u32>,
+) -> Result<Image, StackError> {
     let path = stack.resolve(name);
-    let image = exr_io::read_rgb(&path)?;
-    let cam = &acc.geometry().camera;
-    if (image.width, image.height) != (cam.width, cam.height) {
+    let (image, size) = if rows == (0..cam.height) {
+        let image = exr_io::read_rgb(&path)?;
+        let size = (image.width, image.height);
+        (image, size)
+    } else {
+        // Only a band's blocks; the file's own size is checked all the same.
+        let size = exr_io::size(&path)?;
+        if size != (cam.width, cam.height) {
+            (Image::new(0, 0, 3), size)
+        } else {
+            exr_io::read_rows(&path, rows.clone())?
+        }
+    };
+    if size != (cam.width, cam.height) {
         return Err(StackError::FrameSize {
             file: path,
             expected: (cam.width, cam.height),
-            found: (image.width, image.height),
+            found: size,
         });
     }
     if let Some(pixel) = image.first_non_finite() {
         return Err(StackError::NonFinite {
             file: path,
             x: pixel as u32 % image.width,
-            y: pixel as u32 / image.width,
+            y: rows.start + pixel as u32 / image.width,
         });
     }
     Ok(image)
@@ -489,6 +586,11 @@ where
     files.push(crate::store::results::REPORT_FILE.to_string());
     timings.write_s = t.elapsed().as_secs_f64();
 
+    let tiling = bands.tiling();
+    if let Some(t) = &tiling {
+        timings.read_s += t.read_s;
+        timings.normalise_s += t.normalise_s;
+    }
     let valid = maps.valid.iter().filter(|v| **v).count();
     let used: usize = maps.lights_used.iter().map(|n| *n as usize).sum();
     let report = Report {
@@ -507,6 +609,7 @@ where
         valid_pixels: valid,
         mean_lights_used: used as f64 / valid.max(1) as f64,
         threads: rayon::current_num_threads(),
+        tiling,
         timings,
         files,
         ground_truth,

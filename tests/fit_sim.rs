@@ -111,6 +111,43 @@ fn the_microfacet_fit_with_correction_meets_the_accuracy_goals() {
 /// The default fast path (Levenberg–Marquardt with the analytic Jacobian) against the
 /// plain scalar reference (the paper's Nelder–Mead) on the same seeded stack: maps as
 /// accurate, the same corrected F̄0 and σ̄, and per pixel no worse a minimum.
+/// The default reconstruction, from disk a band of rows at a time (as for frames larger
+/// than memory), makes the same maps as with the whole stack in memory: every per-pixel
+/// step sees the same observations, and the steps over the whole frame (model choice,
+/// glossy region, pooled lobe) the same pixels.
+#[test]
+fn a_stack_read_in_bands_makes_the_same_maps_as_in_memory() {
+    let (whole, banded) = (copy_of_session(), copy_of_session());
+    let in_memory = reflectd::worker::reconstruct_dir(whole.path(), &Recipe::default()).unwrap();
+    assert!(in_memory.tiling.is_none());
+    // 150 rows: four bands of 37 and one of 2.
+    let recipe = Recipe {
+        band_rows: Some(37),
+        ..Default::default()
+    };
+    let in_bands = reflectd::worker::reconstruct_dir(banded.path(), &recipe).unwrap();
+    let tiling = in_bands.tiling.unwrap();
+    assert_eq!((tiling.band_rows, tiling.bands), (37, 5));
+    // Model choice, fit, highlights, detection (seeds' pool, compatibility), the region's
+    // pool, the refit: seven reads of the frames.
+    assert_eq!(tiling.visits, 7);
+    assert_eq!(in_bands.model, in_memory.model);
+    assert_eq!(in_bands.correction, in_memory.correction);
+    assert!(in_memory.correction.is_some());
+    assert_eq!(
+        in_bands.glossy_detection.as_ref().map(|d| d.region_pixels),
+        in_memory.glossy_detection.as_ref().map(|d| d.region_pixels)
+    );
+    for map in ["normal", "albedo", "f0", "roughness", "residual", "height"] {
+        let read = |dir: &tempfile::TempDir| {
+            reflectd::store::exr_io::read_rgb(&dir.path().join(format!("results/{map}.exr")))
+                .unwrap()
+                .data
+        };
+        assert!(read(&whole) == read(&banded), "{map}.exr differs");
+    }
+}
+
 #[test]
 fn the_fast_path_matches_the_scalar_reference() {
     let run = |solver: Solver| {

@@ -33,6 +33,11 @@ pub trait Bands {
         f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
     ) -> Result<(), Self::Error>;
 
+    /// How the stack was banded so far (None: in memory).
+    fn tiling(&self) -> Option<Tiling> {
+        None
+    }
+
     fn pixel_count(&self) -> usize {
         self.geometry().camera.pixel_count()
     }
@@ -40,6 +45,18 @@ pub trait Bands {
     fn surface_frame(&self) -> SurfaceFrame {
         SurfaceFrame::new(self.geometry().surface.normal)
     }
+}
+
+/// How a stack read band by band was visited, for the report.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Tiling {
+    pub band_rows: u32,
+    pub bands: usize,
+    /// Times the frames were read through.
+    pub visits: usize,
+    /// Reading and normalising, over every visit.
+    pub read_s: f64,
+    pub normalise_s: f64,
 }
 
 /// The whole stack in memory: one band.

@@ -217,7 +217,11 @@ fn pooled_lobe(
         let per_pixel = pooled.map(|pixel, obs| {
             let previous = fit.fits[pixel].as_ref()?;
             let mut best = refit_normal(obs, &frame, options, previous, lobe[0], lobe[1]);
-            let other = pooled.pixels().binary_search(&pixel).ok().and_then(|k| starts[k]);
+            let other = pooled
+                .pixels()
+                .binary_search(&pixel)
+                .ok()
+                .and_then(|k| starts[k]);
             if let Some(normal) = other {
                 let from = PixelFit {
                     normal,

@@ -14,10 +14,10 @@
 use glam::DVec3;
 use rayon::prelude::*;
 
+use super::bands::{Bands, PixelSet};
 use super::kernel;
 use super::model::{Model, terms};
 use super::nelder_mead::{self, Tolerances};
-use super::bands::{Bands, PixelSet};
 use super::{Accumulator, Maps, ReconstructError, StackGeometry, ps};
 
 /// Lights used at one pixel, one bit per light.
@@ -626,10 +626,7 @@ pub fn choose_model<B: Bands + ?Sized>(
 }
 
 /// Fit every pixel of a complete stack.
-pub fn fit_stack<B: Bands + ?Sized>(
-    bands: &B,
-    options: &FitOptions,
-) -> Result<StackFit, B::Error> {
+pub fn fit_stack<B: Bands + ?Sized>(bands: &B, options: &FitOptions) -> Result<StackFit, B::Error> {
     let count = bands.geometry().lights.len();
     if count > MAX_LIGHTS {
         return Err(ReconstructError::TooManyLights {

@@ -98,6 +98,120 @@ pub fn read_rgb(path: &Path) -> std::result::Result<Image, StoreError> {
     Ok(out)
 }
 
+/// The first layer's size, from the header alone.
+pub fn size(path: &Path) -> std::result::Result<(u32, u32), StoreError> {
+    let meta =
+        exr::meta::MetaData::read_from_file(path, false).map_err(|e| StoreError::Decode {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+    let header = meta.headers.first().ok_or_else(|| StoreError::Decode {
+        path: path.to_owned(),
+        message: "it has no layers".into(),
+    })?;
+    Ok((
+        header.layer_size.width() as u32,
+        header.layer_size.height() as u32,
+    ))
+}
+
+/// Read image rows `rows` of the first layer as a 3-channel image (as [`read_rgb`]), and
+/// the file's full size: only the blocks that hold those rows are read and decoded, so a
+/// band of a frame larger than memory costs the band's share.
+pub fn read_rows(
+    path: &Path,
+    rows: std::ops::Range<u32>,
+) -> std::result::Result<(Image, (u32, u32)), StoreError> {
+    use exr::block::UncompressedBlock;
+    use exr::block::chunk::Chunk;
+    let decode = |message: String| StoreError::Decode {
+        path: path.to_owned(),
+        message,
+    };
+    let file = std::fs::File::open(path).map_err(|error| StoreError::Read {
+        path: path.to_owned(),
+        error,
+    })?;
+    let reader = exr::block::read(std::io::BufReader::new(file), false)
+        .map_err(|e| decode(e.to_string()))?;
+    let meta = reader.meta_data().clone();
+    let header = meta
+        .headers
+        .first()
+        .ok_or_else(|| decode("it has no layers".into()))?;
+    let size = header.layer_size;
+    let (w, h) = (size.width() as u32, size.height() as u32);
+    if rows.end > h || rows.start >= rows.end {
+        return Err(decode(format!(
+            "rows {}..{} asked of an image {h} rows high",
+            rows.start, rows.end
+        )));
+    }
+    let channels = &header.channels.list;
+    let find = |name: &str| {
+        channels
+            .iter()
+            .position(|c| c.name.eq_case_insensitive(name))
+    };
+    // Which file channel feeds each of R, G, B.
+    let sources = match (find("R"), find("G"), find("B"), find("Y")) {
+        (Some(r), Some(g), Some(b), _) => [r, g, b],
+        (_, _, _, Some(y)) => [y; 3],
+        _ => {
+            let names: Vec<String> = channels.iter().map(|c| c.name.to_string()).collect();
+            return Err(decode(format!(
+                "it has channels {names:?}; reflectd needs R, G and B (or a single Y)"
+            )));
+        }
+    };
+    let (y0, y1) = (rows.start as usize, rows.end as usize);
+    let chunks = reader
+        .filter_chunks(false, |_, _, block| {
+            let top = block.pixel_position.y();
+            block.layer == 0
+                && block.level == exr::math::Vec2(0, 0)
+                && top < y1
+                && top + block.pixel_size.height() > y0
+        })
+        .map_err(|e| decode(e.to_string()))?;
+    let mut out = Image::new(w, rows.end - rows.start, 3);
+    for chunk in chunks {
+        let chunk: Chunk = chunk.map_err(|e| decode(e.to_string()))?;
+        let block = UncompressedBlock::decompress_chunk(chunk, &meta, false)
+            .map_err(|e| decode(e.to_string()))?;
+        for line in block.lines(&header.channels) {
+            let at = line.location;
+            let y = at.position.y();
+            if !(y0..y1).contains(&y) {
+                continue;
+            }
+            let values: exr::error::Result<Vec<f32>> = match channels[at.channel].sample_type {
+                SampleType::F16 => line
+                    .read_samples::<f16>()
+                    .map(|v| v.map(f16::to_f32))
+                    .collect(),
+                SampleType::F32 => line.read_samples::<f32>().collect(),
+                SampleType::U32 => line
+                    .read_samples::<u32>()
+                    .map(|v| v.map(|v| v as f32))
+                    .collect(),
+            };
+            let values = values.map_err(|e| decode(e.to_string()))?;
+            let start = (y - y0) * w as usize + at.position.x();
+            for (c, _) in sources
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| **s == at.channel)
+            {
+                for (i, v) in values.iter().enumerate() {
+                    out.data[(start + i) * 3 + c] = *v;
+                }
+            }
+        }
+    }
+    Ok((out, (w, h)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -123,6 +237,43 @@ mod tests {
         let back = read_rgb(&p).unwrap();
         assert_eq!(back.data[3 * 5 + 1], 5.0);
         assert_eq!(back.width, 4);
+    }
+
+    #[test]
+    fn a_band_of_rows_reads_as_the_same_rows_of_the_whole_image() {
+        let dir = tempfile::tempdir().unwrap();
+        // Tall enough for several RLE blocks, and bands that start and end mid-block.
+        let (w, h) = (7, 100);
+        let mut rgb = Image::new(w, h, 3);
+        for (i, v) in rgb.data.iter_mut().enumerate() {
+            *v = (i as f32).sin();
+        }
+        let p = dir.path().join("rgb.exr");
+        write(&p, &rgb).unwrap();
+        for rows in [0..1, 10..47, 31..33, 90..100, 0..100] {
+            let (band, size) = read_rows(&p, rows.clone()).unwrap();
+            assert_eq!(size, (w, h));
+            let row = (w * 3) as usize;
+            let expected = &rgb.data[rows.start as usize * row..rows.end as usize * row];
+            assert_eq!((band.width, band.height), (w, rows.end - rows.start));
+            assert_eq!(band.data, expected, "rows {rows:?}");
+        }
+        let mut y = Image::new(3, 40, 1);
+        y.data
+            .iter_mut()
+            .enumerate()
+            .for_each(|(i, v)| *v = i as f32);
+        let p = dir.path().join("y.exr");
+        write(&p, &y).unwrap();
+        let (band, _) = read_rows(&p, 20..21).unwrap();
+        assert_eq!(
+            band.data,
+            [60.0, 60.0, 60.0, 61.0, 61.0, 61.0, 62.0, 62.0, 62.0]
+        );
+        assert!(matches!(
+            read_rows(&p, 30..41),
+            Err(StoreError::Decode { .. })
+        ));
     }
 
     #[test]

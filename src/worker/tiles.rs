@@ -1,0 +1,111 @@
+//! A stack on disk reconstructed a band of rows at a time, for frames whose responses do
+//! not fit in memory: every visit of [`Bands`] reads each frame's rows of the band (only
+//! the EXR blocks that hold them) and normalises them into a band-sized accumulator. What
+//! stays in memory for the whole frame is per-pixel state the size of the output maps (the
+//! fits, each pixel's highlight, the glossy region), not the stack.
+
+use std::sync::Mutex;
+use std::time::Instant;
+
+use super::{PipelineError, read_frame};
+use crate::reconstruct::bands::{Bands, Tiling};
+use crate::reconstruct::{Accumulator, Irradiance, ReconstructError, StackGeometry};
+use crate::store::manifest::{LightSpec, Stack};
+
+/// Bytes of memory per pixel that a reconstruction keeps for the whole frame besides the
+/// responses (the per-pixel fits, highlights, region masks and the output maps), measured
+/// from the types: used to choose a band height.
+pub const KEPT_BYTES_PER_PIXEL: usize = 180;
+
+pub struct TiledStack {
+    stack: Stack,
+    geometry: StackGeometry,
+    irradiance: Irradiance,
+    /// Visits so far and their time.
+    tiling: Mutex<Tiling>,
+}
+
+impl TiledStack {
+    /// Bands of `band_rows` rows (the last may be shorter).
+    pub fn new(stack: Stack, band_rows: u32) -> TiledStack {
+        let geometry = StackGeometry::from_manifest(&stack.manifest);
+        // As `Accumulator::add_frame` decides it, but known before any frame is read.
+        let relative = stack.manifest.frames.iter().any(|f| {
+            let intensity = match f.light {
+                LightSpec::Point { intensity, .. } | LightSpec::Directional { intensity, .. } => {
+                    intensity
+                }
+            };
+            f.flat_field.is_none() && intensity.is_none()
+        });
+        TiledStack {
+            irradiance: if relative {
+                Irradiance::Relative
+            } else {
+                Irradiance::Absolute
+            },
+            tiling: Mutex::new(Tiling {
+                band_rows: band_rows.max(1),
+                bands: stack.manifest.camera.height.div_ceil(band_rows.max(1)) as usize,
+                ..Tiling::default()
+            }),
+            geometry,
+            stack,
+        }
+    }
+
+    fn record(&self, update: impl FnOnce(&mut Tiling)) {
+        // A poisoned lock only means a panic elsewhere mid-update of these counters.
+        update(&mut self.tiling.lock().unwrap_or_else(|e| e.into_inner()));
+    }
+}
+
+impl Bands for TiledStack {
+    type Error = PipelineError;
+
+    fn geometry(&self) -> &StackGeometry {
+        &self.geometry
+    }
+
+    fn irradiance(&self) -> Irradiance {
+        self.irradiance
+    }
+
+    fn tiling(&self) -> Option<Tiling> {
+        Some(*self.tiling.lock().unwrap_or_else(|e| e.into_inner()))
+    }
+
+    fn visit(
+        &self,
+        f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
+    ) -> Result<(), PipelineError> {
+        self.record(|t| t.visits += 1);
+        let cam = self.geometry.camera;
+        let band_rows = self.tiling().map_or(cam.height, |t| t.band_rows);
+        for top in (0..cam.height).step_by(band_rows as usize) {
+            let rows = top..(top + band_rows).min(cam.height);
+            let mut band = Accumulator::new(StackGeometry {
+                camera: cam.rows(rows.clone()),
+                ..self.geometry.clone()
+            })?;
+            for (index, entry) in self.stack.manifest.frames.iter().enumerate() {
+                let t = Instant::now();
+                let frame = read_frame(&self.stack, &entry.image, &cam, rows.clone())?;
+                let flat = match &entry.flat_field {
+                    Some(name) => Some(read_frame(&self.stack, name, &cam, rows.clone())?),
+                    None => None,
+                };
+                let read = t.elapsed().as_secs_f64();
+                let t = Instant::now();
+                band.add_frame(index, &frame, flat.as_ref())?;
+                let normalise = t.elapsed().as_secs_f64();
+                self.record(|t| {
+                    t.read_s += read;
+                    t.normalise_s += normalise;
+                });
+            }
+            f(&band, top as usize * cam.width as usize)?;
+        }
+        Ok(())
+    }
+}

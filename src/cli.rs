@@ -41,7 +41,7 @@ pub struct RecipeArgs {
     /// Skip the uniform-specular correction.
     #[arg(long)]
     no_correction: bool,
-    /// Fit with the paper's Nelder–Mead simplex, the plain scalar reference (about 8x
+    /// Fit with the paper's Nelder–Mead simplex, the plain scalar reference (about 10x
     /// slower), instead of Levenberg–Marquardt with the analytic Jacobian.
     #[arg(long)]
     reference_simplex: bool,

@@ -33,7 +33,7 @@ pub const SIGMA_RANGE: (f64, f64) = (0.01, 1.5);
 #[serde(rename_all = "kebab-case")]
 pub enum Solver {
     /// The paper's downhill simplex: the plain scalar reference (through
-    /// [`Problem::cost`]), about 8x slower.
+    /// [`Problem::cost`]), about 10x slower.
     NelderMead,
     /// The default: Levenberg–Marquardt with the analytic Jacobian of [`kernel`], the
     /// albedo eliminated. The simplex finishes a pixel where it stalls, drives σ (or F0)

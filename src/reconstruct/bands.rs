@@ -85,12 +85,25 @@ pub fn map_pixels<B: Bands + ?Sized, T: Send>(
     bands: &B,
     f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
 ) -> Result<Vec<Option<T>>, B::Error> {
-    let mut out = Vec::with_capacity(bands.pixel_count());
+    let mut out = Vec::new();
     bands.visit(&mut |band, first| {
-        out.extend(band.map_pixels(|pixel, obs| f(first + pixel, obs)));
+        append(
+            &mut out,
+            band.map_pixels(|pixel, obs| f(first + pixel, obs)),
+        );
         Ok(())
     })?;
     Ok(out)
+}
+
+/// `out` followed by `part`; moved, not copied, when `out` is empty (the only band of a
+/// stack in memory: a copy would hold a second frame of results at the peak).
+pub fn append<T>(out: &mut Vec<T>, mut part: Vec<T>) {
+    if out.is_empty() {
+        *out = part;
+    } else {
+        out.append(&mut part);
+    }
 }
 
 /// Run `f` on the listed pixels (frame indices, ascending) of every band; results in the
@@ -101,10 +114,13 @@ pub fn map_some_pixels<B: Bands + ?Sized, T: Send>(
     f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
 ) -> Result<Vec<Option<T>>, B::Error> {
     debug_assert!(pixels.is_sorted());
-    let mut out = Vec::with_capacity(pixels.len());
+    let mut out = Vec::new();
     bands.visit(&mut |band, first| {
         let local = in_band(pixels, first, band);
-        out.extend(band.map_some_pixels(&local, |pixel, obs| f(first + pixel, obs)));
+        append(
+            &mut out,
+            band.map_some_pixels(&local, |pixel, obs| f(first + pixel, obs)),
+        );
         Ok(())
     })?;
     Ok(out)

@@ -636,10 +636,13 @@ pub fn fit_stack<B: Bands + ?Sized>(bands: &B, options: &FitOptions) -> Result<S
         .into());
     }
     let frame = bands.surface_frame();
-    let mut fits = Vec::with_capacity(bands.pixel_count());
+    let mut fits = Vec::new();
     bands.visit(&mut |band, _| {
         band.check_complete()?;
-        fits.extend(band.map_pixels(|_, obs| fit_pixel(obs, &frame, options)));
+        super::bands::append(
+            &mut fits,
+            band.map_pixels(|_, obs| fit_pixel(obs, &frame, options)),
+        );
         Ok(())
     })?;
     Ok(StackFit {

@@ -365,7 +365,7 @@ fn minimise(
 ) -> PixelFit {
     let problem = Problem::new(obs, options, mask);
     let (a, b) = frame.slopes(normal);
-    let simplex = |from: [f64; 4]| {
+    let simplex = |from: [f64; 4], tolerances: Tolerances| {
         nelder_mead::minimize::<4, 5>(
             |x| {
                 let (f0, wall_f0) = bounded(x[2], F0_RANGE);
@@ -374,12 +374,12 @@ fn minimise(
             },
             from,
             [0.05, 0.05, 0.02, 0.1],
-            options.tolerances,
+            tolerances,
         )
     };
     let (x, evals) = match options.solver {
         Solver::NelderMead => {
-            let m = simplex([a, b, f0, sigma]);
+            let m = simplex([a, b, f0, sigma], options.tolerances);
             (m.x, m.evals)
         }
         Solver::LevenbergMarquardt => {
@@ -406,11 +406,20 @@ fn minimise(
             let poor = m.cost > LM_POOR_FIT * pixel.signal();
             if at_bound || poor || !m.converged {
                 // From the start, or from where it stopped if it was still going.
-                let n = simplex(if m.converged { [a, b, f0, sigma] } else { m.x });
-                if n.f < m.cost {
-                    (n.x, m.evals + n.evals)
+                let loose = Tolerances {
+                    x_tol: FALLBACK_X_TOL,
+                    f_tol: FALLBACK_F_TOL * m.cost,
+                    ..options.tolerances
+                };
+                let n = simplex(if m.converged { [a, b, f0, sigma] } else { m.x }, loose);
+                // Polished by LM from where the simplex ended, so both ends are compared
+                // on the same cost.
+                let p = kernel::minimize::<4>(&setup, frame, &pixel, n.x, options.lm_stop);
+                let evals = m.evals + n.evals + p.evals;
+                if p.cost < m.cost {
+                    (p.x, evals)
                 } else {
-                    (m.x, m.evals + n.evals)
+                    (m.x, evals)
                 }
             } else {
                 (m.x, m.evals)
@@ -424,6 +433,14 @@ fn minimise(
         evals,
     )
 }
+
+/// The simplex fallback stops when its vertices are within 1e-3 of each other and their
+/// costs within 1e-4 of the cost (relative), then LM polishes: the simplex is there to
+/// find the basin (where LM stalled, hit a bound or fitted poorly it found a lower one for
+/// about half the pixels), not to converge in it (it took 450 evaluations a pixel to
+/// the reference's absolute tolerances, against 220 so).
+const FALLBACK_X_TOL: f64 = 1e-3;
+const FALLBACK_F_TOL: f64 = 1e-4;
 
 /// A Levenberg–Marquardt fit whose cost exceeds this share of the squared responses is
 /// checked with the simplex (1 % noise gives about 1e-4).

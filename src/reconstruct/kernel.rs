@@ -470,11 +470,13 @@ impl Stop {
     /// Enough for one pixel's maps: a slope step of 1e-5 is 0.0006°, and a gain of 1e-4
     /// of the cost is a χ² change of about 0.004 at the noise (16 lights x 3 channels):
     /// far inside the parameters' own uncertainty. (Stopping at 1e-6 took a fifth more
-    /// evaluations for the same maps: the tail zigzags along the F0/σ valley.)
+    /// evaluations for the same maps: the tail zigzags along the F0/σ valley.) Up to 150
+    /// evaluations: a narrow lobe's curved valley can take many short steps, and each
+    /// is cheaper than handing the pixel to the simplex.
     pub const PIXEL: Stop = Stop {
         gain: 1e-4,
         step: 1e-5,
-        max_evals: 60,
+        max_evals: 150,
     };
     /// For costs that are summed and compared across candidates (§5.3's pooled lobe),
     /// where a loose stop makes the sum jagged.

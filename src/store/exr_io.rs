@@ -61,34 +61,12 @@ pub fn read_rgb(path: &Path) -> std::result::Result<Image, StoreError> {
         .map_err(|e| decode(e.to_string()))?;
     let layer = &image.layer_data;
     let (w, h) = (layer.size.width(), layer.size.height());
-    let find = |name: &str| {
-        layer
-            .channel_data
-            .list
-            .iter()
-            .find(|c| c.name.eq_case_insensitive(name))
-    };
-    let planes: Vec<Vec<f32>> = match (find("R"), find("G"), find("B"), find("Y")) {
-        (Some(r), Some(g), Some(b), _) => [r, g, b]
-            .iter()
-            .map(|c| c.sample_data.values_as_f32().collect())
-            .collect(),
-        (_, _, _, Some(y)) => {
-            let y: Vec<f32> = y.sample_data.values_as_f32().collect();
-            vec![y.clone(), y.clone(), y]
-        }
-        _ => {
-            let names: Vec<String> = layer
-                .channel_data
-                .list
-                .iter()
-                .map(|c| c.name.to_string())
-                .collect();
-            return Err(decode(format!(
-                "it has channels {names:?}; reflectd needs R, G and B (or a single Y)"
-            )));
-        }
-    };
+    let channels = &layer.channel_data.list;
+    let sources = rgb_sources(channels.iter().map(|c| &c.name)).map_err(&decode)?;
+    let planes: Vec<Vec<f32>> = sources
+        .iter()
+        .map(|k| channels[*k].sample_data.values_as_f32().collect())
+        .collect();
     let mut out = Image::new(w as u32, h as u32, 3);
     for (c, plane) in planes.iter().enumerate() {
         for (i, v) in plane.iter().enumerate() {
@@ -96,6 +74,24 @@ pub fn read_rgb(path: &Path) -> std::result::Result<Image, StoreError> {
         }
     }
     Ok(out)
+}
+
+/// Which of a layer's channels (by name) feeds each of R, G and B: R, G and B, or a lone
+/// Y for all three.
+fn rgb_sources<'a>(
+    names: impl Iterator<Item = &'a Text> + Clone,
+) -> std::result::Result<[usize; 3], String> {
+    let find = |name: &str| names.clone().position(|n| n.eq_case_insensitive(name));
+    match (find("R"), find("G"), find("B"), find("Y")) {
+        (Some(r), Some(g), Some(b), _) => Ok([r, g, b]),
+        (_, _, _, Some(y)) => Ok([y; 3]),
+        _ => {
+            let names: Vec<String> = names.map(|n| n.to_string()).collect();
+            Err(format!(
+                "it has channels {names:?}; reflectd needs R, G and B (or a single Y)"
+            ))
+        }
+    }
 }
 
 /// The first layer's size, from the header alone.
@@ -148,22 +144,7 @@ pub fn read_rows(
         )));
     }
     let channels = &header.channels.list;
-    let find = |name: &str| {
-        channels
-            .iter()
-            .position(|c| c.name.eq_case_insensitive(name))
-    };
-    // Which file channel feeds each of R, G, B.
-    let sources = match (find("R"), find("G"), find("B"), find("Y")) {
-        (Some(r), Some(g), Some(b), _) => [r, g, b],
-        (_, _, _, Some(y)) => [y; 3],
-        _ => {
-            let names: Vec<String> = channels.iter().map(|c| c.name.to_string()).collect();
-            return Err(decode(format!(
-                "it has channels {names:?}; reflectd needs R, G and B (or a single Y)"
-            )));
-        }
-    };
+    let sources = rgb_sources(channels.iter().map(|c| &c.name)).map_err(&decode)?;
     let (y0, y1) = (rows.start as usize, rows.end as usize);
     let chunks = reader
         .filter_chunks(false, |_, _, block| {

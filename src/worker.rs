@@ -504,6 +504,8 @@ where
     let (mut maps, method_detail, fit) = match recipe.method {
         Method::Ps => (ps::photometric_stereo(bands)?, PS_DETAIL, None),
         Method::Fit => {
+            // A mask is checked before the fit: a bad one should not cost a fit's time.
+            let mask = glossy_region(stack, bands.geometry(), &recipe.glossy)?;
             let (options, selection) = fit_options(bands, recipe)?;
             timings.model_selection_s = t.elapsed().as_secs_f64();
             model_selection = selection;
@@ -513,23 +515,20 @@ where
             timings.fit_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
             let summary = FitSummary::of(&stack_fit);
-            let region = match &recipe.glossy {
-                GlossyRegion::None => None,
-                given => {
-                    let highlights = correct::highlights(bands, &stack_fit)?;
-                    let region = match given {
-                        GlossyRegion::Detect => {
-                            correct::detect_glossy(bands, &stack_fit, &highlights, &options)?.map(
-                                |(region, found)| {
-                                    detection = Some(found);
-                                    region
-                                },
-                            )
-                        }
-                        given => glossy_region(stack, bands.geometry(), given)?,
-                    };
-                    region.map(|region| (region, highlights))
-                }
+            let region = if recipe.glossy == GlossyRegion::None {
+                None
+            } else {
+                let highlights = correct::highlights(bands, &stack_fit)?;
+                let region = match mask {
+                    Some(mask) => Some(mask),
+                    None => correct::detect_glossy(bands, &stack_fit, &highlights, &options)?.map(
+                        |(region, found)| {
+                            detection = Some(found);
+                            region
+                        },
+                    ),
+                };
+                region.map(|region| (region, highlights))
             };
             timings.detection_s = t.elapsed().as_secs_f64();
             let t = Instant::now();

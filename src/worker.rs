@@ -306,7 +306,10 @@ pub fn reconstruct_dir(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineEr
         Some(rows) => finish_in_bands(&pool, stack, rows, recipe),
         None => {
             let (stack, acc, timings) = pool.install(|| load_stack(dir))?;
-            pool.install(|| finish(&stack, &acc, recipe, timings))
+            let done = pool.install(|| reconstruct(&stack, &acc, recipe, timings))?;
+            // The responses are the bulk of the memory: gone before the maps are written.
+            drop(acc);
+            pool.install(|| write_results(&stack, done))
         }
     }
 }
@@ -422,7 +425,9 @@ pub fn spawn(
             }
             // The manifest on disk is now complete (it is written before frames are sent).
             let stack = Stack::open(&dir)?;
-            pool.install(|| finish(&stack, &acc, &recipe, timings))
+            let done = pool.install(|| reconstruct(&stack, &acc, &recipe, timings))?;
+            drop(acc);
+            pool.install(|| write_results(&stack, done))
         })
         .expect("spawning a thread");
     (tx, handle)
@@ -486,12 +491,35 @@ fn read_frame(
     Ok(image)
 }
 
+/// Reconstruct and write the results.
 fn finish<B: Bands + ?Sized>(
     stack: &Stack,
     bands: &B,
     recipe: &Recipe,
-    mut timings: Timings,
+    timings: Timings,
 ) -> Result<Report, PipelineError>
+where
+    PipelineError: From<B::Error>,
+{
+    write_results(stack, reconstruct(stack, bands, recipe, timings)?)
+}
+
+/// What a reconstruction made, before it is written: the maps, the region the correction
+/// used, and the report so far (no height, files or ground truth yet). The stack's
+/// responses are no longer needed: a caller holding them can drop them first.
+struct Reconstruction {
+    maps: Maps,
+    glossy: Option<Vec<bool>>,
+    pixel_pitch: (f64, f64),
+    report: Report,
+}
+
+fn reconstruct<B: Bands + ?Sized>(
+    stack: &Stack,
+    bands: &B,
+    recipe: &Recipe,
+    mut timings: Timings,
+) -> Result<Reconstruction, PipelineError>
 where
     PipelineError: From<B::Error>,
 {
@@ -501,7 +529,7 @@ where
     let mut model_selection = None;
     let mut detection = None;
     let mut glossy = None;
-    let (mut maps, method_detail, fit) = match recipe.method {
+    let (maps, method_detail, fit) = match recipe.method {
         Method::Ps => (ps::photometric_stereo(bands)?, PS_DETAIL, None),
         Method::Fit => {
             // A mask is checked before the fit: a bad one should not cost a fit's time.
@@ -553,38 +581,6 @@ where
     if recipe.method == Method::Ps {
         timings.fit_s = t.elapsed().as_secs_f64();
     }
-    let t = Instant::now();
-    maps.height_map = Some(height::integrate_normals(
-        &maps.normal,
-        &maps.valid,
-        maps.width as usize,
-        maps.height as usize,
-        bands.geometry().pixel_pitch(),
-    ));
-    timings.height_s = t.elapsed().as_secs_f64();
-
-    let t = Instant::now();
-    let ground_truth = load_truth(stack, &maps)?.map(|truth| evaluate::compare(&maps, &truth));
-    timings.evaluate_s = t.elapsed().as_secs_f64();
-
-    let t = Instant::now();
-    let results = stack.dir.join(RESULTS_DIR);
-    let mut files = write_maps(&results, &maps, bands.geometry().pixel_pitch())?;
-    if let Some(region) = &glossy {
-        // The region the correction used, for the operator to check.
-        let mask: Vec<u8> = region.iter().map(|r| if *r { 255 } else { 0 }).collect();
-        png_io::write(
-            &results.join("glossy_region.png"),
-            maps.width,
-            maps.height,
-            1,
-            &mask,
-        )?;
-        files.push("glossy_region.png".to_string());
-    }
-    files.push(crate::store::results::REPORT_FILE.to_string());
-    timings.write_s = t.elapsed().as_secs_f64();
-
     let tiling = bands.tiling();
     if let Some(t) = &tiling {
         timings.read_s += t.read_s;
@@ -610,9 +606,58 @@ where
         threads: rayon::current_num_threads(),
         tiling,
         timings,
-        files,
-        ground_truth,
+        files: Vec::new(),
+        ground_truth: None,
     };
+    Ok(Reconstruction {
+        maps,
+        glossy,
+        pixel_pitch: bands.geometry().pixel_pitch(),
+        report,
+    })
+}
+
+/// Integrate the height map, compare with ground truth where the stack has it, and write
+/// every map, preview and `report.json`.
+fn write_results(stack: &Stack, done: Reconstruction) -> Result<Report, PipelineError> {
+    let Reconstruction {
+        mut maps,
+        glossy,
+        pixel_pitch,
+        mut report,
+    } = done;
+    let t = Instant::now();
+    maps.height_map = Some(height::integrate_normals(
+        &maps.normal,
+        &maps.valid,
+        maps.width as usize,
+        maps.height as usize,
+        pixel_pitch,
+    ));
+    report.timings.height_s = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    report.ground_truth = load_truth(stack, &maps)?.map(|truth| evaluate::compare(&maps, &truth));
+    report.timings.evaluate_s = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let results = stack.dir.join(RESULTS_DIR);
+    let mut files = write_maps(&results, &maps, pixel_pitch)?;
+    if let Some(region) = &glossy {
+        // The region the correction used, for the operator to check.
+        let mask: Vec<u8> = region.iter().map(|r| if *r { 255 } else { 0 }).collect();
+        png_io::write(
+            &results.join("glossy_region.png"),
+            maps.width,
+            maps.height,
+            1,
+            &mask,
+        )?;
+        files.push("glossy_region.png".to_string());
+    }
+    files.push(crate::store::results::REPORT_FILE.to_string());
+    report.files = files;
+    report.timings.write_s = t.elapsed().as_secs_f64();
     write_report(&results, &report)?;
     Ok(report)
 }

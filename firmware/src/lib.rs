@@ -6,8 +6,8 @@
 //! what the board does. Hence `no_std`, no dependencies, no allocation and no
 //! panics: every input, however wrong, yields a [`Response`].
 //!
-//! The wire encoding (COBS-framed, CRC-checked) comes in a later issue; for
-//! now [`Command`] and [`Response`] are in-memory types only.
+//! [`wire`] puts [`Command`]s and [`Response`]s on the serial line (or a USB
+//! bulk endpoint): COBS-framed, CRC-checked, with sequence numbers.
 //!
 //! # Model
 //!
@@ -21,6 +21,8 @@
 #![no_std]
 #![forbid(unsafe_code)]
 
+pub mod wire;
+
 use core::fmt;
 
 pub const FIRMWARE_VERSION: (u8, u8, u8) = (0, 1, 0);
@@ -31,6 +33,8 @@ pub const DEFAULT_LED_COUNT: u8 = 16;
 pub const DEFAULT_MAX_CURRENT_MA: u16 = 700;
 pub const DEFAULT_MAX_ON_TIME_MS: u32 = 30_000;
 pub const DEFAULT_WATCHDOG_MS: u32 = 500;
+/// The most steps a trigger sequence holds (one frame carries them all).
+pub const MAX_SEQUENCE: usize = 64;
 
 /// Limits that no command can exceed (safety lives in the firmware).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -127,6 +131,10 @@ impl PanelLimits {
     }
 }
 
+#[expect(
+    clippy::large_enum_variant,
+    reason = "no_std without alloc: a sequence is sent by value"
+)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Command {
     /// Answered with [`Response::Identity`].
@@ -144,6 +152,58 @@ pub enum Command {
     Status,
     /// Keeps the watchdog fed, changes nothing.
     Heartbeat,
+    /// Replace the trigger sequence (every step is checked against the limits
+    /// now). Refused while a sequence runs.
+    LoadSequence(Sequence),
+    /// Arm the loaded sequence: all off, then each trigger (the trigger input,
+    /// or [`Command::Trigger`]) lights the next step; a trigger past the last
+    /// step switches all off and is counted.
+    StartSequence,
+    /// A trigger sent by the host, as a pulse on the trigger input would be.
+    Trigger,
+    /// All off; answered with [`Response::SequenceStopped`], whose trigger
+    /// count tells the host whether the camera took every frame.
+    StopSequence,
+    /// Drive the camera shutter output high for `pulse_ms` (a camera
+    /// triggered by cable; in bulb mode the pulse is the exposure).
+    Shutter {
+        pulse_ms: u16,
+    },
+}
+
+/// One step of a trigger sequence: the LED to light and its current (0: a
+/// dark frame, all off).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Step {
+    pub index: u8,
+    pub current_ma: u16,
+}
+
+/// An ordered list of at most [`MAX_SEQUENCE`] steps (fixed storage: no heap
+/// on the board).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Sequence {
+    len: u8,
+    steps: [Step; MAX_SEQUENCE],
+}
+
+impl Sequence {
+    /// None when `steps` is longer than [`MAX_SEQUENCE`].
+    pub fn new(steps: &[Step]) -> Option<Sequence> {
+        if steps.len() > MAX_SEQUENCE {
+            return None;
+        }
+        let mut sequence = Sequence {
+            len: steps.len() as u8,
+            steps: [Step::default(); MAX_SEQUENCE],
+        };
+        sequence.steps[..steps.len()].copy_from_slice(steps);
+        Some(sequence)
+    }
+
+    pub fn steps(&self) -> &[Step] {
+        &self.steps[..usize::from(self.len)]
+    }
 }
 
 // No heap on the board, so no Box; 272 bytes on the stack is fine on an RP2040.
@@ -160,6 +220,12 @@ pub enum Response {
     },
     Ack,
     Status(PanelStatus),
+    /// The sequence stopped: `triggers` seen since it started (those past the
+    /// last step included), of its `steps`.
+    SequenceStopped {
+        triggers: u16,
+        steps: u8,
+    },
     Error(PanelError),
 }
 
@@ -176,6 +242,12 @@ pub struct PanelStatus {
     pub watchdog_tripped: bool,
     /// The last safety action (watchdog or on-time limit); never cleared.
     pub last_fault: Option<PanelError>,
+    /// A running trigger sequence: triggers seen so far and its length.
+    pub sequence: Option<(u16, u8)>,
+    /// Whether the shutter output is high.
+    pub shutter: bool,
+    /// Board temperature in tenths of a degree Celsius, where it has a sensor.
+    pub temperature_dc: Option<i16>,
 }
 
 impl PanelStatus {
@@ -187,10 +259,23 @@ impl PanelStatus {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PanelError {
-    NoSuchLed { index: u8, led_count: u8 },
-    CurrentTooHigh { requested_ma: u16, max_ma: u16 },
-    OnTimeExceeded { index: u8, max_on_time_ms: u32 },
+    NoSuchLed {
+        index: u8,
+        led_count: u8,
+    },
+    CurrentTooHigh {
+        requested_ma: u16,
+        max_ma: u16,
+    },
+    OnTimeExceeded {
+        index: u8,
+        max_on_time_ms: u32,
+    },
     WatchdogExpired,
+    /// `LoadSequence` while a sequence runs.
+    SequenceRunning,
+    /// `StartSequence` with no sequence loaded, or `Trigger` with none started.
+    NoSequence,
 }
 
 impl fmt::Display for PanelError {
@@ -216,6 +301,10 @@ impl fmt::Display for PanelError {
             PanelError::WatchdogExpired => {
                 f.write_str("watchdog expired: no command from the host, LEDs switched off")
             }
+            PanelError::SequenceRunning => {
+                f.write_str("a trigger sequence is running: stop it before loading another")
+            }
+            PanelError::NoSequence => f.write_str("no trigger sequence is loaded and started"),
         }
     }
 }
@@ -244,6 +333,12 @@ pub struct Panel {
     last_command_ms: u64,
     watchdog_tripped: bool,
     last_fault: Option<PanelError>,
+    sequence: Option<Sequence>,
+    /// Triggers seen since the sequence started; None when none runs.
+    triggers: Option<u16>,
+    /// The shutter output is high until then.
+    shutter_until_ms: u64,
+    temperature_dc: Option<i16>,
 }
 
 impl Default for Panel {
@@ -264,6 +359,10 @@ impl Panel {
             last_command_ms: 0,
             watchdog_tripped: false,
             last_fault: None,
+            sequence: None,
+            triggers: None,
+            shutter_until_ms: 0,
+            temperature_dc: None,
         }
     }
 
@@ -300,6 +399,34 @@ impl Panel {
             }
             Command::Status => Response::Status(self.snapshot()),
             Command::Heartbeat => Response::Ack,
+            Command::LoadSequence(sequence) => match self.load_sequence(sequence) {
+                Ok(()) => Response::Ack,
+                Err(e) => Response::Error(e),
+            },
+            Command::StartSequence => match self.sequence {
+                Some(_) => {
+                    self.switch_off(now);
+                    self.triggers = Some(0);
+                    Response::Ack
+                }
+                None => Response::Error(PanelError::NoSequence),
+            },
+            Command::Trigger => match self.trigger(now) {
+                Ok(()) => Response::Ack,
+                Err(e) => Response::Error(e),
+            },
+            Command::StopSequence => {
+                self.switch_off(now);
+                let triggers = self.triggers.take().unwrap_or(0);
+                Response::SequenceStopped {
+                    triggers,
+                    steps: self.sequence.map_or(0, |s| s.len),
+                }
+            }
+            Command::Shutter { pulse_ms } => {
+                self.shutter_until_ms = now.saturating_add(u64::from(pulse_ms));
+                Response::Ack
+            }
         };
         // Applies a deadline that is already due (max_on_time_ms == 0), so
         // the LED is never left lit past its limit even for one tick.
@@ -343,6 +470,26 @@ impl Panel {
         self.last_fault = Some(fault);
     }
 
+    /// A pulse on the trigger input (the board's interrupt): advances a
+    /// running sequence like [`Command::Trigger`], but is not the host, so it
+    /// does not feed the watchdog. Ignored when no sequence runs.
+    pub fn trigger_input(&mut self, now_ms: u64) {
+        self.tick(now_ms);
+        let now = self.seen_ms;
+        let _ = self.trigger(now);
+        self.tick(now);
+    }
+
+    /// Whether the shutter output is high at `now_ms` (for the board's pin).
+    pub fn shutter(&self, now_ms: u64) -> bool {
+        now_ms.max(self.seen_ms) < self.shutter_until_ms
+    }
+
+    /// The board's temperature sensor reading, tenths of a degree Celsius.
+    pub fn set_temperature(&mut self, temperature_dc: Option<i16>) {
+        self.temperature_dc = temperature_dc;
+    }
+
     /// The LED now lit and its current, or None. This is the state of the
     /// pins: a deadline passed since the last `tick` is not applied yet.
     pub fn lit(&self) -> Option<(u8, u16)> {
@@ -370,10 +517,42 @@ impl Panel {
             on_time_ms,
             watchdog_tripped: self.watchdog_tripped,
             last_fault: self.last_fault,
+            sequence: self
+                .triggers
+                .map(|t| (t, self.sequence.map_or(0, |s| s.len))),
+            shutter: self.shutter(self.seen_ms),
+            temperature_dc: self.temperature_dc,
         }
     }
 
-    fn set_led(&mut self, index: u8, current_ma: u16, now: u64) -> Result<(), PanelError> {
+    fn load_sequence(&mut self, sequence: Sequence) -> Result<(), PanelError> {
+        if self.triggers.is_some() {
+            return Err(PanelError::SequenceRunning);
+        }
+        for step in sequence.steps() {
+            self.check(step.index, step.current_ma)?;
+        }
+        self.sequence = Some(sequence);
+        Ok(())
+    }
+
+    /// Light the next step of the running sequence (all off past its end).
+    fn trigger(&mut self, now: u64) -> Result<(), PanelError> {
+        let (Some(sequence), Some(triggers)) = (self.sequence, self.triggers) else {
+            return Err(PanelError::NoSequence);
+        };
+        self.triggers = Some(triggers.saturating_add(1));
+        match sequence.steps().get(usize::from(triggers)) {
+            Some(step) => self.set_led(step.index, step.current_ma, now),
+            None => {
+                self.switch_off(now);
+                Ok(())
+            }
+        }
+    }
+
+    /// Whether LED `index` may be lit at `current_ma`.
+    fn check(&self, index: u8, current_ma: u16) -> Result<(), PanelError> {
         if index >= self.limits.led_count {
             return Err(PanelError::NoSuchLed {
                 index,
@@ -386,6 +565,11 @@ impl Panel {
                 max_ma: self.limits.max_current_ma,
             });
         }
+        Ok(())
+    }
+
+    fn set_led(&mut self, index: u8, current_ma: u16, now: u64) -> Result<(), PanelError> {
+        self.check(index, current_ma)?;
         self.watchdog_tripped = false;
         match self.lit.as_mut() {
             Some(lit) if lit.index == index && current_ma > 0 => lit.current_ma = current_ma,
@@ -1100,5 +1284,117 @@ mod tests {
                 }
             }
         }
+    }
+
+    fn steps(n: u8) -> Sequence {
+        let steps: Vec<Step> = (0..n)
+            .map(|i| Step {
+                index: i,
+                current_ma: 200,
+            })
+            .collect();
+        Sequence::new(&steps).unwrap()
+    }
+
+    #[test]
+    fn a_trigger_sequence_lights_each_step_and_counts_every_trigger() {
+        let mut p = Panel::new(LIMITS);
+        assert_eq!(
+            p.handle(Command::StartSequence, 0),
+            Response::Error(PanelError::NoSequence)
+        );
+        assert_eq!(p.handle(Command::LoadSequence(steps(3)), 0), Response::Ack);
+        assert_eq!(p.handle(Command::StartSequence, 1), Response::Ack);
+        assert_eq!(p.lit(), None, "armed, dark until the first trigger");
+        p.trigger_input(2);
+        assert_eq!(p.lit(), Some((0, 200)));
+        assert_eq!(p.handle(Command::Trigger, 3), Response::Ack);
+        assert_eq!(p.lit(), Some((1, 200)));
+        assert_eq!(
+            p.handle(Command::LoadSequence(steps(2)), 4),
+            Response::Error(PanelError::SequenceRunning)
+        );
+        assert_eq!(status_of(&mut p, 5).sequence, Some((2, 3)));
+        p.trigger_input(6);
+        assert_eq!(p.lit(), Some((2, 200)));
+        // One trigger too many (the camera fired twice): all off, and counted.
+        p.trigger_input(7);
+        assert_eq!(p.lit(), None);
+        assert_eq!(
+            p.handle(Command::StopSequence, 8),
+            Response::SequenceStopped {
+                triggers: 4,
+                steps: 3
+            }
+        );
+        // Stopped: triggers are ignored.
+        p.trigger_input(9);
+        assert_eq!(p.lit(), None);
+        assert_eq!(
+            p.handle(Command::Trigger, 10),
+            Response::Error(PanelError::NoSequence)
+        );
+    }
+
+    #[test]
+    fn a_sequence_cannot_carry_a_step_beyond_the_limits() {
+        let mut p = Panel::new(LIMITS);
+        let hot = Sequence::new(&[Step {
+            index: 2,
+            current_ma: 701,
+        }])
+        .unwrap();
+        assert_eq!(
+            p.handle(Command::LoadSequence(hot), 0),
+            Response::Error(PanelError::CurrentTooHigh {
+                requested_ma: 701,
+                max_ma: 700
+            })
+        );
+        let missing = Sequence::new(&[Step {
+            index: 16,
+            current_ma: 10,
+        }])
+        .unwrap();
+        assert_eq!(
+            p.handle(Command::LoadSequence(missing), 0),
+            Response::Error(PanelError::NoSuchLed {
+                index: 16,
+                led_count: 16
+            })
+        );
+        assert!(Sequence::new(&[Step::default(); MAX_SEQUENCE + 1]).is_none());
+    }
+
+    #[test]
+    fn the_trigger_input_does_not_feed_the_watchdog() {
+        let mut p = Panel::new(LIMITS);
+        p.handle(Command::LoadSequence(steps(16)), 0);
+        p.handle(Command::StartSequence, 0);
+        for t in (100..=400).step_by(100) {
+            p.trigger_input(t);
+        }
+        assert_eq!(p.lit(), Some((3, 200)));
+        // The host went silent at 0: off at 500 whatever the triggers do.
+        p.trigger_input(499);
+        assert!(p.lit().is_some());
+        p.tick(500);
+        assert_eq!(p.lit(), None);
+        assert!(status_of(&mut p, 501).watchdog_tripped);
+    }
+
+    #[test]
+    fn the_shutter_output_pulses_for_the_asked_time() {
+        let mut p = Panel::new(LIMITS);
+        assert!(!p.shutter(0));
+        assert_eq!(
+            p.handle(Command::Shutter { pulse_ms: 40 }, 100),
+            Response::Ack
+        );
+        assert!(p.shutter(100) && p.shutter(139));
+        assert!(!p.shutter(140));
+        assert!(status_of(&mut p, 120).shutter);
+        p.set_temperature(Some(312));
+        assert_eq!(status_of(&mut p, 150).temperature_dc, Some(312));
     }
 }

@@ -2,7 +2,10 @@
 //! everything above it talk to [`LightSource`], [`Positioner`] and [`Camera`]. Every device
 //! has a simulated twin in [`sim`].
 
+pub mod panel;
 pub mod sim;
+pub mod sim_wire;
+pub mod transport;
 
 use async_trait::async_trait;
 

@@ -10,6 +10,7 @@ use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
 use crate::capture::{self, Capture, CaptureError, CaptureEvent, CaptureSummary, Target};
+use crate::device::LightSource;
 use crate::device::sim::SimRig;
 use crate::image::Image;
 use crate::profile::Profile;
@@ -28,6 +29,8 @@ pub enum ScanError {
     Store(#[from] StoreError),
     #[error("reconstruction: {0}")]
     Reconstruct(#[from] PipelineError),
+    #[error("the simulated panel's pseudo-terminal: {0}")]
+    Link(std::io::Error),
 }
 
 #[derive(Debug)]
@@ -50,11 +53,35 @@ pub fn default_session_dir(profile: &Profile) -> PathBuf {
         .join(format!("{stamp}-{}", profile.name))
 }
 
+/// How the daemon reaches the simulated panel.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum PanelLink {
+    /// Calls into the simulated rig directly.
+    #[default]
+    InProcess,
+    /// Hardware in the loop: the rig serves its panel on a pseudo-terminal, and the
+    /// daemon drives it with its real serial driver, bytes through the kernel's tty.
+    #[cfg(unix)]
+    Pty(crate::device::sim_wire::Faults),
+}
+
 /// Run a scan on the simulated rig described by `profile`, into `dir`.
 pub async fn scan_simulated(
     profile: &Profile,
     dir: &Path,
     recipe: &Recipe,
+    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
+    cancel: &CancellationToken,
+) -> Result<ScanOutcome, ScanError> {
+    scan_simulated_over(profile, dir, recipe, PanelLink::InProcess, on_event, cancel).await
+}
+
+/// [`scan_simulated`], reaching the panel over `link`.
+pub async fn scan_simulated_over(
+    profile: &Profile,
+    dir: &Path,
+    recipe: &Recipe,
+    link: PanelLink,
     on_event: &mut (dyn FnMut(CaptureEvent) + Send),
     cancel: &CancellationToken,
 ) -> Result<ScanOutcome, ScanError> {
@@ -85,7 +112,30 @@ pub async fn scan_simulated(
         lights: capture::planned_lights(profile, &steps),
         white_reflectance: white_board,
     };
-    let mut lights = rig.lights();
+    let mut lights: Box<dyn LightSource> = match link {
+        PanelLink::InProcess => Box::new(rig.lights()),
+        #[cfg(unix)]
+        PanelLink::Pty(faults) => {
+            use crate::device::{panel, sim_wire, transport};
+            let pty = transport::Pty::open().map_err(ScanError::Link)?;
+            let served = pty.transport().map_err(ScanError::Link)?;
+            let path = pty.path.clone();
+            let host: std::sync::Arc<dyn sim_wire::PanelHost> = std::sync::Arc::new(rig.clone());
+            tokio::spawn(async move {
+                // The pseudo-terminal lives as long as its server.
+                let _pty = pty;
+                sim_wire::serve(served, host, faults).await;
+            });
+            let connector = transport::SerialConnector {
+                path,
+                baud: 115_200,
+            };
+            Box::new(panel::WirePanel::spawn(
+                std::sync::Arc::new(connector),
+                panel::LinkConfig::default(),
+            ))
+        }
+    };
     let mut camera = rig.camera();
     if let Some(reflectance) = white_board {
         // Flat fields first, as an operator would: board in, every light, board out.
@@ -94,7 +144,7 @@ pub async fn scan_simulated(
             profile,
             target: Target::WhiteBoard(reflectance),
             steps: &steps,
-            lights: &mut lights,
+            lights: &mut *lights,
             camera: &mut camera,
             session: &mut session,
             frames_out: None,
@@ -110,7 +160,7 @@ pub async fn scan_simulated(
         profile,
         target: Target::Object,
         steps: &steps,
-        lights: &mut lights,
+        lights: &mut *lights,
         camera: &mut camera,
         session: &mut session,
         frames_out: Some(frames),

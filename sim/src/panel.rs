@@ -60,6 +60,11 @@ impl SimLedPanel {
         &self.panel
     }
 
+    /// The firmware state machine itself, for a wire link that drives it.
+    pub fn panel_mut(&mut self) -> &mut Panel {
+        &mut self.panel
+    }
+
     /// The LEDs emitting now, with their true intensity (linear in drive current).
     pub fn emitting(&self) -> Vec<PointLight> {
         self.panel

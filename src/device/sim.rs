@@ -547,3 +547,13 @@ impl LightSource for SimLamp {
         })
     }
 }
+
+/// The rig's own panel, driven over a wire link (the simulator's serial port), on the
+/// rig's simulated clock: the camera renders whatever the link's commands left lit.
+impl super::sim_wire::PanelHost for SimRig {
+    fn with_panel(&self, f: &mut dyn FnMut(&mut reflectd_firmware::Panel, u64)) {
+        let mut world = self.lock();
+        let now = world.clock_ms;
+        f(world.panel.panel_mut(), now);
+    }
+}

@@ -22,6 +22,12 @@ pub struct Faults {
     pub seed: u64,
 }
 
+/// What a wire link drives: a firmware panel and the clock it runs on.
+pub trait PanelHost: Send + Sync + 'static {
+    /// Run `f` on the panel, with its clock's time now (milliseconds).
+    fn with_panel(&self, f: &mut dyn FnMut(&mut Panel, u64));
+}
+
 /// A panel with its own clock: milliseconds since `start` (tokio time, so paused time
 /// in tests runs it deterministically).
 pub struct ClockedPanel {
@@ -42,9 +48,17 @@ impl ClockedPanel {
     }
 }
 
+impl PanelHost for Mutex<ClockedPanel> {
+    fn with_panel(&self, f: &mut dyn FnMut(&mut Panel, u64)) {
+        let mut p = self.lock().unwrap_or_else(|e| e.into_inner());
+        let now = p.now_ms();
+        f(&mut p.panel, now);
+    }
+}
+
 /// Serve `panel` on `transport` until the link closes. The panel's timer runs between
 /// bytes too: its watchdog acts while the host is silent.
-pub async fn serve(mut transport: impl Transport, panel: Arc<Mutex<ClockedPanel>>, faults: Faults) {
+pub async fn serve(mut transport: impl Transport, panel: Arc<dyn PanelHost>, faults: Faults) {
     let mut link = Link::default();
     let mut rng = ChaCha8Rng::seed_from_u64(faults.seed);
     let mut out = [0u8; MAX_FRAME];
@@ -56,22 +70,19 @@ pub async fn serve(mut transport: impl Transport, panel: Arc<Mutex<ClockedPanel>
             },
             // The board's timer: deadlines apply even with no bytes arriving.
             _ = tokio::time::sleep(std::time::Duration::from_millis(10)) => {
-                let mut p = panel.lock().unwrap_or_else(|e| e.into_inner());
-                let now = p.now_ms();
-                p.panel.tick(now);
+                panel.with_panel(&mut |p, now| p.tick(now));
                 continue;
             }
         };
         let mut replies = Vec::new();
-        {
-            let mut p = panel.lock().unwrap_or_else(|e| e.into_inner());
-            let now = p.now_ms();
-            for b in damage(&bytes, &faults, &mut rng) {
-                if let Some(n) = link.receive(&mut p.panel, b, now, &mut out) {
+        let received = damage(&bytes, &faults, &mut rng);
+        panel.with_panel(&mut |p, now| {
+            for &b in &received {
+                if let Some(n) = link.receive(p, b, now, &mut out) {
                     replies.extend_from_slice(&out[..n]);
                 }
             }
-        }
+        });
         if !replies.is_empty() {
             let replies = damage(&replies, &faults, &mut rng);
             if transport.send(&replies).await.is_err() {

@@ -58,28 +58,32 @@ impl Connector for SerialConnector {
         .await
         .map_err(io::Error::other)?
         .map_err(io::Error::from)?;
-        Ok(Box::new(SerialTransport::new(port)?))
+        Ok(Box::new(serial_transport(port)?))
     }
 }
 
-/// A serial port driven from two blocking threads (serialport has no async API): a reader
-/// that hands bytes over a channel, and writes done off the runtime.
-pub struct SerialTransport {
-    writer: Option<serialport::TTYPort>,
+/// A blocking byte stream (a serial port, a pseudo-terminal) made async: a thread reads
+/// and hands bytes over a channel; writes run off the runtime.
+pub struct ThreadedTransport {
+    writer: Option<Box<dyn io::Write + Send>>,
     incoming: mpsc::Receiver<io::Result<Vec<u8>>>,
 }
 
-impl SerialTransport {
-    fn new(port: serialport::TTYPort) -> io::Result<SerialTransport> {
-        let mut reader = port.try_clone_native().map_err(io::Error::from)?;
+impl ThreadedTransport {
+    /// `reader` may return `TimedOut` now and then (a serial port's read timeout): the
+    /// thread then checks whether the transport is still wanted.
+    pub fn new(
+        mut reader: impl io::Read + Send + 'static,
+        writer: impl io::Write + Send + 'static,
+    ) -> io::Result<ThreadedTransport> {
         let (tx, incoming) = mpsc::channel(64);
         std::thread::Builder::new()
-            .name("serial-read".into())
+            .name("link-read".into())
             .spawn(move || {
                 let mut buf = [0u8; 512];
                 loop {
-                    let result = match io::Read::read(&mut reader, &mut buf) {
-                        Ok(0) => Err(io::Error::new(io::ErrorKind::UnexpectedEof, "port closed")),
+                    let result = match reader.read(&mut buf) {
+                        Ok(0) => Err(io::Error::new(io::ErrorKind::UnexpectedEof, "link closed")),
                         Ok(n) => Ok(buf[..n].to_vec()),
                         Err(e) if e.kind() == io::ErrorKind::TimedOut => {
                             if tx.is_closed() {
@@ -96,29 +100,34 @@ impl SerialTransport {
                     }
                 }
             })?;
-        Ok(SerialTransport {
-            writer: Some(port),
+        Ok(ThreadedTransport {
+            writer: Some(Box::new(writer)),
             incoming,
         })
     }
 }
 
+/// Open a serial port's two halves as one transport.
+fn serial_transport(port: serialport::TTYPort) -> io::Result<ThreadedTransport> {
+    let reader = port.try_clone_native().map_err(io::Error::from)?;
+    ThreadedTransport::new(reader, port)
+}
+
 #[async_trait]
-impl Transport for SerialTransport {
+impl Transport for ThreadedTransport {
     async fn send(&mut self, bytes: &[u8]) -> io::Result<()> {
-        let mut port = self.writer.take().ok_or_else(|| {
+        let mut writer = self.writer.take().ok_or_else(|| {
             io::Error::new(io::ErrorKind::NotConnected, "an earlier write failed")
         })?;
         let bytes = bytes.to_vec();
-        let (port, result) = tokio::task::spawn_blocking(move || {
-            let result =
-                io::Write::write_all(&mut port, &bytes).and_then(|_| io::Write::flush(&mut port));
-            (port, result)
+        let (writer, result) = tokio::task::spawn_blocking(move || {
+            let result = writer.write_all(&bytes).and_then(|_| writer.flush());
+            (writer, result)
         })
         .await
         .map_err(io::Error::other)?;
         if result.is_ok() {
-            self.writer = Some(port);
+            self.writer = Some(writer);
         }
         result
     }
@@ -163,5 +172,38 @@ impl Transport for PipeTransport {
             .recv()
             .await
             .ok_or_else(|| io::Error::new(io::ErrorKind::BrokenPipe, "the other end is gone"))
+    }
+}
+
+/// A pseudo-terminal: the simulator serves a device on its master end, and the daemon
+/// opens the slave's path as a serial port. The slave is opened raw, without echo, and
+/// held open by the simulator, so the master keeps reading when a client closes its end
+/// (with no slave open, the master reads EIO, not EOF).
+#[cfg(unix)]
+pub struct Pty {
+    pub path: PathBuf,
+    master: std::fs::File,
+    _slave: std::os::fd::OwnedFd,
+}
+
+#[cfg(unix)]
+impl Pty {
+    pub fn open() -> io::Result<Pty> {
+        use nix::sys::termios;
+        let pty = nix::pty::openpty(None, None).map_err(io::Error::from)?;
+        let mut raw = termios::tcgetattr(&pty.slave).map_err(io::Error::from)?;
+        termios::cfmakeraw(&mut raw);
+        termios::tcsetattr(&pty.slave, termios::SetArg::TCSANOW, &raw).map_err(io::Error::from)?;
+        let path = nix::unistd::ttyname(&pty.slave).map_err(io::Error::from)?;
+        Ok(Pty {
+            path,
+            master: std::fs::File::from(pty.master),
+            _slave: pty.slave,
+        })
+    }
+
+    /// The master end as a transport (the device's side of the line).
+    pub fn transport(&self) -> io::Result<ThreadedTransport> {
+        ThreadedTransport::new(self.master.try_clone()?, self.master.try_clone()?)
     }
 }

@@ -1,0 +1,131 @@
+//! Hardware in the loop over pseudo-terminals: the daemon's real serial driver (the
+//! `serialport` crate opening a tty path, the wire protocol, retries) against the
+//! firmware's own state machine served on the master end of a pseudo-terminal, through
+//! the kernel's tty layer. Real time, not paused: these bytes really travel.
+
+#![cfg(unix)]
+
+mod common;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use reflectd::device::LightSource;
+use reflectd::device::panel::{LinkConfig, WirePanel};
+use reflectd::device::sim_wire::{self, ClockedPanel, Faults};
+use reflectd::device::transport::{Pty, SerialConnector};
+use reflectd::scan::PanelLink;
+use reflectd_firmware::{Panel, PanelLimits};
+use tokio_util::sync::CancellationToken;
+
+/// A firmware panel served on a fresh pseudo-terminal, and the driver on its tty path.
+fn panel_on_a_pty(faults: Faults) -> (Arc<std::sync::Mutex<ClockedPanel>>, WirePanel) {
+    let pty = Pty::open().unwrap();
+    let panel = ClockedPanel::new(Panel::new(PanelLimits::default()));
+    let served = pty.transport().unwrap();
+    let host: Arc<dyn sim_wire::PanelHost> = panel.clone();
+    let path = pty.path.clone();
+    tokio::spawn(async move {
+        let _pty = pty;
+        sim_wire::serve(served, host, faults).await;
+    });
+    let driver = WirePanel::spawn(
+        Arc::new(SerialConnector {
+            path,
+            baud: 115_200,
+        }),
+        LinkConfig::default(),
+    );
+    (panel, driver)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_serial_driver_drives_the_firmware_through_a_pseudo_terminal() {
+    let (panel, mut driver) = panel_on_a_pty(Faults::default());
+    let info = driver.identify().await.unwrap();
+    assert_eq!((info.count, info.max_current_ma), (16, 700));
+    for led in 0..16 {
+        driver.set(led, 300).await.unwrap();
+        assert_eq!(panel.lock().unwrap().panel.lit(), Some((led as u8, 300)));
+    }
+    // Longer than the 500 ms watchdog with no command: the heartbeat keeps it lit.
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    assert_eq!(panel.lock().unwrap().panel.lit(), Some((15, 300)));
+    driver.all_off().await.unwrap();
+    let status = driver.status().await.unwrap();
+    assert_eq!((status.lit, status.last_fault), (None, None));
+    assert_eq!(driver.stats().retries, 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_percent_of_bytes_corrupted_on_the_tty_loses_no_command() {
+    let (panel, mut driver) = panel_on_a_pty(Faults {
+        corrupt: 0.01,
+        drop: 0.0,
+        seed: 11,
+    });
+    for round in 0..10 {
+        for led in 0..16 {
+            driver.set(led, 100 + round).await.unwrap();
+            assert_eq!(
+                panel.lock().unwrap().panel.lit(),
+                Some((led as u8, 100 + round))
+            );
+        }
+    }
+    driver.all_off().await.unwrap();
+    let stats = driver.stats();
+    assert!(stats.retries > 0 && stats.bad_frames > 0, "{stats:?}");
+}
+
+/// The whole 16-LED capture with the panel over the pseudo-terminal makes the same stack
+/// as with the panel in process: the camera renders what the firmware behind the tty
+/// actually lit, so every frame matching means every command landed as meant.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_capture_through_the_serial_driver_makes_the_in_process_stack() {
+    let profile = common::small_profile(160);
+    let dir = tempfile::tempdir().unwrap();
+    let ps = reflectd::worker::Recipe {
+        method: reflectd::worker::Method::Ps,
+        ..Default::default()
+    };
+    let run = async |name: &str, link: PanelLink| {
+        let session = dir.path().join(name);
+        reflectd::scan::scan_simulated_over(
+            &profile,
+            &session,
+            &ps,
+            link,
+            &mut |_| {},
+            &CancellationToken::new(),
+        )
+        .await
+        .unwrap();
+        session
+    };
+    let in_process = run("in-process", PanelLink::InProcess).await;
+    let over_tty = run(
+        "over-tty",
+        PanelLink::Pty(Faults {
+            corrupt: 0.01,
+            drop: 0.0,
+            seed: 3,
+        }),
+    )
+    .await;
+    let mut frames = 0;
+    for sub in ["frames", "flat"] {
+        for entry in std::fs::read_dir(in_process.join(sub)).unwrap() {
+            let name = entry.unwrap().file_name();
+            let read = |s: &std::path::Path| {
+                reflectd::store::exr_io::read_rgb(&s.join(sub).join(&name))
+                    .unwrap()
+                    .data
+            };
+            let (a, b) = (read(&in_process), read(&over_tty));
+            assert!(a == b, "{sub}/{name:?} differs");
+            frames += 1;
+        }
+    }
+    assert_eq!(frames, 32);
+}

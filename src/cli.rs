@@ -118,11 +118,39 @@ pub enum Command {
         #[arg(long, default_value_t = 4)]
         stride: usize,
     },
+    /// Talk to an LED panel on a serial port (the firmware's wire protocol): identify it,
+    /// light one LED (e.g. to check alignment), switch all off, or print its status.
+    Light {
+        /// Serial port, best a stable path such as /dev/serial/by-id/...
+        #[arg(long)]
+        port: PathBuf,
+        #[arg(long, default_value_t = 115_200)]
+        baud: u32,
+        #[command(subcommand)]
+        action: LightAction,
+    },
     /// Validate rig profiles and print every problem found.
     CheckProfile {
         #[arg(required = true)]
         files: Vec<PathBuf>,
     },
+}
+
+#[derive(Subcommand, Debug)]
+pub enum LightAction {
+    Identify,
+    /// Light LED `led` (every other off).
+    On {
+        led: usize,
+        #[arg(long)]
+        current: u16,
+        /// Keep it lit (the panel's watchdog fed) until Ctrl-C or SIGTERM, then switch it
+        /// off. Killed outright, the panel's watchdog switches it off by itself.
+        #[arg(long)]
+        hold: bool,
+    },
+    Off,
+    Status,
 }
 
 pub fn main() -> ExitCode {
@@ -156,6 +184,11 @@ fn init_tracing() {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::Light { port, baud, action } => {
+            let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+            runtime.block_on(light(port, baud, action))?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::CheckProfile { files } => Ok(check_profiles(&files)),
         Command::Evaluate {
             dir,
@@ -313,6 +346,57 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
 }
 
 /// Ctrl-C, or SIGTERM from a service manager.
+async fn light(port: PathBuf, baud: u32, action: LightAction) -> anyhow::Result<()> {
+    use crate::device::LightSource;
+    use crate::device::panel::{LinkConfig, WirePanel};
+    use crate::device::transport::SerialConnector;
+    let name = port.display().to_string();
+    let connector = SerialConnector { path: port, baud };
+    let config = LinkConfig {
+        // An operator at a prompt: say so soon if the port is wrong.
+        reconnect_for: std::time::Duration::from_secs(2),
+        ..LinkConfig::default()
+    };
+    let mut panel = WirePanel::spawn(std::sync::Arc::new(connector), config);
+    match action {
+        LightAction::Identify => {
+            let info = panel.identify().await.with_context(|| name.clone())?;
+            println!(
+                "{}: {} LEDs, up to {} mA, firmware {}",
+                info.model, info.count, info.max_current_ma, info.firmware
+            );
+        }
+        LightAction::On { led, current, hold } => {
+            panel
+                .set(led, current)
+                .await
+                .with_context(|| name.clone())?;
+            println!("LED {led} on at {current} mA");
+            if hold {
+                shutdown_signal().await;
+                panel.all_off().await.with_context(|| name.clone())?;
+                println!("all off");
+            }
+        }
+        LightAction::Off => {
+            panel.all_off().await.with_context(|| name.clone())?;
+            println!("all off");
+        }
+        LightAction::Status => {
+            let s = panel.status().await.with_context(|| name.clone())?;
+            match s.lit {
+                Some((led, ma)) => println!("LED {led} on at {ma} mA"),
+                None => println!("all off"),
+            }
+            println!("on-time per LED (ms): {:?}", s.on_time_ms);
+            if let Some(fault) = s.last_fault {
+                println!("last fault: {fault}");
+            }
+        }
+    }
+    Ok(())
+}
+
 async fn shutdown_signal() {
     #[cfg(unix)]
     {

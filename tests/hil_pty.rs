@@ -18,8 +18,10 @@ use reflectd::scan::PanelLink;
 use reflectd_firmware::{Panel, PanelLimits};
 use tokio_util::sync::CancellationToken;
 
-/// A firmware panel served on a fresh pseudo-terminal, and the driver on its tty path.
-fn panel_on_a_pty(faults: Faults) -> (Arc<std::sync::Mutex<ClockedPanel>>, WirePanel) {
+type SharedPanel = Arc<std::sync::Mutex<ClockedPanel>>;
+
+/// A firmware panel served on a fresh pseudo-terminal, and the terminal's path.
+fn serve_on_a_pty(faults: Faults) -> (SharedPanel, std::path::PathBuf) {
     let pty = Pty::open().unwrap();
     let panel = ClockedPanel::new(Panel::new(PanelLimits::default()));
     let served = pty.transport().unwrap();
@@ -29,6 +31,12 @@ fn panel_on_a_pty(faults: Faults) -> (Arc<std::sync::Mutex<ClockedPanel>>, WireP
         let _pty = pty;
         sim_wire::serve(served, host, faults).await;
     });
+    (panel, path)
+}
+
+/// [`serve_on_a_pty`], and the driver on the terminal's path.
+fn panel_on_a_pty(faults: Faults) -> (SharedPanel, WirePanel) {
+    let (panel, path) = serve_on_a_pty(faults);
     let driver = WirePanel::spawn(
         Arc::new(SerialConnector {
             path,
@@ -76,6 +84,51 @@ async fn one_percent_of_bytes_corrupted_on_the_tty_loses_no_command() {
     driver.all_off().await.unwrap();
     let stats = driver.stats();
     assert!(stats.retries > 0 && stats.bad_frames > 0, "{stats:?}");
+}
+
+/// `reflectd light ... on 3 --hold` in its own process holds the LED lit (heartbeats);
+/// killed with SIGKILL it can say nothing more, and the firmware's watchdog (500 ms)
+/// switches the LED off by itself.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_daemon_killed_with_an_led_on_leaves_it_dark_within_the_watchdog_time() {
+    let (panel, path) = serve_on_a_pty(Faults::default());
+    let lit = || panel.lock().unwrap().panel.lit();
+    let mut daemon = std::process::Command::new(env!("CARGO_BIN_EXE_reflectd"))
+        .arg("light")
+        .arg("--port")
+        .arg(&path)
+        .args(["on", "3", "--current", "200", "--hold"])
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let waiting = std::time::Instant::now();
+    while lit() != Some((3, 200)) {
+        assert!(waiting.elapsed() < Duration::from_secs(20), "never lit");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    // Held past the watchdog time: the daemon's heartbeat is feeding it.
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    assert_eq!(lit(), Some((3, 200)));
+    daemon.kill().unwrap(); // SIGKILL
+    let killed = std::time::Instant::now();
+    daemon.wait().unwrap();
+    while lit().is_some() {
+        assert!(killed.elapsed() < Duration::from_secs(2), "still lit");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    let dark_after = killed.elapsed();
+    // The last heartbeat came at most 150 ms before the kill; the panel's timer ticks
+    // every 10 ms.
+    assert!(
+        dark_after <= Duration::from_millis(520),
+        "dark {dark_after:?} after the kill"
+    );
+    let status = panel.lock().unwrap().panel.status(0);
+    assert_eq!(
+        status.last_fault,
+        Some(reflectd_firmware::PanelError::WatchdogExpired)
+    );
+    println!("dark {} ms after SIGKILL", dark_after.as_millis());
 }
 
 /// The whole 16-LED capture with the panel over the pseudo-terminal makes the same stack

@@ -331,6 +331,9 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
             bar.inc(1);
             tracing::debug!(frame, saturated_fraction, "frame written");
         }
+        CaptureEvent::BracketRetaken { led, reason } => {
+            bar.println(format!("LED {led}: bracket taken again ({reason})"))
+        }
     };
     let outcome =
         crate::scan::scan_simulated(&profile, &dir, &recipe, &mut on_event, &cancel).await;

@@ -1,7 +1,10 @@
 //! The LED panel driver against the firmware's own state machine over a simulated link:
 //! what the panel does (which LED is lit) after each command, on a clean line, with 1 %
-//! of bytes corrupted, and with the port gone for three seconds. Tokio's paused time
-//! runs the clocks (the firmware's watchdog included).
+//! of bytes corrupted, and with the port gone for three seconds (for one command, and in
+//! the middle of a capture). Tokio's paused time runs the clocks (the firmware's watchdog
+//! included), except in the capture, which renders frames in real time.
+
+mod common;
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -11,15 +14,28 @@ use reflectd::device::panel::{LinkConfig, WirePanel};
 use reflectd::device::sim_wire::{ClockedPanel, Faults, SimPanelConnector};
 use reflectd_firmware::{Panel, PanelLimits};
 
-fn rig(faults: Faults) -> (Arc<SimPanelConnector>, WirePanel) {
-    let panel = ClockedPanel::new(Panel::new(PanelLimits::default()));
-    let connector = Arc::new(SimPanelConnector::new(panel, faults));
-    let driver = WirePanel::spawn(connector.clone(), LinkConfig::default());
-    (connector, driver)
+type SharedPanel = Arc<std::sync::Mutex<ClockedPanel>>;
+
+struct Bench {
+    panel: SharedPanel,
+    connector: Arc<SimPanelConnector>,
 }
 
-fn lit(connector: &SimPanelConnector) -> Option<(u8, u16)> {
-    connector.panel.lock().unwrap().panel.lit()
+impl Bench {
+    fn unplug_for(&self, gone: Duration) {
+        self.connector.unplug_for(gone)
+    }
+}
+
+fn rig(faults: Faults) -> (Bench, WirePanel) {
+    let panel = ClockedPanel::new(Panel::new(PanelLimits::default()));
+    let connector = Arc::new(SimPanelConnector::new(panel.clone(), faults));
+    let driver = WirePanel::spawn(connector.clone(), LinkConfig::default());
+    (Bench { panel, connector }, driver)
+}
+
+fn lit(bench: &Bench) -> Option<(u8, u16)> {
+    bench.panel.lock().unwrap().panel.lit()
 }
 
 #[tokio::test(start_paused = true)]
@@ -108,7 +124,7 @@ async fn a_port_gone_for_three_seconds_suspends_the_command_and_the_firmware_goe
 #[tokio::test(start_paused = true)]
 async fn a_port_that_stays_gone_fails_with_what_to_fix() {
     let panel = ClockedPanel::new(Panel::new(PanelLimits::default()));
-    let connector = Arc::new(SimPanelConnector::new(panel, Faults::default()));
+    let connector = Arc::new(SimPanelConnector::new(panel.clone(), Faults::default()));
     let config = LinkConfig {
         reconnect_for: Duration::from_secs(5),
         ..LinkConfig::default()
@@ -121,4 +137,134 @@ async fn a_port_that_stays_gone_fails_with_what_to_fix() {
         error.to_string().contains("still gone after 5 s"),
         "{error}"
     );
+}
+
+/// A camera that pulls the panel's plug for three seconds at its `at`-th exposure.
+struct UnpluggingCamera {
+    camera: reflectd::device::sim::SimCamera,
+    connector: Arc<SimPanelConnector>,
+    at: usize,
+    taken: usize,
+}
+
+#[async_trait::async_trait]
+impl reflectd::device::Camera for UnpluggingCamera {
+    fn resolution(&self) -> (u32, u32) {
+        self.camera.resolution()
+    }
+
+    async fn capture(
+        &mut self,
+        exposure_s: f64,
+    ) -> Result<reflectd::device::RawFrame, reflectd::device::DeviceError> {
+        self.taken += 1;
+        if self.taken == self.at {
+            self.connector.unplug_for(Duration::from_secs(3));
+        }
+        self.camera.capture(exposure_s).await
+    }
+}
+
+/// The panel's port vanishes for three seconds in the middle of LED 5's bracket: the
+/// capture waits for it, finds the firmware's watchdog switched the LED off meanwhile,
+/// takes that bracket again, and ends with every frame, each the same as a capture with
+/// no outage.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
+    use reflectd::capture::{self, Capture, CaptureEvent, Target};
+    use reflectd::device::sim::SimRig;
+    use reflectd::store::session::SessionWriter;
+    let profile = common::small_profile(120);
+    let dir = tempfile::tempdir().unwrap();
+    let capture_into = async |name: &str, outage: bool| {
+        let rig = SimRig::from_profile(&profile);
+        let connector = Arc::new(SimPanelConnector::new(
+            Arc::new(rig.clone()),
+            Faults::default(),
+        ));
+        let mut lights = WirePanel::spawn(connector.clone(), LinkConfig::default());
+        let exposures = profile.bracket.exposures.len();
+        let mut camera = UnpluggingCamera {
+            camera: rig.camera(),
+            connector,
+            // The second exposure of the sixth light (LED 5).
+            at: if outage { 5 * exposures + 2 } else { 0 },
+            taken: 0,
+        };
+        let mut session = SessionWriter::create(
+            &dir.path().join(name),
+            profile.camera_model(),
+            profile.surface,
+            serde_json::json!({}),
+        )
+        .unwrap();
+        let mut events = Vec::new();
+        let steps = capture::plan(&profile, None);
+        let started = std::time::Instant::now();
+        let summary = capture::run(Capture {
+            profile: &profile,
+            target: Target::Object,
+            steps: &steps,
+            lights: &mut lights,
+            camera: &mut camera,
+            session: &mut session,
+            frames_out: None,
+            on_event: &mut |e| events.push(e),
+            cancel: &tokio_util::sync::CancellationToken::new(),
+        })
+        .await
+        .unwrap();
+        assert_eq!(rig.lit(), None);
+        (summary, events, started.elapsed())
+    };
+    let (clean, clean_events, _) = capture_into("clean", false).await;
+    let (summary, events, took) = capture_into("outage", true).await;
+    assert_eq!(summary.frames, 16);
+    assert_eq!(clean.frames, 16);
+    assert!(took >= Duration::from_secs(3), "{took:?}");
+    assert!(
+        !clean_events
+            .iter()
+            .any(|e| matches!(e, CaptureEvent::BracketRetaken { .. }))
+    );
+    let retaken: Vec<_> = events
+        .iter()
+        .filter_map(|e| match e {
+            CaptureEvent::BracketRetaken { led, reason } => Some((*led, reason.clone())),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(retaken.len(), 1, "{retaken:?}");
+    assert_eq!(retaken[0].0, 5);
+    assert!(retaken[0].1.contains("watchdog"), "{}", retaken[0].1);
+    // One bracket more than the clean run.
+    assert_eq!(
+        summary.exposures,
+        clean.exposures + profile.bracket.exposures.len()
+    );
+    for led in 0..16 {
+        let read = |name: &str| {
+            reflectd::store::exr_io::read_rgb(
+                &dir.path()
+                    .join(name)
+                    .join(format!("frames/light_{led:02}.exr")),
+            )
+            .unwrap()
+            .data
+        };
+        let (a, b) = (read("clean"), read("outage"));
+        // The sensor's noise is drawn per exposure, and the retake took more exposures:
+        // the frames after it match within noise, not bit for bit.
+        let mean = a.iter().map(|v| v.abs() as f64).sum::<f64>() / a.len() as f64;
+        let diff = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs() as f64)
+            .sum::<f64>()
+            / a.len() as f64;
+        assert!(
+            diff < 0.03 * mean,
+            "LED {led}: mean difference {diff} of {mean}"
+        );
+    }
 }

@@ -44,7 +44,16 @@ pub enum CaptureEvent {
         of: usize,
         saturated_fraction: f64,
     },
+    /// The light was not as set when its bracket ended (the controller switched it off:
+    /// its watchdog while the link was down, or a limit): the bracket is taken again.
+    BracketRetaken {
+        led: usize,
+        reason: String,
+    },
 }
+
+/// Times one light's bracket is taken again before the capture fails.
+pub const MAX_RETAKES: usize = 3;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct CaptureSummary {
@@ -62,6 +71,8 @@ pub enum CaptureError {
     Store(#[from] StoreError),
     #[error("capture was cancelled")]
     Cancelled,
+    #[error("LED {led} would not stay lit through its bracket ({MAX_RETAKES} retakes): {reason}")]
+    LightUnstable { led: usize, reason: String },
     #[error("the reconstruction worker stopped taking frames")]
     WorkerGone,
     #[error("the plan is malformed at step {index}: {problem}")]
@@ -140,6 +151,26 @@ pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
+/// Why the light is not as the bracket set it, or None when it is.
+async fn light_changed(
+    lights: &mut dyn LightSource,
+    set: Option<(usize, u16, tokio::time::Instant)>,
+) -> Result<Option<String>, DeviceError> {
+    let status = lights.status().await?;
+    let expected = set.map(|(led, ma, _)| (led, ma));
+    if status.lit == expected {
+        return Ok(None);
+    }
+    let now = match status.lit {
+        Some((led, ma)) => format!("LED {led} at {ma} mA"),
+        None => "all off".into(),
+    };
+    Ok(Some(match status.last_fault {
+        Some(fault) => format!("the controller reports {now}: {fault}"),
+        None => format!("the controller reports {now}"),
+    }))
+}
+
 async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
     let Capture {
         profile,
@@ -167,16 +198,24 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
         let step = format!("{step:?}");
         move |error| CaptureError::Device { step, error }
     };
-    for (index, step) in steps.iter().enumerate() {
+    // Where the bracket now being taken began, and how often it was retaken.
+    let (mut bracket_start, mut retakes) = (0, 0);
+    let mut index = 0;
+    while index < steps.len() {
+        let step = &steps[index];
+        index += 1;
         if cancel.is_cancelled() {
             return Err(CaptureError::Cancelled);
         }
         let bad_plan = |problem: &str| CaptureError::BadPlan {
-            index,
+            index: index - 1,
             problem: problem.to_string(),
         };
         match *step {
             Step::LightOn { light, current_ma } => {
+                if bracket_start != index - 1 {
+                    (bracket_start, retakes) = (index - 1, 0);
+                }
                 on_event(CaptureEvent::LightStarted {
                     frame: summary.frames,
                     of: total,
@@ -198,6 +237,24 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 summary.exposures += 1;
             }
             Step::LightOff { light } => {
+                // Every exposure of the bracket must have seen the light as set: if the
+                // controller is not still lighting it, when it stopped is unknown.
+                if let Some(reason) = light_changed(&mut **lights, lit)
+                    .await
+                    .map_err(device(step))?
+                {
+                    retakes += 1;
+                    if retakes > MAX_RETAKES {
+                        return Err(CaptureError::LightUnstable { led: light, reason });
+                    }
+                    tracing::warn!(led = light, %reason, "retaking the bracket");
+                    let _ = session.journal(serde_json::json!({
+                        "event": "bracket-retaken", "led": light, "reason": reason,
+                    }));
+                    on_event(CaptureEvent::BracketRetaken { led: light, reason });
+                    index = bracket_start;
+                    continue;
+                }
                 lights.all_off().await.map_err(device(step))?;
                 if let Some((_, _, since)) = lit.take().filter(|l| l.0 == light) {
                     on_time_s = since.elapsed().as_secs_f64();

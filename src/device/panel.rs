@@ -27,7 +27,9 @@ use super::{DeviceError, LightInfo, LightSource, LightStatus};
 pub struct LinkConfig {
     /// How long one attempt waits for its answer.
     pub timeout: Duration,
-    /// Attempts after the first before a command fails.
+    /// Attempts after the first before a command fails. Many: on a line that garbles
+    /// 1 % of its bytes, a Status answer (90 bytes for 16 LEDs) gets through only 40 %
+    /// of the time, and 20 retries make a lost command a 1-in-50,000 event.
     pub retries: u32,
     /// Wait before the first retry; it doubles each time, up to ten times this.
     pub backoff: Duration,
@@ -41,7 +43,7 @@ impl Default for LinkConfig {
     fn default() -> Self {
         LinkConfig {
             timeout: Duration::from_millis(100),
-            retries: 5,
+            retries: 20,
             backoff: Duration::from_millis(10),
             heartbeat: Duration::from_millis(150),
             reconnect_for: Duration::from_secs(30),

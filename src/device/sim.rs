@@ -34,6 +34,9 @@ struct World {
     arm: Option<Arm>,
     /// The last render and the lights it was made under: a bracket renders once.
     cache: Option<(RenderKey, Arc<RadianceImage>)>,
+    /// Over a wire link: when real time started counting, and how much of it the clock
+    /// has taken in (ms).
+    real_clock: Option<(tokio::time::Instant, u64)>,
 }
 
 /// What a render depends on: the lights and whether the board hides the painting.
@@ -173,6 +176,7 @@ impl SimRig {
                 arm: None,
                 white_board: None,
                 cache: None,
+                real_clock: None,
             })),
             led_count: profile.lights.leds.len(),
             max_current_ma: *max_current_ma,
@@ -550,9 +554,17 @@ impl LightSource for SimLamp {
 
 /// The rig's own panel, driven over a wire link (the simulator's serial port), on the
 /// rig's simulated clock: the camera renders whatever the link's commands left lit.
+///
+/// Over a link the rig's clock also follows real (tokio) time, so that a silent host, a
+/// link that is down, trips the firmware's watchdog as it would on the bench.
 impl super::sim_wire::PanelHost for SimRig {
     fn with_panel(&self, f: &mut dyn FnMut(&mut reflectd_firmware::Panel, u64)) {
         let mut world = self.lock();
+        let now_real = tokio::time::Instant::now();
+        let (since, applied) = *world.real_clock.get_or_insert((now_real, 0));
+        let elapsed = now_real.duration_since(since).as_millis() as u64;
+        world.real_clock = Some((since, elapsed));
+        world.advance(elapsed.saturating_sub(applied));
         let now = world.clock_ms;
         f(world.panel.panel_mut(), now);
     }

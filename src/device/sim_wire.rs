@@ -115,7 +115,7 @@ fn damage(bytes: &[u8], faults: &Faults, rng: &mut ChaCha8Rng) -> Vec<u8> {
 /// plug (the link fails, and reopening fails until a given time) as an unplugged USB
 /// adapter would.
 pub struct SimPanelConnector {
-    pub panel: Arc<Mutex<ClockedPanel>>,
+    pub panel: Arc<dyn PanelHost>,
     pub faults: Faults,
     state: Mutex<PlugState>,
 }
@@ -128,7 +128,7 @@ struct PlugState {
 }
 
 impl SimPanelConnector {
-    pub fn new(panel: Arc<Mutex<ClockedPanel>>, faults: Faults) -> SimPanelConnector {
+    pub fn new(panel: Arc<dyn PanelHost>, faults: Faults) -> SimPanelConnector {
         SimPanelConnector {
             panel,
             faults,

@@ -65,7 +65,8 @@ pub enum PanelLink {
     Pty(crate::device::sim_wire::Faults),
 }
 
-/// Run a scan on the simulated rig described by `profile`, into `dir`.
+/// Run a scan on the simulated rig described by `profile`, into `dir`, reaching its
+/// panel as the profile's `lights.device.link` says.
 pub async fn scan_simulated(
     profile: &Profile,
     dir: &Path,
@@ -73,7 +74,21 @@ pub async fn scan_simulated(
     on_event: &mut (dyn FnMut(CaptureEvent) + Send),
     cancel: &CancellationToken,
 ) -> Result<ScanOutcome, ScanError> {
-    scan_simulated_over(profile, dir, recipe, PanelLink::InProcess, on_event, cancel).await
+    let crate::profile::LightDevice::Sim {
+        link, corrupt_bytes, ..
+    } = profile.lights.device;
+    let link = match link {
+        crate::profile::SimLink::InProcess => PanelLink::InProcess,
+        #[cfg(unix)]
+        crate::profile::SimLink::Pty => PanelLink::Pty(crate::device::sim_wire::Faults {
+            corrupt: corrupt_bytes,
+            drop: 0.0,
+            seed: 1,
+        }),
+        #[cfg(not(unix))]
+        crate::profile::SimLink::Pty => PanelLink::InProcess,
+    };
+    scan_simulated_over(profile, dir, recipe, link, on_event, cancel).await
 }
 
 /// [`scan_simulated`], reaching the panel over `link`.
@@ -99,6 +114,11 @@ pub async fn scan_simulated_over(
             "software": concat!("reflectd ", env!("CARGO_PKG_VERSION")),
             "profile": profile.name,
             "rig": "simulated",
+            "panel_link": match link {
+                PanelLink::InProcess => "in-process",
+                #[cfg(unix)]
+                PanelLink::Pty(_) => "pseudo-terminal, real serial driver",
+            },
             "started": now_rfc3339(),
         }),
     )?;

@@ -123,6 +123,7 @@ impl SimRig {
             max_current_ma,
             max_on_time_ms,
             watchdog_ms,
+            ..
         } = &profile.lights.device;
         let cam = &profile.camera;
         let pinhole = reflectd_sim::camera::Pinhole {

@@ -142,7 +142,25 @@ pub enum LightDevice {
         max_current_ma: u16,
         max_on_time_ms: u32,
         watchdog_ms: u32,
+        /// How the daemon reaches the simulated panel.
+        #[serde(default)]
+        link: SimLink,
+        /// With `link = "pty"`: the share of bytes the line corrupts, each way.
+        #[serde(default)]
+        corrupt_bytes: f64,
     },
+}
+
+/// How the daemon reaches a simulated device.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SimLink {
+    /// Direct calls into the simulated rig.
+    #[default]
+    InProcess,
+    /// Hardware in the loop: the simulated device is served on a pseudo-terminal and
+    /// driven through the daemon's real serial driver.
+    Pty,
 }
 
 #[derive(Clone, Debug, Deserialize)]

@@ -227,6 +227,7 @@ fn check_lights(c: &mut Checks, p: &Profile, surface_ok: bool) {
             max_current_ma,
             max_on_time_ms,
             watchdog_ms,
+            corrupt_bytes,
             ..
         } => {
             c.range(
@@ -234,6 +235,13 @@ fn check_lights(c: &mut Checks, p: &Profile, surface_ok: bool) {
                 *intensity_spread,
                 0.0,
                 0.5,
+                "",
+            );
+            c.range(
+                "lights.device.corrupt_bytes",
+                *corrupt_bytes,
+                0.0,
+                0.05,
                 "",
             );
             c.range(

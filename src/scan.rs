@@ -75,7 +75,9 @@ pub async fn scan_simulated(
     cancel: &CancellationToken,
 ) -> Result<ScanOutcome, ScanError> {
     let crate::profile::LightDevice::Sim {
-        link, corrupt_bytes, ..
+        link,
+        corrupt_bytes,
+        ..
     } = profile.lights.device;
     let link = match link {
         crate::profile::SimLink::InProcess => PanelLink::InProcess,

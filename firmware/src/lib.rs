@@ -1,10 +1,11 @@
 //! LED panel controller logic for reflectd rigs.
 //!
 //! This crate is the one place the panel's safety rules live. The same code
-//! runs in the board binary (a later issue: RP2040 with embassy, pins behind
-//! `embedded-hal` traits) and in the simulator, so what the host tests here is
-//! what the board does. Hence `no_std`, no dependencies, no allocation and no
-//! panics: every input, however wrong, yields a [`Response`].
+//! runs in the board binary (`firmware/board-rp2040/`, pins behind
+//! `embedded-hal` traits in [`board`]) and in the simulator, so what the host
+//! tests here is what the board does. Hence `no_std`, no dependency but
+//! `embedded-hal`, no allocation and no panics: every input, however wrong,
+//! yields a [`Response`].
 //!
 //! [`wire`] puts [`Command`]s and [`Response`]s on the serial line (or a USB
 //! bulk endpoint): COBS-framed, CRC-checked, with sequence numbers.
@@ -21,6 +22,7 @@
 #![no_std]
 #![forbid(unsafe_code)]
 
+pub mod board;
 pub mod wire;
 
 use core::fmt;

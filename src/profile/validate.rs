@@ -237,13 +237,7 @@ fn check_lights(c: &mut Checks, p: &Profile, surface_ok: bool) {
                 0.5,
                 "",
             );
-            c.range(
-                "lights.device.corrupt_bytes",
-                *corrupt_bytes,
-                0.0,
-                0.05,
-                "",
-            );
+            c.range("lights.device.corrupt_bytes", *corrupt_bytes, 0.0, 0.05, "");
             c.range(
                 "lights.device.max_current_ma",
                 *max_current_ma as f64,

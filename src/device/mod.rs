@@ -6,6 +6,7 @@ pub mod panel;
 pub mod sim;
 pub mod sim_wire;
 pub mod transport;
+pub mod uvc;
 
 use async_trait::async_trait;
 

@@ -32,6 +32,36 @@ pub struct LightInfo {
     pub max_current_ma: u16,
 }
 
+impl LightInfo {
+    /// What an LED panel running `firmware/` says of itself.
+    pub(crate) fn of_panel(
+        model: &str,
+        (major, minor, patch): (u8, u8, u8),
+        limits: &reflectd_firmware::PanelLimits,
+    ) -> LightInfo {
+        LightInfo {
+            model: model.into(),
+            firmware: format!("{major}.{minor}.{patch}"),
+            count: usize::from(limits.led_count),
+            max_current_ma: limits.max_current_ma,
+        }
+    }
+}
+
+impl LightStatus {
+    /// An LED panel's status, for its `led_count` LEDs.
+    pub(crate) fn of_panel(
+        status: &reflectd_firmware::PanelStatus,
+        led_count: usize,
+    ) -> LightStatus {
+        LightStatus {
+            lit: status.lit.map(|(i, ma)| (usize::from(i), ma)),
+            on_time_ms: status.on_time_ms[..led_count.min(status.on_time_ms.len())].to_vec(),
+            last_fault: status.last_fault.map(|f| f.to_string()),
+        }
+    }
+}
+
 /// The lights' state now.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LightStatus {

@@ -73,6 +73,8 @@ pub struct WirePanel {
     name: String,
     requests: mpsc::Sender<Request>,
     stats: Arc<Mutex<LinkStats>>,
+    /// From the first `identify`.
+    led_count: Option<usize>,
 }
 
 impl WirePanel {
@@ -95,6 +97,7 @@ impl WirePanel {
             name,
             requests,
             stats,
+            led_count: None,
         }
     }
 
@@ -174,14 +177,16 @@ impl LightSource for WirePanel {
     async fn identify(&mut self) -> Result<LightInfo, DeviceError> {
         match self.command(Command::Identify).await? {
             Response::Identity {
-                firmware_version: (major, minor, patch),
+                firmware_version,
                 limits,
-            } => Ok(LightInfo {
-                model: "reflectd LED panel".into(),
-                firmware: format!("{major}.{minor}.{patch}"),
-                count: usize::from(limits.led_count),
-                max_current_ma: limits.max_current_ma,
-            }),
+            } => {
+                self.led_count = Some(usize::from(limits.led_count));
+                Ok(LightInfo::of_panel(
+                    "reflectd LED panel",
+                    firmware_version,
+                    &limits,
+                ))
+            }
             other => Err(self.unexpected(other)),
         }
     }
@@ -199,17 +204,11 @@ impl LightSource for WirePanel {
     }
 
     async fn status(&mut self) -> Result<LightStatus, DeviceError> {
-        let status = self.panel_status().await?;
-        let count = status
-            .on_time_ms
-            .iter()
-            .rposition(|t| *t != 0)
-            .map_or(0, |i| i + 1);
-        Ok(LightStatus {
-            lit: status.lit.map(|(i, c)| (usize::from(i), c)),
-            on_time_ms: status.on_time_ms[..count].to_vec(),
-            last_fault: status.last_fault.map(|f| f.to_string()),
-        })
+        let count = match self.led_count {
+            Some(count) => count,
+            None => self.identify().await?.count,
+        };
+        Ok(LightStatus::of_panel(&self.panel_status().await?, count))
     }
 }
 

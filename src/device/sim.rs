@@ -270,14 +270,13 @@ impl LightSource for SimLights {
     async fn identify(&mut self) -> Result<LightInfo, DeviceError> {
         match self.rig.lock().command(Command::Identify) {
             Response::Identity {
-                firmware_version: (a, b, c),
+                firmware_version,
                 limits,
-            } => Ok(LightInfo {
-                model: "simulated LED panel".into(),
-                firmware: format!("{a}.{b}.{c}"),
-                count: limits.led_count as usize,
-                max_current_ma: limits.max_current_ma,
-            }),
+            } => Ok(LightInfo::of_panel(
+                "simulated LED panel",
+                firmware_version,
+                &limits,
+            )),
             other => Err(refused(format!("unexpected reply {other:?}"))),
         }
     }
@@ -312,11 +311,7 @@ impl LightSource for SimLights {
     async fn status(&mut self) -> Result<LightStatus, DeviceError> {
         let count = self.rig.led_count;
         match self.rig.lock().command(Command::Status) {
-            Response::Status(s) => Ok(LightStatus {
-                lit: s.lit.map(|(i, ma)| (i as usize, ma)),
-                on_time_ms: s.on_time_ms[..count].to_vec(),
-                last_fault: s.last_fault.map(|f| f.to_string()),
-            }),
+            Response::Status(s) => Ok(LightStatus::of_panel(&s, count)),
             other => Err(refused(format!("unexpected reply {other:?}"))),
         }
     }

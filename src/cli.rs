@@ -129,6 +129,21 @@ pub enum Command {
         #[command(subcommand)]
         action: LightAction,
     },
+    /// Serve the simulated LED panel (the firmware's own logic, with the profile's limits)
+    /// on a pseudo-terminal, print its path, and run until Ctrl-C: a panel to point
+    /// `reflectd light --port` or a serial-port profile at.
+    Sim {
+        /// Rig profile (TOML) whose lights.device limits the panel takes. Default: the
+        /// embedded simulated 16-LED rig.
+        #[arg(long)]
+        profile: Option<PathBuf>,
+        /// Share of bytes the line corrupts, each way (fault injection).
+        #[arg(long, default_value_t = 0.0)]
+        corrupt_bytes: f64,
+        /// Share of bytes the line loses, each way.
+        #[arg(long, default_value_t = 0.0)]
+        drop_bytes: f64,
+    },
     /// Validate rig profiles and print every problem found.
     CheckProfile {
         #[arg(required = true)]
@@ -145,7 +160,8 @@ pub enum LightAction {
         #[arg(long)]
         current: u16,
         /// Keep it lit (the panel's watchdog fed) until Ctrl-C or SIGTERM, then switch it
-        /// off. Killed outright, the panel's watchdog switches it off by itself.
+        /// off. Without it the LED goes off by the panel's watchdog (500 ms by default)
+        /// once this command has exited; killed outright, likewise.
         #[arg(long)]
         hold: bool,
     },
@@ -184,6 +200,36 @@ fn init_tracing() {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        #[cfg(unix)]
+        Command::Sim {
+            profile,
+            corrupt_bytes,
+            drop_bytes,
+        } => {
+            let profile = match profile {
+                Some(path) => Profile::load(&path)?,
+                None => Profile::embedded_default(),
+            };
+            for (name, share) in [
+                ("--corrupt-bytes", corrupt_bytes),
+                ("--drop-bytes", drop_bytes),
+            ] {
+                anyhow::ensure!(
+                    (0.0..=0.5).contains(&share),
+                    "{name} {share} is outside 0..=0.5"
+                );
+            }
+            let faults = crate::device::sim_wire::Faults {
+                corrupt: corrupt_bytes,
+                drop: drop_bytes,
+                seed: 1,
+            };
+            let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+            runtime.block_on(serve_sim_panel(&profile, faults))?;
+            Ok(ExitCode::SUCCESS)
+        }
+        #[cfg(not(unix))]
+        Command::Sim { .. } => anyhow::bail!("pseudo-terminals need a Unix system"),
         Command::Light { port, baud, action } => {
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(light(port, baud, action))?;
@@ -349,6 +395,67 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
 }
 
 /// Ctrl-C, or SIGTERM from a service manager.
+#[cfg(unix)]
+async fn serve_sim_panel(
+    profile: &Profile,
+    faults: crate::device::sim_wire::Faults,
+) -> anyhow::Result<()> {
+    use crate::device::sim_wire::{self, ClockedPanel};
+    use crate::device::transport::Pty;
+    use crate::profile::LightDevice;
+    use std::io::Write;
+    let LightDevice::Sim {
+        max_current_ma,
+        max_on_time_ms,
+        watchdog_ms,
+        ..
+    } = profile.lights.device;
+    let limits = reflectd_firmware::PanelLimits {
+        led_count: profile.lights.leds.len().min(reflectd_firmware::MAX_LEDS) as u8,
+        max_current_ma,
+        max_on_time_ms,
+        watchdog_ms,
+    };
+    let panel = ClockedPanel::new(reflectd_firmware::Panel::try_new(limits)?);
+    let pty = Pty::open().context("opening a pseudo-terminal")?;
+    let served = pty.transport().context("serving the panel")?;
+    println!("panel: {}", pty.path.display());
+    std::io::stdout().flush()?;
+    let host: std::sync::Arc<dyn sim_wire::PanelHost> = panel.clone();
+    let server = tokio::spawn(sim_wire::serve(served, host, faults));
+    // Say what the panel does, as its LEDs would show it.
+    let watch = async {
+        let mut shown = None;
+        loop {
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+            let (lit, fault) = {
+                let p = panel.lock().unwrap_or_else(|e| e.into_inner());
+                let now = p.now_ms();
+                let status = p.panel.status(now);
+                (status.lit, status.last_fault)
+            };
+            if lit != shown {
+                match lit {
+                    Some((led, ma)) => println!("LED {led} on at {ma} mA"),
+                    None => match fault {
+                        Some(fault) => println!("all off ({fault})"),
+                        None => println!("all off"),
+                    },
+                }
+                let _ = std::io::stdout().flush();
+                shown = lit;
+            }
+        }
+    };
+    tokio::select! {
+        _ = watch => {}
+        _ = shutdown_signal() => {}
+    }
+    server.abort();
+    drop(pty);
+    Ok(())
+}
+
 async fn light(port: PathBuf, baud: u32, action: LightAction) -> anyhow::Result<()> {
     use crate::device::LightSource;
     use crate::device::panel::{LinkConfig, WirePanel};

@@ -182,3 +182,47 @@ async fn a_capture_through_the_serial_driver_makes_the_in_process_stack() {
     }
     assert_eq!(frames, 32);
 }
+
+/// The two commands an operator would use on the bench: `reflectd sim` serves a panel on
+/// a pseudo-terminal and says what its LEDs do; `reflectd light` lights one through it
+/// and exits, after which the panel's watchdog switches it off.
+#[test]
+fn reflectd_sim_serves_a_panel_that_reflectd_light_drives() {
+    use std::io::BufRead;
+    use std::process::{Command, Stdio};
+    let exe = env!("CARGO_BIN_EXE_reflectd");
+    let mut sim = Command::new(exe)
+        .arg("sim")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(sim.stdout.take().unwrap()).lines();
+    let first = lines.next().unwrap().unwrap();
+    let path = first.strip_prefix("panel: ").expect(&first).to_string();
+    let light = Command::new(exe)
+        .args(["light", "--port", &path, "on", "2", "--current", "150"])
+        .output()
+        .unwrap();
+    assert!(light.status.success(), "{light:?}");
+    assert_eq!(
+        String::from_utf8_lossy(&light.stdout),
+        "LED 2 on at 150 mA\n"
+    );
+    assert_eq!(lines.next().unwrap().unwrap(), "LED 2 on at 150 mA");
+    assert_eq!(
+        lines.next().unwrap().unwrap(),
+        "all off (watchdog expired: no command from the host, LEDs switched off)"
+    );
+    let refused = Command::new(exe)
+        .args(["light", "--port", &path, "on", "2", "--current", "900"])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("900 mA requested, the limit is 700 mA"),
+        "{refused:?}"
+    );
+    sim.kill().unwrap();
+    sim.wait().unwrap();
+}

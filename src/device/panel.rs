@@ -58,7 +58,7 @@ pub struct LinkStats {
     pub retries: u64,
     /// Frames received that failed COBS, CRC or length checks.
     pub bad_frames: u64,
-    /// Times the link was reopened after it failed.
+    /// Times the link was opened (the first time included).
     pub reconnects: u64,
     pub heartbeats: u64,
 }
@@ -247,6 +247,7 @@ impl LinkTask {
         // Every handle is gone: leave the panel dark (once; the watchdog covers the rest).
         if self.link.is_some() {
             self.config.retries = 0;
+            self.config.reconnect_for = Duration::ZERO;
             let _ = self.exchange(Command::AllOff).await;
         }
     }

@@ -198,6 +198,14 @@ fn init_tracing() {
         .init();
 }
 
+/// The profile at `path`, or the embedded default rig.
+fn load_profile(path: Option<&std::path::Path>) -> anyhow::Result<Profile> {
+    Ok(match path {
+        Some(path) => Profile::load(path)?,
+        None => Profile::embedded_default(),
+    })
+}
+
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         #[cfg(unix)]
@@ -206,10 +214,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             corrupt_bytes,
             drop_bytes,
         } => {
-            let profile = match profile {
-                Some(path) => Profile::load(&path)?,
-                None => Profile::embedded_default(),
-            };
+            let profile = load_profile(profile.as_deref())?;
             for (name, share) in [
                 ("--corrupt-bytes", corrupt_bytes),
                 ("--drop-bytes", drop_bytes),
@@ -298,10 +303,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             out,
             recipe,
         } => {
-            let profile = match profile {
-                Some(path) => Profile::load(&path)?,
-                None => Profile::embedded_default(),
-            };
+            let profile = load_profile(profile.as_deref())?;
             let dir = out.unwrap_or_else(|| crate::scan::default_session_dir(&profile));
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(scan(profile, dir, recipe.recipe()))

@@ -124,10 +124,7 @@ pub fn read_rows(
         path: path.to_owned(),
         message,
     };
-    let file = std::fs::File::open(path).map_err(|error| StoreError::Read {
-        path: path.to_owned(),
-        error,
-    })?;
+    let file = super::open(path)?;
     let reader = exr::block::read(std::io::BufReader::new(file), false)
         .map_err(|e| decode(e.to_string()))?;
     let meta = reader.meta_data().clone();

@@ -28,6 +28,14 @@ pub enum StoreError {
     Encode { path: PathBuf, message: String },
 }
 
+/// Open a file to read, the error naming it.
+pub fn open(path: &std::path::Path) -> Result<std::fs::File, StoreError> {
+    std::fs::File::open(path).map_err(|error| StoreError::Read {
+        path: path.to_owned(),
+        error,
+    })
+}
+
 /// Write `bytes` to `path` durably: a temporary file in the same folder, fsynced, then
 /// renamed over the target, and the folder fsynced, so a crash leaves the old file or the
 /// new one, never half of one.

@@ -37,10 +37,7 @@ pub fn read_gray(path: &Path) -> Result<(u32, u32, Vec<u8>), StoreError> {
         path: path.to_owned(),
         message,
     };
-    let file = std::fs::File::open(path).map_err(|error| StoreError::Read {
-        path: path.to_owned(),
-        error,
-    })?;
+    let file = super::open(path)?;
     let mut reader = png::Decoder::new(std::io::BufReader::new(file))
         .read_info()
         .map_err(|e| decode(e.to_string()))?;

@@ -2,6 +2,7 @@
 //! everything above it talk to [`LightSource`], [`Positioner`] and [`Camera`]. Every device
 //! has a simulated twin in [`sim`].
 
+pub mod grbl;
 pub mod panel;
 pub mod sim;
 pub mod sim_wire;

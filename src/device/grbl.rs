@@ -1,0 +1,276 @@
+//! GRBL's serial protocol (1.1), the common controller of motorised arcs, light rings and
+//! small arms: the lines it sends and what they mean, the commands for a lamp pose, and
+//! the keep-out rule no commanded pose may break. The driver that speaks it over a
+//! [`super::transport::Transport`] and the simulator that answers it build on this.
+//!
+//! GRBL answers every line it is sent with `ok` or `error:N`; `?` (a real-time byte, no
+//! newline) asks for a status report `<State|MPos:x,y,z|...>`; it reports `ALARM:N` on its
+//! own (a limit hit, homing failed) and then refuses G-code (`error:9`) until `$X` or a
+//! homing cycle `$H`; a soft reset (byte 0x18) restarts it, which prints its banner
+//! `Grbl 1.1h ['$' for help]`.
+
+use super::LampPose;
+
+/// One line from the controller.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Line {
+    Ok,
+    Error(u8),
+    Alarm(u8),
+    Status(Status),
+    /// The start-up banner, with GRBL's version.
+    Banner(String),
+    /// A `[MSG:...]` feedback message (or another bracketed report), without brackets.
+    Message(String),
+    /// Anything else (settings listings, echo): not part of the exchange.
+    Other(String),
+}
+
+/// A status report.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Status {
+    pub state: State,
+    /// Machine position, in the controller's units (degrees, for a rig mapped so).
+    pub machine: [f64; 3],
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum State {
+    Idle,
+    Run,
+    Hold,
+    Jog,
+    Alarm,
+    Door,
+    Check,
+    Home,
+    Sleep,
+}
+
+/// Parse one line (without its line ending).
+pub fn parse_line(line: &str) -> Line {
+    let line = line.trim();
+    if line == "ok" {
+        return Line::Ok;
+    }
+    if let Some(code) = line.strip_prefix("error:") {
+        return code.parse().map_or(Line::Other(line.into()), Line::Error);
+    }
+    if let Some(code) = line.strip_prefix("ALARM:") {
+        return code.parse().map_or(Line::Other(line.into()), Line::Alarm);
+    }
+    if let Some(report) = line.strip_prefix('<').and_then(|l| l.strip_suffix('>')) {
+        return parse_status(report).map_or(Line::Other(line.into()), Line::Status);
+    }
+    if let Some(rest) = line.strip_prefix("Grbl ") {
+        let version = rest.split_whitespace().next().unwrap_or("").to_string();
+        return Line::Banner(version);
+    }
+    if let Some(message) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
+        let message = message.strip_prefix("MSG:").unwrap_or(message);
+        return Line::Message(message.into());
+    }
+    Line::Other(line.into())
+}
+
+fn parse_status(report: &str) -> Option<Status> {
+    let mut fields = report.split('|');
+    // "Hold:0", "Door:1": the sub-state after the colon is not needed here.
+    let state = match fields.next()?.split(':').next()? {
+        "Idle" => State::Idle,
+        "Run" => State::Run,
+        "Hold" => State::Hold,
+        "Jog" => State::Jog,
+        "Alarm" => State::Alarm,
+        "Door" => State::Door,
+        "Check" => State::Check,
+        "Home" => State::Home,
+        "Sleep" => State::Sleep,
+        _ => return None,
+    };
+    let position = fields.find_map(|f| f.strip_prefix("MPos:"))?;
+    let mut machine = [0.0; 3];
+    let mut values = position.split(',');
+    for axis in &mut machine {
+        *axis = values.next()?.parse().ok()?;
+    }
+    Some(Status { state, machine })
+}
+
+/// What an `error:N` means (GRBL 1.1's codes), for messages that say what to fix.
+pub fn error_text(code: u8) -> &'static str {
+    match code {
+        1 => "a G-code word has no letter",
+        2 => "a number is missing or malformed",
+        3 => "unknown $ command",
+        8 => "a $ command needs the controller idle",
+        9 => "G-code is locked out during an alarm: home ($H) or unlock ($X) first",
+        15 => "the jog target exceeds the machine's travel",
+        20 => "unsupported G-code",
+        22 => "no feed rate set",
+        _ => "see GRBL's error codes",
+    }
+}
+
+/// What an `ALARM:N` means.
+pub fn alarm_text(code: u8) -> &'static str {
+    match code {
+        1 => "hard limit triggered: position lost, home again",
+        2 => "soft limit: the target is outside the machine's travel (position kept)",
+        3 => "reset while in motion: position lost, home again",
+        6 => "homing failed: the cycle was reset",
+        8 => "homing failed: could not pull off the limit switch",
+        9 => "homing failed: no limit switch found",
+        _ => "see GRBL's alarm codes",
+    }
+}
+
+/// How a rig's lamp pose maps onto the controller's axes: azimuth and zenith in degrees
+/// on two axes (a motorised arc on a turntable, or a light ring), the lamp on a relay.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AxisMap {
+    /// Axis letters, e.g. 'X' and 'Y'.
+    pub azimuth: char,
+    pub zenith: char,
+    /// Rapid-move feed for the move, degrees per minute.
+    pub feed_deg_per_min: f64,
+}
+
+impl AxisMap {
+    /// The G-code line for an absolute move to `pose` (its distance is the rig's, fixed).
+    pub fn move_line(&self, pose: &LampPose) -> String {
+        format!(
+            "G90 G1 {}{:.3} {}{:.3} F{:.0}",
+            self.azimuth, pose.azimuth_deg, self.zenith, pose.zenith_deg, self.feed_deg_per_min
+        )
+    }
+
+    /// The pose a status report puts the lamp at (`distance_m` is the rig's).
+    pub fn pose_of(&self, status: &Status, distance_m: f64) -> Option<LampPose> {
+        let axis = |letter: char| match letter.to_ascii_uppercase() {
+            'X' => Some(status.machine[0]),
+            'Y' => Some(status.machine[1]),
+            'Z' => Some(status.machine[2]),
+            _ => None,
+        };
+        Some(LampPose {
+            azimuth_deg: axis(self.azimuth)?,
+            zenith_deg: axis(self.zenith)?,
+            distance_m,
+        })
+    }
+}
+
+/// Poses the lamp may never be sent to: too far from the zenith (grazing light close to
+/// the surface and the arc's own limits), or closer to the artwork than allowed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KeepOut {
+    pub max_zenith_deg: f64,
+    pub min_distance_m: f64,
+}
+
+impl KeepOut {
+    /// Why `pose` may not be commanded, or None.
+    pub fn violation(&self, pose: &LampPose) -> Option<String> {
+        if !(pose.azimuth_deg.is_finite() && pose.zenith_deg.is_finite()) {
+            return Some(format!("pose {pose:?} is not a number"));
+        }
+        if pose.zenith_deg < 0.0 || pose.zenith_deg > self.max_zenith_deg {
+            return Some(format!(
+                "zenith {:.1} deg is outside 0..={:.1} deg",
+                pose.zenith_deg, self.max_zenith_deg
+            ));
+        }
+        if pose.distance_m < self.min_distance_m {
+            return Some(format!(
+                "the lamp would be {:.3} m from the artwork; the profile allows no closer than {:.3} m",
+                pose.distance_m, self.min_distance_m
+            ));
+        }
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_controllers_lines_parse() {
+        assert_eq!(parse_line("ok\r"), Line::Ok);
+        assert_eq!(parse_line("error:9"), Line::Error(9));
+        assert_eq!(parse_line("ALARM:2"), Line::Alarm(2));
+        assert_eq!(
+            parse_line("Grbl 1.1h ['$' for help]"),
+            Line::Banner("1.1h".into())
+        );
+        assert_eq!(
+            parse_line("[MSG:'$H'|'$X' to unlock]"),
+            Line::Message("'$H'|'$X' to unlock".into())
+        );
+        assert_eq!(
+            parse_line("<Idle|MPos:30.000,45.500,0.000|FS:0,0>"),
+            Line::Status(Status {
+                state: State::Idle,
+                machine: [30.0, 45.5, 0.0]
+            })
+        );
+        assert_eq!(
+            parse_line("<Hold:0|MPos:-1.250,2.000,0.000|FS:0,0|WCO:0.000,0.000,0.000>"),
+            Line::Status(Status {
+                state: State::Hold,
+                machine: [-1.25, 2.0, 0.0]
+            })
+        );
+        // Malformed reports are not mistaken for positions.
+        assert!(matches!(parse_line("<Idle|MPos:1,2>"), Line::Other(_)));
+        assert!(matches!(parse_line("<Dance|MPos:1,2,3>"), Line::Other(_)));
+        assert!(matches!(parse_line("error:x"), Line::Other(_)));
+        assert!(matches!(parse_line("$130=360.000"), Line::Other(_)));
+    }
+
+    #[test]
+    fn a_pose_maps_to_a_move_and_back() {
+        let map = AxisMap {
+            azimuth: 'X',
+            zenith: 'Y',
+            feed_deg_per_min: 1800.0,
+        };
+        let pose = LampPose {
+            azimuth_deg: 112.5,
+            zenith_deg: 36.0,
+            distance_m: 0.6,
+        };
+        assert_eq!(map.move_line(&pose), "G90 G1 X112.500 Y36.000 F1800");
+        let status = Status {
+            state: State::Idle,
+            machine: [112.5, 36.0, 0.0],
+        };
+        assert_eq!(map.pose_of(&status, 0.6), Some(pose));
+    }
+
+    #[test]
+    fn the_keep_out_refuses_low_and_close_poses_with_the_numbers() {
+        let keep_out = KeepOut {
+            max_zenith_deg: 75.0,
+            min_distance_m: 0.3,
+        };
+        let pose = |zenith_deg, distance_m| LampPose {
+            azimuth_deg: 0.0,
+            zenith_deg,
+            distance_m,
+        };
+        assert_eq!(keep_out.violation(&pose(75.0, 0.3)), None);
+        assert_eq!(
+            keep_out.violation(&pose(80.0, 0.5)).as_deref(),
+            Some("zenith 80.0 deg is outside 0..=75.0 deg")
+        );
+        assert!(
+            keep_out
+                .violation(&pose(10.0, 0.2))
+                .unwrap()
+                .contains("0.200 m")
+        );
+        assert!(keep_out.violation(&pose(f64::NAN, 0.5)).is_some());
+    }
+}

@@ -466,12 +466,14 @@ fn read_frame(
         let size = (image.width, image.height);
         (image, size)
     } else {
-        // Only a band's blocks; the file's own size is checked all the same.
-        let size = exr_io::size(&path)?;
-        if size != (cam.width, cam.height) {
-            (Image::new(0, 0, 3), size)
-        } else {
-            exr_io::read_rows(&path, rows.clone())?
+        // Only a band's blocks; the file's own size comes back to be checked. A file
+        // too short for the band fails to read: its header says by how much.
+        match exr_io::read_rows(&path, rows.clone()) {
+            Ok(read) => read,
+            Err(e) => match exr_io::size(&path) {
+                Ok(size) if size != (cam.width, cam.height) => (Image::new(0, 0, 3), size),
+                _ => return Err(e.into()),
+            },
         }
     };
     if size != (cam.width, cam.height) {

@@ -335,25 +335,21 @@ impl LinkTask {
                 Ok(Ok(bytes)) => bytes,
             };
             for b in bytes {
-                match self.decoder.push(b) {
-                    None => {}
-                    Some(Err(_)) => {
-                        self.stats
-                            .lock()
-                            .unwrap_or_else(|e| e.into_inner())
-                            .bad_frames += 1
-                    }
+                let bad = match self.decoder.push(b) {
+                    None => false,
+                    Some(Err(_)) => true,
                     Some(Ok(payload)) => match wire::parse_reply(&payload) {
                         // The rest of this read is a stale or duplicate answer at most.
                         Ok((s, reply)) if s == seq => return Answer::Got(Box::new(reply)),
-                        Ok(_) => {}
-                        Err(_) => {
-                            self.stats
-                                .lock()
-                                .unwrap_or_else(|e| e.into_inner())
-                                .bad_frames += 1
-                        }
+                        Ok(_) => false,
+                        Err(_) => true,
                     },
+                };
+                if bad {
+                    self.stats
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .bad_frames += 1;
                 }
             }
         }

@@ -86,6 +86,17 @@ pub enum Irradiance {
     Relative,
 }
 
+impl Irradiance {
+    /// How one frame's irradiance is known: from its flat field or its light's intensity.
+    pub fn of_frame(light: &LightSpec, has_flat_field: bool) -> Irradiance {
+        if has_flat_field || light.intensity().is_some() {
+            Irradiance::Absolute
+        } else {
+            Irradiance::Relative
+        }
+    }
+}
+
 /// Normalised sensor responses of every pixel under every light, pixel-major:
 /// `responses[(pixel * lights + light) * 3 + channel]` is the paper's p_{c,n} (§4.1):
 /// pi * radiance / irradiance-facing-the-light, so a Lambertian surface gives albedo * (n.l).
@@ -156,12 +167,8 @@ impl Accumulator {
         let light = self.geometry.lights[index];
         let plane_normal = self.geometry.surface.normal.normalize();
         let white = self.geometry.white_reflectance.unwrap_or(1.0);
-        let intensity = match light {
-            LightSpec::Point { intensity, .. } | LightSpec::Directional { intensity, .. } => {
-                intensity
-            }
-        };
-        if flat_field.is_none() && intensity.is_none() {
+        let intensity = light.intensity();
+        if Irradiance::of_frame(&light, flat_field.is_some()) == Irradiance::Relative {
             self.irradiance = Irradiance::Relative;
         }
         let intensity = intensity.unwrap_or(1.0);

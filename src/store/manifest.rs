@@ -77,6 +77,15 @@ pub enum LightSpec {
 }
 
 impl LightSpec {
+    /// The radiant intensity (W/sr), where the manifest gives it.
+    pub fn intensity(&self) -> Option<f64> {
+        match *self {
+            LightSpec::Point { intensity, .. } | LightSpec::Directional { intensity, .. } => {
+                intensity
+            }
+        }
+    }
+
     /// Unit direction from `point` toward the light.
     pub fn direction_from(&self, point: DVec3) -> DVec3 {
         match *self {

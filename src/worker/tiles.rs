@@ -10,7 +10,7 @@ use std::time::Instant;
 use super::{PipelineError, read_frame};
 use crate::reconstruct::bands::{Bands, Tiling};
 use crate::reconstruct::{Accumulator, Irradiance, ReconstructError, StackGeometry};
-use crate::store::manifest::{LightSpec, Stack};
+use crate::store::manifest::Stack;
 
 /// Bytes of memory per pixel that a reconstruction keeps for the whole frame besides the
 /// responses (the per-pixel fits, highlights, region masks and the output maps), measured
@@ -31,12 +31,7 @@ impl TiledStack {
         let geometry = StackGeometry::from_manifest(&stack.manifest);
         // As `Accumulator::add_frame` decides it, but known before any frame is read.
         let relative = stack.manifest.frames.iter().any(|f| {
-            let intensity = match f.light {
-                LightSpec::Point { intensity, .. } | LightSpec::Directional { intensity, .. } => {
-                    intensity
-                }
-            };
-            f.flat_field.is_none() && intensity.is_none()
+            Irradiance::of_frame(&f.light, f.flat_field.is_some()) == Irradiance::Relative
         });
         TiledStack {
             irradiance: if relative {

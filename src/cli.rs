@@ -160,8 +160,8 @@ pub enum LightAction {
         #[arg(long)]
         current: u16,
         /// Keep it lit (the panel's watchdog fed) until Ctrl-C or SIGTERM, then switch it
-        /// off. Without it the LED goes off by the panel's watchdog (500 ms by default)
-        /// once this command has exited; killed outright, likewise.
+        /// off. Without it the LED is switched off again as the command exits (a check
+        /// that it lights); killed outright, the panel's watchdog switches it off.
         #[arg(long)]
         hold: bool,
     },
@@ -486,9 +486,10 @@ async fn light(port: PathBuf, baud: u32, action: LightAction) -> anyhow::Result<
             println!("LED {led} on at {current} mA");
             if hold {
                 shutdown_signal().await;
-                panel.all_off().await.with_context(|| name.clone())?;
-                println!("all off");
             }
+            // Not left to the driver's own last all-off, which races the exit.
+            panel.all_off().await.with_context(|| name.clone())?;
+            println!("all off");
         }
         LightAction::Off => {
             panel.all_off().await.with_context(|| name.clone())?;

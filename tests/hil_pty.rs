@@ -184,8 +184,9 @@ async fn a_capture_through_the_serial_driver_makes_the_in_process_stack() {
 }
 
 /// The two commands an operator would use on the bench: `reflectd sim` serves a panel on
-/// a pseudo-terminal and says what its LEDs do; `reflectd light` lights one through it
-/// and exits, after which the panel's watchdog switches it off.
+/// a pseudo-terminal; `reflectd light on --hold` lights one through it until SIGTERM and
+/// then switches it off, as `reflectd light status` then reports. (The test asks the
+/// panel, not the simulator's printout, which polls.)
 #[test]
 fn reflectd_sim_serves_a_panel_that_reflectd_light_drives() {
     use std::io::BufRead;
@@ -200,24 +201,54 @@ fn reflectd_sim_serves_a_panel_that_reflectd_light_drives() {
     let mut lines = std::io::BufReader::new(sim.stdout.take().unwrap()).lines();
     let first = lines.next().unwrap().unwrap();
     let path = first.strip_prefix("panel: ").expect(&first).to_string();
-    let light = Command::new(exe)
-        .args(["light", "--port", &path, "on", "2", "--current", "150"])
-        .output()
+    let light = |args: &[&str]| {
+        Command::new(exe)
+            .args(["light", "--port", &path])
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let mut held = Command::new(exe)
+        .args([
+            "light",
+            "--port",
+            &path,
+            "on",
+            "2",
+            "--current",
+            "150",
+            "--hold",
+        ])
+        .stdout(Stdio::piped())
+        .spawn()
         .unwrap();
-    assert!(light.status.success(), "{light:?}");
-    assert_eq!(
-        String::from_utf8_lossy(&light.stdout),
-        "LED 2 on at 150 mA\n"
-    );
-    assert_eq!(lines.next().unwrap().unwrap(), "LED 2 on at 150 mA");
-    assert_eq!(
-        lines.next().unwrap().unwrap(),
-        "all off (watchdog expired: no command from the host, LEDs switched off)"
-    );
-    let refused = Command::new(exe)
-        .args(["light", "--port", &path, "on", "2", "--current", "900"])
-        .output()
+    let mut said = std::io::BufReader::new(held.stdout.take().unwrap()).lines();
+    assert_eq!(said.next().unwrap().unwrap(), "LED 2 on at 150 mA");
+    std::thread::sleep(Duration::from_millis(700));
+    let term = Command::new("kill")
+        .args(["-TERM", &held.id().to_string()])
+        .status()
         .unwrap();
+    assert!(term.success());
+    assert_eq!(said.next().unwrap().unwrap(), "all off");
+    assert!(held.wait().unwrap().success());
+    let status = light(&["status"]);
+    assert!(status.status.success(), "{status:?}");
+    let report = String::from_utf8_lossy(&status.stdout).to_string();
+    assert!(report.starts_with("all off\n"), "{report}");
+    // Held past the 500 ms watchdog by the heartbeat, and switched off by the command.
+    assert!(!report.contains("last fault"), "{report}");
+    let on_time: Vec<u32> = report
+        .lines()
+        .find_map(|l| l.strip_prefix("on-time per LED (ms): ["))
+        .and_then(|l| l.strip_suffix(']'))
+        .expect(&report)
+        .split(", ")
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert!(on_time[2] >= 650, "{on_time:?}");
+    assert_eq!(on_time.iter().filter(|t| **t > 0).count(), 1, "{on_time:?}");
+    let refused = light(&["on", "2", "--current", "900"]);
     assert!(!refused.status.success());
     assert!(
         String::from_utf8_lossy(&refused.stderr).contains("900 mA requested, the limit is 700 mA"),

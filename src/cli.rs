@@ -335,7 +335,7 @@ fn check_profiles(files: &[PathBuf]) -> ExitCode {
                 "{}: ok ({}, {} lights)",
                 file.display(),
                 p.name,
-                p.lights.leds.len()
+                p.light_count()
             ),
             Err(e) => {
                 ok = false;
@@ -362,7 +362,7 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
         });
     }
     let passes = 1 + profile.calibration.white_board.is_some() as u64;
-    let bar = ProgressBar::new(passes * profile.lights.leds.len() as u64);
+    let bar = ProgressBar::new(passes * profile.light_count() as u64);
     bar.set_style(
         ProgressStyle::with_template(
             "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} frames {msg}",
@@ -370,7 +370,7 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
         .expect("valid template"),
     );
     let mut on_event = |event: CaptureEvent| match event {
-        CaptureEvent::LightStarted { led, .. } => bar.set_message(format!("LED {led}")),
+        CaptureEvent::LightStarted { light, .. } => bar.set_message(format!("light {light}")),
         CaptureEvent::FrameWritten {
             frame,
             saturated_fraction,
@@ -379,8 +379,8 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
             bar.inc(1);
             tracing::debug!(frame, saturated_fraction, "frame written");
         }
-        CaptureEvent::BracketRetaken { led, reason } => {
-            bar.println(format!("LED {led}: bracket taken again ({reason})"))
+        CaptureEvent::BracketRetaken { light, reason } => {
+            bar.println(format!("light {light}: bracket taken again ({reason})"))
         }
     };
     let outcome =
@@ -411,7 +411,13 @@ async fn serve_sim_panel(
         max_on_time_ms,
         watchdog_ms,
         ..
-    } = profile.lights.device;
+    } = profile.lights.device
+    else {
+        anyhow::bail!(
+            "rig profile {} has no simulated LED panel to serve (lights.device.backend is not \"sim\")",
+            profile.name
+        );
+    };
     let limits = reflectd_firmware::PanelLimits {
         led_count: profile.lights.leds.len().min(reflectd_firmware::MAX_LEDS) as u8,
         max_current_ma,

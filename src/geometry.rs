@@ -154,6 +154,84 @@ impl SurfacePoints {
     }
 }
 
+/// Where a positioner holds its lamp: angles around the centre of its circles, and the
+/// distance from it. Zenith is measured from the surface normal; azimuth from the world x
+/// axis (projected into the surface plane) toward y.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LampPose {
+    pub azimuth_deg: f64,
+    pub zenith_deg: f64,
+    pub distance_m: f64,
+}
+
+/// An arm's or light ring's circles: centred on `centre`, with zenith measured from the
+/// normal of the artwork's plane `surface`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ArmGeometry {
+    pub centre: DVec3,
+    pub surface: Plane,
+}
+
+impl ArmGeometry {
+    /// The lamp's position in the world frame at `pose`.
+    pub fn lamp_position(&self, pose: &LampPose) -> DVec3 {
+        let up = self.surface.normal.normalize_or_zero();
+        // x in the surface plane: the world x axis, or y where the plane faces along x.
+        let x = (DVec3::X - DVec3::X.dot(up) * up)
+            .try_normalize()
+            .unwrap_or_else(|| (DVec3::Y - DVec3::Y.dot(up) * up).normalize());
+        let y = up.cross(x);
+        let (a, z) = (pose.azimuth_deg.to_radians(), pose.zenith_deg.to_radians());
+        self.centre + pose.distance_m * (z.sin() * (a.cos() * x + a.sin() * y) + z.cos() * up)
+    }
+
+    /// How far in front of the artwork's plane the lamp is at `pose`, metres. The artwork
+    /// lies in that plane, so no point of it is nearer the lamp than this.
+    pub fn clearance_m(&self, pose: &LampPose) -> f64 {
+        self.surface.signed_distance(self.lamp_position(pose))
+    }
+}
+
+/// Where an arm may take its lamp: the machine's travel on each axis (its soft limits)
+/// and the keep-out, a least clearance from the artwork's plane.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ArmLimits {
+    pub geometry: ArmGeometry,
+    pub azimuth_travel_deg: [f64; 2],
+    pub zenith_travel_deg: [f64; 2],
+    pub min_clearance_m: f64,
+}
+
+impl ArmLimits {
+    /// Why the lamp may not be sent to `pose`, or None.
+    pub fn violation(&self, pose: &LampPose) -> Option<String> {
+        if !(pose.azimuth_deg.is_finite()
+            && pose.zenith_deg.is_finite()
+            && pose.distance_m.is_finite())
+        {
+            return Some(format!("pose {pose:?} is not a number"));
+        }
+        for (name, value, [lo, hi]) in [
+            ("azimuth", pose.azimuth_deg, self.azimuth_travel_deg),
+            ("zenith", pose.zenith_deg, self.zenith_travel_deg),
+        ] {
+            if !(lo..=hi).contains(&value) {
+                return Some(format!(
+                    "{name} {value:.3} deg is outside the soft limits {lo} to {hi} deg"
+                ));
+            }
+        }
+        let clearance = self.geometry.clearance_m(pose);
+        if clearance < self.min_clearance_m {
+            return Some(format!(
+                "keep-out: the lamp would be {clearance:.3} m from the artwork's plane; the profile allows no closer than {:.3} m",
+                self.min_clearance_m
+            ));
+        }
+        None
+    }
+}
+
 /// Whether unit light directions span 3-D well enough for a least-squares normal: the
 /// determinant of sum(d d^T) (the product of its eigenvalues) against the cube of their mean.
 /// Lights in a line, or all in one plane through the surface point, fail.
@@ -217,6 +295,57 @@ mod tests {
         assert!((p.x - (-99.5 / 1000.0)).abs() < 1e-12);
         assert!((p.y - (49.5 / 1000.0)).abs() < 1e-12);
         assert!(p.z.abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_lamp_pose_is_a_point_on_a_sphere_around_the_centre() {
+        let arm = ArmGeometry {
+            centre: DVec3::new(0.0, 0.0, 0.05),
+            surface: Plane {
+                point: DVec3::ZERO,
+                normal: DVec3::Z,
+            },
+        };
+        let pose = |azimuth_deg, zenith_deg| LampPose {
+            azimuth_deg,
+            zenith_deg,
+            distance_m: 0.5,
+        };
+        let overhead = arm.lamp_position(&pose(123.0, 0.0));
+        assert!((overhead - DVec3::new(0.0, 0.0, 0.55)).length() < 1e-12);
+        let east = arm.lamp_position(&pose(0.0, 90.0));
+        assert!((east - DVec3::new(0.5, 0.0, 0.05)).length() < 1e-12);
+        let north = arm.lamp_position(&pose(90.0, 60.0));
+        assert!((north - DVec3::new(0.0, 0.5 * 0.866_025_403_784_438_6, 0.3)).length() < 1e-12);
+        assert!((arm.clearance_m(&pose(0.0, 60.0)) - 0.3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_arm_limits_refuse_poses_outside_travel_or_too_near_the_artwork() {
+        let limits = ArmLimits {
+            geometry: ArmGeometry {
+                centre: DVec3::ZERO,
+                surface: Plane {
+                    point: DVec3::ZERO,
+                    normal: DVec3::Z,
+                },
+            },
+            azimuth_travel_deg: [0.0, 360.0],
+            zenith_travel_deg: [0.0, 85.0],
+            min_clearance_m: 0.1,
+        };
+        let pose = |azimuth_deg, zenith_deg| LampPose {
+            azimuth_deg,
+            zenith_deg,
+            distance_m: 0.5,
+        };
+        assert_eq!(limits.violation(&pose(30.0, 60.0)), None);
+        // cos 80 deg x 0.5 m = 0.087 m: inside travel, but too near.
+        let near = limits.violation(&pose(30.0, 80.0)).unwrap();
+        assert!(near.contains("0.087 m") && near.contains("0.100 m"), "{near}");
+        let far = limits.violation(&pose(-5.0, 30.0)).unwrap();
+        assert_eq!(far, "azimuth -5.000 deg is outside the soft limits 0 to 360 deg");
+        assert!(limits.violation(&pose(f64::NAN, 30.0)).is_some());
     }
 
     #[test]

@@ -10,7 +10,7 @@ use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
 use crate::capture::{self, Capture, CaptureError, CaptureEvent, CaptureSummary, Target};
-use crate::device::LightSource;
+use crate::device::{LightSource, Positioner};
 use crate::device::sim::SimRig;
 use crate::image::Image;
 use crate::profile::Profile;
@@ -65,8 +65,56 @@ pub enum PanelLink {
     Pty(crate::device::sim_wire::Faults),
 }
 
+/// How the daemon reaches the simulated arm.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum ArmLink {
+    /// Calls into the simulated rig directly.
+    #[default]
+    InProcess,
+    /// Hardware in the loop: a GRBL-compatible controller for the rig's arm is served on
+    /// a pseudo-terminal, and the daemon drives it with its real GRBL driver.
+    #[cfg(unix)]
+    Pty(crate::device::sim_grbl::GrblFaults),
+}
+
+/// How the daemon reaches each simulated device.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Links {
+    pub panel: PanelLink,
+    pub arm: ArmLink,
+}
+
+impl Links {
+    /// The links a profile asks for (`lights.device.link`, `arm.device.link`).
+    pub fn of_profile(profile: &Profile) -> Links {
+        use crate::profile::{ArmDevice, LightDevice, SimLink};
+        let mut links = Links::default();
+        #[cfg(unix)]
+        if let LightDevice::Sim {
+            link: SimLink::Pty,
+            corrupt_bytes,
+            ..
+        } = profile.lights.device
+        {
+            links.panel = PanelLink::Pty(crate::device::sim_wire::Faults {
+                corrupt: corrupt_bytes,
+                drop: 0.0,
+                seed: 1,
+            });
+        }
+        #[cfg(unix)]
+        if let Some(ArmDevice::Sim {
+            link: SimLink::Pty, ..
+        }) = profile.arm.as_ref().map(|a| &a.device)
+        {
+            links.arm = ArmLink::Pty(Default::default());
+        }
+        links
+    }
+}
+
 /// Run a scan on the simulated rig described by `profile`, into `dir`, reaching its
-/// panel as the profile's `lights.device.link` says.
+/// devices as the profile's `link` keys say.
 pub async fn scan_simulated(
     profile: &Profile,
     dir: &Path,
@@ -74,31 +122,82 @@ pub async fn scan_simulated(
     on_event: &mut (dyn FnMut(CaptureEvent) + Send),
     cancel: &CancellationToken,
 ) -> Result<ScanOutcome, ScanError> {
-    let crate::profile::LightDevice::Sim {
-        link,
-        corrupt_bytes,
-        ..
-    } = profile.lights.device;
-    let link = match link {
-        crate::profile::SimLink::InProcess => PanelLink::InProcess,
-        #[cfg(unix)]
-        crate::profile::SimLink::Pty => PanelLink::Pty(crate::device::sim_wire::Faults {
-            corrupt: corrupt_bytes,
-            drop: 0.0,
-            seed: 1,
-        }),
-        #[cfg(not(unix))]
-        crate::profile::SimLink::Pty => PanelLink::InProcess,
-    };
-    scan_simulated_over(profile, dir, recipe, link, on_event, cancel).await
+    let links = Links::of_profile(profile);
+    scan_simulated_over(profile, dir, recipe, links, on_event, cancel).await
 }
 
-/// [`scan_simulated`], reaching the panel over `link`.
+/// The light source and (on an arm rig) positioner the daemon drives, reached as `links`
+/// say; served devices live as long as their links.
+fn devices(
+    rig: &SimRig,
+    profile: &Profile,
+    links: Links,
+) -> Result<(Box<dyn LightSource>, Option<Box<dyn Positioner>>), ScanError> {
+    if profile.arm.is_some() {
+        return match links.arm {
+            ArmLink::InProcess => Ok((Box::new(rig.lamp()), Some(Box::new(rig.positioner())))),
+            #[cfg(unix)]
+            ArmLink::Pty(faults) => {
+                use crate::device::{grbl_arm, sim_grbl};
+                let config = sim_grbl::GrblSimConfig::from_profile(profile)
+                    .expect("an arm rig served by the simulator has a simulated arm");
+                let host: std::sync::Arc<dyn sim_grbl::ArmHost> = std::sync::Arc::new(rig.clone());
+                let connector = serve_on_pty(|served| sim_grbl::serve(served, host, config, faults))?;
+                let driver = grbl_arm::GrblConfig::from_profile(profile)
+                    .expect("an arm rig has an arm");
+                let (arm, lamp) = grbl_arm::Controller::open(connector, driver);
+                Ok((Box::new(lamp), Some(Box::new(arm))))
+            }
+        };
+    }
+    match links.panel {
+        PanelLink::InProcess => Ok((Box::new(rig.lights()), None)),
+        #[cfg(unix)]
+        PanelLink::Pty(faults) => {
+            use crate::device::{panel, sim_wire};
+            let host: std::sync::Arc<dyn sim_wire::PanelHost> = std::sync::Arc::new(rig.clone());
+            let connector = serve_on_pty(|served| sim_wire::serve(served, host, faults))?;
+            Ok((
+                Box::new(panel::WirePanel::spawn(
+                    connector,
+                    panel::LinkConfig::default(),
+                )),
+                None,
+            ))
+        }
+    }
+}
+
+/// Open a pseudo-terminal, serve a simulated device on its master end for as long as the
+/// server runs, and give the daemon's side: a serial port by the slave's path.
+#[cfg(unix)]
+fn serve_on_pty<F>(
+    server: impl FnOnce(crate::device::transport::ThreadedTransport) -> F,
+) -> Result<std::sync::Arc<dyn crate::device::transport::Connector>, ScanError>
+where
+    F: std::future::Future<Output = ()> + Send + 'static,
+{
+    use crate::device::transport;
+    let pty = transport::Pty::open().map_err(ScanError::Link)?;
+    let served = server(pty.transport().map_err(ScanError::Link)?);
+    let path = pty.path.clone();
+    tokio::spawn(async move {
+        // The pseudo-terminal lives as long as its server.
+        let _pty = pty;
+        served.await;
+    });
+    Ok(std::sync::Arc::new(transport::SerialConnector {
+        path,
+        baud: 115_200,
+    }))
+}
+
+/// [`scan_simulated`], reaching the devices over `links`.
 pub async fn scan_simulated_over(
     profile: &Profile,
     dir: &Path,
     recipe: &Recipe,
-    link: PanelLink,
+    links: Links,
     on_event: &mut (dyn FnMut(CaptureEvent) + Send),
     cancel: &CancellationToken,
 ) -> Result<ScanOutcome, ScanError> {
@@ -116,10 +215,13 @@ pub async fn scan_simulated_over(
             "software": concat!("reflectd ", env!("CARGO_PKG_VERSION")),
             "profile": profile.name,
             "rig": "simulated",
-            "panel_link": match link {
-                PanelLink::InProcess => "in-process",
+            "links": match (profile.arm.is_some(), links) {
+                (false, Links { panel: PanelLink::InProcess, .. }) => "panel in-process",
+                (true, Links { arm: ArmLink::InProcess, .. }) => "arm in-process",
                 #[cfg(unix)]
-                PanelLink::Pty(_) => "pseudo-terminal, real serial driver",
+                (false, _) => "panel on a pseudo-terminal, real serial driver",
+                #[cfg(unix)]
+                (true, _) => "arm on a pseudo-terminal, real GRBL driver",
             },
             "started": now_rfc3339(),
         }),
@@ -134,30 +236,7 @@ pub async fn scan_simulated_over(
         lights: capture::planned_lights(profile, &steps),
         white_reflectance: white_board,
     };
-    let mut lights: Box<dyn LightSource> = match link {
-        PanelLink::InProcess => Box::new(rig.lights()),
-        #[cfg(unix)]
-        PanelLink::Pty(faults) => {
-            use crate::device::{panel, sim_wire, transport};
-            let pty = transport::Pty::open().map_err(ScanError::Link)?;
-            let served = pty.transport().map_err(ScanError::Link)?;
-            let path = pty.path.clone();
-            let host: std::sync::Arc<dyn sim_wire::PanelHost> = std::sync::Arc::new(rig.clone());
-            tokio::spawn(async move {
-                // The pseudo-terminal lives as long as its server.
-                let _pty = pty;
-                sim_wire::serve(served, host, faults).await;
-            });
-            let connector = transport::SerialConnector {
-                path,
-                baud: 115_200,
-            };
-            Box::new(panel::WirePanel::spawn(
-                std::sync::Arc::new(connector),
-                panel::LinkConfig::default(),
-            ))
-        }
-    };
+    let (mut lights, mut positioner) = devices(&rig, profile, links)?;
     let mut camera = rig.camera();
     if let Some(reflectance) = white_board {
         // Flat fields first, as an operator would: board in, every light, board out.
@@ -167,6 +246,7 @@ pub async fn scan_simulated_over(
             target: Target::WhiteBoard(reflectance),
             steps: &steps,
             lights: &mut *lights,
+            positioner: positioner.as_mut().map(|p| &mut **p as &mut dyn Positioner),
             camera: &mut camera,
             session: &mut session,
             frames_out: None,
@@ -183,6 +263,7 @@ pub async fn scan_simulated_over(
         target: Target::Object,
         steps: &steps,
         lights: &mut *lights,
+        positioner: positioner.as_mut().map(|p| &mut **p as &mut dyn Positioner),
         camera: &mut camera,
         session: &mut session,
         frames_out: Some(frames),

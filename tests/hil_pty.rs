@@ -14,7 +14,7 @@ use reflectd::device::LightSource;
 use reflectd::device::panel::{LinkConfig, WirePanel};
 use reflectd::device::sim_wire::{self, ClockedPanel, Faults};
 use reflectd::device::transport::{Pty, SerialConnector};
-use reflectd::scan::PanelLink;
+use reflectd::scan::{Links, PanelLink};
 use reflectd_firmware::{Panel, PanelLimits};
 use tokio_util::sync::CancellationToken;
 
@@ -148,7 +148,10 @@ async fn a_capture_through_the_serial_driver_makes_the_in_process_stack() {
             &profile,
             &session,
             &ps,
-            link,
+            Links {
+                panel: link,
+                ..Links::default()
+            },
             &mut |_| {},
             &CancellationToken::new(),
         )

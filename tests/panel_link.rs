@@ -206,6 +206,7 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
             target: Target::Object,
             steps: &steps,
             lights: &mut lights,
+            positioner: None,
             camera: &mut camera,
             session: &mut session,
             frames_out: None,
@@ -230,7 +231,7 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
     let retaken: Vec<_> = events
         .iter()
         .filter_map(|e| match e {
-            CaptureEvent::BracketRetaken { led, reason } => Some((*led, reason.clone())),
+            CaptureEvent::BracketRetaken { light, reason } => Some((*light, reason.clone())),
             _ => None,
         })
         .collect();

@@ -164,6 +164,7 @@ async fn capture_with(
         target: Target::Object,
         steps: &steps,
         lights: &mut lights,
+        positioner: None,
         camera,
         session: &mut session,
         frames_out: None,

@@ -6,13 +6,22 @@ mod common;
 use glam::DVec3;
 use reflectd::device::sim::{SimArm, SimRig};
 use reflectd::device::{Camera, LampPose, LightSource, Positioner};
+use reflectd::geometry::{ArmGeometry, ArmLimits, Plane};
 
 fn arm() -> SimArm {
     SimArm {
-        centre: DVec3::ZERO,
-        max_zenith_deg: 80.0,
-        min_distance_m: 0.25,
-        max_distance_m: 1.0,
+        limits: ArmLimits {
+            geometry: ArmGeometry {
+                centre: DVec3::ZERO,
+                surface: Plane {
+                    point: DVec3::ZERO,
+                    normal: DVec3::Z,
+                },
+            },
+            azimuth_travel_deg: [-360.0, 360.0],
+            zenith_travel_deg: [0.0, 80.0],
+            min_clearance_m: 0.15,
+        },
         speed_deg_per_s: 30.0,
         lamp_intensity: 1.0,
         reference_current_ma: 350,
@@ -59,11 +68,15 @@ async fn unsafe_or_unhomed_moves_are_refused() {
     let e = positioner.move_to(pose(0.0, 85.0, 0.4)).await.unwrap_err();
     assert!(
         e.to_string()
-            .contains("zenith 85 deg is outside 0 to 80 deg"),
+            .contains("zenith 85.000 deg is outside the soft limits 0 to 80 deg"),
         "{e}"
     );
-    let e = positioner.move_to(pose(0.0, 30.0, 0.2)).await.unwrap_err();
-    assert!(e.to_string().contains("keep-out"), "{e}");
+    // 0.4 m at 70 deg is 0.137 m above the painting: inside the 0.15 m keep-out.
+    let e = positioner.move_to(pose(0.0, 70.0, 0.4)).await.unwrap_err();
+    assert!(
+        e.to_string().contains("keep-out") && e.to_string().contains("0.137 m"),
+        "{e}"
+    );
     assert_eq!(
         positioner.pose().await.unwrap(),
         arm().park,

@@ -12,8 +12,8 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::hdr::{self, HdrError};
-use super::plan::Step;
-use crate::device::{Camera, DeviceError, LightSource, RawFrame};
+use super::plan::{Place, Step};
+use crate::device::{Camera, DeviceError, LightSource, Positioner, RawFrame};
 use crate::image::Image;
 use crate::profile::Profile;
 use crate::store::StoreError;
@@ -37,7 +37,8 @@ pub enum CaptureEvent {
     LightStarted {
         frame: usize,
         of: usize,
-        led: usize,
+        /// The light position (an LED, or a pose of the arm's lamp; see `plan::places`).
+        light: usize,
     },
     FrameWritten {
         frame: usize,
@@ -47,7 +48,7 @@ pub enum CaptureEvent {
     /// The light was not as set when its bracket ended (the controller switched it off:
     /// its watchdog while the link was down, or a limit): the bracket is taken again.
     BracketRetaken {
-        led: usize,
+        light: usize,
         reason: String,
     },
 }
@@ -65,14 +66,14 @@ pub struct CaptureSummary {
 pub enum CaptureError {
     #[error("{step}: {error}")]
     Device { step: String, error: DeviceError },
-    #[error("merging the bracket of LED {led}: {error}")]
-    Hdr { led: usize, error: HdrError },
+    #[error("merging the bracket of light {light}: {error}")]
+    Hdr { light: usize, error: HdrError },
     #[error(transparent)]
     Store(#[from] StoreError),
     #[error("capture was cancelled")]
     Cancelled,
-    #[error("LED {led} would not stay lit through its bracket ({MAX_RETAKES} retakes): {reason}")]
-    LightUnstable { led: usize, reason: String },
+    #[error("light {light} would not stay lit through its bracket ({MAX_RETAKES} retakes): {reason}")]
+    LightUnstable { light: usize, reason: String },
     #[error("the reconstruction worker stopped taking frames")]
     WorkerGone,
     #[error("the plan is malformed at step {index}: {problem}")]
@@ -81,6 +82,8 @@ pub enum CaptureError {
     Panicked(String),
     #[error("lights could not be confirmed off after capture: {0}")]
     LightsNotOff(String),
+    #[error("the arm could not be parked after capture: {0}")]
+    NotParked(DeviceError),
 }
 
 /// What the camera is looking at during a capture.
@@ -98,6 +101,8 @@ pub struct Capture<'a> {
     pub target: Target,
     pub steps: &'a [Step],
     pub lights: &'a mut dyn LightSource,
+    /// The arm carrying the lamp, on an arm rig.
+    pub positioner: Option<&'a mut dyn Positioner>,
     pub camera: &'a mut dyn Camera,
     pub session: &'a mut SessionWriter,
     /// The reconstruction worker's queue, if one is listening.
@@ -106,20 +111,33 @@ pub struct Capture<'a> {
     pub cancel: &'a CancellationToken,
 }
 
-/// Walk the steps, then turn every light off and check that they are. The first error
-/// wins; a failure to turn the lights off is reported even after an earlier error (in the
-/// log).
+/// Walk the steps, then turn every light off and check that they are, then park the arm
+/// (halting it first after a cancellation). The first error wins; a failure to turn the
+/// lights off or park is reported even after an earlier error (in the log).
 pub async fn run(mut capture: Capture<'_>) -> Result<CaptureSummary, CaptureError> {
     let walked = AssertUnwindSafe(walk(&mut capture)).catch_unwind().await;
-    let off = lights_off(capture.lights).await;
-    let result = match walked {
+    let mut result = match walked {
         Ok(result) => result,
         Err(panic) => Err(CaptureError::Panicked(panic_message(&*panic))),
     };
-    match (&result, off) {
-        (_, Ok(())) => {}
-        (Ok(_), Err(e)) => return Err(e),
-        (Err(first), Err(e)) => tracing::error!(%first, "after a failed capture: {e}"),
+    if let Some(arm) = capture.positioner.as_deref_mut() {
+        if matches!(result, Err(CaptureError::Cancelled)) {
+            if let Err(e) = arm.halt().await {
+                tracing::error!("halting the arm on cancel: {e}");
+            }
+        }
+    }
+    let off = lights_off(capture.lights).await;
+    let parked = match capture.positioner.as_deref_mut() {
+        Some(arm) => arm.park().await.map_err(CaptureError::NotParked),
+        None => Ok(()),
+    };
+    for cleanup in [off, parked] {
+        match (&result, cleanup) {
+            (_, Ok(())) => {}
+            (Ok(_), Err(e)) => result = Err(e),
+            (Err(first), Err(e)) => tracing::error!(%first, "after a failed capture: {e}"),
+        }
     }
     let event = match &result {
         Ok(s) => serde_json::json!({ "event": "capture-finished", "frames": s.frames }),
@@ -142,6 +160,18 @@ async fn lights_off(lights: &mut dyn LightSource) -> Result<(), CaptureError> {
     }
 }
 
+/// The light position a step is about.
+fn step_light(step: &Step) -> Option<usize> {
+    match *step {
+        Step::Home => None,
+        Step::Move { light, .. }
+        | Step::LightOn { light, .. }
+        | Step::Expose { light, .. }
+        | Step::LightOff { light }
+        | Step::Merge { light } => Some(light),
+    }
+}
+
 /// The message of a caught panic, where it has one.
 pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
     panic
@@ -154,15 +184,15 @@ pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
 /// Why the light is not as the bracket set it, or None when it is.
 async fn light_changed(
     lights: &mut dyn LightSource,
-    set: Option<(usize, u16, tokio::time::Instant)>,
+    set: Option<(usize, usize, u16, tokio::time::Instant)>,
 ) -> Result<Option<String>, DeviceError> {
     let status = lights.status().await?;
-    let expected = set.map(|(led, ma, _)| (led, ma));
+    let expected = set.map(|(_, source, ma, _)| (source, ma));
     if status.lit == expected {
         return Ok(None);
     }
     let now = match status.lit {
-        Some((led, ma)) => format!("LED {led} at {ma} mA"),
+        Some((source, ma)) => format!("light {source} at {ma} mA"),
         None => "all off".into(),
     };
     Ok(Some(match status.last_fault {
@@ -172,11 +202,13 @@ async fn light_changed(
 }
 
 async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
+    let places = super::plan::places(c.profile);
     let Capture {
         profile,
         target,
         steps,
         lights,
+        positioner,
         camera,
         session,
         frames_out,
@@ -188,8 +220,9 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
         .filter(|s| matches!(s, Step::Merge { .. }))
         .count();
     let mut bracket: Vec<RawFrame> = Vec::new();
-    let mut lit: Option<(usize, u16, tokio::time::Instant)> = None;
-    let mut on_time_s = 0.0;
+    // The light position that is lit, its source, current and since when.
+    let mut lit: Option<(usize, usize, u16, tokio::time::Instant)> = None;
+    let (mut on_time_s, mut current_ma) = (0.0, 0);
     let mut summary = CaptureSummary {
         frames: 0,
         exposures: 0,
@@ -211,18 +244,47 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
             index: index - 1,
             problem: problem.to_string(),
         };
+        let Some(&place) = step_light(step).map_or(Some(&Place::Led(0)), |l| places.get(l)) else {
+            return Err(bad_plan("no such light position on this rig"));
+        };
         match *step {
-            Step::LightOn { light, current_ma } => {
+            Step::Home => {
+                let arm = positioner
+                    .as_deref_mut()
+                    .ok_or_else(|| bad_plan("homing on a rig without an arm"))?;
+                tokio::select! {
+                    homed = arm.home() => homed.map_err(device(step))?,
+                    _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
+                }
+            }
+            Step::Move { pose, .. } => {
+                if lit.is_some() {
+                    return Err(bad_plan("move while a light is on"));
+                }
+                let arm = positioner
+                    .as_deref_mut()
+                    .ok_or_else(|| bad_plan("a move on a rig without an arm"))?;
+                // A cancelled move stops here; `run` then halts the arm.
+                tokio::select! {
+                    moved = arm.move_to(pose) => moved.map_err(device(step))?,
+                    _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
+                }
+            }
+            Step::LightOn {
+                light,
+                source,
+                current_ma,
+            } => {
                 if bracket_start != index - 1 {
                     (bracket_start, retakes) = (index - 1, 0);
                 }
                 on_event(CaptureEvent::LightStarted {
                     frame: summary.frames,
                     of: total,
-                    led: light,
+                    light,
                 });
-                lights.set(light, current_ma).await.map_err(device(step))?;
-                lit = Some((light, current_ma, tokio::time::Instant::now()));
+                lights.set(source, current_ma).await.map_err(device(step))?;
+                lit = Some((light, source, current_ma, tokio::time::Instant::now()));
                 bracket.clear();
             }
             Step::Expose { light, exposure_s } => {
@@ -245,19 +307,19 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 {
                     retakes += 1;
                     if retakes > MAX_RETAKES {
-                        return Err(CaptureError::LightUnstable { led: light, reason });
+                        return Err(CaptureError::LightUnstable { light, reason });
                     }
-                    tracing::warn!(led = light, %reason, "retaking the bracket");
+                    tracing::warn!(light, %reason, "retaking the bracket");
                     let _ = session.journal(serde_json::json!({
-                        "event": "bracket-retaken", "led": light, "reason": reason,
+                        "event": "bracket-retaken", "light": light, "reason": reason,
                     }));
-                    on_event(CaptureEvent::BracketRetaken { led: light, reason });
+                    on_event(CaptureEvent::BracketRetaken { light, reason });
                     index = bracket_start;
                     continue;
                 }
                 lights.all_off().await.map_err(device(step))?;
-                if let Some((_, _, since)) = lit.take().filter(|l| l.0 == light) {
-                    on_time_s = since.elapsed().as_secs_f64();
+                if let Some((_, _, ma, since)) = lit.take().filter(|l| l.0 == light) {
+                    (on_time_s, current_ma) = (since.elapsed().as_secs_f64(), ma);
                 }
             }
             Step::Merge { light } => {
@@ -265,7 +327,7 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                     return Err(bad_plan("merge while a light is on"));
                 }
                 let merged = hdr::merge(&bracket, &profile.camera.sensor)
-                    .map_err(|error| CaptureError::Hdr { led: light, error })?;
+                    .map_err(|error| CaptureError::Hdr { light, error })?;
                 if let Target::WhiteBoard(reflectance) = *target {
                     session.add_flat_field(light, &merged.radiance, reflectance)?;
                     summary.frames += 1;
@@ -278,13 +340,19 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 }
                 let frame_index = session.manifest().frames.len();
                 let flat_field = session.flat_field(light).map(str::to_string);
+                let (led, pose) = match place {
+                    Place::Led(led) => (Some(led as u32), None),
+                    Place::Pose { pose, .. } => (None, Some(pose)),
+                };
                 let entry = FrameEntry {
                     image: format!("frames/light_{light:02}.exr"),
-                    light: super::plan::light_spec(profile, light),
+                    light: super::plan::light_spec(profile, place),
                     flat_field: flat_field.clone(),
                     exposures_s: Some(bracket.iter().map(|f| f.exposure_s).collect()),
-                    led: Some(light as u32),
-                    current_ma: Some(profile.lights.drive_current_ma),
+                    led,
+                    azimuth_deg: pose.map(|p| p.azimuth_deg),
+                    zenith_deg: pose.map(|p| p.zenith_deg),
+                    current_ma: Some(current_ma),
                     captured_at: Some(now_rfc3339()),
                     light_on_s: Some(on_time_s),
                     saturated_fraction: Some(merged.saturated_fraction),

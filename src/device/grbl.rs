@@ -32,6 +32,42 @@ pub struct Status {
     pub state: State,
     /// Machine position, in the controller's units (degrees, for a rig mapped so).
     pub machine: [f64; 3],
+    /// The spindle speed of the `FS:` field (a PWM-dimmed lamp's drive, in `$30` units).
+    pub spindle_speed: f64,
+    pub accessories: Accessories,
+}
+
+/// The outputs the `A:` field reports on: spindle, flood and mist coolant.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Accessories {
+    pub spindle: bool,
+    pub flood: bool,
+    pub mist: bool,
+}
+
+/// A status report as GRBL 1.1 prints it (without the line ending).
+pub fn format_status(status: &Status) -> String {
+    let [x, y, z] = status.machine;
+    let state = format!("{:?}", status.state);
+    let state = match status.state {
+        State::Hold => "Hold:0".to_string(),
+        _ => state,
+    };
+    let mut report = format!(
+        "<{state}|MPos:{x:.3},{y:.3},{z:.3}|FS:0,{:.0}",
+        status.spindle_speed
+    );
+    let a = status.accessories;
+    if a.spindle || a.flood || a.mist {
+        report.push_str("|A:");
+        for (on, letter) in [(a.spindle, 'S'), (a.flood, 'F'), (a.mist, 'M')] {
+            if on {
+                report.push(letter);
+            }
+        }
+    }
+    report.push('>');
+    report
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -88,13 +124,31 @@ fn parse_status(report: &str) -> Option<Status> {
         "Sleep" => State::Sleep,
         _ => return None,
     };
-    let position = fields.find_map(|f| f.strip_prefix("MPos:"))?;
-    let mut machine = [0.0; 3];
-    let mut values = position.split(',');
-    for axis in &mut machine {
-        *axis = values.next()?.parse().ok()?;
+    let (mut position, mut spindle_speed, mut accessories) = (None, 0.0, Accessories::default());
+    for field in fields {
+        if let Some(p) = field.strip_prefix("MPos:") {
+            let mut machine = [0.0; 3];
+            let mut values = p.split(',');
+            for axis in &mut machine {
+                *axis = values.next()?.parse().ok()?;
+            }
+            position = Some(machine);
+        } else if let Some(fs) = field.strip_prefix("FS:") {
+            spindle_speed = fs.split(',').nth(1)?.parse().ok()?;
+        } else if let Some(a) = field.strip_prefix("A:") {
+            accessories = Accessories {
+                spindle: a.contains('S') || a.contains('C'),
+                flood: a.contains('F'),
+                mist: a.contains('M'),
+            };
+        }
     }
-    Some(Status { state, machine })
+    Some(Status {
+        state,
+        machine: position?,
+        spindle_speed,
+        accessories,
+    })
 }
 
 /// What an `error:N` means (GRBL 1.1's codes), for messages that say what to fix.
@@ -161,36 +215,6 @@ impl AxisMap {
     }
 }
 
-/// Poses the lamp may never be sent to: too far from the zenith (grazing light close to
-/// the surface and the arc's own limits), or closer to the artwork than allowed.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct KeepOut {
-    pub max_zenith_deg: f64,
-    pub min_distance_m: f64,
-}
-
-impl KeepOut {
-    /// Why `pose` may not be commanded, or None.
-    pub fn violation(&self, pose: &LampPose) -> Option<String> {
-        if !(pose.azimuth_deg.is_finite() && pose.zenith_deg.is_finite()) {
-            return Some(format!("pose {pose:?} is not a number"));
-        }
-        if pose.zenith_deg < 0.0 || pose.zenith_deg > self.max_zenith_deg {
-            return Some(format!(
-                "zenith {:.1} deg is outside 0..={:.1} deg",
-                pose.zenith_deg, self.max_zenith_deg
-            ));
-        }
-        if pose.distance_m < self.min_distance_m {
-            return Some(format!(
-                "the lamp would be {:.3} m from the artwork; the profile allows no closer than {:.3} m",
-                pose.distance_m, self.min_distance_m
-            ));
-        }
-        None
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -212,16 +236,31 @@ mod tests {
             parse_line("<Idle|MPos:30.000,45.500,0.000|FS:0,0>"),
             Line::Status(Status {
                 state: State::Idle,
-                machine: [30.0, 45.5, 0.0]
+                machine: [30.0, 45.5, 0.0],
+                spindle_speed: 0.0,
+                accessories: Accessories::default(),
             })
         );
+        let held = Status {
+            state: State::Hold,
+            machine: [-1.25, 2.0, 0.0],
+            spindle_speed: 350.0,
+            accessories: Accessories {
+                spindle: true,
+                flood: true,
+                mist: false,
+            },
+        };
         assert_eq!(
-            parse_line("<Hold:0|MPos:-1.250,2.000,0.000|FS:0,0|WCO:0.000,0.000,0.000>"),
-            Line::Status(Status {
-                state: State::Hold,
-                machine: [-1.25, 2.0, 0.0]
-            })
+            parse_line("<Hold:0|MPos:-1.250,2.000,0.000|FS:0,350|WCO:0.000,0.000,0.000|A:SF>"),
+            Line::Status(held)
         );
+        // What the simulator prints is what the driver reads.
+        assert_eq!(
+            format_status(&held),
+            "<Hold:0|MPos:-1.250,2.000,0.000|FS:0,350|A:SF>"
+        );
+        assert_eq!(parse_line(&format_status(&held)), Line::Status(held));
         // Malformed reports are not mistaken for positions.
         assert!(matches!(parse_line("<Idle|MPos:1,2>"), Line::Other(_)));
         assert!(matches!(parse_line("<Dance|MPos:1,2,3>"), Line::Other(_)));
@@ -245,32 +284,9 @@ mod tests {
         let status = Status {
             state: State::Idle,
             machine: [112.5, 36.0, 0.0],
+            spindle_speed: 0.0,
+            accessories: Accessories::default(),
         };
         assert_eq!(map.pose_of(&status, 0.6), Some(pose));
-    }
-
-    #[test]
-    fn the_keep_out_refuses_low_and_close_poses_with_the_numbers() {
-        let keep_out = KeepOut {
-            max_zenith_deg: 75.0,
-            min_distance_m: 0.3,
-        };
-        let pose = |zenith_deg, distance_m| LampPose {
-            azimuth_deg: 0.0,
-            zenith_deg,
-            distance_m,
-        };
-        assert_eq!(keep_out.violation(&pose(75.0, 0.3)), None);
-        assert_eq!(
-            keep_out.violation(&pose(80.0, 0.5)).as_deref(),
-            Some("zenith 80.0 deg is outside 0..=75.0 deg")
-        );
-        assert!(
-            keep_out
-                .violation(&pose(10.0, 0.2))
-                .unwrap()
-                .contains("0.200 m")
-        );
-        assert!(keep_out.violation(&pose(f64::NAN, 0.5)).is_some());
     }
 }

@@ -3,8 +3,10 @@
 //! has a simulated twin in [`sim`].
 
 pub mod grbl;
+pub mod grbl_arm;
 pub mod panel;
 pub mod sim;
+pub mod sim_grbl;
 pub mod sim_wire;
 pub mod transport;
 pub mod uvc;
@@ -84,13 +86,7 @@ pub trait LightSource: Send {
     async fn status(&mut self) -> Result<LightStatus, DeviceError>;
 }
 
-/// Where a positioner holds its lamp: angles around the object's centre, and distance.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct LampPose {
-    pub azimuth_deg: f64,
-    pub zenith_deg: f64,
-    pub distance_m: f64,
-}
+pub use crate::geometry::LampPose;
 
 /// A motorised arm or light ring that carries a lamp.
 #[async_trait]
@@ -98,8 +94,11 @@ pub trait Positioner: Send {
     async fn home(&mut self) -> Result<(), DeviceError>;
     async fn move_to(&mut self, pose: LampPose) -> Result<(), DeviceError>;
     async fn pose(&mut self) -> Result<LampPose, DeviceError>;
-    /// Move to the safe resting pose.
+    /// Move to the safe resting pose (homing again first where the position was lost).
     async fn park(&mut self) -> Result<(), DeviceError>;
+    /// Stop any motion at once (an abort): the position may be lost, and `park` then
+    /// homes.
+    async fn halt(&mut self) -> Result<(), DeviceError>;
 }
 
 /// One raw exposure from a camera: DN per channel, RGB interleaved, row-major.

@@ -17,13 +17,15 @@ use reflectd_sim::sensor::Sensor;
 use super::{
     Camera, DeviceError, LampPose, LightInfo, LightSource, LightStatus, Positioner, RawFrame,
 };
-use crate::profile::{CameraDevice, LightDevice, Profile};
+use crate::geometry::ArmLimits;
+use crate::profile::{ArmDevice, CameraDevice, LightDevice, Profile};
 
 /// Simulated time each command to the panel takes, ms.
 const COMMAND_MS: u64 = 1;
 
 struct World {
-    panel: SimLedPanel,
+    /// The LED panel; None on an arm rig.
+    panel: Option<SimLedPanel>,
     view: SceneView,
     sensor: Sensor,
     clock_ms: u64,
@@ -31,7 +33,7 @@ struct World {
     /// Reflectance of the white board when one lies over the painting (calibration).
     white_board: Option<f64>,
     /// A simulated arm or light ring carrying one lamp, where the rig has one.
-    arm: Option<Arm>,
+    arm: Option<ArmState>,
     /// The last render and the lights it was made under: a bracket renders once.
     cache: Option<(RenderKey, Arc<RadianceImage>)>,
     /// Over a wire link: when real time started counting, and how much of it the clock
@@ -49,18 +51,24 @@ impl World {
     fn advance(&mut self, ms: u64) {
         self.clock_ms += ms;
         let now = self.clock_ms;
-        self.panel.tick(now);
+        if let Some(panel) = &mut self.panel {
+            panel.tick(now);
+        }
     }
 
-    fn command(&mut self, command: Command) -> Response {
+    fn command(&mut self, command: Command) -> Result<Response, DeviceError> {
         self.advance(COMMAND_MS);
         let now = self.clock_ms;
-        self.panel.handle(command, now)
+        match &mut self.panel {
+            Some(panel) => Ok(panel.handle(command, now)),
+            None => Err(no_panel()),
+        }
     }
 
     fn radiance(&mut self) -> Arc<RadianceImage> {
-        let mut lights: Vec<PointLight> = self.panel.emitting();
-        lights.extend(self.arm.as_ref().and_then(Arm::emitting));
+        let mut lights: Vec<PointLight> =
+            self.panel.as_ref().map(SimLedPanel::emitting).unwrap_or_default();
+        lights.extend(self.arm.as_ref().and_then(ArmState::emitting));
         let key: RenderKey = (
             lights.iter().map(|l| (l.position, l.intensity)).collect(),
             self.white_board,
@@ -117,14 +125,33 @@ impl SimRig {
             seed: noise_seed,
             scene,
         } = &profile.camera.device;
-        let LightDevice::Sim {
-            intensity_spread,
-            seed: led_seed,
-            max_current_ma,
-            max_on_time_ms,
-            watchdog_ms,
-            ..
-        } = &profile.lights.device;
+        let panel = match &profile.lights.device {
+            LightDevice::Sim {
+                intensity_spread,
+                seed: led_seed,
+                max_current_ma,
+                max_on_time_ms,
+                watchdog_ms,
+                ..
+            } => Some(SimLedPanel::new(
+                PanelLimits {
+                    led_count: profile.lights.leds.len() as u8,
+                    max_current_ma: *max_current_ma,
+                    max_on_time_ms: *max_on_time_ms,
+                    watchdog_ms: *watchdog_ms,
+                },
+                profile.lights.leds.iter().map(|l| l.position).collect(),
+                profile.lights.nominal_intensity,
+                profile.lights.drive_current_ma,
+                *intensity_spread,
+                *led_seed,
+            )),
+            LightDevice::ArmLamp => None,
+        };
+        let max_current_ma = match &profile.lights.device {
+            LightDevice::Sim { max_current_ma, .. } => *max_current_ma,
+            LightDevice::ArmLamp => 0,
+        };
         let cam = &profile.camera;
         let pinhole = reflectd_sim::camera::Pinhole {
             width: cam.width,
@@ -153,20 +180,7 @@ impl SimRig {
             vignetting: *vignetting,
             seed: *noise_seed,
         };
-        let limits = PanelLimits {
-            led_count: profile.lights.leds.len() as u8,
-            max_current_ma: *max_current_ma,
-            max_on_time_ms: *max_on_time_ms,
-            watchdog_ms: *watchdog_ms,
-        };
-        let panel = SimLedPanel::new(
-            limits,
-            profile.lights.leds.iter().map(|l| l.position).collect(),
-            profile.lights.nominal_intensity,
-            profile.lights.drive_current_ma,
-            *intensity_spread,
-            *led_seed,
-        );
+        let arm = SimArm::from_profile(profile).map(ArmState::parked);
         SimRig {
             world: Arc::new(Mutex::new(World {
                 panel,
@@ -174,13 +188,13 @@ impl SimRig {
                 sensor,
                 clock_ms: 0,
                 exposures_taken: 0,
-                arm: None,
+                arm,
                 white_board: None,
                 cache: None,
                 real_clock: None,
             })),
             led_count: profile.lights.leds.len(),
-            max_current_ma: *max_current_ma,
+            max_current_ma,
             resolution: (cam.width, cam.height),
         }
     }
@@ -196,14 +210,7 @@ impl SimRig {
     /// Mount a simulated arm carrying one lamp (see [`SimArm`]); its devices are
     /// [`SimRig::positioner`] and [`SimRig::lamp`].
     pub fn with_arm(self, arm: SimArm) -> SimRig {
-        self.lock().arm = Some(Arm {
-            config: arm,
-            pose: arm.park,
-            homed: false,
-            lamp_ma: None,
-            lamp_on_ms: 0,
-            lamp_since_ms: 0,
-        });
+        self.lock().arm = Some(ArmState::parked(arm));
         self
     }
 
@@ -229,8 +236,8 @@ impl SimRig {
     pub fn lit(&self) -> Option<(usize, u16)> {
         self.lock()
             .panel
-            .panel()
-            .lit()
+            .as_ref()
+            .and_then(|p| p.panel().lit())
             .map(|(i, ma)| (i as usize, ma))
     }
 
@@ -243,6 +250,13 @@ impl SimRig {
         // A panic while holding the lock leaves the world usable: it holds no invariants
         // that a half-finished render could break.
         self.world.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+fn no_panel() -> DeviceError {
+    DeviceError::Disconnected {
+        device: "simulated LED panel".into(),
+        message: "this simulated rig has no LED panel (its light is the arm's lamp)".into(),
     }
 }
 
@@ -268,7 +282,7 @@ pub struct SimLights {
 #[async_trait]
 impl LightSource for SimLights {
     async fn identify(&mut self) -> Result<LightInfo, DeviceError> {
-        match self.rig.lock().command(Command::Identify) {
+        match self.rig.lock().command(Command::Identify)? {
             Response::Identity {
                 firmware_version,
                 limits,
@@ -300,17 +314,17 @@ impl LightSource for SimLights {
         expect_ack(
             self.rig
                 .lock()
-                .command(Command::SetLed { index, current_ma }),
+                .command(Command::SetLed { index, current_ma })?,
         )
     }
 
     async fn all_off(&mut self) -> Result<(), DeviceError> {
-        expect_ack(self.rig.lock().command(Command::AllOff))
+        expect_ack(self.rig.lock().command(Command::AllOff)?)
     }
 
     async fn status(&mut self) -> Result<LightStatus, DeviceError> {
         let count = self.rig.led_count;
-        match self.rig.lock().command(Command::Status) {
+        match self.rig.lock().command(Command::Status)? {
             Response::Status(s) => Ok(LightStatus::of_panel(&s, count)),
             other => Err(refused(format!("unexpected reply {other:?}"))),
         }
@@ -338,17 +352,13 @@ impl Camera for SimCamera {
     }
 }
 
-/// A simulated arm or motorised ring that carries one lamp over azimuth x zenith around
-/// `centre`, moving at `speed_deg_per_s` on each axis. Zenith is measured from the surface
-/// normal (+z); azimuth from +x toward +y.
+/// A simulated arm or motorised ring that carries one lamp over azimuth x zenith circles
+/// (see [`crate::geometry::ArmGeometry`]), moving at `speed_deg_per_s` on each axis.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SimArm {
-    pub centre: glam::DVec3,
-    /// Largest zenith the mechanics allow, degrees.
-    pub max_zenith_deg: f64,
-    /// The lamp may come no closer to the artwork than this (keep-out), metres.
-    pub min_distance_m: f64,
-    pub max_distance_m: f64,
+    /// Where it may go: soft limits and keep-out. The in-process arm refuses what a
+    /// daemon-side check would; the GRBL simulator enforces only its travel, as GRBL does.
+    pub limits: ArmLimits,
     pub speed_deg_per_s: f64,
     /// Radiant intensity of the lamp at `reference_current_ma`, W/sr.
     pub lamp_intensity: f64,
@@ -358,9 +368,31 @@ pub struct SimArm {
     pub park: LampPose,
 }
 
-struct Arm {
-    config: SimArm,
-    pose: LampPose,
+impl SimArm {
+    /// The simulated arm a profile describes, if it has one with a simulated backend.
+    pub fn from_profile(profile: &Profile) -> Option<SimArm> {
+        let arm = profile.arm.as_ref()?;
+        let ArmDevice::Sim {
+            speed_deg_per_s, ..
+        } = arm.device
+        else {
+            return None;
+        };
+        Some(SimArm {
+            limits: arm.limits(profile.surface),
+            speed_deg_per_s,
+            lamp_intensity: profile.lights.nominal_intensity,
+            reference_current_ma: profile.lights.drive_current_ma,
+            max_current_ma: profile.lights.drive_current_ma.saturating_mul(2),
+            park: arm.park_pose(),
+        })
+    }
+}
+
+/// The simulated arm's physical state: where the lamp is, and whether it is lit.
+pub(crate) struct ArmState {
+    pub(crate) config: SimArm,
+    pub(crate) pose: LampPose,
     homed: bool,
     lamp_ma: Option<u16>,
     /// Accumulated lamp on-time, and when the lamp last went on (simulated clock).
@@ -368,26 +400,28 @@ struct Arm {
     lamp_since_ms: u64,
 }
 
-impl Arm {
-    fn lamp_position(&self) -> glam::DVec3 {
-        let (a, z) = (
-            self.pose.azimuth_deg.to_radians(),
-            self.pose.zenith_deg.to_radians(),
-        );
-        self.config.centre
-            + self.pose.distance_m * glam::DVec3::new(z.sin() * a.cos(), z.sin() * a.sin(), z.cos())
+impl ArmState {
+    fn parked(config: SimArm) -> ArmState {
+        ArmState {
+            config,
+            pose: config.park,
+            homed: false,
+            lamp_ma: None,
+            lamp_on_ms: 0,
+            lamp_since_ms: 0,
+        }
     }
 
     fn emitting(&self) -> Option<PointLight> {
         let ma = self.lamp_ma?;
         Some(PointLight {
-            position: self.lamp_position(),
+            position: self.config.limits.geometry.lamp_position(&self.pose),
             intensity: self.config.lamp_intensity * ma as f64
                 / self.config.reference_current_ma.max(1) as f64,
         })
     }
 
-    fn switch_lamp(&mut self, current_ma: Option<u16>, now_ms: u64) {
+    pub(crate) fn switch_lamp(&mut self, current_ma: Option<u16>, now_ms: u64) {
         match (self.lamp_ma, current_ma) {
             (None, Some(_)) => self.lamp_since_ms = now_ms,
             (Some(_), None) => self.lamp_on_ms += now_ms.saturating_sub(self.lamp_since_ms),
@@ -421,9 +455,11 @@ fn arm_error(message: String) -> DeviceError {
 }
 
 impl SimRig {
-    fn with_arm_state<T>(
+    /// Run `f` on the arm's physical state with the rig's clock (ms), for the simulated
+    /// devices that move it: the in-process positioner and the GRBL simulator.
+    pub(crate) fn with_arm_state<T>(
         &self,
-        f: impl FnOnce(&mut Arm, &mut u64) -> Result<T, DeviceError>,
+        f: impl FnOnce(&mut ArmState, &mut u64) -> Result<T, DeviceError>,
     ) -> Result<T, DeviceError> {
         let mut world = self.lock();
         let world = &mut *world;
@@ -434,9 +470,12 @@ impl SimRig {
                 device: "simulated arm".into(),
                 message: "this simulated rig has no arm".into(),
             })?;
+        let before = world.clock_ms;
         let result = f(arm, &mut world.clock_ms);
         // Moves take simulated time: the panel's firmware sees it pass.
-        world.panel.tick(world.clock_ms);
+        let after = world.clock_ms;
+        world.clock_ms = before;
+        world.advance(after - before);
         result
     }
 }
@@ -458,22 +497,11 @@ impl Positioner for SimPositioner {
 
     async fn move_to(&mut self, pose: LampPose) -> Result<(), DeviceError> {
         self.rig.with_arm_state(|arm, clock| {
-            let c = arm.config;
             if !arm.homed {
                 return Err(arm_error("not homed: home the arm before moving it".into()));
             }
-            if !(0.0..=c.max_zenith_deg).contains(&pose.zenith_deg) || !pose.azimuth_deg.is_finite()
-            {
-                return Err(arm_error(format!(
-                    "zenith {} deg is outside 0 to {} deg",
-                    pose.zenith_deg, c.max_zenith_deg
-                )));
-            }
-            if !(c.min_distance_m..=c.max_distance_m).contains(&pose.distance_m) {
-                return Err(arm_error(format!(
-                    "distance {} m is outside the keep-out limits {} to {} m",
-                    pose.distance_m, c.min_distance_m, c.max_distance_m
-                )));
+            if let Some(problem) = arm.config.limits.violation(&pose) {
+                return Err(arm_error(problem));
             }
             *clock += arm.travel_ms(pose);
             arm.pose = pose;
@@ -489,8 +517,14 @@ impl Positioner for SimPositioner {
         self.rig.with_arm_state(|arm, clock| {
             *clock += arm.travel_ms(arm.config.park);
             arm.pose = arm.config.park;
+            arm.homed = true;
             Ok(())
         })
+    }
+
+    async fn halt(&mut self) -> Result<(), DeviceError> {
+        // In-process moves complete within their call: nothing is ever in motion here.
+        Ok(())
     }
 }
 
@@ -562,6 +596,26 @@ impl super::sim_wire::PanelHost for SimRig {
         world.real_clock = Some((since, elapsed));
         world.advance(elapsed.saturating_sub(applied));
         let now = world.clock_ms;
-        f(world.panel.panel_mut(), now);
+        if let Some(panel) = &mut world.panel {
+            f(panel.panel_mut(), now);
+        }
+    }
+}
+
+/// The rig's arm, moved by the GRBL simulator: the camera renders the lamp where the
+/// controller's axes put it.
+impl super::sim_grbl::ArmHost for SimRig {
+    fn set_pose(&self, pose: LampPose) {
+        let _ = self.with_arm_state(|arm, _| {
+            arm.pose = pose;
+            Ok(())
+        });
+    }
+
+    fn set_lamp(&self, current_ma: Option<u16>) {
+        let _ = self.with_arm_state(|arm, clock| {
+            arm.switch_lamp(current_ma, *clock);
+            Ok(())
+        });
     }
 }

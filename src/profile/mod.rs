@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use glam::DVec3;
 use serde::Deserialize;
 
-use crate::geometry::{CameraModel, Intrinsics, Plane, Pose};
+use crate::geometry::{ArmGeometry, ArmLimits, CameraModel, Intrinsics, LampPose, Plane, Pose};
 
 pub use validate::Violation;
 
@@ -31,6 +31,10 @@ pub struct Profile {
     pub camera: CameraConfig,
     pub bracket: Bracket,
     pub lights: Lights,
+    /// The arm or motorised light ring that carries the rig's one lamp; absent for an LED
+    /// panel. With an arm, `lights.leds` is empty and `lights.device.backend` is `"arm-lamp"`.
+    #[serde(default)]
+    pub arm: Option<ArmConfig>,
     /// Calibration captures taken with each session.
     #[serde(default)]
     pub calibration: Calibration,
@@ -109,9 +113,12 @@ pub struct Bracket {
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Lights {
-    /// Radiant intensity (W/sr) of an LED at `drive_current_ma`, before its gain.
+    /// Radiant intensity (W/sr) of an LED (or the arm's lamp) at `drive_current_ma`,
+    /// before its gain.
     pub nominal_intensity: f64,
     pub drive_current_ma: u16,
+    /// The panel's LEDs; empty on an arm rig.
+    #[serde(default)]
     pub leds: Vec<Led>,
     pub device: LightDevice,
 }
@@ -149,6 +156,139 @@ pub enum LightDevice {
         #[serde(default)]
         corrupt_bytes: f64,
     },
+    /// The lamp the arm carries, switched by the arm's controller (`arm.lamp_output`).
+    #[serde(rename = "arm-lamp")]
+    ArmLamp,
+}
+
+/// An arm or light ring carrying one lamp over circles of constant zenith (the
+/// photometric-sampling paper's rig): one light position per zenith circle and azimuth
+/// step.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmConfig {
+    /// The centre of the lamp's circles, world frame, metres (usually on the artwork).
+    pub centre: DVec3,
+    /// Lamp to centre, metres: the arc's radius.
+    pub distance_m: f64,
+    /// The zenith angle of each circle, degrees from the artwork's normal.
+    pub zenith_deg: Vec<f64>,
+    /// Light positions on each circle, equally spaced over 360 degrees.
+    pub azimuth_steps: u32,
+    /// Azimuth of each circle's first position, degrees.
+    #[serde(default)]
+    pub azimuth_start_deg: f64,
+    /// Keep-out: no pose may bring the lamp closer than this to the artwork's plane.
+    pub min_clearance_m: f64,
+    /// Soft limits: the machine's travel on each axis, degrees [low, high].
+    pub azimuth_travel_deg: [f64; 2],
+    pub zenith_travel_deg: [f64; 2],
+    /// Where homing leaves the lamp, and where it rests between sessions.
+    pub park: ArmPark,
+    pub axes: ArmAxes,
+    /// The controller output that switches the lamp.
+    pub lamp_output: LampOutput,
+    pub device: ArmDevice,
+}
+
+#[derive(Clone, Copy, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmPark {
+    pub azimuth_deg: f64,
+    pub zenith_deg: f64,
+}
+
+/// Which controller axes carry azimuth and zenith (degrees on both), and how fast to move.
+#[derive(Clone, Copy, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmAxes {
+    pub azimuth: char,
+    pub zenith: char,
+    pub feed_deg_per_min: f64,
+}
+
+/// The GRBL output wired to the lamp.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LampOutput {
+    /// A relay on the flood-coolant pin: `M8` on, `M9` off.
+    Flood,
+    /// A relay on the mist-coolant pin: `M7` on, `M9` off.
+    Mist,
+    /// A dimmable driver on the spindle PWM: `M3 S<mA>` on, `M5` off (`$30` set to the
+    /// driver's full-scale current, so S is in mA).
+    Spindle,
+}
+
+#[derive(Clone, Debug, Deserialize)]
+#[serde(tag = "backend", rename_all = "lowercase", deny_unknown_fields)]
+pub enum ArmDevice {
+    /// The simulated arm: in-process, or a GRBL-compatible controller on a
+    /// pseudo-terminal driven through the real GRBL driver (`link = "pty"`).
+    Sim {
+        /// Axis speed, degrees per second.
+        speed_deg_per_s: f64,
+        #[serde(default)]
+        link: SimLink,
+    },
+    /// A GRBL 1.1 controller on a serial port (use a stable `/dev/serial/by-id/` path).
+    Grbl {
+        port: PathBuf,
+        #[serde(default = "default_baud")]
+        baud: u32,
+    },
+}
+
+fn default_baud() -> u32 {
+    115_200
+}
+
+impl ArmConfig {
+    pub fn geometry(&self, surface: Plane) -> ArmGeometry {
+        ArmGeometry {
+            centre: self.centre,
+            surface,
+        }
+    }
+
+    /// Every light position, in capture order: circle by circle, azimuths going one way
+    /// round on one circle and back on the next, so the arm never swings a full turn
+    /// between frames.
+    pub fn poses(&self) -> Vec<LampPose> {
+        let step = 360.0 / self.azimuth_steps.max(1) as f64;
+        let mut poses = Vec::new();
+        for (circle, &zenith_deg) in self.zenith_deg.iter().enumerate() {
+            let mut ring: Vec<LampPose> = (0..self.azimuth_steps)
+                .map(|k| LampPose {
+                    azimuth_deg: self.azimuth_start_deg + k as f64 * step,
+                    zenith_deg,
+                    distance_m: self.distance_m,
+                })
+                .collect();
+            if circle % 2 == 1 {
+                ring.reverse();
+            }
+            poses.extend(ring);
+        }
+        poses
+    }
+
+    pub fn limits(&self, surface: Plane) -> ArmLimits {
+        ArmLimits {
+            geometry: self.geometry(surface),
+            azimuth_travel_deg: self.azimuth_travel_deg,
+            zenith_travel_deg: self.zenith_travel_deg,
+            min_clearance_m: self.min_clearance_m,
+        }
+    }
+
+    pub fn park_pose(&self) -> LampPose {
+        LampPose {
+            azimuth_deg: self.park.azimuth_deg,
+            zenith_deg: self.park.zenith_deg,
+            distance_m: self.distance_m,
+        }
+    }
 }
 
 /// How the daemon reaches a simulated device.
@@ -242,6 +382,14 @@ impl Profile {
     /// Radiant intensity of LED `index` as the reconstruction is told it (nominal x gain).
     pub fn led_intensity(&self, index: usize) -> f64 {
         self.lights.nominal_intensity * self.lights.leds[index].gain
+    }
+
+    /// How many light positions a full capture takes: the LEDs, or the arm's poses.
+    pub fn light_count(&self) -> usize {
+        match &self.arm {
+            Some(arm) => arm.zenith_deg.len() * arm.azimuth_steps as usize,
+            None => self.lights.leds.len(),
+        }
     }
 }
 

@@ -5,7 +5,7 @@ use std::fmt;
 
 use glam::DVec3;
 
-use super::{CameraDevice, LightDevice, Profile};
+use super::{ArmDevice, CameraDevice, LightDevice, Profile};
 use crate::geometry::CameraModel;
 
 /// One problem with a profile: the key and what is wrong, including the allowed range.
@@ -20,6 +20,11 @@ impl fmt::Display for Violation {
         write!(f, "{}: {}", self.key, self.problem)
     }
 }
+
+/// The largest drive current accepted for an arm's lamp, mA.
+const ARM_LAMP_MAX_MA: u16 = 5000;
+/// The arm's keep-out may not be set nearer the artwork than this, metres.
+const MIN_ARM_CLEARANCE_M: f64 = 0.02;
 
 /// LEDs must sit at least this far in front of the surface plane.
 const MIN_LED_HEIGHT_M: f64 = 0.02;
@@ -90,6 +95,7 @@ pub(super) fn check(p: &Profile) -> Vec<Violation> {
     check_camera(&mut c, p, surface_ok);
     check_bracket(&mut c, p);
     check_lights(&mut c, p, surface_ok);
+    check_arm(&mut c, p, surface_ok);
 
     if let Some(r) = p.calibration.white_board {
         c.range("calibration.white_board", r, 0.05, 1.0, "");
@@ -261,7 +267,34 @@ fn check_lights(c: &mut Checks, p: &Profile, surface_ok: bool) {
             );
             *max_current_ma
         }
+        LightDevice::ArmLamp => {
+            if p.arm.is_none() {
+                c.fail(
+                    "lights.device.backend",
+                    "is \"arm-lamp\" but the profile has no [arm] to carry the lamp; add an [arm] section or use an LED panel backend",
+                );
+            }
+            ARM_LAMP_MAX_MA
+        }
     };
+    if p.arm.is_some() {
+        if !matches!(l.device, LightDevice::ArmLamp) {
+            c.fail(
+                "lights.device.backend",
+                "must be \"arm-lamp\" on a rig with an [arm]: its one lamp is switched by the arm's controller",
+            );
+        }
+        if !l.leds.is_empty() {
+            c.fail(
+                "lights.leds",
+                format!(
+                    "lists {} LEDs on a rig with an [arm]; an arm rig's light positions come from arm.zenith_deg and arm.azimuth_steps",
+                    l.leds.len()
+                ),
+            );
+        }
+        return;
+    }
     c.range(
         "lights.drive_current_ma",
         l.drive_current_ma as f64,
@@ -320,6 +353,133 @@ fn check_lights(c: &mut Checks, p: &Profile, surface_ok: bool) {
         c.fail(
             "lights.leds",
             "light directions from surface.point all lie in one plane (or line); photometric stereo needs at least three LEDs that are not coplanar with the surface point",
+        );
+    }
+}
+
+fn check_arm(c: &mut Checks, p: &Profile, surface_ok: bool) {
+    let Some(arm) = &p.arm else { return };
+    c.finite_vec("arm.centre", arm.centre);
+    c.range("arm.distance_m", arm.distance_m, 0.05, 5.0, " m");
+    c.range(
+        "arm.min_clearance_m",
+        arm.min_clearance_m,
+        MIN_ARM_CLEARANCE_M,
+        5.0,
+        " m",
+    );
+    if arm.zenith_deg.is_empty() || arm.zenith_deg.len() > 30 {
+        c.fail(
+            "arm.zenith_deg",
+            format!(
+                "lists {} circles; allowed is 1 to 30",
+                arm.zenith_deg.len()
+            ),
+        );
+    }
+    if !(1..=360).contains(&arm.azimuth_steps) {
+        c.fail(
+            "arm.azimuth_steps",
+            format!("is {}; allowed is 1 to 360", arm.azimuth_steps),
+        );
+    }
+    c.range(
+        "arm.azimuth_start_deg",
+        arm.azimuth_start_deg,
+        -360.0,
+        360.0,
+        " deg",
+    );
+    for (key, [lo, hi]) in [
+        ("arm.azimuth_travel_deg", arm.azimuth_travel_deg),
+        ("arm.zenith_travel_deg", arm.zenith_travel_deg),
+    ] {
+        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+            c.fail(
+                key,
+                format!("is [{lo}, {hi}]; it must be [low, high] with low < high"),
+            );
+        }
+    }
+    let [zlo, zhi] = arm.zenith_travel_deg;
+    if zlo < 0.0 || zhi > 90.0 {
+        c.fail(
+            "arm.zenith_travel_deg",
+            format!("is [{zlo}, {zhi}]; zenith travel must lie within 0 to 90 deg"),
+        );
+    }
+    let axes = [arm.axes.azimuth, arm.axes.zenith];
+    for (key, axis) in [("arm.axes.azimuth", axes[0]), ("arm.axes.zenith", axes[1])] {
+        if !matches!(axis, 'X' | 'Y' | 'Z') {
+            c.fail(key, format!("is '{axis}'; allowed are 'X', 'Y' and 'Z'"));
+        }
+    }
+    if axes[0] == axes[1] {
+        c.fail(
+            "arm.axes",
+            "azimuth and zenith are on the same axis; they need two different axes",
+        );
+    }
+    c.range(
+        "arm.axes.feed_deg_per_min",
+        arm.axes.feed_deg_per_min,
+        1.0,
+        100_000.0,
+        " deg/min",
+    );
+    match &arm.device {
+        ArmDevice::Sim {
+            speed_deg_per_s, ..
+        } => c.range(
+            "arm.device.speed_deg_per_s",
+            *speed_deg_per_s,
+            1.0,
+            3600.0,
+            " deg/s",
+        ),
+        ArmDevice::Grbl { baud, .. } => c.range(
+            "arm.device.baud",
+            *baud as f64,
+            1200.0,
+            4_000_000.0,
+            " baud",
+        ),
+    }
+    if !surface_ok || !arm.centre.is_finite() {
+        return;
+    }
+    // Every pose the plan will command, and the park pose, inside the soft limits and
+    // clear of the artwork.
+    let geometry = arm.geometry(p.surface);
+    let mut poses: Vec<(String, crate::geometry::LampPose)> = arm
+        .poses()
+        .into_iter()
+        .map(|pose| {
+            (
+                format!(
+                    "arm.zenith_deg (circle {} deg, azimuth {} deg)",
+                    pose.zenith_deg, pose.azimuth_deg
+                ),
+                pose,
+            )
+        })
+        .collect();
+    poses.push(("arm.park".into(), arm.park_pose()));
+    let limits = arm.limits(p.surface);
+    for (key, pose) in poses {
+        if let Some(problem) = limits.violation(&pose) {
+            c.fail(key, problem);
+        }
+    }
+    let directions: Vec<DVec3> = arm
+        .poses()
+        .iter()
+        .filter_map(|pose| (geometry.lamp_position(pose) - p.surface.point).try_normalize())
+        .collect();
+    if directions.len() < 3 || !crate::geometry::directions_span_3d(&directions) {
+        c.fail(
+            "arm.zenith_deg",
+            "the light positions do not span 3-D (photometric stereo needs at least three directions not in one plane): use three or more azimuth steps on a circle with zenith above 0",
         );
     }
 }

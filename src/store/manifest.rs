@@ -46,6 +46,11 @@ pub struct FrameEntry {
     /// LED index on the panel.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub led: Option<u32>,
+    /// The arm's lamp pose, degrees (arm rigs).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub azimuth_deg: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub zenith_deg: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub current_ma: Option<u16>,
     /// RFC 3339 time the light went off.

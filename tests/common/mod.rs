@@ -19,7 +19,22 @@ pub fn parse(table: &toml::Table) -> Result<Profile, reflectd::profile::ProfileE
 /// The default rig with the camera scaled down to `width` pixels (same field of view), so
 /// tests stay quick; everything else is the embedded default.
 pub fn small_profile(width: u32) -> Profile {
-    let mut t = default_table();
+    parse(&scaled(default_table(), width)).unwrap()
+}
+
+/// The arm rig of `rig-profiles/hil-arm.toml` (3 zenith circles x 12 azimuths, reached
+/// as `link` says: "pty" or "in-process"), with the camera scaled down to `width` pixels.
+pub fn small_arm_profile(width: u32, link: &str) -> Profile {
+    let mut t: toml::Table = include_str!("../../rig-profiles/hil-arm.toml")
+        .parse()
+        .unwrap();
+    set(&mut t, "arm.device.link", link.into());
+    parse(&scaled(t, width)).unwrap()
+}
+
+/// A profile table whose 800 x 600 camera is scaled down to `width` pixels (same field
+/// of view).
+pub fn scaled(mut t: toml::Table, width: u32) -> toml::Table {
     let scale = width as f64 / 800.0;
     let cam = t["camera"].as_table_mut().unwrap();
     cam.insert("width".into(), (width as i64).into());
@@ -28,7 +43,7 @@ pub fn small_profile(width: u32) -> Profile {
     for (key, base) in [("fx", 3600.0), ("fy", 3600.0), ("cx", 400.0), ("cy", 300.0)] {
         k.insert(key.into(), (base * scale).into());
     }
-    parse(&t).unwrap()
+    t
 }
 
 /// Set `key` (dotted path of tables) in a table to `value`.

@@ -1,0 +1,358 @@
+//! The arm rig through its real GRBL driver against the simulated GRBL controller:
+//! over a pseudo-terminal, a whole capture makes the same stack as the in-process arm;
+//! over an in-memory link (tokio's paused time), the driver's handling of a stalled axis,
+//! an alarm, a busy or slow controller, unsafe poses and an abort mid-move.
+
+mod common;
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use reflectd::device::grbl_arm::{Controller, GrblConfig};
+use reflectd::device::sim::SimRig;
+use reflectd::device::sim_grbl::{self, ArmHost, GrblFaults, GrblSimConfig};
+use reflectd::device::transport::{Connector, PipeTransport, Transport};
+use reflectd::device::{LampPose, LightSource, Positioner};
+use reflectd::scan::{ArmLink, Links};
+use tokio_util::sync::CancellationToken;
+
+/// What the simulated controller has done to the arm: where the lamp is, whether lit.
+#[derive(Default)]
+struct Recorder {
+    pose: Mutex<Option<LampPose>>,
+    lamp: Mutex<Option<u16>>,
+}
+
+impl ArmHost for Recorder {
+    fn set_pose(&self, pose: LampPose) {
+        *self.pose.lock().unwrap() = Some(pose);
+    }
+    fn set_lamp(&self, current_ma: Option<u16>) {
+        *self.lamp.lock().unwrap() = current_ma;
+    }
+}
+
+impl Recorder {
+    fn pose(&self) -> LampPose {
+        self.pose.lock().unwrap().unwrap()
+    }
+    fn lamp(&self) -> Option<u16> {
+        *self.lamp.lock().unwrap()
+    }
+}
+
+/// In-memory links to a simulated GRBL controller.
+struct SimGrbl {
+    host: Arc<dyn ArmHost>,
+    config: GrblSimConfig,
+    faults: GrblFaults,
+}
+
+#[async_trait::async_trait]
+impl Connector for SimGrbl {
+    fn name(&self) -> String {
+        "simulated GRBL".into()
+    }
+    async fn connect(&self) -> std::io::Result<Box<dyn Transport>> {
+        let (host, device) = PipeTransport::pair();
+        tokio::spawn(sim_grbl::serve(
+            device,
+            self.host.clone(),
+            self.config,
+            self.faults,
+        ));
+        Ok(Box::new(host))
+    }
+}
+
+fn pose(azimuth_deg: f64, zenith_deg: f64) -> LampPose {
+    LampPose {
+        azimuth_deg,
+        zenith_deg,
+        distance_m: 0.6,
+    }
+}
+
+/// The hil-arm rig's driver and controller, with `faults`; the recorder sees the arm.
+fn rig(
+    faults: GrblFaults,
+) -> (
+    reflectd::device::grbl_arm::GrblArm,
+    reflectd::device::grbl_arm::GrblLamp,
+    Arc<Recorder>,
+) {
+    let profile = common::small_arm_profile(32, "pty");
+    let recorder = Arc::new(Recorder::default());
+    let connector = SimGrbl {
+        host: recorder.clone(),
+        config: GrblSimConfig::from_profile(&profile).unwrap(),
+        faults,
+    };
+    let (arm, lamp) = Controller::open(
+        Arc::new(connector),
+        GrblConfig::from_profile(&profile).unwrap(),
+    );
+    (arm, lamp, recorder)
+}
+
+#[tokio::test(start_paused = true)]
+async fn moves_end_idle_at_the_target_and_the_lamp_follows_its_relay() {
+    let (mut arm, mut lamp, seen) = rig(GrblFaults::default());
+    let e = arm.move_to(pose(90.0, 40.0)).await.unwrap_err();
+    assert!(e.to_string().contains("not homed"), "{e}");
+    arm.home().await.unwrap();
+    assert_eq!(seen.pose(), pose(0.0, 0.0));
+    let started = tokio::time::Instant::now();
+    arm.move_to(pose(90.0, 40.0)).await.unwrap();
+    // 90 degrees at 600 deg/s: the driver waited the move out before answering.
+    assert!(started.elapsed() >= Duration::from_millis(150));
+    assert_eq!(seen.pose(), pose(90.0, 40.0));
+    assert_eq!(arm.pose().await.unwrap(), pose(90.0, 40.0));
+
+    assert_eq!(lamp.identify().await.unwrap().firmware, "1.1h");
+    lamp.set(0, 350).await.unwrap();
+    assert_eq!(seen.lamp(), Some(350));
+    assert_eq!(lamp.status().await.unwrap().lit, Some((0, 350)));
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    lamp.all_off().await.unwrap();
+    assert_eq!(seen.lamp(), None);
+    let status = lamp.status().await.unwrap();
+    assert_eq!(status.lit, None);
+    assert!(status.on_time_ms[0] >= 500, "{:?}", status.on_time_ms);
+    arm.park().await.unwrap();
+    assert_eq!(seen.pose(), pose(0.0, 0.0));
+}
+
+#[tokio::test(start_paused = true)]
+async fn unsafe_poses_are_refused_before_the_arm_moves() {
+    let profile = common::small_arm_profile(32, "pty");
+    let recorder = Arc::new(Recorder::default());
+    let mut config = GrblConfig::from_profile(&profile).unwrap();
+    config.limits.min_clearance_m = 0.2;
+    let (mut arm, _lamp) = Controller::open(
+        Arc::new(SimGrbl {
+            host: recorder.clone(),
+            config: GrblSimConfig::from_profile(&profile).unwrap(),
+            faults: GrblFaults::default(),
+        }),
+        config,
+    );
+    arm.home().await.unwrap();
+    let e = arm.move_to(pose(30.0, 85.0)).await.unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("zenith 85.000 deg is outside the soft limits 0 to 80 deg"),
+        "{e}"
+    );
+    // 0.6 m at 75 deg is 0.155 m above the painting: inside the 0.2 m keep-out.
+    let e = arm.move_to(pose(30.0, 75.0)).await.unwrap_err();
+    assert!(
+        e.to_string().contains("keep-out") && e.to_string().contains("0.155 m"),
+        "{e}"
+    );
+    let e = arm
+        .move_to(LampPose {
+            distance_m: 0.3,
+            ..pose(30.0, 30.0)
+        })
+        .await
+        .unwrap_err();
+    assert!(e.to_string().contains("0.600 m from the centre"), "{e}");
+    assert_eq!(recorder.pose(), pose(0.0, 0.0), "a refused pose moved the arm");
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_stalled_axis_is_caught_halted_and_homed_away() {
+    let (mut arm, _lamp, seen) = rig(GrblFaults {
+        stuck_axis: Some('Y'),
+        ..GrblFaults::default()
+    });
+    arm.home().await.unwrap();
+    let e = arm.move_to(pose(60.0, 40.0)).await.unwrap_err().to_string();
+    assert!(e.contains("did not reach") && e.contains("stalled"), "{e}");
+    // The azimuth axis moved, the zenith axis did not: the camera would see it.
+    assert_eq!(seen.pose().zenith_deg, 0.0);
+    let e = arm.move_to(pose(0.0, 20.0)).await.unwrap_err();
+    assert!(e.to_string().contains("home the arm"), "{e}");
+    arm.park().await.unwrap();
+    assert_eq!(seen.pose(), pose(0.0, 0.0));
+}
+
+#[tokio::test(start_paused = true)]
+async fn an_alarm_mid_move_is_reported_and_the_arm_must_home_again() {
+    let (mut arm, mut lamp, seen) = rig(GrblFaults {
+        alarm_at_move: Some(2),
+        ..GrblFaults::default()
+    });
+    arm.home().await.unwrap();
+    arm.move_to(pose(30.0, 20.0)).await.unwrap();
+    lamp.set(0, 350).await.unwrap();
+    lamp.all_off().await.unwrap();
+    let e = arm.move_to(pose(60.0, 20.0)).await.unwrap_err().to_string();
+    assert!(e.contains("ALARM:1") && e.contains("hard limit"), "{e}");
+    let e = arm.move_to(pose(90.0, 20.0)).await.unwrap_err().to_string();
+    assert!(e.contains("position unknown after ALARM:1"), "{e}");
+    let status = lamp.status().await.unwrap();
+    assert_eq!(status.lit, None);
+    assert!(status.last_fault.unwrap().contains("ALARM:1"));
+    // Switching off in an alarm is not an error: the alarm switched the outputs off.
+    lamp.all_off().await.unwrap();
+    arm.park().await.unwrap();
+    assert_eq!(seen.pose(), pose(0.0, 0.0));
+    arm.move_to(pose(90.0, 20.0)).await.unwrap();
+    assert_eq!(seen.pose(), pose(90.0, 20.0));
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_controller_still_booting_or_slow_to_answer_is_waited_for() {
+    let (mut arm, _lamp, seen) = rig(GrblFaults {
+        busy_for: Duration::from_secs(2),
+        reply_delay: Duration::from_millis(150),
+        ..GrblFaults::default()
+    });
+    arm.home().await.unwrap();
+    arm.move_to(pose(120.0, 60.0)).await.unwrap();
+    assert_eq!(seen.pose(), pose(120.0, 60.0));
+
+    let (mut arm, _lamp, _) = rig(GrblFaults {
+        busy_for: Duration::from_secs(60),
+        ..GrblFaults::default()
+    });
+    let e = arm.home().await.unwrap_err().to_string();
+    assert!(e.contains("no GRBL banner after 3 soft resets"), "{e}");
+}
+
+/// The whole arm capture (3 zenith circles x 12 azimuths, white board and painting)
+/// with the controller behind a pseudo-terminal makes the same stack as the in-process
+/// arm: the camera renders the lamp where the GRBL controller's axes put it, so every
+/// frame matching means every move and relay command landed as meant.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_arm_capture_through_the_grbl_driver_makes_the_in_process_stack() {
+    let dir = tempfile::tempdir().unwrap();
+    let ps = reflectd::worker::Recipe {
+        method: reflectd::worker::Method::Ps,
+        ..Default::default()
+    };
+    let profile = common::small_arm_profile(160, "pty");
+    let run = async |name: &str, arm: ArmLink| {
+        let session = dir.path().join(name);
+        let outcome = reflectd::scan::scan_simulated_over(
+            &profile,
+            &session,
+            &ps,
+            Links {
+                arm,
+                ..Links::default()
+            },
+            &mut |_| {},
+            &CancellationToken::new(),
+        )
+        .await
+        .unwrap();
+        (session, outcome)
+    };
+    let (in_process, _) = run("in-process", ArmLink::InProcess).await;
+    let (over_tty, outcome) = run("over-tty", ArmLink::Pty(GrblFaults::default())).await;
+    assert_eq!(outcome.capture.frames, 36);
+    let mut frames = 0;
+    for sub in ["frames", "flat"] {
+        for entry in std::fs::read_dir(in_process.join(sub)).unwrap() {
+            let name = entry.unwrap().file_name();
+            let read = |s: &std::path::Path| {
+                reflectd::store::exr_io::read_rgb(&s.join(sub).join(&name))
+                    .unwrap()
+                    .data
+            };
+            let (a, b) = (read(&in_process), read(&over_tty));
+            assert!(a == b, "{sub}/{name:?} differs");
+            frames += 1;
+        }
+    }
+    assert_eq!(frames, 72);
+    // The manifest says where the lamp was for each frame: circle by circle, one way
+    // round and back.
+    let stack = reflectd::store::manifest::Stack::open(&over_tty).unwrap();
+    let poses: Vec<(f64, f64)> = stack
+        .manifest
+        .frames
+        .iter()
+        .map(|f| (f.zenith_deg.unwrap(), f.azimuth_deg.unwrap()))
+        .collect();
+    assert_eq!(poses[0], (20.0, 0.0));
+    assert_eq!(poses[11], (20.0, 330.0));
+    assert_eq!(poses[12], (40.0, 330.0));
+    assert_eq!(poses[23], (40.0, 0.0));
+    assert_eq!(poses[24], (60.0, 0.0));
+    assert_eq!(poses[35], (60.0, 330.0));
+    let error = outcome.report.ground_truth.as_ref().unwrap();
+    let mean = error.all.normal.mean_deg;
+    println!("mean normal error {mean:.2} deg");
+    assert!(mean < 3.0, "{mean}");
+}
+
+/// An abort while the arm is moving halts it (feed hold, soft reset: position lost),
+/// leaves the lamp off, and parks it by homing again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_abort_mid_move_halts_the_arm_and_parks_it_dark() {
+    use reflectd::capture::{self, Capture, CaptureError, CaptureEvent, Target};
+    let mut t: toml::Table = include_str!("../rig-profiles/hil-arm.toml")
+        .parse()
+        .unwrap();
+    // A slow arm: each 30 degree step takes a second.
+    common::set(&mut t, "arm.device.speed_deg_per_s", 30.0.into());
+    common::set(&mut t, "arm.axes.feed_deg_per_min", 1800.0.into());
+    let profile = common::parse(&common::scaled(t, 32)).unwrap();
+    let sim = SimRig::from_profile(&profile);
+    let connector = SimGrbl {
+        host: Arc::new(sim.clone()),
+        config: GrblSimConfig::from_profile(&profile).unwrap(),
+        faults: GrblFaults::default(),
+    };
+    let (mut arm, mut lamp) = Controller::open(
+        Arc::new(connector),
+        GrblConfig::from_profile(&profile).unwrap(),
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let mut session = reflectd::store::session::SessionWriter::create(
+        dir.path(),
+        profile.camera_model(),
+        profile.surface,
+        serde_json::json!({}),
+    )
+    .unwrap();
+    let steps = capture::plan(&profile, None);
+    let cancel = CancellationToken::new();
+    let mut on_event = {
+        let cancel = cancel.clone();
+        move |e: CaptureEvent| {
+            if let CaptureEvent::FrameWritten { frame: 0, .. } = e {
+                let cancel = cancel.clone();
+                // Mid-way through the one-second move to the second light.
+                tokio::spawn(async move {
+                    tokio::time::sleep(Duration::from_millis(400)).await;
+                    cancel.cancel();
+                });
+            }
+        }
+    };
+    let mut camera = sim.camera();
+    let result = capture::run(Capture {
+        profile: &profile,
+        target: Target::Object,
+        steps: &steps,
+        lights: &mut lamp,
+        positioner: Some(&mut arm),
+        camera: &mut camera,
+        session: &mut session,
+        frames_out: None,
+        on_event: &mut on_event,
+        cancel: &cancel,
+    })
+    .await;
+    assert!(matches!(result, Err(CaptureError::Cancelled)), "{result:?}");
+    assert_eq!(session.manifest().frames.len(), 1);
+    assert_eq!(sim.lamp().status().await.unwrap().lit, None);
+    assert_eq!(sim.positioner().pose().await.unwrap(), pose(0.0, 0.0));
+    let journal = std::fs::read_to_string(dir.path().join("journal.jsonl")).unwrap();
+    assert!(journal.contains("capture-failed"), "{journal}");
+}

@@ -342,9 +342,15 @@ mod tests {
         assert_eq!(limits.violation(&pose(30.0, 60.0)), None);
         // cos 80 deg x 0.5 m = 0.087 m: inside travel, but too near.
         let near = limits.violation(&pose(30.0, 80.0)).unwrap();
-        assert!(near.contains("0.087 m") && near.contains("0.100 m"), "{near}");
+        assert!(
+            near.contains("0.087 m") && near.contains("0.100 m"),
+            "{near}"
+        );
         let far = limits.violation(&pose(-5.0, 30.0)).unwrap();
-        assert_eq!(far, "azimuth -5.000 deg is outside the soft limits 0 to 360 deg");
+        assert_eq!(
+            far,
+            "azimuth -5.000 deg is outside the soft limits 0 to 360 deg"
+        );
         assert!(limits.violation(&pose(f64::NAN, 30.0)).is_some());
     }
 

@@ -10,8 +10,8 @@ use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
 use crate::capture::{self, Capture, CaptureError, CaptureEvent, CaptureSummary, Target};
-use crate::device::{LightSource, Positioner};
 use crate::device::sim::SimRig;
+use crate::device::{LightSource, Positioner};
 use crate::image::Image;
 use crate::profile::Profile;
 use crate::reconstruct::StackGeometry;
@@ -142,9 +142,10 @@ fn devices(
                 let config = sim_grbl::GrblSimConfig::from_profile(profile)
                     .expect("an arm rig served by the simulator has a simulated arm");
                 let host: std::sync::Arc<dyn sim_grbl::ArmHost> = std::sync::Arc::new(rig.clone());
-                let connector = serve_on_pty(|served| sim_grbl::serve(served, host, config, faults))?;
-                let driver = grbl_arm::GrblConfig::from_profile(profile)
-                    .expect("an arm rig has an arm");
+                let connector =
+                    serve_on_pty(|served| sim_grbl::serve(served, host, config, faults))?;
+                let driver =
+                    grbl_arm::GrblConfig::from_profile(profile).expect("an arm rig has an arm");
                 let (arm, lamp) = grbl_arm::Controller::open(connector, driver);
                 Ok((Box::new(lamp), Some(Box::new(arm))))
             }

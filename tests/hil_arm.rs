@@ -158,7 +158,11 @@ async fn unsafe_poses_are_refused_before_the_arm_moves() {
         .await
         .unwrap_err();
     assert!(e.to_string().contains("0.600 m from the centre"), "{e}");
-    assert_eq!(recorder.pose(), pose(0.0, 0.0), "a refused pose moved the arm");
+    assert_eq!(
+        recorder.pose(),
+        pose(0.0, 0.0),
+        "a refused pose moved the arm"
+    );
 }
 
 #[tokio::test(start_paused = true)]

@@ -17,7 +17,7 @@ fn every_shipped_profile_is_valid() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "toml") {
             let p = Profile::load(&path).unwrap_or_else(|e| panic!("{e}"));
-            assert!(p.lights.leds.len() >= 3);
+            assert!(p.light_count() >= 3);
             count += 1;
         }
     }
@@ -178,5 +178,59 @@ fn check_profile_command_reports_and_exits_non_zero() {
         stdout.contains("bad.toml")
             && stdout.contains("camera.width: is 4 px; allowed range is 16 px to 20000 px"),
         "{stdout}"
+    );
+}
+
+/// An arm rig's profile is checked pose by pose: a circle that would bring the lamp
+/// inside the keep-out, or past the soft limits, is named with the numbers.
+#[test]
+fn an_arm_profile_with_a_pose_inside_the_keep_out_is_rejected() {
+    let arm: toml::Table = include_str!("../rig-profiles/hil-arm.toml")
+        .parse()
+        .unwrap();
+    let mut t = arm.clone();
+    // 0.6 m at 82 deg is 0.084 m above the painting; the keep-out is 0.10 m.
+    set(
+        &mut t,
+        "arm.zenith_deg",
+        toml::Value::Array(vec![20.0.into(), 82.0.into()]),
+    );
+    set(
+        &mut t,
+        "arm.zenith_travel_deg",
+        toml::Value::Array(vec![0.0.into(), 85.0.into()]),
+    );
+    let msg = violations(&t);
+    assert!(
+        msg.contains("arm.zenith_deg (circle 82 deg, azimuth 0 deg): keep-out: the lamp would be 0.084 m from the artwork's plane; the profile allows no closer than 0.100 m"),
+        "{msg}"
+    );
+    let mut t = arm.clone();
+    set(
+        &mut t,
+        "arm.zenith_travel_deg",
+        toml::Value::Array(vec![0.0.into(), 50.0.into()]),
+    );
+    let msg = violations(&t);
+    assert!(
+        msg.contains("arm.zenith_deg (circle 60 deg, azimuth 0 deg): zenith 60.000 deg is outside the soft limits 0 to 50 deg"),
+        "{msg}"
+    );
+    let mut t = arm.clone();
+    t["lights"]
+        .as_table_mut()
+        .unwrap()
+        .insert("leds".into(), default_table()["lights"]["leds"].clone());
+    let msg = violations(&t);
+    assert!(
+        msg.contains("lists 16 LEDs on a rig with an [arm]"),
+        "{msg}"
+    );
+    let mut t = arm;
+    set(&mut t, "arm.axes.zenith", "X".into());
+    let msg = violations(&t);
+    assert!(
+        msg.contains("azimuth and zenith are on the same axis"),
+        "{msg}"
     );
 }

@@ -41,7 +41,10 @@ pub enum Step {
 pub enum Place {
     Led(usize),
     /// A pose of the lamp, and where that puts it in the world frame.
-    Pose { pose: LampPose, position: DVec3 },
+    Pose {
+        pose: LampPose,
+        position: DVec3,
+    },
 }
 
 /// The rig's light positions, numbered as plans and frames number them.
@@ -69,7 +72,9 @@ pub fn plan(profile: &Profile, lights: Option<&[usize]>) -> Vec<Step> {
     let lights = lights.unwrap_or(&all);
     let current_ma = profile.lights.drive_current_ma;
     let home = profile.arm.is_some().then_some(Step::Home);
-    let per_light = lights.iter().filter_map(|&light| Some((light, *places.get(light)?)));
+    let per_light = lights
+        .iter()
+        .filter_map(|&light| Some((light, *places.get(light)?)));
     home.into_iter()
         .chain(per_light.flat_map(|(light, place)| {
             let (source, moved) = match place {

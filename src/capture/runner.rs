@@ -47,10 +47,7 @@ pub enum CaptureEvent {
     },
     /// The light was not as set when its bracket ended (the controller switched it off:
     /// its watchdog while the link was down, or a limit): the bracket is taken again.
-    BracketRetaken {
-        light: usize,
-        reason: String,
-    },
+    BracketRetaken { light: usize, reason: String },
 }
 
 /// Times one light's bracket is taken again before the capture fails.
@@ -72,7 +69,9 @@ pub enum CaptureError {
     Store(#[from] StoreError),
     #[error("capture was cancelled")]
     Cancelled,
-    #[error("light {light} would not stay lit through its bracket ({MAX_RETAKES} retakes): {reason}")]
+    #[error(
+        "light {light} would not stay lit through its bracket ({MAX_RETAKES} retakes): {reason}"
+    )]
     LightUnstable { light: usize, reason: String },
     #[error("the reconstruction worker stopped taking frames")]
     WorkerGone,

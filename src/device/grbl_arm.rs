@@ -392,8 +392,11 @@ impl Controller {
         }
         let status = self.status().await?;
         let from = self.pose_of(&status)?;
-        self.command(&self.config.axes.move_line(&pose), self.config.command_timeout)
-            .await?;
+        self.command(
+            &self.config.axes.move_line(&pose),
+            self.config.command_timeout,
+        )
+        .await?;
         let timeout = self.config.move_timeout(&from, &pose);
         self.wait_until_at(&pose, timeout).await
     }
@@ -495,7 +498,10 @@ impl LightSource for GrblLamp {
         let mut c = self.controller.lock().await;
         c.connect().await?;
         Ok(LightInfo {
-            model: format!("lamp on a GRBL controller ({:?} output)", c.config.lamp_output),
+            model: format!(
+                "lamp on a GRBL controller ({:?} output)",
+                c.config.lamp_output
+            ),
             firmware: c.version.clone(),
             count: 1,
             max_current_ma: c.config.lamp_current_ma,
@@ -527,9 +533,7 @@ impl LightSource for GrblLamp {
         let status = c.status().await?;
         let running = c.lamp_since.map_or(Duration::ZERO, |s| s.elapsed());
         Ok(LightStatus {
-            lit: c
-                .lamp_lit(&status)
-                .then_some((0, c.config.lamp_current_ma)),
+            lit: c.lamp_lit(&status).then_some((0, c.config.lamp_current_ma)),
             on_time_ms: vec![(c.lamp_on + running).as_millis().min(u32::MAX as u128) as u32],
             last_fault: c.alarm.clone(),
         })

@@ -66,8 +66,11 @@ impl World {
     }
 
     fn radiance(&mut self) -> Arc<RadianceImage> {
-        let mut lights: Vec<PointLight> =
-            self.panel.as_ref().map(SimLedPanel::emitting).unwrap_or_default();
+        let mut lights: Vec<PointLight> = self
+            .panel
+            .as_ref()
+            .map(SimLedPanel::emitting)
+            .unwrap_or_default();
         lights.extend(self.arm.as_ref().and_then(ArmState::emitting));
         let key: RenderKey = (
             lights.iter().map(|l| (l.position, l.intensity)).collect(),

@@ -467,8 +467,8 @@ impl Machine {
     ) -> Result<Option<&'static str>, u8> {
         let wired = self.config.lamp_output;
         // M9 turns off both coolant outputs.
-        let affects = output == wired
-            || (output == LampOutput::Flood && wired == LampOutput::Mist && !on);
+        let affects =
+            output == wired || (output == LampOutput::Flood && wired == LampOutput::Mist && !on);
         let lamp = match (on, output) {
             (false, _) => None,
             (true, LampOutput::Spindle) => Some(speed.unwrap_or(0)).filter(|s| *s > 0),

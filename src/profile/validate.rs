@@ -371,10 +371,7 @@ fn check_arm(c: &mut Checks, p: &Profile, surface_ok: bool) {
     if arm.zenith_deg.is_empty() || arm.zenith_deg.len() > 30 {
         c.fail(
             "arm.zenith_deg",
-            format!(
-                "lists {} circles; allowed is 1 to 30",
-                arm.zenith_deg.len()
-            ),
+            format!("lists {} circles; allowed is 1 to 30", arm.zenith_deg.len()),
         );
     }
     if !(1..=360).contains(&arm.azimuth_steps) {

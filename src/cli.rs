@@ -129,12 +129,13 @@ pub enum Command {
         #[command(subcommand)]
         action: LightAction,
     },
-    /// Serve the simulated LED panel (the firmware's own logic, with the profile's limits)
-    /// on a pseudo-terminal, print its path, and run until Ctrl-C: a panel to point
-    /// `reflectd light --port` or a serial-port profile at.
+    /// Serve the simulated LED panel (the firmware's own logic, with the profile's limits),
+    /// or for an arm profile a GRBL-compatible arm controller, on a pseudo-terminal; print
+    /// its path, and run until Ctrl-C: a device to point `reflectd light --port` or a
+    /// serial-port profile at.
     Sim {
-        /// Rig profile (TOML) whose lights.device limits the panel takes. Default: the
-        /// embedded simulated 16-LED rig.
+        /// Rig profile (TOML) whose lights.device limits the panel takes, or whose [arm]
+        /// the controller serves. Default: the embedded simulated 16-LED rig.
         #[arg(long)]
         profile: Option<PathBuf>,
         /// Share of bytes the line corrupts, each way (fault injection).
@@ -143,6 +144,18 @@ pub enum Command {
         /// Share of bytes the line loses, each way.
         #[arg(long, default_value_t = 0.0)]
         drop_bytes: f64,
+        /// Arm rigs: every reply of the GRBL controller this many ms late.
+        #[arg(long, default_value_t = 0)]
+        reply_delay_ms: u64,
+        /// Arm rigs: the controller hears nothing for this many ms after start (booting).
+        #[arg(long, default_value_t = 0)]
+        busy_ms: u64,
+        /// Arm rigs: this axis (X, Y or Z) is stalled and never moves.
+        #[arg(long)]
+        stuck_axis: Option<char>,
+        /// Arm rigs: the n-th move trips a hard limit (ALARM:1) halfway.
+        #[arg(long)]
+        alarm_at_move: Option<usize>,
     },
     /// Validate rig profiles and print every problem found.
     CheckProfile {
@@ -213,8 +226,24 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             profile,
             corrupt_bytes,
             drop_bytes,
+            reply_delay_ms,
+            busy_ms,
+            stuck_axis,
+            alarm_at_move,
         } => {
             let profile = load_profile(profile.as_deref())?;
+            if profile.arm.is_some() {
+                let faults = crate::device::sim_grbl::GrblFaults {
+                    reply_delay: std::time::Duration::from_millis(reply_delay_ms),
+                    busy_for: std::time::Duration::from_millis(busy_ms),
+                    stuck_axis: stuck_axis.map(|a| a.to_ascii_uppercase()),
+                    alarm_at_move,
+                };
+                let runtime =
+                    tokio::runtime::Runtime::new().context("starting the async runtime")?;
+                runtime.block_on(serve_sim_arm(&profile, faults))?;
+                return Ok(ExitCode::SUCCESS);
+            }
             for (name, share) in [
                 ("--corrupt-bytes", corrupt_bytes),
                 ("--drop-bytes", drop_bytes),
@@ -460,6 +489,64 @@ async fn serve_sim_panel(
         _ = shutdown_signal() => {}
     }
     server.abort();
+    drop(pty);
+    Ok(())
+}
+
+/// Serve a GRBL-compatible controller for the profile's simulated arm on a
+/// pseudo-terminal until Ctrl-C or SIGTERM, saying where the lamp is whenever it switches.
+#[cfg(unix)]
+async fn serve_sim_arm(
+    profile: &Profile,
+    faults: crate::device::sim_grbl::GrblFaults,
+) -> anyhow::Result<()> {
+    use crate::device::sim_grbl::{self, ArmHost, GrblSimConfig};
+    use crate::device::{LampPose, transport::Pty};
+    use std::io::Write;
+    use std::sync::Mutex;
+
+    /// Prints the lamp's switching, with where the arm holds it.
+    #[derive(Default)]
+    struct Printer(Mutex<(Option<LampPose>, Option<u16>)>);
+    impl ArmHost for Printer {
+        fn set_pose(&self, pose: LampPose) {
+            self.0.lock().unwrap_or_else(|e| e.into_inner()).0 = Some(pose);
+        }
+        fn set_lamp(&self, current_ma: Option<u16>) {
+            let mut state = self.0.lock().unwrap_or_else(|e| e.into_inner());
+            if state.1 == current_ma {
+                return;
+            }
+            state.1 = current_ma;
+            let at = state.0.map_or(String::new(), |p| {
+                format!(
+                    " at azimuth {:.1}, zenith {:.1} deg",
+                    p.azimuth_deg, p.zenith_deg
+                )
+            });
+            match current_ma {
+                Some(ma) => println!("lamp on ({ma} mA){at}"),
+                None => println!("lamp off{at}"),
+            }
+            let _ = std::io::stdout().flush();
+        }
+    }
+
+    let config = GrblSimConfig::from_profile(profile).with_context(|| {
+        format!(
+            "rig profile {} has no simulated arm to serve (arm.device.backend is not \"sim\")",
+            profile.name
+        )
+    })?;
+    let pty = Pty::open().context("opening a pseudo-terminal")?;
+    let served = pty.transport().context("serving the arm")?;
+    println!("arm: {}", pty.path.display());
+    std::io::stdout().flush()?;
+    let host: std::sync::Arc<dyn ArmHost> = std::sync::Arc::new(Printer::default());
+    tokio::select! {
+        _ = sim_grbl::serve(served, host, config, faults) => {}
+        _ = shutdown_signal() => {}
+    }
     drop(pty);
     Ok(())
 }

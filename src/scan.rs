@@ -126,13 +126,12 @@ pub async fn scan_simulated(
     scan_simulated_over(profile, dir, recipe, links, on_event, cancel).await
 }
 
+/// A rig's light source, and its positioner on an arm rig.
+type Devices = (Box<dyn LightSource>, Option<Box<dyn Positioner>>);
+
 /// The light source and (on an arm rig) positioner the daemon drives, reached as `links`
 /// say; served devices live as long as their links.
-fn devices(
-    rig: &SimRig,
-    profile: &Profile,
-    links: Links,
-) -> Result<(Box<dyn LightSource>, Option<Box<dyn Positioner>>), ScanError> {
+fn devices(rig: &SimRig, profile: &Profile, links: Links) -> Result<Devices, ScanError> {
     if profile.arm.is_some() {
         return match links.arm {
             ArmLink::InProcess => Ok((Box::new(rig.lamp()), Some(Box::new(rig.positioner())))),

@@ -360,3 +360,56 @@ async fn an_abort_mid_move_halts_the_arm_and_parks_it_dark() {
     let journal = std::fs::read_to_string(dir.path().join("journal.jsonl")).unwrap();
     assert!(journal.contains("capture-failed"), "{journal}");
 }
+
+/// `reflectd sim --profile rig-profiles/hil-arm.toml` serves the arm's GRBL controller on
+/// a pseudo-terminal; the real driver homes it, moves it and switches its lamp through
+/// the kernel's tty, and the simulator says where the lamp was lit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reflectd_sim_serves_an_arm_controller_that_the_grbl_driver_drives() {
+    use std::io::BufRead;
+    use std::process::{Command, Stdio};
+    let profile_file = concat!(env!("CARGO_MANIFEST_DIR"), "/rig-profiles/hil-arm.toml");
+    let mut sim = Command::new(env!("CARGO_BIN_EXE_reflectd"))
+        .args(["sim", "--profile", profile_file])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut out = std::io::BufReader::new(sim.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let path = line.trim().strip_prefix("arm: ").expect(&line).to_string();
+
+    let profile = common::small_arm_profile(32, "pty");
+    let connector = reflectd::device::transport::SerialConnector {
+        path: path.into(),
+        baud: 115_200,
+    };
+    let (mut arm, mut lamp) = Controller::open(
+        Arc::new(connector),
+        GrblConfig::from_profile(&profile).unwrap(),
+    );
+    arm.home().await.unwrap();
+    arm.move_to(pose(150.0, 40.0)).await.unwrap();
+    lamp.set(0, 350).await.unwrap();
+    assert_eq!(lamp.status().await.unwrap().lit, Some((0, 350)));
+    lamp.all_off().await.unwrap();
+    arm.park().await.unwrap();
+    assert_eq!(arm.pose().await.unwrap(), pose(0.0, 0.0));
+
+    let mut printed = Vec::new();
+    for _ in 0..2 {
+        line.clear();
+        out.read_line(&mut line).unwrap();
+        printed.push(line.trim().to_string());
+    }
+    sim.kill().unwrap();
+    let _ = sim.wait();
+    assert_eq!(
+        printed,
+        [
+            "lamp on (350 mA) at azimuth 150.0, zenith 40.0 deg",
+            "lamp off at azimuth 150.0, zenith 40.0 deg"
+        ]
+    );
+}

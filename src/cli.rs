@@ -122,10 +122,13 @@ pub enum Command {
     /// light one LED (e.g. to check alignment), switch all off, or print its status.
     Light {
         /// Serial port, best a stable path such as /dev/serial/by-id/...
-        #[arg(long)]
-        port: PathBuf,
+        #[arg(long, required_unless_present = "usb", conflicts_with = "usb")]
+        port: Option<PathBuf>,
         #[arg(long, default_value_t = 115_200)]
         baud: u32,
+        /// The panel's USB vendor interface instead: VID:PID or VID:PID:SERIAL, in hex.
+        #[arg(long, value_parser = parse_usb_id)]
+        usb: Option<crate::device::usb::UsbId>,
         #[command(subcommand)]
         action: LightAction,
     },
@@ -264,9 +267,25 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         #[cfg(not(unix))]
         Command::Sim { .. } => anyhow::bail!("pseudo-terminals need a Unix system"),
-        Command::Light { port, baud, action } => {
+        Command::Light {
+            port,
+            baud,
+            usb,
+            action,
+        } => {
+            let connector: std::sync::Arc<dyn crate::device::transport::Connector> =
+                match (port, usb) {
+                    (_, Some(id)) => std::sync::Arc::new(crate::device::usb::UsbConnector { id }),
+                    (Some(path), None) => {
+                        std::sync::Arc::new(crate::device::transport::SerialConnector {
+                            path,
+                            baud,
+                        })
+                    }
+                    (None, None) => anyhow::bail!("give --port or --usb"),
+                };
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-            runtime.block_on(light(port, baud, action))?;
+            runtime.block_on(light(connector, action))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::CheckProfile { files } => Ok(check_profiles(&files)),
@@ -412,8 +431,20 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
             bar.println(format!("light {light}: bracket taken again ({reason})"))
         }
     };
-    let outcome =
-        crate::scan::scan_simulated(&profile, &dir, &recipe, &mut on_event, &cancel).await;
+    let outcome = if profile.is_simulated() {
+        crate::scan::scan_simulated(&profile, &dir, &recipe, &mut on_event, &cancel).await
+    } else {
+        let mut operator = Operator { bar: bar.clone() };
+        crate::scan::scan_rig(
+            &profile,
+            &dir,
+            &recipe,
+            &mut operator,
+            &mut on_event,
+            &cancel,
+        )
+        .await
+    };
     bar.finish_and_clear();
     let outcome = outcome.with_context(|| format!("scan into {}", dir.display()))?;
     tracing::info!(
@@ -423,6 +454,35 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
     );
     print_report(&outcome.dir, &outcome.report);
     Ok(ExitCode::SUCCESS)
+}
+
+/// The operator at the terminal lays the white board and takes it away when asked.
+struct Operator {
+    bar: ProgressBar,
+}
+
+#[async_trait::async_trait]
+impl crate::scan::WhiteBoard for Operator {
+    async fn place(&mut self, reflectance: Option<f64>) -> Result<(), crate::scan::ScanError> {
+        let ask = match reflectance {
+            Some(r) => format!(
+                "Lay the white board (reflectance {r}) over the artwork, in its plane, then press Enter."
+            ),
+            None => "Take the white board away, then press Enter.".to_string(),
+        };
+        self.bar.suspend(|| println!("{ask}"));
+        tokio::task::spawn_blocking(|| {
+            let mut line = String::new();
+            std::io::stdin().read_line(&mut line).map(|n| n > 0)
+        })
+        .await
+        .map_err(|e| crate::scan::ScanError::WhiteBoard(e.to_string()))?
+        .map_err(|e| crate::scan::ScanError::WhiteBoard(e.to_string()))?
+        .then_some(())
+        .ok_or_else(|| {
+            crate::scan::ScanError::WhiteBoard("no answer: standard input is closed".into())
+        })
+    }
 }
 
 /// Ctrl-C, or SIGTERM from a service manager.
@@ -551,18 +611,34 @@ async fn serve_sim_arm(
     Ok(())
 }
 
-async fn light(port: PathBuf, baud: u32, action: LightAction) -> anyhow::Result<()> {
+/// `VID:PID` or `VID:PID:SERIAL`, ids in hex.
+fn parse_usb_id(text: &str) -> Result<crate::device::usb::UsbId, String> {
+    let mut parts = text.splitn(3, ':');
+    let hex = |part: Option<&str>, what: &str| {
+        let part = part.ok_or(format!("{text:?}: give VID:PID in hex, e.g. 2e8a:000a"))?;
+        u16::from_str_radix(part.trim_start_matches("0x"), 16)
+            .map_err(|e| format!("{text:?}: the {what} {part:?} is not a 16-bit hex number ({e})"))
+    };
+    Ok(crate::device::usb::UsbId {
+        vendor_id: hex(parts.next(), "vendor id")?,
+        product_id: hex(parts.next(), "product id")?,
+        serial: parts.next().map(str::to_string),
+    })
+}
+
+async fn light(
+    connector: std::sync::Arc<dyn crate::device::transport::Connector>,
+    action: LightAction,
+) -> anyhow::Result<()> {
     use crate::device::LightSource;
     use crate::device::panel::{LinkConfig, WirePanel};
-    use crate::device::transport::SerialConnector;
-    let name = port.display().to_string();
-    let connector = SerialConnector { path: port, baud };
+    let name = connector.name();
     let config = LinkConfig {
         // An operator at a prompt: say so soon if the port is wrong.
         reconnect_for: std::time::Duration::from_secs(2),
         ..LinkConfig::default()
     };
-    let mut panel = WirePanel::spawn(std::sync::Arc::new(connector), config);
+    let mut panel = WirePanel::spawn(connector, config);
     match action {
         LightAction::Identify => {
             let info = panel.identify().await.with_context(|| name.clone())?;

@@ -11,7 +11,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::capture::{self, Capture, CaptureError, CaptureEvent, CaptureSummary, Target};
 use crate::device::sim::SimRig;
-use crate::device::{LightSource, Positioner};
+use crate::device::{LightSource, Positioner, RigDevices};
 use crate::image::Image;
 use crate::profile::Profile;
 use crate::reconstruct::StackGeometry;
@@ -29,8 +29,12 @@ pub enum ScanError {
     Store(#[from] StoreError),
     #[error("reconstruction: {0}")]
     Reconstruct(#[from] PipelineError),
-    #[error("the simulated panel's pseudo-terminal: {0}")]
+    #[error("the simulated device's pseudo-terminal: {0}")]
     Link(std::io::Error),
+    #[error("opening the rig: {0}")]
+    Devices(crate::device::DeviceError),
+    #[error("the white board: {0}")]
+    WhiteBoard(String),
 }
 
 #[derive(Debug)]
@@ -206,6 +210,7 @@ pub async fn scan_simulated_over(
         tokio::task::spawn_blocking(move || SimRig::from_profile(&profile))
             .await
             .map_err(|e| PipelineError::Panicked(format!("building the simulated rig: {e}")))?
+            .map_err(ScanError::Devices)?
     };
     let mut session = SessionWriter::create(
         dir,
@@ -227,7 +232,85 @@ pub async fn scan_simulated_over(
         }),
     )?;
     write_ground_truth(&rig, &mut session)?;
+    let (lights, positioner) = devices(&rig, profile, links)?;
+    let devices = RigDevices {
+        lights,
+        positioner,
+        camera: Box::new(rig.camera()),
+    };
+    let mut board = rig.clone();
+    run_session(
+        profile, session, recipe, devices, &mut board, on_event, cancel,
+    )
+    .await
+}
 
+/// Who lays the white board over the artwork for the flat fields, and takes it away:
+/// the simulator itself, or an operator asked at a prompt.
+#[async_trait::async_trait]
+pub trait WhiteBoard: Send {
+    /// Lay the board of `reflectance` over the artwork (Some), or take it away (None);
+    /// return once that is done. An error stops the scan.
+    async fn place(&mut self, reflectance: Option<f64>) -> Result<(), ScanError>;
+}
+
+#[async_trait::async_trait]
+impl WhiteBoard for SimRig {
+    async fn place(&mut self, reflectance: Option<f64>) -> Result<(), ScanError> {
+        self.place_white_board(reflectance);
+        Ok(())
+    }
+}
+
+/// Scan with the real devices the profile names: the panel on its serial port or USB
+/// interface, or the arm on its GRBL controller, and the UVC camera. `board` is asked to
+/// lay the white board and take it away where the profile takes flat fields.
+pub async fn scan_rig(
+    profile: &Profile,
+    dir: &Path,
+    recipe: &Recipe,
+    board: &mut dyn WhiteBoard,
+    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
+    cancel: &CancellationToken,
+) -> Result<ScanOutcome, ScanError> {
+    let rig = crate::device::real::open(profile)
+        .await
+        .map_err(ScanError::Devices)?;
+    let session = SessionWriter::create(
+        dir,
+        profile.camera_model(),
+        profile.surface,
+        json!({
+            "software": concat!("reflectd ", env!("CARGO_PKG_VERSION")),
+            "profile": profile.name,
+            "rig": rig.description,
+            "started": now_rfc3339(),
+        }),
+    )?;
+    run_session(
+        profile,
+        session,
+        recipe,
+        rig.devices,
+        board,
+        on_event,
+        cancel,
+    )
+    .await
+}
+
+/// Flat fields where the profile asks for them (board in, every light, board out), then
+/// every light on the artwork while the worker accumulates, then the fit.
+async fn run_session(
+    profile: &Profile,
+    mut session: SessionWriter,
+    recipe: &Recipe,
+    mut devices: RigDevices,
+    board: &mut dyn WhiteBoard,
+    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
+    cancel: &CancellationToken,
+) -> Result<ScanOutcome, ScanError> {
+    let dir = session.dir().to_owned();
     let steps = capture::plan(profile, None);
     let white_board = profile.calibration.white_board;
     let geometry = StackGeometry {
@@ -236,35 +319,37 @@ pub async fn scan_simulated_over(
         lights: capture::planned_lights(profile, &steps),
         white_reflectance: white_board,
     };
-    let (mut lights, mut positioner) = devices(&rig, profile, links)?;
-    let mut camera = rig.camera();
+    let RigDevices {
+        lights,
+        positioner,
+        camera,
+    } = &mut devices;
     if let Some(reflectance) = white_board {
-        // Flat fields first, as an operator would: board in, every light, board out.
-        rig.place_white_board(Some(reflectance));
+        board.place(Some(reflectance)).await?;
         let calibrated = capture::run(Capture {
             profile,
             target: Target::WhiteBoard(reflectance),
             steps: &steps,
-            lights: &mut *lights,
+            lights: &mut **lights,
             positioner: positioner.as_mut().map(|p| &mut **p as &mut dyn Positioner),
-            camera: &mut camera,
+            camera: &mut **camera,
             session: &mut session,
             frames_out: None,
             on_event: &mut *on_event,
             cancel,
         })
         .await;
-        rig.place_white_board(None);
         calibrated?;
+        board.place(None).await?;
     }
-    let (frames, worker) = worker::spawn(dir.to_owned(), geometry, recipe.clone());
+    let (frames, worker) = worker::spawn(dir.clone(), geometry, recipe.clone());
     let captured = capture::run(Capture {
         profile,
         target: Target::Object,
         steps: &steps,
-        lights: &mut *lights,
+        lights: &mut **lights,
         positioner: positioner.as_mut().map(|p| &mut **p as &mut dyn Positioner),
-        camera: &mut camera,
+        camera: &mut **camera,
         session: &mut session,
         frames_out: Some(frames),
         on_event,
@@ -277,7 +362,7 @@ pub async fn scan_simulated_over(
         .map_err(|e| PipelineError::Panicked(e.to_string()))?;
     let capture = captured?;
     Ok(ScanOutcome {
-        dir: dir.to_owned(),
+        dir,
         capture,
         report: report?,
     })

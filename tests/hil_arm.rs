@@ -306,7 +306,7 @@ async fn an_abort_mid_move_halts_the_arm_and_parks_it_dark() {
     common::set(&mut t, "arm.device.speed_deg_per_s", 30.0.into());
     common::set(&mut t, "arm.axes.feed_deg_per_min", 1800.0.into());
     let profile = common::parse(&common::scaled(t, 32)).unwrap();
-    let sim = SimRig::from_profile(&profile);
+    let sim = SimRig::from_profile(&profile).unwrap();
     let connector = SimGrbl {
         host: Arc::new(sim.clone()),
         config: GrblSimConfig::from_profile(&profile).unwrap(),

@@ -260,3 +260,58 @@ fn reflectd_sim_serves_a_panel_that_reflectd_light_drives() {
     sim.kill().unwrap();
     sim.wait().unwrap();
 }
+
+/// `rig-profiles/museum-led16.toml` pointed at a panel on a pseudo-terminal: opening the
+/// real rig finds the panel on its port, checks it against the profile and switches it
+/// off before anything else, and says what is missing where the camera cannot be opened.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_real_rig_opens_its_panel_by_port_and_checks_it_against_the_profile() {
+    let (panel, path) = serve_on_a_pty(Faults::default());
+    panel.lock().unwrap().panel.handle(
+        reflectd_firmware::Command::SetLed {
+            index: 4,
+            current_ma: 200,
+        },
+        0,
+    );
+    let mut t: toml::Table = include_str!("../rig-profiles/museum-led16.toml")
+        .parse()
+        .unwrap();
+    common::set(
+        &mut t,
+        "lights.device.port",
+        path.display().to_string().into(),
+    );
+    let profile = common::parse(&t).unwrap();
+    let e = reflectd::device::real::open(&profile)
+        .await
+        .err()
+        .expect("no camera here")
+        .to_string();
+    // The default build has no UVC backend; with it, this machine has no camera.
+    assert!(
+        e.contains("without the `uvc` feature") || e.contains("UVC camera 0"),
+        "{e}"
+    );
+    assert_eq!(panel.lock().unwrap().panel.lit(), None, "left lit");
+
+    // A panel whose firmware allows less than the profile drives is refused.
+    let (_panel, path) = serve_on_a_pty(Faults::default());
+    common::set(
+        &mut t,
+        "lights.device.port",
+        path.display().to_string().into(),
+    );
+    common::set(&mut t, "lights.drive_current_ma", 900.into());
+    common::set(&mut t, "lights.device.max_current_ma", 1000.into());
+    let profile = common::parse(&t).unwrap();
+    let e = reflectd::device::real::open(&profile)
+        .await
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("allows at most 700 mA, below the profile's lights.drive_current_ma of 900 mA"),
+        "{e}"
+    );
+}

@@ -177,7 +177,7 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
     let profile = common::small_profile(120);
     let dir = tempfile::tempdir().unwrap();
     let capture_into = async |name: &str, outage: bool| {
-        let rig = SimRig::from_profile(&profile);
+        let rig = SimRig::from_profile(&profile).unwrap();
         let connector = Arc::new(SimPanelConnector::new(
             Arc::new(rig.clone()),
             Faults::default(),

@@ -177,7 +177,7 @@ async fn capture_with(
 
 #[tokio::test]
 async fn lights_are_off_after_a_camera_error_mid_bracket() {
-    let rig = SimRig::from_profile(&common::small_profile(64));
+    let rig = SimRig::from_profile(&common::small_profile(64)).unwrap();
     let mut camera = Faulty {
         inner: rig.camera(),
         taken: 0,
@@ -198,7 +198,7 @@ async fn lights_are_off_after_a_camera_error_mid_bracket() {
 
 #[tokio::test]
 async fn lights_are_off_after_a_panic_in_a_device() {
-    let rig = SimRig::from_profile(&common::small_profile(64));
+    let rig = SimRig::from_profile(&common::small_profile(64)).unwrap();
     let mut camera = Faulty {
         inner: rig.camera(),
         taken: 0,
@@ -215,7 +215,7 @@ async fn lights_are_off_after_a_panic_in_a_device() {
 
 #[tokio::test]
 async fn lights_are_off_after_cancellation_mid_light() {
-    let rig = SimRig::from_profile(&common::small_profile(64));
+    let rig = SimRig::from_profile(&common::small_profile(64)).unwrap();
     let mut camera = rig.camera();
     let (result, lit, dir) = capture_with(&rig, &mut camera, Some(5)).await;
     assert!(matches!(result, Err(CaptureError::Cancelled)), "{result:?}");

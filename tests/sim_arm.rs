@@ -60,7 +60,9 @@ fn halves(frame: &reflectd::device::RawFrame) -> (f64, f64) {
 
 #[tokio::test]
 async fn unsafe_or_unhomed_moves_are_refused() {
-    let rig = SimRig::from_profile(&common::small_profile(64)).with_arm(arm());
+    let rig = SimRig::from_profile(&common::small_profile(64))
+        .unwrap()
+        .with_arm(arm());
     let mut positioner = rig.positioner();
     let e = positioner.move_to(pose(0.0, 30.0, 0.4)).await.unwrap_err();
     assert!(e.to_string().contains("not homed"), "{e}");
@@ -87,7 +89,7 @@ async fn unsafe_or_unhomed_moves_are_refused() {
 #[tokio::test]
 async fn the_camera_sees_the_lamp_where_the_arm_put_it() {
     let profile = common::small_profile(64);
-    let rig = SimRig::from_profile(&profile).with_arm(arm());
+    let rig = SimRig::from_profile(&profile).unwrap().with_arm(arm());
     let (mut positioner, mut lamp, mut camera) = (rig.positioner(), rig.lamp(), rig.camera());
     positioner.home().await.unwrap();
 

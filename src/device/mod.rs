@@ -5,10 +5,12 @@
 pub mod grbl;
 pub mod grbl_arm;
 pub mod panel;
+pub mod real;
 pub mod sim;
 pub mod sim_grbl;
 pub mod sim_wire;
 pub mod transport;
+pub mod usb;
 pub mod uvc;
 
 use async_trait::async_trait;
@@ -116,4 +118,12 @@ pub trait Camera: Send {
     fn resolution(&self) -> (u32, u32);
     /// Take one exposure of `exposure_s` seconds.
     async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, DeviceError>;
+}
+
+/// A rig's devices, simulated or real, as a session drives them.
+pub struct RigDevices {
+    pub lights: Box<dyn LightSource>,
+    /// The arm carrying the lamp, on an arm rig.
+    pub positioner: Option<Box<dyn Positioner>>,
+    pub camera: Box<dyn Camera>,
 }

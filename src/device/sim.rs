@@ -120,14 +120,27 @@ pub struct SimRig {
 
 impl SimRig {
     /// Build the painting, the camera's view of it and the panel. Takes about a second for
-    /// the default scene (the painting's height field is rasterised once).
-    pub fn from_profile(profile: &Profile) -> SimRig {
-        let CameraDevice::Sim {
-            full_well,
-            vignetting,
-            seed: noise_seed,
-            scene,
-        } = &profile.camera.device;
+    /// the default scene (the painting's height field is rasterised once). Fails where
+    /// the profile's devices are not all simulated.
+    pub fn from_profile(profile: &Profile) -> Result<SimRig, DeviceError> {
+        let (
+            CameraDevice::Sim {
+                full_well,
+                vignetting,
+                seed: noise_seed,
+                scene,
+            },
+            true,
+        ) = (&profile.camera.device, profile.is_simulated())
+        else {
+            return Err(DeviceError::Refused {
+                device: "simulated rig".into(),
+                message: format!(
+                    "rig profile {} names real devices; only a profile whose camera, lights and arm are all `backend = \"sim\"` (or \"arm-lamp\") is simulated",
+                    profile.name
+                ),
+            });
+        };
         let panel = match &profile.lights.device {
             LightDevice::Sim {
                 intensity_spread,
@@ -149,11 +162,11 @@ impl SimRig {
                 *intensity_spread,
                 *led_seed,
             )),
-            LightDevice::ArmLamp => None,
+            _ => None,
         };
         let max_current_ma = match &profile.lights.device {
             LightDevice::Sim { max_current_ma, .. } => *max_current_ma,
-            LightDevice::ArmLamp => 0,
+            _ => 0,
         };
         let cam = &profile.camera;
         let pinhole = reflectd_sim::camera::Pinhole {
@@ -184,7 +197,7 @@ impl SimRig {
             seed: *noise_seed,
         };
         let arm = SimArm::from_profile(profile).map(ArmState::parked);
-        SimRig {
+        Ok(SimRig {
             world: Arc::new(Mutex::new(World {
                 panel,
                 view: SceneView::new(pinhole, painting),
@@ -199,7 +212,7 @@ impl SimRig {
             led_count: profile.lights.leds.len(),
             max_current_ma,
             resolution: (cam.width, cam.height),
-        }
+        })
     }
 
     pub fn lights(&self) -> SimLights {

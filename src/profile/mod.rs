@@ -92,6 +92,9 @@ pub enum CameraDevice {
         seed: u64,
         scene: SimScene,
     },
+    /// A USB video class camera (V4L2 `/dev/video<index>`), through the `uvc` cargo
+    /// feature. The `camera.sensor` numbers must come from its radiometric calibration.
+    Uvc { index: u32 },
 }
 
 #[derive(Clone, Copy, Debug, Deserialize)]
@@ -155,6 +158,25 @@ pub enum LightDevice {
         /// With `link = "pty"`: the share of bytes the line corrupts, each way.
         #[serde(default)]
         corrupt_bytes: f64,
+    },
+    /// An LED panel running `firmware/`, on a serial port: a USB-serial adapter or the
+    /// board's own CDC port (use a stable `/dev/serial/by-id/` path).
+    Serial {
+        port: PathBuf,
+        #[serde(default = "default_baud")]
+        baud: u32,
+        /// The panel's current limit as its firmware is built: checked against what it
+        /// reports when it is opened.
+        max_current_ma: u16,
+    },
+    /// The same panel on its USB vendor-class interface (bulk endpoints).
+    Usb {
+        vendor_id: u16,
+        product_id: u16,
+        /// The board's serial-number string, where several may be plugged in.
+        #[serde(default)]
+        serial: Option<String>,
+        max_current_ma: u16,
     },
     /// The lamp the arm carries, switched by the arm's controller (`arm.lamp_output`).
     #[serde(rename = "arm-lamp")]
@@ -382,6 +404,20 @@ impl Profile {
     /// Radiant intensity of LED `index` as the reconstruction is told it (nominal x gain).
     pub fn led_intensity(&self, index: usize) -> f64 {
         self.lights.nominal_intensity * self.lights.leds[index].gain
+    }
+
+    /// Whether every device is simulated (a simulated rig), rather than real hardware.
+    pub fn is_simulated(&self) -> bool {
+        let camera = matches!(self.camera.device, CameraDevice::Sim { .. });
+        let lights = match self.lights.device {
+            LightDevice::Sim { .. } => true,
+            LightDevice::ArmLamp => self
+                .arm
+                .as_ref()
+                .is_some_and(|a| matches!(a.device, ArmDevice::Sim { .. })),
+            LightDevice::Serial { .. } | LightDevice::Usb { .. } => false,
+        };
+        camera && lights
     }
 
     /// How many light positions a full capture takes: the LEDs, or the arm's poses.

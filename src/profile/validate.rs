@@ -196,6 +196,31 @@ fn check_camera(c: &mut Checks, p: &Profile, surface_ok: bool) {
             c.range("camera.device.scene.width", scene.width, 0.01, 2.0, " m");
             c.range("camera.device.scene.height", scene.height, 0.01, 2.0, " m");
         }
+        CameraDevice::Uvc { .. } => {}
+    }
+    // A simulated camera sees only simulated lights, and a real one only real lights.
+    let sim_camera = matches!(cam.device, CameraDevice::Sim { .. });
+    let sim_lights = match &p.lights.device {
+        LightDevice::Sim { .. } => Some(true),
+        LightDevice::Serial { .. } | LightDevice::Usb { .. } => Some(false),
+        LightDevice::ArmLamp => p
+            .arm
+            .as_ref()
+            .map(|a| matches!(a.device, ArmDevice::Sim { .. })),
+    };
+    if sim_lights.is_some_and(|sim| sim != sim_camera) {
+        c.fail(
+            "camera.device.backend",
+            format!(
+                "is {} but the lights are {}: a rig is all simulated or all real",
+                if sim_camera {
+                    "\"sim\""
+                } else {
+                    "a real camera"
+                },
+                if sim_camera { "real" } else { "simulated" },
+            ),
+        );
     }
 }
 
@@ -264,6 +289,37 @@ fn check_lights(c: &mut Checks, p: &Profile, surface_ok: bool) {
                 50.0,
                 10_000.0,
                 " ms",
+            );
+            *max_current_ma
+        }
+        LightDevice::Serial {
+            baud,
+            max_current_ma,
+            ..
+        } => {
+            c.range(
+                "lights.device.baud",
+                *baud as f64,
+                1200.0,
+                4_000_000.0,
+                " baud",
+            );
+            c.range(
+                "lights.device.max_current_ma",
+                *max_current_ma as f64,
+                1.0,
+                5000.0,
+                " mA",
+            );
+            *max_current_ma
+        }
+        LightDevice::Usb { max_current_ma, .. } => {
+            c.range(
+                "lights.device.max_current_ma",
+                *max_current_ma as f64,
+                1.0,
+                5000.0,
+                " mA",
             );
             *max_current_ma
         }

@@ -79,9 +79,18 @@ fn unknown_keys_and_wrong_types_name_the_key() {
     );
 
     let mut t = default_table();
+    set(&mut t, "lights.device.backend", "bluetooth".into());
+    let msg = violations(&t);
+    assert!(
+        msg.contains("bluetooth") && msg.contains("`sim`, `serial`, `usb`, `arm-lamp`"),
+        "{msg}"
+    );
+
+    // A real panel's keys are its own: the simulator's are unknown there.
+    let mut t = default_table();
     set(&mut t, "lights.device.backend", "serial".into());
     let msg = violations(&t);
-    assert!(msg.contains("serial") && msg.contains("sim"), "{msg}");
+    assert!(msg.contains("unknown field `intensity_spread`"), "{msg}");
 }
 
 #[test]

@@ -147,10 +147,10 @@ pub enum Command {
         /// Share of bytes the line loses, each way.
         #[arg(long, default_value_t = 0.0)]
         drop_bytes: f64,
-        /// Arm rigs: every reply of the GRBL controller this many ms late.
+        /// Every reply of the device this many ms late.
         #[arg(long, default_value_t = 0)]
         reply_delay_ms: u64,
-        /// Arm rigs: the controller hears nothing for this many ms after start (booting).
+        /// The device hears nothing for this many ms after its link opens (booting).
         #[arg(long, default_value_t = 0)]
         busy_ms: u64,
         /// Arm rigs: this axis (X, Y or Z) is stalled and never moves.
@@ -260,6 +260,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 corrupt: corrupt_bytes,
                 drop: drop_bytes,
                 seed: 1,
+                reply_delay: std::time::Duration::from_millis(reply_delay_ms),
+                busy_for: std::time::Duration::from_millis(busy_ms),
             };
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(serve_sim_panel(&profile, faults))?;

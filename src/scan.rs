@@ -104,6 +104,7 @@ impl Links {
                 corrupt: corrupt_bytes,
                 drop: 0.0,
                 seed: 1,
+                ..Default::default()
             });
         }
         #[cfg(unix)]

@@ -71,6 +71,7 @@ async fn one_percent_of_bytes_corrupted_on_the_tty_loses_no_command() {
         corrupt: 0.01,
         drop: 0.0,
         seed: 11,
+        ..Default::default()
     });
     for round in 0..10 {
         for led in 0..16 {
@@ -166,6 +167,7 @@ async fn a_capture_through_the_serial_driver_makes_the_in_process_stack() {
             corrupt: 0.01,
             drop: 0.0,
             seed: 3,
+            ..Default::default()
         }),
     )
     .await;

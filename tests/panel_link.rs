@@ -67,12 +67,43 @@ async fn the_driver_drives_the_firmware_and_keeps_its_watchdog_fed() {
     );
 }
 
+/// A panel that answers 250 ms late (past the driver's 100 ms per attempt) and one still
+/// booting for a second: the driver's retries carry the same sequence number, so the late
+/// answer is taken and the firmware carries the command out once.
+#[tokio::test(start_paused = true)]
+async fn a_slow_or_booting_panel_is_waited_for() {
+    for faults in [
+        Faults {
+            reply_delay: Duration::from_millis(250),
+            ..Default::default()
+        },
+        Faults {
+            busy_for: Duration::from_secs(1),
+            ..Default::default()
+        },
+    ] {
+        let (bench, mut panel) = rig(faults);
+        let started = tokio::time::Instant::now();
+        panel.set(5, 300).await.unwrap();
+        assert_eq!(lit(&bench), Some((5, 300)), "{faults:?}");
+        let waited = started.elapsed();
+        assert!(
+            waited >= Duration::from_millis(250),
+            "{waited:?} with {faults:?}"
+        );
+        panel.all_off().await.unwrap();
+        assert_eq!(lit(&bench), None);
+        assert!(panel.stats().retries >= 2, "{:?}", panel.stats());
+    }
+}
+
 #[tokio::test(start_paused = true)]
 async fn with_one_percent_of_bytes_corrupted_every_command_lands() {
     let (connector, mut panel) = rig(Faults {
         corrupt: 0.01,
         drop: 0.0,
         seed: 7,
+        ..Default::default()
     });
     for round in 0..20 {
         for led in 0..16 {

@@ -20,6 +20,10 @@ pub struct Faults {
     /// Probability that a byte is lost.
     pub drop: f64,
     pub seed: u64,
+    /// Every answer is this late (a slow board, a long USB latency).
+    pub reply_delay: std::time::Duration,
+    /// After the link opens the panel hears nothing for this long (still booting).
+    pub busy_for: std::time::Duration,
 }
 
 /// What a wire link drives: a firmware panel and the clock it runs on.
@@ -62,6 +66,7 @@ pub async fn serve(mut transport: impl Transport, panel: Arc<dyn PanelHost>, fau
     let mut link = Link::default();
     let mut rng = ChaCha8Rng::seed_from_u64(faults.seed);
     let mut out = [0u8; MAX_FRAME];
+    let deaf_until = Instant::now() + faults.busy_for;
     loop {
         let bytes = tokio::select! {
             bytes = transport.recv() => match bytes {
@@ -74,6 +79,9 @@ pub async fn serve(mut transport: impl Transport, panel: Arc<dyn PanelHost>, fau
                 continue;
             }
         };
+        if Instant::now() < deaf_until {
+            continue;
+        }
         let mut replies = Vec::new();
         let received = damage(&bytes, &faults, &mut rng);
         panel.with_panel(&mut |p, now| {
@@ -84,6 +92,9 @@ pub async fn serve(mut transport: impl Transport, panel: Arc<dyn PanelHost>, fau
             }
         });
         if !replies.is_empty() {
+            if !faults.reply_delay.is_zero() {
+                tokio::time::sleep(faults.reply_delay).await;
+            }
             let replies = damage(&replies, &faults, &mut rng);
             if transport.send(&replies).await.is_err() {
                 return;

@@ -36,22 +36,30 @@ impl std::fmt::Display for UsbId {
 pub struct InterfaceSummary {
     pub number: u8,
     pub class: u8,
-    /// Bulk endpoints: (address, direction is IN).
-    pub bulk_endpoints: Vec<(u8, bool)>,
+    pub bulk_endpoints: Vec<BulkEndpoint>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BulkEndpoint {
+    pub address: u8,
+    pub is_in: bool,
+    pub max_packet_size: u16,
 }
 
 /// The vendor-specific interface class.
 const VENDOR_CLASS: u8 = 0xff;
 
 /// The first vendor-class interface with a bulk IN and a bulk OUT endpoint:
-/// (interface, IN address, OUT address).
-pub fn pick_interface(interfaces: &[InterfaceSummary]) -> Option<(u8, u8, u8)> {
+/// (interface, IN endpoint, OUT endpoint).
+pub fn pick_interface(
+    interfaces: &[InterfaceSummary],
+) -> Option<(u8, BulkEndpoint, BulkEndpoint)> {
     interfaces
         .iter()
         .filter(|i| i.class == VENDOR_CLASS)
         .find_map(|i| {
-            let ep_in = i.bulk_endpoints.iter().find(|e| e.1)?.0;
-            let ep_out = i.bulk_endpoints.iter().find(|e| !e.1)?.0;
+            let ep_in = *i.bulk_endpoints.iter().find(|e| e.is_in)?;
+            let ep_out = *i.bulk_endpoints.iter().find(|e| !e.is_in)?;
             Some((i.number, ep_in, ep_out))
         })
 }
@@ -79,11 +87,12 @@ impl Connector for UsbConnector {
         let handle = Arc::new(handle);
         let reader = BulkReader {
             handle: handle.clone(),
-            endpoint: ep_in,
+            endpoint: ep_in.address,
+            packet: usize::from(ep_in.max_packet_size.max(8)),
         };
         let writer = BulkWriter {
             handle,
-            endpoint: ep_out,
+            endpoint: ep_out.address,
         };
         Ok(Box::new(ThreadedTransport::new(reader, writer)?))
     }
@@ -104,7 +113,7 @@ fn usb_error(e: rusb::Error) -> io::Error {
 type Handle = rusb::DeviceHandle<rusb::Context>;
 
 /// Find the device, claim its vendor interface, and say which endpoints carry frames.
-fn open(id: &UsbId) -> io::Result<(Handle, u8, u8)> {
+fn open(id: &UsbId) -> io::Result<(Handle, BulkEndpoint, BulkEndpoint)> {
     let no_bus = |e: rusb::Error| {
         io::Error::new(
             usb_error(e).kind(),
@@ -149,7 +158,11 @@ fn open(id: &UsbId) -> io::Result<(Handle, u8, u8)> {
                 bulk_endpoints: d
                     .endpoint_descriptors()
                     .filter(|e| e.transfer_type() == rusb::TransferType::Bulk)
-                    .map(|e| (e.address(), e.direction() == rusb::Direction::In))
+                    .map(|e| BulkEndpoint {
+                        address: e.address(),
+                        is_in: e.direction() == rusb::Direction::In,
+                        max_packet_size: e.max_packet_size(),
+                    })
                     .collect(),
             })
             .collect();
@@ -180,11 +193,15 @@ fn open(id: &UsbId) -> io::Result<(Handle, u8, u8)> {
 struct BulkReader {
     handle: Arc<Handle>,
     endpoint: u8,
+    /// The endpoint's packet size: each read asks for one packet, so that a read that
+    /// times out has lost nothing (libusb drops a partial transfer's bytes on timeout).
+    packet: usize,
 }
 
 impl io::Read for BulkReader {
     fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-        match self.handle.read_bulk(self.endpoint, buf, READ_POLL) {
+        let len = buf.len().min(self.packet);
+        match self.handle.read_bulk(self.endpoint, &mut buf[..len], READ_POLL) {
             // A zero-length packet is not the end of the link.
             Ok(0) => Err(io::Error::new(
                 io::ErrorKind::TimedOut,
@@ -219,24 +236,29 @@ mod tests {
 
     #[test]
     fn the_vendor_interface_with_both_bulk_endpoints_is_chosen() {
+        let ep = |address, is_in| BulkEndpoint {
+            address,
+            is_in,
+            max_packet_size: 64,
+        };
         let cdc = InterfaceSummary {
             number: 0,
             class: 0x0a,
-            bulk_endpoints: vec![(0x81, true), (0x01, false)],
+            bulk_endpoints: vec![ep(0x81, true), ep(0x01, false)],
         };
         let half = InterfaceSummary {
             number: 1,
             class: VENDOR_CLASS,
-            bulk_endpoints: vec![(0x82, true)],
+            bulk_endpoints: vec![ep(0x82, true)],
         };
         let panel = InterfaceSummary {
             number: 2,
             class: VENDOR_CLASS,
-            bulk_endpoints: vec![(0x03, false), (0x83, true)],
+            bulk_endpoints: vec![ep(0x03, false), ep(0x83, true)],
         };
         assert_eq!(
             pick_interface(&[cdc.clone(), half.clone(), panel]),
-            Some((2, 0x83, 0x03))
+            Some((2, ep(0x83, true), ep(0x03, false)))
         );
         assert_eq!(pick_interface(&[cdc, half]), None);
     }

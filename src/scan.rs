@@ -213,13 +213,10 @@ pub async fn scan_simulated_over(
             .map_err(|e| PipelineError::Panicked(format!("building the simulated rig: {e}")))?
             .map_err(ScanError::Devices)?
     };
-    let mut session = SessionWriter::create(
+    let mut session = new_session(
+        profile,
         dir,
-        profile.camera_model(),
-        profile.surface,
         json!({
-            "software": concat!("reflectd ", env!("CARGO_PKG_VERSION")),
-            "profile": profile.name,
             "rig": "simulated",
             "links": match (profile.arm.is_some(), links) {
                 (false, Links { panel: PanelLink::InProcess, .. }) => "panel in-process",
@@ -229,7 +226,6 @@ pub async fn scan_simulated_over(
                 #[cfg(unix)]
                 (true, _) => "arm on a pseudo-terminal, real GRBL driver",
             },
-            "started": now_rfc3339(),
         }),
     )?;
     write_ground_truth(&rig, &mut session)?;
@@ -277,17 +273,7 @@ pub async fn scan_rig(
     let rig = crate::device::real::open(profile)
         .await
         .map_err(ScanError::Devices)?;
-    let session = SessionWriter::create(
-        dir,
-        profile.camera_model(),
-        profile.surface,
-        json!({
-            "software": concat!("reflectd ", env!("CARGO_PKG_VERSION")),
-            "profile": profile.name,
-            "rig": rig.description,
-            "started": now_rfc3339(),
-        }),
-    )?;
+    let session = new_session(profile, dir, json!({ "rig": rig.description }))?;
     run_session(
         profile,
         session,
@@ -298,6 +284,24 @@ pub async fn scan_rig(
         cancel,
     )
     .await
+}
+
+/// A session folder for `profile`, its metadata saying what made it, when, and `rig`'s
+/// fields (what the rig is and how it was reached).
+fn new_session(
+    profile: &Profile,
+    dir: &Path,
+    rig: serde_json::Value,
+) -> Result<SessionWriter, StoreError> {
+    let mut metadata = json!({
+        "software": concat!("reflectd ", env!("CARGO_PKG_VERSION")),
+        "profile": profile.name,
+        "started": now_rfc3339(),
+    });
+    if let (Some(all), serde_json::Value::Object(rig)) = (metadata.as_object_mut(), rig) {
+        all.extend(rig);
+    }
+    SessionWriter::create(dir, profile.camera_model(), profile.surface, metadata)
 }
 
 /// Flat fields where the profile asks for them (board in, every light, board out), then

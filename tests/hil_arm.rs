@@ -258,21 +258,7 @@ async fn an_arm_capture_through_the_grbl_driver_makes_the_in_process_stack() {
     let (in_process, _) = run("in-process", ArmLink::InProcess).await;
     let (over_tty, outcome) = run("over-tty", ArmLink::Pty(GrblFaults::default())).await;
     assert_eq!(outcome.capture.frames, 36);
-    let mut frames = 0;
-    for sub in ["frames", "flat"] {
-        for entry in std::fs::read_dir(in_process.join(sub)).unwrap() {
-            let name = entry.unwrap().file_name();
-            let read = |s: &std::path::Path| {
-                reflectd::store::exr_io::read_rgb(&s.join(sub).join(&name))
-                    .unwrap()
-                    .data
-            };
-            let (a, b) = (read(&in_process), read(&over_tty));
-            assert!(a == b, "{sub}/{name:?} differs");
-            frames += 1;
-        }
-    }
-    assert_eq!(frames, 72);
+    assert_eq!(common::assert_same_frames(&in_process, &over_tty), 72);
     // The manifest says where the lamp was for each frame: circle by circle, one way
     // round and back.
     let stack = reflectd::store::manifest::Stack::open(&over_tty).unwrap();
@@ -317,13 +303,7 @@ async fn an_abort_mid_move_halts_the_arm_and_parks_it_dark() {
         GrblConfig::from_profile(&profile).unwrap(),
     );
     let dir = tempfile::tempdir().unwrap();
-    let mut session = reflectd::store::session::SessionWriter::create(
-        dir.path(),
-        profile.camera_model(),
-        profile.surface,
-        serde_json::json!({}),
-    )
-    .unwrap();
+    let mut session = common::session(&profile, dir.path());
     let steps = capture::plan(&profile, None);
     let cancel = CancellationToken::new();
     let mut on_event = {

@@ -171,21 +171,7 @@ async fn a_capture_through_the_serial_driver_makes_the_in_process_stack() {
         }),
     )
     .await;
-    let mut frames = 0;
-    for sub in ["frames", "flat"] {
-        for entry in std::fs::read_dir(in_process.join(sub)).unwrap() {
-            let name = entry.unwrap().file_name();
-            let read = |s: &std::path::Path| {
-                reflectd::store::exr_io::read_rgb(&s.join(sub).join(&name))
-                    .unwrap()
-                    .data
-            };
-            let (a, b) = (read(&in_process), read(&over_tty));
-            assert!(a == b, "{sub}/{name:?} differs");
-            frames += 1;
-        }
-    }
-    assert_eq!(frames, 32);
+    assert_eq!(common::assert_same_frames(&in_process, &over_tty), 32);
 }
 
 /// The two commands an operator would use on the bench: `reflectd sim` serves a panel on

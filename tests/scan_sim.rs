@@ -8,7 +8,6 @@ use reflectd::capture::{self, Capture, CaptureError, CaptureEvent, Target};
 use reflectd::device::sim::{SimCamera, SimRig};
 use reflectd::device::{Camera, DeviceError, RawFrame};
 use reflectd::store::manifest::Stack;
-use reflectd::store::session::SessionWriter;
 use tokio_util::sync::CancellationToken;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -141,13 +140,7 @@ async fn capture_with(
 ) {
     let profile = common::small_profile(64);
     let dir = tempfile::tempdir().unwrap();
-    let mut session = SessionWriter::create(
-        &dir.path().join("s"),
-        profile.camera_model(),
-        profile.surface,
-        serde_json::json!({}),
-    )
-    .unwrap();
+    let mut session = common::session(&profile, &dir.path().join("s"));
     let steps = capture::plan(&profile, None);
     let cancel = CancellationToken::new();
     let mut lights = rig.lights();

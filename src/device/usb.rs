@@ -51,9 +51,7 @@ const VENDOR_CLASS: u8 = 0xff;
 
 /// The first vendor-class interface with a bulk IN and a bulk OUT endpoint:
 /// (interface, IN endpoint, OUT endpoint).
-pub fn pick_interface(
-    interfaces: &[InterfaceSummary],
-) -> Option<(u8, BulkEndpoint, BulkEndpoint)> {
+pub fn pick_interface(interfaces: &[InterfaceSummary]) -> Option<(u8, BulkEndpoint, BulkEndpoint)> {
     interfaces
         .iter()
         .filter(|i| i.class == VENDOR_CLASS)
@@ -201,7 +199,10 @@ struct BulkReader {
 impl io::Read for BulkReader {
     fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
         let len = buf.len().min(self.packet);
-        match self.handle.read_bulk(self.endpoint, &mut buf[..len], READ_POLL) {
+        match self
+            .handle
+            .read_bulk(self.endpoint, &mut buf[..len], READ_POLL)
+        {
             // A zero-length packet is not the end of the link.
             Ok(0) => Err(io::Error::new(
                 io::ErrorKind::TimedOut,

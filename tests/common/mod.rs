@@ -56,3 +56,33 @@ pub fn set(table: &mut toml::Table, path: &str, value: toml::Value) {
     }
     t.insert(last.into(), value);
 }
+
+/// A fresh session folder at `dir` for `profile`'s camera and surface.
+pub fn session(profile: &Profile, dir: &Path) -> reflectd::store::session::SessionWriter {
+    reflectd::store::session::SessionWriter::create(
+        dir,
+        profile.camera_model(),
+        profile.surface,
+        serde_json::json!({}),
+    )
+    .unwrap()
+}
+
+/// Assert that two session folders hold the same frames and flat fields, bit for bit;
+/// the number of files compared.
+pub fn assert_same_frames(a: &Path, b: &Path) -> usize {
+    let mut frames = 0;
+    for sub in ["frames", "flat"] {
+        for entry in std::fs::read_dir(a.join(sub)).unwrap() {
+            let name = entry.unwrap().file_name();
+            let read = |s: &Path| {
+                reflectd::store::exr_io::read_rgb(&s.join(sub).join(&name))
+                    .unwrap()
+                    .data
+            };
+            assert!(read(a) == read(b), "{sub}/{name:?} differs");
+            frames += 1;
+        }
+    }
+    frames
+}

@@ -27,8 +27,13 @@ pub enum ScanError {
     Capture(#[from] CaptureError),
     #[error(transparent)]
     Store(#[from] StoreError),
-    #[error("reconstruction: {0}")]
+    // The cause follows in the error's chain.
+    #[error("reconstruction failed")]
     Reconstruct(#[from] PipelineError),
+    #[error(
+        "the per-pixel fit takes at most {max} lights and this rig has {count}: use `--method ps`, or fewer zenith circles or azimuth steps"
+    )]
+    TooManyLights { count: usize, max: usize },
     #[error("the simulated device's pseudo-terminal: {0}")]
     Link(std::io::Error),
     #[error("opening the rig: {0}")]
@@ -206,6 +211,7 @@ pub async fn scan_simulated_over(
     on_event: &mut (dyn FnMut(CaptureEvent) + Send),
     cancel: &CancellationToken,
 ) -> Result<ScanOutcome, ScanError> {
+    check_recipe(profile, recipe)?;
     let rig = {
         let profile = profile.clone();
         tokio::task::spawn_blocking(move || SimRig::from_profile(&profile))
@@ -270,6 +276,7 @@ pub async fn scan_rig(
     on_event: &mut (dyn FnMut(CaptureEvent) + Send),
     cancel: &CancellationToken,
 ) -> Result<ScanOutcome, ScanError> {
+    check_recipe(profile, recipe)?;
     let rig = crate::device::real::open(profile)
         .await
         .map_err(ScanError::Devices)?;
@@ -284,6 +291,16 @@ pub async fn scan_rig(
         cancel,
     )
     .await
+}
+
+/// Whether the recipe can reconstruct what the rig captures: found before a session
+/// folder is made or any light goes on, not after the capture.
+fn check_recipe(profile: &Profile, recipe: &Recipe) -> Result<(), ScanError> {
+    let (count, max) = (profile.light_count(), crate::reconstruct::fit::MAX_LIGHTS);
+    if recipe.method == worker::Method::Fit && count > max {
+        return Err(ScanError::TooManyLights { count, max });
+    }
+    Ok(())
 }
 
 /// A session folder for `profile`, its metadata saying what made it, when, and `rig`'s
@@ -317,6 +334,7 @@ async fn run_session(
 ) -> Result<ScanOutcome, ScanError> {
     let dir = session.dir().to_owned();
     let steps = capture::plan(profile, None);
+
     let white_board = profile.calibration.white_board;
     let geometry = StackGeometry {
         camera: profile.camera_model(),

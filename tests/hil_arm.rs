@@ -393,3 +393,47 @@ async fn reflectd_sim_serves_an_arm_controller_that_the_grbl_driver_drives() {
         ]
     );
 }
+
+/// The photometric-sampling setting, ten zenith circles x 12 azimuths: 120 lights reach
+/// the per-pixel fit (its light masks are 128 bits), and a rig with more than it takes is
+/// refused before a session folder is made or a light goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_120_light_arm_stack_is_fitted_and_a_larger_one_refused_up_front() {
+    let t: toml::Table = include_str!("../rig-profiles/sim-arm-halogen.toml")
+        .parse()
+        .unwrap();
+    let profile = common::parse(&common::scaled(t.clone(), 48)).unwrap();
+    assert_eq!(profile.light_count(), 120);
+    let dir = tempfile::tempdir().unwrap();
+    let outcome = reflectd::scan::scan_simulated(
+        &profile,
+        &dir.path().join("120"),
+        &reflectd::worker::Recipe::default(),
+        &mut |_| {},
+        &CancellationToken::new(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(outcome.report.lights, 120);
+    let mean = outcome.report.ground_truth.unwrap().all.normal.mean_deg;
+    assert!(mean < 0.5, "mean normal error {mean} deg");
+
+    let mut t = t;
+    common::set(&mut t, "arm.azimuth_steps", 13.into());
+    let profile = common::parse(&common::scaled(t, 48)).unwrap();
+    let e = reflectd::scan::scan_simulated(
+        &profile,
+        &dir.path().join("130"),
+        &reflectd::worker::Recipe::default(),
+        &mut |_| {},
+        &CancellationToken::new(),
+    )
+    .await
+    .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("takes at most 128 lights and this rig has 130"),
+        "{e}"
+    );
+    assert!(!dir.path().join("130").exists());
+}

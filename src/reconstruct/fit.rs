@@ -21,9 +21,9 @@ use super::nelder_mead::{self, Tolerances};
 use super::{Accumulator, Maps, ReconstructError, StackGeometry, ps};
 
 /// Lights used at one pixel, one bit per light.
-pub type LightMask = u64;
+pub type LightMask = u128;
 /// The most lights one fit can take (bits in a [`LightMask`]).
-pub const MAX_LIGHTS: usize = 64;
+pub const MAX_LIGHTS: usize = 128;
 
 pub const F0_RANGE: (f64, f64) = (0.0, 0.95);
 pub const SIGMA_RANGE: (f64, f64) = (0.01, 1.5);
@@ -240,7 +240,11 @@ impl PixelFit {
 }
 
 fn all_lights(n: usize) -> LightMask {
-    if n >= 64 { u64::MAX } else { (1u64 << n) - 1 }
+    if n >= MAX_LIGHTS {
+        LightMask::MAX
+    } else {
+        (1 << n) - 1
+    }
 }
 
 /// Penalised cost for the optimiser: parameters outside their range are evaluated at

@@ -1,7 +1,8 @@
 //! The arm rig through its real GRBL driver against the simulated GRBL controller:
 //! over a pseudo-terminal, a whole capture makes the same stack as the in-process arm;
 //! over an in-memory link (tokio's paused time), the driver's handling of a stalled axis,
-//! an alarm, a busy or slow controller, unsafe poses and an abort mid-move.
+//! an alarm, a soft-limit alarm, a busy or slow controller, unsafe poses and an abort
+//! mid-move; `reflectd sim` serving the controller; and a 120-light arm stack fitted.
 
 mod common;
 
@@ -436,4 +437,34 @@ async fn a_120_light_arm_stack_is_fitted_and_a_larger_one_refused_up_front() {
         "{e}"
     );
     assert!(!dir.path().join("130").exists());
+}
+
+/// Where the controller's travel is shorter than the profile says, GRBL's own soft limit
+/// stops the move (`ALARM:2`, position kept): the move fails saying so, and the next one
+/// unlocks the controller with `$X` and goes, with no homing.
+#[tokio::test(start_paused = true)]
+async fn a_soft_limit_alarm_keeps_the_position_and_is_unlocked() {
+    let profile = common::small_arm_profile(32, "pty");
+    let recorder = Arc::new(Recorder::default());
+    let mut controller = GrblSimConfig::from_profile(&profile).unwrap();
+    controller.azimuth_travel_deg = [0.0, 180.0];
+    let (mut arm, _lamp) = Controller::open(
+        Arc::new(SimGrbl {
+            host: recorder.clone(),
+            config: controller,
+            faults: GrblFaults::default(),
+        }),
+        GrblConfig::from_profile(&profile).unwrap(),
+    );
+    arm.home().await.unwrap();
+    arm.move_to(pose(90.0, 40.0)).await.unwrap();
+    let e = arm
+        .move_to(pose(270.0, 40.0))
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("ALARM:2") && e.contains("soft limit"), "{e}");
+    assert_eq!(recorder.pose(), pose(90.0, 40.0));
+    arm.move_to(pose(120.0, 20.0)).await.unwrap();
+    assert_eq!(recorder.pose(), pose(120.0, 20.0));
 }

@@ -166,6 +166,10 @@ pub fn error_text(code: u8) -> &'static str {
     }
 }
 
+/// GRBL's soft-limit alarm: the target was beyond travel, the position is kept, and `$X`
+/// unlocks the controller.
+pub const ALARM_SOFT_LIMIT: u8 = 2;
+
 /// What an `ALARM:N` means.
 pub fn alarm_text(code: u8) -> &'static str {
     match code {

@@ -7,8 +7,9 @@
 //! they break the profile's soft limits or keep-out ([`ArmLimits`]); a sent move is
 //! followed by `?` polling until the controller is `Idle` at the target. An alarm, a
 //! move that does not arrive in time (a stalled axis), or a report that stops short ends
-//! the move with an error that says what happened; position is then unknown and `park`
-//! homes again (`$X` first for the alarms that keep position). `halt` is feed hold, then
+//! the move with an error that says what happened. After a soft-limit alarm the position
+//! is kept and the next move unlocks with `$X`; otherwise it is unknown and `park` homes
+//! again. `halt` is feed hold, then
 //! soft reset, which also switches GRBL's outputs, and so the lamp, off.
 
 use std::sync::Arc;
@@ -95,6 +96,8 @@ pub struct Controller {
     homed: bool,
     /// The last alarm, with its meaning, until the arm is homed again.
     alarm: Option<String>,
+    /// In an alarm that kept the position (a soft limit): `$X` unlocks it.
+    locked: bool,
     /// When the lamp was last seen switched on, and its on-time before that.
     lamp_since: Option<Instant>,
     lamp_on: Duration,
@@ -125,6 +128,7 @@ impl Controller {
             version: String::new(),
             homed: false,
             alarm: None,
+            locked: false,
             lamp_since: None,
             lamp_on: Duration::ZERO,
         }));
@@ -172,7 +176,11 @@ impl Controller {
                 }
                 let line = grbl::parse_line(&text);
                 if let Line::Alarm(code) = line {
-                    self.homed = false;
+                    if code == grbl::ALARM_SOFT_LIMIT {
+                        self.locked = true;
+                    } else {
+                        self.homed = false;
+                    }
                     self.alarm = Some(format!("ALARM:{code} ({})", grbl::alarm_text(code)));
                 }
                 return Ok(Some(line));
@@ -359,8 +367,7 @@ impl Controller {
     async fn home(&mut self) -> Result<(), DeviceError> {
         self.connect().await?;
         self.command("$H", self.config.homing_timeout).await?;
-        self.homed = true;
-        self.alarm = None;
+        (self.homed, self.locked, self.alarm) = (true, false, None);
         let park = self.config.park;
         let status = self.status().await?;
         let at = self.pose_of(&status)?;
@@ -390,6 +397,12 @@ impl Controller {
                 None => "not homed: home the arm before moving it".into(),
             }));
         }
+        if self.locked {
+            // The alarm kept the position: unlocking is enough.
+            tracing::warn!(alarm = ?self.alarm, "unlocking the arm ($X)");
+            self.command("$X", self.config.command_timeout).await?;
+            self.locked = false;
+        }
         let status = self.status().await?;
         let from = self.pose_of(&status)?;
         self.command(
@@ -416,7 +429,7 @@ impl Controller {
             tokio::time::sleep(self.config.poll_interval).await;
         }
         self.send(&[0x18]).await?;
-        self.homed = false;
+        (self.homed, self.locked) = (false, false);
         let deadline = Instant::now() + BANNER_TIMEOUT;
         while let Some(line) = self.line(deadline).await? {
             if matches!(line, Line::Banner(_)) {

@@ -432,6 +432,8 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
         CaptureEvent::BracketRetaken { light, reason } => {
             bar.println(format!("light {light}: bracket taken again ({reason})"))
         }
+        // Without a control (the CLI), a device fault ends the capture instead.
+        CaptureEvent::Suspended { reason, .. } => bar.println(format!("suspended: {reason}")),
     };
     let outcome = if profile.is_simulated() {
         crate::scan::scan_simulated(&profile, &dir, &recipe, &mut on_event, &cancel).await

@@ -8,6 +8,7 @@
 
 pub mod capture;
 pub mod cli;
+pub mod daemon;
 pub mod device;
 pub mod geometry;
 pub mod image;

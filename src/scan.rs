@@ -360,6 +360,7 @@ async fn run_session(
             frames_out: None,
             on_event: &mut *on_event,
             cancel,
+            control: None,
         })
         .await;
         calibrated?;
@@ -377,6 +378,7 @@ async fn run_session(
         frames_out: Some(frames),
         on_event,
         cancel,
+        control: None,
     })
     .await;
     // Capture dropped its sender: the worker finishes (or fails on missing frames).

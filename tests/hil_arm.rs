@@ -332,6 +332,7 @@ async fn an_abort_mid_move_halts_the_arm_and_parks_it_dark() {
         frames_out: None,
         on_event: &mut on_event,
         cancel: &cancel,
+        control: None,
     })
     .await;
     assert!(matches!(result, Err(CaptureError::Cancelled)), "{result:?}");

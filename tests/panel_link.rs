@@ -243,6 +243,7 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
             frames_out: None,
             on_event: &mut |e| events.push(e),
             cancel: &tokio_util::sync::CancellationToken::new(),
+            control: None,
         })
         .await
         .unwrap();
@@ -299,4 +300,125 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
             "LED {led}: mean difference {diff} of {mean}"
         );
     }
+}
+
+/// An operator steering the capture: it pauses at one light boundary, and resumes a
+/// suspended capture after `resume_after`; it notes whether the rig was dark each time.
+struct Operator {
+    rig: reflectd::device::sim::SimRig,
+    boundaries: std::sync::atomic::AtomicUsize,
+    pause_at: usize,
+    dark_when_asked: std::sync::Mutex<Vec<bool>>,
+    suspensions: std::sync::Mutex<Vec<String>>,
+    resume_after: Duration,
+}
+
+#[async_trait::async_trait]
+impl reflectd::capture::Control for Operator {
+    async fn boundary(&self) {
+        let n = self
+            .boundaries
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        if n == self.pause_at {
+            self.dark_when_asked
+                .lock()
+                .unwrap()
+                .push(self.rig.lit().is_none());
+            tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+    }
+
+    async fn suspended(&self, reason: &str) -> bool {
+        self.suspensions.lock().unwrap().push(reason.to_string());
+        self.dark_when_asked
+            .lock()
+            .unwrap()
+            .push(self.rig.lit().is_none());
+        tokio::time::sleep(self.resume_after).await;
+        true
+    }
+}
+
+/// The port stays gone longer than the driver waits for it (1 s here): without an
+/// operator the capture fails; with one it suspends, dark, and when the operator resumes
+/// it takes that light again from its start and ends with every frame. A pause waits at
+/// a light boundary with every light off.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_port_gone_past_the_drivers_patience_suspends_the_capture_until_resumed() {
+    use reflectd::capture::{self, Capture, CaptureError, CaptureEvent, Control, Target};
+    use reflectd::device::sim::SimRig;
+    let profile = common::small_profile(64);
+    let dir = tempfile::tempdir().unwrap();
+    let capture_with = async |name: &str, control: Option<&Operator>, rig: &SimRig| {
+        let connector = Arc::new(SimPanelConnector::new(
+            Arc::new(rig.clone()),
+            Faults::default(),
+        ));
+        let config = LinkConfig {
+            reconnect_for: Duration::from_secs(1),
+            ..LinkConfig::default()
+        };
+        let mut lights = WirePanel::spawn(connector.clone(), config);
+        let mut camera = UnpluggingCamera {
+            camera: rig.camera(),
+            connector,
+            at: 5 * profile.bracket.exposures.len() + 2,
+            taken: 0,
+        };
+        let mut session = common::session(&profile, &dir.path().join(name));
+        let steps = capture::plan(&profile, None);
+        let mut events = Vec::new();
+        let result = capture::run(Capture {
+            profile: &profile,
+            target: Target::Object,
+            steps: &steps,
+            lights: &mut lights,
+            positioner: None,
+            camera: &mut camera,
+            session: &mut session,
+            frames_out: None,
+            on_event: &mut |e| events.push(e),
+            cancel: &tokio_util::sync::CancellationToken::new(),
+            control: control.map(|c| c as &dyn Control),
+        })
+        .await;
+        assert_eq!(rig.lit(), None);
+        (result, events, session.manifest().frames.len())
+    };
+
+    let rig = SimRig::from_profile(&profile).unwrap();
+    let (alone, _, frames) = capture_with("alone", None, &rig).await;
+    assert!(
+        matches!(&alone, Err(CaptureError::Device { error, .. }) if error.to_string().contains("still gone after 1 s")),
+        "{alone:?}"
+    );
+    assert_eq!(frames, 5);
+
+    let rig = SimRig::from_profile(&profile).unwrap();
+    let operator = Operator {
+        rig: rig.clone(),
+        boundaries: Default::default(),
+        pause_at: 9,
+        dark_when_asked: Default::default(),
+        suspensions: Default::default(),
+        resume_after: Duration::from_secs(3),
+    };
+    let (steered, events, frames) = capture_with("steered", Some(&operator), &rig).await;
+    assert_eq!(steered.unwrap().frames, 16);
+    assert_eq!(frames, 16);
+    let suspended: Vec<_> = events
+        .iter()
+        .filter_map(|e| match e {
+            CaptureEvent::Suspended { light, reason } => Some((*light, reason.clone())),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(suspended.len(), 1, "{suspended:?}");
+    assert_eq!(suspended[0].0, Some(5));
+    assert_eq!(operator.suspensions.lock().unwrap().len(), 1);
+    // Dark when suspended, and dark at the pause.
+    assert_eq!(*operator.dark_when_asked.lock().unwrap(), [true, true]);
+    let journal =
+        std::fs::read_to_string(dir.path().join("steered").join("journal.jsonl")).unwrap();
+    assert!(journal.contains("\"suspended\"") && journal.contains("\"resumed\""));
 }

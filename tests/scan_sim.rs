@@ -163,6 +163,7 @@ async fn capture_with(
         frames_out: None,
         on_event: &mut on_event,
         cancel: &cancel,
+        control: None,
     })
     .await;
     (result, rig.lit(), dir)

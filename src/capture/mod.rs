@@ -6,4 +6,6 @@ pub mod plan;
 pub mod runner;
 
 pub use plan::{Step, plan, planned_lights};
-pub use runner::{Capture, CaptureError, CaptureEvent, CaptureSummary, FrameReady, Target, run};
+pub use runner::{
+    Capture, CaptureError, CaptureEvent, CaptureSummary, Control, FrameReady, Target, run,
+};

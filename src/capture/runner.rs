@@ -48,6 +48,12 @@ pub enum CaptureEvent {
     /// The light was not as set when its bracket ended (the controller switched it off:
     /// its watchdog while the link was down, or a limit): the bracket is taken again.
     BracketRetaken { light: usize, reason: String },
+    /// A device failed during this light (None: while homing): every light is off, and
+    /// the capture waits for the operator (see [`Control`]).
+    Suspended {
+        light: Option<usize>,
+        reason: String,
+    },
 }
 
 /// Times one light's bracket is taken again before the capture fails.
@@ -108,6 +114,19 @@ pub struct Capture<'a> {
     pub frames_out: Option<mpsc::Sender<FrameReady>>,
     pub on_event: &'a mut (dyn FnMut(CaptureEvent) + Send),
     pub cancel: &'a CancellationToken,
+    /// An operator steering the capture between lights (the daemon); None in the CLI,
+    /// where a device fault ends the capture.
+    pub control: Option<&'a dyn Control>,
+}
+
+/// How an operator steers a running capture. Both calls come with every light off.
+#[async_trait::async_trait]
+pub trait Control: Send + Sync {
+    /// A light boundary: return when the capture may go on (a pause is waited out here).
+    async fn boundary(&self);
+    /// A device failed (`reason`) and the capture is suspended: return true when the
+    /// operator resumes (the light is taken again from its start), false to give up.
+    async fn suspended(&self, reason: &str) -> bool;
 }
 
 /// Walk the steps, then turn every light off and check that they are, then park the arm
@@ -213,6 +232,7 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
         frames_out,
         on_event,
         cancel,
+        control,
     } = c;
     let total = steps
         .iter()
@@ -226,18 +246,44 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
         frames: 0,
         exposures: 0,
     };
-    let device = |step: &Step| {
-        let step = format!("{step:?}");
-        move |error| CaptureError::Device { step, error }
-    };
-    // Where the bracket now being taken began, and how often it was retaken.
-    let (mut bracket_start, mut retakes) = (0, 0);
+    // Where the bracket now being taken began, and how often it was retaken; where the
+    // light now being taken began (its move, or its light-on).
+    let (mut bracket_start, mut retakes, mut light_start) = (0, 0, 0);
     let mut index = 0;
-    while index < steps.len() {
+    // A device error in a step: with a control, the capture suspends instead of failing.
+    let mut failed: Option<(String, DeviceError)> = None;
+    'steps: while index < steps.len() {
         let step = &steps[index];
         index += 1;
         if cancel.is_cancelled() {
             return Err(CaptureError::Cancelled);
+        }
+        let starts_light = match (step, index.checked_sub(2).map(|i| &steps[i])) {
+            (Step::Move { .. } | Step::Home, _) => true,
+            (Step::LightOn { light, .. }, Some(Step::Move { light: moved, .. })) => light != moved,
+            (Step::LightOn { .. }, _) => true,
+            _ => false,
+        };
+        if starts_light && lit.is_none() {
+            light_start = index - 1;
+            if let Some(control) = control {
+                tokio::select! {
+                    _ = control.boundary() => {}
+                    _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
+                }
+            }
+        }
+        // (The label is passed in: labels are hygienic in macros.)
+        macro_rules! device {
+            ($step:lifetime, $result:expr) => {
+                match $result {
+                    Ok(value) => value,
+                    Err(error) => {
+                        failed = Some((format!("{step:?}"), error));
+                        break $step;
+                    }
+                }
+            };
         }
         let bad_plan = |problem: &str| CaptureError::BadPlan {
             index: index - 1,
@@ -246,137 +292,168 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
         let Some(&place) = step_light(step).map_or(Some(&Place::Led(0)), |l| places.get(l)) else {
             return Err(bad_plan("no such light position on this rig"));
         };
-        match *step {
-            Step::Home => {
-                let arm = positioner
-                    .as_deref_mut()
-                    .ok_or_else(|| bad_plan("homing on a rig without an arm"))?;
-                tokio::select! {
-                    homed = arm.home() => homed.map_err(device(step))?,
-                    _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
-                }
-            }
-            Step::Move { pose, .. } => {
-                if lit.is_some() {
-                    return Err(bad_plan("move while a light is on"));
-                }
-                let arm = positioner
-                    .as_deref_mut()
-                    .ok_or_else(|| bad_plan("a move on a rig without an arm"))?;
-                // A cancelled move stops here; `run` then halts the arm.
-                tokio::select! {
-                    moved = arm.move_to(pose) => moved.map_err(device(step))?,
-                    _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
-                }
-            }
-            Step::LightOn {
-                light,
-                source,
-                current_ma,
-            } => {
-                if bracket_start != index - 1 {
-                    (bracket_start, retakes) = (index - 1, 0);
-                }
-                on_event(CaptureEvent::LightStarted {
-                    frame: summary.frames,
-                    of: total,
-                    light,
-                });
-                lights.set(source, current_ma).await.map_err(device(step))?;
-                lit = Some((light, source, current_ma, tokio::time::Instant::now()));
-                bracket.clear();
-            }
-            Step::Expose { light, exposure_s } => {
-                if lit.map(|l| l.0) != Some(light) {
-                    return Err(bad_plan("exposure without its light on"));
-                }
-                let frame = tokio::select! {
-                    frame = camera.capture(exposure_s) => frame.map_err(device(step))?,
-                    _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
-                };
-                bracket.push(frame);
-                summary.exposures += 1;
-            }
-            Step::LightOff { light } => {
-                // Every exposure of the bracket must have seen the light as set: if the
-                // controller is not still lighting it, when it stopped is unknown.
-                if let Some(reason) = light_changed(&mut **lights, lit)
-                    .await
-                    .map_err(device(step))?
-                {
-                    retakes += 1;
-                    if retakes > MAX_RETAKES {
-                        return Err(CaptureError::LightUnstable { light, reason });
+        'step: {
+            match *step {
+                Step::Home => {
+                    let arm = positioner
+                        .as_deref_mut()
+                        .ok_or_else(|| bad_plan("homing on a rig without an arm"))?;
+                    tokio::select! {
+                        homed = arm.home() => device!('step, homed),
+                        _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
                     }
-                    tracing::warn!(light, %reason, "retaking the bracket");
-                    let _ = session.journal(serde_json::json!({
-                        "event": "bracket-retaken", "light": light, "reason": reason,
-                    }));
-                    on_event(CaptureEvent::BracketRetaken { light, reason });
-                    index = bracket_start;
-                    continue;
                 }
-                lights.all_off().await.map_err(device(step))?;
-                if let Some((_, _, ma, since)) = lit.take().filter(|l| l.0 == light) {
-                    (on_time_s, current_ma) = (since.elapsed().as_secs_f64(), ma);
+                Step::Move { pose, .. } => {
+                    if lit.is_some() {
+                        return Err(bad_plan("move while a light is on"));
+                    }
+                    let arm = positioner
+                        .as_deref_mut()
+                        .ok_or_else(|| bad_plan("a move on a rig without an arm"))?;
+                    // A cancelled move stops here; `run` then halts the arm.
+                    tokio::select! {
+                        moved = arm.move_to(pose) => device!('step, moved),
+                        _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
+                    }
                 }
-            }
-            Step::Merge { light } => {
-                if lit.is_some() {
-                    return Err(bad_plan("merge while a light is on"));
+                Step::LightOn {
+                    light,
+                    source,
+                    current_ma,
+                } => {
+                    if bracket_start != index - 1 {
+                        (bracket_start, retakes) = (index - 1, 0);
+                    }
+                    on_event(CaptureEvent::LightStarted {
+                        frame: summary.frames,
+                        of: total,
+                        light,
+                    });
+                    device!('step, lights.set(source, current_ma).await);
+                    lit = Some((light, source, current_ma, tokio::time::Instant::now()));
+                    bracket.clear();
                 }
-                let merged = hdr::merge(&bracket, &profile.camera.sensor)
-                    .map_err(|error| CaptureError::Hdr { light, error })?;
-                if let Target::WhiteBoard(reflectance) = *target {
-                    session.add_flat_field(light, &merged.radiance, reflectance)?;
+                Step::Expose { light, exposure_s } => {
+                    if lit.map(|l| l.0) != Some(light) {
+                        return Err(bad_plan("exposure without its light on"));
+                    }
+                    let frame = tokio::select! {
+                        frame = camera.capture(exposure_s) => device!('step, frame),
+                        _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
+                    };
+                    bracket.push(frame);
+                    summary.exposures += 1;
+                }
+                Step::LightOff { light } => {
+                    // Every exposure of the bracket must have seen the light as set: if the
+                    // controller is not still lighting it, when it stopped is unknown.
+                    if let Some(reason) = device!('step, light_changed(&mut **lights, lit).await) {
+                        retakes += 1;
+                        if retakes > MAX_RETAKES {
+                            return Err(CaptureError::LightUnstable { light, reason });
+                        }
+                        tracing::warn!(light, %reason, "retaking the bracket");
+                        let _ = session.journal(serde_json::json!({
+                            "event": "bracket-retaken", "light": light, "reason": reason,
+                        }));
+                        on_event(CaptureEvent::BracketRetaken { light, reason });
+                        index = bracket_start;
+                        continue 'steps;
+                    }
+                    device!('step, lights.all_off().await);
+                    if let Some((_, _, ma, since)) = lit.take().filter(|l| l.0 == light) {
+                        (on_time_s, current_ma) = (since.elapsed().as_secs_f64(), ma);
+                    }
+                }
+                Step::Merge { light } => {
+                    if lit.is_some() {
+                        return Err(bad_plan("merge while a light is on"));
+                    }
+                    let merged = hdr::merge(&bracket, &profile.camera.sensor)
+                        .map_err(|error| CaptureError::Hdr { light, error })?;
+                    if let Target::WhiteBoard(reflectance) = *target {
+                        session.add_flat_field(light, &merged.radiance, reflectance)?;
+                        summary.frames += 1;
+                        on_event(CaptureEvent::FrameWritten {
+                            frame: summary.frames - 1,
+                            of: total,
+                            saturated_fraction: merged.saturated_fraction,
+                        });
+                        continue 'steps;
+                    }
+                    let frame_index = session.manifest().frames.len();
+                    let flat_field = session.flat_field(light).map(str::to_string);
+                    let (led, pose) = match place {
+                        Place::Led(led) => (Some(led as u32), None),
+                        Place::Pose { pose, .. } => (None, Some(pose)),
+                    };
+                    let entry = FrameEntry {
+                        image: format!("frames/light_{light:02}.exr"),
+                        light: super::plan::light_spec(profile, place),
+                        flat_field: flat_field.clone(),
+                        exposures_s: Some(bracket.iter().map(|f| f.exposure_s).collect()),
+                        led,
+                        azimuth_deg: pose.map(|p| p.azimuth_deg),
+                        zenith_deg: pose.map(|p| p.zenith_deg),
+                        current_ma: Some(current_ma),
+                        captured_at: Some(now_rfc3339()),
+                        light_on_s: Some(on_time_s),
+                        saturated_fraction: Some(merged.saturated_fraction),
+                    };
+                    let path = session.add_frame(&merged.radiance, entry)?;
                     summary.frames += 1;
                     on_event(CaptureEvent::FrameWritten {
-                        frame: summary.frames - 1,
+                        frame: frame_index,
                         of: total,
                         saturated_fraction: merged.saturated_fraction,
                     });
-                    continue;
-                }
-                let frame_index = session.manifest().frames.len();
-                let flat_field = session.flat_field(light).map(str::to_string);
-                let (led, pose) = match place {
-                    Place::Led(led) => (Some(led as u32), None),
-                    Place::Pose { pose, .. } => (None, Some(pose)),
-                };
-                let entry = FrameEntry {
-                    image: format!("frames/light_{light:02}.exr"),
-                    light: super::plan::light_spec(profile, place),
-                    flat_field: flat_field.clone(),
-                    exposures_s: Some(bracket.iter().map(|f| f.exposure_s).collect()),
-                    led,
-                    azimuth_deg: pose.map(|p| p.azimuth_deg),
-                    zenith_deg: pose.map(|p| p.zenith_deg),
-                    current_ma: Some(current_ma),
-                    captured_at: Some(now_rfc3339()),
-                    light_on_s: Some(on_time_s),
-                    saturated_fraction: Some(merged.saturated_fraction),
-                };
-                let path = session.add_frame(&merged.radiance, entry)?;
-                summary.frames += 1;
-                on_event(CaptureEvent::FrameWritten {
-                    frame: frame_index,
-                    of: total,
-                    saturated_fraction: merged.saturated_fraction,
-                });
-                if let Some(tx) = &frames_out {
-                    let ready = FrameReady {
-                        index: frame_index,
-                        path,
-                        radiance: Arc::new(merged.radiance),
-                        flat_field: flat_field.map(|name| session.dir().join(name)),
-                    };
-                    tokio::select! {
-                        sent = tx.send(ready) => sent.map_err(|_| CaptureError::WorkerGone)?,
-                        _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
+                    if let Some(tx) = &frames_out {
+                        let ready = FrameReady {
+                            index: frame_index,
+                            path,
+                            radiance: Arc::new(merged.radiance),
+                            flat_field: flat_field.map(|name| session.dir().join(name)),
+                        };
+                        tokio::select! {
+                            sent = tx.send(ready) => sent.map_err(|_| CaptureError::WorkerGone)?,
+                            _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
+                        }
                     }
                 }
             }
         }
+        let Some((step, error)) = failed.take() else {
+            continue;
+        };
+        let failure = CaptureError::Device { step, error };
+        let Some(control) = control else {
+            return Err(failure);
+        };
+        // Suspended: dark while the operator looks, then the light again from its start.
+        let reason = failure.to_string();
+        let light = step_light(&steps[index - 1]);
+        if let Err(e) = lights.all_off().await {
+            tracing::error!("switching off on suspension: {e}");
+        }
+        lit = None;
+        tracing::warn!(?light, %reason, "capture suspended");
+        let _ = session.journal(serde_json::json!({
+            "event": "suspended", "light": light, "reason": reason,
+        }));
+        on_event(CaptureEvent::Suspended {
+            light,
+            reason: reason.clone(),
+        });
+        let resumed = tokio::select! {
+            resumed = control.suspended(&reason) => resumed,
+            _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
+        };
+        if !resumed {
+            return Err(failure);
+        }
+        let _ = session.journal(serde_json::json!({ "event": "resumed", "light": light }));
+        (index, retakes) = (light_start, 0);
+        bracket.clear();
     }
     Ok(summary)
 }

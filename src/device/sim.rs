@@ -56,6 +56,16 @@ impl World {
         }
     }
 
+    /// Over a wire link the rig's clock follows real (tokio) time from the link's first
+    /// use: take in what has passed since.
+    fn follow_real_time(&mut self) {
+        let now_real = tokio::time::Instant::now();
+        let (since, applied) = *self.real_clock.get_or_insert((now_real, 0));
+        let elapsed = now_real.duration_since(since).as_millis() as u64;
+        self.real_clock = Some((since, elapsed));
+        self.advance(elapsed.saturating_sub(applied));
+    }
+
     fn command(&mut self, command: Command) -> Result<Response, DeviceError> {
         self.advance(COMMAND_MS);
         let now = self.clock_ms;
@@ -248,9 +258,15 @@ impl SimRig {
         self.lock().view.ground_truth()
     }
 
-    /// The LED the simulated firmware has lit now, for tests and the rig view.
+    /// The LED the simulated firmware has lit now, for tests and the rig view. Over a
+    /// wire link the firmware's timer has run meanwhile, link or no link (its watchdog
+    /// acts while the port is gone).
     pub fn lit(&self) -> Option<(usize, u16)> {
-        self.lock()
+        let mut world = self.lock();
+        if world.real_clock.is_some() {
+            world.follow_real_time();
+        }
+        world
             .panel
             .as_ref()
             .and_then(|p| p.panel().lit())
@@ -606,11 +622,7 @@ impl LightSource for SimLamp {
 impl super::sim_wire::PanelHost for SimRig {
     fn with_panel(&self, f: &mut dyn FnMut(&mut reflectd_firmware::Panel, u64)) {
         let mut world = self.lock();
-        let now_real = tokio::time::Instant::now();
-        let (since, applied) = *world.real_clock.get_or_insert((now_real, 0));
-        let elapsed = now_real.duration_since(since).as_millis() as u64;
-        world.real_clock = Some((since, elapsed));
-        world.advance(elapsed.saturating_sub(applied));
+        world.follow_real_time();
         let now = world.clock_ms;
         if let Some(panel) = &mut world.panel {
             f(panel.panel_mut(), now);

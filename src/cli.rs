@@ -160,6 +160,20 @@ pub enum Command {
         #[arg(long)]
         alarm_at_move: Option<usize>,
     },
+    /// Run the daemon: the HTTP API operators drive sessions through (see
+    /// /api/v1/sessions), until Ctrl-C or SIGTERM. Default: the embedded simulated rig on
+    /// 127.0.0.1:8080.
+    Serve {
+        /// Rig profile (TOML). Default: the embedded simulated 16-LED rig.
+        #[arg(long)]
+        profile: Option<PathBuf>,
+        /// Address to listen on.
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        bind: std::net::SocketAddr,
+        /// Folder for session folders. Default: the profile's output.root.
+        #[arg(long)]
+        data: Option<PathBuf>,
+    },
     /// Validate rig profiles and print every problem found.
     CheckProfile {
         #[arg(required = true)]
@@ -291,6 +305,26 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::CheckProfile { files } => Ok(check_profiles(&files)),
+        Command::Serve {
+            profile,
+            bind,
+            data,
+        } => {
+            let profile = load_profile(profile.as_deref())?;
+            let data_dir = data.unwrap_or_else(|| profile.output.root.clone());
+            let config = crate::daemon::Config {
+                bind,
+                profile,
+                data_dir,
+            };
+            let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+            runtime.block_on(async {
+                let daemon = crate::daemon::Daemon::bind(config).await?;
+                println!("serving on http://{}/api/v1/", daemon.addr);
+                daemon.serve(shutdown_signal()).await
+            })?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Evaluate {
             dir,
             recipe,

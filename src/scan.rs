@@ -212,13 +212,42 @@ pub async fn scan_simulated_over(
     cancel: &CancellationToken,
 ) -> Result<ScanOutcome, ScanError> {
     check_recipe(profile, recipe)?;
-    let rig = {
-        let profile = profile.clone();
-        tokio::task::spawn_blocking(move || SimRig::from_profile(&profile))
-            .await
-            .map_err(|e| PipelineError::Panicked(format!("building the simulated rig: {e}")))?
-            .map_err(ScanError::Devices)?
+    let rig = build_sim_rig(profile).await?;
+    let steering = Steering {
+        on_event,
+        cancel,
+        control: None,
     };
+    scan_simulated_on(&rig, profile, dir, recipe, links, steering).await
+}
+
+/// Build the simulated rig a profile describes (about a second for the default scene).
+pub async fn build_sim_rig(profile: &Profile) -> Result<SimRig, ScanError> {
+    let profile = profile.clone();
+    tokio::task::spawn_blocking(move || SimRig::from_profile(&profile))
+        .await
+        .map_err(|e| PipelineError::Panicked(format!("building the simulated rig: {e}")))?
+        .map_err(ScanError::Devices)
+}
+
+/// Who hears of a session's progress and steers it: its events, the token that aborts
+/// it, and an operator who may pause it or resume it after a fault (None: faults end it).
+pub struct Steering<'a> {
+    pub on_event: &'a mut (dyn FnMut(CaptureEvent) + Send),
+    pub cancel: &'a CancellationToken,
+    pub control: Option<&'a dyn crate::capture::Control>,
+}
+
+/// A scan on an already built simulated rig (the daemon keeps one for its life).
+pub async fn scan_simulated_on(
+    rig: &SimRig,
+    profile: &Profile,
+    dir: &Path,
+    recipe: &Recipe,
+    links: Links,
+    steering: Steering<'_>,
+) -> Result<ScanOutcome, ScanError> {
+    check_recipe(profile, recipe)?;
     let mut session = new_session(
         profile,
         dir,
@@ -234,18 +263,15 @@ pub async fn scan_simulated_over(
             },
         }),
     )?;
-    write_ground_truth(&rig, &mut session)?;
-    let (lights, positioner) = devices(&rig, profile, links)?;
+    write_ground_truth(rig, &mut session)?;
+    let (lights, positioner) = devices(rig, profile, links)?;
     let devices = RigDevices {
         lights,
         positioner,
         camera: Box::new(rig.camera()),
     };
     let mut board = rig.clone();
-    run_session(
-        profile, session, recipe, devices, &mut board, on_event, cancel,
-    )
-    .await
+    run_session(profile, session, recipe, devices, &mut board, steering).await
 }
 
 /// Who lays the white board over the artwork for the flat fields, and takes it away:
@@ -281,16 +307,12 @@ pub async fn scan_rig(
         .await
         .map_err(ScanError::Devices)?;
     let session = new_session(profile, dir, json!({ "rig": rig.description }))?;
-    run_session(
-        profile,
-        session,
-        recipe,
-        rig.devices,
-        board,
+    let steering = Steering {
         on_event,
         cancel,
-    )
-    .await
+        control: None,
+    };
+    run_session(profile, session, recipe, rig.devices, board, steering).await
 }
 
 /// Whether the recipe can reconstruct what the rig captures: found before a session
@@ -329,9 +351,13 @@ async fn run_session(
     recipe: &Recipe,
     mut devices: RigDevices,
     board: &mut dyn WhiteBoard,
-    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
-    cancel: &CancellationToken,
+    steering: Steering<'_>,
 ) -> Result<ScanOutcome, ScanError> {
+    let Steering {
+        on_event,
+        cancel,
+        control,
+    } = steering;
     let dir = session.dir().to_owned();
     let steps = capture::plan(profile, None);
 
@@ -360,7 +386,7 @@ async fn run_session(
             frames_out: None,
             on_event: &mut *on_event,
             cancel,
-            control: None,
+            control,
         })
         .await;
         calibrated?;
@@ -378,7 +404,7 @@ async fn run_session(
         frames_out: Some(frames),
         on_event,
         cancel,
-        control: None,
+        control,
     })
     .await;
     // Capture dropped its sender: the worker finishes (or fails on missing frames).

@@ -1,0 +1,267 @@
+//! The HTTP API, versioned under `/api/v1`: JSON in and out, errors as
+//! `application/problem+json` (RFC 9457) with a detail that says what to fix, and a
+//! server-sent event stream per session.
+
+use std::convert::Infallible;
+use std::sync::Arc;
+
+use axum::Json;
+use axum::Router;
+use axum::extract::{Path, Query, State as AxumState};
+use axum::http::{StatusCode, header};
+use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use futures::Stream;
+use serde::Deserialize;
+use serde_json::json;
+
+use super::sessions::{ScanPlan, SessionError, Sessions};
+use super::state::Input;
+
+type Shared = AxumState<Arc<Sessions>>;
+
+/// Every route of the API.
+pub fn router(sessions: Arc<Sessions>) -> Router {
+    Router::new()
+        .route("/api/v1/rig", get(rig))
+        .route("/api/v1/rig/emergency-stop", post(emergency_stop))
+        .route("/api/v1/sessions", get(list).post(create))
+        .route("/api/v1/sessions/{id}", get(session).delete(delete))
+        .route("/api/v1/sessions/{id}/state", post(change_state))
+        .route("/api/v1/sessions/{id}/events", get(events))
+        .route("/api/v1/sessions/{id}/report", get(report))
+        .fallback(not_found)
+        .with_state(sessions)
+}
+
+/// An error as `application/problem+json`.
+pub struct Problem {
+    status: StatusCode,
+    title: &'static str,
+    detail: String,
+}
+
+impl Problem {
+    fn new(status: StatusCode, title: &'static str, detail: impl Into<String>) -> Problem {
+        Problem {
+            status,
+            title,
+            detail: detail.into(),
+        }
+    }
+}
+
+impl IntoResponse for Problem {
+    fn into_response(self) -> Response {
+        let body = json!({
+            "type": "about:blank",
+            "title": self.title,
+            "status": self.status.as_u16(),
+            "detail": self.detail,
+        });
+        (
+            self.status,
+            [(header::CONTENT_TYPE, "application/problem+json")],
+            body.to_string(),
+        )
+            .into_response()
+    }
+}
+
+impl From<SessionError> for Problem {
+    fn from(e: SessionError) -> Problem {
+        let (status, title) = match &e {
+            SessionError::NotFound(_) => (StatusCode::NOT_FOUND, "no such session"),
+            SessionError::NotAllowed { .. } => (StatusCode::CONFLICT, "not allowed in this state"),
+            SessionError::RigBusy(_) => (StatusCode::CONFLICT, "the rig is busy"),
+            SessionError::NotFinished(_) => (StatusCode::CONFLICT, "session not finished"),
+            SessionError::Delete { .. } => (StatusCode::INTERNAL_SERVER_ERROR, "cannot delete"),
+        };
+        Problem::new(status, title, e.to_string())
+    }
+}
+
+async fn not_found() -> Problem {
+    Problem::new(
+        StatusCode::NOT_FOUND,
+        "no such route",
+        "see /api/v1/sessions and /api/v1/rig",
+    )
+}
+
+async fn rig(AxumState(sessions): Shared) -> Json<serde_json::Value> {
+    let profile = sessions.profile();
+    let lit = sessions.rig().lit();
+    Json(json!({
+        "profile": profile.name,
+        "description": profile.description,
+        "simulated": profile.is_simulated(),
+        "lights": profile.light_count(),
+        "arm": profile.arm.is_some(),
+        "lit": lit.map(|(light, ma)| json!({ "light": light, "current_ma": ma })),
+        "session": sessions.holding_rig(),
+    }))
+}
+
+/// Abort whatever runs: its capture switches every light off and parks the arm.
+async fn emergency_stop(AxumState(sessions): Shared) -> (StatusCode, Json<serde_json::Value>) {
+    let stopped = sessions
+        .holding_rig()
+        .map(|id| (sessions.request(&id, Input::Abort).is_ok(), id));
+    (
+        StatusCode::ACCEPTED,
+        Json(json!({ "stopping": stopped.map(|(_, id)| id) })),
+    )
+}
+
+async fn list(AxumState(sessions): Shared) -> impl IntoResponse {
+    Json(sessions.list())
+}
+
+/// A JSON body, with a problem that names what is wrong where it is not what we take.
+struct Body<T>(T);
+
+impl<S: Send + Sync, T: serde::de::DeserializeOwned> axum::extract::FromRequest<S> for Body<T> {
+    type Rejection = Problem;
+
+    async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, Problem> {
+        match Json::<T>::from_request(req, state).await {
+            Ok(Json(value)) => Ok(Body(value)),
+            Err(e) => Err(Problem::new(
+                StatusCode::BAD_REQUEST,
+                "malformed request body",
+                e.body_text(),
+            )),
+        }
+    }
+}
+
+async fn create(
+    AxumState(sessions): Shared,
+    Body(plan): Body<ScanPlan>,
+) -> Result<impl IntoResponse, Problem> {
+    if plan.artwork.accession_number.trim().is_empty() {
+        return Err(Problem::new(
+            StatusCode::BAD_REQUEST,
+            "no accession number",
+            "artwork.accession_number is required: the museum's number for the object",
+        ));
+    }
+    Ok((StatusCode::CREATED, Json(sessions.create(plan))))
+}
+
+async fn session(
+    AxumState(sessions): Shared,
+    Path(id): Path<String>,
+) -> Result<impl IntoResponse, Problem> {
+    Ok(Json(sessions.get(&id)?))
+}
+
+#[derive(Deserialize)]
+struct DeleteQuery {
+    #[serde(default)]
+    confirm: bool,
+}
+
+async fn delete(
+    AxumState(sessions): Shared,
+    Path(id): Path<String>,
+    Query(q): Query<DeleteQuery>,
+) -> Result<StatusCode, Problem> {
+    if !q.confirm {
+        return Err(Problem::new(
+            StatusCode::BAD_REQUEST,
+            "deletion not confirmed",
+            "deleting a session removes its frames and results: add ?confirm=true",
+        ));
+    }
+    sessions.delete(&id)?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StateChange {
+    action: String,
+}
+
+async fn change_state(
+    AxumState(sessions): Shared,
+    Path(id): Path<String>,
+    Body(change): Body<StateChange>,
+) -> Result<impl IntoResponse, Problem> {
+    let result = match change.action.as_str() {
+        "start" => sessions.start(&id),
+        "pause" => sessions.request(&id, Input::Pause),
+        "resume" => sessions.request(&id, Input::Resume),
+        "abort" => sessions.request(&id, Input::Abort),
+        other => {
+            return Err(Problem::new(
+                StatusCode::BAD_REQUEST,
+                "unknown action",
+                format!(
+                    "action {other:?} is not one of \"start\", \"pause\", \"resume\", \"abort\""
+                ),
+            ));
+        }
+    };
+    result?;
+    Ok((StatusCode::ACCEPTED, Json(sessions.get(&id)?)))
+}
+
+async fn events(
+    AxumState(sessions): Shared,
+    Path(id): Path<String>,
+) -> Result<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>, Problem> {
+    let (now, rx) = sessions.subscribe(&id)?;
+    let first = super::sessions::Event::State {
+        session: Box::new(now),
+    };
+    let stream = futures::stream::unfold((Some(first), rx), |(first, mut rx)| async move {
+        let event = match first {
+            Some(first) => first,
+            None => match rx.recv().await {
+                Ok(event) => event,
+                Err(tokio::sync::broadcast::error::RecvError::Lagged(n)) => {
+                    super::sessions::Event::Warning {
+                        message: format!("{n} events were missed: this client is slow"),
+                    }
+                }
+                Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
+            },
+        };
+        let name = match &event {
+            super::sessions::Event::State { .. } => "state",
+            super::sessions::Event::Frame { .. } => "frame",
+            super::sessions::Event::Warning { .. } => "warning",
+            super::sessions::Event::Progress { .. } => "progress",
+        };
+        let sse = SseEvent::default()
+            .event(name)
+            .json_data(&event)
+            .unwrap_or_else(|_| {
+                SseEvent::default()
+                    .event("warning")
+                    .data("unencodable event")
+            });
+        Some((Ok(sse), (None, rx)))
+    });
+    Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
+}
+
+async fn report(AxumState(sessions): Shared, Path(id): Path<String>) -> Result<Response, Problem> {
+    let view = sessions.get(&id)?;
+    let path = view.dir.join("results").join("report.json");
+    match tokio::fs::read(&path).await {
+        Ok(bytes) => Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response()),
+        Err(_) => Err(Problem::new(
+            StatusCode::NOT_FOUND,
+            "no report yet",
+            format!(
+                "session {id} is {:?}: its report is written when it completes",
+                view.state
+            ),
+        )),
+    }
+}

@@ -1,0 +1,445 @@
+//! Scan sessions as the daemon holds them: each one's plan, state (moved only through
+//! [`super::state::TABLE`]), progress, and a broadcast of its events; the task that runs
+//! one on the rig; and the [`Control`] through which the operator pauses and resumes it.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use serde::{Deserialize, Serialize};
+use tokio::sync::{broadcast, watch};
+use tokio_util::sync::CancellationToken;
+
+use super::state::{Input, State};
+use crate::capture::{CaptureEvent, Control};
+use crate::device::sim::SimRig;
+use crate::profile::Profile;
+use crate::scan::{self, Links, ScanError, Steering};
+use crate::worker::{Method, Recipe};
+
+/// What the operator asks for: the artwork and how to reconstruct it.
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScanPlan {
+    pub artwork: Artwork,
+    /// `fit` (the paintings paper's per-pixel fit; default) or `ps`.
+    #[serde(default)]
+    pub method: PlanMethod,
+}
+
+#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Artwork {
+    pub accession_number: String,
+    #[serde(default)]
+    pub title: String,
+    #[serde(default)]
+    pub owner: String,
+    #[serde(default)]
+    pub notes: String,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PlanMethod {
+    #[default]
+    Fit,
+    Ps,
+}
+
+/// How far a session has come.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Progress {
+    /// Frames written (white-board passes included) and in all.
+    pub frames_done: usize,
+    pub frames_total: usize,
+    /// Estimated seconds of capture left, from the mean time per frame so far.
+    pub eta_s: Option<f64>,
+    /// Capture is done and the reconstruction runs.
+    pub reconstructing: bool,
+}
+
+/// A session as the API shows it.
+#[derive(Clone, Debug, Serialize)]
+pub struct SessionView {
+    pub id: String,
+    pub plan: ScanPlan,
+    pub state: State,
+    pub progress: Progress,
+    /// Why it failed or is suspended.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub message: Option<String>,
+    /// The session folder.
+    pub dir: PathBuf,
+    pub created: String,
+    /// The inputs the state allows now.
+    pub allowed: Vec<Input>,
+}
+
+/// One event of a session's stream.
+#[derive(Clone, Debug, Serialize)]
+#[serde(tag = "type", rename_all = "kebab-case")]
+pub enum Event {
+    /// The session now (first on every stream, and after every transition).
+    State {
+        session: Box<SessionView>,
+    },
+    Frame {
+        frame: usize,
+        of: usize,
+        saturated_fraction: f64,
+    },
+    Warning {
+        message: String,
+    },
+    Progress {
+        progress: Progress,
+    },
+}
+
+struct Session {
+    view: SessionView,
+    events: broadcast::Sender<Event>,
+    /// The state, for the capture's [`Control`] to wait on.
+    state: watch::Sender<State>,
+    cancel: CancellationToken,
+    started: Option<std::time::Instant>,
+}
+
+/// Every session of this daemon's rig.
+pub struct Sessions {
+    profile: Profile,
+    rig: SimRig,
+    data_dir: PathBuf,
+    inner: Mutex<BTreeMap<String, Session>>,
+}
+
+/// Why a session request was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum SessionError {
+    #[error("no session {0}")]
+    NotFound(String),
+    #[error("session {id} is {state:?}, which allows {allowed:?}; `{input:?}` is not among them")]
+    NotAllowed {
+        id: String,
+        state: State,
+        input: Input,
+        allowed: Vec<Input>,
+    },
+    #[error("the rig is busy with session {0}: wait for it to finish, or abort it")]
+    RigBusy(String),
+    #[error(
+        "session {0} is not finished: only a completed, aborted or failed session's data can be deleted"
+    )]
+    NotFinished(String),
+    #[error("cannot delete the session folder {path}: {error}")]
+    Delete {
+        path: PathBuf,
+        error: std::io::Error,
+    },
+}
+
+impl Sessions {
+    pub fn new(profile: Profile, rig: SimRig, data_dir: PathBuf) -> Arc<Sessions> {
+        Arc::new(Sessions {
+            profile,
+            rig,
+            data_dir,
+            inner: Mutex::new(BTreeMap::new()),
+        })
+    }
+
+    pub fn profile(&self) -> &Profile {
+        &self.profile
+    }
+
+    pub fn rig(&self) -> &SimRig {
+        &self.rig
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<String, Session>> {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub fn create(&self, plan: ScanPlan) -> SessionView {
+        let id = uuid::Uuid::new_v4().simple().to_string()[..12].to_string();
+        let passes = 1 + usize::from(self.profile.calibration.white_board.is_some());
+        let view = SessionView {
+            dir: self.data_dir.join(&id),
+            id: id.clone(),
+            plan,
+            state: State::Idle,
+            progress: Progress {
+                frames_total: passes * self.profile.light_count(),
+                ..Progress::default()
+            },
+            message: None,
+            created: crate::store::session::now_rfc3339(),
+            allowed: State::Idle.allowed(),
+        };
+        let (events, _) = broadcast::channel(256);
+        let (state, _) = watch::channel(State::Idle);
+        self.lock().insert(
+            id,
+            Session {
+                view: view.clone(),
+                events,
+                state,
+                cancel: CancellationToken::new(),
+                started: None,
+            },
+        );
+        view
+    }
+
+    pub fn list(&self) -> Vec<SessionView> {
+        self.lock().values().map(|s| s.view.clone()).collect()
+    }
+
+    pub fn get(&self, id: &str) -> Result<SessionView, SessionError> {
+        self.lock()
+            .get(id)
+            .map(|s| s.view.clone())
+            .ok_or_else(|| SessionError::NotFound(id.into()))
+    }
+
+    /// The session now, and its events from here on (a late client first gets the state).
+    pub fn subscribe(
+        &self,
+        id: &str,
+    ) -> Result<(SessionView, broadcast::Receiver<Event>), SessionError> {
+        let sessions = self.lock();
+        let s = sessions
+            .get(id)
+            .ok_or_else(|| SessionError::NotFound(id.into()))?;
+        Ok((s.view.clone(), s.events.subscribe()))
+    }
+
+    /// The session holding the rig, if any.
+    pub fn holding_rig(&self) -> Option<String> {
+        self.lock()
+            .values()
+            .find(|s| s.view.state.holds_rig())
+            .map(|s| s.view.id.clone())
+    }
+
+    /// Move session `id` by `input` if its state allows it, and tell its listeners.
+    fn apply(
+        &self,
+        id: &str,
+        input: Input,
+        message: Option<String>,
+    ) -> Result<State, SessionError> {
+        let mut sessions = self.lock();
+        if input == Input::Start {
+            if let Some(busy) = sessions.values().find(|s| s.view.state.holds_rig()) {
+                return Err(SessionError::RigBusy(busy.view.id.clone()));
+            }
+        }
+        let s = sessions
+            .get_mut(id)
+            .ok_or_else(|| SessionError::NotFound(id.into()))?;
+        let from = s.view.state;
+        let to = from.next(input).ok_or_else(|| SessionError::NotAllowed {
+            id: id.into(),
+            state: from,
+            input,
+            allowed: from.allowed(),
+        })?;
+        s.view.state = to;
+        s.view.allowed = to.allowed();
+        if message.is_some() || to == State::Running {
+            s.view.message = message;
+        }
+        s.state.send_replace(to);
+        tracing::info!(session = id, ?from, ?input, ?to, "session state");
+        let _ = s.events.send(Event::State {
+            session: Box::new(s.view.clone()),
+        });
+        Ok(to)
+    }
+
+    /// An operator's request: pause, resume or abort.
+    pub fn request(&self, id: &str, input: Input) -> Result<State, SessionError> {
+        let to = self.apply(id, input, None)?;
+        if input == Input::Abort {
+            if let Some(s) = self.lock().get(id) {
+                s.cancel.cancel();
+            }
+        }
+        Ok(to)
+    }
+
+    /// Start session `id` on the rig, if the rig is free.
+    pub fn start(self: &Arc<Self>, id: &str) -> Result<State, SessionError> {
+        let to = self.apply(id, Input::Start, None)?;
+        let (plan, dir, cancel) = {
+            let mut sessions = self.lock();
+            let s = sessions.get_mut(id).expect("applied above");
+            s.started = Some(std::time::Instant::now());
+            (s.view.plan.clone(), s.view.dir.clone(), s.cancel.clone())
+        };
+        let sessions = self.clone();
+        let id = id.to_string();
+        tokio::spawn(async move { sessions.run(id, plan, dir, cancel).await });
+        Ok(to)
+    }
+
+    /// Delete a finished session's folder and record.
+    pub fn delete(&self, id: &str) -> Result<(), SessionError> {
+        let mut sessions = self.lock();
+        let s = sessions
+            .get(id)
+            .ok_or_else(|| SessionError::NotFound(id.into()))?;
+        if !s.view.state.is_final() {
+            return Err(SessionError::NotFinished(id.into()));
+        }
+        let dir = s.view.dir.clone();
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).map_err(|error| SessionError::Delete {
+                path: dir.clone(),
+                error,
+            })?;
+        }
+        sessions.remove(id);
+        Ok(())
+    }
+
+    fn on_capture_event(&self, id: &str, event: CaptureEvent) {
+        let mut sessions = self.lock();
+        let Some(s) = sessions.get_mut(id) else {
+            return;
+        };
+        match event {
+            CaptureEvent::FrameWritten {
+                frame,
+                of,
+                saturated_fraction,
+            } => {
+                s.view.progress.frames_done += 1;
+                let p = &mut s.view.progress;
+                if let Some(started) = s.started {
+                    let per_frame = started.elapsed().as_secs_f64() / p.frames_done as f64;
+                    p.eta_s = Some(per_frame * p.frames_total.saturating_sub(p.frames_done) as f64);
+                }
+                p.reconstructing = p.frames_done >= p.frames_total;
+                let _ = s.events.send(Event::Frame {
+                    frame,
+                    of,
+                    saturated_fraction,
+                });
+                let _ = s.events.send(Event::Progress {
+                    progress: s.view.progress.clone(),
+                });
+            }
+            CaptureEvent::BracketRetaken { light, reason } => {
+                let _ = s.events.send(Event::Warning {
+                    message: format!("light {light}: bracket taken again ({reason})"),
+                });
+            }
+            CaptureEvent::LightStarted { .. } | CaptureEvent::Suspended { .. } => {}
+        }
+    }
+
+    async fn run(
+        self: Arc<Self>,
+        id: String,
+        plan: ScanPlan,
+        dir: PathBuf,
+        cancel: CancellationToken,
+    ) {
+        let recipe = Recipe {
+            method: match plan.method {
+                PlanMethod::Fit => Method::Fit,
+                PlanMethod::Ps => Method::Ps,
+            },
+            ..Recipe::default()
+        };
+        let control = SessionControl {
+            sessions: self.clone(),
+            id: id.clone(),
+            state: self.lock().get(&id).map(|s| s.state.subscribe()),
+        };
+        let events = self.clone();
+        let event_id = id.clone();
+        let mut on_event = move |e: CaptureEvent| events.on_capture_event(&event_id, e);
+        let steering = Steering {
+            on_event: &mut on_event,
+            cancel: &cancel,
+            control: Some(&control),
+        };
+        let profile = self.profile.clone();
+        let links = Links::of_profile(&profile);
+        let result =
+            scan::scan_simulated_on(&self.rig, &profile, &dir, &recipe, links, steering).await;
+        let outcome = match result {
+            Ok(_) => self.apply(&id, Input::Finished, None),
+            Err(ScanError::Capture(crate::capture::CaptureError::Cancelled)) => {
+                self.apply(&id, Input::Stopped, None)
+            }
+            Err(e) => {
+                let message = format!("{e:#}");
+                tracing::error!(session = id, %message, "session failed");
+                self.apply(&id, Input::Error, Some(message))
+            }
+        };
+        if let Err(e) = outcome {
+            tracing::error!(session = id, "{e}");
+        }
+    }
+}
+
+/// The operator's hand on a running capture: it waits out a pause at the light boundary
+/// and holds a suspended capture until resumed or aborted.
+struct SessionControl {
+    sessions: Arc<Sessions>,
+    id: String,
+    state: Option<watch::Receiver<State>>,
+}
+
+impl SessionControl {
+    /// Wait until the state is none of `held`; the state it reached.
+    async fn wait_out(&self, held: &[State]) -> State {
+        let Some(mut state) = self.state.clone() else {
+            return State::Failed;
+        };
+        loop {
+            let now = *state.borrow_and_update();
+            if !held.contains(&now) {
+                return now;
+            }
+            if state.changed().await.is_err() {
+                return State::Failed;
+            }
+        }
+    }
+}
+
+#[async_trait::async_trait]
+impl Control for SessionControl {
+    async fn boundary(&self) {
+        let pausing = self
+            .state
+            .as_ref()
+            .is_some_and(|s| *s.borrow() == State::Pausing);
+        if pausing
+            && self
+                .sessions
+                .apply(&self.id, Input::BoundaryReached, None)
+                .is_ok()
+        {
+            self.wait_out(&[State::Paused]).await;
+        }
+    }
+
+    async fn suspended(&self, reason: &str) -> bool {
+        if self
+            .sessions
+            .apply(&self.id, Input::Fault, Some(reason.to_string()))
+            .is_err()
+        {
+            return false;
+        }
+        self.wait_out(&[State::Suspended]).await == State::Running
+    }
+}

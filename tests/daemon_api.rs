@@ -1,0 +1,309 @@
+//! The daemon on 127.0.0.1:0 with the simulated rig, driven through its HTTP API as an
+//! operator's browser would: a whole session watched over server-sent events until it
+//! completes and its report fetched; pause and resume at a light boundary; an abort that
+//! leaves every light off; 409 for a second start while the rig is busy; problems that
+//! say what to fix.
+
+mod common;
+
+use std::time::Duration;
+
+use futures::StreamExt;
+use reflectd::daemon::{Config, Daemon};
+use serde_json::{Value, json};
+
+struct Api {
+    base: String,
+    http: reqwest::Client,
+    _dir: tempfile::TempDir,
+}
+
+async fn start() -> Api {
+    let dir = tempfile::tempdir().unwrap();
+    let daemon = Daemon::bind(Config {
+        bind: "127.0.0.1:0".parse().unwrap(),
+        profile: common::small_profile(64),
+        data_dir: dir.path().to_owned(),
+    })
+    .await
+    .unwrap();
+    let base = format!("http://{}/api/v1", daemon.addr);
+    tokio::spawn(daemon.serve(std::future::pending()));
+    Api {
+        base,
+        http: reqwest::Client::new(),
+        _dir: dir,
+    }
+}
+
+impl Api {
+    async fn post(&self, path: &str, body: Value) -> (u16, Value) {
+        let r = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        let status = r.status().as_u16();
+        (status, r.json().await.unwrap_or(Value::Null))
+    }
+
+    async fn get(&self, path: &str) -> (u16, Value) {
+        let r = self
+            .http
+            .get(format!("{}{path}", self.base))
+            .send()
+            .await
+            .unwrap();
+        let status = r.status().as_u16();
+        (status, r.json().await.unwrap_or(Value::Null))
+    }
+
+    async fn create(&self, accession: &str) -> String {
+        let (status, session) = self
+            .post(
+                "/sessions",
+                json!({ "artwork": { "accession_number": accession, "title": "Test panel" } }),
+            )
+            .await;
+        assert_eq!(status, 201, "{session}");
+        assert_eq!(session["state"], "idle");
+        session["id"].as_str().unwrap().to_string()
+    }
+
+    async fn act(&self, id: &str, action: &str) -> (u16, Value) {
+        self.post(
+            &format!("/sessions/{id}/state"),
+            json!({ "action": action }),
+        )
+        .await
+    }
+
+    async fn events(&self, id: &str) -> Events {
+        let r = self
+            .http
+            .get(format!("{}/sessions/{id}/events", self.base))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 200);
+        Events {
+            stream: Box::pin(r.bytes_stream()),
+            buffer: String::new(),
+        }
+    }
+}
+
+/// A session's server-sent events, parsed.
+struct Events {
+    stream: std::pin::Pin<Box<dyn futures::Stream<Item = reqwest::Result<bytes::Bytes>> + Send>>,
+    buffer: String,
+}
+
+impl Events {
+    /// The next (event name, data) pair.
+    async fn next(&mut self) -> (String, Value) {
+        loop {
+            if let Some(end) = self.buffer.find("\n\n") {
+                let block: String = self.buffer.drain(..end + 2).collect();
+                let (mut name, mut data) = (String::new(), String::new());
+                for line in block.lines() {
+                    if let Some(v) = line.strip_prefix("event: ") {
+                        name = v.to_string();
+                    } else if let Some(v) = line.strip_prefix("data: ") {
+                        data.push_str(v);
+                    }
+                }
+                if name.is_empty() {
+                    continue; // a keep-alive comment
+                }
+                return (name, serde_json::from_str(&data).unwrap());
+            }
+            let chunk = tokio::time::timeout(Duration::from_secs(60), self.stream.next())
+                .await
+                .expect("an event within a minute")
+                .expect("the stream ended")
+                .unwrap();
+            self.buffer.push_str(&String::from_utf8_lossy(&chunk));
+        }
+    }
+
+    /// Events until the session reaches `state`; the frames seen on the way.
+    async fn until_state(&mut self, state: &str) -> usize {
+        let mut frames = 0;
+        loop {
+            let (name, data) = self.next().await;
+            match name.as_str() {
+                "frame" => frames += 1,
+                "state" if data["session"]["state"] == state => return frames,
+                "state" => {
+                    let s = &data["session"]["state"];
+                    assert!(
+                        !["failed", "aborted", "completed"].contains(&s.as_str().unwrap()),
+                        "ended {s} waiting for {state}: {data}"
+                    );
+                }
+                _ => {}
+            }
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_whole_session_runs_through_the_api_and_a_second_start_is_refused() {
+    let api = start().await;
+    let id = api.create("2026.14.1").await;
+    let mut events = api.events(&id).await;
+    // A late client first gets the state.
+    let (name, first) = events.next().await;
+    assert_eq!(
+        (name.as_str(), &first["session"]["state"]),
+        ("state", &json!("idle"))
+    );
+
+    let (status, session) = api.act(&id, "start").await;
+    assert_eq!(status, 202, "{session}");
+    let other = api.create("2026.14.2").await;
+    let (status, problem) = api.act(&other, "start").await;
+    assert_eq!(status, 409);
+    assert!(
+        problem["detail"]
+            .as_str()
+            .unwrap()
+            .contains(&format!("the rig is busy with session {id}")),
+        "{problem}"
+    );
+
+    let frames = events.until_state("completed").await;
+    assert_eq!(frames, 32, "16 white-board frames and 16 of the painting");
+    let (status, report) = api.get(&format!("/sessions/{id}/report")).await;
+    assert_eq!(status, 200);
+    assert_eq!(report["lights"], 16);
+    let mean = report["ground_truth"]["all"]["normal"]["mean_deg"]
+        .as_f64()
+        .unwrap();
+    assert!(mean < 3.0, "{mean}");
+    let (_, session) = api.get(&format!("/sessions/{id}")).await;
+    assert_eq!(session["progress"]["frames_done"], 32);
+    assert_eq!(session["allowed"], json!([]));
+
+    // Now the rig is free.
+    let (status, _) = api.act(&other, "start").await;
+    assert_eq!(status, 202);
+    api.events(&other).await.until_state("completed").await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pause_waits_dark_at_a_light_boundary_and_resume_carries_on() {
+    let api = start().await;
+    let id = api.create("2026.15").await;
+    let mut events = api.events(&id).await;
+    api.act(&id, "start").await;
+    loop {
+        if events.next().await.0 == "frame" {
+            break;
+        }
+    }
+    let (status, session) = api.act(&id, "pause").await;
+    assert_eq!(status, 202, "{session}");
+    events.until_state("paused").await;
+    let (_, rig) = api.get("/rig").await;
+    assert_eq!(rig["lit"], Value::Null, "a light is on while paused: {rig}");
+    let (status, problem) = api.act(&id, "pause").await;
+    assert_eq!(status, 409);
+    assert!(
+        problem["detail"].as_str().unwrap().contains("Paused"),
+        "{problem}"
+    );
+    // Paused means stopped: no frame comes while it is.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (_, before) = api.get(&format!("/sessions/{id}")).await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (_, after) = api.get(&format!("/sessions/{id}")).await;
+    assert_eq!(
+        before["progress"]["frames_done"],
+        after["progress"]["frames_done"]
+    );
+
+    let (status, _) = api.act(&id, "resume").await;
+    assert_eq!(status, 202);
+    events.until_state("completed").await;
+    let (_, session) = api.get(&format!("/sessions/{id}")).await;
+    assert_eq!(session["progress"]["frames_done"], 32);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_abort_mid_capture_leaves_every_light_off() {
+    let api = start().await;
+    let id = api.create("2026.16").await;
+    let mut events = api.events(&id).await;
+    api.act(&id, "start").await;
+    for _ in 0..3 {
+        while events.next().await.0 != "frame" {}
+    }
+    let (status, session) = api.act(&id, "abort").await;
+    assert_eq!(status, 202, "{session}");
+    events.until_state("aborted").await;
+    let (_, rig) = api.get("/rig").await;
+    assert_eq!(rig["lit"], Value::Null, "{rig}");
+    assert_eq!(rig["session"], Value::Null);
+    let (status, _) = api.act(&id, "resume").await;
+    assert_eq!(status, 409);
+    // The emergency stop with nothing running is harmless.
+    let (status, body) = api.post("/rig/emergency-stop", json!({})).await;
+    assert_eq!((status, &body["stopping"]), (202, &Value::Null));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_requests_are_problems_that_say_what_to_fix() {
+    let api = start().await;
+    let check = |(status, problem): (u16, Value), want: u16, says: &str| {
+        assert_eq!(status, want, "{problem}");
+        assert!(
+            problem["detail"].as_str().unwrap().contains(says),
+            "{problem} should say {says:?}"
+        );
+        assert_eq!(problem["status"], want);
+    };
+    check(
+        api.post(
+            "/sessions",
+            json!({ "artwork": { "accession_number": " " } }),
+        )
+        .await,
+        400,
+        "accession_number is required",
+    );
+    check(
+        api.post(
+            "/sessions",
+            json!({ "artwork": { "accession_number": "1" }, "lamp": 3 }),
+        )
+        .await,
+        400,
+        "unknown field `lamp`",
+    );
+    check(api.get("/sessions/nope").await, 404, "no session nope");
+    let id = api.create("2026.17").await;
+    check(api.act(&id, "dance").await, 400, "not one of");
+    check(api.act(&id, "pause").await, 409, "allows [Start, Abort]");
+    let delete = |confirm: bool| {
+        let url = format!(
+            "{}/sessions/{id}{}",
+            api.base,
+            if confirm { "?confirm=true" } else { "" }
+        );
+        let http = api.http.clone();
+        async move {
+            let r = http.delete(url).send().await.unwrap();
+            let status = r.status().as_u16();
+            (status, r.json().await.unwrap_or(Value::Null))
+        }
+    };
+    check(delete(false).await, 400, "?confirm=true");
+    check(delete(true).await, 409, "is not finished");
+    api.act(&id, "abort").await;
+    assert_eq!(delete(true).await.0, 204);
+    check(api.get(&format!("/sessions/{id}")).await, 404, "no session");
+}

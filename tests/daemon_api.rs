@@ -307,3 +307,86 @@ async fn bad_requests_are_problems_that_say_what_to_fix() {
     assert_eq!(delete(true).await.0, 204);
     check(api.get(&format!("/sessions/{id}")).await, 404, "no session");
 }
+
+async fn start_on(dir: &std::path::Path) -> (String, reqwest::Client) {
+    let daemon = Daemon::bind(Config {
+        bind: "127.0.0.1:0".parse().unwrap(),
+        profile: common::small_profile(64),
+        data_dir: dir.to_owned(),
+    })
+    .await
+    .unwrap();
+    let base = format!("http://{}/api/v1", daemon.addr);
+    tokio::spawn(daemon.serve(std::future::pending()));
+    (base, reqwest::Client::new())
+}
+
+/// Queued scans run one after another, unattended; the queue survives a restart (here:
+/// a second daemon on a copy of the records taken while the first was mid-session), and
+/// the session that was running when the daemon went is failed, saying so.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_queue_runs_unattended_and_survives_a_restart() {
+    let api = start().await;
+    let plan = |n: &str| json!({ "artwork": { "accession_number": n }, "method": "ps" });
+    let (status, first) = api.post("/queue", plan("Q1")).await;
+    assert_eq!(status, 201, "{first}");
+    assert_eq!(first["state"], "running", "the rig was free");
+    let (_, second) = api.post("/queue", plan("Q2")).await;
+    assert_eq!(second["state"], "idle");
+    let (_, queue) = api.get("/queue").await;
+    assert_eq!(queue.as_array().unwrap().len(), 1);
+    let second_id = second["id"].as_str().unwrap();
+    // The first session's end starts the second.
+    api.events(second_id).await.until_state("completed").await;
+    let (_, first) = api
+        .get(&format!("/sessions/{}", first["id"].as_str().unwrap()))
+        .await;
+    assert_eq!(first["state"], "completed");
+    assert_eq!(api.get("/queue").await.1, json!([]));
+
+    // A crash mid-session, as the records on disk would show it.
+    let running = api.create("R1").await;
+    api.act(&running, "start").await;
+    let (_, waiting) = api.post("/queue", plan("Q3")).await;
+    let snapshot = tempfile::tempdir().unwrap();
+    let records = snapshot.path().join(".reflectd-daemon/sessions");
+    std::fs::create_dir_all(&records).unwrap();
+    for entry in std::fs::read_dir(api._dir.path().join(".reflectd-daemon/sessions")).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), records.join(entry.file_name())).unwrap();
+    }
+    let (base, http) = start_on(snapshot.path()).await;
+    let get = |path: String| {
+        let http = http.clone();
+        async move {
+            http.get(path)
+                .send()
+                .await
+                .unwrap()
+                .json::<Value>()
+                .await
+                .unwrap()
+        }
+    };
+    let crashed = get(format!("{base}/sessions/{running}")).await;
+    assert_eq!(crashed["state"], "failed");
+    assert!(
+        crashed["message"]
+            .as_str()
+            .unwrap()
+            .contains("the daemon stopped")
+    );
+    let waiting = waiting["id"].as_str().unwrap();
+    for _ in 0..600 {
+        if get(format!("{base}/sessions/{waiting}")).await["state"] == "completed" {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(
+        get(format!("{base}/sessions/{waiting}")).await["state"],
+        "completed"
+    );
+    let all = get(format!("{base}/sessions")).await;
+    assert_eq!(all.as_array().unwrap().len(), 4);
+}

@@ -27,6 +27,7 @@ pub fn router(sessions: Arc<Sessions>) -> Router {
         .route("/api/v1/rig", get(rig))
         .route("/api/v1/rig/emergency-stop", post(emergency_stop))
         .route("/api/v1/sessions", get(list).post(create))
+        .route("/api/v1/queue", get(queue).post(enqueue))
         .route("/api/v1/sessions/{id}", get(session).delete(delete))
         .route("/api/v1/sessions/{id}/state", post(change_state))
         .route("/api/v1/sessions/{id}/events", get(events))
@@ -137,10 +138,7 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned> axum::extract::FromRequest<
     }
 }
 
-async fn create(
-    AxumState(sessions): Shared,
-    Body(plan): Body<ScanPlan>,
-) -> Result<impl IntoResponse, Problem> {
+fn check_plan(plan: &ScanPlan) -> Result<(), Problem> {
     if plan.artwork.accession_number.trim().is_empty() {
         return Err(Problem::new(
             StatusCode::BAD_REQUEST,
@@ -148,7 +146,31 @@ async fn create(
             "artwork.accession_number is required: the museum's number for the object",
         ));
     }
-    Ok((StatusCode::CREATED, Json(sessions.create(plan))))
+    Ok(())
+}
+
+/// A session to start by hand (`"action": "start"`).
+async fn create(
+    AxumState(sessions): Shared,
+    Body(plan): Body<ScanPlan>,
+) -> Result<impl IntoResponse, Problem> {
+    check_plan(&plan)?;
+    Ok((StatusCode::CREATED, Json(sessions.create(plan, false))))
+}
+
+/// A session for the queue: it runs unattended when the sessions before it are done.
+async fn enqueue(
+    AxumState(sessions): Shared,
+    Body(plan): Body<ScanPlan>,
+) -> Result<impl IntoResponse, Problem> {
+    check_plan(&plan)?;
+    let view = sessions.create(plan, true);
+    sessions.schedule();
+    Ok((StatusCode::CREATED, Json(sessions.get(&view.id)?)))
+}
+
+async fn queue(AxumState(sessions): Shared) -> impl IntoResponse {
+    Json(sessions.queue())
 }
 
 async fn session(

@@ -38,6 +38,8 @@ pub enum ServeError {
     Rig(#[from] crate::scan::ScanError),
     #[error("serving: {0}")]
     Io(std::io::Error),
+    #[error("the session records: {0}")]
+    Store(#[from] crate::store::StoreError),
 }
 
 /// A daemon listening and ready: its address, and the future that serves until
@@ -64,7 +66,7 @@ impl Daemon {
         let addr = listener.local_addr().map_err(ServeError::Io)?;
         Ok(Daemon {
             addr,
-            sessions: sessions::Sessions::new(config.profile, rig, config.data_dir),
+            sessions: sessions::Sessions::open(config.profile, rig, config.data_dir)?,
             listener,
         })
     }
@@ -76,6 +78,8 @@ impl Daemon {
     ) -> Result<(), ServeError> {
         let app = api::router(self.sessions.clone());
         tracing::info!(addr = %self.addr, "serving");
+        // What was queued before a restart runs now.
+        self.sessions.schedule();
         let result = axum::serve(self.listener, app)
             .with_graceful_shutdown(shutdown)
             .await

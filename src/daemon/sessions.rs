@@ -48,7 +48,7 @@ pub enum PlanMethod {
 }
 
 /// How far a session has come.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct Progress {
     /// Frames written (white-board passes included) and in all.
     pub frames_done: usize,
@@ -59,10 +59,14 @@ pub struct Progress {
     pub reconstructing: bool,
 }
 
-/// A session as the API shows it.
-#[derive(Clone, Debug, Serialize)]
+/// A session as the API shows it, and as the daemon keeps it on disk.
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct SessionView {
     pub id: String,
+    /// Creation order: the queue runs the lowest first.
+    pub number: u64,
+    /// Waiting in the queue to run unattended when the rig is free.
+    pub queued: bool,
     pub plan: ScanPlan,
     pub state: State,
     pub progress: Progress,
@@ -112,7 +116,12 @@ pub struct Sessions {
     rig: SimRig,
     data_dir: PathBuf,
     inner: Mutex<BTreeMap<String, Session>>,
+    next_number: std::sync::atomic::AtomicU64,
 }
+
+/// Where the daemon keeps its session records (one JSON file each), inside the data
+/// folder.
+const RECORDS: &str = ".reflectd-daemon/sessions";
 
 /// Why a session request was refused.
 #[derive(Debug, thiserror::Error)]
@@ -140,13 +149,80 @@ pub enum SessionError {
 }
 
 impl Sessions {
-    pub fn new(profile: Profile, rig: SimRig, data_dir: PathBuf) -> Arc<Sessions> {
-        Arc::new(Sessions {
+    /// The sessions recorded in `data_dir`, the queue among them. A session that was
+    /// live when the daemon stopped is failed (the panel's watchdog has switched its
+    /// lights off); it cannot resume without the capture that ran it.
+    pub fn open(
+        profile: Profile,
+        rig: SimRig,
+        data_dir: PathBuf,
+    ) -> Result<Arc<Sessions>, crate::store::StoreError> {
+        let records = data_dir.join(RECORDS);
+        std::fs::create_dir_all(&records).map_err(|error| crate::store::StoreError::Write {
+            path: records.clone(),
+            error,
+        })?;
+        let mut inner = BTreeMap::new();
+        let mut next = 1;
+        let entries =
+            std::fs::read_dir(&records).map_err(|error| crate::store::StoreError::Read {
+                path: records.clone(),
+                error,
+            })?;
+        for entry in entries.flatten() {
+            let path = entry.path();
+            let Some(mut view) = std::fs::read_to_string(&path)
+                .ok()
+                .and_then(|text| serde_json::from_str::<SessionView>(&text).ok())
+            else {
+                tracing::warn!(path = %path.display(), "skipping an unreadable session record");
+                continue;
+            };
+            // The folder is where this data folder keeps it, wherever it was before.
+            view.dir = data_dir.join(&view.id);
+            if view.state.holds_rig() {
+                view.state = State::Failed;
+                view.message =
+                    Some("the daemon stopped while this session ran; its frames so far are in its folder".into());
+                view.allowed = view.state.allowed();
+            }
+            next = next.max(view.number + 1);
+            let (events, _) = broadcast::channel(256);
+            let (state, _) = watch::channel(view.state);
+            inner.insert(
+                view.id.clone(),
+                Session {
+                    view,
+                    events,
+                    state,
+                    cancel: CancellationToken::new(),
+                    started: None,
+                },
+            );
+        }
+        let sessions = Arc::new(Sessions {
             profile,
             rig,
             data_dir,
-            inner: Mutex::new(BTreeMap::new()),
-        })
+            inner: Mutex::new(inner),
+            next_number: next.into(),
+        });
+        for view in sessions.list() {
+            sessions.persist(&view);
+        }
+        Ok(sessions)
+    }
+
+    /// Write a session's record (atomically); a failure is logged, not fatal.
+    fn persist(&self, view: &SessionView) {
+        let path = self
+            .data_dir
+            .join(RECORDS)
+            .join(format!("{}.json", view.id));
+        let json = serde_json::to_vec_pretty(view).unwrap_or_default();
+        if let Err(e) = crate::store::write_atomic(&path, &json) {
+            tracing::error!("cannot record session {}: {e}", view.id);
+        }
     }
 
     pub fn profile(&self) -> &Profile {
@@ -161,12 +237,18 @@ impl Sessions {
         self.inner.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    pub fn create(&self, plan: ScanPlan) -> SessionView {
+    /// A new session, to start by hand (`queued` false) or to run from the queue.
+    pub fn create(&self, plan: ScanPlan, queued: bool) -> SessionView {
         let id = uuid::Uuid::new_v4().simple().to_string()[..12].to_string();
+        let number = self
+            .next_number
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
         let passes = 1 + usize::from(self.profile.calibration.white_board.is_some());
         let view = SessionView {
             dir: self.data_dir.join(&id),
             id: id.clone(),
+            number,
+            queued,
             plan,
             state: State::Idle,
             progress: Progress {
@@ -189,11 +271,35 @@ impl Sessions {
                 started: None,
             },
         );
+        self.persist(&view);
         view
     }
 
+    /// Every session, in creation order.
     pub fn list(&self) -> Vec<SessionView> {
-        self.lock().values().map(|s| s.view.clone()).collect()
+        let mut all: Vec<SessionView> = self.lock().values().map(|s| s.view.clone()).collect();
+        all.sort_by_key(|v| v.number);
+        all
+    }
+
+    /// The queue: sessions waiting to run unattended, next first.
+    pub fn queue(&self) -> Vec<SessionView> {
+        self.list()
+            .into_iter()
+            .filter(|v| v.queued && v.state == State::Idle)
+            .collect()
+    }
+
+    /// Start the next queued session if the rig is free.
+    pub fn schedule(self: &Arc<Self>) {
+        if self.holding_rig().is_some() {
+            return;
+        }
+        if let Some(next) = self.queue().first() {
+            if let Err(e) = self.start(&next.id) {
+                tracing::warn!(session = next.id, "the queue could not start it: {e}");
+            }
+        }
     }
 
     pub fn get(&self, id: &str) -> Result<SessionView, SessionError> {
@@ -252,6 +358,13 @@ impl Sessions {
             s.view.message = message;
         }
         s.state.send_replace(to);
+        let view = s.view.clone();
+        drop(sessions);
+        self.persist(&view);
+        let mut sessions = self.lock();
+        let Some(s) = sessions.get_mut(id) else {
+            return Ok(to);
+        };
         tracing::info!(session = id, ?from, ?input, ?to, "session state");
         let _ = s.events.send(Event::State {
             session: Box::new(s.view.clone()),
@@ -302,6 +415,7 @@ impl Sessions {
             })?;
         }
         sessions.remove(id);
+        let _ = std::fs::remove_file(self.data_dir.join(RECORDS).join(format!("{id}.json")));
         Ok(())
     }
 
@@ -386,6 +500,8 @@ impl Sessions {
         if let Err(e) = outcome {
             tracing::error!(session = id, "{e}");
         }
+        // The rig is free: the queue goes on.
+        self.schedule();
     }
 }
 

@@ -3,10 +3,10 @@
 //! (202 when the input is allowed now, 409 when it is not), and every transition it takes
 //! is published as an event.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Where a session is.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum State {
     /// Created, not started (waiting in the queue).
@@ -31,7 +31,7 @@ pub enum State {
 }
 
 /// What can happen to a session: an operator's request, or the capture's report.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Input {
     /// The rig is free and the session's turn came.

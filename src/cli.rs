@@ -164,15 +164,30 @@ pub enum Command {
     /// /api/v1/sessions), until Ctrl-C or SIGTERM. Default: the embedded simulated rig on
     /// 127.0.0.1:8080.
     Serve {
+        /// The daemon's configuration (TOML: bind, profile, data, tokens; see
+        /// deploy/reflectd.toml). The flags below override it.
+        #[arg(long)]
+        config: Option<PathBuf>,
         /// Rig profile (TOML). Default: the embedded simulated 16-LED rig.
         #[arg(long)]
         profile: Option<PathBuf>,
-        /// Address to listen on.
-        #[arg(long, default_value = "127.0.0.1:8080")]
-        bind: std::net::SocketAddr,
+        /// Address to listen on. Default: 127.0.0.1:8080. Beyond this machine, tokens
+        /// are required.
+        #[arg(long)]
+        bind: Option<std::net::SocketAddr>,
         /// Folder for session folders. Default: the profile's output.root.
         #[arg(long)]
         data: Option<PathBuf>,
+    },
+    /// Make an access token for the daemon: prints the token (give it to its holder) and
+    /// the [[tokens]] entry, with only its hash, for the daemon's configuration.
+    Token {
+        /// Whose token it is.
+        #[arg(long)]
+        name: String,
+        /// `operator` (start and stop scans) or `viewer` (read only).
+        #[arg(long, value_parser = ["operator", "viewer"])]
+        role: String,
     },
     /// Validate rig profiles and print every problem found.
     CheckProfile {
@@ -305,17 +320,41 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::CheckProfile { files } => Ok(check_profiles(&files)),
+        Command::Token { name, role } => {
+            let token = crate::daemon::access::new_token();
+            println!("token (give it to {name}; it is not stored): {token}");
+            println!();
+            println!("[[tokens]]");
+            println!("name = {name:?}");
+            println!("role = {role:?}");
+            println!("sha256 = {:?}", crate::daemon::access::hash(&token));
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Serve {
+            config,
             profile,
             bind,
             data,
         } => {
-            let profile = load_profile(profile.as_deref())?;
-            let data_dir = data.unwrap_or_else(|| profile.output.root.clone());
+            let file = match &config {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path)
+                        .with_context(|| format!("reading {}", path.display()))?;
+                    crate::daemon::ConfigFile::from_toml(&text)
+                        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
+                }
+                None => crate::daemon::ConfigFile::from_toml("").expect("all keys have defaults"),
+            };
+            let profile = load_profile(profile.as_deref().or(file.profile.as_deref()))?;
+            let data_dir = data
+                .or(file.data)
+                .unwrap_or_else(|| profile.output.root.clone());
             let config = crate::daemon::Config {
-                bind,
+                bind: bind.unwrap_or(file.bind),
                 profile,
                 data_dir,
+                tokens: file.tokens,
+                requests_per_10s: file.requests_per_10s,
             };
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(async {

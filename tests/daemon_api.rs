@@ -20,11 +20,11 @@ struct Api {
 
 async fn start() -> Api {
     let dir = tempfile::tempdir().unwrap();
-    let daemon = Daemon::bind(Config {
-        bind: "127.0.0.1:0".parse().unwrap(),
-        profile: common::small_profile(64),
-        data_dir: dir.path().to_owned(),
-    })
+    let daemon = Daemon::bind(Config::local(
+        "127.0.0.1:0".parse().unwrap(),
+        common::small_profile(64),
+        dir.path().to_owned(),
+    ))
     .await
     .unwrap();
     let base = format!("http://{}/api/v1", daemon.addr);
@@ -309,11 +309,11 @@ async fn bad_requests_are_problems_that_say_what_to_fix() {
 }
 
 async fn start_on(dir: &std::path::Path) -> (String, reqwest::Client) {
-    let daemon = Daemon::bind(Config {
-        bind: "127.0.0.1:0".parse().unwrap(),
-        profile: common::small_profile(64),
-        data_dir: dir.to_owned(),
-    })
+    let daemon = Daemon::bind(Config::local(
+        "127.0.0.1:0".parse().unwrap(),
+        common::small_profile(64),
+        dir.to_owned(),
+    ))
     .await
     .unwrap();
     let base = format!("http://{}/api/v1", daemon.addr);
@@ -389,4 +389,87 @@ async fn the_queue_runs_unattended_and_survives_a_restart() {
     );
     let all = get(format!("{base}/sessions")).await;
     assert_eq!(all.as_array().unwrap().len(), 4);
+}
+
+/// Bound beyond this machine, the daemon wants a token on every request: none or an
+/// unknown one is 401, a viewer's may read but not change (403); it will not start on
+/// such a bind with no tokens at all; and a client past its request rate gets 429.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_non_local_bind_needs_tokens_and_viewers_only_read() {
+    use reflectd::daemon::access::{Role, TokenEntry, hash};
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = Config::local(
+        "0.0.0.0:0".parse().unwrap(),
+        common::small_profile(64),
+        dir.path().to_owned(),
+    );
+    let e = Daemon::bind(config.clone())
+        .await
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("needs access tokens"), "{e}");
+    config.tokens = vec![
+        TokenEntry {
+            name: "conservator".into(),
+            role: Role::Viewer,
+            sha256: hash("viewer-token"),
+        },
+        TokenEntry {
+            name: "photographer".into(),
+            role: Role::Operator,
+            sha256: hash("operator-token"),
+        },
+    ];
+    config.requests_per_10s = 12;
+    let daemon = Daemon::bind(config).await.unwrap();
+    let base = format!("http://127.0.0.1:{}/api/v1", daemon.addr.port());
+    tokio::spawn(daemon.serve(std::future::pending()));
+    let http = reqwest::Client::new();
+    let plan = json!({ "artwork": { "accession_number": "T1" } });
+    let send = |token: Option<&'static str>, post: bool| {
+        let mut request = if post {
+            http.post(format!("{base}/sessions")).json(&plan)
+        } else {
+            http.get(format!("{base}/sessions"))
+        };
+        if let Some(token) = token {
+            request = request.bearer_auth(token);
+        }
+        async move {
+            let r = request.send().await.unwrap();
+            let status = r.status().as_u16();
+            let kind = r
+                .headers()
+                .get("content-type")
+                .map(|v| v.to_str().unwrap().to_string());
+            (status, kind)
+        }
+    };
+    assert_eq!(send(None, false).await.0, 401);
+    assert_eq!(
+        send(Some("guess"), false).await,
+        (401, Some("application/problem+json".into()))
+    );
+    assert_eq!(send(Some("viewer-token"), false).await.0, 200);
+    assert_eq!(send(Some("viewer-token"), true).await.0, 403);
+    assert_eq!(send(Some("operator-token"), true).await.0, 201);
+    // 5 requests so far in this window; the 13th is one too many.
+    for _ in 0..7 {
+        assert_eq!(send(Some("viewer-token"), false).await.0, 200);
+    }
+    assert_eq!(send(Some("viewer-token"), false).await.0, 429);
+}
+
+/// The example configuration in deploy/ is what the daemon reads.
+#[test]
+fn the_example_configuration_parses_as_the_daemons_config() {
+    let text = include_str!("../deploy/reflectd.toml");
+    let config = reflectd::daemon::ConfigFile::from_toml(text).unwrap();
+    assert_eq!(config.bind.port(), 8080);
+    assert!(!config.bind.ip().is_loopback());
+    assert!(!config.tokens.is_empty());
+    assert!(config.tokens.iter().all(|t| t.sha256.len() == 64));
+    let e = reflectd::daemon::ConfigFile::from_toml(&format!("{text}\nport = 9\n")).unwrap_err();
+    assert!(e.contains("unknown field `port`"), "{e}");
 }

@@ -21,8 +21,11 @@ use super::state::Input;
 
 type Shared = AxumState<Arc<Sessions>>;
 
-/// Every route of the API.
-pub fn router(sessions: Arc<Sessions>) -> Router {
+/// The largest request body taken, bytes (a scan plan is a few hundred).
+const BODY_LIMIT: usize = 64 * 1024;
+
+/// Every route of the API, behind the access rules.
+pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Router {
     Router::new()
         .route("/api/v1/rig", get(rig))
         .route("/api/v1/rig/emergency-stop", post(emergency_stop))
@@ -34,9 +37,15 @@ pub fn router(sessions: Arc<Sessions>) -> Router {
         .route("/api/v1/sessions/{id}/report", get(report))
         .fallback(not_found)
         .with_state(sessions)
+        .layer(axum::extract::DefaultBodyLimit::max(BODY_LIMIT))
+        .layer(axum::middleware::from_fn_with_state(
+            access,
+            super::access::check,
+        ))
 }
 
 /// An error as `application/problem+json`.
+#[derive(Debug)]
 pub struct Problem {
     status: StatusCode,
     title: &'static str,
@@ -44,7 +53,11 @@ pub struct Problem {
 }
 
 impl Problem {
-    fn new(status: StatusCode, title: &'static str, detail: impl Into<String>) -> Problem {
+    pub(crate) fn new(
+        status: StatusCode,
+        title: &'static str,
+        detail: impl Into<String>,
+    ) -> Problem {
         Problem {
             status,
             title,

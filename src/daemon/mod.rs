@@ -5,7 +5,9 @@
 //! ([`api`]). With no arguments it serves the embedded simulated 16-LED rig on
 //! 127.0.0.1:8080.
 
+pub mod access;
 pub mod api;
+pub mod notify;
 pub mod sessions;
 pub mod state;
 
@@ -22,6 +24,58 @@ pub struct Config {
     pub profile: Profile,
     /// Where session folders go.
     pub data_dir: PathBuf,
+    /// Who may use the API; empty: anyone local (a local bind only).
+    pub tokens: Vec<access::TokenEntry>,
+    /// Requests one client may make per 10 s.
+    pub requests_per_10s: u32,
+}
+
+impl Config {
+    /// The embedded simulated rig on `bind`, sessions in `data_dir`, no tokens.
+    pub fn local(bind: SocketAddr, profile: Profile, data_dir: PathBuf) -> Config {
+        Config {
+            bind,
+            profile,
+            data_dir,
+            tokens: Vec::new(),
+            requests_per_10s: DEFAULT_REQUESTS_PER_10S,
+        }
+    }
+}
+
+pub const DEFAULT_REQUESTS_PER_10S: u32 = 300;
+
+/// The daemon's configuration file (`reflectd serve --config FILE`; an example is
+/// `deploy/reflectd.toml`).
+#[derive(Clone, Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConfigFile {
+    #[serde(default = "default_bind")]
+    pub bind: SocketAddr,
+    /// The rig profile; absent: the embedded simulated rig.
+    pub profile: Option<PathBuf>,
+    /// Where session folders go; absent: the profile's output.root.
+    pub data: Option<PathBuf>,
+    #[serde(default = "default_rate")]
+    pub requests_per_10s: u32,
+    #[serde(default)]
+    pub tokens: Vec<access::TokenEntry>,
+}
+
+fn default_bind() -> SocketAddr {
+    SocketAddr::from(([127, 0, 0, 1], 8080))
+}
+
+fn default_rate() -> u32 {
+    DEFAULT_REQUESTS_PER_10S
+}
+
+impl ConfigFile {
+    pub fn from_toml(text: &str) -> Result<ConfigFile, String> {
+        let de = toml::Deserializer::new(text);
+        serde_path_to_error::deserialize(de)
+            .map_err(|e| format!("key `{}`: {}", e.path(), e.inner()))
+    }
 }
 
 /// Why the daemon could not start.
@@ -34,6 +88,10 @@ pub enum ServeError {
     },
     #[error("rig profile {0} names real devices; `reflectd serve` runs simulated rigs so far")]
     RealRig(String),
+    #[error(
+        "listening on {0}, beyond this machine, needs access tokens: add [[tokens]] to the configuration (`reflectd token` makes one), or bind 127.0.0.1"
+    )]
+    NoTokens(SocketAddr),
     #[error(transparent)]
     Rig(#[from] crate::scan::ScanError),
     #[error("serving: {0}")]
@@ -47,6 +105,7 @@ pub enum ServeError {
 pub struct Daemon {
     pub addr: SocketAddr,
     pub sessions: Arc<sessions::Sessions>,
+    access: Arc<access::Access>,
     listener: tokio::net::TcpListener,
 }
 
@@ -56,6 +115,11 @@ impl Daemon {
         if !config.profile.is_simulated() {
             return Err(ServeError::RealRig(config.profile.name.clone()));
         }
+        if !config.bind.ip().is_loopback() && config.tokens.is_empty() {
+            return Err(ServeError::NoTokens(config.bind));
+        }
+        let tokens = (!config.tokens.is_empty()).then(|| config.tokens.clone());
+        let access = access::Access::new(tokens, config.requests_per_10s);
         let rig = crate::scan::build_sim_rig(&config.profile).await?;
         let listener = tokio::net::TcpListener::bind(config.bind)
             .await
@@ -67,6 +131,7 @@ impl Daemon {
         Ok(Daemon {
             addr,
             sessions: sessions::Sessions::open(config.profile, rig, config.data_dir)?,
+            access,
             listener,
         })
     }
@@ -76,14 +141,28 @@ impl Daemon {
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), ServeError> {
-        let app = api::router(self.sessions.clone());
+        let app = api::router(self.sessions.clone(), self.access.clone())
+            .into_make_service_with_connect_info::<SocketAddr>();
         tracing::info!(addr = %self.addr, "serving");
         // What was queued before a restart runs now.
         self.sessions.schedule();
+        let notifier = notify::Notifier::from_env();
+        let watchdog = notifier.as_ref().and_then(|n| {
+            if let Err(e) = n.send("READY=1") {
+                tracing::warn!("telling systemd the daemon is ready: {e}");
+            }
+            n.spawn_watchdog()
+        });
         let result = axum::serve(self.listener, app)
             .with_graceful_shutdown(shutdown)
             .await
             .map_err(ServeError::Io);
+        if let Some(n) = &notifier {
+            let _ = n.send("STOPPING=1");
+        }
+        if let Some(watchdog) = watchdog {
+            watchdog.abort();
+        }
         if let Some(id) = self.sessions.holding_rig() {
             let _ = self.sessions.request(&id, state::Input::Abort);
             // The capture's exit path switches the lights off; give it the time it takes.

@@ -673,6 +673,44 @@ pub fn relight(
     directional: bool,
     out: &Path,
 ) -> Result<Vec<PathBuf>, PipelineError> {
+    let image = relight_image(dir, light, intensity, directional)?;
+    if let Some(parent) = out.parent() {
+        std::fs::create_dir_all(parent).map_err(|error| StoreError::Write {
+            path: parent.to_owned(),
+            error,
+        })?;
+    }
+    let exr = out.with_extension("exr");
+    exr_io::write(&exr, &image)?;
+    write_atomic_png(out, &image)?;
+    Ok(vec![out.to_owned(), exr])
+}
+
+/// A linear RGB radiance image as an 8-bit sRGB PNG, white at its 99.5th percentile.
+pub fn preview_png(image: &Image) -> Vec<u8> {
+    let mut values: Vec<f64> = image.data.iter().map(|v| *v as f64).collect();
+    let white = evaluate::quantile(&mut values, 0.995).max(1e-12) as f32;
+    let pixels: Vec<u8> = image
+        .data
+        .iter()
+        .map(|v| png_io::srgb8(v / white))
+        .collect();
+    png_io::encode(image.width, image.height, 3, &pixels)
+        .expect("an RGB image of its own size encodes")
+}
+
+fn write_atomic_png(path: &Path, image: &Image) -> Result<(), StoreError> {
+    crate::store::write_atomic(path, &preview_png(image))
+}
+
+/// The stack's fitted maps rendered under `light` (a position, or with `directional` a
+/// direction toward it), with the model the reconstruction chose.
+pub fn relight_image(
+    dir: &Path,
+    light: glam::DVec3,
+    intensity: Option<f64>,
+    directional: bool,
+) -> Result<Image, PipelineError> {
     let stack = Stack::open(dir)?;
     let geometry = StackGeometry::from_manifest(&stack.manifest);
     let results = dir.join(RESULTS_DIR);
@@ -716,24 +754,9 @@ pub fn relight(
             intensity: intensity.or(mean),
         }
     };
-    let image = crate::reconstruct::relight::render(&geometry, &maps, model, &spec);
-    if let Some(parent) = out.parent() {
-        std::fs::create_dir_all(parent).map_err(|error| StoreError::Write {
-            path: parent.to_owned(),
-            error,
-        })?;
-    }
-    let exr = out.with_extension("exr");
-    exr_io::write(&exr, &image)?;
-    let mut values: Vec<f64> = image.data.iter().map(|v| *v as f64).collect();
-    let white = evaluate::quantile(&mut values, 0.995).max(1e-12) as f32;
-    let pixels: Vec<u8> = image
-        .data
-        .iter()
-        .map(|v| png_io::srgb8(v / white))
-        .collect();
-    png_io::write(out, image.width, image.height, 3, &pixels)?;
-    Ok(vec![out.to_owned(), exr])
+    Ok(crate::reconstruct::relight::render(
+        &geometry, &maps, model, &spec,
+    ))
 }
 
 /// Ground truth listed in the manifest, if any, checked against the maps' size.

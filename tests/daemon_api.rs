@@ -188,6 +188,54 @@ async fn a_whole_session_runs_through_the_api_and_a_second_start_is_refused() {
     assert_eq!(session["progress"]["frames_done"], 32);
     assert_eq!(session["allowed"], json!([]));
 
+    // The data: the manifest, frame previews, maps, and renders under a new light.
+    let (_, stack) = api.get(&format!("/sessions/{id}/stack")).await;
+    assert_eq!(stack["frames"].as_array().unwrap().len(), 16);
+    let bytes = |path: String| {
+        let http = api.http.clone();
+        let url = format!("{}{path}", api.base);
+        async move {
+            let r = http.get(url).send().await.unwrap();
+            (r.status().as_u16(), r.bytes().await.unwrap().to_vec())
+        }
+    };
+    const PNG: &[u8] = b"\x89PNG";
+    let (status, frame) = bytes(format!("/sessions/{id}/frames/3")).await;
+    assert_eq!((status, &frame[..4]), (200, PNG));
+    assert_eq!(bytes(format!("/sessions/{id}/frames/16")).await.0, 404);
+    let (status, normal) = bytes(format!("/sessions/{id}/maps/normal.exr")).await;
+    assert_eq!((status, &normal[..4]), (200, &[0x76, 0x2f, 0x31, 0x01][..]));
+    // A name that would climb out of results/ (sent encoded, past URL normalisation).
+    assert_eq!(
+        bytes(format!("/sessions/{id}/maps/%2E%2E%2Fstack.json"))
+            .await
+            .0,
+        400
+    );
+    assert_eq!(
+        bytes(format!("/sessions/{id}/maps/nothing.png")).await.0,
+        404
+    );
+    let (status, east) = bytes(format!("/sessions/{id}/relight?x=0.4&y=0&z=0.2")).await;
+    assert_eq!((status, &east[..4]), (200, PNG));
+    let (_, west) = bytes(format!("/sessions/{id}/relight?x=-0.4&y=0&z=0.2")).await;
+    assert_ne!(
+        east, west,
+        "a light from the other side renders another image"
+    );
+    let (status, problem) = api
+        .get(&format!("/sessions/{id}/relight?x=0&y=0&z=-1"))
+        .await;
+    assert_eq!(status, 400);
+    assert!(
+        problem["detail"]
+            .as_str()
+            .unwrap()
+            .contains("behind the surface"),
+        "{problem}"
+    );
+    assert_eq!(api.get(&format!("/sessions/{id}/relight?x=0")).await.0, 400);
+
     // Now the rig is free.
     let (status, _) = api.act(&other, "start").await;
     assert_eq!(status, 202);

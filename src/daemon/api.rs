@@ -35,6 +35,10 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
         .route("/api/v1/sessions/{id}/state", post(change_state))
         .route("/api/v1/sessions/{id}/events", get(events))
         .route("/api/v1/sessions/{id}/report", get(report))
+        .route("/api/v1/sessions/{id}/stack", get(stack))
+        .route("/api/v1/sessions/{id}/frames/{index}", get(frame_preview))
+        .route("/api/v1/sessions/{id}/maps/{file}", get(map_file))
+        .route("/api/v1/sessions/{id}/relight", get(relight))
         .fallback(not_found)
         .with_state(sessions)
         .layer(axum::extract::DefaultBodyLimit::max(BODY_LIMIT))
@@ -285,18 +289,140 @@ async fn events(
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
 }
 
-async fn report(AxumState(sessions): Shared, Path(id): Path<String>) -> Result<Response, Problem> {
-    let view = sessions.get(&id)?;
-    let path = view.dir.join("results").join("report.json");
-    match tokio::fs::read(&path).await {
-        Ok(bytes) => Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response()),
+/// A file of the session's folder, or a 404 that says when it will be there.
+async fn session_file(
+    sessions: &Sessions,
+    id: &str,
+    relative: &str,
+    content_type: &'static str,
+) -> Result<Response, Problem> {
+    let view = sessions.get(id)?;
+    match tokio::fs::read(view.dir.join(relative)).await {
+        Ok(bytes) => Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response()),
         Err(_) => Err(Problem::new(
             StatusCode::NOT_FOUND,
-            "no report yet",
+            "not there yet",
             format!(
-                "session {id} is {:?}: its report is written when it completes",
+                "session {id} is {:?} and has no {relative} yet: stack.json comes with its first frame, results when it completes",
                 view.state
             ),
         )),
     }
+}
+
+async fn report(AxumState(sessions): Shared, Path(id): Path<String>) -> Result<Response, Problem> {
+    session_file(&sessions, &id, "results/report.json", "application/json").await
+}
+
+async fn stack(AxumState(sessions): Shared, Path(id): Path<String>) -> Result<Response, Problem> {
+    session_file(&sessions, &id, "stack.json", "application/json").await
+}
+
+/// A result map or its preview: `normal.exr`, `albedo.png`, ...
+async fn map_file(
+    AxumState(sessions): Shared,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, Problem> {
+    let (stem, kind) = file.rsplit_once('.').unwrap_or((&file, ""));
+    let content_type = match kind {
+        "exr" => "image/x-exr",
+        "png" => "image/png",
+        _ => "",
+    };
+    let plain = !stem.is_empty() && stem.chars().all(|c| c.is_ascii_lowercase() || c == '_');
+    if content_type.is_empty() || !plain {
+        return Err(Problem::new(
+            StatusCode::BAD_REQUEST,
+            "not a map name",
+            format!("{file:?}: give a map file such as normal.exr, albedo.png or height.exr"),
+        ));
+    }
+    session_file(&sessions, &id, &format!("results/{file}"), content_type).await
+}
+
+/// Frame `index` of the stack (its HDR frame exposed for viewing) as PNG.
+async fn frame_preview(
+    AxumState(sessions): Shared,
+    Path((id, index)): Path<(String, usize)>,
+) -> Result<Response, Problem> {
+    let view = sessions.get(&id)?;
+    let png = tokio::task::spawn_blocking(move || {
+        let stack = crate::store::manifest::Stack::open(&view.dir).map_err(|e| e.to_string())?;
+        let count = stack.manifest.frames.len();
+        if index >= count {
+            return Err(format!(
+                "the session has {count} frames so far; frames are numbered from 0"
+            ));
+        }
+        let image =
+            crate::store::exr_io::read_rgb(&stack.frame_path(index)).map_err(|e| e.to_string())?;
+        Ok(crate::worker::preview_png(&image))
+    })
+    .await
+    .map_err(|e| {
+        Problem::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "preview failed",
+            e.to_string(),
+        )
+    })?
+    .map_err(|e| Problem::new(StatusCode::NOT_FOUND, "no such frame", e))?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LightQuery {
+    x: f64,
+    y: f64,
+    z: f64,
+    /// A direction toward the light instead of a position.
+    #[serde(default)]
+    directional: bool,
+    /// Radiant intensity (W/sr); default: the stack's lights' mean.
+    intensity: Option<f64>,
+}
+
+/// The finished session's maps rendered under the light in the query, as PNG.
+async fn relight(
+    AxumState(sessions): Shared,
+    Path(id): Path<String>,
+    query: Result<Query<LightQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, Problem> {
+    let Query(q) = query.map_err(|e| {
+        Problem::new(
+            StatusCode::BAD_REQUEST,
+            "bad light",
+            format!(
+                "{}: give ?x=..&y=..&z=.. in metres (world frame), and optionally directional=true, intensity=W/sr",
+                e.body_text()
+            ),
+        )
+    })?;
+    let view = sessions.get(&id)?;
+    if view.state != super::state::State::Completed {
+        return Err(Problem::new(
+            StatusCode::CONFLICT,
+            "no maps yet",
+            format!(
+                "session {id} is {:?}: it can be relit once it completes",
+                view.state
+            ),
+        ));
+    }
+    let light = glam::DVec3::new(q.x, q.y, q.z);
+    let png = tokio::task::spawn_blocking(move || {
+        crate::worker::relight_image(&view.dir, light, q.intensity, q.directional)
+            .map(|image| crate::worker::preview_png(&image))
+    })
+    .await
+    .map_err(|e| {
+        Problem::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "relight failed",
+            e.to_string(),
+        )
+    })?
+    .map_err(|e| Problem::new(StatusCode::BAD_REQUEST, "cannot relight", e.to_string()))?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
 }

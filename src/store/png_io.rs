@@ -12,10 +12,20 @@ pub fn write(
     channels: usize,
     pixels: &[u8],
 ) -> Result<(), StoreError> {
-    let encode = |e: png::EncodingError| StoreError::Encode {
+    let bytes = encode(width, height, channels, pixels).map_err(|e| StoreError::Encode {
         path: path.to_owned(),
         message: e.to_string(),
-    };
+    })?;
+    write_atomic(path, &bytes)
+}
+
+/// 8-bit pixels with 1 (grey) or 3 (RGB) channels as PNG bytes.
+pub fn encode(
+    width: u32,
+    height: u32,
+    channels: usize,
+    pixels: &[u8],
+) -> Result<Vec<u8>, png::EncodingError> {
     let mut bytes = Vec::new();
     {
         let mut encoder = png::Encoder::new(&mut bytes, width, height);
@@ -25,10 +35,10 @@ pub fn write(
             png::ColorType::Grayscale
         });
         encoder.set_depth(png::BitDepth::Eight);
-        let mut writer = encoder.write_header().map_err(encode)?;
-        writer.write_image_data(pixels).map_err(encode)?;
+        let mut writer = encoder.write_header()?;
+        writer.write_image_data(pixels)?;
     }
-    write_atomic(path, &bytes)
+    Ok(bytes)
 }
 
 /// Read an 8-bit grey (or RGB, taking the first channel) PNG, e.g. a region mask.

@@ -236,6 +236,31 @@ async fn a_whole_session_runs_through_the_api_and_a_second_start_is_refused() {
     );
     assert_eq!(api.get(&format!("/sessions/{id}/relight?x=0")).await.0, 400);
 
+    // What Prometheus scrapes.
+    let metrics = api
+        .http
+        .get(api.base.replace("/api/v1", "/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains("\nreflectd_frames_captured_total 32\n"),
+        "{metrics}"
+    );
+    assert!(metrics.contains("reflectd_sessions_total{outcome=\"completed\"} 1\n"));
+    let dose: f64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("reflectd_light_dose_seconds_total "))
+        .unwrap()
+        .parse()
+        .unwrap();
+    // Wall-clock on-time: the simulated camera takes no real exposure time, so the
+    // dose is the computer's seconds, not the bracket's (a real camera's would be).
+    assert!(dose > 0.0, "{dose}");
+
     // Now the rig is free.
     let (status, _) = api.act(&other, "start").await;
     assert_eq!(status, 202);

@@ -39,6 +39,7 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
         .route("/api/v1/sessions/{id}/frames/{index}", get(frame_preview))
         .route("/api/v1/sessions/{id}/maps/{file}", get(map_file))
         .route("/api/v1/sessions/{id}/relight", get(relight))
+        .route("/metrics", get(metrics))
         .fallback(not_found)
         .with_state(sessions)
         .layer(axum::extract::DefaultBodyLimit::max(BODY_LIMIT))
@@ -130,6 +131,13 @@ async fn emergency_stop(AxumState(sessions): Shared) -> (StatusCode, Json<serde_
     (
         StatusCode::ACCEPTED,
         Json(json!({ "stopping": stopped.map(|(_, id)| id) })),
+    )
+}
+
+async fn metrics(AxumState(sessions): Shared) -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        sessions.metrics.render(),
     )
 }
 

@@ -7,6 +7,7 @@
 
 pub mod access;
 pub mod api;
+pub mod metrics;
 pub mod notify;
 pub mod sessions;
 pub mod state;

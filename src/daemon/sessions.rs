@@ -117,6 +117,7 @@ pub struct Sessions {
     data_dir: PathBuf,
     inner: Mutex<BTreeMap<String, Session>>,
     next_number: std::sync::atomic::AtomicU64,
+    pub metrics: super::metrics::Metrics,
 }
 
 /// Where the daemon keeps its session records (one JSON file each), inside the data
@@ -206,6 +207,7 @@ impl Sessions {
             data_dir,
             inner: Mutex::new(inner),
             next_number: next.into(),
+            metrics: Default::default(),
         });
         for view in sessions.list() {
             sessions.persist(&view);
@@ -431,6 +433,7 @@ impl Sessions {
                 saturated_fraction,
             } => {
                 s.view.progress.frames_done += 1;
+                self.metrics.frame();
                 let p = &mut s.view.progress;
                 if let Some(started) = s.started {
                     let per_frame = started.elapsed().as_secs_f64() / p.frames_done as f64;
@@ -447,11 +450,13 @@ impl Sessions {
                 });
             }
             CaptureEvent::BracketRetaken { light, reason } => {
+                self.metrics.retake();
                 let _ = s.events.send(Event::Warning {
                     message: format!("light {light}: bracket taken again ({reason})"),
                 });
             }
-            CaptureEvent::LightStarted { .. } | CaptureEvent::Suspended { .. } => {}
+            CaptureEvent::Suspended { .. } => self.metrics.device_fault(),
+            CaptureEvent::LightStarted { .. } => {}
         }
     }
 
@@ -484,8 +489,26 @@ impl Sessions {
         };
         let profile = self.profile.clone();
         let links = Links::of_profile(&profile);
+        let started = std::time::Instant::now();
         let result =
             scan::scan_simulated_on(&self.rig, &profile, &dir, &recipe, links, steering).await;
+        let fit_s = match &result {
+            Ok(outcome) => outcome.report.timings.fit_s,
+            Err(_) => 0.0,
+        };
+        let how = match &result {
+            Ok(_) => super::metrics::Ended::Completed,
+            Err(ScanError::Capture(crate::capture::CaptureError::Cancelled)) => {
+                super::metrics::Ended::Aborted
+            }
+            Err(_) => super::metrics::Ended::Failed,
+        };
+        self.metrics.ended(
+            how,
+            started.elapsed().as_secs_f64(),
+            fit_s,
+            light_dose_s(&dir),
+        );
         let outcome = match result {
             Ok(_) => self.apply(&id, Input::Finished, None),
             Err(ScanError::Capture(crate::capture::CaptureError::Cancelled)) => {
@@ -503,6 +526,14 @@ impl Sessions {
         // The rig is free: the queue goes on.
         self.schedule();
     }
+}
+
+/// Seconds the session's lights were on, from its manifest (white-board frames are not
+/// on the artwork and are not listed there).
+fn light_dose_s(dir: &std::path::Path) -> f64 {
+    crate::store::manifest::Stack::open(dir)
+        .map(|s| s.manifest.frames.iter().filter_map(|f| f.light_on_s).sum())
+        .unwrap_or(0.0)
 }
 
 /// The operator's hand on a running capture: it waits out a pause at the light boundary

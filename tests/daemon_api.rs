@@ -546,3 +546,88 @@ fn the_example_configuration_parses_as_the_daemons_config() {
     let e = reflectd::daemon::ConfigFile::from_toml(&format!("{text}\nport = 9\n")).unwrap_err();
     assert!(e.contains("unknown field `port`"), "{e}");
 }
+
+/// The OpenAPI document is generated from the handlers' annotations: it parses as an
+/// OpenAPI 3.1 document, every schema it refers to is in it, and every operation it
+/// lists answers (with its own answer, not the unknown-route 404 or a 405).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_openapi_document_is_valid_and_every_route_in_it_answers() {
+    let api = start().await;
+    let (status, doc) = api.get("/openapi.json").await;
+    assert_eq!(status, 200);
+    assert_eq!(doc["openapi"], "3.1.0");
+    // Checked by an independent validator against the OpenAPI 3.1 schema
+    // (`python3 -m pip install openapi-spec-validator`; .ci/run installs it).
+    let file = api._dir.path().join("openapi.json");
+    std::fs::write(&file, doc.to_string()).unwrap();
+    let validated = std::process::Command::new("python3")
+        .args(["-m", "openapi_spec_validator"])
+        .arg(&file)
+        .output()
+        .expect("python3 runs the OpenAPI validator");
+    assert!(
+        validated.status.success(),
+        "the OpenAPI document does not validate (is openapi-spec-validator installed?): {}{}",
+        String::from_utf8_lossy(&validated.stdout),
+        String::from_utf8_lossy(&validated.stderr)
+    );
+    // Every $ref resolves.
+    fn refs(v: &Value, out: &mut Vec<String>) {
+        match v {
+            Value::Object(m) => {
+                for (k, v) in m {
+                    match (k.as_str(), v) {
+                        ("$ref", Value::String(r)) => out.push(r.clone()),
+                        _ => refs(v, out),
+                    }
+                }
+            }
+            Value::Array(a) => a.iter().for_each(|v| refs(v, out)),
+            _ => {}
+        }
+    }
+    let mut all = Vec::new();
+    refs(&doc, &mut all);
+    assert!(!all.is_empty());
+    for r in &all {
+        let name = r.strip_prefix("#/components/schemas/").expect(r);
+        assert!(
+            doc["components"]["schemas"][name].is_object(),
+            "{r} is not in the document"
+        );
+    }
+    let id = api.create("2026.18").await;
+    let root = api.base.replace("/api/v1", "");
+    let mut operations = 0;
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        let url = format!(
+            "{root}{}",
+            path.replace("{id}", &id)
+                .replace("{file}", "normal.png")
+                .replace("{index}", "0")
+        );
+        for method in item.as_object().unwrap().keys() {
+            let request = match method.as_str() {
+                "get" => api.http.get(&url),
+                "post" => api.http.post(&url).json(&json!({})),
+                "delete" => api.http.delete(&url),
+                other => panic!("{other} {path}"),
+            };
+            let r = request
+                .timeout(Duration::from_secs(10))
+                .send()
+                .await
+                .unwrap();
+            let status = r.status().as_u16();
+            let body = if path.ends_with("/events") {
+                String::new()
+            } else {
+                r.text().await.unwrap()
+            };
+            assert_ne!(status, 405, "{method} {path}");
+            assert!(!body.contains("no such route"), "{method} {path}: {body}");
+            operations += 1;
+        }
+    }
+    assert!(operations >= 16, "{operations}");
+}

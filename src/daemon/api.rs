@@ -11,12 +11,12 @@ use axum::extract::{Path, Query, State as AxumState};
 use axum::http::{StatusCode, header};
 use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::get;
 use futures::Stream;
 use serde::Deserialize;
 use serde_json::json;
 
-use super::sessions::{ScanPlan, SessionError, Sessions};
+use super::sessions::{ScanPlan, SessionError, SessionView, Sessions};
 use super::state::Input;
 
 type Shared = AxumState<Arc<Sessions>>;
@@ -24,22 +24,35 @@ type Shared = AxumState<Arc<Sessions>>;
 /// The largest request body taken, bytes (a scan plan is a few hundred).
 const BODY_LIMIT: usize = 64 * 1024;
 
-/// Every route of the API, behind the access rules.
+/// Every route of the API, behind the access rules, and the OpenAPI document of them.
 pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Router {
-    Router::new()
-        .route("/api/v1/rig", get(rig))
-        .route("/api/v1/rig/emergency-stop", post(emergency_stop))
-        .route("/api/v1/sessions", get(list).post(create))
-        .route("/api/v1/queue", get(queue).post(enqueue))
-        .route("/api/v1/sessions/{id}", get(session).delete(delete))
-        .route("/api/v1/sessions/{id}/state", post(change_state))
-        .route("/api/v1/sessions/{id}/events", get(events))
-        .route("/api/v1/sessions/{id}/report", get(report))
-        .route("/api/v1/sessions/{id}/stack", get(stack))
-        .route("/api/v1/sessions/{id}/frames/{index}", get(frame_preview))
-        .route("/api/v1/sessions/{id}/maps/{file}", get(map_file))
-        .route("/api/v1/sessions/{id}/relight", get(relight))
-        .route("/metrics", get(metrics))
+    use utoipa::OpenApi;
+    use utoipa_axum::router::OpenApiRouter;
+    use utoipa_axum::routes;
+    let (routes, doc) = OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(rig))
+        .routes(routes!(emergency_stop))
+        .routes(routes!(list, create))
+        .routes(routes!(queue, enqueue))
+        .routes(routes!(session, delete))
+        .routes(routes!(change_state))
+        .routes(routes!(events))
+        .routes(routes!(report))
+        .routes(routes!(stack))
+        .routes(routes!(frame_preview))
+        .routes(routes!(map_file))
+        .routes(routes!(relight))
+        .routes(routes!(metrics))
+        .split_for_parts();
+    let doc = Arc::new(doc);
+    routes
+        .route(
+            "/api/v1/openapi.json",
+            get(move || {
+                let doc = doc.clone();
+                async move { Json((*doc).clone()) }
+            }),
+        )
         .fallback(not_found)
         .with_state(sessions)
         .layer(axum::extract::DefaultBodyLimit::max(BODY_LIMIT))
@@ -48,6 +61,40 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
             super::access::check,
         ))
 }
+
+/// What an error answer carries (RFC 9457).
+#[derive(serde::Serialize, utoipa::ToSchema)]
+struct ProblemBody {
+    /// Always `about:blank`: the title says what kind of problem.
+    r#type: String,
+    title: String,
+    status: u16,
+    /// What went wrong and what to do about it.
+    detail: String,
+}
+
+/// Bytes of a file (an image), as the document describes them.
+#[derive(utoipa::ToSchema)]
+#[schema(value_type = String, format = Binary)]
+#[allow(dead_code)]
+struct Binary(Vec<u8>);
+
+/// The OpenAPI document's frame; the paths come from the handlers' annotations, joined
+/// to the routes they document by `utoipa_axum`, so the two cannot drift apart.
+#[derive(utoipa::OpenApi)]
+#[openapi(
+    info(
+        title = "reflectd",
+        description = "Capture daemon for museum reflectance imaging: the rig, scan sessions and their queue, events, and results."
+    ),
+    components(schemas(ProblemBody, Binary)),
+    tags(
+        (name = "rig", description = "The light rig and its emergency stop"),
+        (name = "sessions", description = "Scan sessions, their state and events, and the queue"),
+        (name = "data", description = "A session's manifest, frames, maps and renders"),
+    )
+)]
+struct ApiDoc;
 
 /// An error as `application/problem+json`.
 #[derive(Debug)]
@@ -109,6 +156,7 @@ async fn not_found() -> Problem {
     )
 }
 
+#[utoipa::path(get, path = "/api/v1/rig", tag = "rig", responses((status = 200, description = "The rig: profile, lights, what is lit now, the session holding it", body = serde_json::Value)))]
 async fn rig(AxumState(sessions): Shared) -> Json<serde_json::Value> {
     let profile = sessions.profile();
     let lit = sessions.rig().lit();
@@ -124,6 +172,7 @@ async fn rig(AxumState(sessions): Shared) -> Json<serde_json::Value> {
 }
 
 /// Abort whatever runs: its capture switches every light off and parks the arm.
+#[utoipa::path(post, path = "/api/v1/rig/emergency-stop", tag = "rig", responses((status = 202, description = "The running session (if any) is aborting: lights off, arm parked", body = serde_json::Value), (status = 401, description = "No or unknown token", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A viewer token", body = ProblemBody, content_type = "application/problem+json")))]
 async fn emergency_stop(AxumState(sessions): Shared) -> (StatusCode, Json<serde_json::Value>) {
     let stopped = sessions
         .holding_rig()
@@ -134,6 +183,7 @@ async fn emergency_stop(AxumState(sessions): Shared) -> (StatusCode, Json<serde_
     )
 }
 
+#[utoipa::path(get, path = "/metrics", tag = "rig", responses((status = 200, description = "Prometheus text exposition", body = String, content_type = "text/plain")))]
 async fn metrics(AxumState(sessions): Shared) -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
@@ -141,6 +191,7 @@ async fn metrics(AxumState(sessions): Shared) -> impl IntoResponse {
     )
 }
 
+#[utoipa::path(get, path = "/api/v1/sessions", tag = "sessions", responses((status = 200, description = "Every session, in creation order", body = [SessionView])))]
 async fn list(AxumState(sessions): Shared) -> impl IntoResponse {
     Json(sessions.list())
 }
@@ -175,6 +226,7 @@ fn check_plan(plan: &ScanPlan) -> Result<(), Problem> {
 }
 
 /// A session to start by hand (`"action": "start"`).
+#[utoipa::path(post, path = "/api/v1/sessions", tag = "sessions", request_body = ScanPlan, responses((status = 201, description = "Created, idle: start it with the state action", body = SessionView), (status = 400, description = "A malformed plan", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A viewer token", body = ProblemBody, content_type = "application/problem+json")))]
 async fn create(
     AxumState(sessions): Shared,
     Body(plan): Body<ScanPlan>,
@@ -184,6 +236,7 @@ async fn create(
 }
 
 /// A session for the queue: it runs unattended when the sessions before it are done.
+#[utoipa::path(post, path = "/api/v1/queue", tag = "sessions", request_body = ScanPlan, responses((status = 201, description = "Queued (running at once if the rig is free)", body = SessionView), (status = 400, description = "A malformed plan", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A viewer token", body = ProblemBody, content_type = "application/problem+json")))]
 async fn enqueue(
     AxumState(sessions): Shared,
     Body(plan): Body<ScanPlan>,
@@ -194,10 +247,12 @@ async fn enqueue(
     Ok((StatusCode::CREATED, Json(sessions.get(&view.id)?)))
 }
 
+#[utoipa::path(get, path = "/api/v1/queue", tag = "sessions", responses((status = 200, description = "Queued sessions, next first", body = [SessionView])))]
 async fn queue(AxumState(sessions): Shared) -> impl IntoResponse {
     Json(sessions.queue())
 }
 
+#[utoipa::path(get, path = "/api/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path, description = "The session id")), responses((status = 200, description = "The session", body = SessionView), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn session(
     AxumState(sessions): Shared,
     Path(id): Path<String>,
@@ -211,6 +266,7 @@ struct DeleteQuery {
     confirm: bool,
 }
 
+#[utoipa::path(delete, path = "/api/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path, description = "The session id"), ("confirm" = bool, Query, description = "Must be true: deleting removes the frames and results")), responses((status = 204, description = "Deleted"), (status = 400, description = "Not confirmed", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not finished", body = ProblemBody, content_type = "application/problem+json")))]
 async fn delete(
     AxumState(sessions): Shared,
     Path(id): Path<String>,
@@ -227,12 +283,15 @@ async fn delete(
     Ok(StatusCode::NO_CONTENT)
 }
 
-#[derive(Deserialize)]
+/// An operator's request.
+#[derive(Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct StateChange {
+    /// `start`, `pause`, `resume` or `abort`.
     action: String,
 }
 
+#[utoipa::path(post, path = "/api/v1/sessions/{id}/state", tag = "sessions", params(("id" = String, Path, description = "The session id")), request_body = StateChange, responses((status = 202, description = "Accepted: the session as it is now (a pause takes effect at the next light boundary)", body = SessionView), (status = 400, description = "Unknown action", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not allowed in this state, or the rig is busy", body = ProblemBody, content_type = "application/problem+json")))]
 async fn change_state(
     AxumState(sessions): Shared,
     Path(id): Path<String>,
@@ -257,6 +316,7 @@ async fn change_state(
     Ok((StatusCode::ACCEPTED, Json(sessions.get(&id)?)))
 }
 
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/events", tag = "sessions", params(("id" = String, Path, description = "The session id")), responses((status = 200, description = "Server-sent events: `state` (first, and at every transition), `frame`, `progress`, `warning`", body = String, content_type = "text/event-stream"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn events(
     AxumState(sessions): Shared,
     Path(id): Path<String>,
@@ -318,15 +378,18 @@ async fn session_file(
     }
 }
 
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/report", tag = "data", params(("id" = String, Path, description = "The session id")), responses((status = 200, description = "report.json", body = serde_json::Value), (status = 404, description = "Not there yet", body = ProblemBody, content_type = "application/problem+json")))]
 async fn report(AxumState(sessions): Shared, Path(id): Path<String>) -> Result<Response, Problem> {
     session_file(&sessions, &id, "results/report.json", "application/json").await
 }
 
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/stack", tag = "data", params(("id" = String, Path, description = "The session id")), responses((status = 200, description = "stack.json, the stack manifest", body = serde_json::Value), (status = 404, description = "Not there yet", body = ProblemBody, content_type = "application/problem+json")))]
 async fn stack(AxumState(sessions): Shared, Path(id): Path<String>) -> Result<Response, Problem> {
     session_file(&sessions, &id, "stack.json", "application/json").await
 }
 
 /// A result map or its preview: `normal.exr`, `albedo.png`, ...
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/maps/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "A result file: normal.exr, albedo.png, f0.exr, roughness.exr, height.exr, residual.exr, ...")), responses((status = 200, description = "The map (image/x-exr) or its preview (image/png)", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not a map name", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "Not there yet", body = ProblemBody, content_type = "application/problem+json")))]
 async fn map_file(
     AxumState(sessions): Shared,
     Path((id, file)): Path<(String, String)>,
@@ -349,6 +412,7 @@ async fn map_file(
 }
 
 /// Frame `index` of the stack (its HDR frame exposed for viewing) as PNG.
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/frames/{index}", tag = "data", params(("id" = String, Path, description = "The session id"), ("index" = usize, Path, description = "Frame number in stack.json, from 0")), responses((status = 200, description = "The HDR frame exposed for viewing", body = Binary, content_type = "image/png"), (status = 404, description = "No such frame", body = ProblemBody, content_type = "application/problem+json")))]
 async fn frame_preview(
     AxumState(sessions): Shared,
     Path((id, index)): Path<(String, usize)>,
@@ -378,7 +442,9 @@ async fn frame_preview(
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
 }
 
-#[derive(Deserialize)]
+/// A light to render under, in the world frame (metres).
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 struct LightQuery {
     x: f64,
@@ -392,6 +458,7 @@ struct LightQuery {
 }
 
 /// The finished session's maps rendered under the light in the query, as PNG.
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/relight", tag = "data", params(("id" = String, Path, description = "The session id"), LightQuery), responses((status = 200, description = "The fitted maps rendered under the light", body = Binary, content_type = "image/png"), (status = 400, description = "A bad light", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not completed", body = ProblemBody, content_type = "application/problem+json")))]
 async fn relight(
     AxumState(sessions): Shared,
     Path(id): Path<String>,

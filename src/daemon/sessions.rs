@@ -18,7 +18,7 @@ use crate::scan::{self, Links, ScanError, Steering};
 use crate::worker::{Method, Recipe};
 
 /// What the operator asks for: the artwork and how to reconstruct it.
-#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[derive(Clone, Debug, Default, Deserialize, Serialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ScanPlan {
     pub artwork: Artwork,
@@ -27,7 +27,7 @@ pub struct ScanPlan {
     pub method: PlanMethod,
 }
 
-#[derive(Clone, Debug, Default, Deserialize, Serialize)]
+#[derive(Clone, Debug, Default, Deserialize, Serialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Artwork {
     pub accession_number: String,
@@ -39,7 +39,7 @@ pub struct Artwork {
     pub notes: String,
 }
 
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum PlanMethod {
     #[default]
@@ -48,7 +48,7 @@ pub enum PlanMethod {
 }
 
 /// How far a session has come.
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Progress {
     /// Frames written (white-board passes included) and in all.
     pub frames_done: usize,
@@ -60,7 +60,7 @@ pub struct Progress {
 }
 
 /// A session as the API shows it, and as the daemon keeps it on disk.
-#[derive(Clone, Debug, Serialize, Deserialize)]
+#[derive(Clone, Debug, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct SessionView {
     pub id: String,
     /// Creation order: the queue runs the lowest first.
@@ -74,6 +74,7 @@ pub struct SessionView {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub message: Option<String>,
     /// The session folder.
+    #[schema(value_type = String)]
     pub dir: PathBuf,
     pub created: String,
     /// The inputs the state allows now.

@@ -6,7 +6,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Where a session is.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum State {
     /// Created, not started (waiting in the queue).
@@ -31,7 +31,7 @@ pub enum State {
 }
 
 /// What can happen to a session: an operator's request, or the capture's report.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum Input {
     /// The rig is free and the session's turn came.

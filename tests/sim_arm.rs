@@ -103,6 +103,11 @@ async fn the_camera_sees_the_lamp_where_the_arm_put_it() {
 
     positioner.move_to(pose(0.0, 60.0, 0.4)).await.unwrap();
     lamp.set(0, 350).await.unwrap();
+    assert_eq!(
+        rig.lit(),
+        Some((0, 350)),
+        "the rig view shows the lamp as light 0"
+    );
     let (l_east, r_east) = halves(&camera.capture(0.05).await.unwrap());
     positioner.move_to(pose(180.0, 60.0, 0.4)).await.unwrap();
     let (l_west, r_west) = halves(&camera.capture(0.05).await.unwrap());

@@ -511,6 +511,11 @@ impl Sessions {
             light_dose_s(&dir),
         );
         let outcome = match result {
+            // Aborted while the reconstruction ran: the capture had ended, the results
+            // are written, and the operator's abort stands.
+            Ok(_) if self.get(&id).is_ok_and(|v| v.state == State::Stopping) => {
+                self.apply(&id, Input::Stopped, None)
+            }
             Ok(_) => self.apply(&id, Input::Finished, None),
             Err(ScanError::Capture(crate::capture::CaptureError::Cancelled)) => {
                 self.apply(&id, Input::Stopped, None)

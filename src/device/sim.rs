@@ -258,7 +258,8 @@ impl SimRig {
         self.lock().view.ground_truth()
     }
 
-    /// The LED the simulated firmware has lit now, for tests and the rig view. Over a
+    /// The LED the simulated firmware has lit now (or, on an arm rig, the lamp as light
+    /// 0), for tests and the rig view. Over a
     /// wire link the firmware's timer has run meanwhile, link or no link (its watchdog
     /// acts while the port is gone).
     pub fn lit(&self) -> Option<(usize, u16)> {
@@ -266,11 +267,13 @@ impl SimRig {
         if world.real_clock.is_some() {
             world.follow_real_time();
         }
+        let lamp = world.arm.as_ref().and_then(|a| a.lamp_ma).map(|ma| (0, ma));
         world
             .panel
             .as_ref()
             .and_then(|p| p.panel().lit())
             .map(|(i, ma)| (i as usize, ma))
+            .or(lamp)
     }
 
     /// Let simulated time pass with no command (the firmware's watchdog runs).

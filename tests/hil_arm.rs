@@ -469,3 +469,86 @@ async fn a_soft_limit_alarm_keeps_the_position_and_is_unlocked() {
     arm.move_to(pose(120.0, 20.0)).await.unwrap();
     assert_eq!(recorder.pose(), pose(120.0, 20.0));
 }
+
+/// Resumes a suspended capture at once, and counts how often it was asked.
+#[derive(Default)]
+struct ResumeAtOnce(std::sync::atomic::AtomicUsize);
+
+#[async_trait::async_trait]
+impl reflectd::capture::Control for ResumeAtOnce {
+    async fn boundary(&self) {}
+    async fn suspended(&self, _reason: &str) -> bool {
+        self.0.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        true
+    }
+}
+
+/// A hard-limit alarm on the fifth move of an arm capture: with an operator, the capture
+/// suspends (position lost), and on resume homes the arm and takes that light again, so
+/// every frame is there, and the same as an undisturbed capture's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_alarm_mid_capture_suspends_it_and_resuming_homes_and_goes_on() {
+    use reflectd::capture::{self, Capture, CaptureEvent, Target};
+    let profile = common::small_arm_profile(32, "pty");
+    let dir = tempfile::tempdir().unwrap();
+    let capture_into = async |name: &str, faults: GrblFaults| {
+        let sim = SimRig::from_profile(&profile).unwrap();
+        let (mut arm, mut lamp) = Controller::open(
+            Arc::new(SimGrbl {
+                host: Arc::new(sim.clone()),
+                config: GrblSimConfig::from_profile(&profile).unwrap(),
+                faults,
+            }),
+            GrblConfig::from_profile(&profile).unwrap(),
+        );
+        let mut session = common::session(&profile, &dir.path().join(name));
+        let steps = capture::plan(&profile, None);
+        let operator = ResumeAtOnce::default();
+        let mut suspended = Vec::new();
+        let summary = capture::run(Capture {
+            profile: &profile,
+            target: Target::Object,
+            steps: &steps,
+            lights: &mut lamp,
+            positioner: Some(&mut arm),
+            camera: &mut sim.camera(),
+            session: &mut session,
+            frames_out: None,
+            on_event: &mut |e| {
+                if let CaptureEvent::Suspended { light, reason } = e {
+                    suspended.push((light, reason));
+                }
+            },
+            cancel: &CancellationToken::new(),
+            control: Some(&operator),
+        })
+        .await
+        .unwrap();
+        assert_eq!(sim.lamp().status().await.unwrap().lit, None);
+        (summary.frames, suspended, dir.path().join(name))
+    };
+    let (frames, suspended, clean) = capture_into("clean", GrblFaults::default()).await;
+    assert_eq!((frames, suspended.len()), (36, 0));
+    let (frames, suspended, alarmed) = capture_into(
+        "alarm",
+        GrblFaults {
+            alarm_at_move: Some(5),
+            ..GrblFaults::default()
+        },
+    )
+    .await;
+    assert_eq!(frames, 36);
+    assert_eq!(suspended.len(), 1, "{suspended:?}");
+    // The fifth move goes to the fifth light (light 4).
+    assert_eq!(suspended[0].0, Some(4));
+    assert!(suspended[0].1.contains("ALARM:1"), "{}", suspended[0].1);
+    // The noise is drawn per exposure and the alarm cost none: the frames match exactly.
+    for light in 0..36 {
+        let read = |d: &std::path::Path| {
+            reflectd::store::exr_io::read_rgb(&d.join(format!("frames/light_{light:02}.exr")))
+                .unwrap()
+                .data
+        };
+        assert!(read(&clean) == read(&alarmed), "light {light} differs");
+    }
+}

@@ -452,6 +452,14 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
             return Err(failure);
         }
         let _ = session.journal(serde_json::json!({ "event": "resumed", "light": light }));
+        // A fault may have cost the arm its position (a reset, a reconnect): home it,
+        // dark, before the light is taken again.
+        if let Some(arm) = positioner.as_deref_mut() {
+            arm.home().await.map_err(|error| CaptureError::Device {
+                step: "Home (after resuming)".into(),
+                error,
+            })?;
+        }
         (index, retakes) = (light_start, 0);
         bracket.clear();
     }

@@ -174,13 +174,12 @@ async fn rig(AxumState(sessions): Shared) -> Json<serde_json::Value> {
 /// Abort whatever runs: its capture switches every light off and parks the arm.
 #[utoipa::path(post, path = "/api/v1/rig/emergency-stop", tag = "rig", responses((status = 202, description = "The running session (if any) is aborting: lights off, arm parked", body = serde_json::Value), (status = 401, description = "No or unknown token", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A viewer token", body = ProblemBody, content_type = "application/problem+json")))]
 async fn emergency_stop(AxumState(sessions): Shared) -> (StatusCode, Json<serde_json::Value>) {
-    let stopped = sessions
-        .holding_rig()
-        .map(|id| (sessions.request(&id, Input::Abort).is_ok(), id));
-    (
-        StatusCode::ACCEPTED,
-        Json(json!({ "stopping": stopped.map(|(_, id)| id) })),
-    )
+    let stopping = sessions.holding_rig();
+    if let Some(id) = &stopping {
+        // Refused only where it is stopping already.
+        let _ = sessions.request(id, Input::Abort);
+    }
+    (StatusCode::ACCEPTED, Json(json!({ "stopping": stopping })))
 }
 
 #[utoipa::path(get, path = "/metrics", tag = "rig", responses((status = 200, description = "Prometheus text exposition", body = String, content_type = "text/plain")))]

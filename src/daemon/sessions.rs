@@ -362,16 +362,13 @@ impl Sessions {
         }
         s.state.send_replace(to);
         let view = s.view.clone();
-        drop(sessions);
-        self.persist(&view);
-        let mut sessions = self.lock();
-        let Some(s) = sessions.get_mut(id) else {
-            return Ok(to);
-        };
-        tracing::info!(session = id, ?from, ?input, ?to, "session state");
         let _ = s.events.send(Event::State {
-            session: Box::new(s.view.clone()),
+            session: Box::new(view.clone()),
         });
+        drop(sessions);
+        tracing::info!(session = id, ?from, ?input, ?to, "session state");
+        // Written outside the lock: other requests need not wait for the disk.
+        self.persist(&view);
         Ok(to)
     }
 

@@ -184,15 +184,9 @@ pub fn alarm_text(code: u8) -> &'static str {
 }
 
 /// How a rig's lamp pose maps onto the controller's axes: azimuth and zenith in degrees
-/// on two axes (a motorised arc on a turntable, or a light ring), the lamp on a relay.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct AxisMap {
-    /// Axis letters, e.g. 'X' and 'Y'.
-    pub azimuth: char,
-    pub zenith: char,
-    /// Rapid-move feed for the move, degrees per minute.
-    pub feed_deg_per_min: f64,
-}
+/// on two axes (a motorised arc on a turntable, or a light ring), as the profile's
+/// `[arm.axes]` gives them.
+pub type AxisMap = crate::profile::ArmAxes;
 
 impl AxisMap {
     /// The G-code line for an absolute move to `pose` (its distance is the rig's, fixed).

@@ -49,11 +49,7 @@ impl GrblConfig {
     pub fn from_profile(profile: &crate::profile::Profile) -> Option<GrblConfig> {
         let arm = profile.arm.as_ref()?;
         Some(GrblConfig {
-            axes: AxisMap {
-                azimuth: arm.axes.azimuth,
-                zenith: arm.axes.zenith,
-                feed_deg_per_min: arm.axes.feed_deg_per_min,
-            },
+            axes: arm.axes,
             limits: arm.limits(profile.surface),
             distance_m: arm.distance_m,
             park: arm.park_pose(),

@@ -220,8 +220,9 @@ pub struct ArmPark {
     pub zenith_deg: f64,
 }
 
-/// Which controller axes carry azimuth and zenith (degrees on both), and how fast to move.
-#[derive(Clone, Copy, Debug, Deserialize)]
+/// Which controller axes carry azimuth and zenith (degrees on both), and how fast to move
+/// (the GRBL driver's `grbl::AxisMap`).
+#[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ArmAxes {
     pub azimuth: char,

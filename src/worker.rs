@@ -21,12 +21,13 @@ use crate::reconstruct::loo::{self, LeaveOneOut};
 use crate::reconstruct::model::Model;
 use crate::reconstruct::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry, ps};
 use crate::reconstruct::{correct, height};
-use crate::store::manifest::LightSpec;
 use crate::store::manifest::{Stack, StackError};
-use crate::store::results::{REPORT_FILE, RESULTS_DIR, read_maps, write_maps, write_report};
+use crate::store::results::{RESULTS_DIR, write_maps, write_report};
 use crate::store::{StoreError, exr_io, png_io};
 
+mod relit;
 mod tiles;
+pub use relit::{Relightable, ViewerHeader, ViewerModel, relight_image, viewer_model, white_point};
 pub use tiles::TiledStack;
 
 /// Frames waiting for the worker before capture has to wait: a few frames of memory.
@@ -688,8 +689,11 @@ pub fn relight(
 
 /// A linear RGB radiance image as an 8-bit sRGB PNG, white at its 99.5th percentile.
 pub fn preview_png(image: &Image) -> Vec<u8> {
-    let mut values: Vec<f64> = image.data.iter().map(|v| *v as f64).collect();
-    let white = evaluate::quantile(&mut values, 0.995).max(1e-12) as f32;
+    preview_png_at(image, white_point(image))
+}
+
+/// A linear RGB radiance image as an 8-bit sRGB PNG, `white` mapped to white.
+pub fn preview_png_at(image: &Image, white: f32) -> Vec<u8> {
     let pixels: Vec<u8> = image
         .data
         .iter()
@@ -701,62 +705,6 @@ pub fn preview_png(image: &Image) -> Vec<u8> {
 
 fn write_atomic_png(path: &Path, image: &Image) -> Result<(), StoreError> {
     crate::store::write_atomic(path, &preview_png(image))
-}
-
-/// The stack's fitted maps rendered under `light` (a position, or with `directional` a
-/// direction toward it), with the model the reconstruction chose.
-pub fn relight_image(
-    dir: &Path,
-    light: glam::DVec3,
-    intensity: Option<f64>,
-    directional: bool,
-) -> Result<Image, PipelineError> {
-    let stack = Stack::open(dir)?;
-    let geometry = StackGeometry::from_manifest(&stack.manifest);
-    let results = dir.join(RESULTS_DIR);
-    let maps = read_maps(&results)?;
-    let report: serde_json::Value = std::fs::read_to_string(results.join(REPORT_FILE))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or_default();
-    let model = match report["model"].as_str() {
-        Some("microfacet") => Model::Microfacet,
-        _ => Model::Paper,
-    };
-    let spec = if directional {
-        if light.z <= 0.0 {
-            return Err(PipelineError::BadLight(
-                "a directional light must come from in front of the surface (z > 0)".into(),
-            ));
-        }
-        LightSpec::Directional {
-            direction: light,
-            intensity,
-        }
-    } else {
-        if geometry.surface.signed_distance(light) <= 0.0 {
-            return Err(PipelineError::BadLight(
-                "the light is behind the surface plane; give a position in front of it".into(),
-            ));
-        }
-        // Default to the stack's own lights' mean intensity, so the render is exposed like them.
-        let known: Vec<f64> = geometry
-            .lights
-            .iter()
-            .filter_map(|l| match l {
-                LightSpec::Point { intensity, .. } => *intensity,
-                _ => None,
-            })
-            .collect();
-        let mean = (!known.is_empty()).then(|| known.iter().sum::<f64>() / known.len() as f64);
-        LightSpec::Point {
-            position: light,
-            intensity: intensity.or(mean),
-        }
-    };
-    Ok(crate::reconstruct::relight::render(
-        &geometry, &maps, model, &spec,
-    ))
 }
 
 /// Ground truth listed in the manifest, if any, checked against the maps' size.

@@ -41,8 +41,12 @@ pub enum CaptureEvent {
         light: usize,
     },
     FrameWritten {
+        /// Frames this capture (one pass: the white board's, or the artwork's) has
+        /// written, less one, and the frames it takes.
         frame: usize,
         of: usize,
+        /// Where it is in `stack.json`; None for a white-board frame (a flat field).
+        stack_index: Option<usize>,
         saturated_fraction: f64,
     },
     /// The light was not as set when its bracket ended (the controller switched it off:
@@ -377,6 +381,7 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                         on_event(CaptureEvent::FrameWritten {
                             frame: summary.frames - 1,
                             of: total,
+                            stack_index: None,
                             saturated_fraction: merged.saturated_fraction,
                         });
                         continue 'steps;
@@ -403,8 +408,9 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                     let path = session.add_frame(&merged.radiance, entry)?;
                     summary.frames += 1;
                     on_event(CaptureEvent::FrameWritten {
-                        frame: frame_index,
+                        frame: summary.frames - 1,
                         of: total,
+                        stack_index: Some(frame_index),
                         saturated_fraction: merged.saturated_fraction,
                     });
                     if let Some(tx) = &frames_out {

@@ -42,6 +42,7 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
         .routes(routes!(frame_preview))
         .routes(routes!(map_file))
         .routes(routes!(relight))
+        .routes(routes!(viewer_model))
         .routes(routes!(metrics))
         .split_for_parts();
     let doc = Arc::new(doc);
@@ -418,15 +419,27 @@ async fn frame_preview(
 ) -> Result<Response, Problem> {
     let view = sessions.get(&id)?;
     let png = tokio::task::spawn_blocking(move || {
-        let stack = crate::store::manifest::Stack::open(&view.dir).map_err(|e| e.to_string())?;
-        let count = stack.manifest.frames.len();
-        if index >= count {
+        // The capture may be going on: the manifest so far, not a whole stack.
+        let manifest =
+            crate::store::manifest::Stack::read_manifest(&view.dir).map_err(|e| e.to_string())?;
+        let count = manifest.frames.len();
+        let Some(frame) = manifest.frames.get(index) else {
             return Err(format!(
                 "the session has {count} frames so far; frames are numbered from 0"
             ));
+        };
+        let relative = std::path::Path::new(&frame.image);
+        if !relative
+            .components()
+            .all(|c| matches!(c, std::path::Component::Normal(_)))
+        {
+            return Err(format!(
+                "frame {index}'s file {:?} is outside the session",
+                frame.image
+            ));
         }
         let image =
-            crate::store::exr_io::read_rgb(&stack.frame_path(index)).map_err(|e| e.to_string())?;
+            crate::store::exr_io::read_rgb(&view.dir.join(relative)).map_err(|e| e.to_string())?;
         Ok(crate::worker::preview_png(&image))
     })
     .await
@@ -454,6 +467,9 @@ struct LightQuery {
     directional: bool,
     /// Radiant intensity (W/sr); default: the stack's lights' mean.
     intensity: Option<f64>,
+    /// The radiance shown as white; default: the render's 99.5th percentile. Give the
+    /// viewer's `white` to expose renders under different lights alike.
+    white: Option<f32>,
 }
 
 /// The finished session's maps rendered under the light in the query, as PNG.
@@ -484,10 +500,21 @@ async fn relight(
             ),
         ));
     }
+    if q.white.is_some_and(|w| !(w.is_finite() && w > 0.0)) {
+        return Err(Problem::new(
+            StatusCode::BAD_REQUEST,
+            "bad light",
+            "white must be a radiance above zero",
+        ));
+    }
     let light = glam::DVec3::new(q.x, q.y, q.z);
     let png = tokio::task::spawn_blocking(move || {
-        crate::worker::relight_image(&view.dir, light, q.intensity, q.directional)
-            .map(|image| crate::worker::preview_png(&image))
+        crate::worker::relight_image(&view.dir, light, q.intensity, q.directional).map(|image| {
+            let white = q
+                .white
+                .unwrap_or_else(|| crate::worker::white_point(&image));
+            crate::worker::preview_png_at(&image, white)
+        })
     })
     .await
     .map_err(|e| {
@@ -499,4 +526,72 @@ async fn relight(
     })?
     .map_err(|e| Problem::new(StatusCode::BAD_REQUEST, "cannot relight", e.to_string()))?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
+}
+
+/// A completed session, or a 409 that says it has no maps yet.
+fn completed(sessions: &Sessions, id: &str, what: &str) -> Result<SessionView, Problem> {
+    let view = sessions.get(id)?;
+    if view.state != super::state::State::Completed {
+        return Err(Problem::new(
+            StatusCode::CONFLICT,
+            "no maps yet",
+            format!("session {id} is {:?}: {what} once it completes", view.state),
+        ));
+    }
+    Ok(view)
+}
+
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+struct ModelQuery {
+    /// The largest texture side, pixels (default 1024): the maps are sampled every
+    /// `step` pixels to fit it.
+    max_side: Option<u32>,
+}
+
+/// The fitted model for the page's relighting viewer: a little-endian u32 header
+/// length, the header (JSON: size, model, camera, lights, the white point), then three
+/// RGBA f32 textures: (surface point, valid), (normal, F0), (albedo, roughness).
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/model", tag = "data", params(("id" = String, Path, description = "The session id"), ModelQuery), responses((status = 200, description = "Header and textures of the fitted model", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "A bad size", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not completed", body = ProblemBody, content_type = "application/problem+json")))]
+async fn viewer_model(
+    AxumState(sessions): Shared,
+    Path(id): Path<String>,
+    query: Result<Query<ModelQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, Problem> {
+    let Query(q) = query.map_err(|e| {
+        Problem::new(
+            StatusCode::BAD_REQUEST,
+            "bad size",
+            format!("{}: give ?max_side=N pixels", e.body_text()),
+        )
+    })?;
+    let max_side = q.max_side.unwrap_or(1024);
+    if !(16..=8192).contains(&max_side) {
+        return Err(Problem::new(
+            StatusCode::BAD_REQUEST,
+            "bad size",
+            format!("max_side {max_side} is outside 16..=8192 pixels"),
+        ));
+    }
+    let view = completed(&sessions, &id, "its model can be viewed")?;
+    let bytes = tokio::task::spawn_blocking(move || {
+        crate::worker::viewer_model(&view.dir, max_side).map(|m| m.to_bytes())
+    })
+    .await
+    .map_err(|e| {
+        Problem::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "model failed",
+            e.to_string(),
+        )
+    })?
+    .map_err(|e| {
+        Problem::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "cannot read the model",
+            e.to_string(),
+        )
+    })?;
+    Ok(([(header::CONTENT_TYPE, "application/octet-stream")], bytes).into_response())
 }

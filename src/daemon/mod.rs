@@ -2,7 +2,7 @@
 //! profile), scan sessions moved only through the transition table of [`state`], each
 //! run as a task on the rig with the operator's pause, resume and abort reaching the
 //! capture between lights ([`sessions`]), and the JSON API with server-sent events
-//! ([`api`]). With no arguments it serves the embedded simulated 16-LED rig on
+//! ([`api`]), and the operator's web page ([`web`]). With no arguments it serves the embedded simulated 16-LED rig on
 //! 127.0.0.1:8080.
 
 pub mod access;
@@ -11,6 +11,7 @@ pub mod metrics;
 pub mod notify;
 pub mod sessions;
 pub mod state;
+pub mod web;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -143,6 +144,7 @@ impl Daemon {
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), ServeError> {
         let app = api::router(self.sessions.clone(), self.access.clone())
+            .merge(web::router())
             .into_make_service_with_connect_info::<SocketAddr>();
         tracing::info!(addr = %self.addr, "serving");
         // What was queued before a restart runs now.

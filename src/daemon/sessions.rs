@@ -90,8 +90,14 @@ pub enum Event {
         session: Box<SessionView>,
     },
     Frame {
+        /// Frames this pass (the white board's, or the artwork's) has written, less
+        /// one, and the frames it takes.
         frame: usize,
         of: usize,
+        /// Its index in `stack.json` (for `/frames/{index}`); absent for a white-board
+        /// frame.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        stack_index: Option<usize>,
         saturated_fraction: f64,
     },
     Warning {
@@ -428,6 +434,7 @@ impl Sessions {
             CaptureEvent::FrameWritten {
                 frame,
                 of,
+                stack_index,
                 saturated_fraction,
             } => {
                 s.view.progress.frames_done += 1;
@@ -441,6 +448,7 @@ impl Sessions {
                 let _ = s.events.send(Event::Frame {
                     frame,
                     of,
+                    stack_index,
                     saturated_fraction,
                 });
                 let _ = s.events.send(Event::Progress {

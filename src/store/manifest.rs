@@ -156,6 +156,17 @@ pub struct Stack {
 
 impl Stack {
     pub fn open(dir: &Path) -> Result<Stack, StackError> {
+        let manifest = Stack::read_manifest(dir)?;
+        validate(&manifest, dir, &dir.join(MANIFEST_FILE))?;
+        Ok(Stack {
+            dir: dir.to_owned(),
+            manifest,
+        })
+    }
+
+    /// The manifest as written so far, parsed but not checked as a whole stack (a
+    /// capture in progress may list fewer lights than a reconstruction needs).
+    pub fn read_manifest(dir: &Path) -> Result<StackManifest, StackError> {
         let path = dir.join(MANIFEST_FILE);
         if !path.is_file() {
             return Err(StackError::NoManifest {
@@ -167,15 +178,9 @@ impl Stack {
             error,
         })?;
         let mut de = serde_json::Deserializer::from_str(&text);
-        let manifest: StackManifest =
-            serde_path_to_error::deserialize(&mut de).map_err(|e| StackError::Parse {
-                path: path.clone(),
-                message: format!("key `{}`: {}", e.path(), e.inner()),
-            })?;
-        validate(&manifest, dir, &path)?;
-        Ok(Stack {
-            dir: dir.to_owned(),
-            manifest,
+        serde_path_to_error::deserialize(&mut de).map_err(|e| StackError::Parse {
+            path: path.clone(),
+            message: format!("key `{}`: {}", e.path(), e.inner()),
         })
     }
 

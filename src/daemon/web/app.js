@@ -1,0 +1,352 @@
+// The operator's page: the rig, a form that queues a scan, the sessions and the live
+// view of the one running, the results, and the relighting viewer. Everything comes
+// from the daemon's API (/api/v1); a token, where the daemon asks for one, is kept in
+// this browser's local storage and sent with every request.
+
+import { Viewer, parseModel } from './viewer.js';
+
+const $ = (id) => document.getElementById(id);
+const API = '/api/v1';
+const FINAL = ['completed', 'aborted', 'failed'];
+const OPERATOR_ACTIONS = ['start', 'pause', 'resume', 'abort'];
+
+// ---- the API -------------------------------------------------------------------
+
+class Problem extends Error {}
+
+async function api(path, options = {}) {
+  const headers = { ...(options.headers || {}) };
+  const token = localStorage.getItem('reflectd-token');
+  if (token) headers.Authorization = `Bearer ${token}`;
+  if (options.json !== undefined) {
+    headers['Content-Type'] = 'application/json';
+    options = { ...options, body: JSON.stringify(options.json) };
+  }
+  const r = await fetch(API + path, { ...options, headers });
+  if (!r.ok) {
+    let detail = `${r.status} ${r.statusText}`;
+    try {
+      const p = await r.json();
+      detail = `${p.title}: ${p.detail}`;
+    } catch (_) { /* not a problem document */ }
+    throw new Problem(detail);
+  }
+  return r;
+}
+
+const getJson = async (path) => (await api(path)).json();
+
+// An image from the API as an object URL (an <img> cannot send the token itself).
+async function imageUrl(path) {
+  const blob = await (await api(path)).blob();
+  return URL.createObjectURL(blob);
+}
+
+async function setImage(img, path) {
+  const url = await imageUrl(path);
+  if (img.dataset.url) URL.revokeObjectURL(img.dataset.url);
+  img.dataset.url = url;
+  img.src = url;
+  img.hidden = false;
+}
+
+// Server-sent events over fetch (so the token goes along): yields {event, data}.
+async function* events(path, signal) {
+  const r = await api(path, { signal, headers: { Accept: 'text/event-stream' } });
+  const reader = r.body.pipeThrough(new TextDecoderStream()).getReader();
+  let buffer = '';
+  for (;;) {
+    const { value, done } = await reader.read();
+    if (done) return;
+    buffer += value;
+    let end;
+    while ((end = buffer.indexOf('\n\n')) >= 0) {
+      const block = buffer.slice(0, end);
+      buffer = buffer.slice(end + 2);
+      let event = 'message';
+      const data = [];
+      for (const line of block.split('\n')) {
+        const colon = line.indexOf(':');
+        if (colon <= 0) continue; // a comment (keep-alive) or a bare field
+        const field = line.slice(0, colon);
+        const text = line.slice(colon + 1).replace(/^ /, '');
+        if (field === 'event') event = text;
+        if (field === 'data') data.push(text);
+      }
+      if (data.length) yield { event, data: JSON.parse(data.join('\n')) };
+    }
+  }
+}
+
+function element(tag, attributes = {}, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attributes)) {
+    if (k === 'dataset') Object.assign(e.dataset, v);
+    else if (k.startsWith('on')) e.addEventListener(k.slice(2), v);
+    else e.setAttribute(k, v);
+  }
+  e.append(...children);
+  return e;
+}
+
+const seconds = (s) => (s >= 90 ? `${Math.round(s / 60)} min` : `${Math.round(s)} s`);
+
+// ---- the rig -------------------------------------------------------------------
+
+let rig = null;
+
+async function refreshRig() {
+  try {
+    rig = await getJson('/rig');
+    $('connection').textContent = 'online';
+    $('connection').className = 'badge online';
+  } catch (e) {
+    $('connection').textContent = e instanceof Problem ? e.message : 'offline';
+    $('connection').className = 'badge';
+    return;
+  }
+  $('rig-name').textContent = `${rig.profile}${rig.simulated ? ' (simulated)' : ''}`;
+  const facts = $('rig-facts');
+  facts.replaceChildren(
+    element('dt', {}, 'Profile'), element('dd', {}, rig.description || rig.profile),
+    element('dt', {}, 'Lights'), element('dd', {}, rig.arm ? `${rig.lights} lamp positions (arm)` : `${rig.lights} LEDs`),
+    element('dt', {}, 'Lit now'), element('dd', { id: 'rig-lit' }, rig.lit ? `light ${rig.lit.light} at ${rig.lit.current_ma} mA` : 'none'),
+    element('dt', {}, 'Session'), element('dd', {}, rig.session || 'none'),
+  );
+  const lights = $('lights');
+  const count = rig.arm ? 1 : rig.lights;
+  if (lights.children.length !== count) {
+    lights.replaceChildren(...Array.from({ length: count }, (_, i) => element('div', { class: 'light', dataset: { light: i } }, String(i))));
+  }
+  for (const cell of lights.children) {
+    cell.classList.toggle('lit', rig.lit !== null && Number(cell.dataset.light) === rig.lit.light);
+  }
+}
+
+$('estop').addEventListener('click', async () => {
+  try {
+    const r = await (await api('/rig/emergency-stop', { method: 'POST' })).json();
+    log(r.stopping ? `emergency stop: session ${r.stopping} aborting, lights off` : 'emergency stop: nothing was running', 'warning');
+  } catch (e) {
+    log(`emergency stop refused: ${e.message}`, 'warning');
+  }
+  refreshRig();
+  refreshSessions();
+});
+
+// ---- the queue form ------------------------------------------------------------
+
+$('queue-form').addEventListener('submit', async (e) => {
+  e.preventDefault();
+  const f = new FormData(e.target);
+  const plan = {
+    artwork: {
+      accession_number: f.get('accession_number').trim(),
+      title: f.get('title').trim(),
+      owner: f.get('owner').trim(),
+      notes: f.get('notes').trim(),
+    },
+    method: f.get('method'),
+  };
+  $('form-problem').textContent = '';
+  try {
+    const session = await (await api('/queue', { method: 'POST', json: plan })).json();
+    e.target.reset();
+    watch(session.id);
+    refreshSessions();
+  } catch (err) {
+    $('form-problem').textContent = err.message;
+  }
+});
+
+// ---- sessions and the gallery --------------------------------------------------
+
+let sessions = [];
+
+async function act(id, action) {
+  try {
+    await api(`/sessions/${id}/state`, { method: 'POST', json: { action } });
+    if (action === 'start') watch(id);
+  } catch (e) {
+    log(`${action} refused: ${e.message}`, 'warning');
+  }
+  refreshSessions();
+}
+
+function actions(session) {
+  return OPERATOR_ACTIONS
+    .filter((a) => session.allowed.includes(a) && !(a === 'start' && session.queued))
+    .map((a) => element('button', { type: 'button', dataset: { action: a }, onclick: () => act(session.id, a) }, a));
+}
+
+async function refreshSessions() {
+  try {
+    sessions = await getJson('/sessions');
+  } catch (_) {
+    return;
+  }
+  $('sessions').tBodies[0].replaceChildren(...sessions.slice().reverse().map((s) => element('tr', { dataset: { id: s.id, state: s.state } },
+    element('td', {}, String(s.number)),
+    element('td', {}, s.plan.artwork.accession_number),
+    element('td', {}, s.plan.artwork.title),
+    element('td', {}, element('span', { class: 'state', dataset: { state: s.state } }, s.queued && s.state === 'idle' ? 'queued' : s.state)),
+    element('td', {}, `${s.progress.frames_done} / ${s.progress.frames_total}`),
+    element('td', { class: 'actions' }, element('button', { type: 'button', onclick: () => watch(s.id) }, 'watch'), ...actions(s)),
+  )));
+  refreshGallery();
+  // Follow the rig: a session that starts on its own (the queue) is shown live.
+  const running = sessions.find((s) => !FINAL.includes(s.state) && s.state !== 'idle');
+  const watched = sessions.find((s) => s.id === live.id);
+  if (running && running.id !== live.id && (!watched || FINAL.includes(watched.state))) watch(running.id);
+}
+
+const galleryShown = new Set();
+
+function refreshGallery() {
+  const done = sessions.filter((s) => s.state === 'completed');
+  const gallery = $('gallery');
+  if (done.length && galleryShown.size === 0) gallery.replaceChildren();
+  for (const s of done) {
+    if (galleryShown.has(s.id)) continue;
+    galleryShown.add(s.id);
+    const img = element('img', { alt: `albedo of ${s.plan.artwork.accession_number}` });
+    setImage(img, `/sessions/${s.id}/maps/albedo.png`).catch(() => {});
+    gallery.prepend(element('div', { class: 'card', dataset: { id: s.id } },
+      img,
+      element('p', {}, element('strong', {}, s.plan.artwork.accession_number), ` ${s.plan.artwork.title}`),
+      element('button', { type: 'button', class: 'open-viewer', onclick: () => openViewer(s) }, 'Relight'),
+    ));
+  }
+}
+
+// ---- the live session ----------------------------------------------------------
+
+const live = { id: null, abort: null };
+
+function log(text, kind = '') {
+  const list = $('live-log');
+  list.prepend(element('li', { class: kind }, `${new Date().toLocaleTimeString()} ${text}`));
+  while (list.children.length > 200) list.lastChild.remove();
+}
+
+function showState(session) {
+  $('live').dataset.state = session.state;
+  $('live-state').textContent = session.state;
+  $('live-state').dataset.state = session.state;
+  $('live-message').textContent = session.message || '';
+  $('live-actions').replaceChildren(...actions(session));
+  showProgress(session.progress, session.state);
+}
+
+function showProgress(p, state = $('live').dataset.state) {
+  $('live-progress').max = Math.max(1, p.frames_total);
+  $('live-progress').value = p.frames_done;
+  let text = `${p.frames_done} of ${p.frames_total} frames`;
+  if (FINAL.includes(state)) {
+    // Nothing runs: the counts are the whole story.
+  } else if (p.reconstructing) text += ' · reconstructing';
+  else if (p.eta_s != null && p.frames_done < p.frames_total) text += ` · about ${seconds(p.eta_s)} left`;
+  $('live-counts').textContent = text;
+}
+
+async function watch(id) {
+  if (live.id === id) return;
+  if (live.abort) live.abort.abort();
+  live.id = id;
+  live.abort = new AbortController();
+  $('live-id').textContent = id;
+  $('live-log').replaceChildren();
+  $('live-frame').hidden = true;
+  $('live-frame-caption').textContent = 'No frame yet';
+  const signal = live.abort.signal;
+  try {
+    for await (const { event, data } of events(`/sessions/${id}/events`, signal)) {
+      if (event === 'state') {
+        showState(data.session);
+        log(`state: ${data.session.state}${data.session.message ? ` (${data.session.message})` : ''}`);
+        if (FINAL.includes(data.session.state)) refreshSessions();
+      } else if (event === 'progress') {
+        showProgress(data.progress);
+      } else if (event === 'frame') {
+        const pass = data.stack_index == null ? 'white board: frame' : 'frame';
+        log(`${pass} ${data.frame + 1} of ${data.of}${data.saturated_fraction > 0 ? `, ${(100 * data.saturated_fraction).toFixed(2)} % saturated` : ''}`);
+        if (data.stack_index != null) {
+          const index = data.stack_index;
+          setImage($('live-frame'), `/sessions/${id}/frames/${index}`)
+            .then(() => { $('live-frame-caption').textContent = `Frame ${index} of the stack`; })
+            .catch(() => {});
+        }
+      } else if (event === 'warning') {
+        log(data.message, 'warning');
+      }
+    }
+  } catch (e) {
+    if (!signal.aborted) log(`event stream: ${e.message}`, 'warning');
+  }
+}
+
+// ---- the relighting viewer -----------------------------------------------------
+
+let viewer = null;
+let viewing = null;
+
+async function openViewer(session) {
+  $('viewer-panel').hidden = false;
+  $('viewer-problem').textContent = '';
+  $('viewer-title').textContent = `${session.plan.artwork.accession_number} ${session.plan.artwork.title}`;
+  try {
+    viewer = viewer || new Viewer($('viewer-canvas'), $('viewer-light'));
+    const model = parseModel(await (await api(`/sessions/${session.id}/model`)).arrayBuffer());
+    viewing = { session, header: model.header };
+    viewer.show(model);
+    for (const b of $('viewer-maps').children) {
+      b.disabled = (b.dataset.map === 'f0' || b.dataset.map === 'roughness') && !model.header.specular;
+    }
+    showMap('relit');
+    $('viewer-panel').dataset.ready = 'true';
+    $('viewer-panel').scrollIntoView();
+  } catch (e) {
+    $('viewer-problem').textContent = e.message;
+  }
+}
+
+function showMap(name) {
+  for (const b of $('viewer-maps').children) b.classList.toggle('on', b.dataset.map === name);
+  const relit = name === 'relit';
+  $('viewer-canvas').hidden = !relit;
+  $('viewer-light').hidden = !relit;
+  $('viewer-map').hidden = relit;
+  if (!relit) {
+    setImage($('viewer-map'), `/sessions/${viewing.session.id}/maps/${name}.png`)
+      .catch((e) => { $('viewer-problem').textContent = e.message; });
+  }
+}
+
+$('viewer-maps').addEventListener('click', (e) => {
+  if (e.target.dataset.map && viewing) showMap(e.target.dataset.map);
+});
+$('viewer-exposure').addEventListener('input', (e) => viewer && viewer.setExposure(Number(e.target.value)));
+$('viewer-close').addEventListener('click', () => { $('viewer-panel').hidden = true; });
+$('viewer-canvas').addEventListener('light', (e) => {
+  const { azimuthDeg, zenithDeg, light } = e.detail;
+  $('viewer-readout').textContent = `Light: azimuth ${azimuthDeg.toFixed(0)}°, zenith ${zenithDeg.toFixed(0)}°, at (${light.map((v) => v.toFixed(3)).join(', ')}) m. Drag on the image to move it.`;
+});
+
+// For tests and the console: the viewer, the session it shows, and the API.
+window.reflectd = { get viewer() { return viewer; }, get viewing() { return viewing; }, api };
+
+// ---- start ---------------------------------------------------------------------
+
+const token = $('token');
+token.value = localStorage.getItem('reflectd-token') || '';
+token.addEventListener('change', () => {
+  if (token.value) localStorage.setItem('reflectd-token', token.value.trim());
+  else localStorage.removeItem('reflectd-token');
+  refreshRig();
+  refreshSessions();
+});
+
+refreshRig();
+refreshSessions();
+setInterval(refreshRig, 1000);
+setInterval(refreshSessions, 2000);

@@ -1,0 +1,147 @@
+// The daemon's web page in real headless Chromium (Debian's chromium, driven by
+// playwright-core): queue a scan from the form, watch it finish in the live view, open
+// the relighting viewer, check that its WebGL render is the daemon's own render of the
+// fitted model under the same light, drag the light and check that the canvas changes
+// (and still matches), switch to a map, then queue another scan and stop it with the
+// emergency stop. Run by tests/web_page.rs: `node page.test.mjs http://127.0.0.1:PORT`.
+// Prints one JSON line of what it measured; exits non-zero on the first failure.
+
+import { chromium } from 'playwright-core';
+
+const base = process.argv[2];
+const executablePath = process.env.CHROMIUM || '/usr/bin/chromium';
+const TIMEOUT_MS = 120_000;
+
+function check(condition, message) {
+  if (!condition) throw new Error(message);
+}
+
+// Mean absolute difference (levels of 255) over RGB, and the share of pixels where any
+// channel differs by more than `tolerance` levels.
+function compare(a, b, tolerance = 3) {
+  let sum = 0;
+  let off = 0;
+  const pixels = a.length / 4;
+  for (let p = 0; p < pixels; p++) {
+    let worst = 0;
+    for (let c = 0; c < 3; c++) {
+      const d = Math.abs(a[p * 4 + c] - b[p * 4 + c]);
+      sum += d;
+      worst = Math.max(worst, d);
+    }
+    if (worst > tolerance) off++;
+  }
+  return { mean: sum / (pixels * 3), off: off / pixels };
+}
+
+// The viewer's canvas now, and the daemon's /relight render under the same light and
+// white point, both as RGBA bytes, rows from the top.
+async function canvasAndServer(page) {
+  return page.evaluate(async () => {
+    const { viewer, viewing, api } = window.reflectd;
+    const state = viewer.state();
+    const canvas = Array.from(viewer.pixels());
+    const [x, y, z] = state.light;
+    const r = await api(`/sessions/${viewing.session.id}/relight?x=${x}&y=${y}&z=${z}&white=${state.white}`);
+    const bitmap = await createImageBitmap(await r.blob(), { colorSpaceConversion: 'none', premultiplyAlpha: 'none' });
+    const c = new OffscreenCanvas(bitmap.width, bitmap.height);
+    const g = c.getContext('2d');
+    g.drawImage(bitmap, 0, 0);
+    const server = Array.from(g.getImageData(0, 0, bitmap.width, bitmap.height).data);
+    return { state, canvas, server, serverSize: [bitmap.width, bitmap.height] };
+  });
+}
+
+const browser = await chromium.launch({
+  executablePath,
+  args: ['--headless', '--no-sandbox', '--disable-gpu', '--no-first-run', '--disable-background-networking',
+    '--disable-component-update', '--disable-sync', '--disable-quic'],
+});
+const measured = {};
+let failed = false;
+try {
+  const page = await browser.newPage({ viewport: { width: 1280, height: 1600 } });
+  page.setDefaultTimeout(TIMEOUT_MS);
+  const errors = [];
+  page.on('pageerror', (e) => errors.push(`page error: ${e.message}`));
+  page.on('console', (m) => m.type() === 'error' && errors.push(`console: ${m.text()} (${m.location().url})`));
+
+  await page.goto(base);
+  await page.waitForFunction(() => document.getElementById('connection').textContent === 'online');
+  const lights = await page.locator('#lights .light').count();
+  const rig = await page.evaluate(async () => (await window.reflectd.api('/rig')).json());
+  check(lights === rig.lights, `the rig panel shows ${lights} lights; the rig has ${rig.lights}`);
+
+  // Queue a scan from the form and watch it finish.
+  await page.fill('input[name=accession_number]', 'WEB-1');
+  await page.fill('input[name=title]', 'Queued from the page');
+  await page.click('#queue-submit');
+  await page.waitForSelector('#sessions tbody tr[data-state]');
+  await page.waitForSelector('#live[data-state=completed]');
+  const frames = await page.locator('#live-log li', { hasText: /^.*frame \d+ of \d+/ }).count();
+  const total = await page.evaluate(async () => (await (await window.reflectd.api('/sessions')).json())[0].progress.frames_total);
+  check(frames === total, `the live log shows ${frames} frames; the session has ${total}`);
+  check(await page.locator('#live-frame').isVisible(), 'the live view shows no frame');
+  check((await page.textContent('#live-counts')).startsWith(`${total} of ${total} frames`), 'the live progress is not complete');
+  measured.frames = frames;
+
+  // The gallery's card opens the viewer.
+  await page.click('#gallery .card[data-id] .open-viewer');
+  await page.waitForSelector('#viewer-panel[data-ready=true]');
+  check(errors.length === 0, errors.join('\n'));
+
+  const before = await canvasAndServer(page);
+  check(before.serverSize[0] === before.state.width && before.serverSize[1] === before.state.height,
+    `the canvas is ${before.state.width} x ${before.state.height}, the daemon's render ${before.serverSize}`);
+  const lit = before.canvas.filter((v, i) => i % 4 !== 3 && v > 0).length;
+  check(lit > before.canvas.length / 2, `the canvas is mostly black (${lit} lit channels)`);
+  const same = compare(before.canvas, before.server);
+  measured.default_light = { ...same, light: before.state.light };
+  check(same.mean < 1.0 && same.off < 0.01, `the WebGL render differs from the daemon's under the default light: ${JSON.stringify(same)}`);
+
+  // Drag the light to the upper right of the painting: 0.6 and 0.4 of the way from the
+  // centre to the edges is azimuth 33.7 deg, zenith 0.72 of the rim's 80 deg.
+  const box = await page.locator('#viewer-canvas').boundingBox();
+  const cx = box.x + box.width / 2;
+  const cy = box.y + box.height / 2;
+  await page.mouse.move(cx, cy);
+  await page.mouse.down();
+  for (let k = 1; k <= 10; k++) await page.mouse.move(cx + (0.3 * box.width * k) / 10, cy - (0.2 * box.height * k) / 10);
+  await page.mouse.up();
+  const after = await canvasAndServer(page);
+  check(Math.abs(after.state.azimuthDeg - 33.7) < 1 && Math.abs(after.state.zenithDeg - 57.7) < 1,
+    `the drag put the light at azimuth ${after.state.azimuthDeg}, zenith ${after.state.zenithDeg}`);
+  const moved = compare(before.canvas, after.canvas, 8);
+  measured.drag = { azimuth_deg: after.state.azimuthDeg, zenith_deg: after.state.zenithDeg, changed: moved };
+  check(moved.mean > 3 && moved.off > 0.2, `dragging the light barely changed the canvas: ${JSON.stringify(moved)}`);
+  const stillSame = compare(after.canvas, after.server);
+  measured.dragged_light = stillSame;
+  check(stillSame.mean < 1.0 && stillSame.off < 0.01, `after the drag the WebGL render differs from the daemon's: ${JSON.stringify(stillSame)}`);
+  // SCREENSHOT=file.png keeps a picture of the page for a person to look at.
+  if (process.env.SCREENSHOT) await page.screenshot({ path: process.env.SCREENSHOT, fullPage: true });
+  const readout = await page.textContent('#viewer-readout');
+  check(readout.includes(`azimuth ${after.state.azimuthDeg.toFixed(0)}°`), `the readout says ${readout}`);
+
+  // Switch to the normal map.
+  await page.click('#viewer-maps button[data-map=normal]');
+  await page.waitForFunction(() => { const m = document.getElementById('viewer-map'); return !m.hidden && m.complete && m.naturalWidth > 0; });
+  check(!(await page.locator('#viewer-canvas').isVisible()), 'the canvas is still shown over the normal map');
+
+  // Another scan, stopped from the rig panel.
+  await page.fill('input[name=accession_number]', 'WEB-2');
+  await page.click('#queue-submit');
+  await page.waitForSelector('#live[data-state=running]');
+  await page.click('#estop');
+  await page.waitForSelector('#live[data-state=aborted]');
+  const rigAfter = await page.evaluate(async () => (await window.reflectd.api('/rig')).json());
+  check(rigAfter.lit === null && rigAfter.session === null, `after the emergency stop the rig is ${JSON.stringify(rigAfter)}`);
+  await page.waitForFunction(() => document.getElementById('rig-lit').textContent === 'none');
+  check(errors.length === 0, errors.join('\n'));
+} catch (e) {
+  failed = true;
+  console.error(e.stack || String(e));
+} finally {
+  await browser.close();
+}
+console.log(JSON.stringify(measured));
+process.exit(failed ? 1 : 0);

@@ -494,6 +494,7 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
     );
     let mut on_event = |event: CaptureEvent| match event {
         CaptureEvent::LightStarted { light, .. } => bar.set_message(format!("light {light}")),
+        CaptureEvent::Light { .. } => {}
         CaptureEvent::FrameWritten {
             frame,
             saturated_fraction,

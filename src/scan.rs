@@ -34,6 +34,9 @@ pub enum ScanError {
         "the per-pixel fit takes at most {max} lights and this rig has {count}: use `--method ps`, or fewer zenith circles or azimuth steps"
     )]
     TooManyLights { count: usize, max: usize },
+    /// The daemon's scan plan does not fit the rig (found before anything is made).
+    #[error("the scan plan: {0}")]
+    Plan(String),
     #[error("the simulated device's pseudo-terminal: {0}")]
     Link(std::io::Error),
     #[error("opening the rig: {0}")]
@@ -217,8 +220,9 @@ pub async fn scan_simulated_over(
         on_event,
         cancel,
         control: None,
+        on_stage: None,
     };
-    scan_simulated_on(&rig, profile, dir, recipe, links, steering).await
+    scan_simulated_on(&rig, profile, dir, recipe, links, None, steering).await
 }
 
 /// Build the simulated rig a profile describes (about a second for the default scene).
@@ -236,15 +240,19 @@ pub struct Steering<'a> {
     pub on_event: &'a mut (dyn FnMut(CaptureEvent) + Send),
     pub cancel: &'a CancellationToken,
     pub control: Option<&'a dyn crate::capture::Control>,
+    /// Told where the reconstruction has got to (None: nobody).
+    pub on_stage: Option<worker::OnStage>,
 }
 
-/// A scan on an already built simulated rig (the daemon keeps one for its life).
+/// A scan on an already built simulated rig (the daemon keeps one for its life), of
+/// the light positions in `taking`, in order (None: all of them).
 pub async fn scan_simulated_on(
     rig: &SimRig,
     profile: &Profile,
     dir: &Path,
     recipe: &Recipe,
     links: Links,
+    taking: Option<&[usize]>,
     steering: Steering<'_>,
 ) -> Result<ScanOutcome, ScanError> {
     check_recipe(profile, recipe)?;
@@ -271,7 +279,10 @@ pub async fn scan_simulated_on(
         camera: Box::new(rig.camera()),
     };
     let mut board = rig.clone();
-    run_session(profile, session, recipe, devices, &mut board, steering).await
+    run_session(
+        profile, taking, session, recipe, devices, &mut board, steering,
+    )
+    .await
 }
 
 /// Who lays the white board over the artwork for the flat fields, and takes it away:
@@ -311,8 +322,9 @@ pub async fn scan_rig(
         on_event,
         cancel,
         control: None,
+        on_stage: None,
     };
-    run_session(profile, session, recipe, rig.devices, board, steering).await
+    run_session(profile, None, session, recipe, rig.devices, board, steering).await
 }
 
 /// Whether the recipe can reconstruct what the rig captures: found before a session
@@ -344,9 +356,11 @@ fn new_session(
 }
 
 /// Flat fields where the profile asks for them (board in, every light, board out), then
-/// every light on the artwork while the worker accumulates, then the fit.
+/// every light on the artwork while the worker accumulates, then the fit. `lights`: the
+/// light positions to take, in order (None: all).
 async fn run_session(
     profile: &Profile,
+    lights: Option<&[usize]>,
     mut session: SessionWriter,
     recipe: &Recipe,
     mut devices: RigDevices,
@@ -357,9 +371,10 @@ async fn run_session(
         on_event,
         cancel,
         control,
+        on_stage,
     } = steering;
     let dir = session.dir().to_owned();
-    let steps = capture::plan(profile, None);
+    let steps = capture::plan(profile, lights);
 
     let white_board = profile.calibration.white_board;
     let geometry = StackGeometry {
@@ -392,7 +407,8 @@ async fn run_session(
         calibrated?;
         board.place(None).await?;
     }
-    let (frames, worker) = worker::spawn(dir.clone(), geometry, recipe.clone());
+    let on_stage = on_stage.unwrap_or_else(|| std::sync::Arc::new(|_| {}));
+    let (frames, worker) = worker::spawn(dir.clone(), geometry, recipe.clone(), on_stage);
     let captured = capture::run(Capture {
         profile,
         target: Target::Object,

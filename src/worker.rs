@@ -33,6 +33,30 @@ pub use tiles::TiledStack;
 /// Frames waiting for the worker before capture has to wait: a few frames of memory.
 pub const FRAME_QUEUE: usize = 4;
 
+/// Where a reconstruction has got to, for whoever is watching (the daemon's events).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[serde(tag = "stage", rename_all = "kebab-case")]
+pub enum Stage {
+    /// Choosing the reflectance model on a sample of pixels.
+    ModelSelection,
+    /// The per-pixel fit (or photometric stereo): pixels done, of all the frame's.
+    Fit { done: usize, total: usize },
+    /// Finding the varnished region.
+    GlossyDetection,
+    /// The uniform-specular correction (§5.3).
+    Correction,
+    /// Integrating the height map.
+    Height,
+    /// Writing the maps, previews and report.
+    Writing,
+}
+
+/// Told of each [`Stage`] as the reconstruction reaches it (from its threads).
+pub type OnStage = std::sync::Arc<dyn Fn(Stage) + Send + Sync>;
+
+/// Nobody watching.
+fn unwatched(_: Stage) {}
+
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
     #[error(transparent)]
@@ -304,13 +328,13 @@ pub fn reconstruct_dir(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineEr
     let stack = Stack::open(dir)?;
     let geometry = StackGeometry::from_manifest(&stack.manifest);
     match band_rows(&geometry, recipe) {
-        Some(rows) => finish_in_bands(&pool, stack, rows, recipe),
+        Some(rows) => finish_in_bands(&pool, stack, rows, recipe, &unwatched),
         None => {
             let (stack, acc, timings) = pool.install(|| load_stack(dir))?;
-            let done = pool.install(|| reconstruct(&stack, &acc, recipe, timings))?;
+            let done = pool.install(|| reconstruct(&stack, &acc, recipe, timings, &unwatched))?;
             // The responses are the bulk of the memory: gone before the maps are written.
             drop(acc);
-            pool.install(|| write_results(&stack, done))
+            pool.install(|| write_results(&stack, done, &unwatched))
         }
     }
 }
@@ -328,9 +352,10 @@ fn finish_in_bands(
     stack: Stack,
     rows: u32,
     recipe: &Recipe,
+    on_stage: &(dyn Fn(Stage) + Sync),
 ) -> Result<Report, PipelineError> {
     let tiled = TiledStack::new(stack.clone(), rows);
-    pool.install(|| finish(&stack, &tiled, recipe, Timings::default()))
+    pool.install(|| finish(&stack, &tiled, recipe, Timings::default(), on_stage))
 }
 
 /// A band height that lets a stack's reconstruction fit in the memory available now, or
@@ -395,6 +420,7 @@ pub fn spawn(
     dir: PathBuf,
     geometry: StackGeometry,
     recipe: Recipe,
+    on_stage: OnStage,
 ) -> (
     mpsc::Sender<FrameReady>,
     std::thread::JoinHandle<Result<Report, PipelineError>>,
@@ -408,7 +434,7 @@ pub fn spawn(
                 // Too large for memory: every frame is durable on disk before it is sent,
                 // so let capture finish and read them back a band at a time.
                 while rx.blocking_recv().is_some() {}
-                return finish_in_bands(&pool, Stack::open(&dir)?, rows, &recipe);
+                return finish_in_bands(&pool, Stack::open(&dir)?, rows, &recipe, &*on_stage);
             }
             let mut acc = Accumulator::new(geometry)?;
             let mut timings = Timings::default();
@@ -426,9 +452,9 @@ pub fn spawn(
             }
             // The manifest on disk is now complete (it is written before frames are sent).
             let stack = Stack::open(&dir)?;
-            let done = pool.install(|| reconstruct(&stack, &acc, &recipe, timings))?;
+            let done = pool.install(|| reconstruct(&stack, &acc, &recipe, timings, &*on_stage))?;
             drop(acc);
-            pool.install(|| write_results(&stack, done))
+            pool.install(|| write_results(&stack, done, &*on_stage))
         })
         .expect("spawning a thread");
     (tx, handle)
@@ -500,11 +526,13 @@ fn finish<B: Bands + ?Sized>(
     bands: &B,
     recipe: &Recipe,
     timings: Timings,
+    on_stage: &(dyn Fn(Stage) + Sync),
 ) -> Result<Report, PipelineError>
 where
     PipelineError: From<B::Error>,
 {
-    write_results(stack, reconstruct(stack, bands, recipe, timings)?)
+    let done = reconstruct(stack, bands, recipe, timings, on_stage)?;
+    write_results(stack, done, on_stage)
 }
 
 /// What a reconstruction made, before it is written: the maps, the region the correction
@@ -522,6 +550,7 @@ fn reconstruct<B: Bands + ?Sized>(
     bands: &B,
     recipe: &Recipe,
     mut timings: Timings,
+    on_stage: &(dyn Fn(Stage) + Sync),
 ) -> Result<Reconstruction, PipelineError>
 where
     PipelineError: From<B::Error>,
@@ -532,23 +561,36 @@ where
     let mut model_selection = None;
     let mut detection = None;
     let mut glossy = None;
+    let total = bands.geometry().camera.pixel_count();
     let (maps, method_detail, fit) = match recipe.method {
-        Method::Ps => (ps::photometric_stereo(bands)?, PS_DETAIL, None),
+        Method::Ps => {
+            on_stage(Stage::Fit { done: 0, total });
+            let maps = ps::photometric_stereo(bands)?;
+            on_stage(Stage::Fit { done: total, total });
+            (maps, PS_DETAIL, None)
+        }
         Method::Fit => {
             // A mask is checked before the fit: a bad one should not cost a fit's time.
             let mask = glossy_region(stack, bands.geometry(), &recipe.glossy)?;
+            if recipe.model == ModelChoice::Auto {
+                on_stage(Stage::ModelSelection);
+            }
             let (options, selection) = fit_options(bands, recipe)?;
             timings.model_selection_s = t.elapsed().as_secs_f64();
             model_selection = selection;
             model = Some(options.model);
             let t = Instant::now();
-            let mut stack_fit = fit::fit_stack(bands, &options)?;
+            on_stage(Stage::Fit { done: 0, total });
+            let mut stack_fit = fit::fit_stack_reporting(bands, &options, &|done, total| {
+                on_stage(Stage::Fit { done, total })
+            })?;
             timings.fit_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
             let summary = FitSummary::of(&stack_fit);
             let region = if recipe.glossy == GlossyRegion::None {
                 None
             } else {
+                on_stage(Stage::GlossyDetection);
                 let highlights = correct::highlights(bands, &stack_fit)?;
                 let region = match mask {
                     Some(mask) => Some(mask),
@@ -564,6 +606,7 @@ where
             timings.detection_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
             if let Some((region, highlights)) = &region {
+                on_stage(Stage::Correction);
                 // Detection's provisional lobe is a close start.
                 let start = detection.as_ref().map(|d| [d.f0, d.sigma]);
                 correction =
@@ -622,13 +665,18 @@ where
 
 /// Integrate the height map, compare with ground truth where the stack has it, and write
 /// every map, preview and `report.json`.
-fn write_results(stack: &Stack, done: Reconstruction) -> Result<Report, PipelineError> {
+fn write_results(
+    stack: &Stack,
+    done: Reconstruction,
+    on_stage: &(dyn Fn(Stage) + Sync),
+) -> Result<Report, PipelineError> {
     let Reconstruction {
         mut maps,
         glossy,
         pixel_pitch,
         mut report,
     } = done;
+    on_stage(Stage::Height);
     let t = Instant::now();
     maps.height_map = Some(height::integrate_normals(
         &maps.normal,
@@ -643,6 +691,7 @@ fn write_results(stack: &Stack, done: Reconstruction) -> Result<Report, Pipeline
     report.ground_truth = load_truth(stack, &maps)?.map(|truth| evaluate::compare(&maps, &truth));
     report.timings.evaluate_s = t.elapsed().as_secs_f64();
 
+    on_stage(Stage::Writing);
     let t = Instant::now();
     let results = stack.dir.join(RESULTS_DIR);
     let mut files = write_maps(&results, &maps, pixel_pitch)?;

@@ -19,10 +19,14 @@ struct Api {
 }
 
 async fn start() -> Api {
+    start_with(common::small_profile(64)).await
+}
+
+async fn start_with(profile: reflectd::profile::Profile) -> Api {
     let dir = tempfile::tempdir().unwrap();
     let daemon = Daemon::bind(Config::local(
         "127.0.0.1:0".parse().unwrap(),
-        common::small_profile(64),
+        profile,
         dir.path().to_owned(),
     ))
     .await
@@ -81,9 +85,14 @@ impl Api {
     }
 
     async fn events(&self, id: &str) -> Events {
+        self.stream(&format!("/sessions/{id}/events")).await
+    }
+
+    /// A server-sent event stream of the API.
+    async fn stream(&self, path: &str) -> Events {
         let r = self
             .http
-            .get(format!("{}/sessions/{id}/events", self.base))
+            .get(format!("{}{path}", self.base))
             .send()
             .await
             .unwrap();
@@ -532,6 +541,195 @@ async fn a_non_local_bind_needs_tokens_and_viewers_only_read() {
         assert_eq!(send(Some("viewer-token"), false).await.0, 200);
     }
     assert_eq!(send(Some("viewer-token"), false).await.0, 429);
+}
+
+/// A plan's subset of LEDs and its own bracket are what the capture takes and the stack
+/// records; plans the rig cannot run are refused before anything is made.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_plan_takes_its_subset_of_lights_with_its_own_bracket() {
+    let api = start().await;
+    let plan = json!({
+        "artwork": { "accession_number": "2026.30" },
+        "profile": "sim-led16",
+        "lights": { "kind": "subset", "lights": [15, 0, 5, 10, 3, 12] },
+        "bracket_s": [0.004, 0.016, 0.064],
+    });
+    let (status, session) = api.post("/queue", plan).await;
+    assert_eq!(status, 201, "{session}");
+    // White board and artwork, six lights each.
+    assert_eq!(session["progress"]["frames_total"], 12);
+    let id = session["id"].as_str().unwrap().to_string();
+    let mut events = api.events(&id).await;
+    events.until_state("completed").await;
+    let (_, stack) = api.get(&format!("/sessions/{id}/stack")).await;
+    let frames = stack["frames"].as_array().unwrap();
+    let leds: Vec<u64> = frames.iter().map(|f| f["led"].as_u64().unwrap()).collect();
+    assert_eq!(leds, [15, 0, 5, 10, 3, 12]);
+    for f in frames {
+        assert_eq!(f["exposures_s"], json!([0.004, 0.016, 0.064]), "{f}");
+        assert!(f["flat_field"].is_string(), "{f}");
+    }
+
+    for (plan, says) in [
+        (
+            json!({ "artwork": { "accession_number": "X" }, "profile": "museum-led16" }),
+            "this daemon's rig is",
+        ),
+        (
+            json!({ "artwork": { "accession_number": "X" }, "lights": { "kind": "subset", "lights": [0, 1, 99] } }),
+            "no light position 99",
+        ),
+        (
+            json!({ "artwork": { "accession_number": "X" }, "lights": { "kind": "grid", "zenith_deg": [30], "azimuth_steps": 8 } }),
+            "needs an arm rig",
+        ),
+        (
+            json!({ "artwork": { "accession_number": "X" }, "bracket_s": [] }),
+            "bracket.exposures",
+        ),
+    ] {
+        let (status, problem) = api.post("/queue", plan).await;
+        assert_eq!(status, 400, "{problem}");
+        let detail = problem["detail"].as_str().unwrap();
+        assert!(detail.contains(says), "{detail}");
+    }
+    // Nothing was made for the refused plans.
+    assert_eq!(api.get("/sessions").await.1.as_array().unwrap().len(), 1);
+}
+
+/// On an arm rig a plan's own azimuth x zenith grid is what the lamp visits, and a grid
+/// beyond the arm's soft limits is refused with the numbers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_arm_plan_takes_its_own_grid() {
+    let api = start_with(common::small_arm_profile(64, "in-process")).await;
+    let plan = json!({
+        "artwork": { "accession_number": "2026.31" },
+        "lights": { "kind": "grid", "zenith_deg": [25, 50], "azimuth_steps": 6, "azimuth_start_deg": 15 },
+    });
+    let (status, session) = api.post("/queue", plan).await;
+    assert_eq!(status, 201, "{session}");
+    let id = session["id"].as_str().unwrap().to_string();
+    let mut events = api.events(&id).await;
+    events.until_state("completed").await;
+    let (_, stack) = api.get(&format!("/sessions/{id}/stack")).await;
+    let poses: Vec<(f64, f64)> = stack["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            (
+                f["zenith_deg"].as_f64().unwrap(),
+                f["azimuth_deg"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(poses.len(), 12);
+    // The first circle one way round, the second back.
+    assert_eq!(poses[0], (25.0, 15.0));
+    assert_eq!(poses[5], (25.0, 315.0));
+    assert_eq!(poses[6], (50.0, 315.0));
+    assert_eq!(poses[11], (50.0, 15.0));
+
+    let (status, problem) = api
+        .post(
+            "/queue",
+            json!({
+                "artwork": { "accession_number": "X" },
+                "lights": { "kind": "grid", "zenith_deg": [25, 88], "azimuth_steps": 6 },
+            }),
+        )
+        .await;
+    assert_eq!(status, 400, "{problem}");
+    let detail = problem["detail"].as_str().unwrap();
+    assert!(
+        detail.contains("zenith 88.000 deg is outside the soft limits 0 to 80 deg"),
+        "{detail}"
+    );
+}
+
+/// The rig's own stream: the rig first, then each session's events with its id: every
+/// light on and then off in turn, the frames, and the reconstruction's stages in order
+/// with the fit's pixels counted up to all of them; the rig seen dark at the end.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_rig_stream_shows_every_light_and_the_reconstructions_stages() {
+    let api = start().await;
+    let mut rig = api.stream("/rig/events").await;
+    let (name, first) = rig.next().await;
+    assert_eq!(name, "rig");
+    assert_eq!(first["lit"], Value::Null, "{first}");
+    assert_eq!(first["devices"]["lights"]["kind"], "simulated LED panel");
+    assert_eq!(first["devices"]["camera"]["width"], 64);
+    assert_eq!(first["bracket_s"].as_array().unwrap().len(), 4);
+    let (_, session) = api
+        .post(
+            "/queue",
+            json!({ "artwork": { "accession_number": "2026.40" } }),
+        )
+        .await;
+    let id = session["id"].as_str().unwrap();
+    let (mut lit, mut lights, mut frames, mut stages) = (None, Vec::new(), 0, Vec::<String>::new());
+    let mut fitted = Vec::new();
+    let mut rig_snapshots = 1;
+    loop {
+        let (name, data) = rig.next().await;
+        if name == "rig" {
+            rig_snapshots += 1;
+            continue;
+        }
+        assert_eq!(data["session_id"], id, "{data}");
+        match name.as_str() {
+            "light" => {
+                let on = data["current_ma"].as_u64();
+                // Off, then on, then off: never two on at once.
+                assert_eq!(lit.is_some(), on.is_none(), "{data}");
+                lit = on;
+                if on.is_some() {
+                    lights.push(data["light"].as_u64().unwrap());
+                }
+            }
+            "frame" => frames += 1,
+            "reconstruction" => {
+                let stage = data["stage"].as_str().unwrap().to_string();
+                if stage == "fit" {
+                    fitted.push((
+                        data["done"].as_u64().unwrap(),
+                        data["total"].as_u64().unwrap(),
+                    ));
+                }
+                if stages.last() != Some(&stage) {
+                    stages.push(stage);
+                }
+            }
+            "state" if data["session"]["state"] == "completed" => break,
+            _ => {}
+        }
+    }
+    assert_eq!(lit, None);
+    // The white board's 16 lights, then the painting's.
+    let one_pass: Vec<u64> = (0..16).collect();
+    assert_eq!(lights, [one_pass.clone(), one_pass].concat());
+    assert_eq!(frames, 32);
+    // At 64 x 48 no varnished region is found, so there is no correction stage.
+    assert_eq!(
+        stages,
+        [
+            "model-selection",
+            "fit",
+            "glossy-detection",
+            "height",
+            "writing"
+        ]
+    );
+    // Counted up, every hundredth of 64 x 48, to all of them.
+    assert!(fitted.len() > 20, "{fitted:?}");
+    assert!(fitted.windows(2).all(|w| w[0].0 <= w[1].0), "{fitted:?}");
+    assert_eq!(fitted.last(), Some(&(3072, 3072)));
+    assert!(
+        rig_snapshots >= 2,
+        "the rig stream showed no change of the rig"
+    );
+    let (_, now) = api.get("/rig").await;
+    assert_eq!((&now["lit"], &now["session"]), (&Value::Null, &Value::Null));
 }
 
 /// The example configuration in deploy/ is what the daemon reads.

@@ -231,5 +231,5 @@ async fn in_chromium_the_page_queues_a_scan_watches_it_and_relights_it() {
     assert!(measured["default_light"]["mean"].as_f64().unwrap() < 1.0);
     assert!(measured["dragged_light"]["mean"].as_f64().unwrap() < 1.0);
     assert!(measured["drag"]["changed"]["mean"].as_f64().unwrap() > 3.0);
-    assert_eq!(measured["frames"], 32);
+    assert_eq!(measured["frames"], 16);
 }

@@ -49,6 +49,12 @@ pub enum CaptureEvent {
         stack_index: Option<usize>,
         saturated_fraction: f64,
     },
+    /// A light went on at `current_ma` for light position `light` (Some), or every
+    /// light went off after its bracket (None).
+    Light {
+        light: usize,
+        current_ma: Option<u16>,
+    },
     /// The light was not as set when its bracket ended (the controller switched it off:
     /// its watchdog while the link was down, or a limit): the bracket is taken again.
     BracketRetaken { light: usize, reason: String },
@@ -335,6 +341,10 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                     });
                     device!('step, lights.set(source, current_ma).await);
                     lit = Some((light, source, current_ma, tokio::time::Instant::now()));
+                    on_event(CaptureEvent::Light {
+                        light,
+                        current_ma: Some(current_ma),
+                    });
                     bracket.clear();
                 }
                 Step::Expose { light, exposure_s } => {
@@ -365,6 +375,10 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                         continue 'steps;
                     }
                     device!('step, lights.all_off().await);
+                    on_event(CaptureEvent::Light {
+                        light,
+                        current_ma: None,
+                    });
                     if let Some((_, _, ma, since)) = lit.take().filter(|l| l.0 == light) {
                         (on_time_s, current_ma) = (since.elapsed().as_secs_f64(), ma);
                     }

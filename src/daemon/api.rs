@@ -16,8 +16,11 @@ use futures::Stream;
 use serde::Deserialize;
 use serde_json::json;
 
-use super::sessions::{ScanPlan, SessionError, SessionView, Sessions};
+use super::plan::{PlanError, ScanPlan};
+use super::rig::RigView;
+use super::sessions::{Event, SessionError, SessionView, Sessions};
 use super::state::Input;
+use tokio::sync::broadcast::error::RecvError;
 
 type Shared = AxumState<Arc<Sessions>>;
 
@@ -32,6 +35,7 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
     let (routes, doc) = OpenApiRouter::with_openapi(ApiDoc::openapi())
         .routes(routes!(rig))
         .routes(routes!(emergency_stop))
+        .routes(routes!(rig_events))
         .routes(routes!(list, create))
         .routes(routes!(queue, enqueue))
         .routes(routes!(session, delete))
@@ -157,19 +161,13 @@ async fn not_found() -> Problem {
     )
 }
 
-#[utoipa::path(get, path = "/api/v1/rig", tag = "rig", responses((status = 200, description = "The rig: profile, lights, what is lit now, the session holding it", body = serde_json::Value)))]
-async fn rig(AxumState(sessions): Shared) -> Json<serde_json::Value> {
-    let profile = sessions.profile();
-    let lit = sessions.rig().lit();
-    Json(json!({
-        "profile": profile.name,
-        "description": profile.description,
-        "simulated": profile.is_simulated(),
-        "lights": profile.light_count(),
-        "arm": profile.arm.is_some(),
-        "lit": lit.map(|(light, ma)| json!({ "light": light, "current_ma": ma })),
-        "session": sessions.holding_rig(),
-    }))
+#[utoipa::path(get, path = "/api/v1/rig", tag = "rig", responses((status = 200, description = "The rig: profile, devices (how each is reached, the arm's pose, the camera), what is lit now, the session holding it, and what a plan gets by default", body = RigView)))]
+async fn rig(AxumState(sessions): Shared) -> Json<RigView> {
+    Json(rig_view(&sessions))
+}
+
+fn rig_view(sessions: &Sessions) -> RigView {
+    RigView::of(sessions.profile(), sessions.rig(), sessions.holding_rig())
 }
 
 /// Abort whatever runs: its capture switches every light off and parks the arm.
@@ -214,15 +212,14 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned> axum::extract::FromRequest<
     }
 }
 
-fn check_plan(plan: &ScanPlan) -> Result<(), Problem> {
-    if plan.artwork.accession_number.trim().is_empty() {
-        return Err(Problem::new(
+impl From<PlanError> for Problem {
+    fn from(e: PlanError) -> Problem {
+        Problem::new(
             StatusCode::BAD_REQUEST,
-            "no accession number",
-            "artwork.accession_number is required: the museum's number for the object",
-        ));
+            "the plan cannot run on this rig",
+            e.to_string(),
+        )
     }
-    Ok(())
 }
 
 /// A session to start by hand (`"action": "start"`).
@@ -231,8 +228,7 @@ async fn create(
     AxumState(sessions): Shared,
     Body(plan): Body<ScanPlan>,
 ) -> Result<impl IntoResponse, Problem> {
-    check_plan(&plan)?;
-    Ok((StatusCode::CREATED, Json(sessions.create(plan, false))))
+    Ok((StatusCode::CREATED, Json(sessions.create(plan, false)?)))
 }
 
 /// A session for the queue: it runs unattended when the sessions before it are done.
@@ -241,8 +237,7 @@ async fn enqueue(
     AxumState(sessions): Shared,
     Body(plan): Body<ScanPlan>,
 ) -> Result<impl IntoResponse, Problem> {
-    check_plan(&plan)?;
-    let view = sessions.create(plan, true);
+    let view = sessions.create(plan, true)?;
     sessions.schedule();
     Ok((StatusCode::CREATED, Json(sessions.get(&view.id)?)))
 }
@@ -316,13 +311,13 @@ async fn change_state(
     Ok((StatusCode::ACCEPTED, Json(sessions.get(&id)?)))
 }
 
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/events", tag = "sessions", params(("id" = String, Path, description = "The session id")), responses((status = 200, description = "Server-sent events: `state` (first, and at every transition), `frame`, `progress`, `warning`", body = String, content_type = "text/event-stream"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/events", tag = "sessions", params(("id" = String, Path, description = "The session id")), responses((status = 200, description = "Server-sent events: `state` (first, and at every transition), `light` (on, with its current, or off), `frame`, `progress`, `warning`, `reconstruction` (its stage; the fit's pixels done)", body = String, content_type = "text/event-stream"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn events(
     AxumState(sessions): Shared,
     Path(id): Path<String>,
 ) -> Result<Sse<impl Stream<Item = Result<SseEvent, Infallible>>>, Problem> {
     let (now, rx) = sessions.subscribe(&id)?;
-    let first = super::sessions::Event::State {
+    let first = Event::State {
         session: Box::new(now),
     };
     let stream = futures::stream::unfold((Some(first), rx), |(first, mut rx)| async move {
@@ -330,31 +325,70 @@ async fn events(
             Some(first) => first,
             None => match rx.recv().await {
                 Ok(event) => event,
-                Err(tokio::sync::broadcast::error::RecvError::Lagged(n)) => {
-                    super::sessions::Event::Warning {
-                        message: format!("{n} events were missed: this client is slow"),
-                    }
-                }
-                Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
+                Err(RecvError::Lagged(n)) => lagged(n),
+                Err(RecvError::Closed) => return None,
             },
         };
-        let name = match &event {
-            super::sessions::Event::State { .. } => "state",
-            super::sessions::Event::Frame { .. } => "frame",
-            super::sessions::Event::Warning { .. } => "warning",
-            super::sessions::Event::Progress { .. } => "progress",
-        };
-        let sse = SseEvent::default()
-            .event(name)
-            .json_data(&event)
-            .unwrap_or_else(|_| {
-                SseEvent::default()
-                    .event("warning")
-                    .data("unencodable event")
-            });
-        Some((Ok(sse), (None, rx)))
+        Some((Ok(sse(event.name(), &event)), (None, rx)))
     });
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
+}
+
+/// How often the rig stream looks at the rig for a change (what is lit, the arm's
+/// pose, who holds it), seconds.
+const RIG_POLL_S: f64 = 0.2;
+
+/// The rig's own stream: `rig` (first, and whenever the rig changes: a light on or off,
+/// the arm moved, a session took it or let it go), then every session's events with
+/// its `session_id`.
+#[utoipa::path(get, path = "/api/v1/rig/events", tag = "rig", responses((status = 200, description = "Server-sent events: `rig` (the rig now: first, and at every change), then every session's `state`, `light`, `frame`, `progress`, `warning` and `reconstruction`, each with `session_id`", body = String, content_type = "text/event-stream")))]
+async fn rig_events(
+    AxumState(sessions): Shared,
+) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>>> {
+    let rx = sessions.subscribe_rig();
+    let mut poll = tokio::time::interval(std::time::Duration::from_secs_f64(RIG_POLL_S));
+    poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let stream = futures::stream::unfold(
+        (sessions, rx, poll, None::<RigView>),
+        |(sessions, mut rx, mut poll, mut shown)| async move {
+            let item = loop {
+                tokio::select! {
+                    received = rx.recv() => match received {
+                        Ok(e) => break sse(e.event.name(), &e),
+                        Err(RecvError::Lagged(n)) => break sse("warning", &lagged(n)),
+                        Err(RecvError::Closed) => return None,
+                    },
+                    _ = poll.tick() => {
+                        let now = rig_view(&sessions);
+                        if shown.as_ref() != Some(&now) {
+                            let item = sse("rig", &now);
+                            shown = Some(now);
+                            break item;
+                        }
+                    }
+                }
+            };
+            Some((Ok(item), (sessions, rx, poll, shown)))
+        },
+    );
+    Sse::new(stream).keep_alive(KeepAlive::default())
+}
+
+fn lagged(n: u64) -> Event {
+    Event::Warning {
+        message: format!("{n} events were missed: this client is slow"),
+    }
+}
+
+fn sse(name: &str, data: &impl serde::Serialize) -> SseEvent {
+    SseEvent::default()
+        .event(name)
+        .json_data(data)
+        .unwrap_or_else(|_| {
+            SseEvent::default()
+                .event("warning")
+                .data("unencodable event")
+        })
 }
 
 /// A file of the session's folder, or a 404 that says when it will be there.

@@ -9,6 +9,8 @@ pub mod access;
 pub mod api;
 pub mod metrics;
 pub mod notify;
+pub mod plan;
+pub mod rig;
 pub mod sessions;
 pub mod state;
 pub mod web;

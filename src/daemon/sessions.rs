@@ -10,42 +10,13 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::{broadcast, watch};
 use tokio_util::sync::CancellationToken;
 
+use super::plan::{PlanError, PlanMethod, ScanPlan};
 use super::state::{Input, State};
 use crate::capture::{CaptureEvent, Control};
 use crate::device::sim::SimRig;
 use crate::profile::Profile;
 use crate::scan::{self, Links, ScanError, Steering};
-use crate::worker::{Method, Recipe};
-
-/// What the operator asks for: the artwork and how to reconstruct it.
-#[derive(Clone, Debug, Default, Deserialize, Serialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct ScanPlan {
-    pub artwork: Artwork,
-    /// `fit` (the paintings paper's per-pixel fit; default) or `ps`.
-    #[serde(default)]
-    pub method: PlanMethod,
-}
-
-#[derive(Clone, Debug, Default, Deserialize, Serialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct Artwork {
-    pub accession_number: String,
-    #[serde(default)]
-    pub title: String,
-    #[serde(default)]
-    pub owner: String,
-    #[serde(default)]
-    pub notes: String,
-}
-
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize, utoipa::ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum PlanMethod {
-    #[default]
-    Fit,
-    Ps,
-}
+use crate::worker::{Method, Recipe, Stage};
 
 /// How far a session has come.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
@@ -57,6 +28,9 @@ pub struct Progress {
     pub eta_s: Option<f64>,
     /// Capture is done and the reconstruction runs.
     pub reconstructing: bool,
+    /// Where the reconstruction has got to.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage: Option<Stage>,
 }
 
 /// A session as the API shows it, and as the daemon keeps it on disk.
@@ -106,6 +80,39 @@ pub enum Event {
     Progress {
         progress: Progress,
     },
+    /// A light went on (`current_ma`), or every light went off after a bracket (absent).
+    Light {
+        light: usize,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        current_ma: Option<u16>,
+    },
+    /// The reconstruction reached a stage (the fit reports each hundredth of its pixels).
+    Reconstruction {
+        #[serde(flatten)]
+        stage: Stage,
+    },
+}
+
+impl Event {
+    /// Its name on an event stream.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Event::State { .. } => "state",
+            Event::Frame { .. } => "frame",
+            Event::Warning { .. } => "warning",
+            Event::Progress { .. } => "progress",
+            Event::Reconstruction { .. } => "reconstruction",
+            Event::Light { .. } => "light",
+        }
+    }
+}
+
+/// A session's event on the rig-wide stream: which session, and the event.
+#[derive(Clone, Debug, Serialize)]
+pub struct RigEvent {
+    pub session_id: String,
+    #[serde(flatten)]
+    pub event: Event,
 }
 
 struct Session {
@@ -124,6 +131,8 @@ pub struct Sessions {
     data_dir: PathBuf,
     inner: Mutex<BTreeMap<String, Session>>,
     next_number: std::sync::atomic::AtomicU64,
+    /// Every session's events, for the rig-wide stream.
+    rig_events: broadcast::Sender<RigEvent>,
     pub metrics: super::metrics::Metrics,
 }
 
@@ -214,6 +223,7 @@ impl Sessions {
             data_dir,
             inner: Mutex::new(inner),
             next_number: next.into(),
+            rig_events: broadcast::channel(1024).0,
             metrics: Default::default(),
         });
         for view in sessions.list() {
@@ -246,8 +256,10 @@ impl Sessions {
         self.inner.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// A new session, to start by hand (`queued` false) or to run from the queue.
-    pub fn create(&self, plan: ScanPlan, queued: bool) -> SessionView {
+    /// A new session, to start by hand (`queued` false) or to run from the queue; the
+    /// plan is refused where it cannot run on this rig.
+    pub fn create(&self, plan: ScanPlan, queued: bool) -> Result<SessionView, PlanError> {
+        let lights = plan.resolve(&self.profile)?.light_count();
         let id = uuid::Uuid::new_v4().simple().to_string()[..12].to_string();
         let number = self
             .next_number
@@ -261,7 +273,7 @@ impl Sessions {
             plan,
             state: State::Idle,
             progress: Progress {
-                frames_total: passes * self.profile.light_count(),
+                frames_total: passes * lights,
                 ..Progress::default()
             },
             message: None,
@@ -281,7 +293,7 @@ impl Sessions {
             },
         );
         self.persist(&view);
-        view
+        Ok(view)
     }
 
     /// Every session, in creation order.
@@ -330,6 +342,38 @@ impl Sessions {
         Ok((s.view.clone(), s.events.subscribe()))
     }
 
+    /// Every session's events from here on.
+    pub fn subscribe_rig(&self) -> broadcast::Receiver<RigEvent> {
+        self.rig_events.subscribe()
+    }
+
+    /// Tell a session's listeners, and the rig's.
+    fn publish(&self, session: &broadcast::Sender<Event>, id: &str, event: Event) {
+        let _ = self.rig_events.send(RigEvent {
+            session_id: id.to_string(),
+            event: event.clone(),
+        });
+        let _ = session.send(event);
+    }
+
+    fn on_stage(&self, id: &str, stage: Stage) {
+        let mut sessions = self.lock();
+        let Some(s) = sessions.get_mut(id) else {
+            return;
+        };
+        // The fit's threads report as they go: a count overtaken by another is news to
+        // nobody.
+        if let (Some(Stage::Fit { done: shown, .. }), Stage::Fit { done, .. }) =
+            (s.view.progress.stage, stage)
+        {
+            if done <= shown {
+                return;
+            }
+        }
+        s.view.progress.stage = Some(stage);
+        self.publish(&s.events, id, Event::Reconstruction { stage });
+    }
+
     /// The session holding the rig, if any.
     pub fn holding_rig(&self) -> Option<String> {
         self.lock()
@@ -368,9 +412,13 @@ impl Sessions {
         }
         s.state.send_replace(to);
         let view = s.view.clone();
-        let _ = s.events.send(Event::State {
-            session: Box::new(view.clone()),
-        });
+        self.publish(
+            &s.events,
+            id,
+            Event::State {
+                session: Box::new(view.clone()),
+            },
+        );
         drop(sessions);
         tracing::info!(session = id, ?from, ?input, ?to, "session state");
         // Written outside the lock: other requests need not wait for the disk.
@@ -445,24 +493,39 @@ impl Sessions {
                     p.eta_s = Some(per_frame * p.frames_total.saturating_sub(p.frames_done) as f64);
                 }
                 p.reconstructing = p.frames_done >= p.frames_total;
-                let _ = s.events.send(Event::Frame {
-                    frame,
-                    of,
-                    stack_index,
-                    saturated_fraction,
-                });
-                let _ = s.events.send(Event::Progress {
-                    progress: s.view.progress.clone(),
-                });
+                self.publish(
+                    &s.events,
+                    id,
+                    Event::Frame {
+                        frame,
+                        of,
+                        stack_index,
+                        saturated_fraction,
+                    },
+                );
+                self.publish(
+                    &s.events,
+                    id,
+                    Event::Progress {
+                        progress: s.view.progress.clone(),
+                    },
+                );
             }
             CaptureEvent::BracketRetaken { light, reason } => {
                 self.metrics.retake();
-                let _ = s.events.send(Event::Warning {
-                    message: format!("light {light}: bracket taken again ({reason})"),
-                });
+                self.publish(
+                    &s.events,
+                    id,
+                    Event::Warning {
+                        message: format!("light {light}: bracket taken again ({reason})"),
+                    },
+                );
             }
             CaptureEvent::Suspended { .. } => self.metrics.device_fault(),
             CaptureEvent::LightStarted { .. } => {}
+            CaptureEvent::Light { light, current_ma } => {
+                self.publish(&s.events, id, Event::Light { light, current_ma });
+            }
         }
     }
 
@@ -488,16 +551,33 @@ impl Sessions {
         let events = self.clone();
         let event_id = id.clone();
         let mut on_event = move |e: CaptureEvent| events.on_capture_event(&event_id, e);
+        let stages = self.clone();
+        let stage_id = id.clone();
         let steering = Steering {
             on_event: &mut on_event,
             cancel: &cancel,
             control: Some(&control),
+            on_stage: Some(Arc::new(move |stage| stages.on_stage(&stage_id, stage))),
         };
-        let profile = self.profile.clone();
-        let links = Links::of_profile(&profile);
         let started = std::time::Instant::now();
-        let result =
-            scan::scan_simulated_on(&self.rig, &profile, &dir, &recipe, links, steering).await;
+        // Resolved when the session was made; the rig's profile has not changed since.
+        let result = match plan.resolve(&self.profile) {
+            Ok(resolved) => {
+                let links = Links::of_profile(&resolved.profile);
+                let lights = resolved.lights.as_deref();
+                scan::scan_simulated_on(
+                    &self.rig,
+                    &resolved.profile,
+                    &dir,
+                    &recipe,
+                    links,
+                    lights,
+                    steering,
+                )
+                .await
+            }
+            Err(e) => Err(ScanError::Plan(e.to_string())),
+        };
         let fit_s = match &result {
             Ok(outcome) => outcome.report.timings.fit_s,
             Err(_) => 0.0,

@@ -276,6 +276,12 @@ impl SimRig {
             .or(lamp)
     }
 
+    /// Where the simulated arm holds the lamp now, and whether it has been homed (None
+    /// on a panel rig).
+    pub fn lamp_pose(&self) -> Option<(LampPose, bool)> {
+        self.lock().arm.as_ref().map(|a| (a.pose, a.homed))
+    }
+
     /// Let simulated time pass with no command (the firmware's watchdog runs).
     pub fn advance_ms(&self, ms: u64) {
         self.lock().advance(ms)

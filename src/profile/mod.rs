@@ -392,6 +392,12 @@ impl Profile {
         }
     }
 
+    /// What is wrong with this profile (empty: nothing); for a profile changed after
+    /// it was loaded, such as a scan plan's own light grid or bracket.
+    pub fn violations(&self) -> Vec<Violation> {
+        validate::check(self)
+    }
+
     /// The camera as a stack manifest describes it.
     pub fn camera_model(&self) -> CameraModel {
         CameraModel {

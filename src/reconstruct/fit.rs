@@ -648,6 +648,19 @@ pub fn choose_model<B: Bands + ?Sized>(
 
 /// Fit every pixel of a complete stack.
 pub fn fit_stack<B: Bands + ?Sized>(bands: &B, options: &FitOptions) -> Result<StackFit, B::Error> {
+    fit_stack_reporting(bands, options, &|_, _| {})
+}
+
+/// How many progress reports a whole fit makes (one each hundredth of the pixels).
+const PROGRESS_REPORTS: usize = 100;
+
+/// [`fit_stack`], telling `progress` (pixels fitted, of how many) every hundredth of the
+/// way; it is called from the fit's threads.
+pub fn fit_stack_reporting<B: Bands + ?Sized>(
+    bands: &B,
+    options: &FitOptions,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<StackFit, B::Error> {
     let count = bands.geometry().lights.len();
     if count > MAX_LIGHTS {
         return Err(ReconstructError::TooManyLights {
@@ -657,15 +670,27 @@ pub fn fit_stack<B: Bands + ?Sized>(bands: &B, options: &FitOptions) -> Result<S
         .into());
     }
     let frame = bands.surface_frame();
+    let total = bands.geometry().camera.pixel_count();
+    let every = total.div_ceil(PROGRESS_REPORTS).max(1);
+    let fitted = std::sync::atomic::AtomicUsize::new(0);
     let mut fits = Vec::new();
     bands.visit(&mut |band, _| {
         band.check_complete()?;
         super::bands::append(
             &mut fits,
-            band.map_pixels(|_, obs| fit_pixel(obs, &frame, options)),
+            band.map_pixels(|_, obs| {
+                let fit = fit_pixel(obs, &frame, options);
+                let done = fitted.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                if done % every == 0 {
+                    progress(done, total);
+                }
+                fit
+            }),
         );
         Ok(())
     })?;
+    // Pixels whose ray misses the surface are not fitted, and not counted above.
+    progress(total, total);
     Ok(StackFit {
         fits,
         model: options.model,

@@ -72,15 +72,26 @@ try {
   const rig = await page.evaluate(async () => (await window.reflectd.api('/rig')).json());
   check(lights === rig.lights, `the rig panel shows ${lights} lights; the rig has ${rig.lights}`);
 
-  // Queue a scan from the form and watch it finish.
+  // Queue a scan of every other LED with a bracket of its own from the form, and watch
+  // it finish.
   await page.fill('input[name=accession_number]', 'WEB-1');
   await page.fill('input[name=title]', 'Queued from the page');
+  await page.check('input[name=light_kind][value=subset]');
+  await page.fill('input[name=subset]', '0, 2, 4, 6, 8, 10, 12, 14');
+  await page.fill('input[name=bracket]', '0.002, 0.008, 0.032');
   await page.click('#queue-submit');
   await page.waitForSelector('#sessions tbody tr[data-state]');
   await page.waitForSelector('#live[data-state=completed]');
   const frames = await page.locator('#live-log li', { hasText: /^.*frame \d+ of \d+/ }).count();
   const total = await page.evaluate(async () => (await (await window.reflectd.api('/sessions')).json())[0].progress.frames_total);
-  check(frames === total, `the live log shows ${frames} frames; the session has ${total}`);
+  check(frames === total && total === 16, `the live log shows ${frames} frames; the session has ${total}`);
+  const stack = await page.evaluate(async () => {
+    const [s] = await (await window.reflectd.api('/sessions')).json();
+    return (await window.reflectd.api(`/sessions/${s.id}/stack`)).json();
+  });
+  const leds = stack.frames.map((f) => f.led).join(',');
+  check(leds === '0,2,4,6,8,10,12,14', `the stack's LEDs are ${leds}`);
+  check(stack.frames.every((f) => f.exposures_s.join(',') === '0.002,0.008,0.032'), 'the stack was not taken with the bracket from the form');
   check(await page.locator('#live-frame').isVisible(), 'the live view shows no frame');
   check((await page.textContent('#live-counts')).startsWith(`${total} of ${total} frames`), 'the live progress is not complete');
   measured.frames = frames;
@@ -127,15 +138,19 @@ try {
   await page.waitForFunction(() => { const m = document.getElementById('viewer-map'); return !m.hidden && m.complete && m.naturalWidth > 0; });
   check(!(await page.locator('#viewer-canvas').isVisible()), 'the canvas is still shown over the normal map');
 
-  // Another scan, stopped from the rig panel.
+  // Another scan (the form's light choice back to all), stopped from the rig panel once
+  // it shows an LED lit.
   await page.fill('input[name=accession_number]', 'WEB-2');
+  await page.check('input[name=light_kind][value=all]');
   await page.click('#queue-submit');
   await page.waitForSelector('#live[data-state=running]');
+  await page.waitForSelector('#lights .light.lit');
   await page.click('#estop');
   await page.waitForSelector('#live[data-state=aborted]');
   const rigAfter = await page.evaluate(async () => (await window.reflectd.api('/rig')).json());
   check(rigAfter.lit === null && rigAfter.session === null, `after the emergency stop the rig is ${JSON.stringify(rigAfter)}`);
   await page.waitForFunction(() => document.getElementById('rig-lit').textContent === 'none');
+  check(await page.locator('#lights .light.lit').count() === 0, 'the rig panel still shows a light on');
   check(errors.length === 0, errors.join('\n'));
 } catch (e) {
   failed = true;

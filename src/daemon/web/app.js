@@ -95,31 +95,59 @@ const seconds = (s) => (s >= 90 ? `${Math.round(s / 60)} min` : `${Math.round(s)
 
 let rig = null;
 
-async function refreshRig() {
-  try {
-    rig = await getJson('/rig');
-    $('connection').textContent = 'online';
-    $('connection').className = 'badge online';
-  } catch (e) {
-    $('connection').textContent = e instanceof Problem ? e.message : 'offline';
-    $('connection').className = 'badge';
-    return;
-  }
+function showRig(view) {
+  rig = view;
   $('rig-name').textContent = `${rig.profile}${rig.simulated ? ' (simulated)' : ''}`;
-  const facts = $('rig-facts');
-  facts.replaceChildren(
-    element('dt', {}, 'Profile'), element('dd', {}, rig.description || rig.profile),
-    element('dt', {}, 'Lights'), element('dd', {}, rig.arm ? `${rig.lights} lamp positions (arm)` : `${rig.lights} LEDs`),
-    element('dt', {}, 'Lit now'), element('dd', { id: 'rig-lit' }, rig.lit ? `light ${rig.lit.light} at ${rig.lit.current_ma} mA` : 'none'),
-    element('dt', {}, 'Session'), element('dd', {}, rig.session || 'none'),
-  );
+  const d = rig.devices;
+  const device = (x) => `${x.kind}, ${x.link}${x.connected ? '' : ' (not connected)'}`;
+  const facts = [
+    ['Profile', rig.description || rig.profile],
+    ['Lights', rig.arm ? `${rig.lights} lamp positions (arm)` : `${rig.lights} LEDs`],
+    ['Lit now', rig.lit ? `light ${rig.lit.light} at ${rig.lit.current_ma} mA` : 'none', 'rig-lit'],
+    ['Session', rig.session || 'none'],
+    ['Light source', device(d.lights)],
+    ...(d.arm ? [['Arm', `${device(d.arm)}; lamp at azimuth ${d.arm.azimuth_deg.toFixed(1)}°, zenith ${d.arm.zenith_deg.toFixed(1)}°${d.arm.homed ? '' : ', not homed'}`, 'rig-arm']] : []),
+    ['Camera', `${device(d.camera)}, ${d.camera.width} x ${d.camera.height}`],
+    ['Bracket', `${rig.bracket_s.map((s) => `${s * 1000} ms`).join(', ')}`],
+  ];
+  $('rig-facts').replaceChildren(...facts.flatMap(([k, v, id]) => [element('dt', {}, k), element('dd', id ? { id } : {}, v)]));
   const lights = $('lights');
   const count = rig.arm ? 1 : rig.lights;
   if (lights.children.length !== count) {
-    lights.replaceChildren(...Array.from({ length: count }, (_, i) => element('div', { class: 'light', dataset: { light: i } }, String(i))));
+    lights.replaceChildren(...Array.from({ length: count }, (_, i) => element('div', { class: 'light', dataset: { light: i } }, rig.arm ? 'lamp' : String(i))));
   }
-  for (const cell of lights.children) {
-    cell.classList.toggle('lit', rig.lit !== null && Number(cell.dataset.light) === rig.lit.light);
+  showLit(rig.lit ? rig.lit.light : null);
+  // What the form offers follows the rig.
+  for (const e of document.querySelectorAll('.arm-only')) e.hidden = !rig.arm;
+  $('bracket').placeholder = `the profile's: ${rig.bracket_s.join(', ')}`;
+  if (rig.grid) {
+    document.querySelector('input[name=grid_zenith]').placeholder = rig.grid.zenith_deg.join(', ');
+    document.querySelector('input[name=grid_azimuths]').placeholder = String(rig.grid.azimuth_steps);
+  }
+}
+
+function showLit(light) {
+  for (const cell of $('lights').children) {
+    cell.classList.toggle('lit', light !== null && Number(cell.dataset.light) === (rig.arm ? 0 : light));
+  }
+}
+
+// The rig's own stream: the rig at every change, and every session's events.
+async function followRig() {
+  for (;;) {
+    try {
+      for await (const { event, data } of events('/rig/events')) {
+        $('connection').textContent = 'online';
+        $('connection').className = 'badge online';
+        if (event === 'rig') showRig(data);
+        else if (event === 'light') showLit(data.current_ma != null ? data.light : null);
+        else if (event === 'state') refreshSessions();
+      }
+    } catch (e) {
+      $('connection').textContent = e instanceof Problem ? e.message : 'offline';
+    }
+    $('connection').className = 'badge';
+    await new Promise((r) => setTimeout(r, 2000));
   }
 }
 
@@ -130,7 +158,6 @@ $('estop').addEventListener('click', async () => {
   } catch (e) {
     log(`emergency stop refused: ${e.message}`, 'warning');
   }
-  refreshRig();
   refreshSessions();
 });
 
@@ -139,6 +166,7 @@ $('estop').addEventListener('click', async () => {
 $('queue-form').addEventListener('submit', async (e) => {
   e.preventDefault();
   const f = new FormData(e.target);
+  const numbers = (text) => text.split(/[\s,]+/).filter((t) => t !== '').map(Number);
   const plan = {
     artwork: {
       accession_number: f.get('accession_number').trim(),
@@ -146,9 +174,21 @@ $('queue-form').addEventListener('submit', async (e) => {
       owner: f.get('owner').trim(),
       notes: f.get('notes').trim(),
     },
+    profile: rig ? rig.profile : undefined,
     method: f.get('method'),
   };
+  const kind = f.get('light_kind');
+  if (kind === 'subset') plan.lights = { kind, lights: numbers(f.get('subset')) };
+  if (kind === 'grid') {
+    plan.lights = { kind, zenith_deg: numbers(f.get('grid_zenith')), azimuth_steps: Number(f.get('grid_azimuths')) };
+  }
+  if (f.get('bracket').trim()) plan.bracket_s = numbers(f.get('bracket'));
   $('form-problem').textContent = '';
+  const bad = [...(plan.lights?.lights || []), ...(plan.lights?.zenith_deg || []), ...(plan.bracket_s || [])].some(Number.isNaN);
+  if (bad) {
+    $('form-problem').textContent = 'Lights, zenith angles and exposures are numbers, separated by commas.';
+    return;
+  }
   try {
     const session = await (await api('/queue', { method: 'POST', json: plan })).json();
     e.target.reset();
@@ -221,7 +261,7 @@ function refreshGallery() {
 
 // ---- the live session ----------------------------------------------------------
 
-const live = { id: null, abort: null };
+const live = { id: null, abort: null, progress: null };
 
 function log(text, kind = '') {
   const list = $('live-log');
@@ -239,14 +279,21 @@ function showState(session) {
 }
 
 function showProgress(p, state = $('live').dataset.state) {
+  live.progress = p;
   $('live-progress').max = Math.max(1, p.frames_total);
   $('live-progress').value = p.frames_done;
   let text = `${p.frames_done} of ${p.frames_total} frames`;
   if (FINAL.includes(state)) {
     // Nothing runs: the counts are the whole story.
-  } else if (p.reconstructing) text += ' · reconstructing';
+  } else if (p.reconstructing) text += ` · reconstructing${stageText(p.stage)}`;
   else if (p.eta_s != null && p.frames_done < p.frames_total) text += ` · about ${seconds(p.eta_s)} left`;
   $('live-counts').textContent = text;
+}
+
+function stageText(stage) {
+  if (!stage) return '';
+  if (stage.stage === 'fit') return `: fit ${Math.floor((100 * stage.done) / Math.max(1, stage.total))} %`;
+  return `: ${stage.stage.replace('-', ' ')}`;
 }
 
 async function watch(id) {
@@ -267,6 +314,9 @@ async function watch(id) {
         if (FINAL.includes(data.session.state)) refreshSessions();
       } else if (event === 'progress') {
         showProgress(data.progress);
+      } else if (event === 'reconstruction') {
+        const p = { ...live.progress, reconstructing: true, stage: data };
+        showProgress(p);
       } else if (event === 'frame') {
         const pass = data.stack_index == null ? 'white board: frame' : 'frame';
         log(`${pass} ${data.frame + 1} of ${data.of}${data.saturated_fraction > 0 ? `, ${(100 * data.saturated_fraction).toFixed(2)} % saturated` : ''}`);
@@ -342,11 +392,9 @@ token.value = localStorage.getItem('reflectd-token') || '';
 token.addEventListener('change', () => {
   if (token.value) localStorage.setItem('reflectd-token', token.value.trim());
   else localStorage.removeItem('reflectd-token');
-  refreshRig();
   refreshSessions();
 });
 
-refreshRig();
+followRig();
 refreshSessions();
-setInterval(refreshRig, 1000);
 setInterval(refreshSessions, 2000);

@@ -513,15 +513,13 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
         crate::scan::scan_simulated(&profile, &dir, &recipe, &mut on_event, &cancel).await
     } else {
         let mut operator = Operator { bar: bar.clone() };
-        crate::scan::scan_rig(
-            &profile,
-            &dir,
-            &recipe,
-            &mut operator,
-            &mut on_event,
-            &cancel,
-        )
-        .await
+        let steering = crate::scan::Steering {
+            on_event: &mut on_event,
+            cancel: &cancel,
+            control: None,
+            on_stage: None,
+        };
+        crate::scan::scan_rig(&profile, &dir, &recipe, None, &mut operator, steering).await
     };
     bar.finish_and_clear();
     let outcome = outcome.with_context(|| format!("scan into {}", dir.display()))?;

@@ -222,7 +222,7 @@ pub async fn scan_simulated_over(
         control: None,
         on_stage: None,
     };
-    scan_simulated_on(&rig, profile, dir, recipe, links, None, steering).await
+    scan_simulated_on(&rig, profile, dir, recipe, links, None, None, steering).await
 }
 
 /// Build the simulated rig a profile describes (about a second for the default scene).
@@ -245,7 +245,9 @@ pub struct Steering<'a> {
 }
 
 /// A scan on an already built simulated rig (the daemon keeps one for its life), of
-/// the light positions in `taking`, in order (None: all of them).
+/// the light positions in `taking`, in order (None: all of them). `board` lays the
+/// white board (None: the simulator does, at once).
+#[allow(clippy::too_many_arguments)]
 pub async fn scan_simulated_on(
     rig: &SimRig,
     profile: &Profile,
@@ -253,6 +255,7 @@ pub async fn scan_simulated_on(
     recipe: &Recipe,
     links: Links,
     taking: Option<&[usize]>,
+    board: Option<&mut dyn WhiteBoard>,
     steering: Steering<'_>,
 ) -> Result<ScanOutcome, ScanError> {
     check_recipe(profile, recipe)?;
@@ -278,11 +281,9 @@ pub async fn scan_simulated_on(
         positioner,
         camera: Box::new(rig.camera()),
     };
-    let mut board = rig.clone();
-    run_session(
-        profile, taking, session, recipe, devices, &mut board, steering,
-    )
-    .await
+    let mut simulator = rig.clone();
+    let board = board.unwrap_or(&mut simulator);
+    run_session(profile, taking, session, recipe, devices, board, steering).await
 }
 
 /// Who lays the white board over the artwork for the flat fields, and takes it away:
@@ -303,28 +304,32 @@ impl WhiteBoard for SimRig {
 }
 
 /// Scan with the real devices the profile names: the panel on its serial port or USB
-/// interface, or the arm on its GRBL controller, and the UVC camera. `board` is asked to
-/// lay the white board and take it away where the profile takes flat fields.
+/// interface, or the arm on its GRBL controller, and the UVC camera; the light
+/// positions in `taking`, in order (None: all). `board` is asked to lay the white
+/// board and take it away where the profile takes flat fields.
 pub async fn scan_rig(
     profile: &Profile,
     dir: &Path,
     recipe: &Recipe,
+    taking: Option<&[usize]>,
     board: &mut dyn WhiteBoard,
-    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
-    cancel: &CancellationToken,
+    steering: Steering<'_>,
 ) -> Result<ScanOutcome, ScanError> {
     check_recipe(profile, recipe)?;
     let rig = crate::device::real::open(profile)
         .await
         .map_err(ScanError::Devices)?;
     let session = new_session(profile, dir, json!({ "rig": rig.description }))?;
-    let steering = Steering {
-        on_event,
-        cancel,
-        control: None,
-        on_stage: None,
-    };
-    run_session(profile, None, session, recipe, rig.devices, board, steering).await
+    run_session(
+        profile,
+        taking,
+        session,
+        recipe,
+        rig.devices,
+        board,
+        steering,
+    )
+    .await
 }
 
 /// Whether the recipe can reconstruct what the rig captures: found before a session

@@ -732,6 +732,136 @@ async fn the_rig_stream_shows_every_light_and_the_reconstructions_stages() {
     assert_eq!((&now["lit"], &now["session"]), (&Value::Null, &Value::Null));
 }
 
+/// Where the operator lays the white board, the session waits for them, dark, with a
+/// message that says what to do, and goes on when they confirm: board down, the flat
+/// fields, board away, the painting.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_operator_lays_the_white_board_and_confirms() {
+    let mut t = common::scaled(common::default_table(), 64);
+    common::set(&mut t, "calibration.white_board_by", "operator".into());
+    let api = start_with(common::parse(&t).unwrap()).await;
+    let (_, session) = api
+        .post(
+            "/queue",
+            json!({ "artwork": { "accession_number": "2026.50" } }),
+        )
+        .await;
+    let id = session["id"].as_str().unwrap().to_string();
+    let mut events = api.events(&id).await;
+    let mut frames = 0;
+    for (asked, frames_before) in [
+        ("lay the white board (reflectance 0.95)", 0),
+        ("take the white board away", 16),
+    ] {
+        frames += events.until_state("waiting").await;
+        assert_eq!(frames, frames_before);
+        let (_, now) = api.get(&format!("/sessions/{id}")).await;
+        let message = now["message"].as_str().unwrap();
+        assert!(message.contains(asked), "{message}");
+        assert!(
+            now["allowed"]
+                .as_array()
+                .unwrap()
+                .contains(&json!("confirm")),
+            "{now}"
+        );
+        let (_, rig) = api.get("/rig").await;
+        assert_eq!(
+            rig["lit"],
+            Value::Null,
+            "lit while waiting for the operator: {rig}"
+        );
+        // Resume is not what a waiting session takes.
+        assert_eq!(api.act(&id, "resume").await.0, 409);
+        let (status, now) = api.act(&id, "confirm").await;
+        assert_eq!((status, &now["state"]), (202, &json!("running")), "{now}");
+        assert!(now.get("message").is_none(), "{now}");
+    }
+    frames += events.until_state("completed").await;
+    assert_eq!(frames, 32);
+    // The flat fields were of the board (laid when the operator confirmed): the normals
+    // come out as well as with the simulator laying it (a_whole_session_...).
+    let (_, stack) = api.get(&format!("/sessions/{id}/stack")).await;
+    assert!(
+        stack["frames"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|f| f["flat_field"].is_string())
+    );
+    let (_, report) = api.get(&format!("/sessions/{id}/report")).await;
+    let mean = report["ground_truth"]["all"]["normal"]["mean_deg"]
+        .as_f64()
+        .unwrap();
+    assert!(mean < 3.0, "mean normal error {mean} deg");
+}
+
+/// A rig of real devices in the daemon: `museum-led16` with its panel on a
+/// pseudo-terminal. Each session opens the devices: the panel is found on its port and
+/// switched off first; this machine has no camera, so the session fails saying so, and
+/// the panel is dark.
+#[cfg(unix)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_real_rig_is_opened_for_each_session_and_left_dark() {
+    let (panel, path) = common::serve_on_a_pty(Default::default());
+    panel.lock().unwrap().panel.handle(
+        reflectd_firmware::Command::SetLed {
+            index: 4,
+            current_ma: 200,
+        },
+        0,
+    );
+    let mut t: toml::Table = include_str!("../rig-profiles/museum-led16.toml")
+        .parse()
+        .unwrap();
+    common::set(
+        &mut t,
+        "lights.device.port",
+        path.display().to_string().into(),
+    );
+    let api = start_with(common::parse(&t).unwrap()).await;
+    let (_, rig) = api.get("/rig").await;
+    assert_eq!(rig["simulated"], false);
+    assert_eq!(
+        rig["devices"]["lights"]["link"],
+        format!("serial {}", path.display())
+    );
+    assert_eq!(rig["devices"]["lights"]["connected"], false, "{rig}");
+    assert_eq!(rig["devices"]["camera"]["link"], "/dev/video0");
+    let (status, session) = api
+        .post(
+            "/queue",
+            json!({ "artwork": { "accession_number": "2026.51" } }),
+        )
+        .await;
+    assert_eq!(status, 201, "{session}");
+    let id = session["id"].as_str().unwrap().to_string();
+    let mut events = api.events(&id).await;
+    loop {
+        let (name, data) = events.next().await;
+        if name == "state" && data["session"]["state"] == "failed" {
+            let message = data["session"]["message"].as_str().unwrap();
+            assert!(
+                message.contains("without the `uvc` feature") || message.contains("UVC camera 0"),
+                "{message}"
+            );
+            break;
+        }
+        assert!(name != "frame", "a frame without a camera: {data}");
+    }
+    assert_eq!(
+        panel.lock().unwrap().panel.lit(),
+        None,
+        "the panel was left lit"
+    );
+    let (_, rig) = api.get("/rig").await;
+    assert_eq!(
+        (&rig["lit"], &rig["session"]),
+        (&Value::Null, &Value::Null),
+        "{rig}"
+    );
+}
+
 /// The example configuration in deploy/ is what the daemon reads.
 #[test]
 fn the_example_configuration_parses_as_the_daemons_config() {

@@ -12,29 +12,14 @@ use std::time::Duration;
 
 use reflectd::device::LightSource;
 use reflectd::device::panel::{LinkConfig, WirePanel};
-use reflectd::device::sim_wire::{self, ClockedPanel, Faults};
-use reflectd::device::transport::{Pty, SerialConnector};
+use reflectd::device::sim_wire::Faults;
+use reflectd::device::transport::SerialConnector;
 use reflectd::scan::{Links, PanelLink};
-use reflectd_firmware::{Panel, PanelLimits};
 use tokio_util::sync::CancellationToken;
 
-type SharedPanel = Arc<std::sync::Mutex<ClockedPanel>>;
+use common::{SharedPanel, serve_on_a_pty};
 
-/// A firmware panel served on a fresh pseudo-terminal, and the terminal's path.
-fn serve_on_a_pty(faults: Faults) -> (SharedPanel, std::path::PathBuf) {
-    let pty = Pty::open().unwrap();
-    let panel = ClockedPanel::new(Panel::new(PanelLimits::default()));
-    let served = pty.transport().unwrap();
-    let host: Arc<dyn sim_wire::PanelHost> = panel.clone();
-    let path = pty.path.clone();
-    tokio::spawn(async move {
-        let _pty = pty;
-        sim_wire::serve(served, host, faults).await;
-    });
-    (panel, path)
-}
-
-/// [`serve_on_a_pty`], and the driver on the terminal's path.
+/// [`serve_on_a_pty`](common::serve_on_a_pty), and the driver on the terminal's path.
 fn panel_on_a_pty(faults: Faults) -> (SharedPanel, WirePanel) {
     let (panel, path) = serve_on_a_pty(faults);
     let driver = WirePanel::spawn(

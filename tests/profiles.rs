@@ -243,3 +243,25 @@ fn an_arm_profile_with_a_pose_inside_the_keep_out_is_rejected() {
         "{msg}"
     );
 }
+
+/// A real board is laid by a person: a rig of real devices cannot say the simulator
+/// lays it; a simulated rig may say either.
+#[test]
+fn only_a_simulated_rig_lets_the_simulator_lay_the_white_board() {
+    let mut real: toml::Table = include_str!("../rig-profiles/museum-led16.toml")
+        .parse()
+        .unwrap();
+    common::set(&mut real, "calibration.white_board_by", "simulator".into());
+    let v = violations(&real);
+    assert!(
+        v.contains("calibration.white_board_by: is \"simulator\" on a rig of real devices"),
+        "{v}"
+    );
+    let mut sim = common::default_table();
+    for by in ["simulator", "operator"] {
+        common::set(&mut sim, "calibration.white_board_by", by.into());
+        assert!(common::parse(&sim).is_ok(), "{by}");
+    }
+    common::set(&mut sim, "calibration.white_board_by", "robot".into());
+    assert!(common::parse(&sim).is_err());
+}

@@ -163,11 +163,7 @@ async fn not_found() -> Problem {
 
 #[utoipa::path(get, path = "/api/v1/rig", tag = "rig", responses((status = 200, description = "The rig: profile, devices (how each is reached, the arm's pose, the camera), what is lit now, the session holding it, and what a plan gets by default", body = RigView)))]
 async fn rig(AxumState(sessions): Shared) -> Json<RigView> {
-    Json(rig_view(&sessions))
-}
-
-fn rig_view(sessions: &Sessions) -> RigView {
-    RigView::of(sessions.profile(), sessions.rig(), sessions.holding_rig())
+    Json(sessions.rig_view())
 }
 
 /// Abort whatever runs: its capture switches every light off and parks the arm.
@@ -282,7 +278,8 @@ async fn delete(
 #[derive(Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct StateChange {
-    /// `start`, `pause`, `resume` or `abort`.
+    /// `start`, `pause`, `resume`, `abort`, or `confirm` (what a waiting session's
+    /// message asked of the operator is done).
     action: String,
 }
 
@@ -297,12 +294,13 @@ async fn change_state(
         "pause" => sessions.request(&id, Input::Pause),
         "resume" => sessions.request(&id, Input::Resume),
         "abort" => sessions.request(&id, Input::Abort),
+        "confirm" => sessions.request(&id, Input::Confirm),
         other => {
             return Err(Problem::new(
                 StatusCode::BAD_REQUEST,
                 "unknown action",
                 format!(
-                    "action {other:?} is not one of \"start\", \"pause\", \"resume\", \"abort\""
+                    "action {other:?} is not one of \"start\", \"pause\", \"resume\", \"abort\", \"confirm\""
                 ),
             ));
         }
@@ -359,7 +357,7 @@ async fn rig_events(
                         Err(RecvError::Closed) => return None,
                     },
                     _ = poll.tick() => {
-                        let now = rig_view(&sessions);
+                        let now = sessions.rig_view();
                         if shown.as_ref() != Some(&now) {
                             let item = sse("rig", &now);
                             shown = Some(now);

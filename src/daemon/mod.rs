@@ -90,8 +90,6 @@ pub enum ServeError {
         addr: SocketAddr,
         error: std::io::Error,
     },
-    #[error("rig profile {0} names real devices; `reflectd serve` runs simulated rigs so far")]
-    RealRig(String),
     #[error(
         "listening on {0}, beyond this machine, needs access tokens: add [[tokens]] to the configuration (`reflectd token` makes one), or bind 127.0.0.1"
     )]
@@ -116,15 +114,16 @@ pub struct Daemon {
 impl Daemon {
     /// Build the rig and bind (port 0 picks a free port; see [`Daemon::addr`]).
     pub async fn bind(config: Config) -> Result<Daemon, ServeError> {
-        if !config.profile.is_simulated() {
-            return Err(ServeError::RealRig(config.profile.name.clone()));
-        }
         if !config.bind.ip().is_loopback() && config.tokens.is_empty() {
             return Err(ServeError::NoTokens(config.bind));
         }
         let tokens = (!config.tokens.is_empty()).then(|| config.tokens.clone());
         let access = access::Access::new(tokens, config.requests_per_10s);
-        let rig = crate::scan::build_sim_rig(&config.profile).await?;
+        // A simulated rig is built once; real devices are opened for each session.
+        let rig = match config.profile.is_simulated() {
+            true => Some(crate::scan::build_sim_rig(&config.profile).await?),
+            false => None,
+        };
         let listener = tokio::net::TcpListener::bind(config.bind)
             .await
             .map_err(|error| ServeError::Bind {

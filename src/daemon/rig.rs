@@ -5,7 +5,7 @@
 use serde::Serialize;
 
 use crate::device::sim::SimRig;
-use crate::profile::{ArmDevice, LightDevice, Profile, SimLink};
+use crate::profile::{ArmDevice, CameraDevice, LightDevice, Profile, SimLink};
 
 /// The rig now.
 #[derive(Clone, Debug, PartialEq, Serialize, utoipa::ToSchema)]
@@ -59,10 +59,11 @@ pub struct Device {
 pub struct ArmStatus {
     #[serde(flatten)]
     pub device: Device,
-    /// Where the lamp is, degrees, and its distance from the centre, metres.
-    pub azimuth_deg: f64,
-    pub zenith_deg: f64,
-    pub distance_m: f64,
+    /// Where the lamp is, degrees, and its distance from the centre, metres; absent
+    /// where the daemon does not know (a real arm between sessions).
+    pub azimuth_deg: Option<f64>,
+    pub zenith_deg: Option<f64>,
+    pub distance_m: Option<f64>,
     /// Whether it has been homed since the daemon started.
     pub homed: bool,
 }
@@ -90,53 +91,80 @@ fn link_name(link: SimLink) -> &'static str {
 }
 
 impl RigView {
-    /// The daemon's rig (simulated: the daemon refuses real rigs so far).
-    pub fn of(profile: &Profile, rig: &SimRig, session: Option<String>) -> RigView {
-        let simulated = |kind: &str, link: SimLink| Device {
+    /// The daemon's rig: `sim` where it is simulated. A real rig's devices are opened
+    /// for each session (and closed after it, every light off), so they are connected
+    /// while a session holds the rig; what is lit is then the capture's last report
+    /// (`lit`), and an arm's pose is not known between sessions.
+    pub fn of(
+        profile: &Profile,
+        sim: Option<&SimRig>,
+        session: Option<String>,
+        lit: Option<(usize, u16)>,
+    ) -> RigView {
+        let connected = sim.is_some() || session.is_some();
+        let device = |kind: &str, link: String| Device {
             kind: kind.into(),
-            link: link_name(link).into(),
-            connected: true,
+            link,
+            connected,
         };
-        let panel_link = match profile.lights.device {
-            LightDevice::Sim { link, .. } => link,
-            _ => SimLink::InProcess,
+        let sim_link = |link: SimLink| link_name(link).to_string();
+        let lights = match (&profile.lights.device, &profile.arm) {
+            (_, Some(_)) if sim.is_some() => {
+                device("simulated arm's lamp", sim_link(SimLink::InProcess))
+            }
+            (LightDevice::Sim { link, .. }, _) => device("simulated LED panel", sim_link(*link)),
+            (LightDevice::Serial { port, .. }, _) => {
+                device("LED panel", format!("serial {}", port.display()))
+            }
+            (
+                LightDevice::Usb {
+                    vendor_id,
+                    product_id,
+                    ..
+                },
+                _,
+            ) => device("LED panel", format!("USB {vendor_id:04x}:{product_id:04x}")),
+            (LightDevice::ArmLamp, _) => {
+                device("the arm's lamp", "through the arm's controller".into())
+            }
         };
-        let lights = match profile.arm {
-            Some(_) => simulated("simulated arm's lamp", SimLink::InProcess),
-            None => simulated("simulated LED panel", panel_link),
-        };
-        let arm = profile
-            .arm
-            .as_ref()
-            .zip(rig.lamp_pose())
-            .map(|(arm, (pose, homed))| {
-                let link = match arm.device {
-                    ArmDevice::Sim { link, .. } => link,
-                    ArmDevice::Grbl { .. } => SimLink::InProcess,
-                };
-                ArmStatus {
-                    device: simulated("simulated arm (GRBL 1.1)", link),
-                    azimuth_deg: pose.azimuth_deg,
-                    zenith_deg: pose.zenith_deg,
-                    distance_m: pose.distance_m,
-                    homed,
+        let arm = profile.arm.as_ref().map(|arm| {
+            let pose = sim.and_then(SimRig::lamp_pose);
+            let device = match &arm.device {
+                ArmDevice::Sim { link, .. } => device("simulated arm (GRBL 1.1)", sim_link(*link)),
+                ArmDevice::Grbl { port, .. } => {
+                    device("arm on GRBL 1.1", format!("serial {}", port.display()))
                 }
-            });
+            };
+            ArmStatus {
+                device,
+                azimuth_deg: pose.map(|(p, _)| p.azimuth_deg),
+                zenith_deg: pose.map(|(p, _)| p.zenith_deg),
+                distance_m: pose.map(|(p, _)| p.distance_m),
+                homed: pose.is_some_and(|(_, homed)| homed),
+            }
+        });
+        let camera = match profile.camera.device {
+            CameraDevice::Sim { .. } => device("simulated camera", sim_link(SimLink::InProcess)),
+            CameraDevice::Uvc { index } => device("UVC camera", format!("/dev/video{index}")),
+        };
         RigView {
             profile: profile.name.clone(),
             description: profile.description.clone(),
             simulated: profile.is_simulated(),
             lights: profile.light_count(),
             arm: profile.arm.is_some(),
-            lit: rig
-                .lit()
-                .map(|(light, current_ma)| Lit { light, current_ma }),
+            lit: match sim {
+                Some(sim) => sim.lit(),
+                None => lit,
+            }
+            .map(|(light, current_ma)| Lit { light, current_ma }),
             session,
             devices: Devices {
                 lights,
                 arm,
                 camera: CameraStatus {
-                    device: simulated("simulated camera", SimLink::InProcess),
+                    device: camera,
                     width: profile.camera.width,
                     height: profile.camera.height,
                 },

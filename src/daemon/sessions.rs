@@ -15,7 +15,7 @@ use super::state::{Input, State};
 use crate::capture::{CaptureEvent, Control};
 use crate::device::sim::SimRig;
 use crate::profile::Profile;
-use crate::scan::{self, Links, ScanError, Steering};
+use crate::scan::{self, Links, ScanError, Steering, WhiteBoard};
 use crate::worker::{Method, Recipe, Stage};
 
 /// How far a session has come.
@@ -127,7 +127,11 @@ struct Session {
 /// Every session of this daemon's rig.
 pub struct Sessions {
     profile: Profile,
-    rig: SimRig,
+    /// The simulated rig, built once; None for a rig of real devices, opened for each
+    /// session.
+    rig: Option<SimRig>,
+    /// What the capture last reported lit (a real rig's view of its lights).
+    lit: Mutex<Option<(usize, u16)>>,
     data_dir: PathBuf,
     inner: Mutex<BTreeMap<String, Session>>,
     next_number: std::sync::atomic::AtomicU64,
@@ -171,7 +175,7 @@ impl Sessions {
     /// lights off); it cannot resume without the capture that ran it.
     pub fn open(
         profile: Profile,
-        rig: SimRig,
+        rig: Option<SimRig>,
         data_dir: PathBuf,
     ) -> Result<Arc<Sessions>, crate::store::StoreError> {
         let records = data_dir.join(RECORDS);
@@ -220,6 +224,7 @@ impl Sessions {
         let sessions = Arc::new(Sessions {
             profile,
             rig,
+            lit: Mutex::new(None),
             data_dir,
             inner: Mutex::new(inner),
             next_number: next.into(),
@@ -248,8 +253,10 @@ impl Sessions {
         &self.profile
     }
 
-    pub fn rig(&self) -> &SimRig {
-        &self.rig
+    /// The rig as the API shows it.
+    pub fn rig_view(&self) -> super::rig::RigView {
+        let lit = *self.lit.lock().unwrap_or_else(|e| e.into_inner());
+        super::rig::RigView::of(&self.profile, self.rig.as_ref(), self.holding_rig(), lit)
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, BTreeMap<String, Session>> {
@@ -524,6 +531,8 @@ impl Sessions {
             CaptureEvent::Suspended { .. } => self.metrics.device_fault(),
             CaptureEvent::LightStarted { .. } => {}
             CaptureEvent::Light { light, current_ma } => {
+                *self.lit.lock().unwrap_or_else(|e| e.into_inner()) =
+                    current_ma.map(|ma| (light, ma));
                 self.publish(&s.events, id, Event::Light { light, current_ma });
             }
         }
@@ -563,21 +572,33 @@ impl Sessions {
         // Resolved when the session was made; the rig's profile has not changed since.
         let result = match plan.resolve(&self.profile) {
             Ok(resolved) => {
-                let links = Links::of_profile(&resolved.profile);
                 let lights = resolved.lights.as_deref();
-                scan::scan_simulated_on(
-                    &self.rig,
-                    &resolved.profile,
-                    &dir,
-                    &recipe,
-                    links,
-                    lights,
-                    steering,
-                )
-                .await
+                let profile = &resolved.profile;
+                let simulated = self.rig.is_some();
+                let mut operator = OperatorBoard {
+                    control: &control,
+                    sim: self.rig.clone(),
+                };
+                let by_operator = profile.calibration.operator_lays_board(simulated);
+                match &self.rig {
+                    Some(rig) => {
+                        let board = by_operator.then_some(&mut operator as &mut dyn WhiteBoard);
+                        let links = Links::of_profile(profile);
+                        scan::scan_simulated_on(
+                            rig, profile, &dir, &recipe, links, lights, board, steering,
+                        )
+                        .await
+                    }
+                    None => {
+                        scan::scan_rig(profile, &dir, &recipe, lights, &mut operator, steering)
+                            .await
+                    }
+                }
             }
             Err(e) => Err(ScanError::Plan(e.to_string())),
         };
+        // Every exit of a capture ends with every light off.
+        *self.lit.lock().unwrap_or_else(|e| e.into_inner()) = None;
         let fit_s = match &result {
             Ok(outcome) => outcome.report.timings.fit_s,
             Err(_) => 0.0,
@@ -671,13 +692,48 @@ impl Control for SessionControl {
     }
 
     async fn suspended(&self, reason: &str) -> bool {
+        self.hold(Input::Fault, State::Suspended, reason).await
+    }
+}
+
+impl SessionControl {
+    /// Move the session by `input` to `held` with `why` as its message, and wait for
+    /// the operator; whether it runs on (false: aborted, or the move was refused).
+    async fn hold(&self, input: Input, held: State, why: &str) -> bool {
         if self
             .sessions
-            .apply(&self.id, Input::Fault, Some(reason.to_string()))
+            .apply(&self.id, input, Some(why.to_string()))
             .is_err()
         {
             return false;
         }
-        self.wait_out(&[State::Suspended]).await == State::Running
+        self.wait_out(&[held]).await == State::Running
+    }
+}
+
+/// The white board laid by the operator: the session waits (`waiting`, its message
+/// saying what to do) until they confirm it; on a simulated rig the simulator's board
+/// then goes down, or comes away.
+struct OperatorBoard<'a> {
+    control: &'a SessionControl,
+    sim: Option<SimRig>,
+}
+
+#[async_trait::async_trait]
+impl WhiteBoard for OperatorBoard<'_> {
+    async fn place(&mut self, reflectance: Option<f64>) -> Result<(), ScanError> {
+        let ask = match reflectance {
+            Some(r) => format!(
+                "lay the white board (reflectance {r}) over the artwork, filling the camera's view, then confirm"
+            ),
+            None => "take the white board away from the artwork, then confirm".to_string(),
+        };
+        if !self.control.hold(Input::Prompt, State::Waiting, &ask).await {
+            return Err(ScanError::Capture(crate::capture::CaptureError::Cancelled));
+        }
+        if let Some(sim) = &self.sim {
+            sim.place_white_board(reflectance);
+        }
+        Ok(())
     }
 }

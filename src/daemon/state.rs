@@ -20,6 +20,9 @@ pub enum State {
     /// A device fault or a safety limit stopped it between lights, every light off; it
     /// resumes from the light it was on when the operator says so.
     Suspended,
+    /// The capture waits, every light off, for the operator to do something at the rig
+    /// (lay the white board over the artwork, or take it away) and confirm it.
+    Waiting,
     /// An abort was asked for: lights going off, arm parking.
     Stopping,
     /// Every frame captured and the reconstruction written.
@@ -44,6 +47,11 @@ pub enum Input {
     Resume,
     /// Operator: stop now, lights off, arm parked.
     Abort,
+    /// Capture: the operator must do something at the rig (the session's message says
+    /// what); the lights are off.
+    Prompt,
+    /// Operator: what the prompt asked is done.
+    Confirm,
     /// Capture: a device fault or safety limit; the lights are off.
     Fault,
     /// Capture: stopping is done.
@@ -78,6 +86,13 @@ pub const TABLE: &[(State, Input, State)] = &[
     (Suspended, Resume, Running),
     (Suspended, Abort, Stopping),
     (Suspended, Error, Failed),
+    // A pending pause gives way to the prompt: the session waits for the operator
+    // either way, dark.
+    (Running, Prompt, Waiting),
+    (Pausing, Prompt, Waiting),
+    (Waiting, Confirm, Running),
+    (Waiting, Abort, Stopping),
+    (Waiting, Error, Failed),
     (Stopping, Stopped, Aborted),
     (Stopping, Error, Failed),
 ];
@@ -115,8 +130,8 @@ impl State {
 mod tests {
     use super::*;
 
-    const ALL: [State; 9] = [
-        Idle, Running, Pausing, Paused, Suspended, Stopping, Completed, Aborted, Failed,
+    const ALL: [State; 10] = [
+        Idle, Running, Pausing, Paused, Suspended, Waiting, Stopping, Completed, Aborted, Failed,
     ];
 
     #[test]
@@ -167,6 +182,18 @@ mod tests {
     #[test]
     fn only_live_sessions_hold_the_rig() {
         let holding: Vec<State> = ALL.into_iter().filter(|s| s.holds_rig()).collect();
-        assert_eq!(holding, [Running, Pausing, Paused, Suspended, Stopping]);
+        assert_eq!(
+            holding,
+            [Running, Pausing, Paused, Suspended, Waiting, Stopping]
+        );
+    }
+
+    #[test]
+    fn a_prompt_waits_for_the_operator() {
+        assert_eq!(Running.next(Prompt), Some(Waiting));
+        assert_eq!(Waiting.next(Confirm), Some(Running));
+        assert_eq!(Waiting.next(Resume), None, "confirm, not resume");
+        assert_eq!(Waiting.next(Abort), Some(Stopping));
+        assert_eq!(Idle.next(Confirm), None);
     }
 }

@@ -50,6 +50,28 @@ pub struct Profile {
 pub struct Calibration {
     /// Reflectance of the white board; absent = no flat-field capture.
     pub white_board: Option<f64>,
+    /// Who lays the white board over the artwork and takes it away: the simulator (a
+    /// simulated rig's default), or the operator, asked and waited for (a real rig's
+    /// only choice; on a simulated rig it rehearses the daemon's operator step).
+    #[serde(default)]
+    pub white_board_by: Option<BoardBy>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BoardBy {
+    Simulator,
+    Operator,
+}
+
+impl Calibration {
+    /// Whether the operator lays the board on a rig that `simulated` or not.
+    pub fn operator_lays_board(&self, simulated: bool) -> bool {
+        match self.white_board_by {
+            Some(by) => by == BoardBy::Operator,
+            None => !simulated,
+        }
+    }
 }
 
 #[derive(Clone, Debug, Deserialize)]

@@ -100,6 +100,12 @@ pub(super) fn check(p: &Profile) -> Vec<Violation> {
     if let Some(r) = p.calibration.white_board {
         c.range("calibration.white_board", r, 0.05, 1.0, "");
     }
+    if p.calibration.white_board_by == Some(super::BoardBy::Simulator) && !p.is_simulated() {
+        c.fail(
+            "calibration.white_board_by",
+            "is \"simulator\" on a rig of real devices; the operator lays a real board (say \"operator\", or leave it out)",
+        );
+    }
     if p.output.root.as_os_str().is_empty() {
         c.fail(
             "output.root",

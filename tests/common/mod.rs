@@ -86,3 +86,26 @@ pub fn assert_same_frames(a: &Path, b: &Path) -> usize {
     }
     frames
 }
+
+pub type SharedPanel = std::sync::Arc<std::sync::Mutex<reflectd::device::sim_wire::ClockedPanel>>;
+
+/// A firmware panel served on a fresh pseudo-terminal, and the terminal's path (a real
+/// profile's `lights.device.port`).
+#[cfg(unix)]
+pub fn serve_on_a_pty(
+    faults: reflectd::device::sim_wire::Faults,
+) -> (SharedPanel, std::path::PathBuf) {
+    use reflectd::device::sim_wire;
+    let pty = reflectd::device::transport::Pty::open().unwrap();
+    let panel = sim_wire::ClockedPanel::new(reflectd_firmware::Panel::new(
+        reflectd_firmware::PanelLimits::default(),
+    ));
+    let served = pty.transport().unwrap();
+    let host: std::sync::Arc<dyn sim_wire::PanelHost> = panel.clone();
+    let path = pty.path.clone();
+    tokio::spawn(async move {
+        let _pty = pty;
+        sim_wire::serve(served, host, faults).await;
+    });
+    (panel, path)
+}

@@ -8,7 +8,9 @@ import { Viewer, parseModel } from './viewer.js';
 const $ = (id) => document.getElementById(id);
 const API = '/api/v1';
 const FINAL = ['completed', 'aborted', 'failed'];
-const OPERATOR_ACTIONS = ['start', 'pause', 'resume', 'abort'];
+// What an operator may ask of a session (the transition table says when); `confirm`
+// answers a waiting session's request (lay the white board, take it away).
+const OPERATOR_ACTIONS = ['start', 'confirm', 'pause', 'resume', 'abort'];
 
 // ---- the API -------------------------------------------------------------------
 

@@ -803,28 +803,13 @@ async fn the_operator_lays_the_white_board_and_confirms() {
 #[cfg(unix)]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_real_rig_is_opened_for_each_session_and_left_dark() {
-    let (panel, path) = common::serve_on_a_pty(Default::default());
-    panel.lock().unwrap().panel.handle(
-        reflectd_firmware::Command::SetLed {
-            index: 4,
-            current_ma: 200,
-        },
-        0,
-    );
-    let mut t: toml::Table = include_str!("../rig-profiles/museum-led16.toml")
-        .parse()
-        .unwrap();
-    common::set(
-        &mut t,
-        "lights.device.port",
-        path.display().to_string().into(),
-    );
+    let (panel, t) = common::museum_led16_on_a_lit_pty();
     let api = start_with(common::parse(&t).unwrap()).await;
     let (_, rig) = api.get("/rig").await;
     assert_eq!(rig["simulated"], false);
     assert_eq!(
         rig["devices"]["lights"]["link"],
-        format!("serial {}", path.display())
+        format!("serial {}", t["lights"]["device"]["port"].as_str().unwrap())
     );
     assert_eq!(rig["devices"]["lights"]["connected"], false, "{rig}");
     assert_eq!(rig["devices"]["camera"]["link"], "/dev/video0");

@@ -239,22 +239,7 @@ fn reflectd_sim_serves_a_panel_that_reflectd_light_drives() {
 /// off before anything else, and says what is missing where the camera cannot be opened.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_real_rig_opens_its_panel_by_port_and_checks_it_against_the_profile() {
-    let (panel, path) = serve_on_a_pty(Faults::default());
-    panel.lock().unwrap().panel.handle(
-        reflectd_firmware::Command::SetLed {
-            index: 4,
-            current_ma: 200,
-        },
-        0,
-    );
-    let mut t: toml::Table = include_str!("../rig-profiles/museum-led16.toml")
-        .parse()
-        .unwrap();
-    common::set(
-        &mut t,
-        "lights.device.port",
-        path.display().to_string().into(),
-    );
+    let (panel, mut t) = common::museum_led16_on_a_lit_pty();
     let profile = common::parse(&t).unwrap();
     let e = reflectd::device::real::open(&profile)
         .await

@@ -109,3 +109,26 @@ pub fn serve_on_a_pty(
     });
     (panel, path)
 }
+
+/// A panel on a pseudo-terminal with LED 4 left lit (as a host that crashed might leave
+/// it), and `rig-profiles/museum-led16.toml` pointed at its port.
+#[cfg(unix)]
+pub fn museum_led16_on_a_lit_pty() -> (SharedPanel, toml::Table) {
+    let (panel, path) = serve_on_a_pty(Default::default());
+    panel.lock().unwrap().panel.handle(
+        reflectd_firmware::Command::SetLed {
+            index: 4,
+            current_ma: 200,
+        },
+        0,
+    );
+    let mut t: toml::Table = include_str!("../../rig-profiles/museum-led16.toml")
+        .parse()
+        .unwrap();
+    set(
+        &mut t,
+        "lights.device.port",
+        path.display().to_string().into(),
+    );
+    (panel, t)
+}

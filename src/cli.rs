@@ -645,7 +645,7 @@ async fn serve_sim_arm(
     #[derive(Default)]
     struct Printer(Mutex<(Option<LampPose>, Option<u16>)>);
     impl ArmHost for Printer {
-        fn set_pose(&self, pose: LampPose) {
+        fn set_pose(&self, pose: LampPose, _homed: bool) {
             self.0.lock().unwrap_or_else(|e| e.into_inner()).0 = Some(pose);
         }
         fn set_lamp(&self, current_ma: Option<u16>) {

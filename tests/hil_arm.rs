@@ -25,7 +25,7 @@ struct Recorder {
 }
 
 impl ArmHost for Recorder {
-    fn set_pose(&self, pose: LampPose) {
+    fn set_pose(&self, pose: LampPose, _homed: bool) {
         *self.pose.lock().unwrap() = Some(pose);
     }
     fn set_lamp(&self, current_ma: Option<u16>) {

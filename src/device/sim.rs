@@ -642,9 +642,10 @@ impl super::sim_wire::PanelHost for SimRig {
 /// The rig's arm, moved by the GRBL simulator: the camera renders the lamp where the
 /// controller's axes put it.
 impl super::sim_grbl::ArmHost for SimRig {
-    fn set_pose(&self, pose: LampPose) {
+    fn set_pose(&self, pose: LampPose, homed: bool) {
         let _ = self.with_arm_state(|arm, _| {
             arm.pose = pose;
+            arm.homed = homed;
             Ok(())
         });
     }

@@ -19,7 +19,9 @@ use crate::profile::LampOutput;
 
 /// What the controller drives: the lamp's pose and its output.
 pub trait ArmHost: Send + Sync + 'static {
-    fn set_pose(&self, pose: LampPose);
+    /// Where the lamp is now; `homed` after a homing cycle ends, until an alarm or a
+    /// reset loses the position.
+    fn set_pose(&self, pose: LampPose, homed: bool);
     /// The lamp's drive current, or None when off.
     fn set_lamp(&self, current_ma: Option<u16>);
 }
@@ -117,6 +119,9 @@ struct Machine {
     moves: usize,
     /// The lamp's drive current, or None.
     lamp: Option<u16>,
+    /// A homing cycle has ended and no alarm or reset mid-move has lost the position
+    /// since (a soft-limit alarm keeps it).
+    homed: bool,
     host: Arc<dyn ArmHost>,
     line: Vec<u8>,
 }
@@ -212,11 +217,13 @@ impl Machine {
                         };
                     }
                 }
-                self.host.set_pose(self.pose_at(self.position));
+                self.host.set_pose(self.pose_at(self.position), self.homed);
                 if m.alarm && t >= 0.5 {
                     self.motion = None;
                     self.queue.clear();
                     self.state = State::Alarm;
+                    self.homed = false;
+                    self.host.set_pose(self.pose_at(self.position), false);
                     self.output(None);
                     out.push_str("ALARM:1\r\n");
                     return;
@@ -228,6 +235,8 @@ impl Machine {
                 self.motion = None;
                 if m.homing {
                     self.state = State::Idle;
+                    self.homed = true;
+                    self.host.set_pose(self.pose_at(self.position), true);
                     out.push_str("ok\r\n");
                 }
             }
@@ -283,6 +292,8 @@ impl Machine {
         self.line.clear();
         if moving {
             self.state = State::Alarm;
+            self.homed = false;
+            self.host.set_pose(self.pose_at(self.position), false);
             out.push_str("ALARM:3\r\n");
         }
         out.push_str(BANNER);
@@ -506,11 +517,14 @@ pub async fn serve(
         feed_deg_per_min: config.speed_deg_per_s * 60.0,
         moves: 0,
         lamp: None,
+        homed: false,
         host,
         line: Vec::new(),
     };
     machine.position = machine.home_position();
-    machine.host.set_pose(machine.pose_at(machine.position));
+    machine
+        .host
+        .set_pose(machine.pose_at(machine.position), false);
     machine.host.set_lamp(None);
     let deaf_until = Instant::now() + faults.busy_for;
     let mut out = String::new();

@@ -2,7 +2,8 @@
 //! its files and their security headers, the viewer's model format against the maps on
 //! disk, and the whole page in real headless Chromium (`tests/browser/page.test.mjs`,
 //! driven by playwright-core): a scan queued from the form, watched to completion,
-//! relit in the WebGL viewer (the canvas checked against the daemon's own render under
+//! with the white board laid by the operator at the page's asking, relit in the WebGL
+//! viewer (the canvas checked against the daemon's own render under
 //! the same light, before and after dragging the light), and an emergency stop.
 //!
 //! Needs Debian's `chromium` and `npm ci --prefix tests/browser` (the README's test
@@ -17,9 +18,13 @@ use reflectd::daemon::{Config, Daemon};
 use serde_json::{Value, json};
 
 async fn start(data: &Path) -> String {
+    start_with(data, common::small_profile(64)).await
+}
+
+async fn start_with(data: &Path, profile: reflectd::profile::Profile) -> String {
     let daemon = Daemon::bind(Config::local(
         "127.0.0.1:0".parse().unwrap(),
-        common::small_profile(64),
+        profile,
         data.to_owned(),
     ))
     .await
@@ -209,7 +214,10 @@ async fn in_chromium_the_page_queues_a_scan_watches_it_and_relights_it() {
         chromium().display()
     );
     let dir = tempfile::tempdir().unwrap();
-    let base = start(dir.path()).await;
+    // The operator lays the white board, as on a real rig: the page asks, and confirms.
+    let mut t = common::scaled(common::default_table(), 64);
+    common::set(&mut t, "calibration.white_board_by", "operator".into());
+    let base = start_with(dir.path(), common::parse(&t).unwrap()).await;
     let run = tokio::process::Command::new("node")
         .arg("page.test.mjs")
         .arg(&base)

@@ -52,7 +52,8 @@ pub struct Calibration {
     pub white_board: Option<f64>,
     /// Who lays the white board over the artwork and takes it away: the simulator (a
     /// simulated rig's default), or the operator, asked and waited for (a real rig's
-    /// only choice; on a simulated rig it rehearses the daemon's operator step).
+    /// only choice). On a simulated rig `operator` rehearses the daemon's operator step
+    /// (its page and API ask); `reflectd scan` lets the simulator lay it.
     #[serde(default)]
     pub white_board_by: Option<BoardBy>,
 }

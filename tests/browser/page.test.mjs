@@ -1,5 +1,6 @@
 // The daemon's web page in real headless Chromium (Debian's chromium, driven by
-// playwright-core): queue a scan from the form, watch it finish in the live view, open
+// playwright-core): queue a scan from the form, lay the white board when the live view
+// asks and confirm it (twice: board down, board away), watch it finish, open
 // the relighting viewer, check that its WebGL render is the daemon's own render of the
 // fitted model under the same light, drag the light and check that the canvas changes
 // (and still matches), switch to a map, then queue another scan and stop it with the
@@ -14,6 +15,16 @@ const TIMEOUT_MS = 120_000;
 
 function check(condition, message) {
   if (!condition) throw new Error(message);
+}
+
+// The live session waits for the operator: its message says `asked`; confirm it.
+async function confirmWhenAsked(page, asked) {
+  await page.waitForSelector('#live[data-state=waiting]');
+  const message = await page.textContent('#live-message');
+  check(message.includes(asked), `the live view asks: ${message}`);
+  check(await page.locator('#lights .light.lit').count() === 0, 'a light is on while the operator is asked');
+  await page.click('#live-actions button[data-action=confirm]');
+  await page.waitForSelector('#live:not([data-state=waiting])');
 }
 
 // Mean absolute difference (levels of 255) over RGB, and the share of pixels where any
@@ -81,6 +92,8 @@ try {
   await page.fill('input[name=bracket]', '0.002, 0.008, 0.032');
   await page.click('#queue-submit');
   await page.waitForSelector('#sessions tbody tr[data-state]');
+  await confirmWhenAsked(page, 'lay the white board (reflectance 0.95)');
+  await confirmWhenAsked(page, 'take the white board away');
   await page.waitForSelector('#live[data-state=completed]');
   const frames = await page.locator('#live-log li', { hasText: /^.*frame \d+ of \d+/ }).count();
   const total = await page.evaluate(async () => (await (await window.reflectd.api('/sessions')).json())[0].progress.frames_total);
@@ -138,13 +151,18 @@ try {
   await page.waitForFunction(() => { const m = document.getElementById('viewer-map'); return !m.hidden && m.complete && m.naturalWidth > 0; });
   check(!(await page.locator('#viewer-canvas').isVisible()), 'the canvas is still shown over the normal map');
 
-  // Another scan (the form's light choice back to all), stopped from the rig panel once
-  // it shows an LED lit.
+  // The rig panel heard every light go on: the first scan's 8 lights, twice (board and
+  // painting).
+  const switched = Number(await page.getAttribute('#lights', 'data-switched-on'));
+  check(switched === 16, `the rig panel heard ${switched} lights go on`);
+
+  // Another scan (the form's light choice back to all), stopped from the rig panel when,
+  // its white board taken, it asks for the board to be taken away.
   await page.fill('input[name=accession_number]', 'WEB-2');
   await page.check('input[name=light_kind][value=all]');
   await page.click('#queue-submit');
-  await page.waitForSelector('#live[data-state=running]');
-  await page.waitForSelector('#lights .light.lit');
+  await confirmWhenAsked(page, 'lay the white board');
+  await page.waitForSelector('#live[data-state=waiting]');
   await page.click('#estop');
   await page.waitForSelector('#live[data-state=aborted]');
   const rigAfter = await page.evaluate(async () => (await window.reflectd.api('/rig')).json());

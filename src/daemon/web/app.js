@@ -142,7 +142,13 @@ async function followRig() {
         $('connection').textContent = 'online';
         $('connection').className = 'badge online';
         if (event === 'rig') showRig(data);
-        else if (event === 'light') showLit(data.current_ma != null ? data.light : null);
+        else if (event === 'light') {
+          const on = data.current_ma != null;
+          // How many times a light went on while this page watched (the panel's title).
+          if (on) $('lights').dataset.switchedOn = String(Number($('lights').dataset.switchedOn || 0) + 1);
+          $('lights').title = `${$('lights').dataset.switchedOn || 0} light switchings seen`;
+          showLit(on ? data.light : null);
+        }
         else if (event === 'state') refreshSessions();
       }
     } catch (e) {

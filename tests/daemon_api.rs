@@ -847,6 +847,22 @@ async fn a_real_rig_is_opened_for_each_session_and_left_dark() {
     );
 }
 
+/// The profile the daemon serves is the one it runs: written back as TOML, it loads as
+/// the same rig.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_rig_profile_is_served_whole() {
+    let api = start_with(common::small_arm_profile(64, "pty")).await;
+    let (status, profile) = api.get("/rig/profile").await;
+    assert_eq!(status, 200);
+    let table: toml::Table = serde_json::from_value(profile).unwrap();
+    let again = common::parse(&table).unwrap();
+    assert_eq!(again.name, "hil-arm");
+    assert_eq!(again.camera.width, 64);
+    let arm = again.arm.unwrap();
+    assert_eq!(arm.zenith_deg, [20.0, 40.0, 60.0]);
+    assert_eq!(arm.min_clearance_m, 0.1);
+}
+
 /// The example configuration in deploy/ is what the daemon reads.
 #[test]
 fn the_example_configuration_parses_as_the_daemons_config() {

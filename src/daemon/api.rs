@@ -36,6 +36,7 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
         .routes(routes!(rig))
         .routes(routes!(emergency_stop))
         .routes(routes!(rig_events))
+        .routes(routes!(rig_profile))
         .routes(routes!(list, create))
         .routes(routes!(queue, enqueue))
         .routes(routes!(session, delete))
@@ -164,6 +165,13 @@ async fn not_found() -> Problem {
 #[utoipa::path(get, path = "/api/v1/rig", tag = "rig", responses((status = 200, description = "The rig: profile, devices (how each is reached, the arm's pose, the camera), what is lit now, the session holding it, and what a plan gets by default", body = RigView)))]
 async fn rig(AxumState(sessions): Shared) -> Json<RigView> {
     Json(sessions.rig_view())
+}
+
+/// The rig profile the daemon runs, every key of it (as JSON; written as TOML it is a
+/// profile file `reflectd` loads).
+#[utoipa::path(get, path = "/api/v1/rig/profile", tag = "rig", responses((status = 200, description = "The rig's profile: camera, surface, lights, an arm's circles and limits, bracket, calibration", body = serde_json::Value)))]
+async fn rig_profile(AxumState(sessions): Shared) -> Json<crate::profile::Profile> {
+    Json(sessions.profile().clone())
 }
 
 /// Abort whatever runs: its capture switches every light off and parks the arm.

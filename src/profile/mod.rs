@@ -8,7 +8,7 @@ mod validate;
 use std::path::{Path, PathBuf};
 
 use glam::DVec3;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::geometry::{ArmGeometry, ArmLimits, CameraModel, Intrinsics, LampPose, Plane, Pose};
 
@@ -19,7 +19,7 @@ pub const DEFAULT_PROFILE_NAME: &str = "sim-led16.toml";
 const DEFAULT_PROFILE_TOML: &str = include_str!("../../rig-profiles/sim-led16.toml");
 
 /// A validated rig profile.
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Profile {
     /// Short name, used in session folder names: lowercase letters, digits, `-` and `_`.
@@ -33,7 +33,7 @@ pub struct Profile {
     pub lights: Lights,
     /// The arm or motorised light ring that carries the rig's one lamp; absent for an LED
     /// panel. With an arm, `lights.leds` is empty and `lights.device.backend` is `"arm-lamp"`.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub arm: Option<ArmConfig>,
     /// Calibration captures taken with each session.
     #[serde(default)]
@@ -45,20 +45,21 @@ pub struct Profile {
 /// known reflectance in the painting's plane is captured under every light, so the
 /// reconstruction knows each light's true per-pixel irradiance (LED differences,
 /// beam shape and vignetting included).
-#[derive(Clone, Copy, Debug, Default, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Calibration {
     /// Reflectance of the white board; absent = no flat-field capture.
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub white_board: Option<f64>,
     /// Who lays the white board over the artwork and takes it away: the simulator (a
     /// simulated rig's default), or the operator, asked and waited for (a real rig's
     /// only choice). On a simulated rig `operator` rehearses the daemon's operator step
     /// (its page and API ask); `reflectd scan` lets the simulator lay it.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub white_board_by: Option<BoardBy>,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum BoardBy {
     Simulator,
@@ -75,7 +76,7 @@ impl Calibration {
     }
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct CameraConfig {
     pub width: u32,
@@ -87,7 +88,7 @@ pub struct CameraConfig {
 }
 
 /// What the HDR merge must know about the sensor, real or simulated.
-#[derive(Clone, Copy, Debug, Deserialize)]
+#[derive(Clone, Copy, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct SensorConfig {
     /// ADC bit depth: raw codes are 0 ..= 2^bits - 1.
@@ -104,7 +105,7 @@ pub struct SensorConfig {
     pub radiometric_scale: f64,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(tag = "backend", rename_all = "lowercase", deny_unknown_fields)]
 pub enum CameraDevice {
     /// The simulated camera looking at a synthetic painting.
@@ -120,7 +121,7 @@ pub enum CameraDevice {
     Uvc { index: u32 },
 }
 
-#[derive(Clone, Copy, Debug, Deserialize)]
+#[derive(Clone, Copy, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct SimScene {
     pub seed: u64,
@@ -129,14 +130,14 @@ pub struct SimScene {
     pub height: f64,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Bracket {
     /// Exposure times in seconds, shortest first.
     pub exposures: Vec<f64>,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Lights {
     /// Radiant intensity (W/sr) of an LED (or the arm's lamp) at `drive_current_ma`,
@@ -149,7 +150,7 @@ pub struct Lights {
     pub device: LightDevice,
 }
 
-#[derive(Clone, Copy, Debug, Deserialize)]
+#[derive(Clone, Copy, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Led {
     /// Position in the world frame, metres.
@@ -163,7 +164,7 @@ fn unit_gain() -> f64 {
     1.0
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(tag = "backend", rename_all = "lowercase", deny_unknown_fields)]
 pub enum LightDevice {
     /// The simulated LED panel, running the firmware's state machine in-process.
@@ -197,7 +198,7 @@ pub enum LightDevice {
         vendor_id: u16,
         product_id: u16,
         /// The board's serial-number string, where several may be plugged in.
-        #[serde(default)]
+        #[serde(default, skip_serializing_if = "Option::is_none")]
         serial: Option<String>,
         max_current_ma: u16,
     },
@@ -209,7 +210,7 @@ pub enum LightDevice {
 /// An arm or light ring carrying one lamp over circles of constant zenith (the
 /// photometric-sampling paper's rig): one light position per zenith circle and azimuth
 /// step.
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ArmConfig {
     /// The centre of the lamp's circles, world frame, metres (usually on the artwork).
@@ -236,7 +237,7 @@ pub struct ArmConfig {
     pub device: ArmDevice,
 }
 
-#[derive(Clone, Copy, Debug, Deserialize)]
+#[derive(Clone, Copy, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ArmPark {
     pub azimuth_deg: f64,
@@ -245,7 +246,7 @@ pub struct ArmPark {
 
 /// Which controller axes carry azimuth and zenith (degrees on both), and how fast to move
 /// (the GRBL driver's `grbl::AxisMap`).
-#[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ArmAxes {
     pub azimuth: char,
@@ -254,7 +255,7 @@ pub struct ArmAxes {
 }
 
 /// The GRBL output wired to the lamp.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum LampOutput {
     /// A relay on the flood-coolant pin: `M8` on, `M9` off.
@@ -266,7 +267,7 @@ pub enum LampOutput {
     Spindle,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(tag = "backend", rename_all = "lowercase", deny_unknown_fields)]
 pub enum ArmDevice {
     /// The simulated arm: in-process, or a GRBL-compatible controller on a
@@ -338,7 +339,7 @@ impl ArmConfig {
 }
 
 /// How the daemon reaches a simulated device.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum SimLink {
     /// Direct calls into the simulated rig.
@@ -349,7 +350,7 @@ pub enum SimLink {
     Pty,
 }
 
-#[derive(Clone, Debug, Deserialize)]
+#[derive(Clone, Debug, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Output {
     /// Folder that session folders are created in (relative to the working directory).

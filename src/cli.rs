@@ -11,6 +11,7 @@ use tokio_util::sync::CancellationToken;
 use crate::capture::CaptureEvent;
 use crate::profile::Profile;
 use crate::reconstruct::fit::Solver;
+use crate::scan::Steering;
 use crate::worker::{GlossyRegion, Method, ModelChoice, Recipe, Report};
 
 #[derive(Parser, Debug)]
@@ -509,17 +510,53 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
         // Without a control (the CLI), a device fault ends the capture instead.
         CaptureEvent::Suspended { reason, .. } => bar.println(format!("suspended: {reason}")),
     };
-    let outcome = if profile.is_simulated() {
-        crate::scan::scan_simulated(&profile, &dir, &recipe, &mut on_event, &cancel).await
-    } else {
-        let mut operator = Operator { bar: bar.clone() };
-        let steering = crate::scan::Steering {
-            on_event: &mut on_event,
-            cancel: &cancel,
-            control: None,
-            on_stage: None,
-        };
-        crate::scan::scan_rig(&profile, &dir, &recipe, None, &mut operator, steering).await
+    let steering = crate::scan::Steering {
+        on_event: &mut on_event,
+        cancel: &cancel,
+        control: None,
+        on_stage: None,
+    };
+    let outcome = match (
+        profile.is_simulated(),
+        profile
+            .calibration
+            .operator_lays_board(profile.is_simulated()),
+    ) {
+        (true, false) => {
+            let Steering {
+                on_event, cancel, ..
+            } = steering;
+            crate::scan::scan_simulated(&profile, &dir, &recipe, on_event, cancel).await
+        }
+        // A simulated rig whose board the operator lays: asked at the terminal.
+        (true, true) => match crate::scan::build_sim_rig(&profile).await {
+            Ok(rig) => {
+                let mut operator = Operator {
+                    bar: bar.clone(),
+                    sim: Some(rig.clone()),
+                };
+                let links = crate::scan::Links::of_profile(&profile);
+                crate::scan::scan_simulated_on(
+                    &rig,
+                    &profile,
+                    &dir,
+                    &recipe,
+                    links,
+                    None,
+                    Some(&mut operator),
+                    steering,
+                )
+                .await
+            }
+            Err(e) => Err(e),
+        },
+        (false, _) => {
+            let mut operator = Operator {
+                bar: bar.clone(),
+                sim: None,
+            };
+            crate::scan::scan_rig(&profile, &dir, &recipe, None, &mut operator, steering).await
+        }
     };
     bar.finish_and_clear();
     let outcome = outcome.with_context(|| format!("scan into {}", dir.display()))?;
@@ -535,6 +572,9 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
 /// The operator at the terminal lays the white board and takes it away when asked.
 struct Operator {
     bar: ProgressBar,
+    /// On a simulated rig, the simulator's board goes down (or away) when the operator
+    /// says it is done.
+    sim: Option<crate::device::sim::SimRig>,
 }
 
 #[async_trait::async_trait]
@@ -557,7 +597,11 @@ impl crate::scan::WhiteBoard for Operator {
         .then_some(())
         .ok_or_else(|| {
             crate::scan::ScanError::WhiteBoard("no answer: standard input is closed".into())
-        })
+        })?;
+        if let Some(sim) = &self.sim {
+            sim.place_white_board(reflectance);
+        }
+        Ok(())
     }
 }
 

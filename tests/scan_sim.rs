@@ -265,3 +265,51 @@ fn the_scan_command_writes_a_session_and_refuses_to_overwrite_one() {
     assert!(stderr.contains("exists and is not empty"), "{stderr}");
     assert_eq!(std::fs::read(session.join("stack.json")).unwrap(), before);
 }
+
+/// `reflectd scan` on a simulated rig whose white board the operator lays: it asks at
+/// the terminal, twice, and goes on at each Enter; with no answer (input closed) it stops
+/// and says why.
+#[test]
+fn the_cli_asks_the_operator_to_lay_the_white_board() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = common::scaled(common::default_table(), 64);
+    common::set(&mut t, "calibration.white_board_by", "operator".into());
+    let profile = dir.path().join("operator.toml");
+    std::fs::write(&profile, toml::to_string(&t).unwrap()).unwrap();
+    let scan = |answers: &'static [u8], out: &str| {
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_reflectd"))
+            .args(["scan", "--method", "ps", "--profile"])
+            .arg(&profile)
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        child.stdin.take().unwrap().write_all(answers).unwrap();
+        child.wait_with_output().unwrap()
+    };
+    let done = scan(b"\n\n", "answered");
+    let stdout = String::from_utf8_lossy(&done.stdout);
+    assert!(
+        done.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let laid = stdout
+        .find("Lay the white board (reflectance 0.95)")
+        .expect("asked to lay it");
+    let away = stdout
+        .find("Take the white board away")
+        .expect("asked to take it away");
+    assert!(laid < away);
+    let stack = Stack::open(&dir.path().join("answered")).unwrap();
+    assert_eq!(stack.manifest.frames.len(), 16);
+
+    let unanswered = scan(b"", "unanswered");
+    assert!(!unanswered.status.success());
+    let stderr = String::from_utf8_lossy(&unanswered.stderr);
+    assert!(stderr.contains("standard input is closed"), "{stderr}");
+}

@@ -54,7 +54,7 @@ pub struct Calibration {
     /// Who lays the white board over the artwork and takes it away: the simulator (a
     /// simulated rig's default), or the operator, asked and waited for (a real rig's
     /// only choice). On a simulated rig `operator` rehearses the daemon's operator step
-    /// (its page and API ask); `reflectd scan` lets the simulator lay it.
+    /// (its page and API ask; `reflectd scan` asks at the terminal).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub white_board_by: Option<BoardBy>,
 }

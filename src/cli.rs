@@ -536,15 +536,12 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
                     sim: Some(rig.clone()),
                 };
                 let links = crate::scan::Links::of_profile(&profile);
+                let taking = crate::scan::Taking {
+                    lights: None,
+                    board: Some(&mut operator),
+                };
                 crate::scan::scan_simulated_on(
-                    &rig,
-                    &profile,
-                    &dir,
-                    &recipe,
-                    links,
-                    None,
-                    Some(&mut operator),
-                    steering,
+                    &rig, &profile, &dir, &recipe, links, taking, steering,
                 )
                 .await
             }

@@ -222,7 +222,16 @@ pub async fn scan_simulated_over(
         control: None,
         on_stage: None,
     };
-    scan_simulated_on(&rig, profile, dir, recipe, links, None, None, steering).await
+    scan_simulated_on(
+        &rig,
+        profile,
+        dir,
+        recipe,
+        links,
+        Taking::default(),
+        steering,
+    )
+    .await
 }
 
 /// Build the simulated rig a profile describes (about a second for the default scene).
@@ -244,18 +253,23 @@ pub struct Steering<'a> {
     pub on_stage: Option<worker::OnStage>,
 }
 
-/// A scan on an already built simulated rig (the daemon keeps one for its life), of
-/// the light positions in `taking`, in order (None: all of them). `board` lays the
-/// white board (None: the simulator does, at once).
-#[allow(clippy::too_many_arguments)]
+/// What a session on a simulated rig takes beyond its profile: the light positions, in
+/// order (None: all of them), and who lays the white board (None: the simulator, at
+/// once).
+#[derive(Default)]
+pub struct Taking<'a> {
+    pub lights: Option<&'a [usize]>,
+    pub board: Option<&'a mut dyn WhiteBoard>,
+}
+
+/// A scan on an already built simulated rig (the daemon keeps one for its life).
 pub async fn scan_simulated_on(
     rig: &SimRig,
     profile: &Profile,
     dir: &Path,
     recipe: &Recipe,
     links: Links,
-    taking: Option<&[usize]>,
-    board: Option<&mut dyn WhiteBoard>,
+    taking: Taking<'_>,
     steering: Steering<'_>,
 ) -> Result<ScanOutcome, ScanError> {
     check_recipe(profile, recipe)?;
@@ -282,8 +296,17 @@ pub async fn scan_simulated_on(
         camera: Box::new(rig.camera()),
     };
     let mut simulator = rig.clone();
-    let board = board.unwrap_or(&mut simulator);
-    run_session(profile, taking, session, recipe, devices, board, steering).await
+    let board = taking.board.unwrap_or(&mut simulator);
+    run_session(
+        profile,
+        taking.lights,
+        session,
+        recipe,
+        devices,
+        board,
+        steering,
+    )
+    .await
 }
 
 /// Who lays the white board over the artwork for the flat fields, and takes it away:

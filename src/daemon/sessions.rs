@@ -582,10 +582,13 @@ impl Sessions {
                 let by_operator = profile.calibration.operator_lays_board(simulated);
                 match &self.rig {
                     Some(rig) => {
-                        let board = by_operator.then_some(&mut operator as &mut dyn WhiteBoard);
+                        let taking = scan::Taking {
+                            lights,
+                            board: by_operator.then_some(&mut operator as &mut dyn WhiteBoard),
+                        };
                         let links = Links::of_profile(profile);
                         scan::scan_simulated_on(
-                            rig, profile, &dir, &recipe, links, lights, board, steering,
+                            rig, profile, &dir, &recipe, links, taking, steering,
                         )
                         .await
                     }

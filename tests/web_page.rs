@@ -34,6 +34,11 @@ async fn start_with(data: &Path, profile: reflectd::profile::Profile) -> String 
     base
 }
 
+/// A GET's answer.
+async fn get(url: String) -> reqwest::Response {
+    reqwest::get(url).await.unwrap()
+}
+
 fn chromium() -> PathBuf {
     std::env::var_os("CHROMIUM")
         .map(PathBuf::from)
@@ -44,8 +49,7 @@ fn chromium() -> PathBuf {
 async fn the_page_is_served_offline_with_a_strict_policy() {
     let dir = tempfile::tempdir().unwrap();
     let base = start(dir.path()).await;
-    let http = reqwest::Client::new();
-    let page = http.get(format!("{base}/")).send().await.unwrap();
+    let page = get(format!("{base}/")).await;
     assert_eq!(page.status(), 200);
     let policy = page.headers()["content-security-policy"]
         .to_str()
@@ -63,7 +67,7 @@ async fn the_page_is_served_offline_with_a_strict_policy() {
         ("viewer.js", "text/javascript"),
         ("style.css", "text/css"),
     ] {
-        let r = http.get(format!("{base}/web/{file}")).send().await.unwrap();
+        let r = get(format!("{base}/web/{file}")).await;
         assert_eq!(r.status(), 200, "{file}");
         assert!(
             r.headers()["content-type"]
@@ -77,12 +81,7 @@ async fn the_page_is_served_offline_with_a_strict_policy() {
             "{file} loads something from outside"
         );
     }
-    let r = http
-        .get(format!("{base}/web/../Cargo.toml"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 404);
+    assert_eq!(get(format!("{base}/web/../Cargo.toml")).await.status(), 404);
 }
 
 /// The viewer's textures are the maps on disk, texel for pixel, with the surface point
@@ -104,18 +103,13 @@ async fn the_viewer_model_is_the_fitted_maps() {
         .unwrap();
     let id = session["id"].as_str().unwrap();
     // Before it completes there is no model.
-    let r = http
-        .get(format!("{api}/sessions/{id}/model"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status(), 409);
+    assert_eq!(
+        get(format!("{api}/sessions/{id}/model")).await.status(),
+        409
+    );
     for _ in 0..600 {
-        let s: Value = http
-            .get(format!("{api}/sessions/{id}"))
-            .send()
+        let s: Value = get(format!("{api}/sessions/{id}"))
             .await
-            .unwrap()
             .json()
             .await
             .unwrap();
@@ -127,9 +121,8 @@ async fn the_viewer_model_is_the_fitted_maps() {
     }
     let model = |max_side: u32| {
         let url = format!("{api}/sessions/{id}/model?max_side={max_side}");
-        let http = http.clone();
         async move {
-            let bytes = http.get(url).send().await.unwrap().bytes().await.unwrap();
+            let bytes = get(url).await.bytes().await.unwrap();
             let length = u32::from_le_bytes(bytes[..4].try_into().unwrap()) as usize;
             let header: Value = serde_json::from_slice(&bytes[4..4 + length]).unwrap();
             let floats: Vec<f32> = bytes[4 + length..]
@@ -193,11 +186,7 @@ async fn the_viewer_model_is_the_fitted_maps() {
         &maps.normal[pixel]
     );
 
-    let r = http
-        .get(format!("{api}/sessions/{id}/model?max_side=4"))
-        .send()
-        .await
-        .unwrap();
+    let r = get(format!("{api}/sessions/{id}/model?max_side=4")).await;
     assert_eq!(r.status(), 400);
 }
 

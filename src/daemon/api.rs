@@ -458,7 +458,7 @@ async fn frame_preview(
     Path((id, index)): Path<(String, usize)>,
 ) -> Result<Response, Problem> {
     let view = sessions.get(&id)?;
-    let png = tokio::task::spawn_blocking(move || {
+    let png = blocking(StatusCode::NOT_FOUND, "no such frame", move || {
         // The capture may be going on: the manifest so far, not a whole stack.
         let manifest =
             crate::store::manifest::Stack::read_manifest(&view.dir).map_err(|e| e.to_string())?;
@@ -482,15 +482,7 @@ async fn frame_preview(
             crate::store::exr_io::read_rgb(&view.dir.join(relative)).map_err(|e| e.to_string())?;
         Ok(crate::worker::preview_png(&image))
     })
-    .await
-    .map_err(|e| {
-        Problem::new(
-            StatusCode::INTERNAL_SERVER_ERROR,
-            "preview failed",
-            e.to_string(),
-        )
-    })?
-    .map_err(|e| Problem::new(StatusCode::NOT_FOUND, "no such frame", e))?;
+    .await?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
 }
 
@@ -548,7 +540,7 @@ async fn relight(
         ));
     }
     let light = glam::DVec3::new(q.x, q.y, q.z);
-    let png = tokio::task::spawn_blocking(move || {
+    let png = blocking(StatusCode::BAD_REQUEST, "cannot relight", move || {
         crate::worker::relight_image(&view.dir, light, q.intensity, q.directional).map(|image| {
             let white = q
                 .white
@@ -556,16 +548,21 @@ async fn relight(
             crate::worker::preview_png_at(&image, white)
         })
     })
-    .await
-    .map_err(|e| {
-        Problem::new(
-            StatusCode::INTERNAL_SERVER_ERROR,
-            "relight failed",
-            e.to_string(),
-        )
-    })?
-    .map_err(|e| Problem::new(StatusCode::BAD_REQUEST, "cannot relight", e.to_string()))?;
+    .await?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
+}
+
+/// Run file and pixel work off the async threads; its error is a problem of `status`
+/// and `title`.
+async fn blocking<T: Send + 'static, E: std::fmt::Display>(
+    status: StatusCode,
+    title: &'static str,
+    work: impl FnOnce() -> Result<T, E> + Send + 'static,
+) -> Result<T, Problem> {
+    tokio::task::spawn_blocking(move || work().map_err(|e| e.to_string()))
+        .await
+        .map_err(|e| Problem::new(StatusCode::INTERNAL_SERVER_ERROR, title, e.to_string()))?
+        .map_err(|e| Problem::new(status, title, e))
 }
 
 /// A completed session, or a 409 that says it has no maps yet.
@@ -615,23 +612,11 @@ async fn viewer_model(
         ));
     }
     let view = completed(&sessions, &id, "its model can be viewed")?;
-    let bytes = tokio::task::spawn_blocking(move || {
-        crate::worker::viewer_model(&view.dir, max_side).map(|m| m.to_bytes())
-    })
-    .await
-    .map_err(|e| {
-        Problem::new(
-            StatusCode::INTERNAL_SERVER_ERROR,
-            "model failed",
-            e.to_string(),
-        )
-    })?
-    .map_err(|e| {
-        Problem::new(
-            StatusCode::INTERNAL_SERVER_ERROR,
-            "cannot read the model",
-            e.to_string(),
-        )
-    })?;
+    let bytes = blocking(
+        StatusCode::INTERNAL_SERVER_ERROR,
+        "cannot read the model",
+        move || crate::worker::viewer_model(&view.dir, max_side).map(|m| m.to_bytes()),
+    )
+    .await?;
     Ok(([(header::CONTENT_TYPE, "application/octet-stream")], bytes).into_response())
 }

@@ -27,7 +27,7 @@ use crate::store::{StoreError, exr_io, png_io};
 
 mod relit;
 mod tiles;
-pub use relit::{Relightable, ViewerHeader, ViewerModel, relight_image, viewer_model, white_point};
+pub use relit::{ViewerHeader, ViewerModel, relight_image, viewer_model, white_point};
 pub use tiles::TiledStack;
 
 /// Frames waiting for the worker before capture has to wait: a few frames of memory.

@@ -24,15 +24,7 @@ async fn start() -> Api {
 
 async fn start_with(profile: reflectd::profile::Profile) -> Api {
     let dir = tempfile::tempdir().unwrap();
-    let daemon = Daemon::bind(Config::local(
-        "127.0.0.1:0".parse().unwrap(),
-        profile,
-        dir.path().to_owned(),
-    ))
-    .await
-    .unwrap();
-    let base = format!("http://{}/api/v1", daemon.addr);
-    tokio::spawn(daemon.serve(std::future::pending()));
+    let base = format!("http://{}/api/v1", common::serve(profile, dir.path()).await);
     Api {
         base,
         http: reqwest::Client::new(),
@@ -391,16 +383,8 @@ async fn bad_requests_are_problems_that_say_what_to_fix() {
 }
 
 async fn start_on(dir: &std::path::Path) -> (String, reqwest::Client) {
-    let daemon = Daemon::bind(Config::local(
-        "127.0.0.1:0".parse().unwrap(),
-        common::small_profile(64),
-        dir.to_owned(),
-    ))
-    .await
-    .unwrap();
-    let base = format!("http://{}/api/v1", daemon.addr);
-    tokio::spawn(daemon.serve(std::future::pending()));
-    (base, reqwest::Client::new())
+    let addr = common::serve(common::small_profile(64), dir).await;
+    (format!("http://{addr}/api/v1"), reqwest::Client::new())
 }
 
 /// Queued scans run one after another, unattended; the queue survives a restart (here:

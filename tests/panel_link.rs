@@ -204,7 +204,6 @@ impl reflectd::device::Camera for UnpluggingCamera {
 async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
     use reflectd::capture::{self, Capture, CaptureEvent, Target};
     use reflectd::device::sim::SimRig;
-    use reflectd::store::session::SessionWriter;
     let profile = common::small_profile(120);
     let dir = tempfile::tempdir().unwrap();
     let capture_into = async |name: &str, outage: bool| {
@@ -222,13 +221,7 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
             at: if outage { 5 * exposures + 2 } else { 0 },
             taken: 0,
         };
-        let mut session = SessionWriter::create(
-            &dir.path().join(name),
-            profile.camera_model(),
-            profile.surface,
-            serde_json::json!({}),
-        )
-        .unwrap();
+        let mut session = common::session(&profile, &dir.path().join(name));
         let mut events = Vec::new();
         let steps = capture::plan(&profile, None);
         let started = std::time::Instant::now();

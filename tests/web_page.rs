@@ -14,7 +14,6 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use reflectd::daemon::{Config, Daemon};
 use serde_json::{Value, json};
 
 async fn start(data: &Path) -> String {
@@ -22,16 +21,7 @@ async fn start(data: &Path) -> String {
 }
 
 async fn start_with(data: &Path, profile: reflectd::profile::Profile) -> String {
-    let daemon = Daemon::bind(Config::local(
-        "127.0.0.1:0".parse().unwrap(),
-        profile,
-        data.to_owned(),
-    ))
-    .await
-    .unwrap();
-    let base = format!("http://{}", daemon.addr);
-    tokio::spawn(daemon.serve(std::future::pending()));
-    base
+    format!("http://{}", common::serve(profile, data).await)
 }
 
 /// A GET's answer.

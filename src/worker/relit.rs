@@ -19,14 +19,14 @@ use crate::store::results::{REPORT_FILE, RESULTS_DIR, read_maps};
 const WHITE_QUANTILE: f64 = 0.995;
 
 /// A reconstructed stack's geometry, maps and the model its fit chose.
-pub struct Relightable {
-    pub geometry: StackGeometry,
-    pub maps: Maps,
-    pub model: Model,
+struct Relightable {
+    geometry: StackGeometry,
+    maps: Maps,
+    model: Model,
 }
 
 impl Relightable {
-    pub fn open(dir: &Path) -> Result<Relightable, PipelineError> {
+    fn open(dir: &Path) -> Result<Relightable, PipelineError> {
         let stack = Stack::open(dir)?;
         let geometry = StackGeometry::from_manifest(&stack.manifest);
         let results = dir.join(RESULTS_DIR);
@@ -48,7 +48,7 @@ impl Relightable {
 
     /// The stack's own point lights' mean intensity (W/sr), so a render is exposed like
     /// its frames.
-    pub fn mean_intensity(&self) -> Option<f64> {
+    fn mean_intensity(&self) -> Option<f64> {
         let known: Vec<f64> = self
             .geometry
             .lights
@@ -63,7 +63,7 @@ impl Relightable {
 
     /// The light at `light` (a position, or with `directional` a direction toward it),
     /// refused where it is behind the surface.
-    pub fn light(
+    fn light(
         &self,
         light: DVec3,
         intensity: Option<f64>,
@@ -91,7 +91,7 @@ impl Relightable {
         })
     }
 
-    pub fn render(&self, light: &LightSpec) -> Image {
+    fn render(&self, light: &LightSpec) -> Image {
         crate::reconstruct::relight::render(&self.geometry, &self.maps, self.model, light)
     }
 

@@ -132,3 +132,19 @@ pub fn museum_led16_on_a_lit_pty() -> (SharedPanel, toml::Table) {
     );
     (panel, t)
 }
+
+/// `reflectd serve` on 127.0.0.1 (a free port) with `profile`, sessions in `data`, no
+/// tokens; its address. It serves until the test's runtime ends.
+pub async fn serve(profile: Profile, data: &Path) -> std::net::SocketAddr {
+    use reflectd::daemon::{Config, Daemon};
+    let daemon = Daemon::bind(Config::local(
+        "127.0.0.1:0".parse().unwrap(),
+        profile,
+        data.to_owned(),
+    ))
+    .await
+    .unwrap();
+    let addr = daemon.addr;
+    tokio::spawn(daemon.serve(std::future::pending()));
+    addr
+}

@@ -8,10 +8,10 @@
 use std::sync::OnceLock;
 
 use divan::counter::ItemsCount;
-use reflectd::reconstruct::fit::{FitOptions, Solver, fit_pixel};
-use reflectd::reconstruct::model::Model;
-use reflectd::reconstruct::{Accumulator, loo, ps};
-use reflectd::worker::{Method, Recipe};
+use reflectd_reconstruct::fit::{FitOptions, Solver, fit_pixel};
+use reflectd_reconstruct::model::Model;
+use reflectd_reconstruct::pipeline::{Method, Recipe};
+use reflectd_reconstruct::{Accumulator, loo, ps};
 
 const WIDTH: u32 = 1121;
 const HEIGHT: u32 = 1130;
@@ -28,7 +28,7 @@ fn stack() -> &'static Accumulator {
     &ACC.get_or_init(|| {
         let text = include_str!("../rig-profiles/sim-led16-paper-size.toml");
         let profile =
-            reflectd::profile::Profile::from_toml(text, "sim-led16-paper-size.toml".as_ref())
+            reflectd_core::profile::Profile::from_toml(text, "sim-led16-paper-size.toml".as_ref())
                 .unwrap();
         let dir = tempfile::tempdir().unwrap();
         let ps = Recipe {
@@ -45,7 +45,8 @@ fn stack() -> &'static Accumulator {
                 &tokio_util::sync::CancellationToken::new(),
             ))
             .unwrap();
-        let (_, acc, _) = reflectd::worker::load_stack(&dir.path().join("s")).unwrap();
+        let (_, acc, _) =
+            reflectd_reconstruct::pipeline::load_stack(&dir.path().join("s")).unwrap();
         (dir, acc)
     })
     .1

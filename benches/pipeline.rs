@@ -2,11 +2,12 @@
 //! (800 x 600, 16 lights, 4-exposure bracket). `cargo bench` prints pixels per second.
 
 use divan::counter::ItemsCount;
-use reflectd::capture::{hdr, plan, planned_lights};
-use reflectd::device::RawFrame;
-use reflectd::image::Image;
-use reflectd::profile::Profile;
-use reflectd::reconstruct::{Accumulator, StackGeometry, ps};
+use reflectd::capture::{plan, planned_lights};
+use reflectd_core::image::Image;
+use reflectd_core::image::RawFrame;
+use reflectd_core::profile::Profile;
+use reflectd_reconstruct::hdr;
+use reflectd_reconstruct::{Accumulator, StackGeometry, ps};
 
 fn main() {
     divan::main();

@@ -9,10 +9,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 use tokio_util::sync::CancellationToken;
 
 use crate::capture::CaptureEvent;
-use crate::profile::Profile;
-use crate::reconstruct::fit::Solver;
 use crate::scan::Steering;
 use crate::worker::{GlossyRegion, Method, ModelChoice, Recipe, Report};
+use clap::builder::{PossibleValuesParser, TypedValueParser};
+use reflectd_core::profile::Profile;
+use reflectd_reconstruct::fit::Solver;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -29,10 +30,10 @@ pub struct Cli {
 #[derive(clap::Args, Debug, Clone)]
 pub struct RecipeArgs {
     /// Reconstruction method.
-    #[arg(long, value_enum, default_value_t = Method::Fit)]
+    #[arg(long, default_value = "fit", value_parser = PossibleValuesParser::new(["fit", "ps"]).map(|s| if s == "ps" { Method::Ps } else { Method::Fit }))]
     method: Method,
     /// Reflectance model for the fit.
-    #[arg(long, value_enum, default_value_t = ModelChoice::Auto)]
+    #[arg(long, default_value = "auto", value_parser = PossibleValuesParser::new(ModelChoice::NAMES.map(|(n, _)| n)).map(|s| s.parse::<ModelChoice>().expect("one of the possible values")))]
     model: ModelChoice,
     /// 8-bit PNG mask of the varnished region (non-zero inside) for the uniform-specular
     /// correction (paintings paper §5.3); relative paths are taken from the stack folder.
@@ -129,7 +130,7 @@ pub enum Command {
         baud: u32,
         /// The panel's USB vendor interface instead: VID:PID or VID:PID:SERIAL, in hex.
         #[arg(long, value_parser = parse_usb_id)]
-        usb: Option<crate::device::usb::UsbId>,
+        usb: Option<reflectd_devices::usb::UsbId>,
         #[command(subcommand)]
         action: LightAction,
     },
@@ -266,7 +267,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         } => {
             let profile = load_profile(profile.as_deref())?;
             if profile.arm.is_some() {
-                let faults = crate::device::sim_grbl::GrblFaults {
+                let faults = reflectd_devices::sim_grbl::GrblFaults {
                     reply_delay: std::time::Duration::from_millis(reply_delay_ms),
                     busy_for: std::time::Duration::from_millis(busy_ms),
                     stuck_axis: stuck_axis.map(|a| a.to_ascii_uppercase()),
@@ -286,7 +287,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     "{name} {share} is outside 0..=0.5"
                 );
             }
-            let faults = crate::device::sim_wire::Faults {
+            let faults = reflectd_devices::sim_wire::Faults {
                 corrupt: corrupt_bytes,
                 drop: drop_bytes,
                 seed: 1,
@@ -305,11 +306,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             usb,
             action,
         } => {
-            let connector: std::sync::Arc<dyn crate::device::transport::Connector> =
+            let connector: std::sync::Arc<dyn reflectd_devices::transport::Connector> =
                 match (port, usb) {
-                    (_, Some(id)) => std::sync::Arc::new(crate::device::usb::UsbConnector { id }),
+                    (_, Some(id)) => {
+                        std::sync::Arc::new(reflectd_devices::usb::UsbConnector { id })
+                    }
                     (Some(path), None) => {
-                        std::sync::Arc::new(crate::device::transport::SerialConnector {
+                        std::sync::Arc::new(reflectd_devices::transport::SerialConnector {
                             path,
                             baud,
                         })
@@ -571,7 +574,7 @@ struct Operator {
     bar: ProgressBar,
     /// On a simulated rig, the simulator's board goes down (or away) when the operator
     /// says it is done.
-    sim: Option<crate::device::sim::SimRig>,
+    sim: Option<reflectd_devices::sim::SimRig>,
 }
 
 #[async_trait::async_trait]
@@ -606,11 +609,11 @@ impl crate::scan::WhiteBoard for Operator {
 #[cfg(unix)]
 async fn serve_sim_panel(
     profile: &Profile,
-    faults: crate::device::sim_wire::Faults,
+    faults: reflectd_devices::sim_wire::Faults,
 ) -> anyhow::Result<()> {
-    use crate::device::sim_wire::{self, ClockedPanel};
-    use crate::device::transport::Pty;
-    use crate::profile::LightDevice;
+    use reflectd_core::profile::LightDevice;
+    use reflectd_devices::sim_wire::{self, ClockedPanel};
+    use reflectd_devices::transport::Pty;
     use std::io::Write;
     let LightDevice::Sim {
         max_current_ma,
@@ -675,10 +678,10 @@ async fn serve_sim_panel(
 #[cfg(unix)]
 async fn serve_sim_arm(
     profile: &Profile,
-    faults: crate::device::sim_grbl::GrblFaults,
+    faults: reflectd_devices::sim_grbl::GrblFaults,
 ) -> anyhow::Result<()> {
-    use crate::device::sim_grbl::{self, ArmHost, GrblSimConfig};
-    use crate::device::{LampPose, transport::Pty};
+    use reflectd_devices::sim_grbl::{self, ArmHost, GrblSimConfig};
+    use reflectd_devices::{LampPose, transport::Pty};
     use std::io::Write;
     use std::sync::Mutex;
 
@@ -729,14 +732,14 @@ async fn serve_sim_arm(
 }
 
 /// `VID:PID` or `VID:PID:SERIAL`, ids in hex.
-fn parse_usb_id(text: &str) -> Result<crate::device::usb::UsbId, String> {
+fn parse_usb_id(text: &str) -> Result<reflectd_devices::usb::UsbId, String> {
     let mut parts = text.splitn(3, ':');
     let hex = |part: Option<&str>, what: &str| {
         let part = part.ok_or(format!("{text:?}: give VID:PID in hex, e.g. 2e8a:000a"))?;
         u16::from_str_radix(part.trim_start_matches("0x"), 16)
             .map_err(|e| format!("{text:?}: the {what} {part:?} is not a 16-bit hex number ({e})"))
     };
-    Ok(crate::device::usb::UsbId {
+    Ok(reflectd_devices::usb::UsbId {
         vendor_id: hex(parts.next(), "vendor id")?,
         product_id: hex(parts.next(), "product id")?,
         serial: parts.next().map(str::to_string),
@@ -744,11 +747,11 @@ fn parse_usb_id(text: &str) -> Result<crate::device::usb::UsbId, String> {
 }
 
 async fn light(
-    connector: std::sync::Arc<dyn crate::device::transport::Connector>,
+    connector: std::sync::Arc<dyn reflectd_devices::transport::Connector>,
     action: LightAction,
 ) -> anyhow::Result<()> {
-    use crate::device::LightSource;
-    use crate::device::panel::{LinkConfig, WirePanel};
+    use reflectd_devices::LightSource;
+    use reflectd_devices::panel::{LinkConfig, WirePanel};
     let name = connector.name();
     let config = LinkConfig {
         // An operator at a prompt: say so soon if the port is wrong.
@@ -819,7 +822,7 @@ async fn shutdown_signal() {
 }
 
 fn print_report(dir: &std::path::Path, report: &Report) {
-    let results = dir.join(crate::store::results::RESULTS_DIR);
+    let results = dir.join(reflectd_reconstruct::results::RESULTS_DIR);
     println!(
         "{}: {}x{} px, {} lights, method {:?} {} ({} valid px, fit {:.2} s on {} threads)",
         dir.display(),
@@ -839,7 +842,7 @@ fn print_report(dir: &std::path::Path, report: &Report) {
         );
     }
     if let Some(gt) = &report.ground_truth {
-        let line = |name: &str, r: &crate::reconstruct::evaluate::RegionErrors| {
+        let line = |name: &str, r: &reflectd_reconstruct::evaluate::RegionErrors| {
             println!(
                 "  normal error {name:>6}: mean {:.2} deg, median {:.2}, p95 {:.2} ({} px); albedo median ratio {:.3}",
                 r.normal.mean_deg,

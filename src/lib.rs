@@ -1,19 +1,15 @@
 //! reflectd: a capture daemon for museum reflectance imaging.
 //!
-//! See `ARCHITECTURE.md` for the bird's-eye view. In short: [`profile`] describes a rig,
-//! [`device`] talks to its lights and camera, [`capture`] plans and runs a session and
-//! merges each light's bracket to HDR, [`store`] puts frames and manifests on disk,
-//! [`reconstruct`] turns a stack into normal and albedo maps, and [`worker`] bridges the
-//! async capture side to the synchronous reconstruction.
+//! See `ARCHITECTURE.md` for the bird's-eye view. This crate is the top of the workspace:
+//! [`capture`] plans and runs a session on the devices of `reflectd-devices`, [`store`]
+//! keeps its folder durable, [`worker`] hands the frames to the synchronous pipeline of
+//! `reflectd-reconstruct`, [`scan`] is a whole session, and [`daemon`] and [`cli`] are
+//! what operators drive. The shared vocabulary (geometry, images, profiles, the stack
+//! manifest) is `reflectd-core`.
 
 pub mod capture;
 pub mod cli;
 pub mod daemon;
-pub mod device;
-pub mod geometry;
-pub mod image;
-pub mod profile;
-pub mod reconstruct;
 pub mod scan;
 pub mod store;
 pub mod worker;

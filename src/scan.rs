@@ -10,16 +10,16 @@ use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
 use crate::capture::{self, Capture, CaptureError, CaptureEvent, CaptureSummary, Target};
-use crate::device::sim::SimRig;
-use crate::device::{LightSource, Positioner, RigDevices};
-use crate::image::Image;
-use crate::profile::Profile;
-use crate::reconstruct::StackGeometry;
 use crate::store::StoreError;
 use crate::store::manifest::GroundTruthFiles;
 use crate::store::session::{SessionWriter, now_rfc3339};
 use crate::store::{exr_io, png_io};
 use crate::worker::{self, PipelineError, Recipe, Report};
+use reflectd_core::image::Image;
+use reflectd_core::profile::Profile;
+use reflectd_devices::sim::SimRig;
+use reflectd_devices::{LightSource, Positioner, RigDevices};
+use reflectd_reconstruct::StackGeometry;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ScanError {
@@ -40,7 +40,7 @@ pub enum ScanError {
     #[error("the simulated device's pseudo-terminal: {0}")]
     Link(std::io::Error),
     #[error("opening the rig: {0}")]
-    Devices(crate::device::DeviceError),
+    Devices(reflectd_devices::DeviceError),
     #[error("the white board: {0}")]
     WhiteBoard(String),
 }
@@ -74,7 +74,7 @@ pub enum PanelLink {
     /// Hardware in the loop: the rig serves its panel on a pseudo-terminal, and the
     /// daemon drives it with its real serial driver, bytes through the kernel's tty.
     #[cfg(unix)]
-    Pty(crate::device::sim_wire::Faults),
+    Pty(reflectd_devices::sim_wire::Faults),
 }
 
 /// How the daemon reaches the simulated arm.
@@ -86,7 +86,7 @@ pub enum ArmLink {
     /// Hardware in the loop: a GRBL-compatible controller for the rig's arm is served on
     /// a pseudo-terminal, and the daemon drives it with its real GRBL driver.
     #[cfg(unix)]
-    Pty(crate::device::sim_grbl::GrblFaults),
+    Pty(reflectd_devices::sim_grbl::GrblFaults),
 }
 
 /// How the daemon reaches each simulated device.
@@ -99,7 +99,7 @@ pub struct Links {
 impl Links {
     /// The links a profile asks for (`lights.device.link`, `arm.device.link`).
     pub fn of_profile(profile: &Profile) -> Links {
-        use crate::profile::{ArmDevice, LightDevice, SimLink};
+        use reflectd_core::profile::{ArmDevice, LightDevice, SimLink};
         let mut links = Links::default();
         #[cfg(unix)]
         if let LightDevice::Sim {
@@ -108,7 +108,7 @@ impl Links {
             ..
         } = profile.lights.device
         {
-            links.panel = PanelLink::Pty(crate::device::sim_wire::Faults {
+            links.panel = PanelLink::Pty(reflectd_devices::sim_wire::Faults {
                 corrupt: corrupt_bytes,
                 drop: 0.0,
                 seed: 1,
@@ -150,7 +150,7 @@ fn devices(rig: &SimRig, profile: &Profile, links: Links) -> Result<Devices, Sca
             ArmLink::InProcess => Ok((Box::new(rig.lamp()), Some(Box::new(rig.positioner())))),
             #[cfg(unix)]
             ArmLink::Pty(faults) => {
-                use crate::device::{grbl_arm, sim_grbl};
+                use reflectd_devices::{grbl_arm, sim_grbl};
                 let config = sim_grbl::GrblSimConfig::from_profile(profile)
                     .expect("an arm rig served by the simulator has a simulated arm");
                 let host: std::sync::Arc<dyn sim_grbl::ArmHost> = std::sync::Arc::new(rig.clone());
@@ -167,7 +167,7 @@ fn devices(rig: &SimRig, profile: &Profile, links: Links) -> Result<Devices, Sca
         PanelLink::InProcess => Ok((Box::new(rig.lights()), None)),
         #[cfg(unix)]
         PanelLink::Pty(faults) => {
-            use crate::device::{panel, sim_wire};
+            use reflectd_devices::{panel, sim_wire};
             let host: std::sync::Arc<dyn sim_wire::PanelHost> = std::sync::Arc::new(rig.clone());
             let connector = serve_on_pty(|served| sim_wire::serve(served, host, faults))?;
             Ok((
@@ -185,12 +185,12 @@ fn devices(rig: &SimRig, profile: &Profile, links: Links) -> Result<Devices, Sca
 /// server runs, and give the daemon's side: a serial port by the slave's path.
 #[cfg(unix)]
 fn serve_on_pty<F>(
-    server: impl FnOnce(crate::device::transport::ThreadedTransport) -> F,
-) -> Result<std::sync::Arc<dyn crate::device::transport::Connector>, ScanError>
+    server: impl FnOnce(reflectd_devices::transport::ThreadedTransport) -> F,
+) -> Result<std::sync::Arc<dyn reflectd_devices::transport::Connector>, ScanError>
 where
     F: std::future::Future<Output = ()> + Send + 'static,
 {
-    use crate::device::transport;
+    use reflectd_devices::transport;
     let pty = transport::Pty::open().map_err(ScanError::Link)?;
     let served = server(pty.transport().map_err(ScanError::Link)?);
     let path = pty.path.clone();
@@ -339,7 +339,7 @@ pub async fn scan_rig(
     steering: Steering<'_>,
 ) -> Result<ScanOutcome, ScanError> {
     check_recipe(profile, recipe)?;
-    let rig = crate::device::real::open(profile)
+    let rig = reflectd_devices::real::open(profile)
         .await
         .map_err(ScanError::Devices)?;
     let session = new_session(profile, dir, json!({ "rig": rig.description }))?;
@@ -358,7 +358,7 @@ pub async fn scan_rig(
 /// Whether the recipe can reconstruct what the rig captures: found before a session
 /// folder is made or any light goes on, not after the capture.
 fn check_recipe(profile: &Profile, recipe: &Recipe) -> Result<(), ScanError> {
-    let (count, max) = (profile.light_count(), crate::reconstruct::fit::MAX_LIGHTS);
+    let (count, max) = (profile.light_count(), reflectd_reconstruct::fit::MAX_LIGHTS);
     if recipe.method == worker::Method::Fit && count > max {
         return Err(ScanError::TooManyLights { count, max });
     }

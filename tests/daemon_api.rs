@@ -22,7 +22,7 @@ async fn start() -> Api {
     start_with(common::small_profile(64)).await
 }
 
-async fn start_with(profile: reflectd::profile::Profile) -> Api {
+async fn start_with(profile: reflectd_core::profile::Profile) -> Api {
     let dir = tempfile::tempdir().unwrap();
     let base = format!("http://{}/api/v1", common::serve(profile, dir.path()).await);
     Api {

@@ -5,9 +5,9 @@ mod common;
 
 use std::sync::OnceLock;
 
-use reflectd::reconstruct::fit::{self, FitOptions, Solver, Start};
-use reflectd::reconstruct::model::Model;
-use reflectd::worker::{GlossyRegion, Method, ModelChoice, Recipe};
+use reflectd_reconstruct::fit::{self, FitOptions, Solver, Start};
+use reflectd_reconstruct::model::Model;
+use reflectd_reconstruct::pipeline::{GlossyRegion, Method, ModelChoice, Recipe};
 use tokio_util::sync::CancellationToken;
 
 /// One simulated session at 200 x 150, shared by the tests (captured once).
@@ -60,7 +60,7 @@ fn the_microfacet_fit_with_correction_meets_the_accuracy_goals() {
         glossy: GlossyRegion::Mask("truth/glossy.png".into()),
         ..Recipe::default()
     };
-    let report = reflectd::worker::reconstruct_dir(dir.path(), &recipe).unwrap();
+    let report = reflectd_reconstruct::pipeline::reconstruct_dir(dir.path(), &recipe).unwrap();
     assert_eq!(
         report.model,
         Some(Model::Microfacet),
@@ -118,14 +118,15 @@ fn the_microfacet_fit_with_correction_meets_the_accuracy_goals() {
 #[test]
 fn a_stack_read_in_bands_makes_the_same_maps_as_in_memory() {
     let (whole, banded) = (copy_of_session(), copy_of_session());
-    let in_memory = reflectd::worker::reconstruct_dir(whole.path(), &Recipe::default()).unwrap();
+    let in_memory =
+        reflectd_reconstruct::pipeline::reconstruct_dir(whole.path(), &Recipe::default()).unwrap();
     assert!(in_memory.tiling.is_none());
     // 150 rows: four bands of 37 and one of 2.
     let recipe = Recipe {
         band_rows: Some(37),
         ..Default::default()
     };
-    let in_bands = reflectd::worker::reconstruct_dir(banded.path(), &recipe).unwrap();
+    let in_bands = reflectd_reconstruct::pipeline::reconstruct_dir(banded.path(), &recipe).unwrap();
     let tiling = in_bands.tiling.unwrap();
     assert_eq!((tiling.band_rows, tiling.bands), (37, 5));
     // Model choice, fit, highlights, detection (seeds' pool, compatibility), the region's
@@ -140,7 +141,7 @@ fn a_stack_read_in_bands_makes_the_same_maps_as_in_memory() {
     );
     for map in ["normal", "albedo", "f0", "roughness", "residual", "height"] {
         let read = |dir: &tempfile::TempDir| {
-            reflectd::store::exr_io::read_rgb(&dir.path().join(format!("results/{map}.exr")))
+            reflectd_core::store::exr_io::read_rgb(&dir.path().join(format!("results/{map}.exr")))
                 .unwrap()
                 .data
         };
@@ -158,7 +159,7 @@ fn the_fast_path_matches_the_scalar_reference() {
             solver,
             ..Recipe::default()
         };
-        reflectd::worker::reconstruct_dir(dir.path(), &recipe).unwrap()
+        reflectd_reconstruct::pipeline::reconstruct_dir(dir.path(), &recipe).unwrap()
     };
     let (fast, reference) = (run(Solver::LevenbergMarquardt), run(Solver::NelderMead));
     let (f, r) = (
@@ -179,7 +180,7 @@ fn the_fast_path_matches_the_scalar_reference() {
     assert!((fc.f0 / rc.f0 - 1.0).abs() < 0.01 && (fc.sigma / rc.sigma - 1.0).abs() < 0.01);
 
     // Pixel by pixel: the fast path's minimum is rarely above the simplex's.
-    let (_, acc, _) = reflectd::worker::load_stack(&session().join("s")).unwrap();
+    let (_, acc, _) = reflectd_reconstruct::pipeline::load_stack(&session().join("s")).unwrap();
     let frame = acc.surface_frame();
     let options = |solver| FitOptions {
         model: Model::Microfacet,
@@ -221,7 +222,7 @@ fn the_paper_model_is_reported_beside_it() {
         glossy: GlossyRegion::Mask("truth/glossy.png".into()),
         ..Recipe::default()
     };
-    let report = reflectd::worker::reconstruct_dir(dir.path(), &recipe).unwrap();
+    let report = reflectd_reconstruct::pipeline::reconstruct_dir(dir.path(), &recipe).unwrap();
     let all = report.ground_truth.unwrap().all.normal;
     eprintln!(
         "paper model: mean {:.3} deg, p95 {:.3}",
@@ -246,7 +247,7 @@ struct FalseMinima {
 }
 
 fn false_minima(
-    acc: &reflectd::reconstruct::Accumulator,
+    acc: &reflectd_reconstruct::Accumulator,
     model: Model,
     solver: Solver,
     start: Start,
@@ -254,7 +255,7 @@ fn false_minima(
     let (_, _, glossy) =
         reflectd::store::png_io::read_gray(&session().join("s/truth/glossy.png")).unwrap();
     let truth = |name: &str| {
-        reflectd::store::exr_io::read_rgb(&session().join("s/truth").join(name)).unwrap()
+        reflectd_core::store::exr_io::read_rgb(&session().join("s/truth").join(name)).unwrap()
     };
     let (normal, f0, sigma) = (truth("normal.exr"), truth("f0.exr"), truth("roughness.exr"));
     let options = FitOptions {
@@ -294,7 +295,7 @@ fn false_minima(
 
 #[test]
 fn dropping_the_brightest_responses_keeps_the_start_out_of_false_minima() {
-    let (_, acc, _) = reflectd::worker::load_stack(&session().join("s")).unwrap();
+    let (_, acc, _) = reflectd_reconstruct::pipeline::load_stack(&session().join("s")).unwrap();
     for solver in [Solver::NelderMead, Solver::LevenbergMarquardt] {
         for model in [Model::Paper, Model::Microfacet] {
             let plain = false_minima(&acc, model, solver, Start::Paper);
@@ -335,7 +336,8 @@ fn leave_one_out_predicts_each_light_and_the_specular_stays_put() {
         glossy: GlossyRegion::Mask("truth/glossy.png".into()),
         ..Recipe::default()
     };
-    let (model, loo) = reflectd::worker::evaluate_dir(dir.path(), &recipe, 2).unwrap();
+    let (model, loo) =
+        reflectd_reconstruct::pipeline::evaluate_dir(dir.path(), &recipe, 2).unwrap();
     assert_eq!(model, Model::Microfacet);
     assert_eq!(loo.per_light.len(), 16);
     eprintln!(
@@ -357,7 +359,7 @@ fn leave_one_out_predicts_each_light_and_the_specular_stays_put() {
 #[test]
 fn relight_renders_the_fitted_maps_under_a_new_light() {
     let dir = copy_of_session();
-    reflectd::worker::reconstruct_dir(dir.path(), &Recipe::default()).unwrap();
+    reflectd_reconstruct::pipeline::reconstruct_dir(dir.path(), &Recipe::default()).unwrap();
     let out = dir.path().join("relit.png");
     let status = std::process::Command::new(env!("CARGO_BIN_EXE_reflectd"))
         .arg("relight")
@@ -367,7 +369,7 @@ fn relight_renders_the_fitted_maps_under_a_new_light() {
         .status()
         .unwrap();
     assert!(status.success());
-    let exr = reflectd::store::exr_io::read_rgb(&out.with_extension("exr")).unwrap();
+    let exr = reflectd_core::store::exr_io::read_rgb(&out.with_extension("exr")).unwrap();
     assert_eq!((exr.width, exr.height), (200, 150));
     // Lit from the left: the left half is brighter than the right.
     let mean = |from: u32, to: u32| {

@@ -2,9 +2,9 @@
 //! forward model): radiance is recovered without bias wherever any exposure is
 //! unsaturated, at least as precisely as the best single exposure.
 
-use reflectd::capture::hdr;
-use reflectd::device::RawFrame;
-use reflectd::profile::Profile;
+use reflectd_core::image::RawFrame;
+use reflectd_core::profile::Profile;
+use reflectd_reconstruct::hdr;
 use reflectd_sim::camera::RadianceImage;
 use reflectd_sim::sensor::Sensor;
 

@@ -9,12 +9,12 @@ mod common;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use reflectd::device::grbl_arm::{Controller, GrblConfig};
-use reflectd::device::sim::SimRig;
-use reflectd::device::sim_grbl::{self, ArmHost, GrblFaults, GrblSimConfig};
-use reflectd::device::transport::{Connector, PipeTransport, Transport};
-use reflectd::device::{LampPose, LightSource, Positioner};
 use reflectd::scan::{ArmLink, Links};
+use reflectd_devices::grbl_arm::{Controller, GrblConfig};
+use reflectd_devices::sim::SimRig;
+use reflectd_devices::sim_grbl::{self, ArmHost, GrblFaults, GrblSimConfig};
+use reflectd_devices::transport::{Connector, PipeTransport, Transport};
+use reflectd_devices::{LampPose, LightSource, Positioner};
 use tokio_util::sync::CancellationToken;
 
 /// What the simulated controller has done to the arm: where the lamp is, whether lit.
@@ -78,8 +78,8 @@ fn pose(azimuth_deg: f64, zenith_deg: f64) -> LampPose {
 fn rig(
     faults: GrblFaults,
 ) -> (
-    reflectd::device::grbl_arm::GrblArm,
-    reflectd::device::grbl_arm::GrblLamp,
+    reflectd_devices::grbl_arm::GrblArm,
+    reflectd_devices::grbl_arm::GrblLamp,
     Arc<Recorder>,
 ) {
     let profile = common::small_arm_profile(32, "pty");
@@ -234,8 +234,8 @@ async fn a_controller_still_booting_or_slow_to_answer_is_waited_for() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_arm_capture_through_the_grbl_driver_makes_the_in_process_stack() {
     let dir = tempfile::tempdir().unwrap();
-    let ps = reflectd::worker::Recipe {
-        method: reflectd::worker::Method::Ps,
+    let ps = reflectd_reconstruct::pipeline::Recipe {
+        method: reflectd_reconstruct::pipeline::Method::Ps,
         ..Default::default()
     };
     let profile = common::small_arm_profile(160, "pty");
@@ -262,7 +262,7 @@ async fn an_arm_capture_through_the_grbl_driver_makes_the_in_process_stack() {
     assert_eq!(common::assert_same_frames(&in_process, &over_tty), 72);
     // The manifest says where the lamp was for each frame: circle by circle, one way
     // round and back.
-    let stack = reflectd::store::manifest::Stack::open(&over_tty).unwrap();
+    let stack = reflectd_core::store::manifest::Stack::open(&over_tty).unwrap();
     let poses: Vec<(f64, f64)> = stack
         .manifest
         .frames
@@ -363,7 +363,7 @@ async fn reflectd_sim_serves_an_arm_controller_that_the_grbl_driver_drives() {
     let path = line.trim().strip_prefix("arm: ").expect(&line).to_string();
 
     let profile = common::small_arm_profile(32, "pty");
-    let connector = reflectd::device::transport::SerialConnector {
+    let connector = reflectd_devices::transport::SerialConnector {
         path: path.into(),
         baud: 115_200,
     };
@@ -410,7 +410,7 @@ async fn a_120_light_arm_stack_is_fitted_and_a_larger_one_refused_up_front() {
     let outcome = reflectd::scan::scan_simulated(
         &profile,
         &dir.path().join("120"),
-        &reflectd::worker::Recipe::default(),
+        &reflectd_reconstruct::pipeline::Recipe::default(),
         &mut |_| {},
         &CancellationToken::new(),
     )
@@ -426,7 +426,7 @@ async fn a_120_light_arm_stack_is_fitted_and_a_larger_one_refused_up_front() {
     let e = reflectd::scan::scan_simulated(
         &profile,
         &dir.path().join("130"),
-        &reflectd::worker::Recipe::default(),
+        &reflectd_reconstruct::pipeline::Recipe::default(),
         &mut |_| {},
         &CancellationToken::new(),
     )
@@ -545,7 +545,7 @@ async fn an_alarm_mid_capture_suspends_it_and_resuming_homes_and_goes_on() {
     // The noise is drawn per exposure and the alarm cost none: the frames match exactly.
     for light in 0..36 {
         let read = |d: &std::path::Path| {
-            reflectd::store::exr_io::read_rgb(&d.join(format!("frames/light_{light:02}.exr")))
+            reflectd_core::store::exr_io::read_rgb(&d.join(format!("frames/light_{light:02}.exr")))
                 .unwrap()
                 .data
         };

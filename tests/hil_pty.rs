@@ -10,11 +10,11 @@ mod common;
 use std::sync::Arc;
 use std::time::Duration;
 
-use reflectd::device::LightSource;
-use reflectd::device::panel::{LinkConfig, WirePanel};
-use reflectd::device::sim_wire::Faults;
-use reflectd::device::transport::SerialConnector;
 use reflectd::scan::{Links, PanelLink};
+use reflectd_devices::LightSource;
+use reflectd_devices::panel::{LinkConfig, WirePanel};
+use reflectd_devices::sim_wire::Faults;
+use reflectd_devices::transport::SerialConnector;
 use tokio_util::sync::CancellationToken;
 
 use common::{SharedPanel, serve_on_a_pty};
@@ -124,8 +124,8 @@ async fn a_daemon_killed_with_an_led_on_leaves_it_dark_within_the_watchdog_time(
 async fn a_capture_through_the_serial_driver_makes_the_in_process_stack() {
     let profile = common::small_profile(160);
     let dir = tempfile::tempdir().unwrap();
-    let ps = reflectd::worker::Recipe {
-        method: reflectd::worker::Method::Ps,
+    let ps = reflectd_reconstruct::pipeline::Recipe {
+        method: reflectd_reconstruct::pipeline::Method::Ps,
         ..Default::default()
     };
     let run = async |name: &str, link: PanelLink| {
@@ -241,7 +241,7 @@ fn reflectd_sim_serves_a_panel_that_reflectd_light_drives() {
 async fn a_real_rig_opens_its_panel_by_port_and_checks_it_against_the_profile() {
     let (panel, mut t) = common::museum_led16_on_a_lit_pty();
     let profile = common::parse(&t).unwrap();
-    let e = reflectd::device::real::open(&profile)
+    let e = reflectd_devices::real::open(&profile)
         .await
         .err()
         .expect("no camera here")
@@ -263,7 +263,7 @@ async fn a_real_rig_opens_its_panel_by_port_and_checks_it_against_the_profile() 
     common::set(&mut t, "lights.drive_current_ma", 900.into());
     common::set(&mut t, "lights.device.max_current_ma", 1000.into());
     let profile = common::parse(&t).unwrap();
-    let e = reflectd::device::real::open(&profile)
+    let e = reflectd_devices::real::open(&profile)
         .await
         .err()
         .unwrap()

@@ -9,9 +9,9 @@ mod common;
 use std::sync::Arc;
 use std::time::Duration;
 
-use reflectd::device::LightSource;
-use reflectd::device::panel::{LinkConfig, WirePanel};
-use reflectd::device::sim_wire::{ClockedPanel, Faults, SimPanelConnector};
+use reflectd_devices::LightSource;
+use reflectd_devices::panel::{LinkConfig, WirePanel};
+use reflectd_devices::sim_wire::{ClockedPanel, Faults, SimPanelConnector};
 use reflectd_firmware::{Panel, PanelLimits};
 
 type SharedPanel = Arc<std::sync::Mutex<ClockedPanel>>;
@@ -172,14 +172,14 @@ async fn a_port_that_stays_gone_fails_with_what_to_fix() {
 
 /// A camera that pulls the panel's plug for three seconds at its `at`-th exposure.
 struct UnpluggingCamera {
-    camera: reflectd::device::sim::SimCamera,
+    camera: reflectd_devices::sim::SimCamera,
     connector: Arc<SimPanelConnector>,
     at: usize,
     taken: usize,
 }
 
 #[async_trait::async_trait]
-impl reflectd::device::Camera for UnpluggingCamera {
+impl reflectd_devices::Camera for UnpluggingCamera {
     fn resolution(&self) -> (u32, u32) {
         self.camera.resolution()
     }
@@ -187,7 +187,7 @@ impl reflectd::device::Camera for UnpluggingCamera {
     async fn capture(
         &mut self,
         exposure_s: f64,
-    ) -> Result<reflectd::device::RawFrame, reflectd::device::DeviceError> {
+    ) -> Result<reflectd_core::image::RawFrame, reflectd_devices::DeviceError> {
         self.taken += 1;
         if self.taken == self.at {
             self.connector.unplug_for(Duration::from_secs(3));
@@ -203,7 +203,7 @@ impl reflectd::device::Camera for UnpluggingCamera {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
     use reflectd::capture::{self, Capture, CaptureEvent, Target};
-    use reflectd::device::sim::SimRig;
+    use reflectd_devices::sim::SimRig;
     let profile = common::small_profile(120);
     let dir = tempfile::tempdir().unwrap();
     let capture_into = async |name: &str, outage: bool| {
@@ -270,7 +270,7 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
     );
     for led in 0..16 {
         let read = |name: &str| {
-            reflectd::store::exr_io::read_rgb(
+            reflectd_core::store::exr_io::read_rgb(
                 &dir.path()
                     .join(name)
                     .join(format!("frames/light_{led:02}.exr")),
@@ -298,7 +298,7 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
 /// An operator steering the capture: it pauses at one light boundary, and resumes a
 /// suspended capture after `resume_after`; it notes whether the rig was dark each time.
 struct Operator {
-    rig: reflectd::device::sim::SimRig,
+    rig: reflectd_devices::sim::SimRig,
     boundaries: std::sync::atomic::AtomicUsize,
     pause_at: usize,
     dark_when_asked: std::sync::Mutex<Vec<bool>>,
@@ -339,7 +339,7 @@ impl reflectd::capture::Control for Operator {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_port_gone_past_the_drivers_patience_suspends_the_capture_until_resumed() {
     use reflectd::capture::{self, Capture, CaptureError, CaptureEvent, Control, Target};
-    use reflectd::device::sim::SimRig;
+    use reflectd_devices::sim::SimRig;
     let profile = common::small_profile(64);
     let dir = tempfile::tempdir().unwrap();
     let capture_with = async |name: &str, control: Option<&Operator>, rig: &SimRig| {

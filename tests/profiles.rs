@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 
 use common::{default_table, parse, set};
-use reflectd::profile::{Profile, ProfileError};
+use reflectd_core::profile::{Profile, ProfileError};
 
 #[test]
 fn every_shipped_profile_is_valid() {

@@ -6,8 +6,8 @@ use std::path::Path;
 use std::process::Command;
 
 use glam::DVec3;
-use reflectd::image::Image;
-use reflectd::store::exr_io;
+use reflectd_core::image::Image;
+use reflectd_core::store::exr_io;
 use serde_json::{Value, json};
 
 const W: u32 = 48;

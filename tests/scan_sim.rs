@@ -5,9 +5,9 @@ mod common;
 
 use async_trait::async_trait;
 use reflectd::capture::{self, Capture, CaptureError, CaptureEvent, Target};
-use reflectd::device::sim::{SimCamera, SimRig};
-use reflectd::device::{Camera, DeviceError, RawFrame};
-use reflectd::store::manifest::Stack;
+use reflectd_core::store::manifest::Stack;
+use reflectd_devices::sim::{SimCamera, SimRig};
+use reflectd_devices::{Camera, DeviceError, RawFrame};
 use tokio_util::sync::CancellationToken;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -16,8 +16,8 @@ async fn a_scan_writes_sixteen_frames_and_maps_within_three_degrees_off_the_varn
     let dir = tempfile::tempdir().unwrap();
     let session = dir.path().join("session");
     let mut events = Vec::new();
-    let ps = reflectd::worker::Recipe {
-        method: reflectd::worker::Method::Ps,
+    let ps = reflectd_reconstruct::pipeline::Recipe {
+        method: reflectd_reconstruct::pipeline::Method::Ps,
         ..Default::default()
     };
     let outcome = reflectd::scan::scan_simulated(

@@ -4,9 +4,9 @@
 mod common;
 
 use glam::DVec3;
-use reflectd::device::sim::{SimArm, SimRig};
-use reflectd::device::{Camera, LampPose, LightSource, Positioner};
-use reflectd::geometry::{ArmGeometry, ArmLimits, Plane};
+use reflectd_core::geometry::{ArmGeometry, ArmLimits, Plane};
+use reflectd_devices::sim::{SimArm, SimRig};
+use reflectd_devices::{Camera, LampPose, LightSource, Positioner};
 
 fn arm() -> SimArm {
     SimArm {
@@ -43,7 +43,7 @@ fn pose(azimuth_deg: f64, zenith_deg: f64, distance_m: f64) -> LampPose {
 }
 
 /// Mean raw DN of the left and right halves of a frame.
-fn halves(frame: &reflectd::device::RawFrame) -> (f64, f64) {
+fn halves(frame: &reflectd_core::image::RawFrame) -> (f64, f64) {
     let w = frame.width as usize;
     let (mut left, mut right, mut n) = (0.0, 0.0, 0.0);
     for (k, v) in frame.data.iter().enumerate() {

@@ -20,7 +20,7 @@ async fn start(data: &Path) -> String {
     start_with(data, common::small_profile(64)).await
 }
 
-async fn start_with(data: &Path, profile: reflectd::profile::Profile) -> String {
+async fn start_with(data: &Path, profile: reflectd_core::profile::Profile) -> String {
     format!("http://{}", common::serve(profile, data).await)
 }
 
@@ -137,7 +137,8 @@ async fn the_viewer_model_is_the_fitted_maps() {
     assert_eq!(header["specular"], true);
     assert_eq!(header["lights"].as_array().unwrap().len(), 16);
 
-    let maps = reflectd::store::results::read_maps(&dir.path().join(id).join("results")).unwrap();
+    let maps =
+        reflectd_reconstruct::results::read_maps(&dir.path().join(id).join("results")).unwrap();
     let texels = (width * height) as usize;
     let mut valid = 0;
     for pixel in 0..texels {

@@ -1,7 +1,6 @@
-//! Capture: a pure [`plan`] (profile -> ordered steps), the [`runner`] that walks it on the
-//! devices, and the [`hdr`] merge of each light's bracket.
+//! Capture: a pure [`plan`] (profile -> ordered steps), and the [`runner`] that walks it
+//! on the devices (each light's bracket merged by `reflectd_reconstruct::hdr`).
 
-pub mod hdr;
 pub mod plan;
 pub mod runner;
 

@@ -3,9 +3,9 @@
 
 use glam::DVec3;
 
-use crate::geometry::LampPose;
-use crate::profile::Profile;
 use crate::store::manifest::LightSpec;
+use reflectd_core::geometry::LampPose;
+use reflectd_core::profile::Profile;
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Step {

@@ -11,14 +11,14 @@ use futures::FutureExt;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use super::hdr::{self, HdrError};
 use super::plan::{Place, Step};
-use crate::device::{Camera, DeviceError, LightSource, Positioner, RawFrame};
-use crate::image::Image;
-use crate::profile::Profile;
 use crate::store::StoreError;
 use crate::store::manifest::FrameEntry;
 use crate::store::session::{SessionWriter, now_rfc3339};
+use reflectd_core::image::Image;
+use reflectd_core::profile::Profile;
+use reflectd_devices::{Camera, DeviceError, LightSource, Positioner, RawFrame};
+use reflectd_reconstruct::hdr::{self, HdrError};
 
 /// A frame that is on disk and listed in the manifest.
 #[derive(Clone, Debug)]

@@ -170,7 +170,7 @@ async fn rig(AxumState(sessions): Shared) -> Json<RigView> {
 /// The rig profile the daemon runs, every key of it (as JSON; written as TOML it is a
 /// profile file `reflectd` loads).
 #[utoipa::path(get, path = "/api/v1/rig/profile", tag = "rig", responses((status = 200, description = "The rig's profile: camera, surface, lights, an arm's circles and limits, bracket, calibration", body = serde_json::Value)))]
-async fn rig_profile(AxumState(sessions): Shared) -> Json<crate::profile::Profile> {
+async fn rig_profile(AxumState(sessions): Shared) -> Json<reflectd_core::profile::Profile> {
     Json(sessions.profile().clone())
 }
 

@@ -19,7 +19,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use crate::profile::Profile;
+use reflectd_core::profile::Profile;
 
 /// How the daemon is set up.
 #[derive(Clone, Debug)]

@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::profile::Profile;
+use reflectd_core::profile::Profile;
 
 /// What the operator asks for.
 #[derive(Clone, Debug, Default, Deserialize, Serialize, utoipa::ToSchema)]
@@ -156,7 +156,10 @@ impl ScanPlan {
             ));
         }
         let resolved = Resolved { profile, lights };
-        let (count, max) = (resolved.light_count(), crate::reconstruct::fit::MAX_LIGHTS);
+        let (count, max) = (
+            resolved.light_count(),
+            reflectd_reconstruct::fit::MAX_LIGHTS,
+        );
         if self.method == PlanMethod::Fit && count > max {
             return Err(PlanError::TooManyLights { count, max });
         }

@@ -4,8 +4,8 @@
 
 use serde::Serialize;
 
-use crate::device::sim::SimRig;
-use crate::profile::{ArmDevice, CameraDevice, LightDevice, Profile, SimLink};
+use reflectd_core::profile::{ArmDevice, CameraDevice, LightDevice, Profile, SimLink};
+use reflectd_devices::sim::SimRig;
 
 /// The rig now.
 #[derive(Clone, Debug, PartialEq, Serialize, utoipa::ToSchema)]

@@ -13,10 +13,10 @@ use tokio_util::sync::CancellationToken;
 use super::plan::{PlanError, PlanMethod, ScanPlan};
 use super::state::{Input, State};
 use crate::capture::{CaptureEvent, Control};
-use crate::device::sim::SimRig;
-use crate::profile::Profile;
 use crate::scan::{self, Links, ScanError, Steering, WhiteBoard};
 use crate::worker::{Method, Recipe, Stage};
+use reflectd_core::profile::Profile;
+use reflectd_devices::sim::SimRig;
 
 /// How far a session has come.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
@@ -30,6 +30,7 @@ pub struct Progress {
     pub reconstructing: bool,
     /// Where the reconstruction has got to.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
     pub stage: Option<Stage>,
 }
 

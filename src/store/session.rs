@@ -20,8 +20,8 @@ use serde_json::json;
 
 use super::manifest::{FORMAT, FrameEntry, GroundTruthFiles, MANIFEST_FILE, StackManifest};
 use super::{StoreError, exr_io, write_atomic};
-use crate::geometry::{CameraModel, Plane};
-use crate::image::Image;
+use reflectd_core::geometry::{CameraModel, Plane};
+use reflectd_core::image::Image;
 
 pub const JOURNAL_FILE: &str = "journal.jsonl";
 

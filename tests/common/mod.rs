@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use reflectd::profile::Profile;
+use reflectd_core::profile::Profile;
 
 pub const DEFAULT_PROFILE: &str = include_str!("../../rig-profiles/sim-led16.toml");
 
@@ -12,7 +12,7 @@ pub fn default_table() -> toml::Table {
     DEFAULT_PROFILE.parse().unwrap()
 }
 
-pub fn parse(table: &toml::Table) -> Result<Profile, reflectd::profile::ProfileError> {
+pub fn parse(table: &toml::Table) -> Result<Profile, reflectd_core::profile::ProfileError> {
     Profile::from_toml(&toml::to_string(table).unwrap(), Path::new("test.toml"))
 }
 
@@ -76,7 +76,7 @@ pub fn assert_same_frames(a: &Path, b: &Path) -> usize {
         for entry in std::fs::read_dir(a.join(sub)).unwrap() {
             let name = entry.unwrap().file_name();
             let read = |s: &Path| {
-                reflectd::store::exr_io::read_rgb(&s.join(sub).join(&name))
+                reflectd_core::store::exr_io::read_rgb(&s.join(sub).join(&name))
                     .unwrap()
                     .data
             };
@@ -87,16 +87,16 @@ pub fn assert_same_frames(a: &Path, b: &Path) -> usize {
     frames
 }
 
-pub type SharedPanel = std::sync::Arc<std::sync::Mutex<reflectd::device::sim_wire::ClockedPanel>>;
+pub type SharedPanel = std::sync::Arc<std::sync::Mutex<reflectd_devices::sim_wire::ClockedPanel>>;
 
 /// A firmware panel served on a fresh pseudo-terminal, and the terminal's path (a real
 /// profile's `lights.device.port`).
 #[cfg(unix)]
 pub fn serve_on_a_pty(
-    faults: reflectd::device::sim_wire::Faults,
+    faults: reflectd_devices::sim_wire::Faults,
 ) -> (SharedPanel, std::path::PathBuf) {
-    use reflectd::device::sim_wire;
-    let pty = reflectd::device::transport::Pty::open().unwrap();
+    use reflectd_devices::sim_wire;
+    let pty = reflectd_devices::transport::Pty::open().unwrap();
     let panel = sim_wire::ClockedPanel::new(reflectd_firmware::Panel::new(
         reflectd_firmware::PanelLimits::default(),
     ));

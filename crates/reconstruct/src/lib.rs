@@ -1,4 +1,6 @@
-//! Reconstruction: synchronous numeric code (rayon, no tokio). Frames are added to an
+//! Reconstruction: all of reflectd's numeric code, synchronous (rayon; this crate has no
+//! async runtime), and the [`pipeline`] that runs it on a stack. The [`hdr`] merge turns
+//! a bracket into one radiance frame. Frames are added to an
 //! [`Accumulator`] as they arrive (each is normalised to the paper's sensor responses at
 //! once), and the per-pixel fit runs when the last one lands.
 //!
@@ -9,20 +11,23 @@ pub mod bands;
 pub mod correct;
 pub mod evaluate;
 pub mod fit;
+pub mod hdr;
 pub mod height;
 pub mod kernel;
 pub mod loo;
 pub mod model;
 pub mod nelder_mead;
+pub mod pipeline;
 pub mod ps;
 pub mod relight;
+pub mod results;
 
 use glam::DVec3;
 use rayon::prelude::*;
 
-use crate::geometry::{CameraModel, Plane, SurfacePoints};
-use crate::image::Image;
-use crate::store::manifest::{LightSpec, StackManifest};
+use reflectd_core::geometry::{CameraModel, Plane, SurfacePoints};
+use reflectd_core::image::Image;
+use reflectd_core::store::manifest::{LightSpec, StackManifest};
 
 /// What the fit needs to know about a stack: where the camera and lights are.
 #[derive(Clone, Debug)]

@@ -7,9 +7,9 @@ use rayon::prelude::*;
 
 use super::model::{Model, terms};
 use super::{Maps, StackGeometry};
-use crate::geometry::surface_points;
-use crate::image::Image;
-use crate::store::manifest::LightSpec;
+use reflectd_core::geometry::surface_points;
+use reflectd_core::image::Image;
+use reflectd_core::store::manifest::LightSpec;
 
 /// Radiance (linear RGB, the stack's units) of the maps under `light`, as the camera of
 /// `geometry` sees them; zero where a pixel has no fit. Without F0 / roughness maps (a

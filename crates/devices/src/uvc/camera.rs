@@ -12,7 +12,7 @@ use nokhwa::utils::{
 use tokio::sync::oneshot;
 
 use super::settle::{ExposureSettler, Mode, PixelFormat, SettleConfig, Verdict, choose_mode};
-use crate::device::{Camera, DeviceError, RawFrame};
+use crate::{Camera, DeviceError, RawFrame};
 
 /// V4L2's exposure mode control (`V4L2_CID_EXPOSURE_AUTO`); 1 is manual.
 const V4L2_EXPOSURE_AUTO: u128 = 0x009a_0901;

@@ -17,8 +17,8 @@ use reflectd_sim::sensor::Sensor;
 use super::{
     Camera, DeviceError, LampPose, LightInfo, LightSource, LightStatus, Positioner, RawFrame,
 };
-use crate::geometry::ArmLimits;
-use crate::profile::{ArmDevice, CameraDevice, LightDevice, Profile};
+use reflectd_core::geometry::ArmLimits;
+use reflectd_core::profile::{ArmDevice, CameraDevice, LightDevice, Profile};
 
 /// Simulated time each command to the panel takes, ms.
 const COMMAND_MS: u64 = 1;
@@ -394,7 +394,7 @@ impl Camera for SimCamera {
 }
 
 /// A simulated arm or motorised ring that carries one lamp over azimuth x zenith circles
-/// (see [`crate::geometry::ArmGeometry`]), moving at `speed_deg_per_s` on each axis.
+/// (see [`reflectd_core::geometry::ArmGeometry`]), moving at `speed_deg_per_s` on each axis.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SimArm {
     /// Where it may go: soft limits and keep-out. The in-process arm refuses what a

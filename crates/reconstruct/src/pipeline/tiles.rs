@@ -8,9 +8,9 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use super::{PipelineError, read_frame};
-use crate::reconstruct::bands::{Bands, Tiling};
-use crate::reconstruct::{Accumulator, Irradiance, ReconstructError, StackGeometry};
-use crate::store::manifest::Stack;
+use crate::bands::{Bands, Tiling};
+use crate::{Accumulator, Irradiance, ReconstructError, StackGeometry};
+use reflectd_core::store::manifest::Stack;
 
 /// Bytes of memory per pixel that a reconstruction keeps for the whole frame besides the
 /// responses (the per-pixel fits, highlights, region masks and the output maps), measured

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use super::transport::{Connector, SerialConnector};
 use super::{Camera, DeviceError, LightSource, Positioner, RigDevices, grbl_arm, panel, usb};
-use crate::profile::{ArmDevice, CameraDevice, LightDevice, Profile};
+use reflectd_core::profile::{ArmDevice, CameraDevice, LightDevice, Profile};
 
 /// A real rig's devices, opened and checked, and a line saying what they are.
 pub struct OpenedRig {

@@ -45,3 +45,13 @@ impl Image {
             .map(|i| i / self.channels)
     }
 }
+
+/// One raw exposure from a camera: DN per channel, RGB interleaved, row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RawFrame {
+    pub width: u32,
+    pub height: u32,
+    /// The exposure the frame was actually taken at, seconds.
+    pub exposure_s: f64,
+    pub data: Vec<u16>,
+}

@@ -14,7 +14,7 @@ use rayon::prelude::*;
 
 use super::fit::{Observation, SurfaceFrame};
 use super::{Accumulator, Irradiance, ReconstructError, StackGeometry};
-use crate::store::manifest::LightSpec;
+use reflectd_core::store::manifest::LightSpec;
 
 /// A stack's pixels, visited a band of rows at a time.
 pub trait Bands {

@@ -4,9 +4,9 @@
 
 use rayon::prelude::*;
 
-use crate::device::RawFrame;
-use crate::image::Image;
-use crate::profile::SensorConfig;
+use reflectd_core::image::Image;
+use reflectd_core::image::RawFrame;
+use reflectd_core::profile::SensorConfig;
 
 /// Exposures predicted to come within this many standard deviations of saturation are left
 /// out even when this sample happens to read below it: otherwise noise near the clip point

@@ -8,12 +8,12 @@ use glam::DVec3;
 use serde::Serialize;
 
 use super::PipelineError;
-use crate::geometry::surface_points;
-use crate::image::Image;
-use crate::reconstruct::model::Model;
-use crate::reconstruct::{Maps, StackGeometry, evaluate};
-use crate::store::manifest::{LightSpec, Stack};
-use crate::store::results::{REPORT_FILE, RESULTS_DIR, read_maps};
+use crate::model::Model;
+use crate::results::{REPORT_FILE, RESULTS_DIR, read_maps};
+use crate::{Maps, StackGeometry, evaluate};
+use reflectd_core::geometry::surface_points;
+use reflectd_core::image::Image;
+use reflectd_core::store::manifest::{LightSpec, Stack};
 
 /// The share of a render's values below white in its preview: the 99.5th percentile.
 const WHITE_QUANTILE: f64 = 0.995;
@@ -92,7 +92,7 @@ impl Relightable {
     }
 
     fn render(&self, light: &LightSpec) -> Image {
-        crate::reconstruct::relight::render(&self.geometry, &self.maps, self.model, light)
+        crate::relight::render(&self.geometry, &self.maps, self.model, light)
     }
 
     /// Where the surface plane meets the camera's optical axis: the centre lights are

@@ -1,13 +1,17 @@
-//! Devices behind small async traits. Only this module opens ports or cameras; capture and
-//! everything above it talk to [`LightSource`], [`Positioner`] and [`Camera`]. Every device
-//! has a simulated twin in [`sim`].
+//! Devices behind small async traits. Only this crate opens ports, USB devices or
+//! cameras; capture and everything above it talk to [`LightSource`], [`Positioner`] and
+//! [`Camera`]. Every device has a simulated twin (feature `sim`, on by default): [`sim`]
+//! in process, [`sim_wire`] and [`sim_grbl`] behind a byte link.
 
 pub mod grbl;
 pub mod grbl_arm;
 pub mod panel;
 pub mod real;
+#[cfg(feature = "sim")]
 pub mod sim;
+#[cfg(feature = "sim")]
 pub mod sim_grbl;
+#[cfg(feature = "sim")]
 pub mod sim_wire;
 pub mod transport;
 pub mod usb;
@@ -88,7 +92,7 @@ pub trait LightSource: Send {
     async fn status(&mut self) -> Result<LightStatus, DeviceError>;
 }
 
-pub use crate::geometry::LampPose;
+pub use reflectd_core::geometry::LampPose;
 
 /// A motorised arm or light ring that carries a lamp.
 #[async_trait]
@@ -103,15 +107,7 @@ pub trait Positioner: Send {
     async fn halt(&mut self) -> Result<(), DeviceError>;
 }
 
-/// One raw exposure from a camera: DN per channel, RGB interleaved, row-major.
-#[derive(Clone, Debug, PartialEq)]
-pub struct RawFrame {
-    pub width: u32,
-    pub height: u32,
-    /// The exposure the frame was actually taken at, seconds.
-    pub exposure_s: f64,
-    pub data: Vec<u16>,
-}
+pub use reflectd_core::image::RawFrame;
 
 #[async_trait]
 pub trait Camera: Send {

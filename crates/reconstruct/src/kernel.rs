@@ -625,11 +625,11 @@ fn cholesky_solve<const K: usize>(a: [[f64; K]; K], b: [f64; K]) -> Option<[f64;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::reconstruct::fit::Problem;
-    use crate::reconstruct::model::terms;
+    use crate::fit::Problem;
+    use crate::model::terms;
 
     fn lights() -> Vec<DVec3> {
-        crate::profile::Profile::embedded_default()
+        reflectd_core::profile::Profile::embedded_default()
             .lights
             .leds
             .iter()
@@ -762,8 +762,7 @@ mod tests {
             let f_at = |c: f64, eta: f64| fresnel(c, eta, eta * eta - 1.0);
             let (f, dc, de) = f_at(c, eta);
             assert!(
-                (f - crate::reconstruct::model::dielectric(c, ((eta - 1.0) / (eta + 1.0)).powi(2)))
-                    .abs()
+                (f - crate::model::dielectric(c, ((eta - 1.0) / (eta + 1.0)).powi(2))).abs()
                     < 1e-12
             );
             let nc = (f_at(c + h, eta).0 - f_at(c - h, eta).0) / (2.0 * h);
@@ -774,7 +773,7 @@ mod tests {
         for (c, m) in [(0.3, 0.2), (0.1, 0.5), (0.5, 0.9)] {
             let g_at = |c: f64, m: f64| smith(c, 1.0 / m);
             let (g, dc, dm) = g_at(c, m);
-            assert!((g - crate::reconstruct::model::smith_g1(c, m)).abs() < 1e-14);
+            assert!((g - crate::model::smith_g1(c, m)).abs() < 1e-14);
             let nc = (g_at(c + h, m).0 - g_at(c - h, m).0) / (2.0 * h);
             let nm = (g_at(c, m + h).0 - g_at(c, m - h).0) / (2.0 * h);
             assert!((dc - nc).abs() < 1e-6 * nc.abs().max(1.0), "{dc} {nc}");

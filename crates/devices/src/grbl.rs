@@ -186,31 +186,29 @@ pub fn alarm_text(code: u8) -> &'static str {
 /// How a rig's lamp pose maps onto the controller's axes: azimuth and zenith in degrees
 /// on two axes (a motorised arc on a turntable, or a light ring), as the profile's
 /// `[arm.axes]` gives them.
-pub type AxisMap = crate::profile::ArmAxes;
+pub type AxisMap = reflectd_core::profile::ArmAxes;
 
-impl AxisMap {
-    /// The G-code line for an absolute move to `pose` (its distance is the rig's, fixed).
-    pub fn move_line(&self, pose: &LampPose) -> String {
-        format!(
-            "G90 G1 {}{:.3} {}{:.3} F{:.0}",
-            self.azimuth, pose.azimuth_deg, self.zenith, pose.zenith_deg, self.feed_deg_per_min
-        )
-    }
+/// The G-code line for an absolute move to `pose` (its distance is the rig's, fixed).
+pub fn move_line(axes: &AxisMap, pose: &LampPose) -> String {
+    format!(
+        "G90 G1 {}{:.3} {}{:.3} F{:.0}",
+        axes.azimuth, pose.azimuth_deg, axes.zenith, pose.zenith_deg, axes.feed_deg_per_min
+    )
+}
 
-    /// The pose a status report puts the lamp at (`distance_m` is the rig's).
-    pub fn pose_of(&self, status: &Status, distance_m: f64) -> Option<LampPose> {
-        let axis = |letter: char| match letter.to_ascii_uppercase() {
-            'X' => Some(status.machine[0]),
-            'Y' => Some(status.machine[1]),
-            'Z' => Some(status.machine[2]),
-            _ => None,
-        };
-        Some(LampPose {
-            azimuth_deg: axis(self.azimuth)?,
-            zenith_deg: axis(self.zenith)?,
-            distance_m,
-        })
-    }
+/// The pose a status report puts the lamp at (`distance_m` is the rig's).
+pub fn pose_of(axes: &AxisMap, status: &Status, distance_m: f64) -> Option<LampPose> {
+    let axis = |letter: char| match letter.to_ascii_uppercase() {
+        'X' => Some(status.machine[0]),
+        'Y' => Some(status.machine[1]),
+        'Z' => Some(status.machine[2]),
+        _ => None,
+    };
+    Some(LampPose {
+        azimuth_deg: axis(axes.azimuth)?,
+        zenith_deg: axis(axes.zenith)?,
+        distance_m,
+    })
 }
 
 #[cfg(test)]
@@ -278,13 +276,13 @@ mod tests {
             zenith_deg: 36.0,
             distance_m: 0.6,
         };
-        assert_eq!(map.move_line(&pose), "G90 G1 X112.500 Y36.000 F1800");
+        assert_eq!(move_line(&map, &pose), "G90 G1 X112.500 Y36.000 F1800");
         let status = Status {
             state: State::Idle,
             machine: [112.5, 36.0, 0.0],
             spindle_speed: 0.0,
             accessories: Accessories::default(),
         };
-        assert_eq!(map.pose_of(&status, 0.6), Some(pose));
+        assert_eq!(pose_of(&map, &status, 0.6), Some(pose));
     }
 }

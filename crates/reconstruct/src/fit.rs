@@ -740,7 +740,7 @@ mod tests {
 
     /// Directions of the default rig's 16 LEDs from the patch centre.
     fn rig_lights() -> Vec<DVec3> {
-        let p = crate::profile::Profile::embedded_default();
+        let p = reflectd_core::profile::Profile::embedded_default();
         p.lights
             .leds
             .iter()

@@ -15,7 +15,7 @@ use tokio::time::Instant;
 use super::LampPose;
 use super::grbl::{Accessories, State, Status, format_status};
 use super::transport::Transport;
-use crate::profile::LampOutput;
+use reflectd_core::profile::LampOutput;
 
 /// What the controller drives: the lamp's pose and its output.
 pub trait ArmHost: Send + Sync + 'static {
@@ -45,9 +45,9 @@ pub struct GrblSimConfig {
 
 impl GrblSimConfig {
     /// The controller a profile's simulated arm would have.
-    pub fn from_profile(profile: &crate::profile::Profile) -> Option<GrblSimConfig> {
+    pub fn from_profile(profile: &reflectd_core::profile::Profile) -> Option<GrblSimConfig> {
         let arm = profile.arm.as_ref()?;
-        let crate::profile::ArmDevice::Sim {
+        let reflectd_core::profile::ArmDevice::Sim {
             speed_deg_per_s, ..
         } = arm.device
         else {

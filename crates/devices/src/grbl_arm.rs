@@ -22,8 +22,8 @@ use tokio::time::Instant;
 use super::grbl::{self, AxisMap, Line, State, Status};
 use super::transport::{Connector, Transport};
 use super::{DeviceError, LampPose, LightInfo, LightSource, LightStatus, Positioner};
-use crate::geometry::ArmLimits;
-use crate::profile::LampOutput;
+use reflectd_core::geometry::ArmLimits;
+use reflectd_core::profile::LampOutput;
 
 /// The arm as the profile describes it to the driver.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -46,7 +46,7 @@ pub struct GrblConfig {
 
 impl GrblConfig {
     /// A profile's arm, with the driver's default timing.
-    pub fn from_profile(profile: &crate::profile::Profile) -> Option<GrblConfig> {
+    pub fn from_profile(profile: &reflectd_core::profile::Profile) -> Option<GrblConfig> {
         let arm = profile.arm.as_ref()?;
         Some(GrblConfig {
             axes: arm.axes,
@@ -299,9 +299,7 @@ impl Controller {
     }
 
     fn pose_of(&self, status: &Status) -> Result<LampPose, DeviceError> {
-        self.config
-            .axes
-            .pose_of(status, self.config.distance_m)
+        grbl::pose_of(&self.config.axes, status, self.config.distance_m)
             .ok_or_else(|| failed("the arm's axes are not X, Y or Z".into()))
     }
 
@@ -402,7 +400,7 @@ impl Controller {
         let status = self.status().await?;
         let from = self.pose_of(&status)?;
         self.command(
-            &self.config.axes.move_line(&pose),
+            &grbl::move_line(&self.config.axes, &pose),
             self.config.command_timeout,
         )
         .await?;

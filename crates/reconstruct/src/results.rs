@@ -6,10 +6,10 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use super::png_io::{self, srgb8, unorm8};
-use super::{StoreError, exr_io, write_atomic};
-use crate::image::Image;
-use crate::reconstruct::Maps;
+use crate::Maps;
+use reflectd_core::image::Image;
+use reflectd_core::store::png_io::{self, srgb8, unorm8};
+use reflectd_core::store::{StoreError, exr_io, write_atomic};
 
 pub const RESULTS_DIR: &str = "results";
 pub const REPORT_FILE: &str = "report.json";
@@ -45,7 +45,7 @@ pub fn write_maps(dir: &Path, maps: &Maps, pitch: (f64, f64)) -> Result<Vec<Stri
         .filter(|r| r.is_finite())
         .map(|r| *r as f64)
         .collect();
-    let top = crate::reconstruct::evaluate::quantile(&mut finite, 0.99).max(1e-12) as f32;
+    let top = crate::evaluate::quantile(&mut finite, 0.99).max(1e-12) as f32;
     let residual_png: Vec<u8> = maps
         .residual
         .iter()
@@ -70,8 +70,7 @@ pub fn write_maps(dir: &Path, maps: &Maps, pitch: (f64, f64)) -> Result<Vec<Stri
     }
     if let Some(height) = &maps.height_map {
         exr_io::write(&dir.join("height.exr"), &scalar(w, h, height))?;
-        let shaded =
-            crate::reconstruct::height::shaded_preview(height, w as usize, h as usize, pitch);
+        let shaded = crate::height::shaded_preview(height, w as usize, h as usize, pitch);
         png_io::write(&dir.join("height.png"), w, h, 1, &shaded)?;
         written.push("height.exr".into());
         written.push("height.png".into());

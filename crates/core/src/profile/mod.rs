@@ -16,7 +16,7 @@ pub use validate::Violation;
 
 /// The embedded default rig: the simulated 16-LED panel.
 pub const DEFAULT_PROFILE_NAME: &str = "sim-led16.toml";
-const DEFAULT_PROFILE_TOML: &str = include_str!("../../rig-profiles/sim-led16.toml");
+const DEFAULT_PROFILE_TOML: &str = include_str!("../../../../rig-profiles/sim-led16.toml");
 
 /// A validated rig profile.
 #[derive(Clone, Debug, Deserialize, Serialize)]

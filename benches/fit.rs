@@ -10,7 +10,7 @@ use std::sync::OnceLock;
 use divan::counter::ItemsCount;
 use reflectd_reconstruct::fit::{FitOptions, Solver, fit_pixel};
 use reflectd_reconstruct::model::Model;
-use reflectd_reconstruct::pipeline::{Method, Recipe};
+use reflectd_reconstruct::pipeline::Recipe;
 use reflectd_reconstruct::{Accumulator, loo, ps};
 
 const WIDTH: u32 = 1121;
@@ -32,7 +32,7 @@ fn stack() -> &'static Accumulator {
                 .unwrap();
         let dir = tempfile::tempdir().unwrap();
         let ps = Recipe {
-            method: Method::Ps,
+            method: &reflectd_reconstruct::methods::PhotometricStereo,
             ..Default::default()
         };
         tokio::runtime::Runtime::new()
@@ -70,7 +70,7 @@ fn full_fit(bencher: divan::Bencher, model: Model) {
 /// should match the global pool above: a gap means the pool's tasks are unbalanced).
 #[divan::bench(sample_count = 3, sample_size = 1)]
 fn full_fit_in_the_worker_pool(bencher: divan::Bencher) {
-    let pool = reflectd::worker::pool().unwrap();
+    let pool = rayon::ThreadPoolBuilder::new().build().unwrap();
     fit_with(
         bencher,
         Model::Microfacet,

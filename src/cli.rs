@@ -9,11 +9,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 use tokio_util::sync::CancellationToken;
 
 use crate::capture::CaptureEvent;
-use crate::scan::Steering;
-use crate::worker::{GlossyRegion, Method, ModelChoice, Recipe, Report};
-use clap::builder::{PossibleValuesParser, TypedValueParser};
+use crate::pool::ReconstructionPool;
+use crate::scan::{self, Steering};
+use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
 use reflectd_core::profile::Profile;
 use reflectd_reconstruct::fit::Solver;
+use reflectd_reconstruct::methods::{self, Method};
+use reflectd_reconstruct::pipeline::{GlossyRegion, ModelChoice, Recipe, Report};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -30,8 +32,8 @@ pub struct Cli {
 #[derive(clap::Args, Debug, Clone)]
 pub struct RecipeArgs {
     /// Reconstruction method.
-    #[arg(long, default_value = "fit", value_parser = PossibleValuesParser::new(["fit", "ps"]).map(|s| if s == "ps" { Method::Ps } else { Method::Fit }))]
-    method: Method,
+    #[arg(long, default_value = "fit", value_parser = method_parser())]
+    method: &'static dyn Method,
     /// Reflectance model for the fit.
     #[arg(long, default_value = "auto", value_parser = PossibleValuesParser::new(ModelChoice::NAMES.map(|(n, _)| n)).map(|s| s.parse::<ModelChoice>().expect("one of the possible values")))]
     model: ModelChoice,
@@ -51,6 +53,15 @@ pub struct RecipeArgs {
     /// memory). Without it, bands are used only when the stack would not fit in memory.
     #[arg(long, value_name = "ROWS", value_parser = clap::value_parser!(u32).range(1..))]
     band_rows: Option<u32>,
+}
+
+/// The registered methods, each with its line of help.
+fn method_parser() -> impl TypedValueParser<Value = &'static dyn Method> {
+    let names = methods::METHODS
+        .iter()
+        .map(|m| PossibleValue::new(m.name()).help(m.about()));
+    PossibleValuesParser::new(names)
+        .map(|name| methods::find(&name).expect("one of the possible values"))
 }
 
 impl RecipeArgs {
@@ -373,8 +384,9 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             recipe,
             stride,
         } => {
-            let (model, loo) = crate::worker::evaluate_dir(&dir, &recipe.recipe(), stride)
-                .with_context(|| format!("evaluating {}", dir.display()))?;
+            let (model, loo) =
+                reflectd_reconstruct::pipeline::evaluate_dir(&dir, &recipe.recipe(), stride)
+                    .with_context(|| format!("evaluating {}", dir.display()))?;
             println!(
                 "{}: leave-one-out with the {} model on {} px",
                 dir.display(),
@@ -412,15 +424,16 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             out,
         } => {
             let out = out.unwrap_or_else(|| dir.join("results/relit.png"));
-            let written = crate::worker::relight(&dir, light, intensity, directional, &out)
-                .with_context(|| format!("relighting {}", dir.display()))?;
+            let written =
+                reflectd_reconstruct::pipeline::relight(&dir, light, intensity, directional, &out)
+                    .with_context(|| format!("relighting {}", dir.display()))?;
             for path in written {
                 println!("{}", path.display());
             }
             Ok(ExitCode::SUCCESS)
         }
         Command::Reconstruct { dir, recipe } => {
-            let report = crate::worker::reconstruct_dir(&dir, &recipe.recipe())
+            let report = reflectd_reconstruct::pipeline::reconstruct_dir(&dir, &recipe.recipe())
                 .with_context(|| format!("reconstructing {}", dir.display()))?;
             print_report(&dir, &report);
             Ok(ExitCode::SUCCESS)
@@ -513,51 +526,45 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
         // Without a control (the CLI), a device fault ends the capture instead.
         CaptureEvent::Suspended { reason, .. } => bar.println(format!("suspended: {reason}")),
     };
-    let steering = crate::scan::Steering {
+    let steering = Steering {
         on_event: &mut on_event,
         cancel: &cancel,
         control: None,
-        on_stage: None,
     };
-    let outcome = match (
-        profile.is_simulated(),
-        profile
-            .calibration
-            .operator_lays_board(profile.is_simulated()),
-    ) {
-        (true, false) => {
-            let Steering {
-                on_event, cancel, ..
-            } = steering;
-            crate::scan::scan_simulated(&profile, &dir, &recipe, on_event, cancel).await
-        }
-        // A simulated rig whose board the operator lays: asked at the terminal.
-        (true, true) => match crate::scan::build_sim_rig(&profile).await {
-            Ok(rig) => {
-                let mut operator = Operator {
-                    bar: bar.clone(),
-                    sim: Some(rig.clone()),
-                };
-                let links = crate::scan::Links::of_profile(&profile);
-                let taking = crate::scan::Taking {
-                    lights: None,
-                    board: Some(&mut operator),
-                };
-                crate::scan::scan_simulated_on(
-                    &rig, &profile, &dir, &recipe, links, taking, steering,
-                )
-                .await
-            }
-            Err(e) => Err(e),
-        },
-        (false, _) => {
-            let mut operator = Operator {
-                bar: bar.clone(),
-                sim: None,
-            };
-            crate::scan::scan_rig(&profile, &dir, &recipe, None, &mut operator, steering).await
-        }
+    let plan = scan::Plan {
+        profile: &profile,
+        lights: None,
+        recipe: &recipe,
     };
+    let mut operator = AtTheTerminal { bar: bar.clone() };
+    let outcome = async {
+        plan.check()?;
+        let sim = match profile.is_simulated() {
+            true => Some(scan::build_sim_rig(&profile).await?),
+            false => None,
+        };
+        let source = match &sim {
+            Some(rig) => scan::RigSource::Simulated {
+                rig,
+                links: scan::Links::of_profile(&profile),
+            },
+            None => scan::RigSource::Real,
+        };
+        let rig = scan::open_rig(&profile, source).await?;
+        let pool = ReconstructionPool::start()?;
+        let nobody = std::sync::Arc::new(|_| {});
+        scan::scan(
+            plan,
+            rig,
+            &dir,
+            Some(&mut operator),
+            steering,
+            &pool,
+            nobody,
+        )
+        .await
+    }
+    .await;
     bar.finish_and_clear();
     let outcome = outcome.with_context(|| format!("scan into {}", dir.display()))?;
     tracing::info!(
@@ -569,39 +576,28 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
     Ok(ExitCode::SUCCESS)
 }
 
-/// The operator at the terminal lays the white board and takes it away when asked.
-struct Operator {
+/// The operator at the terminal, who lays the white board and takes it away when asked.
+struct AtTheTerminal {
     bar: ProgressBar,
-    /// On a simulated rig, the simulator's board goes down (or away) when the operator
-    /// says it is done.
-    sim: Option<reflectd_devices::sim::SimRig>,
 }
 
 #[async_trait::async_trait]
-impl crate::scan::WhiteBoard for Operator {
-    async fn place(&mut self, reflectance: Option<f64>) -> Result<(), crate::scan::ScanError> {
-        let ask = match reflectance {
-            Some(r) => format!(
-                "Lay the white board (reflectance {r}) over the artwork, in its plane, then press Enter."
-            ),
-            None => "Take the white board away, then press Enter.".to_string(),
-        };
-        self.bar.suspend(|| println!("{ask}"));
-        tokio::task::spawn_blocking(|| {
+impl scan::Operator for AtTheTerminal {
+    async fn ask(&mut self, step: scan::BoardStep) -> Result<(), scan::ScanError> {
+        let instruction = step.instruction();
+        let mut ask = instruction[..1].to_uppercase();
+        ask.push_str(&instruction[1..]);
+        self.bar.suspend(|| println!("{ask}, then press Enter."));
+        let answered = tokio::task::spawn_blocking(|| {
             let mut line = String::new();
             std::io::stdin().read_line(&mut line).map(|n| n > 0)
         })
         .await
-        .map_err(|e| crate::scan::ScanError::WhiteBoard(e.to_string()))?
-        .map_err(|e| crate::scan::ScanError::WhiteBoard(e.to_string()))?
-        .then_some(())
-        .ok_or_else(|| {
-            crate::scan::ScanError::WhiteBoard("no answer: standard input is closed".into())
-        })?;
-        if let Some(sim) = &self.sim {
-            sim.place_white_board(reflectance);
-        }
-        Ok(())
+        .map_err(|e| scan::ScanError::WhiteBoard(e.to_string()))?
+        .map_err(|e| scan::ScanError::WhiteBoard(e.to_string()))?;
+        answered.then_some(()).ok_or_else(|| {
+            scan::ScanError::WhiteBoard("no answer: standard input is closed".into())
+        })
     }
 }
 
@@ -824,18 +820,18 @@ async fn shutdown_signal() {
 fn print_report(dir: &std::path::Path, report: &Report) {
     let results = dir.join(reflectd_reconstruct::results::RESULTS_DIR);
     println!(
-        "{}: {}x{} px, {} lights, method {:?} {} ({} valid px, fit {:.2} s on {} threads)",
+        "{}: {}x{} px, {} lights, method {} {} ({} valid px, fit {:.2} s on {} threads)",
         dir.display(),
         report.width,
         report.height,
         report.lights,
-        report.method,
-        report.model.map(|m| m.name()).unwrap_or(""),
+        report.method.name(),
+        report.fit().map(|f| f.model.name()).unwrap_or(""),
         report.valid_pixels,
         report.timings.fit_s,
         report.threads
     );
-    if let Some(c) = &report.correction {
+    if let Some(c) = report.fit().and_then(|f| f.correction.as_ref()) {
         println!(
             "  uniform specular (§5.3) over {} px from {} px: F0 {:.5}, roughness {:.5}",
             c.region_pixels, c.selected_pixels, c.f0, c.sigma

@@ -1,8 +1,11 @@
-//! A whole scan session on a simulated rig: build the rig from the profile, create the
-//! session folder (with the scene's ground truth), capture the white board under every
-//! light where the profile asks for flat fields, then capture every light on the painting
-//! while the reconstruction worker accumulates, then fit and report. The CLI's `scan` and the tests
-//! drive it the same way.
+//! One session flow, for the CLI and the daemon alike. [`open_rig`] opens the rig a
+//! profile describes (the simulator in process, the simulator behind pseudo-terminals
+//! driven by the real drivers, or real devices); [`Plan::check`] refuses, before a folder
+//! is made or a light goes on, a plan the recipe's method cannot reconstruct; [`capture`]
+//! takes the white board's flat fields where the profile asks for them (the one
+//! white-board step: laid by the simulator, or by the [`Operator`]), then every light on
+//! the artwork while an intake normalises the frames as they land, and gives the rig
+//! back; the reconstruction then runs in the [`ReconstructionPool`]. [`scan`] is both.
 
 use std::path::{Path, PathBuf};
 
@@ -10,16 +13,17 @@ use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
 use crate::capture::{self, Capture, CaptureError, CaptureEvent, CaptureSummary, Target};
+use crate::pool::{self, OnStage, ReconstructionPool};
 use crate::store::StoreError;
 use crate::store::manifest::GroundTruthFiles;
 use crate::store::session::{SessionWriter, now_rfc3339};
 use crate::store::{exr_io, png_io};
-use crate::worker::{self, PipelineError, Recipe, Report};
 use reflectd_core::image::Image;
 use reflectd_core::profile::Profile;
 use reflectd_devices::sim::SimRig;
 use reflectd_devices::{LightSource, Positioner, RigDevices};
-use reflectd_reconstruct::StackGeometry;
+use reflectd_reconstruct::pipeline::{Intake, PipelineError, Recipe, Report};
+use reflectd_reconstruct::{ReconstructError, StackGeometry, methods};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ScanError {
@@ -30,6 +34,14 @@ pub enum ScanError {
     // The cause follows in the error's chain.
     #[error("reconstruction failed")]
     Reconstruct(#[from] PipelineError),
+    #[error(
+        "reconstruction method {method:?} cannot take this plan: {error}; take fewer light positions (a subset, or fewer zenith circles or azimuth steps), or choose another method ({others})",
+        others = methods::names().join(", ")
+    )]
+    Recipe {
+        method: &'static str,
+        error: ReconstructError,
+    },
     #[error(
         "the per-pixel fit takes at most {max} lights and this rig has {count}: use `--method ps`, or fewer zenith circles or azimuth steps"
     )]
@@ -97,6 +109,32 @@ pub struct Links {
 }
 
 impl Links {
+    /// How the devices of a panel rig (`arm` false) or an arm rig are reached, in words.
+    fn describe(&self, arm: bool) -> &'static str {
+        match (arm, self) {
+            (
+                false,
+                Links {
+                    panel: PanelLink::InProcess,
+                    ..
+                },
+            ) => "panel in-process",
+            (
+                true,
+                Links {
+                    arm: ArmLink::InProcess,
+                    ..
+                },
+            ) => "arm in-process",
+            #[cfg(unix)]
+            (false, _) => "panel on a pseudo-terminal, real serial driver",
+            #[cfg(unix)]
+            (true, _) => "arm on a pseudo-terminal, real GRBL driver",
+        }
+    }
+}
+
+impl Links {
     /// The links a profile asks for (`lights.device.link`, `arm.device.link`).
     pub fn of_profile(profile: &Profile) -> Links {
         use reflectd_core::profile::{ArmDevice, LightDevice, SimLink};
@@ -124,19 +162,6 @@ impl Links {
         }
         links
     }
-}
-
-/// Run a scan on the simulated rig described by `profile`, into `dir`, reaching its
-/// devices as the profile's `link` keys say.
-pub async fn scan_simulated(
-    profile: &Profile,
-    dir: &Path,
-    recipe: &Recipe,
-    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
-    cancel: &CancellationToken,
-) -> Result<ScanOutcome, ScanError> {
-    let links = Links::of_profile(profile);
-    scan_simulated_over(profile, dir, recipe, links, on_event, cancel).await
 }
 
 /// A rig's light source, and its positioner on an arm rig.
@@ -205,35 +230,6 @@ where
     }))
 }
 
-/// [`scan_simulated`], reaching the devices over `links`.
-pub async fn scan_simulated_over(
-    profile: &Profile,
-    dir: &Path,
-    recipe: &Recipe,
-    links: Links,
-    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
-    cancel: &CancellationToken,
-) -> Result<ScanOutcome, ScanError> {
-    check_recipe(profile, recipe)?;
-    let rig = build_sim_rig(profile).await?;
-    let steering = Steering {
-        on_event,
-        cancel,
-        control: None,
-        on_stage: None,
-    };
-    scan_simulated_on(
-        &rig,
-        profile,
-        dir,
-        recipe,
-        links,
-        Taking::default(),
-        steering,
-    )
-    .await
-}
-
 /// Build the simulated rig a profile describes (about a second for the default scene).
 pub async fn build_sim_rig(profile: &Profile) -> Result<SimRig, ScanError> {
     let profile = profile.clone();
@@ -243,126 +239,321 @@ pub async fn build_sim_rig(profile: &Profile) -> Result<SimRig, ScanError> {
         .map_err(ScanError::Devices)
 }
 
+/// Where a session's devices come from.
+pub enum RigSource<'a> {
+    /// The simulated rig (built once, kept for the daemon's life), reached over `links`.
+    Simulated { rig: &'a SimRig, links: Links },
+    /// The real devices the profile names: the panel on its serial port or USB
+    /// interface, or the arm on its GRBL controller, and the UVC camera.
+    Real,
+}
+
+/// A rig's devices, opened for one session and closed when it is dropped.
+pub struct OpenRig {
+    devices: RigDevices,
+    /// The simulator behind the devices: its ground truth and its white board.
+    sim: Option<SimRig>,
+    /// What the rig is and how it was reached, for the session's metadata.
+    description: serde_json::Value,
+}
+
+/// Open the devices of the rig `profile` describes (a real rig's lights are checked and
+/// switched off first).
+pub async fn open_rig(profile: &Profile, source: RigSource<'_>) -> Result<OpenRig, ScanError> {
+    match source {
+        RigSource::Simulated { rig, links } => {
+            let (lights, positioner) = devices(rig, profile, links)?;
+            Ok(OpenRig {
+                devices: RigDevices {
+                    lights,
+                    positioner,
+                    camera: Box::new(rig.camera()),
+                },
+                sim: Some(rig.clone()),
+                description: json!({
+                    "rig": "simulated",
+                    "links": links.describe(profile.arm.is_some()),
+                }),
+            })
+        }
+        RigSource::Real => {
+            let rig = reflectd_devices::real::open(profile)
+                .await
+                .map_err(ScanError::Devices)?;
+            Ok(OpenRig {
+                devices: rig.devices,
+                sim: None,
+                description: json!({ "rig": rig.description }),
+            })
+        }
+    }
+}
+
+/// What a session takes: the rig's profile (with the plan's bracket or arm grid in it),
+/// the light positions in order (None: all of them), and how to reconstruct.
+#[derive(Clone, Copy)]
+pub struct Plan<'a> {
+    pub profile: &'a Profile,
+    pub lights: Option<&'a [usize]>,
+    pub recipe: &'a Recipe,
+}
+
+impl Plan<'_> {
+    /// The one recipe check: whether the method can reconstruct the light positions this
+    /// plan takes (the plan's, not the whole profile's).
+    pub fn check(&self) -> Result<(), ScanError> {
+        let count = self.lights().len();
+        let method = self.recipe.method;
+        method.check(count).map_err(|error| match error {
+            ReconstructError::TooManyLights { count, max } => {
+                ScanError::TooManyLights { count, max }
+            }
+            error => ScanError::Recipe {
+                method: method.name(),
+                error,
+            },
+        })
+    }
+
+    /// Every light the capture takes of the artwork, in order.
+    fn lights(&self) -> Vec<reflectd_core::store::manifest::LightSpec> {
+        capture::planned_lights(self.profile, &self.steps())
+    }
+
+    fn steps(&self) -> Vec<capture::Step> {
+        capture::plan(self.profile, self.lights)
+    }
+}
+
+/// The white board goes down over the artwork, or comes away.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum BoardStep {
+    /// Lay the board of this reflectance over the artwork.
+    Lay(f64),
+    TakeAway,
+}
+
+impl BoardStep {
+    /// What to do, in words for the operator.
+    pub fn instruction(&self) -> String {
+        match self {
+            BoardStep::Lay(r) => format!(
+                "lay the white board (reflectance {r}) over the artwork, in its plane, filling the camera's view"
+            ),
+            BoardStep::TakeAway => "take the white board away from the artwork".into(),
+        }
+    }
+}
+
+/// Someone at the rig who does what the session asks and says when it is done: the
+/// operator at a terminal (the CLI), or through the API (the daemon).
+#[async_trait::async_trait]
+pub trait Operator: Send {
+    /// Return once `step` is done; an error stops the session.
+    async fn ask(&mut self, step: BoardStep) -> Result<(), ScanError>;
+}
+
+/// The white-board step, one way for every rig: the operator does it where the profile
+/// says they lay the board (always on a real rig), the simulator otherwise; on a
+/// simulated rig, the simulator's board then goes down or away.
+async fn white_board(
+    profile: &Profile,
+    sim: Option<&SimRig>,
+    operator: &mut Option<&mut dyn Operator>,
+    step: BoardStep,
+) -> Result<(), ScanError> {
+    if profile.calibration.operator_lays_board(sim.is_some()) {
+        let operator = operator.as_deref_mut().ok_or_else(|| {
+            ScanError::WhiteBoard(
+                "the profile has the operator lay the white board, and there is no operator to ask"
+                    .into(),
+            )
+        })?;
+        operator.ask(step).await?;
+    }
+    if let Some(sim) = sim {
+        sim.place_white_board(match step {
+            BoardStep::Lay(r) => Some(r),
+            BoardStep::TakeAway => None,
+        });
+    }
+    Ok(())
+}
+
 /// Who hears of a session's progress and steers it: its events, the token that aborts
 /// it, and an operator who may pause it or resume it after a fault (None: faults end it).
 pub struct Steering<'a> {
     pub on_event: &'a mut (dyn FnMut(CaptureEvent) + Send),
     pub cancel: &'a CancellationToken,
     pub control: Option<&'a dyn crate::capture::Control>,
-    /// Told where the reconstruction has got to (None: nobody).
-    pub on_stage: Option<worker::OnStage>,
 }
 
-/// What a session on a simulated rig takes beyond its profile: the light positions, in
-/// order (None: all of them), and who lays the white board (None: the simulator, at
-/// once).
-#[derive(Default)]
-pub struct Taking<'a> {
-    pub lights: Option<&'a [usize]>,
-    pub board: Option<&'a mut dyn WhiteBoard>,
+/// A finished capture: the rig is given back, and its stack is ready to reconstruct.
+pub struct Captured {
+    pub dir: PathBuf,
+    pub summary: CaptureSummary,
+    pub intake: Intake,
 }
 
-/// A scan on an already built simulated rig (the daemon keeps one for its life).
-pub async fn scan_simulated_on(
-    rig: &SimRig,
+/// Capture a session into `dir` on `rig`: flat fields where the profile asks for them
+/// (board in, every light, board out), then every light on the artwork while the intake
+/// normalises the frames. The rig's devices are closed when this returns.
+pub async fn capture(
+    plan: Plan<'_>,
+    rig: OpenRig,
+    dir: &Path,
+    mut operator: Option<&mut dyn Operator>,
+    steering: Steering<'_>,
+) -> Result<Captured, ScanError> {
+    plan.check()?;
+    let Plan {
+        profile, recipe, ..
+    } = plan;
+    let OpenRig {
+        mut devices,
+        sim,
+        description,
+    } = rig;
+    let mut session = new_session(profile, dir, description)?;
+    if let Some(sim) = &sim {
+        write_ground_truth(sim, &mut session)?;
+    }
+    let Steering {
+        on_event,
+        cancel,
+        control,
+    } = steering;
+    let steps = plan.steps();
+    let white_reflectance = profile.calibration.white_board;
+    let geometry = StackGeometry {
+        camera: profile.camera_model(),
+        surface: profile.surface,
+        lights: plan.lights(),
+        white_reflectance,
+    };
+    let RigDevices {
+        lights,
+        positioner,
+        camera,
+    } = &mut devices;
+    if let Some(reflectance) = white_reflectance {
+        white_board(
+            profile,
+            sim.as_ref(),
+            &mut operator,
+            BoardStep::Lay(reflectance),
+        )
+        .await?;
+        capture::run(Capture {
+            profile,
+            target: Target::WhiteBoard(reflectance),
+            steps: &steps,
+            lights: &mut **lights,
+            positioner: positioner.as_mut().map(|p| &mut **p as &mut dyn Positioner),
+            camera: &mut **camera,
+            session: &mut session,
+            frames_out: None,
+            on_event: &mut *on_event,
+            cancel,
+            control,
+        })
+        .await?;
+        white_board(profile, sim.as_ref(), &mut operator, BoardStep::TakeAway).await?;
+    }
+    let intake = pool::intake(session.dir().to_owned(), geometry, recipe.clone())?;
+    let captured = capture::run(Capture {
+        profile,
+        target: Target::Object,
+        steps: &steps,
+        lights: &mut **lights,
+        positioner: positioner.as_mut().map(|p| &mut **p as &mut dyn Positioner),
+        camera: &mut **camera,
+        session: &mut session,
+        frames_out: Some(intake.sender()),
+        on_event,
+        cancel,
+        control,
+    })
+    .await;
+    // The rig goes back before anything waits on the intake.
+    drop(devices);
+    let intake = intake.end().await;
+    let summary = captured?;
+    Ok(Captured {
+        dir: session.dir().to_owned(),
+        summary,
+        intake: intake?,
+    })
+}
+
+/// A whole session: [`capture`], then the reconstruction in `pool` (stopped by the
+/// steering's token too).
+pub async fn scan(
+    plan: Plan<'_>,
+    rig: OpenRig,
+    dir: &Path,
+    operator: Option<&mut dyn Operator>,
+    steering: Steering<'_>,
+    pool: &ReconstructionPool,
+    on_stage: OnStage,
+) -> Result<ScanOutcome, ScanError> {
+    let cancel = steering.cancel.clone();
+    let captured = capture(plan, rig, dir, operator, steering).await?;
+    let report = pool.reconstruct(captured.intake, on_stage, cancel).await?;
+    Ok(ScanOutcome {
+        dir: captured.dir,
+        capture: captured.summary,
+        report,
+    })
+}
+
+/// [`scan`] on the simulated rig `profile` describes, built for this one session and
+/// reached as the profile's `link` keys say, reconstructed in a pool of its own (the
+/// tests' and benchmarks' way in).
+pub async fn scan_simulated(
+    profile: &Profile,
+    dir: &Path,
+    recipe: &Recipe,
+    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
+    cancel: &CancellationToken,
+) -> Result<ScanOutcome, ScanError> {
+    let links = Links::of_profile(profile);
+    scan_simulated_over(profile, dir, recipe, links, on_event, cancel).await
+}
+
+/// [`scan_simulated`], reaching the devices over `links`.
+pub async fn scan_simulated_over(
     profile: &Profile,
     dir: &Path,
     recipe: &Recipe,
     links: Links,
-    taking: Taking<'_>,
-    steering: Steering<'_>,
+    on_event: &mut (dyn FnMut(CaptureEvent) + Send),
+    cancel: &CancellationToken,
 ) -> Result<ScanOutcome, ScanError> {
-    check_recipe(profile, recipe)?;
-    let mut session = new_session(
+    let plan = Plan {
         profile,
-        dir,
-        json!({
-            "rig": "simulated",
-            "links": match (profile.arm.is_some(), links) {
-                (false, Links { panel: PanelLink::InProcess, .. }) => "panel in-process",
-                (true, Links { arm: ArmLink::InProcess, .. }) => "arm in-process",
-                #[cfg(unix)]
-                (false, _) => "panel on a pseudo-terminal, real serial driver",
-                #[cfg(unix)]
-                (true, _) => "arm on a pseudo-terminal, real GRBL driver",
-            },
-        }),
-    )?;
-    write_ground_truth(rig, &mut session)?;
-    let (lights, positioner) = devices(rig, profile, links)?;
-    let devices = RigDevices {
-        lights,
-        positioner,
-        camera: Box::new(rig.camera()),
+        lights: None,
+        recipe,
     };
-    let mut simulator = rig.clone();
-    let board = taking.board.unwrap_or(&mut simulator);
-    run_session(
-        profile,
-        taking.lights,
-        session,
-        recipe,
-        devices,
-        board,
+    plan.check()?;
+    let sim = build_sim_rig(profile).await?;
+    let rig = open_rig(profile, RigSource::Simulated { rig: &sim, links }).await?;
+    let pool = ReconstructionPool::start()?;
+    let steering = Steering {
+        on_event,
+        cancel,
+        control: None,
+    };
+    scan(
+        plan,
+        rig,
+        dir,
+        None,
         steering,
+        &pool,
+        std::sync::Arc::new(|_| {}),
     )
     .await
-}
-
-/// Who lays the white board over the artwork for the flat fields, and takes it away:
-/// the simulator itself, or an operator asked at a prompt.
-#[async_trait::async_trait]
-pub trait WhiteBoard: Send {
-    /// Lay the board of `reflectance` over the artwork (Some), or take it away (None);
-    /// return once that is done. An error stops the scan.
-    async fn place(&mut self, reflectance: Option<f64>) -> Result<(), ScanError>;
-}
-
-#[async_trait::async_trait]
-impl WhiteBoard for SimRig {
-    async fn place(&mut self, reflectance: Option<f64>) -> Result<(), ScanError> {
-        self.place_white_board(reflectance);
-        Ok(())
-    }
-}
-
-/// Scan with the real devices the profile names: the panel on its serial port or USB
-/// interface, or the arm on its GRBL controller, and the UVC camera; the light
-/// positions in `taking`, in order (None: all). `board` is asked to lay the white
-/// board and take it away where the profile takes flat fields.
-pub async fn scan_rig(
-    profile: &Profile,
-    dir: &Path,
-    recipe: &Recipe,
-    taking: Option<&[usize]>,
-    board: &mut dyn WhiteBoard,
-    steering: Steering<'_>,
-) -> Result<ScanOutcome, ScanError> {
-    check_recipe(profile, recipe)?;
-    let rig = reflectd_devices::real::open(profile)
-        .await
-        .map_err(ScanError::Devices)?;
-    let session = new_session(profile, dir, json!({ "rig": rig.description }))?;
-    run_session(
-        profile,
-        taking,
-        session,
-        recipe,
-        rig.devices,
-        board,
-        steering,
-    )
-    .await
-}
-
-/// Whether the recipe can reconstruct what the rig captures: found before a session
-/// folder is made or any light goes on, not after the capture.
-fn check_recipe(profile: &Profile, recipe: &Recipe) -> Result<(), ScanError> {
-    let (count, max) = (profile.light_count(), reflectd_reconstruct::fit::MAX_LIGHTS);
-    if recipe.method == worker::Method::Fit && count > max {
-        return Err(ScanError::TooManyLights { count, max });
-    }
-    Ok(())
 }
 
 /// A session folder for `profile`, its metadata saying what made it, when, and `rig`'s
@@ -381,86 +572,6 @@ fn new_session(
         all.extend(rig);
     }
     SessionWriter::create(dir, profile.camera_model(), profile.surface, metadata)
-}
-
-/// Flat fields where the profile asks for them (board in, every light, board out), then
-/// every light on the artwork while the worker accumulates, then the fit. `lights`: the
-/// light positions to take, in order (None: all).
-async fn run_session(
-    profile: &Profile,
-    lights: Option<&[usize]>,
-    mut session: SessionWriter,
-    recipe: &Recipe,
-    mut devices: RigDevices,
-    board: &mut dyn WhiteBoard,
-    steering: Steering<'_>,
-) -> Result<ScanOutcome, ScanError> {
-    let Steering {
-        on_event,
-        cancel,
-        control,
-        on_stage,
-    } = steering;
-    let dir = session.dir().to_owned();
-    let steps = capture::plan(profile, lights);
-
-    let white_board = profile.calibration.white_board;
-    let geometry = StackGeometry {
-        camera: profile.camera_model(),
-        surface: profile.surface,
-        lights: capture::planned_lights(profile, &steps),
-        white_reflectance: white_board,
-    };
-    let RigDevices {
-        lights,
-        positioner,
-        camera,
-    } = &mut devices;
-    if let Some(reflectance) = white_board {
-        board.place(Some(reflectance)).await?;
-        let calibrated = capture::run(Capture {
-            profile,
-            target: Target::WhiteBoard(reflectance),
-            steps: &steps,
-            lights: &mut **lights,
-            positioner: positioner.as_mut().map(|p| &mut **p as &mut dyn Positioner),
-            camera: &mut **camera,
-            session: &mut session,
-            frames_out: None,
-            on_event: &mut *on_event,
-            cancel,
-            control,
-        })
-        .await;
-        calibrated?;
-        board.place(None).await?;
-    }
-    let on_stage = on_stage.unwrap_or_else(|| std::sync::Arc::new(|_| {}));
-    let (frames, worker) = worker::spawn(dir.clone(), geometry, recipe.clone(), on_stage);
-    let captured = capture::run(Capture {
-        profile,
-        target: Target::Object,
-        steps: &steps,
-        lights: &mut **lights,
-        positioner: positioner.as_mut().map(|p| &mut **p as &mut dyn Positioner),
-        camera: &mut **camera,
-        session: &mut session,
-        frames_out: Some(frames),
-        on_event,
-        cancel,
-        control,
-    })
-    .await;
-    // Capture dropped its sender: the worker finishes (or fails on missing frames).
-    let report = tokio::task::spawn_blocking(move || worker::join(worker))
-        .await
-        .map_err(|e| PipelineError::Panicked(e.to_string()))?;
-    let capture = captured?;
-    Ok(ScanOutcome {
-        dir,
-        capture,
-        report: report?,
-    })
 }
 
 /// The simulator's maps go beside the frames, so any later `reconstruct` can score itself.

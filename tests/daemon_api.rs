@@ -457,6 +457,77 @@ async fn the_queue_runs_unattended_and_survives_a_restart() {
     assert_eq!(all.as_array().unwrap().len(), 4);
 }
 
+/// A session gives the rig back when its capture ends, and its reconstruction runs in
+/// the daemon's pool: in a queue of two scans, the rig's stream shows the rig free once
+/// the first is `reconstructing`, then the second taking it and capturing while the
+/// first is still reconstructing (its stages come after the second starts).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_queue_captures_the_next_scan_while_the_last_one_reconstructs() {
+    let api = start().await;
+    let mut rig = api.stream("/rig/events").await;
+    let (name, _) = rig.next().await;
+    assert_eq!(name, "rig");
+    let plan = |n: &str| json!({ "artwork": { "accession_number": n } });
+    let (_, first) = api.post("/queue", plan("P1")).await;
+    let (_, second) = api.post("/queue", plan("P2")).await;
+    let (first, second) = (first["id"].clone(), second["id"].clone());
+    // (what, whose) in the order the rig's stream told it.
+    let mut seen: Vec<(String, Value)> = Vec::new();
+    loop {
+        let (name, data) = rig.next().await;
+        let what = match name.as_str() {
+            "rig" => format!("rig held by {}", data["session"]),
+            "state" => format!("state {}", data["session"]["state"].as_str().unwrap()),
+            "frame" | "reconstruction" => name.clone(),
+            _ => continue,
+        };
+        let whose = data.get("session_id").cloned().unwrap_or(Value::Null);
+        let done = what == "state completed" && whose == second;
+        seen.push((what, whose));
+        if done {
+            break;
+        }
+    }
+    let at = |what: &str, whose: &Value| {
+        seen.iter()
+            .position(|(w, s)| w == what && s == whose)
+            .unwrap_or_else(|| panic!("no {what} of {whose} in {seen:?}"))
+    };
+    let first_reconstructing = at("state reconstructing", &first);
+    let second_running = at("state running", &second);
+    let first_completed = at("state completed", &first);
+    assert!(at("state running", &first) < first_reconstructing);
+    // Every frame of the first was taken before it let the rig go.
+    let first_frames: Vec<usize> = (0..seen.len())
+        .filter(|i| seen[*i] == ("frame".to_string(), first.clone()))
+        .collect();
+    assert_eq!(first_frames.len(), 32);
+    assert!(first_frames.iter().all(|i| *i < first_reconstructing));
+    // The rig free between the two captures, then the second's.
+    let free = (first_reconstructing..second_running)
+        .find(|i| seen[*i].0 == "rig held by null")
+        .unwrap_or_else(|| panic!("the rig was not shown free: {seen:?}"));
+    assert!(free < second_running && second_running < first_completed);
+    let held_by_second = format!("rig held by {second}");
+    assert!(
+        seen[second_running..]
+            .iter()
+            .any(|(w, _)| *w == held_by_second)
+    );
+    // The first's fit ran after the second had started capturing.
+    let first_fit = (0..seen.len())
+        .find(|i| seen[*i] == ("reconstruction".to_string(), first.clone()))
+        .unwrap();
+    assert!(first_fit > second_running, "{seen:?}");
+    let second_frames = seen[second_running..]
+        .iter()
+        .filter(|e| **e == ("frame".to_string(), second.clone()))
+        .count();
+    assert_eq!(second_frames, 32);
+    let (_, now) = api.get("/rig").await;
+    assert_eq!(now["session"], Value::Null);
+}
+
 /// Bound beyond this machine, the daemon wants a token on every request: none or an
 /// unknown one is 401, a viewer's may read but not change (403); it will not start on
 /// such a bind with no tokens at all; and a client past its request rate gets 429.

@@ -7,7 +7,7 @@ use std::sync::OnceLock;
 
 use reflectd_reconstruct::fit::{self, FitOptions, Solver, Start};
 use reflectd_reconstruct::model::Model;
-use reflectd_reconstruct::pipeline::{GlossyRegion, Method, ModelChoice, Recipe};
+use reflectd_reconstruct::pipeline::{GlossyRegion, ModelChoice, Recipe};
 use tokio_util::sync::CancellationToken;
 
 /// One simulated session at 200 x 150, shared by the tests (captured once).
@@ -17,7 +17,7 @@ fn session() -> &'static std::path::Path {
         let dir = tempfile::tempdir().unwrap();
         let profile = common::small_profile(200);
         let ps = Recipe {
-            method: Method::Ps,
+            method: &reflectd_reconstruct::methods::PhotometricStereo,
             ..Default::default()
         };
         tokio::runtime::Runtime::new()
@@ -55,18 +55,18 @@ fn copy_of_session() -> tempfile::TempDir {
 fn the_microfacet_fit_with_correction_meets_the_accuracy_goals() {
     let dir = copy_of_session();
     let recipe = Recipe {
-        method: Method::Fit,
+        method: &reflectd_reconstruct::methods::PaintingsFit,
         model: ModelChoice::Auto,
         glossy: GlossyRegion::Mask("truth/glossy.png".into()),
         ..Recipe::default()
     };
     let report = reflectd_reconstruct::pipeline::reconstruct_dir(dir.path(), &recipe).unwrap();
     assert_eq!(
-        report.model,
-        Some(Model::Microfacet),
+        report.fit().unwrap().model,
+        Model::Microfacet,
         "auto should pick the fuller model"
     );
-    let gt = report.ground_truth.unwrap();
+    let gt = report.ground_truth.clone().unwrap();
     let all = &gt.all.normal;
     eprintln!(
         "microfacet: mean {:.3} deg, p95 {:.3}, above 5 deg {:.5}",
@@ -90,7 +90,7 @@ fn the_microfacet_fit_with_correction_meets_the_accuracy_goals() {
     for r in glossy.albedo.median_ratio {
         assert!((r - 1.0).abs() < 0.02, "glossy albedo ratio {r}");
     }
-    let c = report.correction.unwrap();
+    let c = report.fit().unwrap().correction.clone().unwrap();
     assert_eq!(c.method, "joint");
     for f in [
         "normal.exr",
@@ -132,12 +132,28 @@ fn a_stack_read_in_bands_makes_the_same_maps_as_in_memory() {
     // Model choice, fit, highlights, detection (seeds' pool, compatibility), the region's
     // pool, the refit: seven reads of the frames.
     assert_eq!(tiling.visits, 7);
-    assert_eq!(in_bands.model, in_memory.model);
-    assert_eq!(in_bands.correction, in_memory.correction);
-    assert!(in_memory.correction.is_some());
     assert_eq!(
-        in_bands.glossy_detection.as_ref().map(|d| d.region_pixels),
-        in_memory.glossy_detection.as_ref().map(|d| d.region_pixels)
+        in_bands.fit().unwrap().model,
+        in_memory.fit().unwrap().model
+    );
+    assert_eq!(
+        in_bands.fit().unwrap().correction,
+        in_memory.fit().unwrap().correction
+    );
+    assert!(in_memory.fit().unwrap().correction.is_some());
+    assert_eq!(
+        in_bands
+            .fit()
+            .unwrap()
+            .glossy_detection
+            .as_ref()
+            .map(|d| d.region_pixels),
+        in_memory
+            .fit()
+            .unwrap()
+            .glossy_detection
+            .as_ref()
+            .map(|d| d.region_pixels)
     );
     for map in ["normal", "albedo", "f0", "roughness", "residual", "height"] {
         let read = |dir: &tempfile::TempDir| {
@@ -163,8 +179,8 @@ fn the_fast_path_matches_the_scalar_reference() {
     };
     let (fast, reference) = (run(Solver::LevenbergMarquardt), run(Solver::NelderMead));
     let (f, r) = (
-        fast.ground_truth.unwrap().all.normal,
-        reference.ground_truth.unwrap().all.normal,
+        fast.ground_truth.clone().unwrap().all.normal,
+        reference.ground_truth.clone().unwrap().all.normal,
     );
     eprintln!(
         "normal error: fast mean {:.3} deg, above 5 deg {:.5}; reference mean {:.3} deg, above 5 deg {:.5}",
@@ -172,7 +188,10 @@ fn the_fast_path_matches_the_scalar_reference() {
     );
     assert!(f.mean_deg <= r.mean_deg + 0.01, "{f:?} vs {r:?}");
     assert!(f.fraction_above_5deg <= r.fraction_above_5deg + 2e-4);
-    let (fc, rc) = (fast.correction.unwrap(), reference.correction.unwrap());
+    let (fc, rc) = (
+        fast.fit().unwrap().correction.clone().unwrap(),
+        reference.fit().unwrap().correction.clone().unwrap(),
+    );
     eprintln!(
         "uniform lobe: fast F0 {:.5} sigma {:.5}; reference F0 {:.5} sigma {:.5}",
         fc.f0, fc.sigma, rc.f0, rc.sigma
@@ -217,7 +236,7 @@ fn the_fast_path_matches_the_scalar_reference() {
 fn the_paper_model_is_reported_beside_it() {
     let dir = copy_of_session();
     let recipe = Recipe {
-        method: Method::Fit,
+        method: &reflectd_reconstruct::methods::PaintingsFit,
         model: ModelChoice::Paper,
         glossy: GlossyRegion::Mask("truth/glossy.png".into()),
         ..Recipe::default()
@@ -331,7 +350,7 @@ fn dropping_the_brightest_responses_keeps_the_start_out_of_false_minima() {
 fn leave_one_out_predicts_each_light_and_the_specular_stays_put() {
     let dir = copy_of_session();
     let recipe = Recipe {
-        method: Method::Fit,
+        method: &reflectd_reconstruct::methods::PaintingsFit,
         model: ModelChoice::Microfacet,
         glossy: GlossyRegion::Mask("truth/glossy.png".into()),
         ..Recipe::default()

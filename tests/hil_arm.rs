@@ -235,7 +235,7 @@ async fn a_controller_still_booting_or_slow_to_answer_is_waited_for() {
 async fn an_arm_capture_through_the_grbl_driver_makes_the_in_process_stack() {
     let dir = tempfile::tempdir().unwrap();
     let ps = reflectd_reconstruct::pipeline::Recipe {
-        method: reflectd_reconstruct::pipeline::Method::Ps,
+        method: &reflectd_reconstruct::methods::PhotometricStereo,
         ..Default::default()
     };
     let profile = common::small_arm_profile(160, "pty");

@@ -125,7 +125,7 @@ async fn a_capture_through_the_serial_driver_makes_the_in_process_stack() {
     let profile = common::small_profile(160);
     let dir = tempfile::tempdir().unwrap();
     let ps = reflectd_reconstruct::pipeline::Recipe {
-        method: reflectd_reconstruct::pipeline::Method::Ps,
+        method: &reflectd_reconstruct::methods::PhotometricStereo,
         ..Default::default()
     };
     let run = async |name: &str, link: PanelLink| {

@@ -17,7 +17,7 @@ async fn a_scan_writes_sixteen_frames_and_maps_within_three_degrees_off_the_varn
     let session = dir.path().join("session");
     let mut events = Vec::new();
     let ps = reflectd_reconstruct::pipeline::Recipe {
-        method: reflectd_reconstruct::pipeline::Method::Ps,
+        method: &reflectd_reconstruct::methods::PhotometricStereo,
         ..Default::default()
     };
     let outcome = reflectd::scan::scan_simulated(

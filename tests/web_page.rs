@@ -153,9 +153,15 @@ async fn the_viewer_model_is_the_fitted_maps() {
         // The painting's plane is z = 0 in the world frame.
         assert!(point[2].abs() < 1e-6, "{point:?}");
         assert_eq!(&normal[..3], &maps.normal[pixel]);
-        assert_eq!(normal[3], maps.f0.as_ref().unwrap()[pixel]);
+        assert_eq!(
+            normal[3],
+            maps.channel(reflectd_reconstruct::F0).unwrap()[pixel]
+        );
         assert_eq!(&albedo[..3], &maps.albedo[pixel]);
-        assert_eq!(albedo[3], maps.roughness.as_ref().unwrap()[pixel]);
+        assert_eq!(
+            albedo[3],
+            maps.channel(reflectd_reconstruct::ROUGHNESS).unwrap()[pixel]
+        );
     }
     assert!(valid > texels * 9 / 10, "{valid} of {texels}");
 

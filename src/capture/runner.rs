@@ -1,7 +1,8 @@
-//! The capture runner walks a plan on real or simulated devices. For each light: on ->
-//! bracket -> off -> HDR merge -> frame durable on disk and in the manifest -> handed to
-//! the reconstruction worker over a bounded channel. Lights are off when it returns,
-//! whatever ended it: success, error, cancellation or a panic inside a device.
+//! The capture runner executes a plan on real or simulated devices, as its
+//! [`Walker`](super::walk::Walker) says (the walk's rules live there). For each light: on
+//! -> bracket -> off -> HDR merge -> frame durable on disk and in the manifest -> handed to
+//! the intake over a bounded channel. Lights are off when it returns, whatever ended it:
+//! success, error, cancellation or a panic inside a device.
 
 use std::panic::AssertUnwindSafe;
 use std::path::PathBuf;
@@ -12,7 +13,9 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::plan::{Place, Step};
+use super::walk::{Action, Lit, Outcome, Walker};
 use crate::store::StoreError;
+use crate::store::journal::JournalEvent;
 use crate::store::manifest::FrameEntry;
 use crate::store::session::{SessionWriter, now_rfc3339};
 use reflectd_core::image::Image;
@@ -168,8 +171,10 @@ pub async fn run(mut capture: Capture<'_>) -> Result<CaptureSummary, CaptureErro
         }
     }
     let event = match &result {
-        Ok(s) => serde_json::json!({ "event": "capture-finished", "frames": s.frames }),
-        Err(e) => serde_json::json!({ "event": "capture-failed", "error": e.to_string() }),
+        Ok(s) => JournalEvent::CaptureFinished { frames: s.frames },
+        Err(e) => JournalEvent::CaptureFailed {
+            error: e.to_string(),
+        },
     };
     if let Err(e) = capture.session.journal(event) {
         tracing::warn!("cannot journal the end of capture: {e}");
@@ -188,18 +193,6 @@ async fn lights_off(lights: &mut dyn LightSource) -> Result<(), CaptureError> {
     }
 }
 
-/// The light position a step is about.
-fn step_light(step: &Step) -> Option<usize> {
-    match *step {
-        Step::Home => None,
-        Step::Move { light, .. }
-        | Step::LightOn { light, .. }
-        | Step::Expose { light, .. }
-        | Step::LightOff { light }
-        | Step::Merge { light } => Some(light),
-    }
-}
-
 /// The message of a caught panic, where it has one.
 pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
     panic
@@ -212,10 +205,10 @@ pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
 /// Why the light is not as the bracket set it, or None when it is.
 async fn light_changed(
     lights: &mut dyn LightSource,
-    set: Option<(usize, usize, u16, tokio::time::Instant)>,
+    set: Option<Lit>,
 ) -> Result<Option<String>, DeviceError> {
     let status = lights.status().await?;
-    let expected = set.map(|(_, source, ma, _)| (source, ma));
+    let expected = set.map(|l| (l.source, l.current_ma));
     if status.lit == expected {
         return Ok(None);
     }
@@ -248,167 +241,168 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
         .iter()
         .filter(|s| matches!(s, Step::Merge { .. }))
         .count();
+    let mut walker = Walker::new(steps, places.len(), positioner.is_some(), control.is_some());
     let mut bracket: Vec<RawFrame> = Vec::new();
-    // The light position that is lit, its source, current and since when.
-    let mut lit: Option<(usize, usize, u16, tokio::time::Instant)> = None;
+    // When the light now lit went on; the last bracket's on-time and current.
+    let mut lit_since = tokio::time::Instant::now();
     let (mut on_time_s, mut current_ma) = (0.0, 0);
     let mut summary = CaptureSummary {
         frames: 0,
         exposures: 0,
     };
-    // Where the bracket now being taken began, and how often it was retaken; where the
-    // light now being taken began (its move, or its light-on).
-    let (mut bracket_start, mut retakes, mut light_start) = (0, 0, 0);
-    let mut index = 0;
-    // A device error in a step: with a control, the capture suspends instead of failing.
-    let mut failed: Option<(String, DeviceError)> = None;
-    'steps: while index < steps.len() {
-        let step = &steps[index];
-        index += 1;
+    // Stop at once when cancelled; `run` then halts the arm and switches off.
+    macro_rules! or_cancelled {
+        ($future:expr) => {
+            tokio::select! {
+                done = $future => done,
+                _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
+            }
+        };
+    }
+    loop {
         if cancel.is_cancelled() {
             return Err(CaptureError::Cancelled);
         }
-        let starts_light = match (step, index.checked_sub(2).map(|i| &steps[i])) {
-            (Step::Move { .. } | Step::Home, _) => true,
-            (Step::LightOn { light, .. }, Some(Step::Move { light: moved, .. })) => light != moved,
-            (Step::LightOn { .. }, _) => true,
-            _ => false,
-        };
-        if starts_light && lit.is_none() {
-            light_start = index - 1;
-            if let Some(control) = control {
-                tokio::select! {
-                    _ = control.boundary() => {}
-                    _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
+        let step = match walker.next_action()? {
+            Action::Done => return Ok(summary),
+            Action::Boundary => {
+                if let Some(control) = control {
+                    or_cancelled!(control.boundary());
                 }
+                continue;
             }
-        }
-        // (The label is passed in: labels are hygienic in macros.)
-        macro_rules! device {
-            ($step:lifetime, $result:expr) => {
-                match $result {
-                    Ok(value) => value,
-                    Err(error) => {
-                        failed = Some((format!("{step:?}"), error));
-                        break $step;
-                    }
-                }
-            };
-        }
-        let bad_plan = |problem: &str| CaptureError::BadPlan {
-            index: index - 1,
-            problem: problem.to_string(),
-        };
-        let Some(&place) = step_light(step).map_or(Some(&Place::Led(0)), |l| places.get(l)) else {
-            return Err(bad_plan("no such light position on this rig"));
-        };
-        'step: {
-            match *step {
-                Step::Home => {
-                    let arm = positioner
-                        .as_deref_mut()
-                        .ok_or_else(|| bad_plan("homing on a rig without an arm"))?;
-                    tokio::select! {
-                        homed = arm.home() => device!('step, homed),
-                        _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
-                    }
-                }
-                Step::Move { pose, .. } => {
-                    if lit.is_some() {
-                        return Err(bad_plan("move while a light is on"));
-                    }
-                    let arm = positioner
-                        .as_deref_mut()
-                        .ok_or_else(|| bad_plan("a move on a rig without an arm"))?;
-                    // A cancelled move stops here; `run` then halts the arm.
-                    tokio::select! {
-                        moved = arm.move_to(pose) => device!('step, moved),
-                        _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
-                    }
-                }
-                Step::LightOn {
+            Action::Retake { light, reason } => {
+                tracing::warn!(light, %reason, "retaking the bracket");
+                let _ = session.journal(JournalEvent::BracketRetaken {
                     light,
-                    source,
-                    current_ma,
-                } => {
-                    if bracket_start != index - 1 {
-                        (bracket_start, retakes) = (index - 1, 0);
-                    }
-                    on_event(CaptureEvent::LightStarted {
-                        frame: summary.frames,
-                        of: total,
-                        light,
-                    });
-                    device!('step, lights.set(source, current_ma).await);
-                    lit = Some((light, source, current_ma, tokio::time::Instant::now()));
+                    reason: reason.clone(),
+                });
+                on_event(CaptureEvent::BracketRetaken { light, reason });
+                continue;
+            }
+            Action::Suspend { light, reason } => {
+                // Suspended: dark while the operator looks.
+                if let Err(e) = lights.all_off().await {
+                    tracing::error!("switching off on suspension: {e}");
+                }
+                tracing::warn!(?light, %reason, "capture suspended");
+                let _ = session.journal(JournalEvent::Suspended {
+                    light,
+                    reason: reason.clone(),
+                });
+                on_event(CaptureEvent::Suspended {
+                    light,
+                    reason: reason.clone(),
+                });
+                let resumed = match control {
+                    Some(control) => or_cancelled!(control.suspended(&reason)),
+                    None => false,
+                };
+                walker.resume(resumed)?;
+                let _ = session.journal(JournalEvent::Resumed { light });
+                bracket.clear();
+                continue;
+            }
+            Action::HomeAfterResume => {
+                let arm = positioner.as_deref_mut().ok_or(CaptureError::BadPlan {
+                    index: walker.position(),
+                    problem: "homing on a rig without an arm".into(),
+                })?;
+                let homed = or_cancelled!(arm.home());
+                walker.record(outcome(homed))?;
+                continue;
+            }
+            Action::Step { step, .. } => step,
+        };
+        let done = match *step {
+            Step::Home => {
+                let arm = positioner
+                    .as_deref_mut()
+                    .expect("the walker checks for an arm");
+                outcome(or_cancelled!(arm.home()))
+            }
+            // A cancelled move stops here; `run` then halts the arm.
+            Step::Move { pose, .. } => {
+                let arm = positioner
+                    .as_deref_mut()
+                    .expect("the walker checks for an arm");
+                outcome(or_cancelled!(arm.move_to(pose)))
+            }
+            Step::LightOn {
+                light,
+                source,
+                current_ma,
+            } => {
+                on_event(CaptureEvent::LightStarted {
+                    frame: summary.frames,
+                    of: total,
+                    light,
+                });
+                bracket.clear();
+                let set = lights.set(source, current_ma).await;
+                if set.is_ok() {
+                    lit_since = tokio::time::Instant::now();
                     on_event(CaptureEvent::Light {
                         light,
                         current_ma: Some(current_ma),
                     });
-                    bracket.clear();
                 }
-                Step::Expose { light, exposure_s } => {
-                    if lit.map(|l| l.0) != Some(light) {
-                        return Err(bad_plan("exposure without its light on"));
-                    }
-                    let frame = tokio::select! {
-                        frame = camera.capture(exposure_s) => device!('step, frame),
-                        _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
-                    };
+                outcome(set)
+            }
+            Step::Expose { exposure_s, .. } => match or_cancelled!(camera.capture(exposure_s)) {
+                Ok(frame) => {
                     bracket.push(frame);
                     summary.exposures += 1;
+                    Outcome::Done
                 }
-                Step::LightOff { light } => {
-                    // Every exposure of the bracket must have seen the light as set: if the
-                    // controller is not still lighting it, when it stopped is unknown.
-                    if let Some(reason) = device!('step, light_changed(&mut **lights, lit).await) {
-                        retakes += 1;
-                        if retakes > MAX_RETAKES {
-                            return Err(CaptureError::LightUnstable { light, reason });
+                Err(e) => Outcome::Failed(e),
+            },
+            Step::LightOff { light } => {
+                // Every exposure of the bracket must have seen the light as set: if the
+                // controller is not still lighting it, when it stopped is unknown.
+                match light_changed(&mut **lights, walker.lit()).await {
+                    Err(e) => Outcome::Failed(e),
+                    Ok(Some(reason)) => Outcome::LightChanged(reason),
+                    Ok(None) => {
+                        let off = lights.all_off().await;
+                        if off.is_ok() {
+                            on_event(CaptureEvent::Light {
+                                light,
+                                current_ma: None,
+                            });
+                            if let Some(lit) = walker.lit().filter(|l| l.light == light) {
+                                (on_time_s, current_ma) =
+                                    (lit_since.elapsed().as_secs_f64(), lit.current_ma);
+                            }
                         }
-                        tracing::warn!(light, %reason, "retaking the bracket");
-                        let _ = session.journal(serde_json::json!({
-                            "event": "bracket-retaken", "light": light, "reason": reason,
-                        }));
-                        on_event(CaptureEvent::BracketRetaken { light, reason });
-                        index = bracket_start;
-                        continue 'steps;
-                    }
-                    device!('step, lights.all_off().await);
-                    on_event(CaptureEvent::Light {
-                        light,
-                        current_ma: None,
-                    });
-                    if let Some((_, _, ma, since)) = lit.take().filter(|l| l.0 == light) {
-                        (on_time_s, current_ma) = (since.elapsed().as_secs_f64(), ma);
+                        outcome(off)
                     }
                 }
-                Step::Merge { light } => {
-                    if lit.is_some() {
-                        return Err(bad_plan("merge while a light is on"));
-                    }
-                    let merged = hdr::merge(&bracket, &profile.camera.sensor)
-                        .map_err(|error| CaptureError::Hdr { light, error })?;
-                    if let Target::WhiteBoard(reflectance) = *target {
-                        session.add_flat_field(light, &merged.radiance, reflectance)?;
-                        summary.frames += 1;
-                        on_event(CaptureEvent::FrameWritten {
-                            frame: summary.frames - 1,
-                            of: total,
-                            stack_index: None,
-                            saturated_fraction: merged.saturated_fraction,
-                        });
-                        continue 'steps;
-                    }
+            }
+            Step::Merge { light } => {
+                let merged = hdr::merge(&bracket, &profile.camera.sensor)
+                    .map_err(|error| CaptureError::Hdr { light, error })?;
+                summary.frames += 1;
+                let frame = summary.frames - 1;
+                let saturated_fraction = merged.saturated_fraction;
+                if let Target::WhiteBoard(reflectance) = *target {
+                    session.add_flat_field(light, &merged.radiance, reflectance)?;
+                    on_event(CaptureEvent::FrameWritten {
+                        frame,
+                        of: total,
+                        stack_index: None,
+                        saturated_fraction,
+                    });
+                } else {
                     let frame_index = session.manifest().frames.len();
                     let flat_field = session.flat_field(light).map(str::to_string);
-                    let (led, pose) = match place {
+                    let (led, pose) = match places[light] {
                         Place::Led(led) => (Some(led as u32), None),
                         Place::Pose { pose, .. } => (None, Some(pose)),
                     };
                     let entry = FrameEntry {
                         image: format!("frames/light_{light:02}.exr"),
-                        light: super::plan::light_spec(profile, place),
+                        light: super::plan::light_spec(profile, places[light]),
                         flat_field: flat_field.clone(),
                         exposures_s: Some(bracket.iter().map(|f| f.exposure_s).collect()),
                         led,
@@ -417,15 +411,14 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                         current_ma: Some(current_ma),
                         captured_at: Some(now_rfc3339()),
                         light_on_s: Some(on_time_s),
-                        saturated_fraction: Some(merged.saturated_fraction),
+                        saturated_fraction: Some(saturated_fraction),
                     };
                     let path = session.add_frame(&merged.radiance, entry)?;
-                    summary.frames += 1;
                     on_event(CaptureEvent::FrameWritten {
-                        frame: summary.frames - 1,
+                        frame,
                         of: total,
                         stack_index: Some(frame_index),
-                        saturated_fraction: merged.saturated_fraction,
+                        saturated_fraction,
                     });
                     if let Some(tx) = &frames_out {
                         let ready = FrameReady {
@@ -434,54 +427,20 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                             radiance: Arc::new(merged.radiance),
                             flat_field: flat_field.map(|name| session.dir().join(name)),
                         };
-                        tokio::select! {
-                            sent = tx.send(ready) => sent.map_err(|_| CaptureError::WorkerGone)?,
-                            _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
-                        }
+                        or_cancelled!(tx.send(ready)).map_err(|_| CaptureError::WorkerGone)?;
                     }
                 }
+                Outcome::Done
             }
-        }
-        let Some((step, error)) = failed.take() else {
-            continue;
         };
-        let failure = CaptureError::Device { step, error };
-        let Some(control) = control else {
-            return Err(failure);
-        };
-        // Suspended: dark while the operator looks, then the light again from its start.
-        let reason = failure.to_string();
-        let light = step_light(&steps[index - 1]);
-        if let Err(e) = lights.all_off().await {
-            tracing::error!("switching off on suspension: {e}");
-        }
-        lit = None;
-        tracing::warn!(?light, %reason, "capture suspended");
-        let _ = session.journal(serde_json::json!({
-            "event": "suspended", "light": light, "reason": reason,
-        }));
-        on_event(CaptureEvent::Suspended {
-            light,
-            reason: reason.clone(),
-        });
-        let resumed = tokio::select! {
-            resumed = control.suspended(&reason) => resumed,
-            _ = cancel.cancelled() => return Err(CaptureError::Cancelled),
-        };
-        if !resumed {
-            return Err(failure);
-        }
-        let _ = session.journal(serde_json::json!({ "event": "resumed", "light": light }));
-        // A fault may have cost the arm its position (a reset, a reconnect): home it,
-        // dark, before the light is taken again.
-        if let Some(arm) = positioner.as_deref_mut() {
-            arm.home().await.map_err(|error| CaptureError::Device {
-                step: "Home (after resuming)".into(),
-                error,
-            })?;
-        }
-        (index, retakes) = (light_start, 0);
-        bracket.clear();
+        walker.record(done)?;
     }
-    Ok(summary)
+}
+
+/// A device call's result as the walker takes it.
+fn outcome<T>(result: Result<T, DeviceError>) -> Outcome {
+    match result {
+        Ok(_) => Outcome::Done,
+        Err(e) => Outcome::Failed(e),
+    }
 }

@@ -17,8 +17,9 @@ use serde::Deserialize;
 use serde_json::json;
 
 use super::plan::{PlanError, ScanPlan};
+use super::problem::{Problem, ProblemBody};
 use super::rig::RigView;
-use super::sessions::{Event, SessionError, SessionView, Sessions};
+use super::sessions::{Event, RigItem, SessionError, SessionView, Sessions};
 use super::state::Input;
 use tokio::sync::broadcast::error::RecvError;
 
@@ -68,17 +69,6 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
         ))
 }
 
-/// What an error answer carries (RFC 9457).
-#[derive(serde::Serialize, utoipa::ToSchema)]
-struct ProblemBody {
-    /// Always `about:blank`: the title says what kind of problem.
-    r#type: String,
-    title: String,
-    status: u16,
-    /// What went wrong and what to do about it.
-    detail: String,
-}
-
 /// Bytes of a file (an image), as the document describes them.
 #[derive(utoipa::ToSchema)]
 #[schema(value_type = String, format = Binary)]
@@ -101,45 +91,6 @@ struct Binary(Vec<u8>);
     )
 )]
 struct ApiDoc;
-
-/// An error as `application/problem+json`.
-#[derive(Debug)]
-pub struct Problem {
-    status: StatusCode,
-    title: &'static str,
-    detail: String,
-}
-
-impl Problem {
-    pub(crate) fn new(
-        status: StatusCode,
-        title: &'static str,
-        detail: impl Into<String>,
-    ) -> Problem {
-        Problem {
-            status,
-            title,
-            detail: detail.into(),
-        }
-    }
-}
-
-impl IntoResponse for Problem {
-    fn into_response(self) -> Response {
-        let body = json!({
-            "type": "about:blank",
-            "title": self.title,
-            "status": self.status.as_u16(),
-            "detail": self.detail,
-        });
-        (
-            self.status,
-            [(header::CONTENT_TYPE, "application/problem+json")],
-            body.to_string(),
-        )
-            .into_response()
-    }
-}
 
 impl From<SessionError> for Problem {
     fn from(e: SessionError) -> Problem {
@@ -360,7 +311,14 @@ async fn rig_events(
             let item = loop {
                 tokio::select! {
                     received = rx.recv() => match received {
-                        Ok(e) => break sse(e.event.name(), &e),
+                        Ok(RigItem::Session(e)) => break sse(e.event.name(), &e),
+                        Ok(RigItem::Rig(now)) => {
+                            if shown.as_ref() != Some(&*now) {
+                                let item = sse("rig", &*now);
+                                shown = Some(*now);
+                                break item;
+                            }
+                        }
                         Err(RecvError::Lagged(n)) => break sse("warning", &lagged(n)),
                         Err(RecvError::Closed) => return None,
                     },
@@ -480,7 +438,7 @@ async fn frame_preview(
         }
         let image =
             crate::store::exr_io::read_rgb(&view.dir.join(relative)).map_err(|e| e.to_string())?;
-        Ok(crate::worker::preview_png(&image))
+        Ok(reflectd_reconstruct::pipeline::preview_png(&image))
     })
     .await?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
@@ -541,12 +499,13 @@ async fn relight(
     }
     let light = glam::DVec3::new(q.x, q.y, q.z);
     let png = blocking(StatusCode::BAD_REQUEST, "cannot relight", move || {
-        crate::worker::relight_image(&view.dir, light, q.intensity, q.directional).map(|image| {
-            let white = q
-                .white
-                .unwrap_or_else(|| crate::worker::white_point(&image));
-            crate::worker::preview_png_at(&image, white)
-        })
+        reflectd_reconstruct::pipeline::relight_image(&view.dir, light, q.intensity, q.directional)
+            .map(|image| {
+                let white = q
+                    .white
+                    .unwrap_or_else(|| reflectd_reconstruct::pipeline::white_point(&image));
+                reflectd_reconstruct::pipeline::preview_png_at(&image, white)
+            })
     })
     .await?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
@@ -615,7 +574,9 @@ async fn viewer_model(
     let bytes = blocking(
         StatusCode::INTERNAL_SERVER_ERROR,
         "cannot read the model",
-        move || crate::worker::viewer_model(&view.dir, max_side).map(|m| m.to_bytes()),
+        move || {
+            reflectd_reconstruct::pipeline::viewer_model(&view.dir, max_side).map(|m| m.to_bytes())
+        },
     )
     .await?;
     Ok(([(header::CONTENT_TYPE, "application/octet-stream")], bytes).into_response())

@@ -1,15 +1,17 @@
 //! The daemon operators drive through HTTP: `reflectd serve`. One rig per daemon (its
 //! profile), scan sessions moved only through the transition table of [`state`], each
-//! run as a task on the rig with the operator's pause, resume and abort reaching the
-//! capture between lights ([`sessions`]), and the JSON API with server-sent events
-//! ([`api`]), and the operator's web page ([`web`]). With no arguments it serves the embedded simulated 16-LED rig on
-//! 127.0.0.1:8080.
+//! run as a task that captures on the rig (the operator's pause, resume and abort reaching
+//! the capture between lights) and then reconstructs in the daemon's one pool while the
+//! rig takes the queue's next capture ([`sessions`]), the JSON API with server-sent
+//! events ([`api`]), and the operator's web page ([`web`]). With no arguments it serves
+//! the embedded simulated 16-LED rig on 127.0.0.1:8080.
 
 pub mod access;
 pub mod api;
 pub mod metrics;
 pub mod notify;
 pub mod plan;
+pub mod problem;
 pub mod rig;
 pub mod sessions;
 pub mod state;
@@ -100,6 +102,8 @@ pub enum ServeError {
     Io(std::io::Error),
     #[error("the session records: {0}")]
     Store(#[from] crate::store::StoreError),
+    #[error(transparent)]
+    Pool(#[from] reflectd_reconstruct::pipeline::PipelineError),
 }
 
 /// A daemon listening and ready: its address, and the future that serves until
@@ -131,9 +135,10 @@ impl Daemon {
                 error,
             })?;
         let addr = listener.local_addr().map_err(ServeError::Io)?;
+        let pool = crate::pool::ReconstructionPool::start()?;
         Ok(Daemon {
             addr,
-            sessions: sessions::Sessions::open(config.profile, rig, config.data_dir)?,
+            sessions: sessions::Sessions::open(config.profile, rig, config.data_dir, pool)?,
             access,
             listener,
         })
@@ -167,16 +172,9 @@ impl Daemon {
         if let Some(watchdog) = watchdog {
             watchdog.abort();
         }
-        if let Some(id) = self.sessions.holding_rig() {
-            let _ = self.sessions.request(&id, state::Input::Abort);
-            // The capture's exit path switches the lights off; give it the time it takes.
-            for _ in 0..100 {
-                if self.sessions.holding_rig().is_none() {
-                    break;
-                }
-                tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-            }
-        }
+        // Every capture's exit path switches the lights off and parks the arm; wait for
+        // each of them, and for every reconstruction to stop.
+        self.sessions.shut_down().await;
         result
     }
 }

@@ -6,6 +6,8 @@
 use serde::{Deserialize, Serialize};
 
 use reflectd_core::profile::Profile;
+use reflectd_reconstruct::methods;
+use reflectd_reconstruct::pipeline::Recipe;
 
 /// What the operator asks for.
 #[derive(Clone, Debug, Default, Deserialize, Serialize, utoipa::ToSchema)]
@@ -23,9 +25,31 @@ pub struct ScanPlan {
     /// profile's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bracket_s: Option<Vec<f64>>,
-    /// `fit` (the paintings paper's per-pixel fit; default) or `ps`.
+    /// The reconstruction method, by name: `fit` (the paintings paper's per-pixel fit;
+    /// the default) or `ps` (photometric stereo).
     #[serde(default)]
-    pub method: PlanMethod,
+    #[schema(schema_with = method_schema)]
+    pub method: MethodName,
+}
+
+/// A reconstruction method's name (see `reflectd_reconstruct::methods`).
+#[derive(Clone, Debug, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(transparent)]
+pub struct MethodName(pub String);
+
+impl Default for MethodName {
+    fn default() -> Self {
+        MethodName(Recipe::default().method.name().into())
+    }
+}
+
+/// The method's schema: one of the registered methods' names.
+fn method_schema() -> utoipa::openapi::Object {
+    utoipa::openapi::ObjectBuilder::new()
+        .schema_type(utoipa::openapi::schema::Type::String)
+        .enum_values(Some(methods::names()))
+        .default(Some(MethodName::default().0.into()))
+        .build()
 }
 
 #[derive(Clone, Debug, Default, Deserialize, Serialize, utoipa::ToSchema)]
@@ -38,14 +62,6 @@ pub struct Artwork {
     pub owner: String,
     #[serde(default)]
     pub notes: String,
-}
-
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize, utoipa::ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum PlanMethod {
-    #[default]
-    Fit,
-    Ps,
 }
 
 /// The light positions a session takes.
@@ -70,12 +86,14 @@ pub enum LightPlan {
     },
 }
 
-/// A plan made concrete for the rig: the profile to capture with, and the lights.
+/// A plan made concrete for the rig: the profile to capture with, the lights, and how
+/// to reconstruct.
 #[derive(Clone, Debug)]
 pub struct Resolved {
     pub profile: Profile,
     /// The light positions, in order; None: all of them.
     pub lights: Option<Vec<usize>>,
+    pub recipe: Recipe,
 }
 
 impl Resolved {
@@ -83,6 +101,15 @@ impl Resolved {
         self.lights
             .as_ref()
             .map_or(self.profile.light_count(), Vec::len)
+    }
+
+    /// What the session flow takes.
+    pub fn plan(&self) -> crate::scan::Plan<'_> {
+        crate::scan::Plan {
+            profile: &self.profile,
+            lights: self.lights.as_deref(),
+            recipe: &self.recipe,
+        }
     }
 }
 
@@ -101,10 +128,11 @@ pub enum PlanError {
     GridOnPanel(usize),
     #[error("the plan breaks the rig's limits: {}", .0.join("; "))]
     Violations(Vec<String>),
-    #[error(
-        "the plan has {count} light positions; the per-pixel fit takes at most {max} (take fewer, or reconstruct with method \"ps\")"
-    )]
-    TooManyLights { count: usize, max: usize },
+    #[error("method: {0}")]
+    Method(#[from] methods::UnknownMethod),
+    /// The method cannot reconstruct what the plan takes (the session flow's check).
+    #[error("{0}")]
+    Recipe(String),
 }
 
 /// The fewest lights a reconstruction can use: photometric stereo needs three.
@@ -155,14 +183,19 @@ impl ScanPlan {
                     .collect(),
             ));
         }
-        let resolved = Resolved { profile, lights };
-        let (count, max) = (
-            resolved.light_count(),
-            reflectd_reconstruct::fit::MAX_LIGHTS,
-        );
-        if self.method == PlanMethod::Fit && count > max {
-            return Err(PlanError::TooManyLights { count, max });
-        }
+        let recipe = Recipe {
+            method: methods::find(&self.method.0)?,
+            ..Recipe::default()
+        };
+        let resolved = Resolved {
+            profile,
+            lights,
+            recipe,
+        };
+        resolved
+            .plan()
+            .check()
+            .map_err(|e| PlanError::Recipe(e.to_string()))?;
         Ok(resolved)
     }
 }

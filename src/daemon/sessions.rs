@@ -1,6 +1,9 @@
 //! Scan sessions as the daemon holds them: each one's plan, state (moved only through
 //! [`super::state::TABLE`]), progress, and a broadcast of its events; the task that runs
-//! one on the rig; and the [`Control`] through which the operator pauses and resumes it.
+//! one (its capture on the rig, then its reconstruction in the daemon's pool, the rig
+//! free for the queue's next capture); and the [`Control`] through which the operator
+//! pauses and resumes it. Every task is tracked, and every session's token is a child of
+//! the daemon's, so shutdown stops and waits for all of them.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -9,14 +12,17 @@ use std::sync::{Arc, Mutex};
 use serde::{Deserialize, Serialize};
 use tokio::sync::{broadcast, watch};
 use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
 
-use super::plan::{PlanError, PlanMethod, ScanPlan};
+use super::plan::{PlanError, ScanPlan};
 use super::state::{Input, State};
-use crate::capture::{CaptureEvent, Control};
-use crate::scan::{self, Links, ScanError, Steering, WhiteBoard};
-use crate::worker::{Method, Recipe, Stage};
+use crate::capture::{CaptureError, CaptureEvent, Control};
+use crate::pool::ReconstructionPool;
+use crate::scan::{self, BoardStep, Links, Operator, RigSource, ScanError, Steering};
 use reflectd_core::profile::Profile;
 use reflectd_devices::sim::SimRig;
+use reflectd_reconstruct::ReconstructError;
+use reflectd_reconstruct::pipeline::{PipelineError, Stage};
 
 /// How far a session has come.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
@@ -116,6 +122,14 @@ pub struct RigEvent {
     pub event: Event,
 }
 
+/// An item of the rig-wide stream: a session's event, or the rig the moment a session
+/// took it or gave it back.
+#[derive(Clone, Debug)]
+pub enum RigItem {
+    Session(RigEvent),
+    Rig(Box<super::rig::RigView>),
+}
+
 struct Session {
     view: SessionView,
     events: broadcast::Sender<Event>,
@@ -137,8 +151,14 @@ pub struct Sessions {
     inner: Mutex<BTreeMap<String, Session>>,
     next_number: std::sync::atomic::AtomicU64,
     /// Every session's events, for the rig-wide stream.
-    rig_events: broadcast::Sender<RigEvent>,
+    rig_events: broadcast::Sender<RigItem>,
     pub metrics: super::metrics::Metrics,
+    /// Where every session's reconstruction runs, one after another.
+    pool: ReconstructionPool,
+    /// Every session's task, for shutdown to wait on.
+    tasks: TaskTracker,
+    /// The parent of every session's token.
+    shutdown: CancellationToken,
 }
 
 /// Where the daemon keeps its session records (one JSON file each), inside the data
@@ -178,7 +198,9 @@ impl Sessions {
         profile: Profile,
         rig: Option<SimRig>,
         data_dir: PathBuf,
+        pool: ReconstructionPool,
     ) -> Result<Arc<Sessions>, crate::store::StoreError> {
+        let shutdown = CancellationToken::new();
         let records = data_dir.join(RECORDS);
         std::fs::create_dir_all(&records).map_err(|error| crate::store::StoreError::Write {
             path: records.clone(),
@@ -202,7 +224,7 @@ impl Sessions {
             };
             // The folder is where this data folder keeps it, wherever it was before.
             view.dir = data_dir.join(&view.id);
-            if view.state.holds_rig() {
+            if view.state != State::Idle && !view.state.is_final() {
                 view.state = State::Failed;
                 view.message =
                     Some("the daemon stopped while this session ran; its frames so far are in its folder".into());
@@ -217,7 +239,7 @@ impl Sessions {
                     view,
                     events,
                     state,
-                    cancel: CancellationToken::new(),
+                    cancel: shutdown.child_token(),
                     started: None,
                 },
             );
@@ -231,6 +253,9 @@ impl Sessions {
             next_number: next.into(),
             rig_events: broadcast::channel(1024).0,
             metrics: Default::default(),
+            pool,
+            tasks: TaskTracker::new(),
+            shutdown,
         });
         for view in sessions.list() {
             sessions.persist(&view);
@@ -296,7 +321,7 @@ impl Sessions {
                 view: view.clone(),
                 events,
                 state,
-                cancel: CancellationToken::new(),
+                cancel: self.shutdown.child_token(),
                 started: None,
             },
         );
@@ -351,16 +376,16 @@ impl Sessions {
     }
 
     /// Every session's events from here on.
-    pub fn subscribe_rig(&self) -> broadcast::Receiver<RigEvent> {
+    pub fn subscribe_rig(&self) -> broadcast::Receiver<RigItem> {
         self.rig_events.subscribe()
     }
 
     /// Tell a session's listeners, and the rig's.
     fn publish(&self, session: &broadcast::Sender<Event>, id: &str, event: Event) {
-        let _ = self.rig_events.send(RigEvent {
+        let _ = self.rig_events.send(RigItem::Session(RigEvent {
             session_id: id.to_string(),
             event: event.clone(),
-        });
+        }));
         let _ = session.send(event);
     }
 
@@ -429,6 +454,12 @@ impl Sessions {
         );
         drop(sessions);
         tracing::info!(session = id, ?from, ?input, ?to, "session state");
+        if from.holds_rig() != to.holds_rig() {
+            // Taken or given back: the rig's stream shows it now, not at its next poll.
+            let _ = self
+                .rig_events
+                .send(RigItem::Rig(Box::new(self.rig_view())));
+        }
         // Written outside the lock: other requests need not wait for the disk.
         self.persist(&view);
         Ok(to)
@@ -456,7 +487,8 @@ impl Sessions {
         };
         let sessions = self.clone();
         let id = id.to_string();
-        tokio::spawn(async move { sessions.run(id, plan, dir, cancel).await });
+        self.tasks
+            .spawn(async move { sessions.run(id, plan, dir, cancel).await });
         Ok(to)
     }
 
@@ -546,72 +578,44 @@ impl Sessions {
         dir: PathBuf,
         cancel: CancellationToken,
     ) {
-        let recipe = Recipe {
-            method: match plan.method {
-                PlanMethod::Fit => Method::Fit,
-                PlanMethod::Ps => Method::Ps,
-            },
-            ..Recipe::default()
-        };
+        let started = std::time::Instant::now();
         let control = SessionControl {
             sessions: self.clone(),
             id: id.clone(),
             state: self.lock().get(&id).map(|s| s.state.subscribe()),
         };
-        let events = self.clone();
-        let event_id = id.clone();
-        let mut on_event = move |e: CaptureEvent| events.on_capture_event(&event_id, e);
-        let stages = self.clone();
-        let stage_id = id.clone();
-        let steering = Steering {
-            on_event: &mut on_event,
-            cancel: &cancel,
-            control: Some(&control),
-            on_stage: Some(Arc::new(move |stage| stages.on_stage(&stage_id, stage))),
-        };
-        let started = std::time::Instant::now();
-        // Resolved when the session was made; the rig's profile has not changed since.
-        let result = match plan.resolve(&self.profile) {
-            Ok(resolved) => {
-                let lights = resolved.lights.as_deref();
-                let profile = &resolved.profile;
-                let simulated = self.rig.is_some();
-                let mut operator = OperatorBoard {
-                    control: &control,
-                    sim: self.rig.clone(),
-                };
-                let by_operator = profile.calibration.operator_lays_board(simulated);
-                match &self.rig {
-                    Some(rig) => {
-                        let taking = scan::Taking {
-                            lights,
-                            board: by_operator.then_some(&mut operator as &mut dyn WhiteBoard),
-                        };
-                        let links = Links::of_profile(profile);
-                        scan::scan_simulated_on(
-                            rig, profile, &dir, &recipe, links, taking, steering,
-                        )
-                        .await
-                    }
-                    None => {
-                        scan::scan_rig(profile, &dir, &recipe, lights, &mut operator, steering)
-                            .await
-                    }
-                }
-            }
-            Err(e) => Err(ScanError::Plan(e.to_string())),
-        };
+        let captured = self.capture(&id, &plan, &dir, &cancel, &control).await;
         // Every exit of a capture ends with every light off.
         *self.lit.lock().unwrap_or_else(|e| e.into_inner()) = None;
+        let result = match captured {
+            Ok(captured) => {
+                // The rig is free: the queue's next capture starts while this one's
+                // reconstruction runs.
+                let to = self.apply(&id, Input::Captured, None);
+                self.schedule();
+                match to {
+                    Ok(_) => {
+                        let stages = self.clone();
+                        let stage_id = id.clone();
+                        let on_stage = Arc::new(move |stage| stages.on_stage(&stage_id, stage));
+                        self.pool
+                            .reconstruct(captured.intake, on_stage, cancel.clone())
+                            .await
+                            .map_err(ScanError::from)
+                    }
+                    // Aborted as the capture ended: nothing to reconstruct.
+                    Err(_) => Err(ScanError::Capture(CaptureError::Cancelled)),
+                }
+            }
+            Err(e) => Err(e),
+        };
         let fit_s = match &result {
-            Ok(outcome) => outcome.report.timings.fit_s,
+            Ok(report) => report.timings.fit_s,
             Err(_) => 0.0,
         };
         let how = match &result {
             Ok(_) => super::metrics::Ended::Completed,
-            Err(ScanError::Capture(crate::capture::CaptureError::Cancelled)) => {
-                super::metrics::Ended::Aborted
-            }
+            Err(e) if cancelled(e) => super::metrics::Ended::Aborted,
             Err(_) => super::metrics::Ended::Failed,
         };
         self.metrics.ended(
@@ -620,16 +624,12 @@ impl Sessions {
             fit_s,
             light_dose_s(&dir),
         );
+        let now = self.get(&id).map(|v| v.state);
         let outcome = match result {
-            // Aborted while the reconstruction ran: the capture had ended, the results
-            // are written, and the operator's abort stands.
-            Ok(_) if self.get(&id).is_ok_and(|v| v.state == State::Stopping) => {
-                self.apply(&id, Input::Stopped, None)
-            }
+            // An abort while the reconstruction ran stands (the session is aborted).
+            _ if now.as_ref().is_ok_and(|s| s.is_final()) => Ok(now.unwrap_or(State::Aborted)),
             Ok(_) => self.apply(&id, Input::Finished, None),
-            Err(ScanError::Capture(crate::capture::CaptureError::Cancelled)) => {
-                self.apply(&id, Input::Stopped, None)
-            }
+            Err(e) if cancelled(&e) => self.apply(&id, Input::Stopped, None),
             Err(e) => {
                 let message = format!("{e:#}");
                 tracing::error!(session = id, %message, "session failed");
@@ -639,9 +639,71 @@ impl Sessions {
         if let Err(e) = outcome {
             tracing::error!(session = id, "{e}");
         }
-        // The rig is free: the queue goes on.
+        // The rig is free (if a failed capture held it until now): the queue goes on.
         self.schedule();
     }
+
+    /// The session's capture on the daemon's rig, through the one session flow; the rig
+    /// is given back when it returns.
+    async fn capture(
+        self: &Arc<Self>,
+        id: &str,
+        plan: &ScanPlan,
+        dir: &std::path::Path,
+        cancel: &CancellationToken,
+        control: &SessionControl,
+    ) -> Result<scan::Captured, ScanError> {
+        // Resolved when the session was made; the rig's profile has not changed since.
+        let resolved = plan
+            .resolve(&self.profile)
+            .map_err(|e| ScanError::Plan(e.to_string()))?;
+        let plan = resolved.plan();
+        plan.check()?;
+        let source = match &self.rig {
+            Some(rig) => RigSource::Simulated {
+                rig,
+                links: Links::of_profile(&resolved.profile),
+            },
+            None => RigSource::Real,
+        };
+        let rig = scan::open_rig(&resolved.profile, source).await?;
+        let events = self.clone();
+        let event_id = id.to_string();
+        let mut on_event = move |e: CaptureEvent| events.on_capture_event(&event_id, e);
+        let steering = Steering {
+            on_event: &mut on_event,
+            cancel,
+            control: Some(control),
+        };
+        let mut operator = OperatorAtThePage { control };
+        scan::capture(plan, rig, dir, Some(&mut operator), steering).await
+    }
+
+    /// Stop every live session (lights off, arms parked, fits cancelled) and wait for
+    /// every task the sessions started.
+    pub async fn shut_down(&self) {
+        let live: Vec<String> = self
+            .list()
+            .into_iter()
+            .filter(|v| v.state != State::Idle && !v.state.is_final())
+            .map(|v| v.id)
+            .collect();
+        for id in live {
+            let _ = self.request(&id, Input::Abort);
+        }
+        self.shutdown.cancel();
+        self.tasks.close();
+        self.tasks.wait().await;
+    }
+}
+
+/// Whether a session ended because it was aborted.
+fn cancelled(e: &ScanError) -> bool {
+    matches!(
+        e,
+        ScanError::Capture(CaptureError::Cancelled)
+            | ScanError::Reconstruct(PipelineError::Reconstruct(ReconstructError::Cancelled))
+    )
 }
 
 /// Seconds the session's lights were on, from its manifest (white-board frames are not
@@ -715,28 +777,18 @@ impl SessionControl {
     }
 }
 
-/// The white board laid by the operator: the session waits (`waiting`, its message
-/// saying what to do) until they confirm it; on a simulated rig the simulator's board
-/// then goes down, or comes away.
-struct OperatorBoard<'a> {
+/// The operator at the page (or any API client): a session that needs them waits
+/// (`waiting`, its message saying what to do) until they confirm it is done.
+struct OperatorAtThePage<'a> {
     control: &'a SessionControl,
-    sim: Option<SimRig>,
 }
 
 #[async_trait::async_trait]
-impl WhiteBoard for OperatorBoard<'_> {
-    async fn place(&mut self, reflectance: Option<f64>) -> Result<(), ScanError> {
-        let ask = match reflectance {
-            Some(r) => format!(
-                "lay the white board (reflectance {r}) over the artwork, filling the camera's view, then confirm"
-            ),
-            None => "take the white board away from the artwork, then confirm".to_string(),
-        };
+impl Operator for OperatorAtThePage<'_> {
+    async fn ask(&mut self, step: BoardStep) -> Result<(), ScanError> {
+        let ask = format!("{}, then confirm", step.instruction());
         if !self.control.hold(Input::Prompt, State::Waiting, &ask).await {
-            return Err(ScanError::Capture(crate::capture::CaptureError::Cancelled));
-        }
-        if let Some(sim) = &self.sim {
-            sim.place_white_board(reflectance);
+            return Err(ScanError::Capture(CaptureError::Cancelled));
         }
         Ok(())
     }

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 pub enum State {
     /// Created, not started (waiting in the queue).
     Idle,
-    /// Capturing (or reconstructing what it captured).
+    /// Capturing.
     Running,
     /// A pause was asked for; it takes effect at the next light boundary.
     Pausing,
@@ -25,6 +25,9 @@ pub enum State {
     Waiting,
     /// An abort was asked for: lights going off, arm parking.
     Stopping,
+    /// Every frame is captured and the rig given back (the queue's next capture may
+    /// start); the reconstruction runs in the daemon's pool.
+    Reconstructing,
     /// Every frame captured and the reconstruction written.
     Completed,
     /// Stopped by the operator before the end.
@@ -56,6 +59,8 @@ pub enum Input {
     Fault,
     /// Capture: stopping is done.
     Stopped,
+    /// Capture: every frame is taken and the rig is free; the reconstruction starts.
+    Captured,
     /// Capture and reconstruction: everything is written.
     Finished,
     /// An error that cannot be resumed from.
@@ -72,13 +77,14 @@ pub const TABLE: &[(State, Input, State)] = &[
     (Running, Pause, Pausing),
     (Running, Abort, Stopping),
     (Running, Fault, Suspended),
-    (Running, Finished, Completed),
+    (Running, Captured, Reconstructing),
     (Running, Error, Failed),
     (Pausing, BoundaryReached, Paused),
     (Pausing, Resume, Running),
     (Pausing, Abort, Stopping),
     (Pausing, Fault, Suspended),
-    (Pausing, Finished, Completed),
+    // The last light was the boundary: nothing is left to pause.
+    (Pausing, Captured, Reconstructing),
     (Pausing, Error, Failed),
     (Paused, Resume, Running),
     (Paused, Abort, Stopping),
@@ -95,6 +101,10 @@ pub const TABLE: &[(State, Input, State)] = &[
     (Waiting, Error, Failed),
     (Stopping, Stopped, Aborted),
     (Stopping, Error, Failed),
+    // No light or motion to stop: the fit is cancelled and the abort stands at once.
+    (Reconstructing, Abort, Aborted),
+    (Reconstructing, Finished, Completed),
+    (Reconstructing, Error, Failed),
 ];
 
 impl State {
@@ -113,7 +123,7 @@ impl State {
 
     /// Holding the rig: a second session cannot start while one is here.
     pub fn holds_rig(self) -> bool {
-        !self.is_final() && self != Idle
+        !self.is_final() && !matches!(self, Idle | Reconstructing)
     }
 
     /// The inputs this state allows, for messages that say what would be accepted.
@@ -130,8 +140,18 @@ impl State {
 mod tests {
     use super::*;
 
-    const ALL: [State; 10] = [
-        Idle, Running, Pausing, Paused, Suspended, Waiting, Stopping, Completed, Aborted, Failed,
+    const ALL: [State; 11] = [
+        Idle,
+        Running,
+        Pausing,
+        Paused,
+        Suspended,
+        Waiting,
+        Stopping,
+        Reconstructing,
+        Completed,
+        Aborted,
+        Failed,
     ];
 
     #[test]

@@ -5,7 +5,7 @@
 //! ```text
 //! <session>/
 //!   stack.json          the manifest (frames so far)
-//!   journal.jsonl       one line per event, append-only
+//!   journal.jsonl       one line per event, append-only (see `journal`)
 //!   frames/light_00.exr linear f32 RGB radiance per light
 //!   flat/white_00.exr   the white board under each light (flat-field calibration)
 //!   truth/              ground-truth maps (simulated scenes only)
@@ -16,14 +16,13 @@ use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use serde_json::json;
-
-use super::manifest::{FORMAT, FrameEntry, GroundTruthFiles, MANIFEST_FILE, StackManifest};
+use super::journal::{self, JOURNAL_FILE, Journal, JournalError, JournalEvent, JournalLine};
+use super::manifest::{
+    FORMAT, FrameEntry, GroundTruthFiles, MANIFEST_FILE, Stack, StackError, StackManifest,
+};
 use super::{StoreError, exr_io, write_atomic};
 use reflectd_core::geometry::{CameraModel, Plane};
 use reflectd_core::image::Image;
-
-pub const JOURNAL_FILE: &str = "journal.jsonl";
 
 pub struct SessionWriter {
     dir: PathBuf,
@@ -79,8 +78,72 @@ impl SessionWriter {
             flat_fields: Default::default(),
         };
         session.write_manifest()?;
-        session.journal(json!({ "event": "session-created" }))?;
+        session.journal(JournalEvent::SessionCreated)?;
         Ok(session)
+    }
+
+    /// Open a session folder written before (a capture that stopped part-way) to go on
+    /// writing it, and what it holds: rebuilt from its journal and its manifest, trusting
+    /// only what both record and what is on disk. A frame is kept when the journal lists
+    /// it, the manifest lists it, and its file is there; a flat field when the journal
+    /// lists it and its file is there. A journal line cut short by a crash is dropped
+    /// from the file (it recorded nothing).
+    pub fn reopen(dir: &Path) -> Result<(SessionWriter, Reopened), ReopenError> {
+        let mut manifest = Stack::read_manifest(dir)?;
+        let journal_path = dir.join(JOURNAL_FILE);
+        let Journal { lines, torn_tail } = journal::read(&journal_path)?;
+        let on_disk = |name: &str| dir.join(name).is_file();
+        let mut journalled_frames = std::collections::BTreeSet::new();
+        let mut flat_fields = std::collections::BTreeMap::new();
+        for line in &lines {
+            match &line.event {
+                JournalEvent::Frame { index, image } => {
+                    journalled_frames.insert((*index, image.clone()));
+                }
+                JournalEvent::FlatField { led, image } if on_disk(image) => {
+                    flat_fields.insert(*led, image.clone());
+                }
+                _ => {}
+            }
+        }
+        // The frames in order, up to the first that is not durable: the stack's indices
+        // stay the manifest's.
+        let kept = manifest
+            .frames
+            .iter()
+            .enumerate()
+            .take_while(|(i, f)| {
+                journalled_frames.contains(&(*i, f.image.clone())) && on_disk(&f.image)
+            })
+            .count();
+        let dropped = manifest.frames.len() - kept;
+        manifest.frames.truncate(kept);
+        let journal = OpenOptions::new()
+            .append(true)
+            .open(&journal_path)
+            .map_err(|error| StoreError::Write {
+                path: journal_path.clone(),
+                error,
+            })?;
+        if let Some((at, _)) = &torn_tail {
+            journal.set_len(*at).map_err(|error| StoreError::Write {
+                path: journal_path.clone(),
+                error,
+            })?;
+        }
+        let reopened = Reopened {
+            events: lines.into_iter().map(|l| l.event).collect(),
+            frames: kept,
+            dropped_frames: dropped,
+            torn_tail: torn_tail.map(|(_, text)| text),
+        };
+        let session = SessionWriter {
+            dir: dir.to_owned(),
+            manifest,
+            journal,
+            flat_fields,
+        };
+        Ok((session, reopened))
     }
 
     pub fn dir(&self) -> &Path {
@@ -95,12 +158,10 @@ impl SessionWriter {
     pub fn add_frame(&mut self, image: &Image, entry: FrameEntry) -> Result<PathBuf, StoreError> {
         let path = self.dir.join(&entry.image);
         exr_io::write(&path, image)?;
-        self.journal(json!({
-            "event": "frame",
-            "index": self.manifest.frames.len(),
-            "image": entry.image,
-            "at": now_rfc3339(),
-        }))?;
+        self.journal(JournalEvent::Frame {
+            index: self.manifest.frames.len(),
+            image: entry.image.clone(),
+        })?;
         self.manifest.frames.push(entry);
         self.write_manifest()?;
         Ok(path)
@@ -123,7 +184,10 @@ impl SessionWriter {
             })?;
         }
         exr_io::write(&path, image)?;
-        self.journal(json!({ "event": "flat-field", "led": led, "image": name }))?;
+        self.journal(JournalEvent::FlatField {
+            led,
+            image: name.clone(),
+        })?;
         self.flat_fields.insert(led, name);
         self.manifest.white_reflectance = Some(white_reflectance);
         self.write_manifest()?;
@@ -140,18 +204,24 @@ impl SessionWriter {
         self.write_manifest()
     }
 
-    /// Append one event line and fsync it.
-    pub fn journal(&mut self, mut event: serde_json::Value) -> Result<(), StoreError> {
-        if let Some(obj) = event.as_object_mut() {
-            obj.entry("at").or_insert_with(|| now_rfc3339().into());
-        }
+    /// The white-board frames on disk, by light.
+    pub fn flat_fields(&self) -> &std::collections::BTreeMap<usize, String> {
+        &self.flat_fields
+    }
+
+    /// Append one event line, stamped now, and fsync it.
+    pub fn journal(&mut self, event: JournalEvent) -> Result<(), StoreError> {
         let err = |error| StoreError::Write {
             path: self.dir.join(JOURNAL_FILE),
             error,
         };
-        let mut line = event.to_string();
-        line.push('\n');
-        self.journal.write_all(line.as_bytes()).map_err(err)?;
+        let line = JournalLine {
+            event,
+            at: now_rfc3339(),
+        };
+        self.journal
+            .write_all(line.to_line().as_bytes())
+            .map_err(err)?;
         self.journal.sync_data().map_err(err)
     }
 
@@ -163,6 +233,128 @@ impl SessionWriter {
     }
 }
 
+/// What a reopened session folder holds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Reopened {
+    /// Every whole line of its journal, in order.
+    pub events: Vec<JournalEvent>,
+    /// Frames durable on disk: the manifest's first `frames`.
+    pub frames: usize,
+    /// Frames the manifest listed beyond those, not trusted (not journalled, or their
+    /// file is missing): to be taken again.
+    pub dropped_frames: usize,
+    /// The end of the journal a crash cut short, dropped.
+    pub torn_tail: Option<String>,
+}
+
+/// Why a session folder cannot be reopened.
+#[derive(Debug, thiserror::Error)]
+pub enum ReopenError {
+    #[error(transparent)]
+    Stack(#[from] StackError),
+    #[error(transparent)]
+    Journal(#[from] JournalError),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
 pub fn now_rfc3339() -> String {
     humantime::format_rfc3339_millis(std::time::SystemTime::now()).to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::manifest::LightSpec;
+    use reflectd_core::profile::Profile;
+
+    /// A session of a white board pass (2 flat fields) and 3 frames, as capture writes it.
+    fn written(dir: &Path) -> String {
+        let p = Profile::embedded_default();
+        let mut s =
+            SessionWriter::create(dir, p.camera_model(), p.surface, serde_json::json!({})).unwrap();
+        let image = Image::new(4, 3, 3);
+        for led in 0..2 {
+            s.add_flat_field(led, &image, 0.95).unwrap();
+        }
+        for light in 0..3 {
+            let entry = FrameEntry {
+                image: format!("frames/light_{light:02}.exr"),
+                light: LightSpec::Directional {
+                    direction: glam::DVec3::Z,
+                    intensity: None,
+                },
+                flat_field: None,
+                exposures_s: None,
+                led: Some(light),
+                azimuth_deg: None,
+                zenith_deg: None,
+                current_ma: None,
+                captured_at: None,
+                light_on_s: None,
+                saturated_fraction: None,
+            };
+            s.add_frame(&image, entry).unwrap();
+        }
+        s.journal(JournalEvent::CaptureFinished { frames: 3 })
+            .unwrap();
+        std::fs::read_to_string(dir.join(JOURNAL_FILE)).unwrap()
+    }
+
+    #[test]
+    fn a_session_reopens_with_what_its_journal_cut_at_any_line_records() {
+        let dir = tempfile::tempdir().unwrap();
+        let journal = written(dir.path());
+        let lines: Vec<&str> = journal.split_inclusive('\n').collect();
+        assert_eq!(lines.len(), 1 + 2 + 3 + 1);
+        for cut in 0..=lines.len() {
+            // Whole lines, then (short of the end) half of the next one.
+            for torn in [false, true] {
+                if torn && cut == lines.len() {
+                    continue;
+                }
+                let mut text: String = lines[..cut].concat();
+                if torn {
+                    text.push_str(&lines[cut][..lines[cut].len() / 2]);
+                }
+                std::fs::write(dir.path().join(JOURNAL_FILE), &text).unwrap();
+                let (session, reopened) = SessionWriter::reopen(dir.path()).unwrap();
+                let flats = cut.saturating_sub(1).min(2);
+                let frames = cut.saturating_sub(3).min(3);
+                assert_eq!(session.flat_fields().len(), flats, "cut {cut} torn {torn}");
+                assert_eq!(reopened.frames, frames, "cut {cut} torn {torn}");
+                assert_eq!(session.manifest().frames.len(), frames);
+                assert_eq!(reopened.dropped_frames, 3 - frames);
+                assert_eq!(reopened.events.len(), cut);
+                assert_eq!(reopened.torn_tail.is_some(), torn);
+                // The torn half-line is gone from the file: what follows appends whole.
+                let on_disk = std::fs::read_to_string(dir.path().join(JOURNAL_FILE)).unwrap();
+                assert_eq!(on_disk, lines[..cut].concat());
+            }
+        }
+    }
+
+    #[test]
+    fn a_frame_listed_but_missing_on_disk_is_not_trusted_nor_any_after_it() {
+        let dir = tempfile::tempdir().unwrap();
+        written(dir.path());
+        std::fs::remove_file(dir.path().join("frames/light_01.exr")).unwrap();
+        let (session, reopened) = SessionWriter::reopen(dir.path()).unwrap();
+        assert_eq!((reopened.frames, reopened.dropped_frames), (1, 2));
+        assert_eq!(session.manifest().frames.len(), 1);
+    }
+
+    #[test]
+    fn a_folder_without_a_manifest_or_with_a_damaged_journal_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(matches!(
+            SessionWriter::reopen(dir.path()),
+            Err(ReopenError::Stack(StackError::NoManifest { .. }))
+        ));
+        let journal = written(dir.path());
+        let damaged = journal.replacen("\"event\":\"frame\"", "\"event\":\"frme\"", 1);
+        std::fs::write(dir.path().join(JOURNAL_FILE), damaged).unwrap();
+        let e = SessionWriter::reopen(dir.path()).err().unwrap();
+        assert!(e.to_string().contains("line 4"), "{e}");
+    }
 }

@@ -12,14 +12,12 @@
 use glam::DVec3;
 use rayon::prelude::*;
 
-use super::fit::{Observation, SurfaceFrame};
+use super::observation::{Observation, SurfaceFrame};
 use super::{Accumulator, Irradiance, ReconstructError, StackGeometry};
 use reflectd_core::store::manifest::LightSpec;
 
 /// A stack's pixels, visited a band of rows at a time.
-pub trait Bands {
-    type Error: From<ReconstructError>;
-
+pub trait Bands: Sync {
     /// The whole frame's geometry.
     fn geometry(&self) -> &StackGeometry;
 
@@ -31,7 +29,7 @@ pub trait Bands {
     fn visit(
         &self,
         f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
-    ) -> Result<(), Self::Error>;
+    ) -> Result<(), ReconstructError>;
 
     /// How the stack was banded so far (None: in memory).
     fn tiling(&self) -> Option<Tiling> {
@@ -61,8 +59,6 @@ pub struct Tiling {
 
 /// The whole stack in memory: one band.
 impl Bands for Accumulator {
-    type Error = ReconstructError;
-
     fn geometry(&self) -> &StackGeometry {
         Accumulator::geometry(self)
     }
@@ -84,7 +80,7 @@ impl Bands for Accumulator {
 pub fn map_pixels<B: Bands + ?Sized, T: Send>(
     bands: &B,
     f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
-) -> Result<Vec<Option<T>>, B::Error> {
+) -> Result<Vec<Option<T>>, ReconstructError> {
     let mut out = Vec::new();
     bands.visit(&mut |band, first| {
         append(
@@ -112,7 +108,7 @@ pub fn map_some_pixels<B: Bands + ?Sized, T: Send>(
     bands: &B,
     pixels: &[usize],
     f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
-) -> Result<Vec<Option<T>>, B::Error> {
+) -> Result<Vec<Option<T>>, ReconstructError> {
     debug_assert!(pixels.is_sorted());
     let mut out = Vec::new();
     bands.visit(&mut |band, first| {
@@ -132,7 +128,7 @@ pub fn update_pixels<B: Bands + ?Sized, T: Send>(
     bands: &B,
     values: &mut [T],
     f: impl Fn(usize, &Observation<'_>, &mut T) + Sync + Send,
-) -> Result<(), B::Error> {
+) -> Result<(), ReconstructError> {
     bands.visit(&mut |band, first| {
         let slots = &mut values[first..first + band.geometry().camera.pixel_count()];
         band.update_pixels(slots, |pixel, obs, slot| f(first + pixel, obs, slot));
@@ -164,7 +160,10 @@ pub struct PixelSet {
 impl PixelSet {
     /// Gather the listed pixels (frame indices); those whose ray misses the surface are
     /// left out.
-    pub fn gather<B: Bands + ?Sized>(bands: &B, pixels: &[usize]) -> Result<PixelSet, B::Error> {
+    pub fn gather<B: Bands + ?Sized>(
+        bands: &B,
+        pixels: &[usize],
+    ) -> Result<PixelSet, ReconstructError> {
         let mut sorted = pixels.to_vec();
         sorted.sort_unstable();
         sorted.dedup();

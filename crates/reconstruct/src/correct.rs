@@ -18,6 +18,7 @@
 
 use serde::Serialize;
 
+use super::ReconstructError;
 use super::bands::{self, Bands, PixelSet};
 use super::evaluate::quantile;
 use super::fit::{
@@ -72,7 +73,7 @@ pub struct Highlight {
 pub fn highlights<B: Bands + ?Sized>(
     bands: &B,
     fit: &StackFit,
-) -> Result<Vec<Option<Highlight>>, B::Error> {
+) -> Result<Vec<Option<Highlight>>, ReconstructError> {
     bands::map_pixels(bands, |pixel, obs| {
         let f = fit.fits.get(pixel)?.as_ref()?;
         let (peak, share) = f.specular_peak(fit.model, obs);
@@ -134,7 +135,7 @@ pub fn joint<B: Bands + ?Sized>(
     region: &[bool],
     options: &FitOptions,
     start: Option<[f64; 2]>,
-) -> Result<Option<Correction>, B::Error> {
+) -> Result<Option<Correction>, ReconstructError> {
     let mut all = ranked(highlights, region);
     let region_pixels = all.len();
     let paper = paper_band(fit, &mut all, PAPER_BAND);
@@ -349,7 +350,7 @@ pub fn apply<B: Bands + ?Sized>(
     region: &[bool],
     correction: &Correction,
     options: &FitOptions,
-) -> Result<(), B::Error> {
+) -> Result<(), ReconstructError> {
     let frame = bands.surface_frame();
     // In place: a second frame of fits would be a third of the stack's size again.
     bands::update_pixels(bands, &mut fit.fits, |pixel, obs, slot| {
@@ -399,7 +400,7 @@ pub fn detect_glossy<B: Bands + ?Sized>(
     fit: &StackFit,
     highlights: &[Option<Highlight>],
     options: &FitOptions,
-) -> Result<Option<(Vec<bool>, Detection)>, B::Error> {
+) -> Result<Option<(Vec<bool>, Detection)>, ReconstructError> {
     let cam = &bands.geometry().camera;
     let (w, h) = (cam.width as usize, cam.height as usize);
     // Only narrow free lobes can seed.

@@ -107,8 +107,8 @@ fn region_errors(maps: &Maps, truth: &Truth, pixels: &[usize]) -> RegionErrors {
     }
     let n = pixels.len().max(1) as f64;
     let mean = |v: &[f32]| pixels.iter().map(|&i| v[i] as f64).sum::<f64>() / n;
-    let specular = match (&maps.f0, &maps.roughness, &truth.f0, &truth.roughness) {
-        (Some(f0), Some(r), Some(tf0), Some(tr)) => {
+    let specular = match (maps.specular(), &truth.f0, &truth.roughness) {
+        (Some((f0, r)), Some(tf0), Some(tr)) => {
             let (f0_mean, f0_true_mean) = (mean(f0), mean(tf0));
             let (roughness_mean, roughness_true_mean) = (mean(r), mean(tr));
             Some(SpecularStats {

@@ -18,15 +18,12 @@ use super::bands::{Bands, PixelSet};
 use super::kernel;
 use super::model::{Model, terms};
 use super::nelder_mead::{self, Tolerances};
-use super::{Accumulator, Maps, ReconstructError, StackGeometry, ps};
-
-/// Lights used at one pixel, one bit per light.
-pub type LightMask = u128;
-/// The most lights one fit can take (bits in a [`LightMask`]).
-pub const MAX_LIGHTS: usize = 128;
-
-pub const F0_RANGE: (f64, f64) = (0.0, 0.95);
-pub const SIGMA_RANGE: (f64, f64) = (0.01, 1.5);
+use super::{Accumulator, Channel, F0, Maps, ROUGHNESS, ReconstructError, StackGeometry, ps};
+// The pixel's observation types are a leaf of their own, which the fit, its fast path
+// and the bands all use.
+pub use super::observation::{
+    F0_RANGE, LightMask, MAX_LIGHTS, Observation, SIGMA_RANGE, SurfaceFrame,
+};
 
 /// The optimiser of the free fit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -90,45 +87,6 @@ impl Default for FitOptions {
             lm_stop: kernel::Stop::PIXEL,
         }
     }
-}
-
-/// The plane's frame: the normal is parametrised as normalize(a t1 + b t2 + n).
-#[derive(Clone, Copy, Debug)]
-pub struct SurfaceFrame {
-    pub t1: DVec3,
-    pub t2: DVec3,
-    pub n: DVec3,
-}
-
-impl SurfaceFrame {
-    pub fn new(normal: DVec3) -> SurfaceFrame {
-        let n = normal.normalize();
-        let t1 = n.any_orthonormal_vector();
-        SurfaceFrame {
-            t1,
-            t2: n.cross(t1),
-            n,
-        }
-    }
-
-    fn normal(&self, a: f64, b: f64) -> DVec3 {
-        (a * self.t1 + b * self.t2 + self.n).normalize()
-    }
-
-    /// (a, b) of a normal; normals at or beyond 90 degrees from the plane's are pulled in.
-    pub fn slopes(&self, normal: DVec3) -> (f64, f64) {
-        let z = normal.dot(self.n).max(0.05);
-        (normal.dot(self.t1) / z, normal.dot(self.t2) / z)
-    }
-}
-
-/// One pixel's observations: `responses[n * 3 + c]` = p_{c,n}; unit directions to each
-/// light and to the camera.
-#[derive(Clone, Copy, Debug)]
-pub struct Observation<'a> {
-    pub responses: &'a [f32],
-    pub lights: &'a [DVec3],
-    pub view: DVec3,
 }
 
 /// What one pixel's fit minimises: Eq. 16 over the lights in `mask`.
@@ -616,7 +574,7 @@ pub fn choose_model<B: Bands + ?Sized>(
     options: &FitOptions,
     candidates: &[Model],
     sample_pixels: usize,
-) -> Result<ModelSelection, B::Error> {
+) -> Result<ModelSelection, ReconstructError> {
     let total = bands.pixel_count();
     let stride = total.div_ceil(sample_pixels.max(1)).max(1);
     let sample: Vec<usize> = (0..total).step_by(stride).collect();
@@ -647,8 +605,11 @@ pub fn choose_model<B: Bands + ?Sized>(
 }
 
 /// Fit every pixel of a complete stack.
-pub fn fit_stack<B: Bands + ?Sized>(bands: &B, options: &FitOptions) -> Result<StackFit, B::Error> {
-    fit_stack_reporting(bands, options, &|_, _| {})
+pub fn fit_stack<B: Bands + ?Sized>(
+    bands: &B,
+    options: &FitOptions,
+) -> Result<StackFit, ReconstructError> {
+    fit_stack_reporting(bands, options, &|_, _| {}, &|| false)
 }
 
 /// How many progress reports a whole fit makes (one each hundredth of the pixels).
@@ -656,39 +617,50 @@ const PROGRESS_REPORTS: usize = 100;
 
 /// [`fit_stack`], telling `progress` (pixels fitted, of how many) every hundredth of the
 /// way; it is called from the fit's threads.
+/// Asked as often, `cancelled` stops the fit early with [`ReconstructError::Cancelled`].
 pub fn fit_stack_reporting<B: Bands + ?Sized>(
     bands: &B,
     options: &FitOptions,
     progress: &(dyn Fn(usize, usize) + Sync),
-) -> Result<StackFit, B::Error> {
+    cancelled: &(dyn Fn() -> bool + Sync),
+) -> Result<StackFit, ReconstructError> {
     let count = bands.geometry().lights.len();
     if count > MAX_LIGHTS {
         return Err(ReconstructError::TooManyLights {
             count,
             max: MAX_LIGHTS,
-        }
-        .into());
+        });
     }
     let frame = bands.surface_frame();
     let total = bands.geometry().camera.pixel_count();
     let every = total.div_ceil(PROGRESS_REPORTS).max(1);
     let fitted = std::sync::atomic::AtomicUsize::new(0);
+    let stopped = std::sync::atomic::AtomicBool::new(false);
     let mut fits = Vec::new();
     bands.visit(&mut |band, _| {
         band.check_complete()?;
         super::bands::append(
             &mut fits,
             band.map_pixels(|_, obs| {
-                let fit = fit_pixel(obs, &frame, options);
                 let done = fitted.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
                 if done % every == 0 {
+                    if cancelled() {
+                        stopped.store(true, std::sync::atomic::Ordering::Relaxed);
+                    }
                     progress(done, total);
                 }
-                fit
+                // Once cancelled, the rest of the frame's pixels cost next to nothing.
+                if stopped.load(std::sync::atomic::Ordering::Relaxed) {
+                    return None;
+                }
+                fit_pixel(obs, &frame, options)
             }),
         );
         Ok(())
     })?;
+    if stopped.into_inner() {
+        return Err(ReconstructError::Cancelled);
+    }
     // Pixels whose ray misses the surface are not fitted, and not counted above.
     progress(total, total);
     Ok(StackFit {
@@ -728,8 +700,16 @@ impl StackFit {
                 }
             }
         }
-        maps.f0 = Some(f0);
-        maps.roughness = Some(roughness);
+        maps.channels = vec![
+            Channel {
+                name: F0.into(),
+                values: f0,
+            },
+            Channel {
+                name: ROUGHNESS.into(),
+                values: roughness,
+            },
+        ];
         maps
     }
 }

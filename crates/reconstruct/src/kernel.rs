@@ -13,8 +13,8 @@
 
 use glam::DVec3;
 
-use super::fit::{F0_RANGE, LightMask, MAX_LIGHTS, Observation, SIGMA_RANGE, SurfaceFrame};
 use super::model::Model;
+use super::observation::{F0_RANGE, LightMask, MAX_LIGHTS, Observation, SIGMA_RANGE, SurfaceFrame};
 
 /// The parameters: the normal's slopes (a, b) in the surface frame, F0, σ.
 pub type Params = [f64; 4];

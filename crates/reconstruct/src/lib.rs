@@ -15,8 +15,10 @@ pub mod hdr;
 pub mod height;
 pub mod kernel;
 pub mod loo;
+pub mod methods;
 pub mod model;
 pub mod nelder_mead;
+pub mod observation;
 pub mod pipeline;
 pub mod ps;
 pub mod relight;
@@ -79,6 +81,11 @@ pub enum ReconstructError {
     TooManyLights { count: usize, max: usize },
     #[error("frames {missing:?} never arrived; the fit needs every light")]
     Incomplete { missing: Vec<usize> },
+    /// A band of the stack could not be read from disk.
+    #[error(transparent)]
+    Stack(#[from] reflectd_core::store::manifest::StackError),
+    #[error("the reconstruction was cancelled")]
+    Cancelled,
 }
 
 /// How each frame's irradiance is known, for the report.
@@ -246,10 +253,9 @@ pub struct Maps {
     pub lights_used: Vec<u8>,
     /// False where no fit was possible (ray missed the surface, too few usable lights).
     pub valid: Vec<bool>,
-    /// Fresnel reflectance at normal incidence, where the method estimates it.
-    pub f0: Option<Vec<f32>>,
-    /// Roughness σ (the paper's; the Beckmann slope spread for the microfacet model).
-    pub roughness: Option<Vec<f32>>,
+    /// The method's own per-pixel maps beyond these, by name (the fit's [`F0`] and
+    /// [`ROUGHNESS`]); each is written as `<name>.exr` with a grey preview over [0, 1].
+    pub channels: Vec<Channel>,
     /// Height in metres integrated from the normals, plane-flattened.
     pub height_map: Option<Vec<f32>>,
 }
@@ -266,9 +272,33 @@ impl Maps {
             residual: Vec::with_capacity(n),
             lights_used: Vec::with_capacity(n),
             valid: Vec::with_capacity(n),
-            f0: None,
-            roughness: None,
+            channels: Vec::new(),
             height_map: None,
         }
     }
+
+    /// F0 and roughness, where the method estimated both (a specular lobe to render).
+    pub fn specular(&self) -> Option<(&[f32], &[f32])> {
+        Some((self.channel(F0)?, self.channel(ROUGHNESS)?))
+    }
+
+    /// The channel called `name`, where the method made one.
+    pub fn channel(&self, name: &str) -> Option<&[f32]> {
+        self.channels
+            .iter()
+            .find(|c| c.name == name)
+            .map(|c| &c.values[..])
+    }
 }
+
+/// A named per-pixel scalar map.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Channel {
+    pub name: String,
+    pub values: Vec<f32>,
+}
+
+/// Fresnel reflectance at normal incidence.
+pub const F0: &str = "f0";
+/// Roughness σ (the paper's; the Beckmann slope spread for the microfacet model).
+pub const ROUGHNESS: &str = "roughness";

@@ -11,11 +11,14 @@ use serde::Serialize;
 
 use crate::bands::{Bands, Tiling};
 use crate::evaluate::{self, Truth, TruthComparison};
-use crate::fit::{self, FitOptions, Solver};
+use crate::fit;
 use crate::loo::{self, LeaveOneOut};
+use crate::methods::{self, Input, Listener, MethodReport, Unwatched};
+// What a reconstruction is asked and tells, defined beside the methods that use them.
+pub use crate::methods::{GlossyRegion, ModelChoice, Recipe, Stage, Timings};
 use crate::model::Model;
 use crate::results::{RESULTS_DIR, write_maps, write_report};
-use crate::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry, ps};
+use crate::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry};
 use crate::{correct, height};
 use reflectd_core::geometry::CameraModel;
 use reflectd_core::image::Image;
@@ -26,30 +29,6 @@ mod relit;
 mod tiles;
 pub use relit::{ViewerHeader, ViewerModel, relight_image, viewer_model, white_point};
 pub use tiles::TiledStack;
-
-/// Where a reconstruction has got to, for whoever is watching (the daemon's events).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
-#[serde(tag = "stage", rename_all = "kebab-case")]
-pub enum Stage {
-    /// Choosing the reflectance model on a sample of pixels.
-    ModelSelection,
-    /// The per-pixel fit (or photometric stereo): pixels done, of all the frame's.
-    Fit { done: usize, total: usize },
-    /// Finding the varnished region.
-    GlossyDetection,
-    /// The uniform-specular correction (§5.3).
-    Correction,
-    /// Integrating the height map.
-    Height,
-    /// Writing the maps, previews and report.
-    Writing,
-}
-
-/// Told of each [`Stage`] as the reconstruction reaches it (from its threads).
-pub type OnStage = std::sync::Arc<dyn Fn(Stage) + Send + Sync>;
-
-/// Nobody watching.
-fn unwatched(_: Stage) {}
 
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
@@ -65,121 +44,6 @@ pub enum PipelineError {
     BadLight(String),
 }
 
-/// Which reflectance model the fit uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum ModelChoice {
-    /// The paintings paper's simplified Torrance–Sparrow model (Eq. 7).
-    Paper,
-    /// Beckmann + dielectric Fresnel + Smith shadowing, Fresnel-attenuated diffuse.
-    Microfacet,
-    /// Fit both on a sample of pixels and use the one with the lower residual.
-    Auto,
-}
-
-impl ModelChoice {
-    /// Every choice by its name, as the CLI and the daemon take it.
-    pub const NAMES: [(&'static str, ModelChoice); 3] = [
-        ("paper", ModelChoice::Paper),
-        ("microfacet", ModelChoice::Microfacet),
-        ("auto", ModelChoice::Auto),
-    ];
-}
-
-impl std::str::FromStr for ModelChoice {
-    type Err = String;
-    fn from_str(name: &str) -> Result<ModelChoice, String> {
-        Self::NAMES
-            .iter()
-            .find(|(n, _)| *n == name)
-            .map(|(_, m)| *m)
-            .ok_or_else(|| format!("no model {name:?}: paper, microfacet or auto"))
-    }
-}
-
-/// Pixels sampled to choose a model automatically.
-const MODEL_SELECTION_PIXELS: usize = 4000;
-
-/// How to reconstruct a stack.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Method {
-    /// Near-light photometric stereo only (normal and albedo).
-    Ps,
-    /// The paintings paper's per-pixel fit: normal, albedo, F0 and roughness.
-    Fit,
-}
-
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Recipe {
-    pub method: Method,
-    pub model: ModelChoice,
-    /// Where the §5.3 correction applies.
-    pub glossy: GlossyRegion,
-    /// The optimiser of the per-pixel fit.
-    pub solver: Solver,
-    /// Reconstruct a stack on disk a band of this many rows at a time; None: only when
-    /// the stack would not fit in memory (see [`auto_band_rows`]).
-    pub band_rows: Option<u32>,
-}
-
-impl Default for Recipe {
-    fn default() -> Self {
-        Recipe {
-            method: Method::Fit,
-            model: ModelChoice::Auto,
-            glossy: GlossyRegion::Detect,
-            solver: Solver::LevenbergMarquardt,
-            band_rows: None,
-        }
-    }
-}
-
-/// The varnished region that the uniform-specular correction (§5.3) is applied to.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub enum GlossyRegion {
-    /// No correction.
-    None,
-    /// An 8-bit PNG the size of the frames, non-zero inside the region (the paper's Fig. 2(d)).
-    Mask(PathBuf),
-    /// Found from the first fit (see `correct::detect_glossy`).
-    Detect,
-}
-
-/// Fit options for a stack, with the model chosen as asked (and how, for `auto`).
-fn fit_options<B: Bands + ?Sized>(
-    bands: &B,
-    recipe: &Recipe,
-) -> Result<(FitOptions, Option<fit::ModelSelection>), PipelineError>
-where
-    PipelineError: From<B::Error>,
-{
-    let choice = recipe.model;
-    let mut options = FitOptions {
-        // Albedo on a relative scale can exceed 1 without being wrong.
-        albedo_penalty: bands.irradiance() == Irradiance::Absolute,
-        solver: recipe.solver,
-        ..FitOptions::default()
-    };
-    let mut selection = None;
-    options.model = match choice {
-        ModelChoice::Paper => Model::Paper,
-        ModelChoice::Microfacet => Model::Microfacet,
-        ModelChoice::Auto => {
-            let s = fit::choose_model(
-                bands,
-                &options,
-                &[Model::Paper, Model::Microfacet],
-                MODEL_SELECTION_PIXELS,
-            )?;
-            let chosen = s.chosen;
-            selection = Some(s);
-            chosen
-        }
-    };
-    Ok((options, selection))
-}
-
 /// The leave-one-out evaluation of a stack on every `stride`-th pixel (both directions);
 /// writes `results/evaluate.json`.
 pub fn evaluate_dir(
@@ -189,7 +53,7 @@ pub fn evaluate_dir(
 ) -> Result<(Model, LeaveOneOut), PipelineError> {
     {
         let (stack, acc, _) = load_stack(dir)?;
-        let (options, _) = fit_options(&acc, recipe)?;
+        let (options, _) = methods::paintings_fit::fit_options(&acc, recipe)?;
         let region = match &recipe.glossy {
             // The region `reconstruct` would correct: found from a fit with every light.
             GlossyRegion::Detect => {
@@ -198,7 +62,7 @@ pub fn evaluate_dir(
                 correct::detect_glossy(&acc, &stack_fit, &highlights, &options)?
                     .map(|(region, _)| region)
             }
-            given => glossy_region(&stack, acc.geometry(), given)?,
+            given => methods::paintings_fit::glossy_region(&stack, acc.geometry(), given)?,
         };
         let cam = &acc.geometry().camera;
         let pixels = loo::sample(cam.width, cam.height, stride);
@@ -219,85 +83,14 @@ pub fn evaluate_dir(
     }
 }
 
-/// The region as a per-pixel mask, or None when there is to be no correction.
-fn glossy_region(
-    stack: &Stack,
-    geometry: &StackGeometry,
-    region: &GlossyRegion,
-) -> Result<Option<Vec<bool>>, PipelineError> {
-    match region {
-        GlossyRegion::None | GlossyRegion::Detect => Ok(None),
-        GlossyRegion::Mask(path) => {
-            let path = if path.is_absolute() {
-                path.clone()
-            } else {
-                stack.dir.join(path)
-            };
-            let (w, h, grey) = png_io::read_gray(&path)?;
-            let cam = &geometry.camera;
-            if (w, h) != (cam.width, cam.height) {
-                return Err(StackError::FrameSize {
-                    file: path,
-                    expected: (cam.width, cam.height),
-                    found: (w, h),
-                }
-                .into());
-            }
-            Ok(Some(grey.iter().map(|g| *g > 127).collect()))
-        }
-    }
-}
-
-const PS_DETAIL: &str = "near-light photometric stereo, inverse-square compensated, responses outside m±2s dropped (paintings paper §4.3)";
-const FIT_DETAIL_LM: &str = "per-pixel fit over normal, F0 and sigma with closed-form albedo and the Eq. 16 penalty (paintings paper §4.2) by Levenberg–Marquardt with the analytic Jacobian (the simplex finishes where it stalls, hits a bound or fits poorly), photometric-stereo start with the 3 brightest responses dropped, cast shadows rejected and refitted";
-const FIT_DETAIL_NM: &str = "per-pixel Nelder–Mead over normal, F0 and sigma with closed-form albedo and the Eq. 16 penalty (paintings paper §4.2), photometric-stereo start with the 3 brightest responses dropped, cast shadows rejected and refitted";
-
-/// What the per-pixel fit did, for the report.
-#[derive(Clone, Debug, Serialize)]
-pub struct FitSummary {
-    pub pixels: usize,
-    pub mean_evaluations: f64,
-    pub mean_cost: f64,
-    /// Median F0 and roughness over the fitted pixels.
-    pub median_f0: f64,
-    pub median_roughness: f64,
-}
-
-impl FitSummary {
-    fn of(stack_fit: &fit::StackFit) -> FitSummary {
-        let fits: Vec<&fit::PixelFit> = stack_fit.fits.iter().flatten().collect();
-        let n = fits.len().max(1) as f64;
-        let mut f0: Vec<f64> = fits.iter().map(|f| f.f0).collect();
-        let mut sigma: Vec<f64> = fits.iter().map(|f| f.sigma).collect();
-        FitSummary {
-            pixels: fits.len(),
-            mean_evaluations: fits.iter().map(|f| f.evals as f64).sum::<f64>() / n,
-            mean_cost: fits.iter().map(|f| f.cost).sum::<f64>() / n,
-            median_f0: evaluate::quantile(&mut f0, 0.5),
-            median_roughness: evaluate::quantile(&mut sigma, 0.5),
-        }
-    }
-}
-
 /// `report.json`.
 #[derive(Clone, Debug, Serialize)]
 pub struct Report {
     pub format: &'static str,
-    pub method: Method,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub model: Option<Model>,
-    /// How the model was chosen, where `--model auto` chose it.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub model_selection: Option<fit::ModelSelection>,
+    /// The method's name and its own section (the fit's model, correction, ...).
+    #[serde(flatten)]
+    pub method: MethodReport,
     pub method_detail: &'static str,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub fit: Option<FitSummary>,
-    /// The §5.3 uniform-specular correction, where a glossy region was given or found.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub correction: Option<correct::Correction>,
-    /// How the glossy region was found, where reflectd detected it.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub glossy_detection: Option<correct::Detection>,
     pub width: u32,
     pub height: u32,
     pub lights: usize,
@@ -315,38 +108,38 @@ pub struct Report {
     pub ground_truth: Option<TruthComparison>,
 }
 
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct Timings {
-    /// Reading frames from disk (zero when frames came from capture).
-    pub read_s: f64,
-    /// Normalising frames into responses as they arrived.
-    pub normalise_s: f64,
-    /// Fitting both models on a sample to choose one (`--model auto`).
-    pub model_selection_s: f64,
-    /// The per-pixel fit (or photometric stereo).
-    pub fit_s: f64,
-    /// Finding the glossy region (without a mask).
-    pub detection_s: f64,
-    /// The §5.3 correction: the region's F̄0 and σ̄, then its normals refitted.
-    pub correction_s: f64,
-    pub height_s: f64,
-    pub evaluate_s: f64,
-    pub write_s: f64,
+impl Report {
+    /// The fit's section, where the fit made this report.
+    pub fn fit(&self) -> Option<&methods::FitReport> {
+        match &self.method {
+            MethodReport::Fit(fit) => Some(fit),
+            _ => None,
+        }
+    }
 }
 
 /// Reconstruct a stack folder that holds `stack.json` and its frames: in memory, or a
 /// band of rows at a time where the recipe asks or the stack would not fit.
 pub fn reconstruct_dir(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
+    reconstruct_dir_watched(dir, recipe, &Unwatched)
+}
+
+/// [`reconstruct_dir`], telling `listener` of each stage.
+pub fn reconstruct_dir_watched(
+    dir: &Path,
+    recipe: &Recipe,
+    listener: &dyn Listener,
+) -> Result<Report, PipelineError> {
     let stack = Stack::open(dir)?;
     let geometry = StackGeometry::from_manifest(&stack.manifest);
     match band_rows(&geometry, recipe) {
-        Some(rows) => finish_in_bands(stack, rows, recipe, &unwatched),
+        Some(rows) => finish_in_bands(stack, rows, recipe, listener),
         None => {
             let (stack, acc, timings) = load_stack(dir)?;
-            let done = reconstruct(&stack, &acc, recipe, timings, &unwatched)?;
+            let done = reconstruct(&stack, &acc, recipe, timings, listener)?;
             // The responses are the bulk of the memory: gone before the maps are written.
             drop(acc);
-            write_results(&stack, done, &unwatched)
+            write_results(&stack, done, listener)
         }
     }
 }
@@ -363,10 +156,11 @@ fn finish_in_bands(
     stack: Stack,
     rows: u32,
     recipe: &Recipe,
-    on_stage: &(dyn Fn(Stage) + Sync),
+    listener: &dyn Listener,
 ) -> Result<Report, PipelineError> {
     let tiled = TiledStack::new(stack.clone(), rows);
-    finish(&stack, &tiled, recipe, Timings::default(), on_stage)
+    let done = reconstruct(&stack, &tiled, recipe, Timings::default(), listener)?;
+    write_results(&stack, done, listener)
 }
 
 /// A band height that lets a stack's reconstruction fit in the memory available now, or
@@ -475,15 +269,15 @@ impl Intake {
 
     /// Reconstruct the stack once every frame is in (the manifest on disk is complete:
     /// it is written before frames are handed over), and write the results.
-    pub fn finish(self, on_stage: &(dyn Fn(Stage) + Sync)) -> Result<Report, PipelineError> {
+    pub fn finish(self, listener: &dyn Listener) -> Result<Report, PipelineError> {
         let stack = Stack::open(&self.dir)?;
         match self.held {
-            Held::OnDisk { band_rows } => finish_in_bands(stack, band_rows, &self.recipe, on_stage),
+            Held::OnDisk { band_rows } => finish_in_bands(stack, band_rows, &self.recipe, listener),
             Held::InMemory(acc, timings) => {
-                let done = reconstruct(&stack, &*acc, &self.recipe, timings, on_stage)?;
+                let done = reconstruct(&stack, &*acc, &self.recipe, timings, listener)?;
                 // The responses are the bulk of the memory: gone before the maps are written.
                 drop(acc);
-                write_results(&stack, done, on_stage)
+                write_results(&stack, done, listener)
             }
         }
     }
@@ -530,129 +324,45 @@ fn read_frame(
     Ok(image)
 }
 
-/// Reconstruct and write the results.
-fn finish<B: Bands + ?Sized>(
-    stack: &Stack,
-    bands: &B,
-    recipe: &Recipe,
-    timings: Timings,
-    on_stage: &(dyn Fn(Stage) + Sync),
-) -> Result<Report, PipelineError>
-where
-    PipelineError: From<B::Error>,
-{
-    let done = reconstruct(stack, bands, recipe, timings, on_stage)?;
-    write_results(stack, done, on_stage)
-}
-
 /// What a reconstruction made, before it is written: the maps, the region the correction
 /// used, and the report so far (no height, files or ground truth yet). The stack's
 /// responses are no longer needed: a caller holding them can drop them first.
 struct Reconstruction {
     maps: Maps,
-    glossy: Option<Vec<bool>>,
+    masks: Vec<(&'static str, Vec<bool>)>,
     pixel_pitch: (f64, f64),
     report: Report,
 }
 
-fn reconstruct<B: Bands + ?Sized>(
+/// Run the recipe's method on the stack.
+fn reconstruct(
     stack: &Stack,
-    bands: &B,
+    bands: &dyn Bands,
     recipe: &Recipe,
     mut timings: Timings,
-    on_stage: &(dyn Fn(Stage) + Sync),
-) -> Result<Reconstruction, PipelineError>
-where
-    PipelineError: From<B::Error>,
-{
-    let t = Instant::now();
-    let mut correction = None;
-    let mut model = None;
-    let mut model_selection = None;
-    let mut detection = None;
-    let mut glossy = None;
-    let total = bands.geometry().camera.pixel_count();
-    let (maps, method_detail, fit) = match recipe.method {
-        Method::Ps => {
-            on_stage(Stage::Fit { done: 0, total });
-            let maps = ps::photometric_stereo(bands)?;
-            on_stage(Stage::Fit { done: total, total });
-            (maps, PS_DETAIL, None)
-        }
-        Method::Fit => {
-            // A mask is checked before the fit: a bad one should not cost a fit's time.
-            let mask = glossy_region(stack, bands.geometry(), &recipe.glossy)?;
-            if recipe.model == ModelChoice::Auto {
-                on_stage(Stage::ModelSelection);
-            }
-            let (options, selection) = fit_options(bands, recipe)?;
-            timings.model_selection_s = t.elapsed().as_secs_f64();
-            model_selection = selection;
-            model = Some(options.model);
-            let t = Instant::now();
-            on_stage(Stage::Fit { done: 0, total });
-            let mut stack_fit = fit::fit_stack_reporting(bands, &options, &|done, total| {
-                on_stage(Stage::Fit { done, total })
-            })?;
-            timings.fit_s = t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let summary = FitSummary::of(&stack_fit);
-            let region = if recipe.glossy == GlossyRegion::None {
-                None
-            } else {
-                on_stage(Stage::GlossyDetection);
-                let highlights = correct::highlights(bands, &stack_fit)?;
-                let region = match mask {
-                    Some(mask) => Some(mask),
-                    None => correct::detect_glossy(bands, &stack_fit, &highlights, &options)?.map(
-                        |(region, found)| {
-                            detection = Some(found);
-                            region
-                        },
-                    ),
-                };
-                region.map(|region| (region, highlights))
-            };
-            timings.detection_s = t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            if let Some((region, highlights)) = &region {
-                on_stage(Stage::Correction);
-                // Detection's provisional lobe is a close start.
-                let start = detection.as_ref().map(|d| [d.f0, d.sigma]);
-                correction =
-                    correct::joint(bands, &stack_fit, highlights, region, &options, start)?;
-                if let Some(c) = &correction {
-                    correct::apply(bands, &mut stack_fit, region, c, &options)?;
-                }
-            }
-            glossy = region.map(|(region, _)| region);
-            timings.correction_s = t.elapsed().as_secs_f64();
-            let detail = match options.solver {
-                Solver::LevenbergMarquardt => FIT_DETAIL_LM,
-                Solver::NelderMead => FIT_DETAIL_NM,
-            };
-            (stack_fit.maps(bands.geometry()), detail, Some(summary))
-        }
+    listener: &dyn Listener,
+) -> Result<Reconstruction, PipelineError> {
+    let method = recipe.method;
+    method.check(bands.geometry().lights.len())?;
+    let input = Input {
+        stack,
+        bands,
+        recipe,
+        listener,
     };
-    if recipe.method == Method::Ps {
-        timings.fit_s = t.elapsed().as_secs_f64();
-    }
+    let out = method.reconstruct(&input, &mut timings)?;
     let tiling = bands.tiling();
     if let Some(t) = &tiling {
         timings.read_s += t.read_s;
         timings.normalise_s += t.normalise_s;
     }
+    let maps = out.maps;
     let valid = maps.valid.iter().filter(|v| **v).count();
     let used: usize = maps.lights_used.iter().map(|n| *n as usize).sum();
     let report = Report {
         format: "reflectd-report/1",
-        method: recipe.method,
-        model,
-        model_selection,
-        method_detail,
-        fit,
-        correction,
-        glossy_detection: detection,
+        method: out.report,
+        method_detail: out.detail,
         width: maps.width,
         height: maps.height,
         lights: bands.geometry().lights.len(),
@@ -667,7 +377,7 @@ where
     };
     Ok(Reconstruction {
         maps,
-        glossy,
+        masks: out.masks,
         pixel_pitch: bands.geometry().pixel_pitch(),
         report,
     })
@@ -678,15 +388,15 @@ where
 fn write_results(
     stack: &Stack,
     done: Reconstruction,
-    on_stage: &(dyn Fn(Stage) + Sync),
+    listener: &dyn Listener,
 ) -> Result<Report, PipelineError> {
     let Reconstruction {
         mut maps,
-        glossy,
+        masks,
         pixel_pitch,
         mut report,
     } = done;
-    on_stage(Stage::Height);
+    listener.stage(Stage::Height);
     let t = Instant::now();
     maps.height_map = Some(height::integrate_normals(
         &maps.normal,
@@ -701,21 +411,15 @@ fn write_results(
     report.ground_truth = load_truth(stack, &maps)?.map(|truth| evaluate::compare(&maps, &truth));
     report.timings.evaluate_s = t.elapsed().as_secs_f64();
 
-    on_stage(Stage::Writing);
+    listener.stage(Stage::Writing);
     let t = Instant::now();
     let results = stack.dir.join(RESULTS_DIR);
     let mut files = write_maps(&results, &maps, pixel_pitch)?;
-    if let Some(region) = &glossy {
-        // The region the correction used, for the operator to check.
-        let mask: Vec<u8> = region.iter().map(|r| if *r { 255 } else { 0 }).collect();
-        png_io::write(
-            &results.join("glossy_region.png"),
-            maps.width,
-            maps.height,
-            1,
-            &mask,
-        )?;
-        files.push("glossy_region.png".to_string());
+    for (name, mask) in &masks {
+        let pixels: Vec<u8> = mask.iter().map(|m| if *m { 255 } else { 0 }).collect();
+        let file = format!("{name}.png");
+        png_io::write(&results.join(&file), maps.width, maps.height, 1, &pixels)?;
+        files.push(file);
     }
     files.push(crate::results::REPORT_FILE.to_string());
     report.files = files;

@@ -6,8 +6,8 @@
 use glam::{DMat3, DVec3};
 use rayon::prelude::*;
 
-use super::Maps;
 use super::bands::Bands;
+use super::{Maps, ReconstructError};
 
 /// Fewer usable lights than this and a pixel is left invalid.
 const MIN_LIGHTS: usize = 3;
@@ -95,7 +95,7 @@ pub(crate) fn solve(values: &[f64], directions: &[DVec3], chosen: &[usize]) -> O
 }
 
 /// Photometric stereo over the whole accumulated stack.
-pub fn photometric_stereo<B: Bands + ?Sized>(bands: &B) -> Result<Maps, B::Error> {
+pub fn photometric_stereo<B: Bands + ?Sized>(bands: &B) -> Result<Maps, ReconstructError> {
     let cam = &bands.geometry().camera;
     let mut maps = Maps::empty(cam.width, cam.height);
     bands.visit(&mut |acc, _| {

@@ -30,9 +30,9 @@ pub fn render(geometry: &StackGeometry, maps: &Maps, model: Model, light: &Light
                 return;
             }
             let n = Vec3::from(maps.normal[pixel]).as_dvec3().normalize();
-            let (f0, sigma) = match (&maps.f0, &maps.roughness) {
-                (Some(f0), Some(r)) => (f0[pixel] as f64, r[pixel] as f64),
-                _ => (0.0, 1.0),
+            let (f0, sigma) = match maps.specular() {
+                Some((f0, r)) => (f0[pixel] as f64, r[pixel] as f64),
+                None => (0.0, 1.0),
             };
             let (l, irradiance) = incidence(light, *x);
             let v = (camera - *x).normalize();

@@ -60,8 +60,8 @@ pub fn write_maps(dir: &Path, maps: &Maps, pitch: (f64, f64)) -> Result<Vec<Stri
         written.push(name.to_string());
     }
     // Scalar parameter maps: [0, 1] to grey as the paper's Fig. 4(c), (d).
-    for (stem, map) in [("f0", &maps.f0), ("roughness", &maps.roughness)] {
-        let Some(map) = map else { continue };
+    for channel in &maps.channels {
+        let (stem, map) = (&channel.name, &channel.values);
         exr_io::write(&dir.join(format!("{stem}.exr")), &scalar(w, h, map))?;
         let grey: Vec<u8> = map.iter().map(|v| unorm8(*v)).collect();
         png_io::write(&dir.join(format!("{stem}.png")), w, h, 1, &grey)?;
@@ -126,8 +126,15 @@ pub fn read_maps(dir: &Path) -> Result<Maps, StoreError> {
     maps.normal = normal;
     maps.albedo = albedo;
     maps.valid = valid;
-    maps.f0 = optional("f0.exr")?;
-    maps.roughness = optional("roughness.exr")?;
+    // The channels a relighting model reads.
+    for name in [crate::F0, crate::ROUGHNESS] {
+        if let Some(values) = optional(&format!("{name}.exr"))? {
+            maps.channels.push(crate::Channel {
+                name: name.into(),
+                values,
+            });
+        }
+    }
     Ok(maps)
 }
 

@@ -226,9 +226,9 @@ pub fn viewer_model(dir: &Path, max_side: u32) -> Result<ViewerModel, PipelineEr
             }
             point_tex[texel..texel + 4].copy_from_slice(&[x.x as f32, x.y as f32, x.z as f32, 1.0]);
             // As `relight::render` takes them: a surface without both is Lambertian.
-            let (f0, sigma) = match (&maps.f0, &maps.roughness) {
-                (Some(f0), Some(r)) => (f0[pixel], r[pixel]),
-                _ => (0.0, 1.0),
+            let (f0, sigma) = match maps.specular() {
+                Some((f0, r)) => (f0[pixel], r[pixel]),
+                None => (0.0, 1.0),
             };
             let [nx, ny, nz] = maps.normal[pixel];
             normal_tex[texel..texel + 4].copy_from_slice(&[nx, ny, nz, f0]);
@@ -249,7 +249,7 @@ pub fn viewer_model(dir: &Path, max_side: u32) -> Result<ViewerModel, PipelineEr
             Model::Paper => "paper",
             Model::Microfacet => "microfacet",
         },
-        specular: maps.f0.is_some() && maps.roughness.is_some(),
+        specular: maps.specular().is_some(),
         camera: r.geometry.camera.pose.position.to_array(),
         centre: centre.to_array(),
         surface_normal: normal.to_array(),

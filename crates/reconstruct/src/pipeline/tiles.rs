@@ -7,7 +7,7 @@
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::{PipelineError, read_frame};
+use super::read_frame;
 use crate::bands::{Bands, Tiling};
 use crate::{Accumulator, Irradiance, ReconstructError, StackGeometry};
 use reflectd_core::store::manifest::Stack;
@@ -56,8 +56,6 @@ impl TiledStack {
 }
 
 impl Bands for TiledStack {
-    type Error = PipelineError;
-
     fn geometry(&self) -> &StackGeometry {
         &self.geometry
     }
@@ -73,7 +71,7 @@ impl Bands for TiledStack {
     fn visit(
         &self,
         f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
-    ) -> Result<(), PipelineError> {
+    ) -> Result<(), ReconstructError> {
         self.record(|t| t.visits += 1);
         let cam = self.geometry.camera;
         let band_rows = self.tiling().map_or(cam.height, |t| t.band_rows);

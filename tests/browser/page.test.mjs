@@ -4,7 +4,7 @@
 // the relighting viewer, check that its WebGL render is the daemon's own render of the
 // fitted model under the same light, drag the light and check that the canvas changes
 // (and still matches), switch to a map, then queue another scan and stop it with the
-// emergency stop. Run by tests/web_page.rs: `node page.test.mjs http://127.0.0.1:PORT`.
+// emergency stop. Run by tests/it/web_page.rs: `node page.test.mjs http://127.0.0.1:PORT`.
 // Prints one JSON line of what it measured; exits non-zero on the first failure.
 
 import { chromium } from 'playwright-core';

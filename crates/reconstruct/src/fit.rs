@@ -35,7 +35,7 @@ pub enum Solver {
     /// The default: Levenberg–Marquardt with the analytic Jacobian of [`kernel`], the
     /// albedo eliminated. The simplex finishes a pixel where it stalls, drives σ (or F0)
     /// to a bound, or stops at a misfit far above the noise. On the seeded simulated
-    /// stacks it is as accurate as the simplex (tested in `tests/fit_sim.rs`).
+    /// stacks it is as accurate as the simplex (tested in `tests/it/fit_sim.rs`).
     LevenbergMarquardt,
 }
 

@@ -494,19 +494,7 @@ fn load_truth(stack: &Stack, maps: &Maps) -> Result<Option<Truth>, PipelineError
             .collect())
     };
     let glossy = match &files.glossy_mask {
-        Some(name) => {
-            let path = stack.resolve(name);
-            let (w, h, mask) = png_io::read_gray(&path)?;
-            if (w, h) != size {
-                return Err(StackError::FrameSize {
-                    file: path,
-                    expected: size,
-                    found: (w, h),
-                }
-                .into());
-            }
-            Some(mask.iter().map(|m| *m > 127).collect())
-        }
+        Some(name) => Some(crate::results::read_mask(&stack.resolve(name), size)?),
         None => None,
     };
     let scalar = |name: &Option<String>| -> Result<Option<Vec<f32>>, PipelineError> {

@@ -8,6 +8,7 @@ use serde::Serialize;
 
 use crate::Maps;
 use reflectd_core::image::Image;
+use reflectd_core::store::manifest::StackError;
 use reflectd_core::store::png_io::{self, srgb8, unorm8};
 use reflectd_core::store::{StoreError, exr_io, write_atomic};
 
@@ -136,6 +137,19 @@ pub fn read_maps(dir: &Path) -> Result<Maps, StoreError> {
         }
     }
     Ok(maps)
+}
+
+/// An 8-bit PNG mask (a glossy region), true where above 127, checked to be `size`.
+pub fn read_mask(path: &Path, size: (u32, u32)) -> Result<Vec<bool>, StackError> {
+    let (w, h, grey) = png_io::read_gray(path)?;
+    if (w, h) != size {
+        return Err(StackError::FrameSize {
+            file: path.to_owned(),
+            expected: size,
+            found: (w, h),
+        });
+    }
+    Ok(grey.iter().map(|g| *g > 127).collect())
 }
 
 pub fn write_report(dir: &Path, report: &impl Serialize) -> Result<(), StoreError> {

@@ -3,7 +3,6 @@
 //! says `auto`, then the varnished region found (or given) and the §5.3 uniform-specular
 //! correction applied to it.
 
-use std::path::Path;
 use std::time::Instant;
 
 use serde::Serialize;
@@ -13,9 +12,9 @@ use super::{Input, Method, MethodReport, Output, check_cancelled};
 use crate::bands::Bands;
 use crate::fit::{self, FitOptions, Solver};
 use crate::model::Model;
+use crate::results::read_mask;
 use crate::{Irradiance, ReconstructError, StackGeometry, correct, evaluate};
-use reflectd_core::store::manifest::{Stack, StackError};
-use reflectd_core::store::png_io;
+use reflectd_core::store::manifest::Stack;
 
 pub struct PaintingsFit;
 
@@ -220,22 +219,8 @@ pub(crate) fn glossy_region(
             } else {
                 stack.dir.join(path)
             };
-            Ok(Some(read_mask(&path, geometry)?))
+            let cam = &geometry.camera;
+            Ok(Some(read_mask(&path, (cam.width, cam.height))?))
         }
     }
-}
-
-/// An 8-bit PNG mask the size of the frames, true where non-zero (above 127).
-fn read_mask(path: &Path, geometry: &StackGeometry) -> Result<Vec<bool>, ReconstructError> {
-    let (w, h, grey) = png_io::read_gray(path).map_err(StackError::from)?;
-    let cam = &geometry.camera;
-    if (w, h) != (cam.width, cam.height) {
-        return Err(StackError::FrameSize {
-            file: path.to_owned(),
-            expected: (cam.width, cam.height),
-            found: (w, h),
-        }
-        .into());
-    }
-    Ok(grey.iter().map(|g| *g > 127).collect())
 }

@@ -1,7 +1,7 @@
 //! End to end on the simulated 16-LED rig: capture, HDR, photometric stereo, checked
 //! against the scene's ground truth; and the lights are off whatever ends a capture.
 
-mod common;
+use crate::common;
 
 use async_trait::async_trait;
 use reflectd::capture::{self, Capture, CaptureError, CaptureEvent, Target};
@@ -312,4 +312,77 @@ fn the_cli_asks_the_operator_to_lay_the_white_board() {
     assert!(!unanswered.status.success());
     let stderr = String::from_utf8_lossy(&unanswered.stderr);
     assert!(stderr.contains("standard input is closed"), "{stderr}");
+}
+
+/// The fit of an aborted session stops part-way: cancelled at its first progress report,
+/// the pool's job ends `Cancelled` and writes no results, and the pool goes on to
+/// reconstruct the next job whole.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancelled_reconstruction_stops_its_fit_and_writes_nothing() {
+    use reflectd::pool::ReconstructionPool;
+    use reflectd::scan::{self, Links, Plan, RigSource, Steering};
+    use reflectd_reconstruct::ReconstructError;
+    use reflectd_reconstruct::pipeline::{PipelineError, Recipe, Stage};
+    use std::sync::Arc;
+
+    let profile = common::small_profile(64);
+    let dir = tempfile::tempdir().unwrap();
+    let sim = scan::build_sim_rig(&profile).await.unwrap();
+    let recipe = Recipe::default();
+    let plan = Plan {
+        profile: &profile,
+        lights: None,
+        recipe: &recipe,
+    };
+    let pool = ReconstructionPool::start().unwrap();
+    let mut captures = Vec::new();
+    for name in ["aborted", "next"] {
+        let rig = scan::open_rig(
+            &profile,
+            RigSource::Simulated {
+                rig: &sim,
+                links: Links::default(),
+            },
+        )
+        .await
+        .unwrap();
+        let steering = Steering {
+            on_event: &mut |_| {},
+            cancel: &CancellationToken::new(),
+            control: None,
+        };
+        let captured = scan::capture(plan, rig, &dir.path().join(name), None, steering)
+            .await
+            .unwrap();
+        assert_eq!(captured.summary.frames, 16);
+        captures.push(captured);
+    }
+    let next = captures.pop().unwrap();
+    let aborted = captures.pop().unwrap();
+
+    let abort = CancellationToken::new();
+    let stop = abort.clone();
+    let on_stage = Arc::new(move |stage| {
+        if let Stage::Fit { done, .. } = stage {
+            if done > 0 {
+                stop.cancel();
+            }
+        }
+    });
+    let e = pool
+        .reconstruct(aborted.intake, on_stage, abort)
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(e, PipelineError::Reconstruct(ReconstructError::Cancelled)),
+        "{e}"
+    );
+    assert!(!dir.path().join("aborted/results/report.json").exists());
+
+    let report = pool
+        .reconstruct(next.intake, Arc::new(|_| {}), CancellationToken::new())
+        .await
+        .unwrap();
+    assert_eq!(report.lights, 16);
+    assert!(dir.path().join("next/results/report.json").is_file());
 }

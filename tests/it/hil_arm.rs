@@ -4,7 +4,7 @@
 //! an alarm, a soft-limit alarm, a busy or slow controller, unsafe poses and an abort
 //! mid-move; `reflectd sim` serving the controller; and a 120-light arm stack fitted.
 
-mod common;
+use crate::common;
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -286,7 +286,7 @@ async fn an_arm_capture_through_the_grbl_driver_makes_the_in_process_stack() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_abort_mid_move_halts_the_arm_and_parks_it_dark() {
     use reflectd::capture::{self, Capture, CaptureError, CaptureEvent, Target};
-    let mut t: toml::Table = include_str!("../rig-profiles/hil-arm.toml")
+    let mut t: toml::Table = include_str!("../../rig-profiles/hil-arm.toml")
         .parse()
         .unwrap();
     // A slow arm: each 30 degree step takes a second.
@@ -401,7 +401,7 @@ async fn reflectd_sim_serves_an_arm_controller_that_the_grbl_driver_drives() {
 /// refused before a session folder is made or a light goes on.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_120_light_arm_stack_is_fitted_and_a_larger_one_refused_up_front() {
-    let t: toml::Table = include_str!("../rig-profiles/sim-arm-halogen.toml")
+    let t: toml::Table = include_str!("../../rig-profiles/sim-arm-halogen.toml")
         .parse()
         .unwrap();
     let profile = common::parse(&common::scaled(t.clone(), 48)).unwrap();

@@ -4,7 +4,7 @@
 //! the middle of a capture). Tokio's paused time runs the clocks (the firmware's watchdog
 //! included), except in the capture, which renders frames in real time.
 
-mod common;
+use crate::common;
 
 use std::sync::Arc;
 use std::time::Duration;

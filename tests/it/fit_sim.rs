@@ -1,7 +1,7 @@
 //! The paintings paper's fit on a seeded simulated painting (1 % noise, flat fields):
 //! normal, albedo, F0 and roughness against the simulator's ground truth.
 
-mod common;
+use crate::common;
 
 use std::sync::OnceLock;
 

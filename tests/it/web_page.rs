@@ -9,7 +9,7 @@
 //! Needs Debian's `chromium` and `npm ci --prefix tests/browser` (the README's test
 //! line and `.ci/run` install both).
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;

@@ -1,7 +1,7 @@
 //! Rig profiles: every shipped profile loads; bad ones fail with messages that name the
 //! key and what is allowed.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 
@@ -194,7 +194,7 @@ fn check_profile_command_reports_and_exits_non_zero() {
 /// inside the keep-out, or past the soft limits, is named with the numbers.
 #[test]
 fn an_arm_profile_with_a_pose_inside_the_keep_out_is_rejected() {
-    let arm: toml::Table = include_str!("../rig-profiles/hil-arm.toml")
+    let arm: toml::Table = include_str!("../../rig-profiles/hil-arm.toml")
         .parse()
         .unwrap();
     let mut t = arm.clone();
@@ -248,7 +248,7 @@ fn an_arm_profile_with_a_pose_inside_the_keep_out_is_rejected() {
 /// lays it; a simulated rig may say either.
 #[test]
 fn only_a_simulated_rig_lets_the_simulator_lay_the_white_board() {
-    let mut real: toml::Table = include_str!("../rig-profiles/museum-led16.toml")
+    let mut real: toml::Table = include_str!("../../rig-profiles/museum-led16.toml")
         .parse()
         .unwrap();
     common::set(&mut real, "calibration.white_board_by", "simulator".into());

@@ -4,7 +4,7 @@
 //! leaves every light off; 409 for a second start while the rig is busy; problems that
 //! say what to fix.
 
-mod common;
+use crate::common;
 
 use std::time::Duration;
 
@@ -921,7 +921,7 @@ async fn the_rig_profile_is_served_whole() {
 /// The example configuration in deploy/ is what the daemon reads.
 #[test]
 fn the_example_configuration_parses_as_the_daemons_config() {
-    let text = include_str!("../deploy/reflectd.toml");
+    let text = include_str!("../../deploy/reflectd.toml");
     let config = reflectd::daemon::ConfigFile::from_toml(text).unwrap();
     assert_eq!(config.bind.port(), 8080);
     assert!(!config.bind.ip().is_loopback());

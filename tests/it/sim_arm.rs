@@ -1,7 +1,7 @@
 //! The simulated arm carrying one lamp: it refuses unsafe or unhomed moves, and the camera
 //! renders the lamp where the arm actually put it.
 
-mod common;
+use crate::common;
 
 use glam::DVec3;
 use reflectd_core::geometry::{ArmGeometry, ArmLimits, Plane};

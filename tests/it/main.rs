@@ -1,0 +1,18 @@
+//! Every integration test in one binary (one link instead of eleven, as rust-analyzer
+//! does), a module per boundary; `common` holds the one helper each boundary needs
+//! (a simulated rig's profile, a daemon on a free port, a panel on a pseudo-terminal, a
+//! session folder).
+
+mod common;
+
+mod daemon_api;
+mod fit_sim;
+mod hdr;
+mod hil_arm;
+mod hil_pty;
+mod panel_link;
+mod profiles;
+mod reconstruct_stack;
+mod scan_sim;
+mod sim_arm;
+mod web_page;

@@ -1,7 +1,8 @@
 //! GRBL's serial protocol (1.1), the common controller of motorised arcs, light rings and
-//! small arms: the lines it sends and what they mean, the commands for a lamp pose, and
-//! the keep-out rule no commanded pose may break. The driver that speaks it over a
-//! [`super::transport::Transport`] and the simulator that answers it build on this.
+//! small arms: the lines it sends and what they mean, the commands the driver sends as
+//! types ([`Command`] lines and [`Realtime`] bytes), and the pose-to-axes map. The driver
+//! that speaks it over a [`super::transport::Transport`] and the simulator that answers
+//! it build on this.
 //!
 //! GRBL answers every line it is sent with `ok` or `error:N`; `?` (a real-time byte, no
 //! newline) asks for a status report `<State|MPos:x,y,z|...>`; it reports `ALARM:N` on its
@@ -10,6 +11,7 @@
 //! `Grbl 1.1h ['$' for help]`.
 
 use super::LampPose;
+use reflectd_core::profile::LampOutput;
 
 /// One line from the controller.
 #[derive(Clone, Debug, PartialEq)]
@@ -188,12 +190,115 @@ pub fn alarm_text(code: u8) -> &'static str {
 /// `[arm.axes]` gives them.
 pub type AxisMap = reflectd_core::profile::ArmAxes;
 
+/// A line the driver sends. [`Command::to_line`] is its exact text: the simulated
+/// controller and a real board read the same bytes, so change them only with both.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Command {
+    /// `$H`: the homing cycle; its `ok` comes when the cycle ends.
+    Home,
+    /// `$X`: leave an alarm that kept the position (a soft limit).
+    Unlock,
+    /// `G90 G1 X.. Y.. F..`: an absolute move at the feed, azimuth first.
+    Move {
+        azimuth_axis: char,
+        azimuth_deg: f64,
+        zenith_axis: char,
+        zenith_deg: f64,
+        feed_deg_per_min: f64,
+    },
+    /// `M3 S..`: the spindle output on at `speed` (a dimmable lamp's drive, in mA).
+    SpindleOn { speed: u16 },
+    /// `M5`: the spindle output off.
+    SpindleOff,
+    /// `M8`: the flood-coolant output on.
+    FloodOn,
+    /// `M7`: the mist-coolant output on.
+    MistOn,
+    /// `M9`: both coolant outputs off.
+    CoolantOff,
+}
+
+impl Command {
+    /// The absolute move to `pose` (its distance is the rig's, fixed).
+    pub fn move_to(axes: &AxisMap, pose: &LampPose) -> Command {
+        Command::Move {
+            azimuth_axis: axes.azimuth,
+            azimuth_deg: pose.azimuth_deg,
+            zenith_axis: axes.zenith,
+            zenith_deg: pose.zenith_deg,
+            feed_deg_per_min: axes.feed_deg_per_min,
+        }
+    }
+
+    /// Switch the lamp wired to `output` on (at `current_ma`, on a spindle output) or off.
+    pub fn lamp(output: LampOutput, on: bool, current_ma: u16) -> Command {
+        match (output, on) {
+            (LampOutput::Flood, true) => Command::FloodOn,
+            (LampOutput::Mist, true) => Command::MistOn,
+            (LampOutput::Flood | LampOutput::Mist, false) => Command::CoolantOff,
+            (LampOutput::Spindle, true) => Command::SpindleOn { speed: current_ma },
+            (LampOutput::Spindle, false) => Command::SpindleOff,
+        }
+    }
+
+    /// The line's text, without its line ending.
+    pub fn to_line(&self) -> String {
+        match *self {
+            Command::Home => "$H".into(),
+            Command::Unlock => "$X".into(),
+            Command::Move {
+                azimuth_axis,
+                azimuth_deg,
+                zenith_axis,
+                zenith_deg,
+                feed_deg_per_min,
+            } => format!(
+                "G90 G1 {azimuth_axis}{azimuth_deg:.3} {zenith_axis}{zenith_deg:.3} F{feed_deg_per_min:.0}"
+            ),
+            Command::SpindleOn { speed } => format!("M3 S{speed}"),
+            Command::SpindleOff => "M5".into(),
+            Command::FloodOn => "M8".into(),
+            Command::MistOn => "M7".into(),
+            Command::CoolantOff => "M9".into(),
+        }
+    }
+
+    /// The bytes on the wire: the line and its `\n` (GRBL takes `\n` or `\r\n`).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut bytes = self.to_line().into_bytes();
+        bytes.push(b'\n');
+        bytes
+    }
+}
+
+/// GRBL's real-time commands: single bytes it acts on the moment they arrive, even
+/// mid-line and while a move or homing runs (they bypass its line buffer).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Realtime {
+    /// `?`: a status report.
+    StatusQuery,
+    /// `!`: feed hold, a decelerating stop that keeps the position.
+    FeedHold,
+    /// `~`: resume after a feed hold.
+    CycleStart,
+    /// 0x18 (Ctrl-X): soft reset; stops at once and switches every output off.
+    SoftReset,
+}
+
+impl Realtime {
+    pub const fn to_byte(self) -> u8 {
+        match self {
+            Realtime::StatusQuery => b'?',
+            Realtime::FeedHold => b'!',
+            Realtime::CycleStart => b'~',
+            Realtime::SoftReset => 0x18,
+        }
+    }
+}
+
 /// The G-code line for an absolute move to `pose` (its distance is the rig's, fixed).
 pub fn move_line(axes: &AxisMap, pose: &LampPose) -> String {
-    format!(
-        "G90 G1 {}{:.3} {}{:.3} F{:.0}",
-        axes.azimuth, pose.azimuth_deg, axes.zenith, pose.zenith_deg, axes.feed_deg_per_min
-    )
+    Command::move_to(axes, pose).to_line()
 }
 
 /// The pose a status report puts the lamp at (`distance_m` is the rig's).
@@ -284,5 +389,70 @@ mod tests {
             accessories: Accessories::default(),
         };
         assert_eq!(pose_of(&map, &status, 0.6), Some(pose));
+    }
+
+    /// The exact bytes the driver puts on the wire: what the old string-built lines were,
+    /// and what GRBL and the simulated controller read.
+    #[test]
+    fn commands_are_these_bytes() {
+        let map = AxisMap {
+            azimuth: 'X',
+            zenith: 'Y',
+            feed_deg_per_min: 1800.0,
+        };
+        let pose = |azimuth_deg, zenith_deg| LampPose {
+            azimuth_deg,
+            zenith_deg,
+            distance_m: 0.6,
+        };
+        let golden: [(Command, &[u8]); 12] = [
+            (Command::Home, b"$H\n"),
+            (Command::Unlock, b"$X\n"),
+            (
+                Command::move_to(&map, &pose(112.5, 36.0)),
+                b"G90 G1 X112.500 Y36.000 F1800\n",
+            ),
+            (
+                Command::move_to(&map, &pose(-0.0004, 79.9996)),
+                b"G90 G1 X-0.000 Y80.000 F1800\n",
+            ),
+            (
+                Command::move_to(
+                    &AxisMap {
+                        azimuth: 'Z',
+                        zenith: 'X',
+                        feed_deg_per_min: 600.4,
+                    },
+                    &pose(330.0, 5.25),
+                ),
+                b"G90 G1 Z330.000 X5.250 F600\n",
+            ),
+            (Command::SpindleOn { speed: 350 }, b"M3 S350\n"),
+            (Command::SpindleOff, b"M5\n"),
+            (Command::FloodOn, b"M8\n"),
+            (Command::MistOn, b"M7\n"),
+            (Command::CoolantOff, b"M9\n"),
+            (Command::lamp(LampOutput::Spindle, true, 700), b"M3 S700\n"),
+            (Command::lamp(LampOutput::Mist, false, 700), b"M9\n"),
+        ];
+        for (command, bytes) in golden {
+            assert_eq!(command.to_bytes(), bytes, "{command:?}");
+            assert_eq!(command.to_line().as_bytes(), &bytes[..bytes.len() - 1]);
+        }
+        let lamp = |output, on| Command::lamp(output, on, 350).to_line();
+        assert_eq!(lamp(LampOutput::Flood, true), "M8");
+        assert_eq!(lamp(LampOutput::Flood, false), "M9");
+        assert_eq!(lamp(LampOutput::Mist, true), "M7");
+        assert_eq!(lamp(LampOutput::Spindle, false), "M5");
+        assert_eq!(
+            [
+                Realtime::StatusQuery,
+                Realtime::FeedHold,
+                Realtime::CycleStart,
+                Realtime::SoftReset
+            ]
+            .map(Realtime::to_byte),
+            [b'?', b'!', b'~', 0x18]
+        );
     }
 }

@@ -1,6 +1,15 @@
 //! The arm driver: an arm or light ring on a GRBL 1.1 controller, over any
 //! [`Transport`]. [`GrblArm`] is the positioner and [`GrblLamp`] the lamp on one of the
-//! controller's outputs; both share one [`Controller`], which owns the link.
+//! controller's outputs; both are cheap handles to one private task that owns the link.
+//!
+//! The handles send requests (home, move, pose, park, lamp on or off, identify) over a
+//! bounded channel, one at a time in the order they came, each answered on its own
+//! oneshot. A caller that stops waiting (a cancelled `select!`) loses only its answer:
+//! the task finishes what it started, so no line is left half-written, and a request
+//! nobody waits for any more is not started. `halt` and the lamp's status go over a
+//! second, real-time channel that the task listens to while it waits on the controller:
+//! a halt during a two-minute homing acts at once, and the lamp's status is answered
+//! from what the task knows without waiting for the move (when idle, from a fresh `?`).
 //!
 //! On connecting, the driver soft-resets the controller and waits for its banner (a
 //! board still booting gets three tries). Moves are refused before they are sent when
@@ -9,17 +18,18 @@
 //! move that does not arrive in time (a stalled axis), or a report that stops short ends
 //! the move with an error that says what happened. After a soft-limit alarm the position
 //! is kept and the next move unlocks with `$X`; otherwise it is unknown and `park` homes
-//! again. `halt` is feed hold, then
-//! soft reset, which also switches GRBL's outputs, and so the lamp, off.
+//! again. `halt` is feed hold, then soft reset, which also switches GRBL's outputs, and
+//! so the lamp, off. When every handle is gone the task soft-resets the controller too:
+//! GRBL has no watchdog of its own.
 
 use std::sync::Arc;
 use std::time::Duration;
 
 use async_trait::async_trait;
-use tokio::sync::Mutex;
+use tokio::sync::{mpsc, oneshot};
 use tokio::time::Instant;
 
-use super::grbl::{self, AxisMap, Line, State, Status};
+use super::grbl::{self, AxisMap, Command, Line, Realtime, State, Status};
 use super::transport::{Connector, Transport};
 use super::{DeviceError, LampPose, LightInfo, LightSource, LightStatus, Positioner};
 use reflectd_core::geometry::ArmLimits;
@@ -70,6 +80,11 @@ impl GrblConfig {
         let seconds = degrees / (self.axes.feed_deg_per_min / 60.0).max(1e-3);
         Duration::from_secs_f64(2.0 * seconds + 1.0)
     }
+
+    /// How long one `?` waits for its report.
+    fn status_timeout(&self) -> Duration {
+        self.command_timeout.min(Duration::from_secs(1))
+    }
 }
 
 /// A position the controller reports within this of the target has arrived, degrees
@@ -79,44 +94,215 @@ const ARRIVED_DEG: f64 = 0.002;
 const RESET_TRIES: usize = 3;
 /// How long a soft reset may take to bring the banner.
 const BANNER_TIMEOUT: Duration = Duration::from_millis(1500);
+/// `?` sent before a status report is given up on.
+const STATUS_TRIES: u32 = 3;
+/// How long a feed hold may take to bring the arm to rest before the soft reset.
+const HOLD_TIMEOUT: Duration = Duration::from_secs(2);
 
-/// The one owner of the link to the controller.
-pub struct Controller {
-    connector: Arc<dyn Connector>,
+/// What went wrong with the arm, by kind. The trait methods turn it into a
+/// [`DeviceError`] whose message says what happened and what to do.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum GrblError {
+    /// The controller answered `error:N` to a line and did not carry it out.
+    #[error("the controller refused `{line}`: error:{code} ({})", grbl::error_text(*code))]
+    Rejected { line: String, code: u8 },
+    /// `ALARM:N` came while a line waited for its `ok`.
+    #[error("`{line}` raised {}", alarm_name(*code))]
+    Alarm { line: String, code: u8 },
+    /// A move ended with the controller in alarm (`code`, the last alarm it reported).
+    #[error(
+        "the move stopped with {} at azimuth {:.3}, zenith {:.3} deg",
+        code.map_or("an alarm".to_string(), alarm_name), at.azimuth_deg, at.zenith_deg
+    )]
+    AlarmInMove { code: Option<u8>, at: LampPose },
+    /// No answer in time; `waiting_for` says to what.
+    #[error("arm controller ({waiting_for}) did not answer within {} ms", timeout.as_millis())]
+    Timeout {
+        waiting_for: String,
+        timeout: Duration,
+    },
+    /// No banner after every soft reset on connecting: not a GRBL controller, or dead.
+    #[error("arm controller on {port}: no GRBL banner after {tries} soft resets")]
+    NoBanner {
+        port: String,
+        tries: usize,
+        timeout: Duration,
+    },
+    /// A move that did not arrive in time (a stalled axis); the arm was halted.
+    #[error(
+        "the arm did not reach azimuth {:.3}, zenith {:.3} deg within {:.1} s: it reports {state:?} at azimuth {:.3}, zenith {:.3} deg (a stalled axis?); it was halted and must be homed",
+        target.azimuth_deg, target.zenith_deg, timeout.as_secs_f64(), at.azimuth_deg, at.zenith_deg
+    )]
+    Stalled {
+        target: LampPose,
+        at: LampPose,
+        state: State,
+        timeout: Duration,
+    },
+    /// The controller went idle short of the target: steps were lost.
+    #[error(
+        "the controller stopped at azimuth {:.3}, zenith {:.3} deg, short of azimuth {:.3}, zenith {:.3} deg (lost steps?): home the arm",
+        at.azimuth_deg, at.zenith_deg, target.azimuth_deg, target.zenith_deg
+    )]
+    StoppedShort { target: LampPose, at: LampPose },
+    #[error("the controller's safety door is open: close it and resume")]
+    DoorOpen,
+    /// The link failed, or could not be opened.
+    #[error("arm controller on {port} is not connected: {reason}")]
+    Disconnected { port: String, reason: String },
+    /// A read or write with no link open (it closed mid-request).
+    #[error("not connected: the link closed; the next request reconnects")]
+    NotConnected,
+    /// The pose breaks the profile's soft limits or keep-out (in [`ArmLimits`]'s words).
+    #[error("{0}")]
+    OutsideLimits(String),
+    /// The pose is at a distance the arm does not hold the lamp at.
+    #[error("the arm holds the lamp {rig_m:.3} m from the centre; it cannot go to {asked_m:.3} m")]
+    WrongDistance { rig_m: f64, asked_m: f64 },
+    /// A move before homing, or after an alarm lost the position.
+    #[error("{}", match after_alarm {
+        Some(code) => format!("position unknown after {}: home the arm first", alarm_name(*code)),
+        None => "not homed: home the arm before moving it".to_string(),
+    })]
+    NotHomed { after_alarm: Option<u8> },
+    #[error("no light {0}: the arm carries one lamp")]
+    NoSuchLight(usize),
+    #[error("the lamp runs at its profile current of {profile_ma} mA, not {asked_ma} mA")]
+    WrongCurrent { profile_ma: u16, asked_ma: u16 },
+    /// The profile's axes are not X, Y or Z, so a report has no pose.
+    #[error("the arm's axes are not X, Y or Z: fix [arm.axes] in the rig profile")]
+    Axes,
+    /// A halt stopped this request (feed hold, then soft reset).
+    #[error(
+        "halted (feed hold, then soft reset): the position is lost; park the arm, which homes it"
+    )]
+    Halted,
+    /// Every handle to the driver was dropped while this ran.
+    #[error("the driver was dropped mid-request; the controller was reset")]
+    Abandoned,
+    /// The driver's task is gone (it panicked, or the runtime is shutting down).
+    #[error("arm controller: the driver's task has stopped")]
+    TaskGone,
+}
+
+impl From<GrblError> for DeviceError {
+    fn from(e: GrblError) -> DeviceError {
+        let message = e.to_string();
+        let arm = || "arm".to_string();
+        match e {
+            GrblError::Rejected { .. }
+            | GrblError::OutsideLimits(_)
+            | GrblError::WrongDistance { .. }
+            | GrblError::NotHomed { .. }
+            | GrblError::NoSuchLight(_)
+            | GrblError::WrongCurrent { .. } => DeviceError::Refused {
+                device: arm(),
+                message,
+            },
+            GrblError::Timeout {
+                waiting_for,
+                timeout,
+            } => DeviceError::Timeout {
+                device: format!("arm controller ({waiting_for})"),
+                timeout_ms: timeout.as_millis() as u64,
+            },
+            GrblError::NoBanner {
+                port,
+                tries,
+                timeout,
+            } => DeviceError::Timeout {
+                device: format!(
+                    "arm controller on {port} (no GRBL banner after {tries} soft resets)"
+                ),
+                timeout_ms: timeout.as_millis() as u64 * tries as u64,
+            },
+            GrblError::Disconnected { port, reason } => DeviceError::Disconnected {
+                device: format!("arm controller on {port}"),
+                message: reason,
+            },
+            GrblError::TaskGone => DeviceError::Disconnected {
+                device: "arm controller".into(),
+                message: "the driver's task has stopped".into(),
+            },
+            GrblError::Alarm { .. }
+            | GrblError::AlarmInMove { .. }
+            | GrblError::Stalled { .. }
+            | GrblError::StoppedShort { .. }
+            | GrblError::DoorOpen
+            | GrblError::NotConnected
+            | GrblError::Axes
+            | GrblError::Halted
+            | GrblError::Abandoned => DeviceError::Failed {
+                device: arm(),
+                message,
+            },
+        }
+    }
+}
+
+/// An alarm as the operator reads it: `ALARM:1 (hard limit triggered: ...)`.
+fn alarm_name(code: u8) -> String {
+    format!("ALARM:{code} ({})", grbl::alarm_text(code))
+}
+
+type Reply<T> = oneshot::Sender<Result<T, GrblError>>;
+
+/// What the handles ask of the task, carried out one at a time.
+enum Request {
+    Home(Reply<()>),
+    MoveTo(LampPose, Reply<()>),
+    Pose(Reply<LampPose>),
+    Park(Reply<()>),
+    Lamp(bool, Reply<()>),
+    /// The controller's version (connecting first).
+    Identify(Reply<String>),
+}
+
+/// What cannot wait behind a move: the task serves these while it waits on the controller.
+enum Urgent {
+    Halt(Reply<()>),
+    LampStatus(Reply<LightStatus>),
+}
+
+/// The two channels to the task, shared by the arm's and the lamp's handles.
+#[derive(Clone)]
+struct Handle {
+    requests: mpsc::Sender<Request>,
+    urgent: mpsc::Sender<Urgent>,
     config: GrblConfig,
-    link: Option<Box<dyn Transport>>,
-    /// Bytes received and not yet a whole line.
-    pending: Vec<u8>,
-    version: String,
-    /// The controller's position is known (homed since the last reset or alarm).
-    homed: bool,
-    /// The last alarm, with its meaning, until the arm is homed again.
-    alarm: Option<String>,
-    /// In an alarm that kept the position (a soft limit): `$X` unlocks it.
-    locked: bool,
-    /// When the lamp was last seen switched on, and its on-time before that.
-    lamp_since: Option<Instant>,
-    lamp_on: Duration,
 }
 
-fn failed(message: String) -> DeviceError {
-    DeviceError::Failed {
-        device: "arm".into(),
-        message,
+impl Handle {
+    async fn ask<T>(&self, request: impl FnOnce(Reply<T>) -> Request) -> Result<T, GrblError> {
+        let (reply, answer) = oneshot::channel();
+        self.requests
+            .send(request(reply))
+            .await
+            .map_err(|_| GrblError::TaskGone)?;
+        answer.await.map_err(|_| GrblError::TaskGone)?
+    }
+
+    async fn urgent<T>(&self, request: impl FnOnce(Reply<T>) -> Urgent) -> Result<T, GrblError> {
+        let (reply, answer) = oneshot::channel();
+        self.urgent
+            .send(request(reply))
+            .await
+            .map_err(|_| GrblError::TaskGone)?;
+        answer.await.map_err(|_| GrblError::TaskGone)?
     }
 }
 
-fn refused(message: String) -> DeviceError {
-    DeviceError::Refused {
-        device: "arm".into(),
-        message,
-    }
-}
+/// The driver's constructor (the task it starts owns the link).
+pub struct Controller;
 
 impl Controller {
     /// The driver for the controller `connector` reaches; it connects on first use.
+    /// Starts the driver's task, so it needs a tokio runtime.
     pub fn open(connector: Arc<dyn Connector>, config: GrblConfig) -> (GrblArm, GrblLamp) {
-        let controller = Arc::new(Mutex::new(Controller {
+        let (requests, requests_rx) = mpsc::channel(8);
+        let (urgent, urgent_rx) = mpsc::channel(8);
+        let task = Task {
+            port: connector.name(),
             connector,
             config,
             link: None,
@@ -125,35 +311,340 @@ impl Controller {
             homed: false,
             alarm: None,
             locked: false,
-            lamp_since: None,
-            lamp_on: Duration::ZERO,
-        }));
+            lamp: LampClock::default(),
+            urgent: urgent_rx,
+            abandoned: false,
+            halts: Vec::new(),
+            halting: false,
+            homing: false,
+        };
+        tokio::spawn(task.run(requests_rx));
+        let handle = Handle {
+            requests,
+            urgent,
+            config,
+        };
         (
             GrblArm {
-                controller: controller.clone(),
+                handle: handle.clone(),
             },
-            GrblLamp { controller },
+            GrblLamp { handle },
         )
     }
+}
 
-    fn disconnected(&mut self, error: std::io::Error) -> DeviceError {
-        self.link = None;
-        self.homed = false;
-        DeviceError::Disconnected {
-            device: format!("arm controller on {}", self.connector.name()),
-            message: error.to_string(),
+/// The arm, as a [`Positioner`]. A clone is another handle to the same driver: one can
+/// `halt` while another waits on a move.
+#[derive(Clone)]
+pub struct GrblArm {
+    handle: Handle,
+}
+
+#[async_trait]
+impl Positioner for GrblArm {
+    async fn home(&mut self) -> Result<(), DeviceError> {
+        Ok(self.handle.ask(Request::Home).await?)
+    }
+
+    async fn move_to(&mut self, pose: LampPose) -> Result<(), DeviceError> {
+        Ok(self.handle.ask(|r| Request::MoveTo(pose, r)).await?)
+    }
+
+    async fn pose(&mut self) -> Result<LampPose, DeviceError> {
+        Ok(self.handle.ask(Request::Pose).await?)
+    }
+
+    async fn park(&mut self) -> Result<(), DeviceError> {
+        Ok(self.handle.ask(Request::Park).await?)
+    }
+
+    async fn halt(&mut self) -> Result<(), DeviceError> {
+        Ok(self.handle.urgent(Urgent::Halt).await?)
+    }
+}
+
+/// The lamp on the controller's output, as a [`LightSource`] with one light.
+#[derive(Clone)]
+pub struct GrblLamp {
+    handle: Handle,
+}
+
+#[async_trait]
+impl LightSource for GrblLamp {
+    async fn identify(&mut self) -> Result<LightInfo, DeviceError> {
+        let version = self.handle.ask(Request::Identify).await?;
+        let config = &self.handle.config;
+        Ok(LightInfo {
+            model: format!(
+                "lamp on a GRBL controller ({:?} output)",
+                config.lamp_output
+            ),
+            firmware: version,
+            count: 1,
+            max_current_ma: config.lamp_current_ma,
+        })
+    }
+
+    async fn set(&mut self, index: usize, current_ma: u16) -> Result<(), DeviceError> {
+        if index != 0 {
+            return Err(GrblError::NoSuchLight(index).into());
+        }
+        let profile_ma = self.handle.config.lamp_current_ma;
+        if current_ma != profile_ma {
+            return Err(GrblError::WrongCurrent {
+                profile_ma,
+                asked_ma: current_ma,
+            }
+            .into());
+        }
+        Ok(self.handle.ask(|r| Request::Lamp(true, r)).await?)
+    }
+
+    async fn all_off(&mut self) -> Result<(), DeviceError> {
+        Ok(self.handle.ask(|r| Request::Lamp(false, r)).await?)
+    }
+
+    async fn status(&mut self) -> Result<LightStatus, DeviceError> {
+        Ok(self.handle.urgent(Urgent::LampStatus).await?)
+    }
+}
+
+/// The lamp's state as the task last learnt it (from an acknowledged switch, a status
+/// report, or a reset), and its accumulated on-time.
+#[derive(Clone, Copy, Debug, Default)]
+struct LampClock {
+    /// Lit since then.
+    since: Option<Instant>,
+    /// On-time before `since`.
+    on: Duration,
+}
+
+impl LampClock {
+    fn see(&mut self, lit: bool) {
+        match (lit, self.since) {
+            (true, None) => self.since = Some(Instant::now()),
+            (false, Some(since)) => {
+                self.on += since.elapsed();
+                self.since = None;
+            }
+            _ => {}
         }
     }
 
-    async fn send(&mut self, bytes: &[u8]) -> Result<(), DeviceError> {
+    fn lit(&self) -> bool {
+        self.since.is_some()
+    }
+
+    fn on_time(&self) -> Duration {
+        self.on + self.since.map_or(Duration::ZERO, |s| s.elapsed())
+    }
+}
+
+/// The task that owns the link to the controller.
+struct Task {
+    connector: Arc<dyn Connector>,
+    /// The connector's name, for messages.
+    port: String,
+    config: GrblConfig,
+    link: Option<Box<dyn Transport>>,
+    /// Bytes received and not yet a whole line.
+    pending: Vec<u8>,
+    version: String,
+    /// The controller's position is known (homed since the last reset or alarm).
+    homed: bool,
+    /// The last alarm, until the arm is homed again.
+    alarm: Option<u8>,
+    /// In an alarm that kept the position (a soft limit): `$X` unlocks it.
+    locked: bool,
+    lamp: LampClock,
+    urgent: mpsc::Receiver<Urgent>,
+    /// Every handle is gone (the urgent channel closed).
+    abandoned: bool,
+    /// Halts waiting for the halt sequence to end.
+    halts: Vec<Reply<()>>,
+    /// The halt sequence is running: a halt that comes now joins it.
+    halting: bool,
+    /// A homing cycle may be running (`$H` sent, its `ok` not seen): GRBL then ignores a
+    /// feed hold and answers no `?` until it ends.
+    homing: bool,
+}
+
+/// What the task waits for between requests.
+enum Next {
+    Request(Request),
+    Urgent(Urgent),
+}
+
+/// What came first while waiting on the controller.
+enum Event {
+    Urgent(Option<Urgent>),
+    Bytes(std::io::Result<Vec<u8>>),
+    Elapsed,
+}
+
+impl Task {
+    async fn run(mut self, mut requests: mpsc::Receiver<Request>) {
+        loop {
+            // Real-time first: a halt goes ahead of any request queued before it.
+            let next = tokio::select! {
+                biased;
+                urgent = self.urgent.recv(), if !self.abandoned => match urgent {
+                    Some(urgent) => Next::Urgent(urgent),
+                    None => {
+                        self.abandoned = true;
+                        continue;
+                    }
+                },
+                request = requests.recv() => match request {
+                    Some(request) => Next::Request(request),
+                    None => break,
+                },
+            };
+            match next {
+                Next::Request(request) => self.serve(request).await,
+                Next::Urgent(Urgent::Halt(reply)) => self.halts.push(reply),
+                Next::Urgent(Urgent::LampStatus(reply)) => {
+                    // Idle: ask the controller, as it may have switched outputs itself.
+                    let status = match self.status().await {
+                        Ok(status) => Ok(self.lamp_status(Some(&status))),
+                        Err(GrblError::Halted) => Ok(self.lamp_status(None)),
+                        Err(e) => Err(e),
+                    };
+                    let _ = reply.send(status);
+                }
+            }
+            if !self.halts.is_empty() {
+                // Its result goes to those who asked for it.
+                let _ = self.halt().await;
+            }
+        }
+        // Every handle is gone: a soft reset stops any motion and switches the lamp off,
+        // since GRBL has no watchdog of its own.
+        if let Some(link) = self.link.as_mut() {
+            let reset = [Realtime::SoftReset.to_byte()];
+            let _ = tokio::time::timeout(Duration::from_millis(200), link.send(&reset)).await;
+        }
+    }
+
+    /// Carry out one request and answer it. One whose asker has stopped waiting is not
+    /// started; one started runs to its end (or a halt), answered or not.
+    async fn serve(&mut self, request: Request) {
+        macro_rules! answer {
+            ($reply:expr, $work:expr) => {{
+                let reply = $reply;
+                if !reply.is_closed() {
+                    let result = $work.await;
+                    let _ = reply.send(result);
+                }
+            }};
+        }
+        match request {
+            Request::Home(reply) => answer!(reply, self.home()),
+            Request::MoveTo(pose, reply) => answer!(reply, self.move_to(pose)),
+            Request::Pose(reply) => answer!(reply, self.pose()),
+            Request::Park(reply) => answer!(reply, self.park()),
+            Request::Lamp(on, reply) => answer!(reply, self.lamp(on)),
+            Request::Identify(reply) => answer!(reply, self.identify()),
+        }
+    }
+
+    /// The lamp's status: from `report` when there is a fresh one, else from what the
+    /// task knows.
+    fn lamp_status(&self, report: Option<&Status>) -> LightStatus {
+        let lit = report.map_or(self.lamp.lit(), |s| self.lamp_lit(s));
+        LightStatus {
+            lit: lit.then_some((0, self.config.lamp_current_ma)),
+            on_time_ms: vec![self.lamp.on_time().as_millis().min(u32::MAX as u128) as u32],
+            last_fault: self.alarm.map(alarm_name),
+        }
+    }
+
+    /// Serve a real-time request that came while the task waits on the controller. A
+    /// halt ends the wait (`Halted`), unless the halt sequence is what is running.
+    fn serve_urgent(&mut self, urgent: Option<Urgent>) -> Result<(), GrblError> {
+        match urgent {
+            Some(Urgent::LampStatus(reply)) => {
+                let _ = reply.send(Ok(self.lamp_status(None)));
+                Ok(())
+            }
+            Some(Urgent::Halt(reply)) => {
+                self.halts.push(reply);
+                if self.halting {
+                    Ok(())
+                } else {
+                    Err(GrblError::Halted)
+                }
+            }
+            None => {
+                // No one is left to ask for a halt: `run` resets the controller.
+                self.abandoned = true;
+                if self.halting {
+                    Ok(())
+                } else {
+                    Err(GrblError::Abandoned)
+                }
+            }
+        }
+    }
+
+    /// Wait until `deadline` for bytes from the controller (None if none came), serving
+    /// real-time requests meanwhile.
+    async fn wait_bytes(&mut self, deadline: Instant) -> Result<Option<Vec<u8>>, GrblError> {
+        loop {
+            let Some(link) = self.link.as_mut() else {
+                return Err(GrblError::NotConnected);
+            };
+            // Both are cancel-safe: a channel's recv, and a transport's (as `timeout`
+            // relies on too). Writes are never raced, so a line always goes out whole.
+            let event = tokio::select! {
+                biased;
+                urgent = self.urgent.recv(), if !self.abandoned => Event::Urgent(urgent),
+                bytes = tokio::time::timeout_at(deadline, link.recv()) => match bytes {
+                    Ok(bytes) => Event::Bytes(bytes),
+                    Err(_) => Event::Elapsed,
+                },
+            };
+            match event {
+                Event::Urgent(urgent) => self.serve_urgent(urgent)?,
+                Event::Bytes(Ok(bytes)) => return Ok(Some(bytes)),
+                Event::Bytes(Err(e)) => return Err(self.disconnected(e)),
+                Event::Elapsed => return Ok(None),
+            }
+        }
+    }
+
+    /// Sleep for `duration`, serving real-time requests meanwhile.
+    async fn pause(&mut self, duration: Duration) -> Result<(), GrblError> {
+        let until = Instant::now() + duration;
+        loop {
+            let urgent = tokio::select! {
+                biased;
+                urgent = self.urgent.recv(), if !self.abandoned => urgent,
+                _ = tokio::time::sleep_until(until) => return Ok(()),
+            };
+            self.serve_urgent(urgent)?;
+        }
+    }
+
+    fn disconnected(&mut self, error: std::io::Error) -> GrblError {
+        self.link = None;
+        self.homed = false;
+        GrblError::Disconnected {
+            port: self.port.clone(),
+            reason: error.to_string(),
+        }
+    }
+
+    /// Connect if need be, and write.
+    async fn send(&mut self, bytes: &[u8]) -> Result<(), GrblError> {
         self.connect().await?;
         self.write(bytes).await
     }
 
     /// Write to the open link.
-    async fn write(&mut self, bytes: &[u8]) -> Result<(), DeviceError> {
+    async fn write(&mut self, bytes: &[u8]) -> Result<(), GrblError> {
         let Some(link) = self.link.as_mut() else {
-            return Err(failed("not connected".into()));
+            return Err(GrblError::NotConnected);
         };
         match link.send(bytes).await {
             Ok(()) => Ok(()),
@@ -161,8 +652,8 @@ impl Controller {
         }
     }
 
-    /// The next line from the controller, waiting until `deadline`.
-    async fn line(&mut self, deadline: Instant) -> Result<Option<Line>, DeviceError> {
+    /// The next line from the controller, waiting until `deadline` (None if none came).
+    async fn line(&mut self, deadline: Instant) -> Result<Option<Line>, GrblError> {
         loop {
             if let Some(end) = self.pending.iter().position(|&b| b == b'\n') {
                 let raw: Vec<u8> = self.pending.drain(..=end).collect();
@@ -171,29 +662,30 @@ impl Controller {
                     continue;
                 }
                 let line = grbl::parse_line(&text);
-                if let Line::Alarm(code) = line {
-                    if code == grbl::ALARM_SOFT_LIMIT {
-                        self.locked = true;
-                    } else {
-                        self.homed = false;
+                match line {
+                    Line::Alarm(code) => {
+                        if code == grbl::ALARM_SOFT_LIMIT {
+                            self.locked = true;
+                        } else {
+                            self.homed = false;
+                        }
+                        self.alarm = Some(code);
                     }
-                    self.alarm = Some(format!("ALARM:{code} ({})", grbl::alarm_text(code)));
+                    // A (soft) reset switches every output off.
+                    Line::Banner(_) => self.lamp.see(false),
+                    _ => {}
                 }
                 return Ok(Some(line));
             }
-            let Some(link) = self.link.as_mut() else {
-                return Err(failed("not connected".into()));
-            };
-            match tokio::time::timeout_at(deadline, link.recv()).await {
-                Err(_) => return Ok(None),
-                Ok(Ok(bytes)) => self.pending.extend_from_slice(&bytes),
-                Ok(Err(e)) => return Err(self.disconnected(e)),
+            match self.wait_bytes(deadline).await? {
+                Some(bytes) => self.pending.extend_from_slice(&bytes),
+                None => return Ok(None),
             }
         }
     }
 
     /// Open the link if it is not, soft-reset the controller and read its banner.
-    async fn connect(&mut self) -> Result<(), DeviceError> {
+    async fn connect(&mut self) -> Result<(), GrblError> {
         if self.link.is_some() {
             return Ok(());
         }
@@ -201,58 +693,72 @@ impl Controller {
             .connector
             .connect()
             .await
-            .map_err(|e| DeviceError::Disconnected {
-                device: format!("arm controller on {}", self.connector.name()),
-                message: format!("{e}: is the controller plugged in and the path right?"),
+            .map_err(|e| GrblError::Disconnected {
+                port: self.port.clone(),
+                reason: format!("{e}: is the controller plugged in and the path right?"),
             })?;
         self.link = Some(link);
-        self.homed = false;
+        (self.homed, self.homing) = (false, false);
+        match self.banner().await {
+            Ok(true) => Ok(()),
+            Ok(false) => {
+                self.link = None;
+                Err(GrblError::NoBanner {
+                    port: self.port.clone(),
+                    tries: RESET_TRIES,
+                    timeout: BANNER_TIMEOUT,
+                })
+            }
+            Err(e) => {
+                // Halted or gone mid-connect: the controller has had its reset, so
+                // nothing moves; the next request connects afresh.
+                self.link = None;
+                Err(e)
+            }
+        }
+    }
+
+    /// Soft-reset the controller until its banner comes, up to [`RESET_TRIES`] times.
+    async fn banner(&mut self) -> Result<bool, GrblError> {
         for _ in 0..RESET_TRIES {
             self.pending.clear();
-            self.write(&[0x18]).await?;
+            self.write(&[Realtime::SoftReset.to_byte()]).await?;
             let deadline = Instant::now() + BANNER_TIMEOUT;
             while let Some(line) = self.line(deadline).await? {
                 if let Line::Banner(version) = line {
                     self.version = version;
                     tracing::info!(version = %self.version, "GRBL controller connected");
-                    return Ok(());
+                    return Ok(true);
                 }
             }
         }
-        self.link = None;
-        Err(DeviceError::Timeout {
-            device: format!(
-                "arm controller on {} (no GRBL banner after {RESET_TRIES} soft resets)",
-                self.connector.name()
-            ),
-            timeout_ms: BANNER_TIMEOUT.as_millis() as u64 * RESET_TRIES as u64,
-        })
+        Ok(false)
     }
 
     /// Send one line and wait for its `ok`.
-    async fn command(&mut self, line: &str, timeout: Duration) -> Result<(), DeviceError> {
-        self.send(format!("{line}\n").as_bytes()).await?;
+    async fn command(&mut self, command: Command, timeout: Duration) -> Result<(), GrblError> {
+        self.send(&command.to_bytes()).await?;
         let deadline = Instant::now() + timeout;
         loop {
             match self.line(deadline).await? {
                 Some(Line::Ok) => return Ok(()),
                 Some(Line::Error(code)) => {
-                    return Err(refused(format!(
-                        "the controller refused `{line}`: error:{code} ({})",
-                        grbl::error_text(code)
-                    )));
+                    return Err(GrblError::Rejected {
+                        line: command.to_line(),
+                        code,
+                    });
                 }
-                Some(Line::Alarm(_)) => {
-                    return Err(failed(format!(
-                        "`{line}` raised {}",
-                        self.alarm.clone().unwrap_or_default()
-                    )));
+                Some(Line::Alarm(code)) => {
+                    return Err(GrblError::Alarm {
+                        line: command.to_line(),
+                        code,
+                    });
                 }
                 Some(_) => {}
                 None => {
-                    return Err(DeviceError::Timeout {
-                        device: format!("arm controller (waiting for `ok` to `{line}`)"),
-                        timeout_ms: timeout.as_millis() as u64,
+                    return Err(GrblError::Timeout {
+                        waiting_for: format!("waiting for `ok` to `{}`", command.to_line()),
+                        timeout,
                     });
                 }
             }
@@ -260,20 +766,21 @@ impl Controller {
     }
 
     /// Ask for a status report (`?`), asking again if one is lost.
-    async fn status(&mut self) -> Result<Status, DeviceError> {
-        for _ in 0..3 {
-            self.send(b"?").await?;
-            let deadline = Instant::now() + self.config.command_timeout.min(Duration::from_secs(1));
+    async fn status(&mut self) -> Result<Status, GrblError> {
+        let per_try = self.config.status_timeout();
+        for _ in 0..STATUS_TRIES {
+            self.send(&[Realtime::StatusQuery.to_byte()]).await?;
+            let deadline = Instant::now() + per_try;
             while let Some(line) = self.line(deadline).await? {
                 if let Line::Status(status) = line {
-                    self.note_lamp(&status);
+                    self.lamp.see(self.lamp_lit(&status));
                     return Ok(status);
                 }
             }
         }
-        Err(DeviceError::Timeout {
-            device: "arm controller (no status report to `?`)".into(),
-            timeout_ms: 3000,
+        Err(GrblError::Timeout {
+            waiting_for: "no status report to `?`".into(),
+            timeout: per_try * STATUS_TRIES,
         })
     }
 
@@ -286,21 +793,18 @@ impl Controller {
         }
     }
 
-    /// Keep the lamp's on-time from what the controller reports.
-    fn note_lamp(&mut self, status: &Status) {
-        match (self.lamp_lit(status), self.lamp_since) {
-            (true, None) => self.lamp_since = Some(Instant::now()),
-            (false, Some(since)) => {
-                self.lamp_on += since.elapsed();
-                self.lamp_since = None;
-            }
-            _ => {}
-        }
+    fn pose_of(&self, status: &Status) -> Result<LampPose, GrblError> {
+        grbl::pose_of(&self.config.axes, status, self.config.distance_m).ok_or(GrblError::Axes)
     }
 
-    fn pose_of(&self, status: &Status) -> Result<LampPose, DeviceError> {
-        grbl::pose_of(&self.config.axes, status, self.config.distance_m)
-            .ok_or_else(|| failed("the arm's axes are not X, Y or Z".into()))
+    async fn pose(&mut self) -> Result<LampPose, GrblError> {
+        let status = self.status().await?;
+        self.pose_of(&status)
+    }
+
+    async fn identify(&mut self) -> Result<String, GrblError> {
+        self.connect().await?;
+        Ok(self.version.clone())
     }
 
     /// Poll until the controller is idle at `target`.
@@ -308,7 +812,7 @@ impl Controller {
         &mut self,
         target: &LampPose,
         timeout: Duration,
-    ) -> Result<(), DeviceError> {
+    ) -> Result<(), GrblError> {
         let deadline = Instant::now() + timeout;
         loop {
             let status = self.status().await?;
@@ -322,49 +826,44 @@ impl Controller {
                         return Ok(());
                     }
                     self.homed = false;
-                    return Err(failed(format!(
-                        "the controller stopped at azimuth {:.3}, zenith {:.3} deg, short of azimuth {:.3}, zenith {:.3} deg",
-                        at.azimuth_deg, at.zenith_deg, target.azimuth_deg, target.zenith_deg
-                    )));
+                    return Err(GrblError::StoppedShort {
+                        target: *target,
+                        at,
+                    });
                 }
                 State::Alarm => {
-                    let alarm = self.alarm.clone().unwrap_or_else(|| "an alarm".into());
-                    return Err(failed(format!(
-                        "the move stopped with {alarm} at azimuth {:.3}, zenith {:.3} deg",
-                        at.azimuth_deg, at.zenith_deg
-                    )));
+                    return Err(GrblError::AlarmInMove {
+                        code: self.alarm,
+                        at,
+                    });
                 }
-                State::Door => {
-                    return Err(failed(
-                        "the controller's safety door is open: close it and resume".into(),
-                    ));
-                }
+                State::Door => return Err(GrblError::DoorOpen),
                 _ => {}
             }
             if Instant::now() >= deadline {
                 // Stop it before saying so: a stalled axis must not lurch on later.
                 self.halt().await?;
-                return Err(failed(format!(
-                    "the arm did not reach azimuth {:.3}, zenith {:.3} deg within {:.1} s: it reports {:?} at azimuth {:.3}, zenith {:.3} deg (a stalled axis?); it was halted and must be homed",
-                    target.azimuth_deg,
-                    target.zenith_deg,
-                    timeout.as_secs_f64(),
-                    status.state,
-                    at.azimuth_deg,
-                    at.zenith_deg
-                )));
+                return Err(GrblError::Stalled {
+                    target: *target,
+                    at,
+                    state: status.state,
+                    timeout,
+                });
             }
-            tokio::time::sleep(self.config.poll_interval).await;
+            self.pause(self.config.poll_interval).await?;
         }
     }
 
-    async fn home(&mut self) -> Result<(), DeviceError> {
+    async fn home(&mut self) -> Result<(), GrblError> {
         self.connect().await?;
-        self.command("$H", self.config.homing_timeout).await?;
+        self.homing = true;
+        self.command(Command::Home, self.config.homing_timeout)
+            .await?;
+        // Only a finished cycle clears it: after a halt or a timeout GRBL may still home.
+        self.homing = false;
         (self.homed, self.locked, self.alarm) = (true, false, None);
         let park = self.config.park;
-        let status = self.status().await?;
-        let at = self.pose_of(&status)?;
+        let at = self.pose().await?;
         tracing::info!(?at, "arm homed");
         // Homing ends where the profile says it parks, or the profile is wrong.
         if (at.azimuth_deg - park.azimuth_deg).abs() > ARRIVED_DEG
@@ -375,32 +874,31 @@ impl Controller {
         Ok(())
     }
 
-    async fn move_to(&mut self, pose: LampPose) -> Result<(), DeviceError> {
+    async fn move_to(&mut self, pose: LampPose) -> Result<(), GrblError> {
         if (pose.distance_m - self.config.distance_m).abs() > 1e-6 {
-            return Err(refused(format!(
-                "the arm holds the lamp {:.3} m from the centre; it cannot go to {:.3} m",
-                self.config.distance_m, pose.distance_m
-            )));
+            return Err(GrblError::WrongDistance {
+                rig_m: self.config.distance_m,
+                asked_m: pose.distance_m,
+            });
         }
         if let Some(problem) = self.config.limits.violation(&pose) {
-            return Err(refused(problem));
+            return Err(GrblError::OutsideLimits(problem));
         }
         if !self.homed {
-            return Err(refused(match &self.alarm {
-                Some(alarm) => format!("position unknown after {alarm}: home the arm first"),
-                None => "not homed: home the arm before moving it".into(),
-            }));
+            return Err(GrblError::NotHomed {
+                after_alarm: self.alarm,
+            });
         }
         if self.locked {
             // The alarm kept the position: unlocking is enough.
             tracing::warn!(alarm = ?self.alarm, "unlocking the arm ($X)");
-            self.command("$X", self.config.command_timeout).await?;
+            self.command(Command::Unlock, self.config.command_timeout)
+                .await?;
             self.locked = false;
         }
-        let status = self.status().await?;
-        let from = self.pose_of(&status)?;
+        let from = self.pose().await?;
         self.command(
-            &grbl::move_line(&self.config.axes, &pose),
+            Command::move_to(&self.config.axes, &pose),
             self.config.command_timeout,
         )
         .await?;
@@ -408,35 +906,58 @@ impl Controller {
         self.wait_until_at(&pose, timeout).await
     }
 
-    async fn halt(&mut self) -> Result<(), DeviceError> {
+    /// Feed hold, then soft reset; every halt waiting is answered with the result.
+    async fn halt(&mut self) -> Result<(), GrblError> {
+        self.halting = true;
+        let result = self.halt_sequence().await;
+        self.halting = false;
+        for reply in self.halts.drain(..) {
+            let _ = reply.send(result.clone());
+        }
+        result
+    }
+
+    async fn halt_sequence(&mut self) -> Result<(), GrblError> {
         if self.link.is_none() {
             return Ok(());
         }
         // Feed hold decelerates without losing steps; then the reset clears the planner.
-        self.send(b"!").await?;
-        let deadline = Instant::now() + Duration::from_secs(2);
-        while Instant::now() < deadline {
-            let status = self.status().await?;
-            if matches!(status.state, State::Hold | State::Idle | State::Alarm) {
-                break;
+        self.write(&[Realtime::FeedHold.to_byte()]).await?;
+        // While homing, GRBL ignores the hold and leaves `?` unanswered: reset at once.
+        if !self.homing {
+            let deadline = Instant::now() + HOLD_TIMEOUT;
+            while Instant::now() < deadline {
+                match self.status().await {
+                    Ok(status)
+                        if matches!(status.state, State::Hold | State::Idle | State::Alarm) =>
+                    {
+                        break;
+                    }
+                    Ok(_) => {}
+                    Err(e @ (GrblError::Disconnected { .. } | GrblError::NotConnected)) => {
+                        return Err(e);
+                    }
+                    // No report: the reset stops it all the same.
+                    Err(_) => break,
+                }
+                self.pause(self.config.poll_interval).await?;
             }
-            tokio::time::sleep(self.config.poll_interval).await;
         }
-        self.send(&[0x18]).await?;
-        (self.homed, self.locked) = (false, false);
+        self.write(&[Realtime::SoftReset.to_byte()]).await?;
+        (self.homed, self.locked, self.homing) = (false, false, false);
         let deadline = Instant::now() + BANNER_TIMEOUT;
         while let Some(line) = self.line(deadline).await? {
             if matches!(line, Line::Banner(_)) {
                 return Ok(());
             }
         }
-        Err(DeviceError::Timeout {
-            device: "arm controller (no banner after the soft reset)".into(),
-            timeout_ms: BANNER_TIMEOUT.as_millis() as u64,
+        Err(GrblError::Timeout {
+            waiting_for: "no banner after the soft reset".into(),
+            timeout: BANNER_TIMEOUT,
         })
     }
 
-    async fn park(&mut self) -> Result<(), DeviceError> {
+    async fn park(&mut self) -> Result<(), GrblError> {
         self.connect().await?;
         if self.homed {
             return self.move_to(self.config.park).await;
@@ -448,116 +969,379 @@ impl Controller {
         self.home().await
     }
 
-    async fn lamp(&mut self, on: bool) -> Result<(), DeviceError> {
-        let line = match (self.config.lamp_output, on) {
-            (LampOutput::Flood, true) => "M8".to_string(),
-            (LampOutput::Mist, true) => "M7".to_string(),
-            (LampOutput::Flood | LampOutput::Mist, false) => "M9".to_string(),
-            (LampOutput::Spindle, true) => format!("M3 S{}", self.config.lamp_current_ma),
-            (LampOutput::Spindle, false) => "M5".to_string(),
-        };
-        match self.command(&line, self.config.command_timeout).await {
+    async fn lamp(&mut self, on: bool) -> Result<(), GrblError> {
+        let command = Command::lamp(self.config.lamp_output, on, self.config.lamp_current_ma);
+        match self.command(command, self.config.command_timeout).await {
+            // GRBL switches the output before its `ok` (M-codes wait for the planner).
+            Ok(()) => {
+                self.lamp.see(on);
+                Ok(())
+            }
             // In an alarm GRBL refuses M-codes, but an alarm has switched its outputs off.
-            Err(DeviceError::Refused { .. }) if !on && self.alarm.is_some() => Ok(()),
-            other => other,
+            Err(GrblError::Rejected { .. }) if !on && self.alarm.is_some() => Ok(()),
+            Err(e) => Err(e),
         }
     }
 }
 
-/// The arm, as a [`Positioner`].
-pub struct GrblArm {
-    controller: Arc<Mutex<Controller>>,
-}
+#[cfg(all(test, feature = "sim"))]
+mod tests {
+    use std::sync::Mutex;
 
-#[async_trait]
-impl Positioner for GrblArm {
-    async fn home(&mut self) -> Result<(), DeviceError> {
-        self.controller.lock().await.home().await
-    }
+    use super::*;
+    use crate::sim_grbl::{self, ArmHost, GrblFaults, GrblSimConfig};
+    use crate::transport::PipeTransport;
+    use glam::DVec3;
+    use reflectd_core::geometry::{ArmGeometry, Plane};
 
-    async fn move_to(&mut self, pose: LampPose) -> Result<(), DeviceError> {
-        self.controller.lock().await.move_to(pose).await
-    }
-
-    async fn pose(&mut self) -> Result<LampPose, DeviceError> {
-        let mut c = self.controller.lock().await;
-        let status = c.status().await?;
-        c.pose_of(&status)
-    }
-
-    async fn park(&mut self) -> Result<(), DeviceError> {
-        self.controller.lock().await.park().await
-    }
-
-    async fn halt(&mut self) -> Result<(), DeviceError> {
-        self.controller.lock().await.halt().await
-    }
-}
-
-/// The lamp on the controller's output, as a [`LightSource`] with one light.
-pub struct GrblLamp {
-    controller: Arc<Mutex<Controller>>,
-}
-
-#[async_trait]
-impl LightSource for GrblLamp {
-    async fn identify(&mut self) -> Result<LightInfo, DeviceError> {
-        let mut c = self.controller.lock().await;
-        c.connect().await?;
-        Ok(LightInfo {
-            model: format!(
-                "lamp on a GRBL controller ({:?} output)",
-                c.config.lamp_output
-            ),
-            firmware: c.version.clone(),
-            count: 1,
-            max_current_ma: c.config.lamp_current_ma,
-        })
-    }
-
-    async fn set(&mut self, index: usize, current_ma: u16) -> Result<(), DeviceError> {
-        let mut c = self.controller.lock().await;
-        if index != 0 {
-            return Err(refused(format!(
-                "no light {index}: the arm carries one lamp"
-            )));
+    fn pose(azimuth_deg: f64, zenith_deg: f64) -> LampPose {
+        LampPose {
+            azimuth_deg,
+            zenith_deg,
+            distance_m: 0.6,
         }
-        if current_ma != c.config.lamp_current_ma {
-            return Err(refused(format!(
-                "the lamp runs at its profile current of {} mA, not {current_ma} mA",
-                c.config.lamp_current_ma
-            )));
+    }
+
+    /// Where the simulated controller has put the arm (and whether homed), and its lamp.
+    #[derive(Default)]
+    struct Seen {
+        pose: Mutex<Option<(LampPose, bool)>>,
+        lamp: Mutex<Option<u16>>,
+    }
+
+    impl ArmHost for Seen {
+        fn set_pose(&self, pose: LampPose, homed: bool) {
+            *self.pose.lock().unwrap() = Some((pose, homed));
         }
-        c.lamp(true).await
+        fn set_lamp(&self, current_ma: Option<u16>) {
+            *self.lamp.lock().unwrap() = current_ma;
+        }
     }
 
-    async fn all_off(&mut self) -> Result<(), DeviceError> {
-        self.controller.lock().await.lamp(false).await
+    impl Seen {
+        fn pose(&self) -> (LampPose, bool) {
+            self.pose.lock().unwrap().unwrap()
+        }
     }
 
-    async fn status(&mut self) -> Result<LightStatus, DeviceError> {
-        let mut c = self.controller.lock().await;
-        let status = c.status().await?;
-        let running = c.lamp_since.map_or(Duration::ZERO, |s| s.elapsed());
-        Ok(LightStatus {
-            lit: c.lamp_lit(&status).then_some((0, c.config.lamp_current_ma)),
-            on_time_ms: vec![(c.lamp_on + running).as_millis().min(u32::MAX as u128) as u32],
-            last_fault: c.alarm.clone(),
-        })
-    }
-}
+    /// Every write the driver makes, with when it made it.
+    type Wire = Arc<Mutex<Vec<(Instant, Vec<u8>)>>>;
 
-impl Drop for Controller {
-    /// The driver is going away: a soft reset stops any motion and switches the lamp
-    /// off, since GRBL has no watchdog of its own.
-    fn drop(&mut self) {
-        let (Some(mut link), Ok(runtime)) =
-            (self.link.take(), tokio::runtime::Handle::try_current())
-        else {
-            return;
-        };
-        runtime.spawn(async move {
-            let _ = tokio::time::timeout(Duration::from_millis(200), link.send(&[0x18])).await;
+    struct Tapped {
+        link: PipeTransport,
+        wire: Wire,
+    }
+
+    #[async_trait]
+    impl Transport for Tapped {
+        async fn send(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+            self.wire
+                .lock()
+                .unwrap()
+                .push((Instant::now(), bytes.to_vec()));
+            self.link.send(bytes).await
+        }
+        async fn recv(&mut self) -> std::io::Result<Vec<u8>> {
+            self.link.recv().await
+        }
+    }
+
+    /// In-memory links to a simulated controller, tapped on the driver's side.
+    struct Sim {
+        seen: Arc<Seen>,
+        wire: Wire,
+    }
+
+    #[async_trait]
+    impl Connector for Sim {
+        fn name(&self) -> String {
+            "simulated GRBL".into()
+        }
+        async fn connect(&self) -> std::io::Result<Box<dyn Transport>> {
+            let (link, device) = PipeTransport::pair();
+            let config = GrblSimConfig {
+                azimuth_axis: 'X',
+                zenith_axis: 'Y',
+                azimuth_travel_deg: [-360.0, 360.0],
+                zenith_travel_deg: [0.0, 90.0],
+                speed_deg_per_s: 30.0,
+                home: pose(0.0, 0.0),
+                lamp_output: LampOutput::Spindle,
+                relay_current_ma: 350,
+            };
+            tokio::spawn(sim_grbl::serve(
+                device,
+                self.seen.clone(),
+                config,
+                GrblFaults::default(),
+            ));
+            Ok(Box::new(Tapped {
+                link,
+                wire: self.wire.clone(),
+            }))
+        }
+    }
+
+    /// A slow arm (30 deg/s: 300 degrees take 10 s) with a dimmable lamp.
+    fn config() -> GrblConfig {
+        GrblConfig {
+            axes: AxisMap {
+                azimuth: 'X',
+                zenith: 'Y',
+                feed_deg_per_min: 1800.0,
+            },
+            limits: ArmLimits {
+                geometry: ArmGeometry {
+                    centre: DVec3::ZERO,
+                    surface: Plane {
+                        point: DVec3::ZERO,
+                        normal: DVec3::Z,
+                    },
+                },
+                azimuth_travel_deg: [-360.0, 360.0],
+                zenith_travel_deg: [0.0, 80.0],
+                min_clearance_m: 0.1,
+            },
+            distance_m: 0.6,
+            park: pose(0.0, 0.0),
+            lamp_output: LampOutput::Spindle,
+            lamp_current_ma: 350,
+            command_timeout: Duration::from_secs(2),
+            homing_timeout: Duration::from_secs(120),
+            poll_interval: Duration::from_millis(20),
+        }
+    }
+
+    fn open() -> (GrblArm, GrblLamp, Arc<Seen>, Wire) {
+        let seen = Arc::new(Seen::default());
+        let wire = Wire::default();
+        let (arm, lamp) = Controller::open(
+            Arc::new(Sim {
+                seen: seen.clone(),
+                wire: wire.clone(),
+            }),
+            config(),
+        );
+        (arm, lamp, seen, wire)
+    }
+
+    /// The writes from the `from`-th on.
+    fn writes(wire: &Wire, from: usize) -> Vec<(Instant, Vec<u8>)> {
+        wire.lock().unwrap()[from..].to_vec()
+    }
+
+    const HOLD: u8 = b'!';
+    const RESET: u8 = 0x18;
+
+    #[tokio::test(start_paused = true)]
+    async fn a_halt_during_homing_reaches_the_controller_at_once() {
+        let (mut arm, _lamp, seen, wire) = open();
+        arm.home().await.unwrap();
+        arm.move_to(pose(300.0, 60.0)).await.unwrap();
+        // Homing back from 300 degrees takes 10 s.
+        let mut homing = arm.clone();
+        let started = Instant::now();
+        let home = tokio::spawn(async move { homing.home().await });
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let before = wire.lock().unwrap().len();
+        assert_eq!(writes(&wire, before - 1)[0].1, b"$H\n");
+        let asked = Instant::now();
+        arm.halt().await.unwrap();
+        // GRBL's real-time bytes, the moment the halt was asked for: no `?` between, as
+        // GRBL answers none while it homes.
+        let after = writes(&wire, before);
+        assert_eq!(
+            after.iter().map(|(_, b)| b.clone()).collect::<Vec<_>>(),
+            [vec![HOLD], vec![RESET]]
+        );
+        assert!(after.iter().all(|(t, _)| *t == asked), "{after:?}");
+        let e = home.await.unwrap().unwrap_err();
+        assert_eq!(e, GrblError::Halted.into());
+        assert!(started.elapsed() < Duration::from_secs(2), "{started:?}");
+        // Stopped part-way home, position lost.
+        let (at, homed) = seen.pose();
+        assert!(
+            !homed && at.azimuth_deg > 200.0 && at.azimuth_deg < 300.0,
+            "{at:?}"
+        );
+        // And the arm comes back from it.
+        arm.park().await.unwrap();
+        assert_eq!(seen.pose(), (pose(0.0, 0.0), true));
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn the_lamps_status_answers_during_a_long_move() {
+        let (mut arm, mut lamp, seen, _wire) = open();
+        arm.home().await.unwrap();
+        lamp.set(0, 350).await.unwrap();
+        let mut mover = arm.clone();
+        let moving = tokio::spawn(async move { mover.move_to(pose(300.0, 60.0)).await });
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let asked = Instant::now();
+        let status = lamp.status().await.unwrap();
+        // At once, not behind the 8 s of move still to go.
+        assert!(asked.elapsed() < config().poll_interval, "{asked:?}");
+        assert!(!moving.is_finished());
+        assert!(seen.pose().0.azimuth_deg < 300.0);
+        assert_eq!(status.lit, Some((0, 350)));
+        assert!(status.on_time_ms[0] >= 2000, "{:?}", status.on_time_ms);
+        assert_eq!(status.last_fault, None);
+        moving.await.unwrap().unwrap();
+        assert_eq!(seen.pose().0, pose(300.0, 60.0));
+        lamp.all_off().await.unwrap();
+        assert_eq!(*seen.lamp.lock().unwrap(), None);
+        assert_eq!(lamp.status().await.unwrap().lit, None);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_halt_mid_move_holds_then_resets_and_park_homes() {
+        let (mut arm, _lamp, seen, wire) = open();
+        arm.home().await.unwrap();
+        let before = wire.lock().unwrap().len();
+        let mut mover = arm.clone();
+        let moving = tokio::spawn(async move { mover.move_to(pose(300.0, 60.0)).await });
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let asked = Instant::now();
+        arm.halt().await.unwrap();
+        assert_eq!(moving.await.unwrap().unwrap_err(), GrblError::Halted.into());
+        let after = writes(&wire, before);
+        let at = |byte: u8| after.iter().position(|(_, b)| b == &[byte]).unwrap();
+        let (hold, reset) = (at(HOLD), at(RESET));
+        // The hold went out when asked, then `?` until the arm was held, then the reset.
+        assert_eq!(after[hold].0, asked);
+        assert!(hold < reset && after[hold + 1].1 == b"?", "{after:?}");
+        assert!(asked.elapsed() < Duration::from_millis(100), "{asked:?}");
+        let (at, homed) = seen.pose();
+        assert!(
+            !homed && at.azimuth_deg > 20.0 && at.azimuth_deg < 40.0,
+            "{at:?}"
+        );
+        let e = arm.move_to(pose(90.0, 20.0)).await.unwrap_err().to_string();
+        assert!(e.contains("home the arm"), "{e}");
+        arm.park().await.unwrap();
+        assert_eq!(seen.pose(), (pose(0.0, 0.0), true));
+    }
+
+    /// A caller that stops waiting (a cancelled `select!`) leaves the link whole: the
+    /// task finishes the move it started, and does not start one nobody waits for.
+    #[tokio::test(start_paused = true)]
+    async fn a_request_given_up_is_finished_whole_or_never_started() {
+        let (mut arm, mut lamp, seen, wire) = open();
+        arm.home().await.unwrap();
+        tokio::select! {
+            _ = arm.move_to(pose(90.0, 30.0)) => panic!("a 3 s move ended in 100 ms"),
+            _ = tokio::time::sleep(Duration::from_millis(100)) => {}
+        }
+        // Queued behind the move the caller dropped, which the task saw through.
+        assert_eq!(arm.pose().await.unwrap(), pose(90.0, 30.0));
+        let mut mover = arm.clone();
+        let moving = tokio::spawn(async move { mover.move_to(pose(300.0, 60.0)).await });
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        tokio::select! {
+            _ = arm.move_to(pose(10.0, 10.0)) => panic!("queued behind a 7 s move"),
+            _ = tokio::time::sleep(Duration::from_millis(100)) => {}
+        }
+        moving.await.unwrap().unwrap();
+        assert_eq!(arm.pose().await.unwrap(), pose(300.0, 60.0));
+        lamp.set(0, 350).await.unwrap();
+        lamp.all_off().await.unwrap();
+        let lines: Vec<Vec<u8>> = writes(&wire, 0)
+            .into_iter()
+            .map(|(_, b)| b)
+            .filter(|b| b.starts_with(b"G90"))
+            .collect();
+        assert_eq!(
+            lines,
+            [
+                b"G90 G1 X90.000 Y30.000 F1800\n".to_vec(),
+                b"G90 G1 X300.000 Y60.000 F1800\n".to_vec()
+            ]
+        );
+        assert_eq!(seen.pose(), (pose(300.0, 60.0), true));
+    }
+
+    /// Dropping the driver mid-move resets the controller: GRBL has no watchdog, and
+    /// nothing is left to stop the arm or switch the lamp off.
+    #[tokio::test(start_paused = true)]
+    async fn dropping_the_driver_mid_move_resets_the_controller() {
+        let (mut arm, mut lamp, seen, wire) = open();
+        arm.home().await.unwrap();
+        lamp.set(0, 350).await.unwrap();
+        tokio::select! {
+            _ = arm.move_to(pose(300.0, 60.0)) => panic!("a 10 s move ended in 1 s"),
+            _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+        }
+        drop((arm, lamp));
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert_eq!(wire.lock().unwrap().last().unwrap().1, [RESET]);
+        assert_eq!(*seen.lamp.lock().unwrap(), None);
+        let (at, homed) = seen.pose();
+        assert!(!homed && at.azimuth_deg < 60.0, "{at:?}");
+    }
+
+    #[test]
+    fn errors_say_what_to_do_at_the_trait_boundary() {
+        let e = DeviceError::from(GrblError::Rejected {
+            line: "G90 G1 X1.000 Y2.000 F1800".into(),
+            code: 9,
         });
+        assert!(matches!(e, DeviceError::Refused { .. }), "{e:?}");
+        assert!(
+            e.to_string()
+                .contains("`G90 G1 X1.000 Y2.000 F1800`: error:9 (G-code is locked out during an alarm: home ($H) or unlock ($X) first)"),
+            "{e}"
+        );
+        let e = DeviceError::from(GrblError::Alarm {
+            line: "$H".into(),
+            code: 9,
+        });
+        assert!(matches!(e, DeviceError::Failed { .. }), "{e:?}");
+        assert!(
+            e.to_string()
+                .contains("ALARM:9 (homing failed: no limit switch found)")
+        );
+        assert_eq!(
+            DeviceError::from(GrblError::Timeout {
+                waiting_for: "waiting for `ok` to `$H`".into(),
+                timeout: Duration::from_secs(120),
+            }),
+            DeviceError::Timeout {
+                device: "arm controller (waiting for `ok` to `$H`)".into(),
+                timeout_ms: 120_000,
+            }
+        );
+        let e = DeviceError::from(GrblError::NoBanner {
+            port: "/dev/ttyUSB0".into(),
+            tries: 3,
+            timeout: BANNER_TIMEOUT,
+        });
+        assert_eq!(
+            e,
+            DeviceError::Timeout {
+                device: "arm controller on /dev/ttyUSB0 (no GRBL banner after 3 soft resets)"
+                    .into(),
+                timeout_ms: 4500,
+            }
+        );
+        let e = DeviceError::from(GrblError::Disconnected {
+            port: "/dev/ttyUSB0".into(),
+            reason: "EIO".into(),
+        });
+        assert_eq!(
+            e.to_string(),
+            "arm controller on /dev/ttyUSB0 is not connected: EIO"
+        );
+        let e = DeviceError::from(GrblError::NotHomed {
+            after_alarm: Some(1),
+        });
+        assert!(matches!(e, DeviceError::Refused { .. }));
+        assert!(
+            e.to_string().contains(
+                "position unknown after ALARM:1 (hard limit triggered: position lost, home again): home the arm first"
+            ),
+            "{e}"
+        );
+        let e = DeviceError::from(GrblError::Halted);
+        assert!(e.to_string().contains("park the arm"), "{e}");
     }
 }

@@ -613,7 +613,10 @@ impl Sessions {
             Ok(report) => report.timings.fit_s,
             Err(_) => 0.0,
         };
+        // An abort while the reconstruction ran stands, however the fit ended.
+        let aborted = self.get(&id).is_ok_and(|v| v.state == State::Aborted);
         let how = match &result {
+            _ if aborted => super::metrics::Ended::Aborted,
             Ok(_) => super::metrics::Ended::Completed,
             Err(e) if cancelled(e) => super::metrics::Ended::Aborted,
             Err(_) => super::metrics::Ended::Failed,
@@ -624,10 +627,8 @@ impl Sessions {
             fit_s,
             light_dose_s(&dir),
         );
-        let now = self.get(&id).map(|v| v.state);
         let outcome = match result {
-            // An abort while the reconstruction ran stands (the session is aborted).
-            _ if now.as_ref().is_ok_and(|s| s.is_final()) => Ok(now.unwrap_or(State::Aborted)),
+            _ if aborted => Ok(State::Aborted),
             Ok(_) => self.apply(&id, Input::Finished, None),
             Err(e) if cancelled(&e) => self.apply(&id, Input::Stopped, None),
             Err(e) => {
@@ -636,8 +637,11 @@ impl Sessions {
                 self.apply(&id, Input::Error, Some(message))
             }
         };
-        if let Err(e) = outcome {
-            tracing::error!(session = id, "{e}");
+        match outcome {
+            // Aborted in the moment since: the abort stands.
+            Err(SessionError::NotAllowed { state, .. }) if state.is_final() => {}
+            Err(e) => tracing::error!(session = id, "{e}"),
+            Ok(_) => {}
         }
         // The rig is free (if a failed capture held it until now): the queue goes on.
         self.schedule();

@@ -1,11 +1,12 @@
 //! Throughput of the capture and reconstruction kernels on the default rig's frame size
-//! (800 x 600, 16 lights, 4-exposure bracket). `cargo bench` prints pixels per second.
+//! (800 x 600, 16 lights, 4-exposure bracket). `cargo bench -p reflectd-reconstruct`
+//! prints pixels per second.
 
 use divan::counter::ItemsCount;
-use reflectd::capture::{plan, planned_lights};
 use reflectd_core::image::Image;
 use reflectd_core::image::RawFrame;
 use reflectd_core::profile::Profile;
+use reflectd_core::store::manifest::LightSpec;
 use reflectd_reconstruct::hdr;
 use reflectd_reconstruct::{Accumulator, StackGeometry, ps};
 
@@ -17,7 +18,13 @@ fn geometry(p: &Profile) -> StackGeometry {
     StackGeometry {
         camera: p.camera_model(),
         surface: p.surface,
-        lights: planned_lights(p, &plan(p, None)),
+        // Every LED, in order, as a capture of the whole panel lists them.
+        lights: (0..p.lights.leds.len())
+            .map(|led| LightSpec::Point {
+                position: p.lights.leds[led].position,
+                intensity: Some(p.led_intensity(led)),
+            })
+            .collect(),
         white_reflectance: None,
     }
 }

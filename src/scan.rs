@@ -302,7 +302,11 @@ impl Plan<'_> {
     /// The one recipe check: whether the method can reconstruct the light positions this
     /// plan takes (the plan's, not the whole profile's).
     pub fn check(&self) -> Result<(), ScanError> {
-        let count = self.lights().len();
+        self.check_lights(self.lights().len())
+    }
+
+    /// [`Plan::check`] for a plan known to take `count` lights.
+    fn check_lights(&self, count: usize) -> Result<(), ScanError> {
         let method = self.recipe.method;
         method.check(count).map_err(|error| match error {
             ReconstructError::TooManyLights { count, max } => {
@@ -405,7 +409,9 @@ pub async fn capture(
     mut operator: Option<&mut dyn Operator>,
     steering: Steering<'_>,
 ) -> Result<Captured, ScanError> {
-    plan.check()?;
+    let steps = plan.steps();
+    let planned = capture::planned_lights(plan.profile, &steps);
+    plan.check_lights(planned.len())?;
     let Plan {
         profile, recipe, ..
     } = plan;
@@ -423,12 +429,11 @@ pub async fn capture(
         cancel,
         control,
     } = steering;
-    let steps = plan.steps();
     let white_reflectance = profile.calibration.white_board;
     let geometry = StackGeometry {
         camera: profile.camera_model(),
         surface: profile.surface,
-        lights: plan.lights(),
+        lights: planned,
         white_reflectance,
     };
     let RigDevices {

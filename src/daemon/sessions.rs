@@ -661,8 +661,8 @@ impl Sessions {
         let resolved = plan
             .resolve(&self.profile)
             .map_err(|e| ScanError::Plan(e.to_string()))?;
+        // `resolve` ran the recipe check; `scan::capture` runs it again on what it takes.
         let plan = resolved.plan();
-        plan.check()?;
         let source = match &self.rig {
             Some(rig) => RigSource::Simulated {
                 rig,

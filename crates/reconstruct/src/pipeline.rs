@@ -121,15 +121,7 @@ impl Report {
 /// Reconstruct a stack folder that holds `stack.json` and its frames: in memory, or a
 /// band of rows at a time where the recipe asks or the stack would not fit.
 pub fn reconstruct_dir(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
-    reconstruct_dir_watched(dir, recipe, &Unwatched)
-}
-
-/// [`reconstruct_dir`], telling `listener` of each stage.
-pub fn reconstruct_dir_watched(
-    dir: &Path,
-    recipe: &Recipe,
-    listener: &dyn Listener,
-) -> Result<Report, PipelineError> {
+    let listener = &Unwatched;
     let stack = Stack::open(dir)?;
     let geometry = StackGeometry::from_manifest(&stack.manifest);
     match band_rows(&geometry, recipe) {

@@ -23,6 +23,7 @@ pub mod pipeline;
 pub mod ps;
 pub mod relight;
 pub mod results;
+pub mod sampling;
 
 use glam::DVec3;
 use rayon::prelude::*;

@@ -1,0 +1,1 @@
+//! Small dense SVD kernels. (Being written.)

@@ -1,0 +1,1 @@
+//! Target shapes as normal maps. (Being written.)

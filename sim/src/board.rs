@@ -5,14 +5,20 @@
 
 use rayon::prelude::*;
 
-use crate::camera::{Pinhole, PointLight, RadianceImage};
+use crate::camera::{Lighting, Pinhole, PointLight, RadianceImage};
 
-/// Render the board under `lights` as `camera` sees it.
+/// Render the board under `lights` (of the `lighting`'s character, room light included)
+/// as `camera` sees it.
 pub fn render_white_board(
     camera: &Pinhole,
     lights: &[PointLight],
+    lighting: &Lighting,
     reflectance: f64,
 ) -> RadianceImage {
+    let lights: Vec<PointLight> = lights
+        .iter()
+        .flat_map(|l| lighting.samples(l.position, l.intensity))
+        .collect();
     let w = camera.width as usize;
     let mut img = RadianceImage::zeros(camera.width, camera.height);
     img.data
@@ -34,7 +40,10 @@ pub fn render_white_board(
                         light.intensity * cos / d2
                     })
                     .sum();
-                px.fill((reflectance / std::f64::consts::PI * irradiance) as f32);
+                for (c, v) in px.iter_mut().enumerate() {
+                    let e = irradiance * lighting.spectrum[c] + lighting.ambient[c];
+                    *v = (reflectance / std::f64::consts::PI * e) as f32;
+                }
             }
         });
     img
@@ -52,7 +61,7 @@ mod tests {
             position: DVec3::new(0.0, 0.0, 0.4),
             intensity: 2.0,
         };
-        let img = render_white_board(&camera, &[light], 0.9);
+        let img = render_white_board(&camera, &[light], &Lighting::NEUTRAL, 0.9);
         // The centre pixel sees the point under the light (to within half a pixel).
         let centre = img.pixel(16, 12)[1] as f64;
         let expected = 0.9 / std::f64::consts::PI * 2.0 / 0.16;

@@ -16,6 +16,94 @@
 
 use crate::brdf::brdf;
 use crate::scene::{Painting, SurfaceSample};
+
+/// What a camera looks at: the painting, or one of the photometric-sampling paper's
+/// objects on its backdrop.
+pub trait Surface: Send + Sync + fmt::Debug {
+    /// Where a ray meets the surface, None where it misses.
+    fn intersect(&self, origin: DVec3, dir: DVec3) -> Option<SurfaceSample>;
+    /// True where the surface blocks the straight path from `point` to `light`.
+    fn occluded(&self, point: DVec3, light: DVec3) -> bool;
+}
+
+impl Surface for Painting {
+    fn intersect(&self, origin: DVec3, dir: DVec3) -> Option<SurfaceSample> {
+        Painting::intersect(self, origin, dir)
+    }
+    fn occluded(&self, point: DVec3, light: DVec3) -> bool {
+        Painting::occluded(self, point, light)
+    }
+}
+
+/// The character of the light a rig's lamps give and of the room they are in: the
+/// photometric-sampling paper's claim is that the singular values carry it (§2.2, §3.3),
+/// so the simulated frames must show it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Lighting {
+    /// The lamps' relative spectrum, linear RGB (luminance 1 keeps the radiant scale).
+    pub spectrum: [f64; 3],
+    /// Radius of each lamp's emitting disc (m), facing the scene's centre: 0 is a point;
+    /// a softbox's soft shadows come from sampling the disc.
+    pub source_radius_m: f64,
+    /// The room's own light, as irradiance on a surface facing up (W/m² per channel);
+    /// it is there in every frame, whichever lamp is on.
+    pub ambient: [f64; 3],
+}
+
+impl Lighting {
+    /// White point lamps in a dark room: the LED panel and the painting's rigs.
+    pub const NEUTRAL: Lighting = Lighting {
+        spectrum: [1.0; 3],
+        source_radius_m: 0.0,
+        ambient: [0.0; 3],
+    };
+
+    /// The paper's halogen lamp on the robot arm (Fig. 2(c)): small, warm (about 3000 K,
+    /// linear sRGB scaled to luminance 1), in a lab with daylight from the windows (about
+    /// 4 % of the lamp's irradiance at 0.6 m, slightly blue).
+    pub const HALOGEN: Lighting = Lighting {
+        spectrum: [1.318, 0.949, 0.567],
+        source_radius_m: 0.0,
+        ambient: [0.23, 0.25, 0.28],
+    };
+
+    /// The paper's diffuse source on its metal frame (Fig. 2(d)): an extended softbox,
+    /// 0.24 m across, slightly cool, in a closed dark room.
+    pub const DIFFUSE: Lighting = Lighting {
+        spectrum: [0.96, 1.0, 1.06],
+        source_radius_m: 0.12,
+        ambient: [0.0; 3],
+    };
+
+    /// Point samples of a lamp at `position` aimed at the scene's centre: the point itself,
+    /// or the centre and two rings of an extended disc, each with its share of `intensity`.
+    pub fn samples(&self, position: DVec3, intensity: f64) -> Vec<PointLight> {
+        if self.source_radius_m <= 0.0 {
+            return vec![PointLight {
+                position,
+                intensity,
+            }];
+        }
+        let axis = position.normalize_or(DVec3::Z);
+        let t1 = axis.any_orthonormal_vector();
+        let t2 = axis.cross(t1);
+        let mut points = vec![position];
+        for (ring, count) in [(0.45, 6), (0.85, 10)] {
+            for k in 0..count {
+                let a = std::f64::consts::TAU * (k as f64 + 0.5 * ring) / count as f64;
+                points.push(position + self.source_radius_m * ring * (a.cos() * t1 + a.sin() * t2));
+            }
+        }
+        let share = intensity / points.len() as f64;
+        points
+            .into_iter()
+            .map(|position| PointLight {
+                position,
+                intensity: share,
+            })
+            .collect()
+    }
+}
 use glam::DVec3;
 use rayon::prelude::*;
 use std::fmt;
@@ -146,7 +234,8 @@ pub struct GroundTruth {
 /// rendering a light is shading plus a shadow test.
 pub struct SceneView {
     camera: Pinhole,
-    painting: Arc<Painting>,
+    surface: Arc<dyn Surface>,
+    lighting: Lighting,
     hits: Vec<Option<SurfaceSample>>,
 }
 
@@ -154,7 +243,8 @@ impl fmt::Debug for SceneView {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("SceneView")
             .field("camera", &self.camera)
-            .field("painting", &self.painting)
+            .field("surface", &self.surface)
+            .field("lighting", &self.lighting)
             .finish_non_exhaustive()
     }
 }
@@ -164,30 +254,37 @@ impl SceneView {
         Self::with_shared(camera, Arc::new(painting))
     }
 
-    /// As [`SceneView::new`] for a painting shared between several views.
-    pub fn with_shared(camera: Pinhole, painting: Arc<Painting>) -> SceneView {
+    /// As [`SceneView::new`] for any surface, possibly shared between several views.
+    pub fn with_shared(camera: Pinhole, surface: Arc<dyn Surface>) -> SceneView {
         let (w, h) = (camera.width as usize, camera.height as usize);
         let hits = (0..w * h)
             .into_par_iter()
             .map(|k| {
                 let (u, v) = ((k % w) as f64 + 0.5, (k / w) as f64 + 0.5);
                 let (o, d) = camera.ray(u, v);
-                painting.intersect(o, d)
+                surface.intersect(o, d)
             })
             .collect();
         SceneView {
             camera,
-            painting,
+            surface,
+            lighting: Lighting::NEUTRAL,
             hits,
         }
     }
 
-    pub fn camera(&self) -> &Pinhole {
-        &self.camera
+    /// The same view under lamps and a room of another character.
+    pub fn with_lighting(mut self, lighting: Lighting) -> SceneView {
+        self.lighting = lighting;
+        self
     }
 
-    pub fn painting(&self) -> &Painting {
-        &self.painting
+    pub fn lighting(&self) -> &Lighting {
+        &self.lighting
+    }
+
+    pub fn camera(&self) -> &Pinhole {
+        &self.camera
     }
 
     /// The surface sample seen at pixel `(i, j)`, if the ray hit anything.
@@ -205,7 +302,7 @@ impl SceneView {
             return [0.0; 3];
         }
         let v = (self.camera.position - s.position).normalize();
-        if s.normal.dot(v) <= 0.0 || self.painting.occluded(s.position, light.position) {
+        if s.normal.dot(v) <= 0.0 || self.surface.occluded(s.position, light.position) {
             return [0.0; 3];
         }
         let e = n_dot_l * light.intensity / d2;
@@ -213,14 +310,22 @@ impl SceneView {
     }
 
     /// Noise-free scene radiance (W sr⁻¹ m⁻² per channel) with the given
-    /// lights on: the sum over lights of `brdf · (n·l)+ · I / d²`, zero where
-    /// the height field casts a shadow or `n·l ≤ 0`. No lights: all zeros.
+    /// lights on: the sum over lights (over their discs' samples, times the lamps'
+    /// spectrum) of `brdf · (n·l)+ · I / d²`, zero where the height field casts a shadow
+    /// or `n·l ≤ 0`, plus the room's ambient light on a Lambertian surface that sees
+    /// the part `(1 + n_z) / 2` of the sky. No lights in a dark room: all zeros.
     pub fn render(&self, lights: &[PointLight]) -> RadianceImage {
         let (w, h) = (self.camera.width, self.camera.height);
         let mut img = RadianceImage::zeros(w, h);
-        if lights.is_empty() || w == 0 {
+        let ambient = self.lighting.ambient;
+        if (lights.is_empty() && ambient == [0.0; 3]) || w == 0 {
             return img;
         }
+        let spectrum = self.lighting.spectrum;
+        let lights: Vec<PointLight> = lights
+            .iter()
+            .flat_map(|l| self.lighting.samples(l.position, l.intensity))
+            .collect();
         let w = w as usize;
         img.data
             .par_chunks_mut(w * 3)
@@ -229,14 +334,16 @@ impl SceneView {
                 for (px, hit) in row.chunks_exact_mut(3).zip(hits) {
                     let Some(s) = hit else { continue };
                     let mut sum = [0.0f64; 3];
-                    for light in lights {
+                    for light in &lights {
                         let r = self.shade(s, light);
                         for c in 0..3 {
                             sum[c] += r[c];
                         }
                     }
+                    let sky = 0.5 * (1.0 + s.normal.z);
                     for c in 0..3 {
-                        px[c] = sum[c] as f32;
+                        let room = s.albedo[c] / std::f64::consts::PI * ambient[c] * sky;
+                        px[c] = (sum[c] * spectrum[c] + room) as f32;
                     }
                 }
             });

@@ -1,7 +1,8 @@
 //! Simulated devices and scenes for reflectd.
 //!
 //! The simulator is reflectd's stand-in for a museum: a procedural oil
-//! painting with known ground truth ([`scene`]), a physically based
+//! painting with known ground truth ([`scene`]), the photometric-sampling paper's
+//! sphere and head in four materials ([`objects`]), a physically based
 //! reflectance model fuller than the one the reconstruction fits ([`brdf`]),
 //! a pinhole camera and point lights that render noise-free radiance
 //! ([`camera`]), a raw sensor with shot and read noise and a 12-bit ADC
@@ -18,10 +19,12 @@
 pub mod board;
 pub mod brdf;
 pub mod camera;
+pub mod objects;
 pub mod panel;
 pub mod scene;
 pub mod sensor;
 
-pub use camera::{GroundTruth, Pinhole, PointLight, RadianceImage, SceneView};
+pub use camera::{GroundTruth, Lighting, Pinhole, PointLight, RadianceImage, SceneView, Surface};
+pub use objects::{Material, ObjectScene, ObjectSpec, Shape};
 pub use scene::{Painting, PaintingSpec, SurfaceSample};
 pub use sensor::{RawFrame, Sensor};

@@ -9,7 +9,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use async_trait::async_trait;
 use reflectd_firmware::{Command, PanelLimits, Response};
 use reflectd_sim::board::render_white_board;
-use reflectd_sim::camera::{GroundTruth, PointLight, RadianceImage, SceneView};
+use reflectd_sim::camera::{GroundTruth, Lighting, PointLight, RadianceImage, SceneView, Surface};
+use reflectd_sim::objects::{Material, ObjectScene, ObjectSpec, Shape};
 use reflectd_sim::panel::SimLedPanel;
 use reflectd_sim::scene::{Painting, PaintingSpec};
 use reflectd_sim::sensor::Sensor;
@@ -18,7 +19,10 @@ use super::{
     Camera, DeviceError, LampPose, LightInfo, LightSource, LightStatus, Positioner, RawFrame,
 };
 use reflectd_core::geometry::ArmLimits;
-use reflectd_core::profile::{ArmDevice, CameraDevice, LightDevice, Profile};
+use reflectd_core::profile::{
+    ArmDevice, CameraDevice, LightDevice, Profile, SceneLighting, SceneMaterial, SceneObject,
+    SimScene,
+};
 
 /// Simulated time each command to the panel takes, ms.
 const COMMAND_MS: u64 = 1;
@@ -92,7 +96,12 @@ impl World {
             }
         }
         let image = Arc::new(match self.white_board {
-            Some(reflectance) => render_white_board(self.view.camera(), &lights, reflectance),
+            Some(reflectance) => render_white_board(
+                self.view.camera(),
+                &lights,
+                self.view.lighting(),
+                reflectance,
+            ),
             None => self.view.render(&lights),
         });
         self.cache = Some((key, image.clone()));
@@ -117,6 +126,37 @@ impl World {
             data: raw.data,
         }
     }
+}
+
+/// What the simulated camera sees: the profile's painting or object, under its lighting.
+fn scene_view(pinhole: reflectd_sim::camera::Pinhole, scene: &SimScene) -> SceneView {
+    let surface: Arc<dyn Surface> = match scene.object {
+        SceneObject::Painting => Arc::new(Painting::generate(&PaintingSpec {
+            seed: scene.seed,
+            width_m: scene.width,
+            height_m: scene.height,
+        })),
+        object => Arc::new(ObjectScene::generate(&ObjectSpec {
+            shape: match object {
+                SceneObject::Sphere => Shape::Sphere,
+                _ => Shape::Head,
+            },
+            material: match scene.material {
+                SceneMaterial::Matte => Material::Matte,
+                SceneMaterial::Sawdust => Material::Sawdust,
+                SceneMaterial::Varnish => Material::Varnish,
+                SceneMaterial::Crayon => Material::Crayon,
+            },
+            size_m: scene.width,
+            seed: scene.seed,
+        })),
+    };
+    let lighting = match scene.lighting {
+        SceneLighting::Neutral => Lighting::NEUTRAL,
+        SceneLighting::Halogen => Lighting::HALOGEN,
+        SceneLighting::Diffuse => Lighting::DIFFUSE,
+    };
+    SceneView::with_shared(pinhole, surface).with_lighting(lighting)
 }
 
 /// The whole simulated rig; hand out its devices with [`SimRig::lights`] and [`SimRig::camera`].
@@ -190,11 +230,7 @@ impl SimRig {
             look_at: cam.pose.look_at,
             up: cam.pose.up,
         };
-        let painting = Painting::generate(&PaintingSpec {
-            seed: scene.seed,
-            width_m: scene.width,
-            height_m: scene.height,
-        });
+        let view = scene_view(pinhole, scene);
         let s = &cam.sensor;
         let sensor = Sensor {
             radiometric_scale: s.radiometric_scale,
@@ -210,7 +246,7 @@ impl SimRig {
         Ok(SimRig {
             world: Arc::new(Mutex::new(World {
                 panel,
-                view: SceneView::new(pinhole, painting),
+                view,
                 sensor,
                 clock_ms: 0,
                 exposures_taken: 0,

@@ -125,9 +125,52 @@ pub enum CameraDevice {
 #[serde(deny_unknown_fields)]
 pub struct SimScene {
     pub seed: u64,
-    /// Painting size in metres, centred on the world origin in the plane z = 0.
+    /// Painting size in metres, centred on the world origin in the plane z = 0; for an
+    /// object, `width` is the side of the square it stands in (the sphere's diameter).
     pub width: f64,
     pub height: f64,
+    /// What stands in front of the camera: the painting, or one of the
+    /// photometric-sampling paper's objects on a dark backdrop.
+    #[serde(default)]
+    pub object: SceneObject,
+    /// What an object is covered with (objects only).
+    #[serde(default)]
+    pub material: SceneMaterial,
+    /// The character of the lamps and the room (the paper's two settings).
+    #[serde(default)]
+    pub lighting: SceneLighting,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SceneObject {
+    #[default]
+    Painting,
+    Sphere,
+    /// A mannequin-like head: a dome with a nose, brow, cheeks, eye sockets and a mouth.
+    Head,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SceneMaterial {
+    #[default]
+    Matte,
+    Sawdust,
+    Varnish,
+    Crayon,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SceneLighting {
+    /// White point lamps in a dark room.
+    #[default]
+    Neutral,
+    /// A small warm lamp with daylight in the room.
+    Halogen,
+    /// An extended softbox in a dark room.
+    Diffuse,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]

@@ -103,6 +103,23 @@ pub enum Command {
         #[command(flatten)]
         recipe: RecipeArgs,
     },
+    /// The photometric-sampling paper's characterisation (§2): every pixel's luminance
+    /// matrix (azimuth x zenith, per channel) and its SVD, into DIR/results/sampling/
+    /// (triplets.bin, Figs. 3 and 4 as PNG, sampling.json). Needs a stack taken on
+    /// concentric circles: an arm rig's session.
+    Svd {
+        /// A session or stack folder with stack.json.
+        dir: PathBuf,
+        /// Leading singular triplets stored per pixel and channel.
+        #[arg(long, default_value_t = 3)]
+        components: usize,
+        /// Fig. 4's fixed azimuth and Fig. 3's frame (degrees; the grid's nearest).
+        #[arg(long, default_value_t = 10.0)]
+        azimuth: f64,
+        /// Fig. 4's fixed zenith (degrees; the grid's nearest).
+        #[arg(long, default_value_t = 30.0)]
+        zenith: f64,
+    },
     /// Render a reconstructed stack under a new light (PNG preview and linear EXR).
     Relight {
         /// A stack folder with results/ from `reconstruct` or `scan`.
@@ -430,6 +447,21 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             for path in written {
                 println!("{}", path.display());
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Svd {
+            dir,
+            components,
+            azimuth,
+            zenith,
+        } => {
+            let options = reflectd_reconstruct::sampling::characterise::SvdOptions {
+                components,
+                azimuth_deg: azimuth,
+                zenith_deg: zenith,
+                ..Default::default()
+            };
+            svd(&dir, &options).with_context(|| format!("decomposing {}", dir.display()))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Reconstruct { dir, recipe } => {
@@ -815,6 +847,57 @@ async fn shutdown_signal() {
     {
         let _ = tokio::signal::ctrl_c().await;
     }
+}
+
+/// `reflectd svd`: the characterisation with a progress bar, then what it found.
+fn svd(
+    dir: &std::path::Path,
+    options: &reflectd_reconstruct::sampling::characterise::SvdOptions,
+) -> anyhow::Result<()> {
+    use reflectd_reconstruct::methods::{Listener, Stage};
+    use reflectd_reconstruct::sampling::characterise;
+    struct Bar(ProgressBar);
+    impl Listener for Bar {
+        fn stage(&self, stage: Stage) {
+            if let Stage::Svd { done, total } = stage {
+                self.0.set_length(total as u64);
+                self.0.set_position(done as u64);
+            }
+        }
+    }
+    let stack = reflectd_core::store::manifest::Stack::open(dir)?;
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} px")
+            .expect("valid template"),
+    );
+    let report = characterise::characterise(&stack, options, &Bar(bar.clone()))?;
+    bar.finish_and_clear();
+    let three = report.energy_in_three();
+    let at = |e: &Vec<f64>| e.get(options.components).copied().unwrap_or(0.0);
+    println!(
+        "{}: {}x{} px, {} azimuths x {} zeniths; the first three components hold {:.2} / {:.2} / {:.2} % of the energy (R/G/B); rank-{} error {:.4} / {:.4} / {:.4}; mean sigma1 {:.4} / {:.4} / {:.4}",
+        dir.display(),
+        report.width,
+        report.height,
+        report.azimuths_deg.len(),
+        report.zeniths_deg.len(),
+        100.0 * three.r,
+        100.0 * three.g,
+        100.0 * three.b,
+        options.components,
+        at(&report.relative_error.r),
+        at(&report.relative_error.g),
+        at(&report.relative_error.b),
+        report.mean_sigma.r[0],
+        report.mean_sigma.g[0],
+        report.mean_sigma.b[0],
+    );
+    let folder = dir
+        .join(reflectd_reconstruct::results::RESULTS_DIR)
+        .join(characterise::SAMPLING_DIR);
+    println!("{}", folder.display());
+    Ok(())
 }
 
 fn print_report(dir: &std::path::Path, report: &Report) {

@@ -87,6 +87,9 @@ pub enum ReconstructError {
     Stack(#[from] reflectd_core::store::manifest::StackError),
     #[error("the reconstruction was cancelled")]
     Cancelled,
+    /// The photometric-sampling method's stack or files.
+    #[error(transparent)]
+    Sampling(Box<sampling::characterise::CharacteriseError>),
 }
 
 /// How each frame's irradiance is known, for the report.

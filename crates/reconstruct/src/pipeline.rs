@@ -277,7 +277,7 @@ impl Intake {
 
 /// Read rows `rows` of a frame (all of them: the whole frame), checked against the
 /// camera and for non-finite values.
-fn read_frame(
+pub(crate) fn read_frame(
     stack: &Stack,
     name: &str,
     cam: &CameraModel,

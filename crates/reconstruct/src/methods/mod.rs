@@ -10,9 +10,11 @@
 //! [`METHODS`]. Nothing else in the pipeline changes.
 
 pub(crate) mod paintings_fit;
+mod photometric_sampling;
 mod photometric_stereo;
 
 pub use paintings_fit::{FitReport, FitSummary, PaintingsFit};
+pub use photometric_sampling::PhotometricSampling;
 pub use photometric_stereo::PhotometricStereo;
 
 use std::path::PathBuf;
@@ -25,7 +27,7 @@ use crate::{Maps, ReconstructError};
 use reflectd_core::store::manifest::Stack;
 
 /// Every method, by the name sessions, the CLI and reports use.
-pub static METHODS: &[&dyn Method] = &[&PaintingsFit, &PhotometricStereo];
+pub static METHODS: &[&dyn Method] = &[&PaintingsFit, &PhotometricStereo, &PhotometricSampling];
 
 /// The method called `name`.
 pub fn find(name: &str) -> Result<&'static dyn Method, UnknownMethod> {
@@ -59,6 +61,8 @@ pub enum Stage {
     Correction,
     /// Integrating the height map.
     Height,
+    /// The photometric-sampling SVD: pixels decomposed, of all the frame's.
+    Svd { done: usize, total: usize },
     /// Writing the maps, previews and report.
     Writing,
 }
@@ -216,6 +220,7 @@ pub struct Output {
 pub enum MethodReport {
     Ps,
     Fit(Box<FitReport>),
+    Sampling(Box<crate::sampling::characterise::SamplingReport>),
 }
 
 impl MethodReport {
@@ -224,6 +229,7 @@ impl MethodReport {
         match self {
             MethodReport::Ps => "ps",
             MethodReport::Fit(_) => "fit",
+            MethodReport::Sampling(_) => "sampling",
         }
     }
 }

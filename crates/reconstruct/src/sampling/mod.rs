@@ -4,6 +4,9 @@
 //! (§3.1, Eqs. 3–6), reflectance transference by altered singular values (§3.2, Eqs. 7–8),
 //! and the parametric eigenspace of whole databases (§4, Eq. 9).
 //!
+//! * [`luminance`]: the grid of light positions a stack's frames lie on.
+//! * [`characterise`]: every pixel's luminance matrices decomposed, band by band: the
+//!   stored triplets (`triplets.bin`), the error against k, Figs. 3 and 4.
 //! * [`svd`]: the small dense kernels (a symmetric eigensolver, the per-pixel SVD), each
 //!   with a plain reference it is tested against.
 //! * [`correspond`]: the eight sectors, the windows and their Gaussian-weighted distance
@@ -11,7 +14,9 @@
 //! * [`target`]: target shapes as normal maps: an EXR normal map, or an OBJ / PLY mesh
 //!   rendered from a given view.
 
+pub mod characterise;
 pub mod correspond;
+pub mod luminance;
 pub mod svd;
 pub mod target;
 

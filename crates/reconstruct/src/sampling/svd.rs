@@ -32,19 +32,18 @@ pub fn symmetric_eigen(a: &mut [f64], n: usize, vectors: &mut [f64]) -> Vec<f64>
         return (0..n).map(|i| a[i * n + i]).collect();
     }
     for _ in 0..MAX_SWEEPS {
-        let off: f64 = (0..n)
-            .flat_map(|p| (p + 1..n).map(move |q| (p, q)))
-            .map(|(p, q)| a[p * n + q] * a[p * n + q])
-            .sum();
-        if off.sqrt() <= 1e-15 * scale {
-            break;
-        }
+        let mut rotated = false;
         for p in 0..n {
             for q in p + 1..n {
                 let apq = a[p * n + q];
-                if apq.abs() <= 1e-300 {
+                // Small beside both diagonal entries (the classic test), or beside the
+                // whole matrix (rounding noise around a zero eigenvalue): the sweep ends
+                // when no pair needs a rotation.
+                let (dp, dq) = (a[p * n + p].abs(), a[q * n + q].abs());
+                if apq.abs() <= 1e-15 * (dp * dq).sqrt() || apq.abs() <= 1e-14 * scale {
                     continue;
                 }
+                rotated = true;
                 let (app, aqq) = (a[p * n + p], a[q * n + q]);
                 // The rotation that zeroes a[p][q] (Golub & Van Loan, Alg. 8.4.1).
                 let tau = (aqq - app) / (2.0 * apq);
@@ -68,6 +67,9 @@ pub fn symmetric_eigen(a: &mut [f64], n: usize, vectors: &mut [f64]) -> Vec<f64>
                     vectors[k * n + q] = s * vkp + c * vkq;
                 }
             }
+        }
+        if !rotated {
+            break;
         }
     }
     // Sort descending, columns with their values.
@@ -101,7 +103,7 @@ impl Svd {
     /// The fast path: eigenvectors of the small Gram matrix MᵀM give V and σ², and
     /// u_i = M v_i / σ_i. Exact in exact arithmetic; in f64 the leading components (the
     /// ones kept) lose nothing that matters, and every σ is accurate to about
-    /// 1e-8 σ1, which is far below a camera's noise. `keep` is the number of leading
+    /// 1e-7 σ1, which is far below a camera's noise. `keep` is the number of leading
     /// triplets returned (at most min(rows, cols)).
     pub fn of(m: &[f64], rows: usize, cols: usize, keep: usize) -> Svd {
         assert_eq!(m.len(), rows * cols, "m is rows x cols");

@@ -380,7 +380,8 @@ fn lowercase_extension(path: &Path) -> Option<String> {
 
 impl Mesh {
     /// Parse Wavefront OBJ text: `v` positions, `f` faces (`i`, `i/j`, `i/j/k`, `i//k`,
-    /// negative indices relative to the vertices so far) fan-triangulated. `vt` and `vn`
+    /// negative indices relative to the vertices so far; every index must name an element
+    /// defined above the face, as the format asks) fan-triangulated. `vt` and `vn`
     /// are counted only to check the faces' references: normals are recomputed from the
     /// geometry, the same way for OBJ and PLY. Groups, objects, smoothing, materials and
     /// anything else are ignored.

@@ -10,8 +10,14 @@
 //!   (Eq. 4), the minimum of Eq. 6, by a plain search and by a spatial index.
 //! * [`target`]: target shapes as normal maps: an EXR normal map, or an OBJ / PLY mesh
 //!   rendered from a given view.
+//! * [`eigenspace`]: the parametric eigenspace of whole databases (§4, Eq. 9): singular
+//!   values per channel, the retained variability, each image as v_iᵀΣ, their CSVs, a
+//!   nearest-centroid measure of how databases separate by light, and (in [`plot`])
+//!   Fig. 11's plots as PNG and SVG.
 
 pub mod correspond;
+pub mod eigenspace;
+pub mod plot;
 pub mod svd;
 pub mod target;
 

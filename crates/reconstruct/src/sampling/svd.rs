@@ -271,8 +271,9 @@ fn unit_or_zero(mut x: Vec<f64>) -> Vec<f64> {
     x
 }
 
-/// The module's sign rule: the largest-magnitude entry of v is positive.
-fn fix_sign(mut u: Vec<f64>, mut v: Vec<f64>) -> (Vec<f64>, Vec<f64>) {
+/// The module's sign rule: the largest-magnitude entry of v is positive (u follows).
+/// Shared with [`super::eigenspace`], whose columns of V follow the same rule.
+pub(super) fn fix_sign(mut u: Vec<f64>, mut v: Vec<f64>) -> (Vec<f64>, Vec<f64>) {
     let mut best = 0.0f64;
     let mut sign = 1.0;
     for x in &v {

@@ -181,6 +181,8 @@ fn draw_retained<DB: DrawingBackend>(
         .build_cartesian_2d(1f64..components as f64, 0f64..1.02)?;
     chart
         .configure_mesh()
+        .x_labels(components.min(20))
+        .x_label_formatter(&|x| format!("{x:.0}"))
         .x_desc("component i")
         .y_desc("cumulative retained variability Σσ (fraction of total)")
         .axis_desc_style(("sans-serif", 18))
@@ -255,21 +257,25 @@ fn draw_eigenspace<DB: DrawingBackend>(
     Ok(())
 }
 
-/// Database `index`'s marker: a filled circle, triangle, cross, or ring, in turn.
+/// Database `index`'s marker: a filled circle, triangle, cross, ring or hollow triangle,
+/// in turn.
 fn marker<DB: DrawingBackend, C: Clone + 'static>(
     index: usize,
     at: C,
     style: ShapeStyle,
 ) -> DynElement<'static, DB, C> {
-    match index % 4 {
+    let outline = style.color.stroke_width(2);
+    match index % 5 {
         0 => Circle::new(at, 4, style).into_dyn(),
         1 => TriangleMarker::new(at, 5, style).into_dyn(),
-        2 => Cross::new(at, 4, style.stroke_width(2)).into_dyn(),
-        _ => Circle::new(at, 4, style.color.stroke_width(2)).into_dyn(),
+        2 => Cross::new(at, 4, outline).into_dyn(),
+        3 => Circle::new(at, 4, outline).into_dyn(),
+        _ => TriangleMarker::new(at, 5, outline).into_dyn(),
     }
 }
 
-/// The span of coordinate `axis` over every point, padded 8%; -1..1 if there is none.
+/// The span of coordinate `axis` over every finite point, padded 8%; -1..1 if there is
+/// none.
 fn axis_range(spaces: &[DatabaseEigenspace], axis: usize) -> std::ops::Range<f64> {
     let values = spaces
         .iter()
@@ -279,7 +285,7 @@ fn axis_range(spaces: &[DatabaseEigenspace], axis: usize) -> std::ops::Range<f64
     let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
         (lo.min(v), hi.max(v))
     });
-    if !(lo <= hi) {
+    if lo > hi {
         return -1.0..1.0;
     }
     let pad = ((hi - lo) * 0.08)

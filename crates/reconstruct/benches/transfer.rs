@@ -5,9 +5,7 @@
 
 use divan::counter::ItemsCount;
 use reflectd_reconstruct::sampling::NormalMap;
-use reflectd_reconstruct::sampling::correspond::{
-    CorrespondOptions, correspond, correspond_plain,
-};
+use reflectd_reconstruct::sampling::correspond::{CorrespondOptions, correspond, correspond_plain};
 
 fn main() {
     divan::main();

@@ -25,7 +25,7 @@
 //!   centre values.
 //! * **Distance, Eq. 4.** d2 = Σ_{i=1..3} sqrt(Σ_j g_j (Ws[i][j] − Wt[i][j])²). Each
 //!   descriptor stores sqrt(g_j)·W[i][j], so the inner sum is a plain squared difference;
-//!   that is the same quantity, evaluated in `f32` by one function ([`window_distance`])
+//!   that is the same quantity, evaluated in `f32` by one function (`window_distance`)
 //!   that every search uses, so both searches see bit-identical distances. The sum of three
 //!   weighted L2 norms is a metric, which the index relies on.
 //! * **Ties.** The smallest source pixel index wins, so results are deterministic and do
@@ -36,7 +36,7 @@
 //!   only the triangle inequality, and Eq. 4 is a metric but not an L2 a k-d tree could
 //!   split). It is exact: a subtree is skipped only when a lower bound on every computed
 //!   distance inside it is strictly above the best so far, and the bound allows for the
-//!   `f32` rounding of the computed distances (see [`RoundingSlack`]), so no window that
+//!   `f32` rounding of the computed distances (see `RoundingSlack`), so no window that
 //!   could win, or tie and win by index, is ever skipped. [`correspond_plain`] is the
 //!   exhaustive reference; tests assert the two agree bit for bit.
 //! * Queries run in parallel with rayon; each one's result depends only on its own window.

@@ -120,6 +120,18 @@ pub enum Command {
         #[arg(long, default_value_t = 30.0)]
         zenith: f64,
     },
+    /// The photometric-sampling paper's parametric eigenspace (§4, Eq. 9) of several
+    /// sessions: each database's singular values per channel and every image projected
+    /// on the first three components, as CSV and as Fig. 11's plots (PNG and SVG).
+    Eigenspace {
+        /// Session or stack folders, each optionally `DIR=LIGHT` to name its light
+        /// character (default: the simulated scene's lighting, else "unlabelled").
+        #[arg(required = true)]
+        sessions: Vec<String>,
+        /// Where the CSVs and plots go.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Render a reconstructed stack under a new light (PNG preview and linear EXR).
     Relight {
         /// A stack folder with results/ from `reconstruct` or `scan`.
@@ -462,6 +474,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 ..Default::default()
             };
             svd(&dir, &options).with_context(|| format!("decomposing {}", dir.display()))?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Eigenspace { sessions, out } => {
+            eigenspace(&sessions, &out)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Reconstruct { dir, recipe } => {
@@ -847,6 +863,53 @@ async fn shutdown_signal() {
     {
         let _ = tokio::signal::ctrl_c().await;
     }
+}
+
+/// `reflectd eigenspace`: every session's Eq. 9, then the tables, the plots, and how
+/// well the databases' cumulative singular values separate by light.
+fn eigenspace(sessions: &[String], out: &std::path::Path) -> anyhow::Result<()> {
+    use reflectd_reconstruct::sampling::{eigenspace, plot};
+    let mut spaces = Vec::with_capacity(sessions.len());
+    for (k, arg) in sessions.iter().enumerate() {
+        let (dir, light) = match arg.split_once('=') {
+            Some((dir, light)) => (std::path::PathBuf::from(dir), Some(light.to_string())),
+            None => (std::path::PathBuf::from(arg), None),
+        };
+        let stack = reflectd_core::store::manifest::Stack::open(&dir)?;
+        let light = light.unwrap_or_else(|| {
+            stack
+                .manifest
+                .capture
+                .as_ref()
+                .and_then(|c| c.pointer("/scene/lighting"))
+                .and_then(|l| l.as_str())
+                .unwrap_or("unlabelled")
+                .to_string()
+        });
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| format!("database {k}"));
+        eprintln!("[{}/{}] {} ({light})", k + 1, sessions.len(), dir.display());
+        let space = eigenspace::eigenspace_of_stack(&dir, &name, &light, None)
+            .with_context(|| format!("decomposing {}", dir.display()))?;
+        spaces.push(space);
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    for path in eigenspace::write_tables(&spaces, out)? {
+        println!("{}", path.display());
+    }
+    for path in plot::write_plots(&spaces, out)? {
+        println!("{}", path.display());
+    }
+    let features = eigenspace::cumulative_features(&spaces, 3);
+    if let Ok(accuracy) = eigenspace::nearest_centroid_accuracy(&features) {
+        println!(
+            "nearest-centroid accuracy of the light character, each database held out: {:.1} %",
+            100.0 * accuracy
+        );
+    }
+    Ok(())
 }
 
 /// `reflectd svd`: the characterisation with a progress bar, then what it found.

@@ -273,6 +273,16 @@ pub async fn open_rig(profile: &Profile, source: RigSource<'_>) -> Result<OpenRi
                 description: json!({
                     "rig": "simulated",
                     "links": links.describe(profile.arm.is_some()),
+                    // What the simulator showed, for analyses that group sessions by it
+                    // (`reflectd eigenspace` labels each by its lighting).
+                    "scene": match &profile.camera.device {
+                        reflectd_core::profile::CameraDevice::Sim { scene, .. } => json!({
+                            "object": scene.object,
+                            "material": scene.material,
+                            "lighting": scene.lighting,
+                        }),
+                        _ => serde_json::Value::Null,
+                    },
                 }),
             })
         }

@@ -523,14 +523,21 @@ mod tests {
         for (n, seed) in [(1, 5), (2, 6), (10, 7), (12, 8)] {
             let b = random(n, n, seed);
             let a: Vec<f64> = (0..n * n)
-                .map(|k| (0..n).map(|m| b[(k / n) * n + m] * b[(k % n) * n + m]).sum())
+                .map(|k| {
+                    (0..n)
+                        .map(|m| b[(k / n) * n + m] * b[(k % n) * n + m])
+                        .sum()
+                })
                 .collect();
             let (mut a1, mut a2) = (a.clone(), a.clone());
             let (mut v1, mut v2) = (vec![0.0; n * n], vec![0.0; n * n]);
             let fast = symmetric_eigen(&mut a1, n, &mut v1);
             let plain = symmetric_eigen_jacobi(&mut a2, n, &mut v2);
             for (x, y) in fast.iter().zip(&plain) {
-                assert!((x - y).abs() < 1e-10 * plain[0].abs().max(1.0), "{x} vs {y}");
+                assert!(
+                    (x - y).abs() < 1e-10 * plain[0].abs().max(1.0),
+                    "{x} vs {y}"
+                );
             }
             // Eigenvectors agree up to sign (the eigenvalues are distinct).
             for i in 0..n {
@@ -541,7 +548,11 @@ mod tests {
         // Rank-deficient: a Gram matrix of rank 2 has eight zero eigenvalues.
         let m = random(2, 10, 3);
         let mut g: Vec<f64> = (0..100)
-            .map(|k| (0..2).map(|r| m[r * 10 + k / 10] * m[r * 10 + k % 10]).sum())
+            .map(|k| {
+                (0..2)
+                    .map(|r| m[r * 10 + k / 10] * m[r * 10 + k % 10])
+                    .sum()
+            })
             .collect();
         let mut v = vec![0.0; 100];
         let values = symmetric_eigen(&mut g, 10, &mut v);

@@ -183,7 +183,7 @@ fn ql_iterate(v: &mut [f64], n: usize, d: &mut [f64], e: &mut [f64]) {
                 e[l] = s * p;
                 d[l] = c * p;
                 // Converged (a NaN ends it too, rather than looping).
-                if !(e[l].abs() > eps * tst1) {
+                if e[l].abs() <= eps * tst1 || e[l].is_nan() {
                     break;
                 }
             }

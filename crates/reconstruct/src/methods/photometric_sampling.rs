@@ -2,12 +2,10 @@
 //! normals and albedo (the source normals transference matches), and every pixel's
 //! luminance matrices decomposed (`results/sampling/`, see [`crate::sampling::characterise`]).
 
-use std::time::Instant;
-
-use super::{Input, Method, MethodReport, Output, Stage, Timings, check_cancelled};
+use super::{Input, Method, MethodReport, Output, Timings};
+use crate::ReconstructError;
 use crate::sampling::characterise::{self, CharacteriseError, SvdOptions};
 use crate::sampling::luminance::SamplingGrid;
-use crate::{ReconstructError, ps};
 
 pub struct PhotometricSampling;
 
@@ -41,13 +39,7 @@ impl Method for PhotometricSampling {
         // A stack not taken on circles is refused before any work.
         SamplingGrid::from_manifest(&input.stack.manifest)
             .map_err(|e| ReconstructError::Sampling(Box::new(e.into())))?;
-        let t = Instant::now();
-        let total = input.bands.pixel_count();
-        input.listener.stage(Stage::Fit { done: 0, total });
-        let maps = ps::photometric_stereo(input.bands)?;
-        check_cancelled(input.listener)?;
-        input.listener.stage(Stage::Fit { done: total, total });
-        timings.fit_s = t.elapsed().as_secs_f64();
+        let maps = super::photometric_stereo::normals(input, timings)?;
         let report =
             characterise::characterise(input.stack, &SvdOptions::default(), input.listener)
                 .map_err(|e| match e {

@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use super::{Input, Method, MethodReport, Output, check_cancelled};
 use super::{Stage, Timings};
-use crate::{ReconstructError, ps};
+use crate::{Maps, ReconstructError, ps};
 
 pub struct PhotometricStereo;
 
@@ -25,13 +25,7 @@ impl Method for PhotometricStereo {
         input: &Input<'_>,
         timings: &mut Timings,
     ) -> Result<Output, ReconstructError> {
-        let t = Instant::now();
-        let total = input.bands.pixel_count();
-        input.listener.stage(Stage::Fit { done: 0, total });
-        let maps = ps::photometric_stereo(input.bands)?;
-        check_cancelled(input.listener)?;
-        input.listener.stage(Stage::Fit { done: total, total });
-        timings.fit_s = t.elapsed().as_secs_f64();
+        let maps = normals(input, timings)?;
         Ok(Output {
             maps,
             masks: Vec::new(),
@@ -39,4 +33,17 @@ impl Method for PhotometricStereo {
             detail: DETAIL,
         })
     }
+}
+
+/// Photometric stereo on the input's bands, told as the fit's stage and timed as it: this
+/// method's whole work, and the normals the photometric-sampling method starts from.
+pub(super) fn normals(input: &Input<'_>, timings: &mut Timings) -> Result<Maps, ReconstructError> {
+    let t = Instant::now();
+    let total = input.bands.pixel_count();
+    input.listener.stage(Stage::Fit { done: 0, total });
+    let maps = ps::photometric_stereo(input.bands)?;
+    check_cancelled(input.listener)?;
+    input.listener.stage(Stage::Fit { done: total, total });
+    timings.fit_s = t.elapsed().as_secs_f64();
+    Ok(maps)
 }

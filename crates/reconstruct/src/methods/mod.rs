@@ -63,6 +63,10 @@ pub enum Stage {
     Height,
     /// The photometric-sampling SVD: pixels decomposed, of all the frame's.
     Svd { done: usize, total: usize },
+    /// Reflectance transference: matching the target's normals with the source's.
+    Correspondence,
+    /// Reflectance transference: the altered luminance matrices (Eqs. 7–8).
+    Transference,
     /// Writing the maps, previews and report.
     Writing,
 }

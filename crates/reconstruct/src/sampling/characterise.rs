@@ -204,16 +204,13 @@ pub fn characterise(
         .max(options.correction_components.min(rank));
     let mut timings = SamplingTimings::default();
 
-    let mut triplets = Vec::with_capacity(
-        MAGIC.len() + 24 + 8 * (na + nz) + pixels * 3 * options.components * (4 + 2 * (na + nz)),
+    let mut triplets = header(
+        (w, h),
+        &grid.azimuths_deg,
+        &grid.zeniths_deg,
+        options.components,
     );
-    triplets.extend_from_slice(MAGIC);
-    for v in [w, h, na as u32, nz as u32, options.components as u32, 3] {
-        triplets.extend_from_slice(&v.to_le_bytes());
-    }
-    for deg in grid.azimuths_deg.iter().chain(&grid.zeniths_deg) {
-        triplets.extend_from_slice(&deg.to_le_bytes());
-    }
+    triplets.reserve(pixels * 3 * options.components * (4 + 2 * (na + nz)));
 
     let mut sigma_sq_sum = [vec![0.0f64; rank], vec![0.0; rank], vec![0.0; rank]];
     let mut sigma_sum = sigma_sq_sum.clone();
@@ -399,12 +396,11 @@ fn decompose_pixel(
         }
         let svd = Svd::of(&m, na, nz, keep);
         for i in 0..k {
-            out.triplets
-                .extend_from_slice(&(svd.sigma[i] as f32).to_le_bytes());
-            for x in svd.u[i].iter().chain(&svd.v[i]) {
-                out.triplets
-                    .extend_from_slice(&f16::from_f64(*x).to_le_bytes());
-            }
+            push_component(
+                &mut out.triplets,
+                svd.sigma[i] as f32,
+                svd.u[i].iter().chain(&svd.v[i]).map(|x| f16::from_f64(*x)),
+            );
         }
         out.sigma[c] = svd.sigma.clone();
         out.sigma_sq[c] = svd.sigma.iter().map(|s| s * s).collect();
@@ -587,7 +583,7 @@ impl FigureMaps {
 }
 
 /// 1 / the 99.5th percentile of the values (all channels), 1 where that is zero.
-fn percentile_scale(values: &[[f32; 3]]) -> f32 {
+pub(super) fn percentile_scale(values: &[[f32; 3]]) -> f32 {
     let mut all: Vec<f32> = values
         .iter()
         .flatten()
@@ -602,7 +598,7 @@ fn percentile_scale(values: &[[f32; 3]]) -> f32 {
     if *p > 0.0 { 1.0 / *p } else { 1.0 }
 }
 
-fn encode(values: &[[f32; 3]], scale: f32) -> Vec<u8> {
+pub(super) fn encode(values: &[[f32; 3]], scale: f32) -> Vec<u8> {
     values
         .iter()
         .flat_map(|v| v.map(|x| png_io::srgb8((x * scale).clamp(0.0, 1.0))))
@@ -647,7 +643,97 @@ impl PixelTriplets {
     }
 }
 
+/// The magic, header and axes of a `triplets.bin`: everything before the body.
+fn header(size: (u32, u32), azimuths_deg: &[f64], zeniths_deg: &[f64], k: usize) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(32 + 8 * (azimuths_deg.len() + zeniths_deg.len()));
+    bytes.extend_from_slice(MAGIC);
+    for v in [
+        size.0,
+        size.1,
+        azimuths_deg.len() as u32,
+        zeniths_deg.len() as u32,
+        k as u32,
+        3,
+    ] {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    for deg in azimuths_deg.iter().chain(zeniths_deg) {
+        bytes.extend_from_slice(&deg.to_le_bytes());
+    }
+    bytes
+}
+
+/// One stored component: σ as f32, then u and v as f16.
+fn push_component(out: &mut Vec<u8>, sigma: f32, uv: impl Iterator<Item = f16>) {
+    out.extend_from_slice(&sigma.to_le_bytes());
+    for x in uv {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+}
+
 impl Triplets {
+    /// A database of `components` triplets per pixel and channel, all zero (a black
+    /// object) until [`Triplets::set_pixel`] fills it.
+    pub fn zeroed(
+        width: u32,
+        height: u32,
+        azimuths_deg: Vec<f64>,
+        zeniths_deg: Vec<f64>,
+        components: usize,
+    ) -> Triplets {
+        let per_pixel = 3 * components * (4 + 2 * (azimuths_deg.len() + zeniths_deg.len()));
+        Triplets {
+            width,
+            height,
+            body: vec![0; width as usize * height as usize * per_pixel],
+            azimuths_deg,
+            zeniths_deg,
+            components,
+        }
+    }
+
+    /// Store `triplets` (at most [`Triplets::components`] of them; the rest stay zero) as
+    /// `channel`'s at `pixel`, rounded as the file stores them.
+    pub fn set_pixel(&mut self, pixel: usize, channel: usize, triplets: &PixelTriplets) {
+        let (na, nz) = (self.azimuths_deg.len(), self.zeniths_deg.len());
+        let per_component = 4 + 2 * (na + nz);
+        let at = (pixel * 3 + channel) * self.components * per_component;
+        let mut bytes = Vec::with_capacity(self.components * per_component);
+        for i in 0..self.components.min(triplets.sigma.len()) {
+            let uv = triplets.u[i].iter().chain(&triplets.v[i]);
+            push_component(&mut bytes, triplets.sigma[i], uv.map(|x| f16::from_f32(*x)));
+        }
+        self.body[at..at + bytes.len()].copy_from_slice(&bytes);
+    }
+
+    /// The file's bytes, as [`Triplets::read`] reads them.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let size = (self.width, self.height);
+        let mut bytes = header(size, &self.azimuths_deg, &self.zeniths_deg, self.components);
+        bytes.extend_from_slice(&self.body);
+        bytes
+    }
+
+    pub fn write(&self, path: &Path) -> Result<(), StoreError> {
+        write_atomic(path, &self.to_bytes())
+    }
+
+    /// The image the stored triplets give at grid azimuth `a` and zenith `z` (indices
+    /// into the axes): Σ σ_i u_i(a) v_i(z) per pixel and channel.
+    pub fn frame(&self, a: usize, z: usize) -> Vec<[f32; 3]> {
+        (0..self.width as usize * self.height as usize)
+            .into_par_iter()
+            .map(|p| {
+                std::array::from_fn(|c| {
+                    let t = self.pixel(p, c);
+                    (0..t.sigma.len())
+                        .map(|i| t.sigma[i] * t.u[i][a] * t.v[i][z])
+                        .sum()
+                })
+            })
+            .collect()
+    }
+
     pub fn read(path: &Path) -> Result<Triplets, StoreError> {
         let bytes = std::fs::read(path).map_err(|error| StoreError::Read {
             path: path.to_owned(),

@@ -13,6 +13,8 @@
 //!   (Eq. 4), the minimum of Eq. 6, by a plain search and by a spatial index.
 //! * [`target`]: target shapes as normal maps: an EXR normal map, or an OBJ / PLY mesh
 //!   rendered from a given view.
+//! * [`transfer`]: Eqs. 7–8 on a correspondence, directly or through the sphere (§3.3),
+//!   and a transferred database written as a stack of its own.
 //! * [`eigenspace`]: the parametric eigenspace of whole databases (§4, Eq. 9): singular
 //!   values per channel, the retained variability, each image as v_iᵀΣ, their CSVs, a
 //!   nearest-centroid measure of how databases separate by light, and (in [`plot`])
@@ -25,6 +27,7 @@ pub mod luminance;
 pub mod plot;
 pub mod svd;
 pub mod target;
+pub mod transfer;
 
 /// A normal map: unit normals per pixel in the camera's frame (x to the right of the image,
 /// y up the image, z toward the camera), row-major from the top-left pixel. Pixels off the

@@ -120,6 +120,48 @@ pub enum Command {
         #[arg(long, default_value_t = 30.0)]
         zenith: f64,
     },
+    /// The photometric-sampling paper's reflectance transference (§3): the source
+    /// session's luminance matrices moved onto a target's normals by normal correspondence
+    /// (Eqs. 4, 6) with altered singular values (Eqs. 7–8), directly or through a sphere.
+    /// Writes OUT/target/ (and OUT/sphere/), each a stack of the transferred database with
+    /// a frame per sampled (azimuth, zenith), and OUT/transfer.json. A source not yet
+    /// characterised is reconstructed with `--method sampling` first.
+    Transfer {
+        /// The source session or stack folder (an arm rig's concentric circles).
+        source: PathBuf,
+        /// The target: an EXR normal map (RGB = xyz, z toward the camera), an OBJ or PLY
+        /// mesh (rendered from --view-azimuth/--view-elevation at --width x --height), or
+        /// the word `sphere` for the paper's synthetic sphere (--sphere-size).
+        #[arg(long)]
+        target: String,
+        /// Transfer onto a synthetic sphere first, then from it onto the target (§3.3).
+        #[arg(long)]
+        via_sphere: bool,
+        /// The sphere's size in pixels.
+        #[arg(long, default_value_t = reflectd_reconstruct::sampling::transfer::SPHERE_SIZE)]
+        sphere_size: u32,
+        /// A mesh target's image size and view (degrees, in the mesh's own axes; the front
+        /// view looks from +z).
+        #[arg(long, default_value_t = 150)]
+        width: u32,
+        #[arg(long, default_value_t = 150)]
+        height: u32,
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+        view_azimuth: f64,
+        #[arg(long, default_value_t = 90.0, allow_negative_numbers = true)]
+        view_elevation: f64,
+        /// Copy the source's matrices unaltered (no Eq. 7): Fig. 6's comparison.
+        #[arg(long)]
+        no_weighting: bool,
+        /// Eq. 4's window side (odd) and Gaussian sigma, pixels.
+        #[arg(long, default_value_t = 5)]
+        window: usize,
+        #[arg(long, default_value_t = 1.0)]
+        sigma: f32,
+        /// Where the databases and transfer.json go.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The photometric-sampling paper's parametric eigenspace (§4, Eq. 9) of several
     /// sessions: each database's singular values per channel and every image projected
     /// on the first three components, as CSV and as Fig. 11's plots (PNG and SVG).
@@ -474,6 +516,52 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 ..Default::default()
             };
             svd(&dir, &options).with_context(|| format!("decomposing {}", dir.display()))?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Transfer {
+            source,
+            target,
+            via_sphere,
+            sphere_size,
+            width,
+            height,
+            view_azimuth,
+            view_elevation,
+            no_weighting,
+            window,
+            sigma,
+            out,
+        } => {
+            use reflectd_reconstruct::sampling::correspond::CorrespondOptions;
+            use reflectd_reconstruct::sampling::target::View;
+            use reflectd_reconstruct::sampling::transfer::{
+                SessionTransfer, TargetShape, TransferOptions,
+            };
+            let target = if target == "sphere" {
+                TargetShape::Sphere(sphere_size)
+            } else {
+                TargetShape::File {
+                    path: PathBuf::from(target),
+                    view: View {
+                        width,
+                        height,
+                        azimuth_deg: view_azimuth,
+                        elevation_deg: view_elevation,
+                        ..View::front(width, height)
+                    },
+                }
+            };
+            let request = SessionTransfer {
+                target,
+                via_sphere: via_sphere.then_some(sphere_size),
+                options: TransferOptions {
+                    correspond: CorrespondOptions { window, sigma },
+                    weighting: !no_weighting,
+                },
+                ..Default::default()
+            };
+            transfer(&source, &request, &out)
+                .with_context(|| format!("transferring from {}", source.display()))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Eigenspace { sessions, out } => {
@@ -909,6 +997,69 @@ fn eigenspace(sessions: &[String], out: &std::path::Path) -> anyhow::Result<()> 
             100.0 * accuracy
         );
     }
+    Ok(())
+}
+
+/// `reflectd transfer`: characterise the source where it has not been, then transfer,
+/// telling each step.
+fn transfer(
+    source: &std::path::Path,
+    request: &reflectd_reconstruct::sampling::transfer::SessionTransfer,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    use reflectd_reconstruct::methods::{Listener, PhotometricSampling, Stage};
+    use reflectd_reconstruct::sampling::characterise::{SAMPLING_DIR, SvdOptions, TRIPLETS_FILE};
+    use reflectd_reconstruct::sampling::transfer;
+    let results = source.join(reflectd_reconstruct::results::RESULTS_DIR);
+    if !results.join("normal.exr").is_file() {
+        eprintln!(
+            "{} has no normals yet: reconstructing it with --method sampling",
+            source.display()
+        );
+        let recipe = Recipe {
+            method: &PhotometricSampling,
+            ..Recipe::default()
+        };
+        reflectd_reconstruct::pipeline::reconstruct_dir(source, &recipe)?;
+    } else if !results.join(SAMPLING_DIR).join(TRIPLETS_FILE).is_file() {
+        eprintln!(
+            "{} is not characterised yet: decomposing its luminance matrices",
+            source.display()
+        );
+        svd(source, &SvdOptions::default())?;
+    }
+    struct Steps;
+    impl Listener for Steps {
+        fn stage(&self, stage: Stage) {
+            match stage {
+                Stage::Correspondence => eprintln!("matching normals (Eqs. 4, 6)"),
+                Stage::Transference => eprintln!("altering singular values (Eqs. 7, 8)"),
+                Stage::Writing => eprintln!("writing the transferred database"),
+                _ => {}
+            }
+        }
+    }
+    let report = transfer::transfer_session(source, request, out, &Steps)?;
+    for step in &report.steps {
+        println!(
+            "{}: {}x{} px, {} on the object, {} frames; matched normals differ by {:.2} deg on average (p95 {:.2}); {} px matched outside their sector",
+            out.join(&step.database).display(),
+            step.width,
+            step.height,
+            step.target_pixels,
+            step.frames,
+            step.mean_normal_difference_deg,
+            step.p95_normal_difference_deg,
+            step.fallback_pixels,
+        );
+    }
+    println!(
+        "correspondence {:.2} s, transfer {:.2} s, writing {:.2} s; {}",
+        report.timings.correspond_s,
+        report.timings.transfer_s,
+        report.timings.write_s,
+        out.join(transfer::TRANSFER_REPORT).display()
+    );
     Ok(())
 }
 

@@ -208,3 +208,220 @@ async fn a_stack_without_arm_poses_is_refused_with_what_to_do() {
     assert!(message.contains("azimuth_deg and zenith_deg"), "{message}");
     assert!(!dir.path().join("results/sampling").exists());
 }
+
+/// An ellipsoid (semi-axes 1, 0.7 and 0.6) as an OBJ of `rings` x `segments` quads,
+/// counter-clockwise seen from outside: a target of another shape than the source's.
+fn ellipsoid_obj(rings: usize, segments: usize) -> String {
+    let mut obj = String::new();
+    for r in 0..=rings {
+        let theta = std::f64::consts::PI * r as f64 / rings as f64;
+        for s in 0..segments {
+            let phi = std::f64::consts::TAU * s as f64 / segments as f64;
+            let (x, y, z) = (
+                theta.sin() * phi.cos(),
+                theta.sin() * phi.sin() * 0.7,
+                theta.cos() * 0.6,
+            );
+            obj.push_str(&format!("v {x} {y} {z}\n"));
+        }
+    }
+    let at = |r: usize, s: usize| r * segments + s % segments + 1;
+    for r in 0..rings {
+        for s in 0..segments {
+            let (a, b, c, d) = (at(r, s), at(r + 1, s), at(r + 1, s + 1), at(r, s + 1));
+            obj.push_str(&format!("f {a} {b} {c}\nf {a} {c} {d}\n"));
+        }
+    }
+    obj
+}
+
+/// The Pearson correlation of two equally long series.
+fn correlation(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let (mut ab, mut aa, mut bb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        ab += (x - ma) * (y - mb);
+        aa += (x - ma).powi(2);
+        bb += (y - mb).powi(2);
+    }
+    ab / (aa * bb).sqrt()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_head_s_reflectance_goes_onto_the_sphere_and_through_it_onto_an_ellipsoid() {
+    use reflectd_reconstruct::sampling::target::{View, read_normal_map};
+    use reflectd_reconstruct::sampling::transfer::{
+        SessionTransfer, TargetShape, TransferReport, transfer_session,
+    };
+    let dirs = [(); 2].map(|_| tempfile::tempdir().unwrap());
+    let (matte, _) = session("head", "matte", "halogen", dirs[0].path()).await;
+    let (varnish, _) = session("head", "varnish", "halogen", dirs[1].path()).await;
+    let out = tempfile::tempdir().unwrap();
+    let mesh = out.path().join("ellipsoid.obj");
+    std::fs::write(&mesh, ellipsoid_obj(24, 48)).unwrap();
+    let unwatched = &reflectd_reconstruct::methods::Unwatched;
+
+    // Onto the paper's sphere (Fig. 7), for each material.
+    let onto_sphere = SessionTransfer {
+        target: TargetShape::Sphere(48),
+        ..Default::default()
+    };
+    let mut spheres = Vec::new();
+    for (stack, name) in [(&matte, "matte"), (&varnish, "varnish")] {
+        let dest = out.path().join(name);
+        let report = transfer_session(&stack.dir, &onto_sphere, &dest, unwatched).unwrap();
+        assert_eq!(report.steps.len(), 1);
+        let on_disk: TransferReport =
+            serde_json::from_slice(&std::fs::read(dest.join("transfer.json")).unwrap()).unwrap();
+        assert_eq!(
+            on_disk.steps[0].target_pixels,
+            report.steps[0].target_pixels
+        );
+        let db = Stack::open(&dest.join("target")).unwrap();
+        assert_eq!(db.manifest.frames.len(), 96);
+        assert_eq!(
+            (db.manifest.camera.width, db.manifest.camera.height),
+            (48, 48)
+        );
+        assert!(SamplingGrid::from_manifest(&db.manifest).is_ok());
+        for f in ["sheet.png", "normals.exr", "results/sampling/triplets.bin"] {
+            assert!(dest.join("target").join(f).is_file(), "{f}");
+        }
+        let step = &report.steps[0];
+        eprintln!(
+            "{name} onto the sphere: {} px, normals differ by {:.2} deg (p95 {:.2})",
+            step.target_pixels, step.mean_normal_difference_deg, step.p95_normal_difference_deg
+        );
+        // A head's normals cover the sphere's nearly everywhere.
+        assert!(report.steps[0].mean_normal_difference_deg < 15.0);
+        spheres.push(frames(&db));
+    }
+    // The lamp's warmth and the paint's colour travel with the singular values: the
+    // transferred sphere's mean R/B is the source head's (over the lit pixels of both).
+    let red_over_blue = |images: &[Image], on: &dyn Fn(usize) -> bool| {
+        let (mut r, mut b) = (0.0f64, 0.0f64);
+        for image in images {
+            for (p, px) in image.data.chunks_exact(3).enumerate() {
+                if on(p) {
+                    r += px[0] as f64;
+                    b += px[2] as f64;
+                }
+            }
+        }
+        r / b
+    };
+    let head = reflectd_reconstruct::sampling::transfer::lit_mask(
+        &Triplets::read(&varnish.dir.join("results/sampling/triplets.bin")).unwrap(),
+        0.1,
+    );
+    let (head_rb, sphere_rb) = (
+        red_over_blue(&frames(&varnish), &|p| head[p]),
+        red_over_blue(&spheres[1], &|_| true),
+    );
+    eprintln!("varnish R/B: head {head_rb:.3}, sphere {sphere_rb:.3}");
+    assert!((sphere_rb / head_rb - 1.0).abs() < 0.15);
+    // The varnish's highlights go with it: its brightest samples stand further above its
+    // median than the matte paint's do.
+    let peak = |images: &[Image]| {
+        let mut g: Vec<f32> = images
+            .iter()
+            .flat_map(|i| i.data.chunks_exact(3).map(|p| p[1]))
+            .filter(|v| *v > 0.0)
+            .collect();
+        g.sort_by(f32::total_cmp);
+        g[(g.len() - 1) * 999 / 1000] / g[g.len() / 2]
+    };
+    let (matte_peak, varnish_peak) = (peak(&spheres[0]), peak(&spheres[1]));
+    eprintln!("p99.9 / median: matte {matte_peak:.2}, varnish {varnish_peak:.2}");
+    assert!(varnish_peak > 1.5 * matte_peak);
+
+    // Through the sphere onto a mesh (Fig. 8): the ellipsoid's own shape shows. Every
+    // transferred frame of the matte head correlates with n·l of the ellipsoid's normals.
+    let through = SessionTransfer {
+        target: TargetShape::File {
+            path: mesh.clone(),
+            view: View::front(80, 60),
+        },
+        via_sphere: Some(48),
+        ..Default::default()
+    };
+    let dest = out.path().join("ellipsoid");
+    let report = transfer_session(&matte.dir, &through, &dest, unwatched).unwrap();
+    assert_eq!(
+        report
+            .steps
+            .iter()
+            .map(|s| s.database.as_str())
+            .collect::<Vec<_>>(),
+        ["sphere", "target"]
+    );
+    let db = Stack::open(&dest.join("target")).unwrap();
+    let normals = read_normal_map(&dest.join("target/normals.exr")).unwrap();
+    let (mut worst, mut sum): (f64, f64) = (1.0, 0.0);
+    for (f, image) in db.manifest.frames.iter().zip(frames(&db)) {
+        let (phi, theta) = (
+            f.azimuth_deg.unwrap().to_radians(),
+            f.zenith_deg.unwrap().to_radians(),
+        );
+        let l = [
+            theta.sin() * phi.cos(),
+            theta.sin() * phi.sin(),
+            theta.cos(),
+        ];
+        let (mut shown, mut shape) = (Vec::new(), Vec::new());
+        for (p, n) in normals.normals.iter().enumerate() {
+            if normals.valid[p] {
+                shown.push(image.pixel(p)[1] as f64);
+                shape.push((0..3).map(|i| n[i] as f64 * l[i]).sum::<f64>().max(0.0));
+            }
+        }
+        let r = correlation(&shown, &shape);
+        eprintln!(
+            "  azimuth {:5.1} zenith {:4.1}: {r:.3}",
+            f.azimuth_deg.unwrap(),
+            f.zenith_deg.unwrap()
+        );
+        worst = worst.min(r);
+        sum += r;
+    }
+    let mean = sum / db.manifest.frames.len() as f64;
+    eprintln!(
+        "correlation of the transferred frames with the ellipsoid's n·l: mean {mean:.3}, worst {worst:.3}"
+    );
+    // Measured 0.81 and 0.72 (the lowest at the 10° circle, where n·l varies least and the
+    // head's photometric-stereo normals and room light weigh most).
+    assert!(mean > 0.75 && worst > 0.65, "mean {mean}, worst {worst}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_transfer_from_an_uncharacterised_stack_says_what_to_run() {
+    use reflectd_reconstruct::sampling::transfer::{SessionTransfer, transfer_session};
+    let profile = common::small_profile(32);
+    let dir = tempfile::tempdir().unwrap();
+    let ps = Recipe {
+        method: methods::find("ps").unwrap(),
+        ..Default::default()
+    };
+    reflectd::scan::scan_simulated(
+        &profile,
+        dir.path(),
+        &ps,
+        &mut |_| {},
+        &CancellationToken::new(),
+    )
+    .await
+    .unwrap();
+    let out = tempfile::tempdir().unwrap();
+    let e = transfer_session(
+        dir.path(),
+        &SessionTransfer::default(),
+        out.path(),
+        &reflectd_reconstruct::methods::Unwatched,
+    )
+    .err()
+    .unwrap();
+    let message = e.to_string();
+    assert!(message.contains("--method sampling"), "{message}");
+    assert!(std::fs::read_dir(out.path()).unwrap().next().is_none());
+}

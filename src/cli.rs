@@ -969,7 +969,11 @@ fn eigenspace(sessions: &[String], out: &std::path::Path) -> anyhow::Result<()> 
                 .manifest
                 .capture
                 .as_ref()
-                .and_then(|c| c.pointer("/scene/lighting"))
+                .and_then(|c| {
+                    // A transferred database keeps its source's capture.
+                    c.pointer("/scene/lighting")
+                        .or_else(|| c.pointer("/source_capture/scene/lighting"))
+                })
                 .and_then(|l| l.as_str())
                 .unwrap_or("unlabelled")
                 .to_string()
@@ -990,11 +994,15 @@ fn eigenspace(sessions: &[String], out: &std::path::Path) -> anyhow::Result<()> 
     for path in plot::write_plots(&spaces, out)? {
         println!("{}", path.display());
     }
-    let features = eigenspace::cumulative_features(&spaces, 3);
-    if let Ok(accuracy) = eigenspace::nearest_centroid_accuracy(&features) {
+    let by_curve =
+        eigenspace::nearest_centroid_accuracy(&eigenspace::cumulative_features(&spaces, 3));
+    let by_colour =
+        eigenspace::nearest_centroid_accuracy(&eigenspace::chromatic_features(&spaces, 3));
+    if let (Ok(curve), Ok(colour)) = (by_curve, by_colour) {
         println!(
-            "nearest-centroid accuracy of the light character, each database held out: {:.1} %",
-            100.0 * accuracy
+            "the light character told from each held-out database (nearest centroid): by the R/G/B shares of the leading singular values {:.1} %, by each channel's normalised cumulative curve {:.1} %",
+            100.0 * colour,
+            100.0 * curve
         );
     }
     Ok(())

@@ -425,3 +425,80 @@ async fn a_transfer_from_an_uncharacterised_stack_says_what_to_run() {
     assert!(message.contains("--method sampling"), "{message}");
     assert!(std::fs::read_dir(out.path()).unwrap().next().is_none());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn databases_cluster_by_light_whatever_the_shape_and_whether_transferred() {
+    use reflectd_reconstruct::sampling::eigenspace::{
+        chromatic_features, cumulative_features, eigenspace_of_stack, nearest_centroid_accuracy,
+    };
+    use reflectd_reconstruct::sampling::target::View;
+    use reflectd_reconstruct::sampling::transfer::{
+        SessionTransfer, TargetShape, lit_mask, transfer_session,
+    };
+    let work = tempfile::tempdir().unwrap();
+    let mesh = work.path().join("ellipsoid.obj");
+    std::fs::write(&mesh, ellipsoid_obj(24, 48)).unwrap();
+    let targets = [
+        ("sphere", TargetShape::Sphere(48)),
+        (
+            "ellipsoid",
+            TargetShape::File {
+                path: mesh,
+                view: View::front(80, 60),
+            },
+        ),
+    ];
+    // Fig. 11(a), one material at a time: the mannequin's database and those transferred
+    // onto other shapes, under each light; each database classified by the others.
+    for material in ["matte", "varnish"] {
+        let mut spaces = Vec::new();
+        for lighting in ["halogen", "diffuse"] {
+            let dir = work.path().join(format!("{material}-{lighting}"));
+            session("head", material, lighting, &dir).await;
+            let head = lit_mask(
+                &Triplets::read(&dir.join("results/sampling/triplets.bin")).unwrap(),
+                0.1,
+            );
+            spaces.push(eigenspace_of_stack(&dir, "head", lighting, Some(&head)).unwrap());
+            for (shape, target) in &targets {
+                let out = work.path().join(format!("{material}-{lighting}-{shape}"));
+                let request = SessionTransfer {
+                    target: target.clone(),
+                    ..Default::default()
+                };
+                transfer_session(
+                    &dir,
+                    &request,
+                    &out,
+                    &reflectd_reconstruct::methods::Unwatched,
+                )
+                .unwrap();
+                let db = out.join("target");
+                let on = reflectd_reconstruct::sampling::target::read_normal_map(
+                    &db.join("normals.exr"),
+                )
+                .unwrap()
+                .valid;
+                spaces.push(eigenspace_of_stack(&db, shape, lighting, Some(&on)).unwrap());
+            }
+        }
+        for s in &mut spaces {
+            s.name = format!("{}/{}", s.name, s.light);
+        }
+        let shape_curves = nearest_centroid_accuracy(&cumulative_features(&spaces, 3)).unwrap();
+        let colour = nearest_centroid_accuracy(&chromatic_features(&spaces, 3)).unwrap();
+        for f in chromatic_features(&spaces, 3) {
+            eprintln!(
+                "{material} {}: σ shares (R, G, B) at k = 1: {:.3?}",
+                f.group,
+                &f.features[..3]
+            );
+        }
+        eprintln!(
+            "{material}: the light told from a held-out database: by the σ shares {colour:.3}, \
+             by each channel's normalised curve {shape_curves:.3}"
+        );
+        let accuracy = colour;
+        assert_eq!(accuracy, 1.0, "{material}");
+    }
+}

@@ -517,6 +517,41 @@ pub fn cumulative_features(
         .collect()
 }
 
+/// The light's colour as the singular values carry it (§2: σ holds the light's
+/// character): for each database, and each k of the first `components`, the share of R, G
+/// and B in the cumulative Σ_{i≤k} σ_i, one sample per database (3 x `components`
+/// values). Shares do not depend on the object's size or the exposure, so among
+/// databases of one material they separate the lamps by spectrum and room light, where
+/// each channel's own normalised curve ([`cumulative_features`]) mostly follows the shape.
+pub fn chromatic_features(
+    spaces: &[DatabaseEigenspace],
+    components: usize,
+) -> Vec<LabelledFeatures> {
+    spaces
+        .iter()
+        .map(|space| {
+            let mut features = Vec::with_capacity(3 * components);
+            for k in 0..components {
+                let sums: Vec<f64> = space
+                    .channels
+                    .iter()
+                    .map(|c| c.sigma.iter().take(k + 1).sum())
+                    .collect();
+                let total: f64 = sums.iter().sum();
+                features.extend(
+                    sums.iter()
+                        .map(|s| if total > 0.0 { s / total } else { 0.0 }),
+                );
+            }
+            LabelledFeatures {
+                group: space.name.clone(),
+                class: space.light.clone(),
+                features,
+            }
+        })
+        .collect()
+}
+
 /// How well the classes separate: each group in turn is held out, the classes' centroids
 /// are taken over the other groups' samples, and each held-out sample is given the class
 /// of the nearest centroid (Euclidean; ties to the first class in name order). Returns

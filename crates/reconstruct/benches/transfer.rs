@@ -1,11 +1,15 @@
 //! Normal correspondence (§3.1 of the photometric-sampling paper): a 200 x 200 target
 //! against the paper's 150 x 150 intermediate sphere, by the exhaustive search and by the
-//! vantage-point index. `cargo bench -p reflectd-reconstruct --bench transfer` prints target
-//! pixels per second.
+//! vantage-point index, and the whole transference (the indexed correspondence, then
+//! Eqs. 7–8 for a 12 x 10 database of three components, then every one of its 120 frames
+//! rendered). `cargo bench -p reflectd-reconstruct --bench transfer` prints target pixels
+//! per second.
 
 use divan::counter::ItemsCount;
 use reflectd_reconstruct::sampling::NormalMap;
+use reflectd_reconstruct::sampling::characterise::{PixelTriplets, Triplets};
 use reflectd_reconstruct::sampling::correspond::{CorrespondOptions, correspond, correspond_plain};
+use reflectd_reconstruct::sampling::transfer::{TransferOptions, transfer};
 
 fn main() {
     divan::main();
@@ -58,4 +62,48 @@ fn correspond_indexed_200_vs_sphere_150(bencher: divan::Bencher) {
     bencher
         .counter(ItemsCount::new(target.pixel_count()))
         .bench(|| correspond(&source, &target, &options).unwrap());
+}
+
+/// A database on the sphere: three components per pixel and channel, smooth in the
+/// normal (the values do not change the work, only its size).
+fn sphere_database(sphere: &NormalMap) -> Triplets {
+    let (azimuths, zeniths): (Vec<f64>, Vec<f64>) = (
+        (0..12).map(|a| a as f64 * 30.0).collect(),
+        (0..10).map(|z| 10.0 + 7.0 * z as f64).collect(),
+    );
+    let unit = |n: usize, phase: f32| -> Vec<f32> {
+        let v: Vec<f32> = (0..n).map(|i| (i as f32 * 0.4 + phase).cos()).collect();
+        let len = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        v.iter().map(|x| x / len).collect()
+    };
+    let mut db = Triplets::zeroed(sphere.width, sphere.height, azimuths, zeniths, 3);
+    for (p, n) in sphere.normals.iter().enumerate() {
+        if sphere.valid[p] {
+            for c in 0..3 {
+                let t = PixelTriplets {
+                    sigma: vec![n[2] * 3.0, n[0].abs(), n[1].abs()],
+                    u: (0..3).map(|i| unit(12, n[0] + i as f32)).collect(),
+                    v: (0..3).map(|i| unit(10, n[1] + i as f32)).collect(),
+                };
+                db.set_pixel(p, c, &t);
+            }
+        }
+    }
+    db
+}
+
+#[divan::bench(sample_count = 10, sample_size = 1)]
+fn transfer_sphere_150_onto_200_and_render_120_frames(bencher: divan::Bencher) {
+    let (sphere, target) = (NormalMap::sphere(150), smooth_target());
+    let db = sphere_database(&sphere);
+    let options = TransferOptions::default();
+    bencher
+        .counter(ItemsCount::new(target.pixel_count()))
+        .bench(|| {
+            let moved = transfer(&db, &sphere, &target, &options).unwrap();
+            (0..12)
+                .flat_map(|a| (0..10).map(move |z| (a, z)))
+                .map(|(a, z)| moved.triplets.frame(a, z)[0][0])
+                .sum::<f32>()
+        });
 }

@@ -721,13 +721,22 @@ impl Triplets {
     /// The image the stored triplets give at grid azimuth `a` and zenith `z` (indices
     /// into the axes): Σ σ_i u_i(a) v_i(z) per pixel and channel.
     pub fn frame(&self, a: usize, z: usize) -> Vec<[f32; 3]> {
+        let (na, nz) = (self.azimuths_deg.len(), self.zeniths_deg.len());
+        let per_component = 4 + 2 * (na + nz);
+        let per_channel = self.components * per_component;
+        // Read only the three numbers each component contributes, straight from the body.
+        let f32_at = |at: usize| f32::from_le_bytes(self.body[at..at + 4].try_into().unwrap());
+        let f16_at = |at: usize| f16::from_le_bytes([self.body[at], self.body[at + 1]]).to_f32();
         (0..self.width as usize * self.height as usize)
             .into_par_iter()
             .map(|p| {
                 std::array::from_fn(|c| {
-                    let t = self.pixel(p, c);
-                    (0..t.sigma.len())
-                        .map(|i| t.sigma[i] * t.u[i][a] * t.v[i][z])
+                    let channel = (p * 3 + c) * per_channel;
+                    (0..self.components)
+                        .map(|i| {
+                            let at = channel + i * per_component;
+                            f32_at(at) * f16_at(at + 4 + 2 * a) * f16_at(at + 4 + 2 * (na + z))
+                        })
                         .sum()
                 })
             })

@@ -872,6 +872,28 @@ mod tests {
     }
 
     #[test]
+    fn a_built_database_renders_its_matrices_and_reads_back_from_its_bytes() {
+        let sphere = NormalMap::sphere(20);
+        let triplets = lambertian_triplets(&sphere, 3);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.bin");
+        triplets.write(&path).unwrap();
+        let back = Triplets::read(&path).unwrap();
+        assert_eq!(back.to_bytes(), triplets.to_bytes());
+        // The fast frame against each pixel's matrix, Σ σ u vᵀ (the plain reference).
+        for (a, z) in [(0, 0), (5, 3), (11, 7)] {
+            let frame = back.frame(a, z);
+            for p in 0..sphere.pixel_count() {
+                for c in 0..3 {
+                    let m = back.pixel(p, c).luminance();
+                    let want = m[a * ZENITHS.len() + z];
+                    assert!((frame[p][c] - want).abs() <= 1e-6 * want.abs().max(1.0));
+                }
+            }
+        }
+    }
+
+    #[test]
     fn bad_matches_are_refused_not_indexed() {
         let sphere = NormalMap::sphere(16);
         let triplets = lambertian_triplets(&sphere, 2);

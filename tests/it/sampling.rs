@@ -92,9 +92,27 @@ async fn the_stored_triplets_rebuild_the_frames_to_the_reported_error() {
         "corrected-azimuth-0-zenith-30.png",
         "difference-azimuth-0-zenith-30.png",
         "sampling.json",
+        // Fig. 7: the head's reflectance on the paper's sphere; Fig. 11 of the two.
+        "sphere/stack.json",
+        "sphere/sheet.png",
+        "eigenspace.csv",
+        "singular_values.csv",
+        "retained_variability.png",
+        "eigenspace.svg",
     ] {
         assert!(folder.join(name).is_file(), "{name}");
+        assert!(report.files.contains(&format!("sampling/{name}")), "{name}");
     }
+    let sphere = report.sphere.as_ref().expect("the sphere's step");
+    assert_eq!((sphere.width, sphere.height, sphere.frames), (150, 150, 96));
+    assert_eq!(
+        Stack::open(&folder.join("sphere"))
+            .unwrap()
+            .manifest
+            .frames
+            .len(),
+        96
+    );
     // The report on disk is the one returned.
     let on_disk: SamplingReport =
         serde_json::from_slice(&std::fs::read(folder.join("sampling.json")).unwrap()).unwrap();
@@ -278,7 +296,7 @@ async fn a_head_s_reflectance_goes_onto_the_sphere_and_through_it_onto_an_ellips
             on_disk.steps[0].target_pixels,
             report.steps[0].target_pixels
         );
-        let db = Stack::open(&dest.join("target")).unwrap();
+        let db = Stack::open(&dest.join("sphere")).unwrap();
         assert_eq!(db.manifest.frames.len(), 96);
         assert_eq!(
             (db.manifest.camera.width, db.manifest.camera.height),
@@ -286,7 +304,7 @@ async fn a_head_s_reflectance_goes_onto_the_sphere_and_through_it_onto_an_ellips
         );
         assert!(SamplingGrid::from_manifest(&db.manifest).is_ok());
         for f in ["sheet.png", "normals.exr", "results/sampling/triplets.bin"] {
-            assert!(dest.join("target").join(f).is_file(), "{f}");
+            assert!(dest.join("sphere").join(f).is_file(), "{f}");
         }
         let step = &report.steps[0];
         eprintln!(
@@ -466,14 +484,14 @@ async fn databases_cluster_by_light_whatever_the_shape_and_whether_transferred()
                     target: target.clone(),
                     ..Default::default()
                 };
-                transfer_session(
+                let report = transfer_session(
                     &dir,
                     &request,
                     &out,
                     &reflectd_reconstruct::methods::Unwatched,
                 )
                 .unwrap();
-                let db = out.join("target");
+                let db = out.join(&report.steps[0].database);
                 let on = reflectd_reconstruct::sampling::target::read_normal_map(
                     &db.join("normals.exr"),
                 )

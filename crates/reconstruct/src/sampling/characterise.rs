@@ -48,6 +48,10 @@ pub enum CharacteriseError {
     Store(#[from] StoreError),
     #[error("--components {0}: store between 1 and the luminance matrix's rank ({1})")]
     Components(usize, usize),
+    #[error("transferring onto the sphere: {0}")]
+    Transfer(Box<super::transfer::TransferError>),
+    #[error("the eigenspace of the session and its sphere: {0}")]
+    Eigenspace(Box<super::eigenspace::EigenspaceError>),
     #[error("the characterisation was cancelled")]
     Cancelled,
 }
@@ -119,11 +123,26 @@ pub struct SamplingReport {
     pub fixed_azimuth_deg: f64,
     pub fixed_zenith_deg: f64,
     pub correction: CorrectionReport,
+    /// The session's reflectance transferred onto the paper's sphere (Fig. 7), where the
+    /// photometric-sampling method made it (`sampling/sphere/`, a stack).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sphere: Option<super::transfer::TransferStep>,
+    /// Files under `results/`.
     pub files: Vec<String>,
     pub timings: SamplingTimings,
 }
 
 impl SamplingReport {
+    /// Write it as `results/sampling/sampling.json` of the stack in `dir`.
+    pub fn write(&self, dir: &Path) -> Result<(), StoreError> {
+        let path = dir
+            .join(crate::results::RESULTS_DIR)
+            .join(SAMPLING_DIR)
+            .join(REPORT_FILE);
+        let json = serde_json::to_string_pretty(self).expect("serialises");
+        write_atomic(&path, json.as_bytes())
+    }
+
     /// The share of the appearance the first three components hold (energy), per channel.
     pub fn energy_in_three(&self) -> PerChannel<f64> {
         let at = |e: &Vec<f64>| e.get(2).or(e.last()).copied().unwrap_or(0.0);
@@ -348,15 +367,11 @@ pub fn characterise(
         fixed_azimuth_deg: grid.azimuths_deg[fa],
         fixed_zenith_deg: grid.zeniths_deg[fz],
         correction,
+        sphere: None,
         files,
         timings,
     };
-    write_atomic(
-        &dir.join(REPORT_FILE),
-        serde_json::to_string_pretty(&report)
-            .expect("serialises")
-            .as_bytes(),
-    )?;
+    report.write(&stack.dir)?;
     Ok(report)
 }
 

@@ -322,8 +322,8 @@ pub struct TransferTimings {
 
 /// Transfer a characterised stack (`reflectd reconstruct DIR --method sampling`: its
 /// `results/sampling/triplets.bin` and `results/normal.exr`) onto a target, writing
-/// `out/target/` (and `out/sphere/` through a sphere), each a stack, and
-/// `out/transfer.json`.
+/// `out/target/` (and `out/sphere/` through a sphere; only `out/sphere/` where the sphere
+/// is the target), each a stack, and `out/transfer.json`.
 pub fn transfer_session(
     source_dir: &Path,
     request: &SessionTransfer,
@@ -344,7 +344,32 @@ pub fn transfer_session(
         }
     }
     let source = Triplets::read(&triplets_path)?;
-    let mut source_normals = target::read_normal_map(&normals_path)?;
+    let source_normals = target::read_normal_map(&normals_path)?;
+    let read_s = t.elapsed().as_secs_f64();
+    let mut report = transfer_stack(&stack, source, source_normals, request, out, listener)?;
+    report.timings.read_s += read_s;
+    write_atomic(
+        &out.join(TRANSFER_REPORT),
+        serde_json::to_string_pretty(&report)
+            .expect("serialises")
+            .as_bytes(),
+    )?;
+    Ok(report)
+}
+
+/// [`transfer_session`]'s work on a stack's triplets and normals in memory (the
+/// photometric-sampling method's, straight after its characterisation); writes the
+/// databases but not `transfer.json`.
+pub fn transfer_stack(
+    stack: &Stack,
+    source: Triplets,
+    mut source_normals: NormalMap,
+    request: &SessionTransfer,
+    out: &Path,
+    listener: &dyn Listener,
+) -> Result<TransferReport, TransferError> {
+    let t = Instant::now();
+    let source_dir = &stack.dir;
     let lit = lit_mask(&source, request.source_lit_fraction);
     if source_normals.valid.len() == lit.len() {
         for (v, l) in source_normals.valid.iter_mut().zip(&lit) {
@@ -372,13 +397,16 @@ pub fn transfer_session(
     if let Some(size) = request.via_sphere {
         hops.push((SPHERE_DIR, sphere(size)?));
     }
-    hops.push((TARGET_DIR, target));
+    // The sphere's database is `sphere/` whether it is the target or the intermediate.
+    let sphere_only = matches!(request.target, TargetShape::Sphere(_)) && hops.is_empty();
+    hops.push((if sphere_only { SPHERE_DIR } else { TARGET_DIR }, target));
 
     std::fs::create_dir_all(out).map_err(|error| StoreError::Write {
         path: out.to_owned(),
         error,
     })?;
     let mut steps = Vec::new();
+    let source_normals_pixels = source_normals.pixel_count();
     let (mut from, mut from_normals) = (source, source_normals);
     for (name, onto) in hops {
         if listener.cancelled() {
@@ -411,7 +439,7 @@ pub fn transfer_session(
             "weighting": request.options.weighting,
             "source_capture": &stack.manifest.capture,
         });
-        let files = write_database(&out.join(name), &triplets, &onto, &stack, provenance)?;
+        let files = write_database(&out.join(name), &triplets, &onto, stack, provenance)?;
         timings.write_s += t.elapsed().as_secs_f64();
         steps.push(step_report(
             name,
@@ -432,21 +460,11 @@ pub fn transfer_session(
         window: request.options.correspond.window,
         sigma: request.options.correspond.sigma,
         source_object_pixels,
-        source_pixels: from_pixels(&stack),
+        source_pixels: source_normals_pixels,
         steps,
         timings,
     };
-    write_atomic(
-        &out.join(TRANSFER_REPORT),
-        serde_json::to_string_pretty(&report)
-            .expect("serialises")
-            .as_bytes(),
-    )?;
     Ok(report)
-}
-
-fn from_pixels(stack: &Stack) -> usize {
-    stack.manifest.camera.width as usize * stack.manifest.camera.height as usize
 }
 
 fn sphere(size: u32) -> Result<NormalMap, TransferError> {

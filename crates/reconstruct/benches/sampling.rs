@@ -1,11 +1,15 @@
 //! The photometric-sampling kernels: the SVD of one pixel's 12 x 10 luminance matrix (the
-//! sim-arm rigs' grid) by the fast path (Gram matrix + Jacobi eigensolver) and by the
-//! one-sided Jacobi reference, in one run so their ratio holds on any machine. A
-//! megapixel of three channels is 3 million of them: multiply the per-item time.
-//! `cargo bench -p reflectd-reconstruct --bench sampling`.
+//! sim-arm rigs' grid) by the fast path (Gram matrix + Householder/QL eigensolver), once
+//! allocating (`Svd::of`) and once in a reused `SvdWorkspace` (`Svd::of_in`, what a
+//! per-pixel loop should call), and by the one-sided Jacobi reference, in one run so their
+//! ratios hold on any machine. `cargo bench -p reflectd-reconstruct --bench sampling`.
+//!
+//! Each case is one thread. A megapixel of three channels is 3 million SVDs, so on N cores
+//! (pixels are independent and scale across them) it takes 3e6 / (items/s x N) seconds:
+//! e.g. 170 Kitem/s on 2 cores is 3e6 / (1.7e5 x 2) = 8.8 s.
 
 use divan::counter::ItemsCount;
-use reflectd_reconstruct::sampling::svd::Svd;
+use reflectd_reconstruct::sampling::svd::{Svd, SvdWorkspace};
 
 fn main() {
     divan::main();
@@ -50,6 +54,17 @@ fn svd_gram_fast_path(bencher: divan::Bencher) {
     bencher.counter(ItemsCount::new(MATRICES)).bench(|| {
         ms.iter()
             .map(|m| Svd::of(m, AZIMUTHS, ZENITHS, 3).sigma[0])
+            .sum::<f64>()
+    });
+}
+
+#[divan::bench(sample_count = 20)]
+fn svd_gram_workspace(bencher: divan::Bencher) {
+    let ms = matrices();
+    let mut workspace = SvdWorkspace::new();
+    bencher.counter(ItemsCount::new(MATRICES)).bench_local(|| {
+        ms.iter()
+            .map(|m| Svd::of_in(&mut workspace, m, AZIMUTHS, ZENITHS, 3).sigma[0])
             .sum::<f64>()
     });
 }

@@ -4,7 +4,8 @@
 //! ([`symmetric_eigen_jacobi`], its plain reference); the SVD of one pixel's luminance
 //! matrix through its Gram matrix ([`Svd::of`], the fast path), and a one-sided Jacobi
 //! SVD on the matrix itself ([`Svd::reference`], the plain reference the fast path is
-//! tested against).
+//! tested against). [`Svd::of_in`] is the fast path in a reusable [`SvdWorkspace`], for
+//! the millions of per-pixel SVDs: it allocates nothing once warm.
 //!
 //! Matrices are row-major slices. The luminance matrix is `a x z` (azimuths down the
 //! rows, zeniths across the columns, Eq. 2), so the left singular vectors run over
@@ -28,19 +29,36 @@ const MAX_SWEEPS: usize = 30;
 pub fn symmetric_eigen(a: &mut [f64], n: usize, vectors: &mut [f64]) -> Vec<f64> {
     assert_eq!(a.len(), n * n, "a is n x n");
     assert_eq!(vectors.len(), n * n, "vectors is n x n");
-    if n == 0 {
-        return Vec::new();
+    let (mut d, mut e, mut order) = (vec![0.0; n], vec![0.0; n], Vec::new());
+    eigen_rows(a, n, &mut d, &mut e);
+    descending_order(&d, &mut order);
+    // `a` holds the eigenvectors as rows; the caller wants them as columns.
+    for (new, &from) in order.iter().enumerate() {
+        for k in 0..n {
+            vectors[k * n + new] = a[from * n + k];
+        }
     }
-    vectors.copy_from_slice(a);
-    let (mut d, mut e) = (vec![0.0; n], vec![0.0; n]);
-    tridiagonalise(vectors, n, &mut d, &mut e);
-    ql_iterate(vectors, n, &mut d, &mut e);
-    sort_descending(d, vectors, n)
+    order.iter().map(|&i| d[i]).collect()
+}
+
+/// The eigensolver of both fast paths, in place and without allocating: `a` (symmetric
+/// `n x n`) ends holding the unit eigenvectors as its rows and `d` (length n) the matching
+/// eigenvalues, unsorted; `e` (length n) is scratch.
+fn eigen_rows(a: &mut [f64], n: usize, d: &mut [f64], e: &mut [f64]) {
+    if n == 0 {
+        return;
+    }
+    tridiagonalise(a, n, d, e);
+    ql_iterate(a, n, d, e);
 }
 
 /// Householder reduction of the symmetric matrix in `v` to tridiagonal form: the
-/// diagonal in `d`, the subdiagonal in `e[1..]`, the orthogonal transform left in `v`.
+/// diagonal in `d`, the subdiagonal in `e[1..]`, the orthogonal transform left in `v`
+/// with its basis vectors as rows. This is tred2 with every index of `v` transposed (it
+/// works on the upper triangle where tred2 works on the lower), so that its inner loops,
+/// and [`ql_iterate`]'s after it, run along contiguous rows.
 fn tridiagonalise(v: &mut [f64], n: usize, d: &mut [f64], e: &mut [f64]) {
+    // The last row, which is the last column: `v` is symmetric.
     d.copy_from_slice(&v[(n - 1) * n..]);
     for i in (1..n).rev() {
         let scale: f64 = d[..i].iter().map(|x| x.abs()).sum();
@@ -48,9 +66,9 @@ fn tridiagonalise(v: &mut [f64], n: usize, d: &mut [f64], e: &mut [f64]) {
         if scale == 0.0 {
             e[i] = d[i - 1];
             for j in 0..i {
-                d[j] = v[(i - 1) * n + j];
-                v[i * n + j] = 0.0;
+                d[j] = v[j * n + i - 1];
                 v[j * n + i] = 0.0;
+                v[i * n + j] = 0.0;
             }
         } else {
             for x in d[..i].iter_mut() {
@@ -68,11 +86,12 @@ fn tridiagonalise(v: &mut [f64], n: usize, d: &mut [f64], e: &mut [f64]) {
             e[..i].fill(0.0);
             for j in 0..i {
                 f = d[j];
-                v[j * n + i] = f;
-                g = e[j] + v[j * n + j] * f;
-                for k in j + 1..i {
-                    g += v[k * n + j] * d[k];
-                    e[k] += v[k * n + j] * f;
+                v[i * n + j] = f;
+                let row = &v[j * n..j * n + i];
+                g = e[j] + row[j] * f;
+                for ((x, dk), ek) in row[j + 1..].iter().zip(&d[j + 1..i]).zip(&mut e[j + 1..i]) {
+                    g += x * dk;
+                    *ek += x * f;
                 }
                 e[j] = g;
             }
@@ -87,45 +106,48 @@ fn tridiagonalise(v: &mut [f64], n: usize, d: &mut [f64], e: &mut [f64]) {
             }
             for j in 0..i {
                 let (f, g) = (d[j], e[j]);
-                for k in j..i {
-                    v[k * n + j] -= f * e[k] + g * d[k];
+                let row = &mut v[j * n..j * n + i];
+                for ((x, ek), dk) in row[j..].iter_mut().zip(&e[j..i]).zip(&d[j..i]) {
+                    *x -= f * ek + g * dk;
                 }
-                d[j] = v[(i - 1) * n + j];
-                v[i * n + j] = 0.0;
+                d[j] = row[i - 1];
+                v[j * n + i] = 0.0;
             }
         }
         d[i] = h;
     }
-    // Accumulate the transforms.
+    // Accumulate the transforms, row i + 1 holding the Householder vector of step i + 1.
     for i in 0..n - 1 {
-        v[(n - 1) * n + i] = v[i * n + i];
+        v[i * n + n - 1] = v[i * n + i];
         v[i * n + i] = 1.0;
         let h = d[i + 1];
+        let (head, tail) = v.split_at_mut((i + 1) * n);
+        let house = &mut tail[..=i];
         if h != 0.0 {
-            for k in 0..=i {
-                d[k] = v[k * n + i + 1] / h;
+            for (dk, x) in d[..=i].iter_mut().zip(house.iter()) {
+                *dk = x / h;
             }
-            for j in 0..=i {
-                let g: f64 = (0..=i).map(|k| v[k * n + i + 1] * v[k * n + j]).sum();
-                for k in 0..=i {
-                    v[k * n + j] -= g * d[k];
+            for row in head.chunks_exact_mut(n) {
+                let row = &mut row[..=i];
+                let g = dot(house, row);
+                for (x, dk) in row.iter_mut().zip(&d[..=i]) {
+                    *x -= g * dk;
                 }
             }
         }
-        for k in 0..=i {
-            v[k * n + i + 1] = 0.0;
-        }
+        house.fill(0.0);
     }
     for j in 0..n {
-        d[j] = v[(n - 1) * n + j];
-        v[(n - 1) * n + j] = 0.0;
+        d[j] = v[j * n + n - 1];
+        v[j * n + n - 1] = 0.0;
     }
     v[n * n - 1] = 1.0;
     e[0] = 0.0;
 }
 
 /// Implicit QL iterations on the tridiagonal (`d`, `e`), rotating `v` along: `d` ends as
-/// the eigenvalues, `v`'s columns as the eigenvectors.
+/// the eigenvalues, `v`'s rows as the eigenvectors (`v` comes in as the transform of
+/// [`tridiagonalise`], its basis in the rows).
 fn ql_iterate(v: &mut [f64], n: usize, d: &mut [f64], e: &mut [f64]) {
     /// QL steps per eigenvalue before giving up (two or three is usual).
     const MAX_STEPS: usize = 60;
@@ -145,7 +167,7 @@ fn ql_iterate(v: &mut [f64], n: usize, d: &mut [f64], e: &mut [f64]) {
             for _ in 0..MAX_STEPS {
                 let mut g = d[l];
                 let mut p = (d[l + 1] - g) / (2.0 * e[l]);
-                let mut r = p.hypot(1.0);
+                let mut r = hypot(p, 1.0);
                 if p < 0.0 {
                     r = -r;
                 }
@@ -167,16 +189,18 @@ fn ql_iterate(v: &mut [f64], n: usize, d: &mut [f64], e: &mut [f64]) {
                     s2 = s;
                     g = c * e[i];
                     h = c * p;
-                    r = p.hypot(e[i]);
+                    r = hypot(p, e[i]);
                     e[i + 1] = s * r;
                     s = e[i] / r;
                     c = p / r;
                     p = c * d[i] - s * g;
                     d[i + 1] = h + s * (c * g + s * d[i]);
-                    for k in 0..n {
-                        let h = v[k * n + i + 1];
-                        v[k * n + i + 1] = s * v[k * n + i] + c * h;
-                        v[k * n + i] = c * v[k * n + i] - s * h;
+                    let (head, tail) = v.split_at_mut((i + 1) * n);
+                    let (vi, vi1) = (&mut head[i * n..], &mut tail[..n]);
+                    for (x, y) in vi.iter_mut().zip(vi1.iter_mut()) {
+                        let h = *y;
+                        *y = s * *x + c * h;
+                        *x = c * *x - s * h;
                     }
                 }
                 p = -s * s2 * c3 * el1 * e[l] / dl1;
@@ -193,10 +217,30 @@ fn ql_iterate(v: &mut [f64], n: usize, d: &mut [f64], e: &mut [f64]) {
     }
 }
 
+/// sqrt(a² + b²), as `f64::hypot` but several times faster where the squares neither
+/// overflow nor underflow (a quarter of the eigensolver's time went to libm's hypot);
+/// libm's where they might.
+fn hypot(a: f64, b: f64) -> f64 {
+    let s = a * a + b * b;
+    if s.is_finite() && s >= f64::MIN_POSITIVE {
+        s.sqrt()
+    } else {
+        a.hypot(b)
+    }
+}
+
+/// The indices of `values` in descending order of value, ties in index order (so as a
+/// stable sort, but `sort_unstable_by` never allocates).
+fn descending_order(values: &[f64], order: &mut Vec<usize>) {
+    order.clear();
+    order.extend(0..values.len());
+    order.sort_unstable_by(|&i, &j| values[j].total_cmp(&values[i]).then(i.cmp(&j)));
+}
+
 /// The eigenvalues in descending order, `vectors`' columns moved with them.
 fn sort_descending(values: Vec<f64>, vectors: &mut [f64], n: usize) -> Vec<f64> {
-    let mut order: Vec<usize> = (0..n).collect();
-    order.sort_by(|&i, &j| values[j].total_cmp(&values[i]));
+    let mut order = Vec::new();
+    descending_order(&values, &mut order);
     let old = vectors.to_vec();
     for (new, &from) in order.iter().enumerate() {
         for k in 0..n {
@@ -277,57 +321,153 @@ pub struct Svd {
     pub v: Vec<Vec<f64>>,
 }
 
+/// Reusable buffers for [`Svd::of_in`], so that the SVDs of many pixels allocate nothing.
+/// One per thread (e.g. rayon's `map_init`).
+#[derive(Clone, Debug, Default)]
+pub struct SvdWorkspace {
+    /// Mᵀ, for a tall M.
+    transposed: Vec<f64>,
+    /// The Gram matrix, then its eigenvectors as rows.
+    gram: Vec<f64>,
+    /// The eigenvalues, unsorted, and the solver's scratch.
+    d: Vec<f64>,
+    e: Vec<f64>,
+    /// The eigenvalues' indices, descending.
+    order: Vec<usize>,
+    sigma: Vec<f64>,
+    /// The kept singular vectors, one after another.
+    u: Vec<f64>,
+    v: Vec<f64>,
+}
+
+impl SvdWorkspace {
+    pub fn new() -> SvdWorkspace {
+        SvdWorkspace::default()
+    }
+}
+
+/// An SVD held in an [`SvdWorkspace`] (from [`Svd::of_in`]): what [`Svd`] holds, borrowed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SvdView<'w> {
+    pub rows: usize,
+    pub cols: usize,
+    /// The number of singular pairs kept.
+    pub keep: usize,
+    /// All min(rows, cols) singular values, descending (zeros included).
+    pub sigma: &'w [f64],
+    u: &'w [f64],
+    v: &'w [f64],
+}
+
+impl<'w> SvdView<'w> {
+    /// The left singular vector `i` (< keep), of length `rows`.
+    pub fn u(&self, i: usize) -> &'w [f64] {
+        assert!(i < self.keep, "singular pair {i} not kept");
+        &self.u[i * self.rows..(i + 1) * self.rows]
+    }
+
+    /// The right singular vector `i` (< keep), of length `cols`.
+    pub fn v(&self, i: usize) -> &'w [f64] {
+        assert!(i < self.keep, "singular pair {i} not kept");
+        &self.v[i * self.cols..(i + 1) * self.cols]
+    }
+
+    /// An owned copy.
+    pub fn to_svd(&self) -> Svd {
+        Svd {
+            rows: self.rows,
+            cols: self.cols,
+            sigma: self.sigma.to_vec(),
+            u: (0..self.keep).map(|i| self.u(i).to_vec()).collect(),
+            v: (0..self.keep).map(|i| self.v(i).to_vec()).collect(),
+        }
+    }
+}
+
 impl Svd {
     /// The fast path: eigenvectors of the small Gram matrix MᵀM give V and σ², and
     /// u_i = M v_i / σ_i. Exact in exact arithmetic; in f64 the leading components (the
     /// ones kept) lose nothing that matters, and every σ is accurate to about
     /// 1e-7 σ1, which is far below a camera's noise. `keep` is the number of leading
-    /// triplets returned (at most min(rows, cols)).
+    /// triplets returned (at most min(rows, cols)). Allocates; for many matrices, reuse
+    /// one [`SvdWorkspace`] through [`Svd::of_in`].
     pub fn of(m: &[f64], rows: usize, cols: usize, keep: usize) -> Svd {
+        Svd::of_in(&mut SvdWorkspace::default(), m, rows, cols, keep).to_svd()
+    }
+
+    /// As [`Svd::of`], in `workspace`'s buffers: no allocation once they have grown to the
+    /// largest shape seen. The result borrows the workspace until its next use.
+    pub fn of_in<'w>(
+        workspace: &'w mut SvdWorkspace,
+        m: &[f64],
+        rows: usize,
+        cols: usize,
+        keep: usize,
+    ) -> SvdView<'w> {
         assert_eq!(m.len(), rows * cols, "m is rows x cols");
-        let r = rows.min(cols);
-        let keep = keep.min(r);
-        // Work on the smaller Gram matrix: MᵀM (cols x cols), or MMᵀ for a wide matrix.
+        let (n, len) = (rows.min(cols), rows.max(cols));
+        let keep = keep.min(n);
+        let SvdWorkspace {
+            transposed,
+            gram,
+            d,
+            e,
+            order,
+            sigma,
+            u,
+            v,
+        } = workspace;
+        // Work on the smaller Gram matrix, MᵀM (cols x cols), or MMᵀ for a wide matrix:
+        // A Aᵀ, where the n rows of A are M's columns (tall) or its rows (wide), so that
+        // every product below runs along contiguous rows.
         let wide = cols > rows;
-        let n = if wide { rows } else { cols };
-        let at = |i: usize, j: usize| m[i * cols + j];
-        let mut gram = vec![0.0; n * n];
+        let a: &[f64] = if wide {
+            m
+        } else {
+            transposed.resize(n * len, 0.0);
+            for r in 0..rows {
+                for c in 0..cols {
+                    transposed[c * len + r] = m[r * cols + c];
+                }
+            }
+            transposed
+        };
+        gram.resize(n * n, 0.0);
         for p in 0..n {
-            for q in p..n {
-                let s: f64 = if wide {
-                    (0..cols).map(|k| at(p, k) * at(q, k)).sum()
-                } else {
-                    (0..rows).map(|k| at(k, p) * at(k, q)).sum()
-                };
+            for q in 0..=p {
+                let s = dot(&a[p * len..][..len], &a[q * len..][..len]);
                 gram[p * n + q] = s;
                 gram[q * n + p] = s;
             }
         }
-        let mut vectors = vec![0.0; n * n];
-        let values = symmetric_eigen(&mut gram, n, &mut vectors);
-        let sigma: Vec<f64> = values.iter().take(r).map(|l| l.max(0.0).sqrt()).collect();
-        let (mut u, mut v) = (Vec::with_capacity(keep), Vec::with_capacity(keep));
-        for i in 0..keep {
-            let e: Vec<f64> = (0..n).map(|k| vectors[k * n + i]).collect();
-            // The other side: M e / σ (or Mᵀ e / σ), zero where σ is.
-            let other: Vec<f64> = if wide {
-                (0..cols)
-                    .map(|j| (0..rows).map(|k| at(k, j) * e[k]).sum())
-                    .collect()
-            } else {
-                (0..rows)
-                    .map(|j| (0..cols).map(|k| at(j, k) * e[k]).sum())
-                    .collect()
-            };
-            let other = unit_or_zero(other);
-            let (ui, vi) = if wide { (e, other) } else { (other, e) };
-            let (ui, vi) = fix_sign(ui, vi);
-            u.push(ui);
-            v.push(vi);
+        d.resize(n, 0.0);
+        e.resize(n, 0.0);
+        eigen_rows(gram, n, d, e);
+        descending_order(d, order);
+        sigma.clear();
+        sigma.extend(order.iter().map(|&i| d[i].max(0.0).sqrt()));
+        u.resize(keep * rows, 0.0);
+        v.resize(keep * cols, 0.0);
+        for (i, &from) in order.iter().take(keep).enumerate() {
+            // The eigenvector x is the short side's singular vector, Aᵀ x / σ the long
+            // side's (zero where σ is): only the kept ones are formed.
+            let (ui, vi) = (&mut u[i * rows..][..rows], &mut v[i * cols..][..cols]);
+            let (short, long) = if wide { (ui, vi) } else { (vi, ui) };
+            short.copy_from_slice(&gram[from * n..][..n]);
+            long.fill(0.0);
+            for (row, w) in a.chunks_exact(len).zip(short.iter()) {
+                for (y, x) in long.iter_mut().zip(row) {
+                    *y += w * x;
+                }
+            }
+            normalise(long);
+            let (ui, vi) = if wide { (short, long) } else { (long, short) };
+            fix_sign_in(ui, vi);
         }
-        Svd {
+        SvdView {
             rows,
             cols,
+            keep,
             sigma,
             u,
             v,
@@ -444,19 +584,34 @@ impl Svd {
 }
 
 fn unit_or_zero(mut x: Vec<f64>) -> Vec<f64> {
-    let norm = x.iter().map(|v| v * v).sum::<f64>().sqrt();
+    normalise(&mut x);
+    x
+}
+
+/// `x` scaled to unit length, or left alone where it is zero.
+fn normalise(x: &mut [f64]) {
+    let norm = dot(x, x).sqrt();
     if norm > 0.0 {
         x.iter_mut().for_each(|v| *v /= norm);
     }
-    x
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 /// The module's sign rule: the largest-magnitude entry of v is positive (u follows).
 /// Shared with [`super::eigenspace`], whose columns of V follow the same rule.
 pub(super) fn fix_sign(mut u: Vec<f64>, mut v: Vec<f64>) -> (Vec<f64>, Vec<f64>) {
+    fix_sign_in(&mut u, &mut v);
+    (u, v)
+}
+
+/// [`fix_sign`] in place.
+fn fix_sign_in(u: &mut [f64], v: &mut [f64]) {
     let mut best = 0.0f64;
     let mut sign = 1.0;
-    for x in &v {
+    for x in v.iter() {
         if x.abs() > best.abs() * (1.0 + 1e-9) {
             best = *x;
             sign = x.signum();
@@ -466,7 +621,6 @@ pub(super) fn fix_sign(mut u: Vec<f64>, mut v: Vec<f64>) -> (Vec<f64>, Vec<f64>)
         u.iter_mut().for_each(|x| *x = -*x);
         v.iter_mut().for_each(|x| *x = -*x);
     }
-    (u, v)
 }
 
 #[cfg(test)]
@@ -620,9 +774,34 @@ mod tests {
         let m = luminance_like(12, 10, 4);
         let s = Svd::of(&m, 12, 10, 1);
         assert!(s.u[0].iter().chain(&s.v[0]).all(|x| *x >= 0.0));
+        let empty = Svd::of(&[], 0, 4, 2);
+        assert!(empty.sigma.is_empty() && empty.u.is_empty());
         let zero = Svd::of(&[0.0; 120], 12, 10, 3);
         assert!(zero.sigma.iter().all(|s| *s == 0.0));
         assert_eq!(zero.relative_error(1), 0.0);
         assert!(zero.u.iter().flatten().all(|x| x.is_finite()));
+    }
+
+    #[test]
+    fn the_fast_hypot_falls_back_where_squares_overflow_or_underflow() {
+        assert_eq!(hypot(3.0, 4.0), 5.0);
+        assert!((hypot(3e200, 4e200) / 5e200 - 1.0).abs() < 1e-15);
+        assert!((hypot(3e-200, -4e-200) / 5e-200 - 1.0).abs() < 1e-15);
+        assert_eq!(hypot(0.0, 0.0), 0.0);
+    }
+
+    #[test]
+    fn a_reused_workspace_gives_what_a_fresh_one_does() {
+        // Shapes that grow, shrink and turn wide, so stale buffer contents would show.
+        let mut workspace = SvdWorkspace::new();
+        for (seed, (rows, cols, keep)) in [(12, 10, 3), (3, 12, 2), (12, 10, 10), (5, 5, 1)]
+            .into_iter()
+            .enumerate()
+        {
+            let m = luminance_like(rows, cols, 20 + seed as u64);
+            let view = Svd::of_in(&mut workspace, &m, rows, cols, keep);
+            assert_eq!(view.to_svd(), Svd::of(&m, rows, cols, keep));
+            assert_eq!((view.u(0).len(), view.v(0).len()), (rows, cols));
+        }
     }
 }

@@ -26,7 +26,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use super::luminance::{GridError, SamplingGrid};
-use super::svd::Svd;
+use super::svd::{Svd, SvdWorkspace};
 use crate::methods::{Listener, Stage};
 use reflectd_core::image::Image;
 use reflectd_core::store::manifest::{Stack, StackError};
@@ -261,7 +261,9 @@ pub fn characterise(
         let band_pixels = (y1 - y0) as usize * w as usize;
         let outs: Vec<PixelOut> = (0..band_pixels)
             .into_par_iter()
-            .map(|p| decompose_pixel(&frames, p, &grid, options, keep, &hat, (fa, fz)))
+            .map_init(SvdWorkspace::new, |workspace, p| {
+                decompose_pixel(workspace, &frames, p, &grid, options, keep, &hat, (fa, fz))
+            })
             .collect();
         let first = y0 as usize * w as usize;
         for (p, out) in outs.into_iter().enumerate() {
@@ -376,7 +378,9 @@ pub fn characterise(
 }
 
 /// One pixel's three luminance matrices, decomposed.
+#[allow(clippy::too_many_arguments)]
 fn decompose_pixel(
+    workspace: &mut SvdWorkspace,
     frames: &[Image],
     p: usize,
     grid: &SamplingGrid,
@@ -402,29 +406,33 @@ fn decompose_pixel(
         shadow: [(0.0, 0); 3],
         highlight: [(0.0, 0); 3],
     };
-    let mut m = vec![0.0f64; na * nz];
-    for c in 0..3 {
-        for a in 0..na {
-            for z in 0..nz {
-                m[a * nz + z] = frames[grid.frame(a, z)].pixel(p)[c] as f64;
+    // The three channels' matrices in one pass over the frames.
+    let mut matrices = [(); 3].map(|_| vec![0.0f64; na * nz]);
+    for a in 0..na {
+        for z in 0..nz {
+            let px = frames[grid.frame(a, z)].pixel(p);
+            for (c, m) in matrices.iter_mut().enumerate() {
+                m[a * nz + z] = px[c] as f64;
             }
         }
-        let svd = Svd::of(&m, na, nz, keep);
+    }
+    for (c, m) in matrices.iter().enumerate() {
+        let svd = Svd::of_in(workspace, m, na, nz, keep);
         for i in 0..k {
             push_component(
                 &mut out.triplets,
                 svd.sigma[i] as f32,
-                svd.u[i].iter().chain(&svd.v[i]).map(|x| f16::from_f64(*x)),
+                svd.u(i).iter().chain(svd.v(i)).map(|x| f16::from_f64(*x)),
             );
         }
-        out.sigma[c] = svd.sigma.clone();
+        out.sigma[c] = svd.sigma.to_vec();
         out.sigma_sq[c] = svd.sigma.iter().map(|s| s * s).collect();
         out.sigma1[c] = svd.sigma[0] as f32;
-        out.u1[c] = svd.u[0][fa] as f32;
-        out.v1[c] = svd.v[0][fz] as f32;
+        out.u1[c] = svd.u(0)[fa] as f32;
+        out.v1[c] = svd.v(0)[fz] as f32;
         // [13]'s correction: each kept u_i replaced by its first-harmonic fit.
-        let fitted: Vec<Vec<f64>> = svd.u[..cc]
-            .iter()
+        let fitted: Vec<Vec<f64>> = (0..cc)
+            .map(|i| svd.u(i))
             .map(|u| {
                 (0..na)
                     .map(|r| (0..na).map(|s| hat[r * na + s] * u[s]).sum())
@@ -435,7 +443,7 @@ fn decompose_pixel(
         for a in 0..na {
             for z in 0..nz {
                 let fixed: f64 = (0..cc)
-                    .map(|i| svd.sigma[i] * fitted[i][a] * svd.v[i][z])
+                    .map(|i| svd.sigma[i] * fitted[i][a] * svd.v(i)[z])
                     .sum();
                 let original = m[a * nz + z];
                 out.change_sq[c] += (fixed - original).powi(2);

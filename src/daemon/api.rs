@@ -47,6 +47,8 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
         .routes(routes!(stack))
         .routes(routes!(frame_preview))
         .routes(routes!(map_file))
+        .routes(routes!(sampling_file))
+        .routes(routes!(sphere_file))
         .routes(routes!(relight))
         .routes(routes!(viewer_model))
         .routes(routes!(metrics))
@@ -407,6 +409,60 @@ async fn map_file(
         ));
     }
     session_file(&sessions, &id, &format!("results/{file}"), content_type).await
+}
+
+/// A file of the photometric-sampling method's results (`results/sampling/`): Figs. 3 and
+/// 4 as PNG, `triplets.bin`, `sampling.json`, the eigenspace's CSVs and plots.
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/sampling/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "A file the report's `files` lists under sampling/: sigma1.png, u1-azimuth-0.png, triplets.bin, sampling.json, eigenspace.csv, retained_variability.svg, ...")), responses((status = 200, description = "The file (image/png, image/svg+xml, text/csv, application/json or application/octet-stream)", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not a sampling file name", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "Not there: the session has not completed, or did not use the sampling method", body = ProblemBody, content_type = "application/problem+json")))]
+async fn sampling_file(
+    AxumState(sessions): Shared,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, Problem> {
+    results_file(&sessions, &id, "results/sampling", &file).await
+}
+
+/// A file of the session's reflectance transferred onto the paper's sphere (Fig. 7,
+/// `results/sampling/sphere/`, a stack of its own).
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/sampling/sphere/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "sheet.png (a contact sheet of its frames), stack.json, normals.exr")), responses((status = 200, description = "The file", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not a file name of the sphere's database", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "Not there: the session has not completed, or did not use the sampling method", body = ProblemBody, content_type = "application/problem+json")))]
+async fn sphere_file(
+    AxumState(sessions): Shared,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, Problem> {
+    results_file(&sessions, &id, "results/sampling/sphere", &file).await
+}
+
+/// A plain file name (lowercase letters, digits, `-` and `_`, one known extension) of a
+/// results folder, served with its type.
+async fn results_file(
+    sessions: &Sessions,
+    id: &str,
+    folder: &str,
+    file: &str,
+) -> Result<Response, Problem> {
+    let (stem, kind) = file.rsplit_once('.').unwrap_or((file, ""));
+    let content_type = match kind {
+        "png" => "image/png",
+        "svg" => "image/svg+xml",
+        "exr" => "image/x-exr",
+        "json" => "application/json",
+        "csv" => "text/csv",
+        "bin" => "application/octet-stream",
+        _ => "",
+    };
+    let plain = !stem.is_empty()
+        && stem
+            .chars()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-' || c == '_');
+    if content_type.is_empty() || !plain {
+        return Err(Problem::new(
+            StatusCode::BAD_REQUEST,
+            "not a results file name",
+            format!(
+                "{file:?}: give a file the report's files list, such as sigma1.png, sampling.json or sheet.png"
+            ),
+        ));
+    }
+    session_file(sessions, id, &format!("{folder}/{file}"), content_type).await
 }
 
 /// Frame `index` of the stack (its HDR frame exposed for viewing) as PNG.

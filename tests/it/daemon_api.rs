@@ -1015,3 +1015,79 @@ async fn the_openapi_document_is_valid_and_every_route_in_it_answers() {
     }
     assert!(operations >= 16, "{operations}");
 }
+
+/// An arm session that asks for the photometric-sampling method: its figures (Fig. 4's
+/// σ1, the sphere of Fig. 7, Fig. 11's plot) are served from the routes the page's
+/// gallery shows them from; names outside a results folder are refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sampling_session_serves_its_figures_and_the_sphere() {
+    let api = start_with(common::small_arm_profile(64, "in-process")).await;
+    let plan = json!({
+        "artwork": { "accession_number": "2026.40" },
+        "method": "sampling",
+        "lights": { "kind": "grid", "zenith_deg": [20, 40, 60], "azimuth_steps": 6 },
+    });
+    let (status, session) = api.post("/queue", plan).await;
+    assert_eq!(status, 201, "{session}");
+    let id = session["id"].as_str().unwrap().to_string();
+    let mut events = api.events(&id).await;
+    events.until_state("completed").await;
+    let (_, report) = api.get(&format!("/sessions/{id}/report")).await;
+    assert_eq!(report["method"], "sampling", "{report}");
+    assert_eq!(report["sampling"]["zeniths_deg"], json!([20.0, 40.0, 60.0]));
+    let files: Vec<&str> = report["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f.as_str().unwrap())
+        .collect();
+    for (path, listed, kind) in [
+        ("sampling/sigma1.png", "sampling/sigma1.png", "image/png"),
+        (
+            "sampling/triplets.bin",
+            "sampling/triplets.bin",
+            "application/octet-stream",
+        ),
+        (
+            "sampling/retained_variability.svg",
+            "sampling/retained_variability.svg",
+            "image/svg+xml",
+        ),
+        (
+            "sampling/eigenspace.csv",
+            "sampling/eigenspace.csv",
+            "text/csv",
+        ),
+        (
+            "sampling/sphere/sheet.png",
+            "sampling/sphere/sheet.png",
+            "image/png",
+        ),
+    ] {
+        assert!(files.contains(&listed), "{listed} not in {files:?}");
+        let r = api
+            .http
+            .get(format!("{}/sessions/{id}/{path}", api.base))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 200, "{path}");
+        assert_eq!(r.headers()["content-type"], kind, "{path}");
+        assert!(!r.bytes().await.unwrap().is_empty(), "{path}");
+    }
+    // The sphere's database is a stack: 18 frames, 150 px across.
+    let (status, sphere) = api
+        .get(&format!("/sessions/{id}/sampling/sphere/stack.json"))
+        .await;
+    assert_eq!(status, 200);
+    assert_eq!(sphere["frames"].as_array().unwrap().len(), 18);
+    assert_eq!(sphere["camera"]["width"], 150);
+    for bad in ["..%2Freport.json", "sigma1.exe", "Sigma1.png", ".png"] {
+        let (status, problem) = api.get(&format!("/sessions/{id}/sampling/{bad}")).await;
+        assert_eq!(status, 400, "{bad}: {problem}");
+    }
+    let (status, _) = api
+        .get(&format!("/sessions/{id}/sampling/nothing.png"))
+        .await;
+    assert_eq!(status, 404);
+}

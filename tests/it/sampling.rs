@@ -59,7 +59,7 @@ async fn session(
     .await
     .unwrap();
     assert_eq!(outcome.capture.frames, 96);
-    let MethodReport::Sampling(report) = outcome.report.method else {
+    let MethodReport::Sampling { sampling: report } = outcome.report.method else {
         panic!("the sampling method's report");
     };
     (Stack::open(dir).unwrap(), *report)

@@ -413,6 +413,7 @@ fn write_results(
         png_io::write(&results.join(&file), maps.width, maps.height, 1, &pixels)?;
         files.push(file);
     }
+    files.extend(report.method.files().iter().cloned());
     files.push(crate::results::REPORT_FILE.to_string());
     report.files = files;
     report.timings.write_s = t.elapsed().as_secs_f64();

@@ -259,8 +259,20 @@ function refreshGallery() {
     galleryShown.add(s.id);
     const img = element('img', { alt: `albedo of ${s.plan.artwork.accession_number}` });
     setImage(img, `/sessions/${s.id}/maps/albedo.png`).catch(() => {});
+    // The photometric-sampling method's figures: σ1 (Fig. 4), the reflectance on the
+    // paper's sphere (Fig. 7) and the retained variability (Fig. 11).
+    const figures = s.plan.method === 'sampling' ? [
+      ['σ1', `/sessions/${s.id}/sampling/sigma1.png`],
+      ['on the sphere', `/sessions/${s.id}/sampling/sphere/sheet.png`],
+      ['retained variability', `/sessions/${s.id}/sampling/retained_variability.png`],
+    ].map(([caption, path]) => {
+      const figure = element('img', { alt: `${caption} of ${s.plan.artwork.accession_number}`, class: 'figure', title: caption });
+      setImage(figure, path).catch(() => {});
+      return figure;
+    }) : [];
     gallery.prepend(element('div', { class: 'card', dataset: { id: s.id } },
       img,
+      ...figures,
       element('p', {}, element('strong', {}, s.plan.artwork.accession_number), ` ${s.plan.artwork.title}`),
       element('button', { type: 'button', class: 'open-viewer', onclick: () => openViewer(s) }, 'Relight'),
     ));

@@ -224,16 +224,28 @@ pub struct Output {
 pub enum MethodReport {
     Ps,
     Fit(Box<FitReport>),
-    Sampling(Box<crate::sampling::characterise::SamplingReport>),
+    /// Nested, not flattened: the characterisation's report has its own `files`, `format`
+    /// and `timings` (as `sampling.json`), which would collide with the pipeline's.
+    Sampling {
+        sampling: Box<crate::sampling::characterise::SamplingReport>,
+    },
 }
 
 impl MethodReport {
+    /// Files the method wrote under `results/` beyond the maps, for the report's list.
+    pub fn files(&self) -> &[String] {
+        match self {
+            MethodReport::Sampling { sampling } => &sampling.files,
+            MethodReport::Ps | MethodReport::Fit(_) => &[],
+        }
+    }
+
     /// The name of the method that made it.
     pub fn name(&self) -> &'static str {
         match self {
             MethodReport::Ps => "ps",
             MethodReport::Fit(_) => "fit",
-            MethodReport::Sampling(_) => "sampling",
+            MethodReport::Sampling { .. } => "sampling",
         }
     }
 }

@@ -46,21 +46,27 @@ impl Method for PhotometricSampling {
         timings: &mut Timings,
     ) -> Result<Output, ReconstructError> {
         // A stack not taken on circles is refused before any work.
-        SamplingGrid::from_manifest(&input.stack.manifest)
+        let grid = SamplingGrid::from_manifest(&input.stack.manifest)
             .map_err(|e| ReconstructError::Sampling(Box::new(e.into())))?;
+        // The paper's three components, or all a grid of fewer circles has.
+        let options = SvdOptions {
+            components: 3.min(grid.azimuths().min(grid.zeniths())),
+            ..SvdOptions::default()
+        };
         let maps = super::photometric_stereo::normals(input, timings)?;
         let failed = |e| match e {
             CharacteriseError::Cancelled => ReconstructError::Cancelled,
             e => ReconstructError::Sampling(Box::new(e)),
         };
         let mut report =
-            characterise::characterise(input.stack, &SvdOptions::default(), input.listener)
-                .map_err(failed)?;
+            characterise::characterise(input.stack, &options, input.listener).map_err(failed)?;
         onto_the_sphere(input, &maps, &mut report).map_err(failed)?;
         Ok(Output {
             maps,
             masks: Vec::new(),
-            report: MethodReport::Sampling(Box::new(report)),
+            report: MethodReport::Sampling {
+                sampling: Box::new(report),
+            },
             detail: DETAIL,
         })
     }

@@ -699,10 +699,7 @@ mod tests {
             .flat_map(|z| (0..AZIMUTHS).map(move |a| (a, z)))
             .map(|(a, z)| lambertian_shading(normals, a, z))
             .collect();
-        for p in 0..normals.pixel_count() {
-            if !normals.valid[p] {
-                continue;
-            }
+        for (p, _) in normals.valid.iter().enumerate().filter(|(_, v)| **v) {
             for (c, albedo) in ALBEDO.iter().enumerate() {
                 let mut m = vec![0.0f64; AZIMUTHS * ZENITHS.len()];
                 for a in 0..AZIMUTHS {
@@ -901,11 +898,11 @@ mod tests {
         // The fast frame against each pixel's matrix, Σ σ u vᵀ (the plain reference).
         for (a, z) in [(0, 0), (5, 3), (11, 7)] {
             let frame = back.frame(a, z);
-            for p in 0..sphere.pixel_count() {
-                for c in 0..3 {
+            for (p, got) in frame.iter().enumerate() {
+                for (c, got) in got.iter().enumerate() {
                     let m = back.pixel(p, c).luminance();
                     let want = m[a * ZENITHS.len() + z];
-                    assert!((frame[p][c] - want).abs() <= 1e-6 * want.abs().max(1.0));
+                    assert!((got - want).abs() <= 1e-6 * want.abs().max(1.0));
                 }
             }
         }

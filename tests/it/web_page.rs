@@ -187,8 +187,9 @@ async fn the_viewer_model_is_the_fitted_maps() {
     assert_eq!(r.status(), 400);
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn in_chromium_the_page_queues_a_scan_watches_it_and_relights_it() {
+/// Run a script of `tests/browser` against the daemon at `base`; what it measured (its
+/// last line of output, JSON).
+async fn in_chromium(script: &str, base: &str) -> Value {
     let browser = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/browser");
     assert!(
         browser.join("node_modules/playwright-core").is_dir(),
@@ -199,14 +200,9 @@ async fn in_chromium_the_page_queues_a_scan_watches_it_and_relights_it() {
         "no Chromium at {}: `apt-get install chromium` (Debian), or set CHROMIUM to one",
         chromium().display()
     );
-    let dir = tempfile::tempdir().unwrap();
-    // The operator lays the white board, as on a real rig: the page asks, and confirms.
-    let mut t = common::scaled(common::default_table(), 64);
-    common::set(&mut t, "calibration.white_board_by", "operator".into());
-    let base = start_with(dir.path(), common::parse(&t).unwrap()).await;
     let run = tokio::process::Command::new("node")
-        .arg("page.test.mjs")
-        .arg(&base)
+        .arg(script)
+        .arg(base)
         .current_dir(&browser)
         .env("CHROMIUM", chromium())
         .kill_on_drop(true)
@@ -217,13 +213,40 @@ async fn in_chromium_the_page_queues_a_scan_watches_it_and_relights_it() {
         .expect("cannot run node: install Node.js (apt-get install nodejs npm)");
     let stdout = String::from_utf8_lossy(&output.stdout);
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "{stdout}\n{stderr}");
+    assert!(output.status.success(), "{script}: {stdout}\n{stderr}");
     eprintln!("{stdout}");
-    let measured: Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    serde_json::from_str(stdout.lines().last().unwrap()).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn in_chromium_the_page_queues_a_scan_watches_it_and_relights_it() {
+    let dir = tempfile::tempdir().unwrap();
+    // The operator lays the white board, as on a real rig: the page asks, and confirms.
+    let mut t = common::scaled(common::default_table(), 64);
+    common::set(&mut t, "calibration.white_board_by", "operator".into());
+    let base = start_with(dir.path(), common::parse(&t).unwrap()).await;
+    let measured = in_chromium("page.test.mjs", &base).await;
     // What the script checked, read back: the render matched the daemon's under both
     // lights, and the drag changed it.
     assert!(measured["default_light"]["mean"].as_f64().unwrap() < 1.0);
     assert!(measured["dragged_light"]["mean"].as_f64().unwrap() < 1.0);
     assert!(measured["drag"]["changed"]["mean"].as_f64().unwrap() > 3.0);
     assert_eq!(measured["frames"], 16);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn in_chromium_a_sampling_session_s_card_shows_its_figures() {
+    let dir = tempfile::tempdir().unwrap();
+    let base = start_with(dir.path(), common::small_arm_profile(64, "in-process")).await;
+    let measured = in_chromium("gallery.test.mjs", &base).await;
+    let figures = measured["figures"].as_array().unwrap();
+    let size = |title: &str| {
+        let f = figures.iter().find(|f| f["title"] == title).unwrap();
+        (f["width"].as_u64().unwrap(), f["height"].as_u64().unwrap())
+    };
+    // σ1 at the frames' size (64 x 48); the sphere's sheet six azimuths across and three zeniths
+    // down at 150 px.
+    assert_eq!(size("σ1"), (64, 48));
+    assert_eq!(size("on the sphere"), (6 * 150, 3 * 150));
+    assert!(size("retained variability").0 > 0);
 }

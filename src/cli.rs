@@ -150,6 +150,10 @@ pub enum Command {
         view_azimuth: f64,
         #[arg(long, default_value_t = 90.0, allow_negative_numbers = true)]
         view_elevation: f64,
+        /// Render each database at AZIMUTH,ZENITH (degrees; the nearest sampled
+        /// position) as a PNG beside its frames; repeat for more.
+        #[arg(long, value_name = "AZIMUTH,ZENITH", value_parser = parse_pose)]
+        render: Vec<(f64, f64)>,
         /// Copy the source's matrices unaltered (no Eq. 7): Fig. 6's comparison.
         #[arg(long)]
         no_weighting: bool,
@@ -527,6 +531,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             height,
             view_azimuth,
             view_elevation,
+            render,
             no_weighting,
             window,
             sigma,
@@ -558,6 +563,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     correspond: CorrespondOptions { window, sigma },
                     weighting: !no_weighting,
                 },
+                renders: render,
                 ..Default::default()
             };
             transfer(&source, &request, &out)
@@ -998,7 +1004,14 @@ fn eigenspace(sessions: &[String], out: &std::path::Path) -> anyhow::Result<()> 
         eigenspace::nearest_centroid_accuracy(&eigenspace::cumulative_features(&spaces, 3));
     let by_colour =
         eigenspace::nearest_centroid_accuracy(&eigenspace::chromatic_features(&spaces, 3));
-    if let (Ok(curve), Ok(colour)) = (by_curve, by_colour) {
+    let lights: std::collections::BTreeSet<&str> =
+        spaces.iter().map(|s| s.light.as_str()).collect();
+    if lights.len() < 2 {
+        println!(
+            "every database is under one light ({}): name each with DIR=LIGHT to see how they separate",
+            lights.into_iter().collect::<Vec<_>>().join(", ")
+        );
+    } else if let (Ok(curve), Ok(colour)) = (by_curve, by_colour) {
         println!(
             "the light character told from each held-out database (nearest centroid): by the R/G/B shares of the leading singular values {:.1} %, by each channel's normalised cumulative curve {:.1} %",
             100.0 * colour,
@@ -1006,6 +1019,20 @@ fn eigenspace(sessions: &[String], out: &std::path::Path) -> anyhow::Result<()> 
         );
     }
     Ok(())
+}
+
+/// `AZIMUTH,ZENITH` in degrees.
+fn parse_pose(text: &str) -> Result<(f64, f64), String> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    match parts[..] {
+        [a, z] => match (a.parse::<f64>(), z.parse::<f64>()) {
+            (Ok(a), Ok(z)) if a.is_finite() && (0.0..=90.0).contains(&z) => Ok((a, z)),
+            _ => Err(format!(
+                "{text:?}: give AZIMUTH,ZENITH in degrees, the zenith 0 to 90"
+            )),
+        },
+        _ => Err(format!("{text:?}: give AZIMUTH,ZENITH, e.g. 30,40")),
+    }
 }
 
 /// `reflectd transfer`: characterise the source where it has not been, then transfer,

@@ -266,9 +266,41 @@ fn correlation(a: &[f64], b: &[f64]) -> f64 {
     ab / (aa * bb).sqrt()
 }
 
+/// How well a transferred database shows its target's shape: over its frames, the
+/// correlation of the green channel with n·l of the target's own normals (`normals.exr`),
+/// the mean and the worst.
+fn target_shape_shown(dir: &Path) -> (f64, f64) {
+    let db = Stack::open(dir).unwrap();
+    let normals =
+        reflectd_reconstruct::sampling::target::read_normal_map(&dir.join("normals.exr")).unwrap();
+    let (mut worst, mut sum): (f64, f64) = (1.0, 0.0);
+    for (f, image) in db.manifest.frames.iter().zip(frames(&db)) {
+        let (phi, theta) = (
+            f.azimuth_deg.unwrap().to_radians(),
+            f.zenith_deg.unwrap().to_radians(),
+        );
+        let l = [
+            theta.sin() * phi.cos(),
+            theta.sin() * phi.sin(),
+            theta.cos(),
+        ];
+        let (mut shown, mut shape) = (Vec::new(), Vec::new());
+        for (p, n) in normals.normals.iter().enumerate() {
+            if normals.valid[p] {
+                shown.push(image.pixel(p)[1] as f64);
+                shape.push((0..3).map(|i| n[i] as f64 * l[i]).sum::<f64>().max(0.0));
+            }
+        }
+        let r = correlation(&shown, &shape);
+        worst = worst.min(r);
+        sum += r;
+    }
+    (sum / db.manifest.frames.len() as f64, worst)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_head_s_reflectance_goes_onto_the_sphere_and_through_it_onto_an_ellipsoid() {
-    use reflectd_reconstruct::sampling::target::{View, read_normal_map};
+    use reflectd_reconstruct::sampling::target::View;
     use reflectd_reconstruct::sampling::transfer::{
         SessionTransfer, TargetShape, TransferReport, transfer_session,
     };
@@ -283,6 +315,7 @@ async fn a_head_s_reflectance_goes_onto_the_sphere_and_through_it_onto_an_ellips
     // Onto the paper's sphere (Fig. 7), for each material.
     let onto_sphere = SessionTransfer {
         target: TargetShape::Sphere(48),
+        renders: vec![(32.0, 41.0)],
         ..Default::default()
     };
     let mut spheres = Vec::new();
@@ -303,7 +336,13 @@ async fn a_head_s_reflectance_goes_onto_the_sphere_and_through_it_onto_an_ellips
             (48, 48)
         );
         assert!(SamplingGrid::from_manifest(&db.manifest).is_ok());
-        for f in ["sheet.png", "normals.exr", "results/sampling/triplets.bin"] {
+        for f in [
+            "sheet.png",
+            "normals.exr",
+            "results/sampling/triplets.bin",
+            // The nearest sampled position to the one asked.
+            "render-azimuth-30-zenith-40.png",
+        ] {
             assert!(dest.join("sphere").join(f).is_file(), "{f}");
         }
         let step = &report.steps[0];
@@ -374,42 +413,23 @@ async fn a_head_s_reflectance_goes_onto_the_sphere_and_through_it_onto_an_ellips
             .collect::<Vec<_>>(),
         ["sphere", "target"]
     );
-    let db = Stack::open(&dest.join("target")).unwrap();
-    let normals = read_normal_map(&dest.join("target/normals.exr")).unwrap();
-    let (mut worst, mut sum): (f64, f64) = (1.0, 0.0);
-    for (f, image) in db.manifest.frames.iter().zip(frames(&db)) {
-        let (phi, theta) = (
-            f.azimuth_deg.unwrap().to_radians(),
-            f.zenith_deg.unwrap().to_radians(),
-        );
-        let l = [
-            theta.sin() * phi.cos(),
-            theta.sin() * phi.sin(),
-            theta.cos(),
-        ];
-        let (mut shown, mut shape) = (Vec::new(), Vec::new());
-        for (p, n) in normals.normals.iter().enumerate() {
-            if normals.valid[p] {
-                shown.push(image.pixel(p)[1] as f64);
-                shape.push((0..3).map(|i| n[i] as f64 * l[i]).sum::<f64>().max(0.0));
-            }
-        }
-        let r = correlation(&shown, &shape);
-        eprintln!(
-            "  azimuth {:5.1} zenith {:4.1}: {r:.3}",
-            f.azimuth_deg.unwrap(),
-            f.zenith_deg.unwrap()
-        );
-        worst = worst.min(r);
-        sum += r;
-    }
-    let mean = sum / db.manifest.frames.len() as f64;
+    let (mean, worst) = target_shape_shown(&dest.join("target"));
     eprintln!(
-        "correlation of the transferred frames with the ellipsoid's n·l: mean {mean:.3}, worst {worst:.3}"
+        "through the sphere: correlation of the transferred frames with the ellipsoid's n·l: mean {mean:.3}, worst {worst:.3}"
     );
     // Measured 0.81 and 0.72 (the lowest at the 10° circle, where n·l varies least and the
     // head's photometric-stereo normals and room light weigh most).
     assert!(mean > 0.75 && worst > 0.65, "mean {mean}, worst {worst}");
+    // Directly (Fig. 8's top row), for comparison.
+    let direct = SessionTransfer {
+        via_sphere: None,
+        ..through
+    };
+    let dest = out.path().join("ellipsoid-direct");
+    transfer_session(&matte.dir, &direct, &dest, unwatched).unwrap();
+    let (mean, worst) = target_shape_shown(&dest.join("target"));
+    eprintln!("directly: mean {mean:.3}, worst {worst:.3}");
+    assert!(mean > 0.7, "mean {mean}, worst {worst}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

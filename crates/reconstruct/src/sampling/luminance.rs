@@ -142,7 +142,7 @@ fn distinct(values: impl Iterator<Item = f64>, around: bool) -> Vec<f64> {
     out
 }
 
-fn nearest(values: &[f64], v: f64, around: bool) -> usize {
+pub(super) fn nearest(values: &[f64], v: f64, around: bool) -> usize {
     (0..values.len())
         .min_by(|&i, &j| gap(values[i], v, around).total_cmp(&gap(values[j], v, around)))
         .unwrap_or(0)

@@ -255,6 +255,9 @@ pub struct SessionTransfer {
     pub options: TransferOptions,
     /// [`lit_mask`]'s fraction for the source's object.
     pub source_lit_fraction: f32,
+    /// (azimuth, zenith) in degrees to render each database at as a PNG (the grid's
+    /// nearest sampled position), beside its frames.
+    pub renders: Vec<(f64, f64)>,
 }
 
 impl Default for SessionTransfer {
@@ -264,6 +267,7 @@ impl Default for SessionTransfer {
             via_sphere: None,
             options: TransferOptions::default(),
             source_lit_fraction: 0.1,
+            renders: Vec::new(),
         }
     }
 }
@@ -439,7 +443,8 @@ pub fn transfer_stack(
             "weighting": request.options.weighting,
             "source_capture": &stack.manifest.capture,
         });
-        let files = write_database(&out.join(name), &triplets, &onto, stack, provenance)?;
+        let mut files = write_database(&out.join(name), &triplets, &onto, stack, provenance)?;
+        files.extend(write_renders(&out.join(name), &triplets, &request.renders)?);
         timings.write_s += t.elapsed().as_secs_f64();
         steps.push(step_report(
             name,
@@ -612,6 +617,40 @@ fn write_database(
         SHEET_FILE.into(),
     ]);
     Ok(files)
+}
+
+/// Each requested (azimuth, zenith) rendered at the grid's nearest sampled position as
+/// `render-azimuth-A-zenith-Z.png` (one scale, the 99.5th percentile of all of them
+/// white, so they compare); returns the names.
+fn write_renders(
+    dir: &Path,
+    triplets: &Triplets,
+    renders: &[(f64, f64)],
+) -> Result<Vec<String>, TransferError> {
+    use super::luminance::nearest;
+    let cells: Vec<(usize, usize)> = renders
+        .iter()
+        .map(|&(az, zen)| {
+            (
+                nearest(&triplets.azimuths_deg, az.rem_euclid(360.0), true),
+                nearest(&triplets.zeniths_deg, zen, false),
+            )
+        })
+        .collect();
+    let frames: Vec<Vec<[f32; 3]>> = cells.iter().map(|&(a, z)| triplets.frame(a, z)).collect();
+    let scale = characterise::percentile_scale(&frames.concat());
+    let mut names = Vec::new();
+    for (&(a, z), frame) in cells.iter().zip(&frames) {
+        let name = format!(
+            "render-azimuth-{}-zenith-{}.png",
+            triplets.azimuths_deg[a].round(),
+            triplets.zeniths_deg[z].round()
+        );
+        let bytes = characterise::encode(frame, scale);
+        png_io::write(&dir.join(&name), triplets.width, triplets.height, 3, &bytes)?;
+        names.push(name);
+    }
+    Ok(names)
 }
 
 /// Up to six azimuths (evenly spread) across and three zeniths (lowest, middle, highest)

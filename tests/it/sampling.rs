@@ -65,6 +65,19 @@ async fn session(
     (Stack::open(dir).unwrap(), *report)
 }
 
+/// A session on the simulated LED panel (no arm poses), reconstructed by photometric
+/// stereo only.
+async fn led_session(px: u32, dir: &Path) {
+    let ps = Recipe {
+        method: methods::find("ps").unwrap(),
+        ..Default::default()
+    };
+    let profile = common::small_profile(px);
+    reflectd::scan::scan_simulated(&profile, dir, &ps, &mut |_| {}, &CancellationToken::new())
+        .await
+        .unwrap();
+}
+
 fn frames(stack: &Stack) -> Vec<Image> {
     stack
         .manifest
@@ -202,21 +215,8 @@ async fn three_components_hold_a_matte_sphere_and_the_halogen_s_warmth_is_in_sig
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stack_without_arm_poses_is_refused_with_what_to_do() {
-    let profile = common::small_profile(64);
     let dir = tempfile::tempdir().unwrap();
-    let ps = Recipe {
-        method: methods::find("ps").unwrap(),
-        ..Default::default()
-    };
-    reflectd::scan::scan_simulated(
-        &profile,
-        dir.path(),
-        &ps,
-        &mut |_| {},
-        &CancellationToken::new(),
-    )
-    .await
-    .unwrap();
+    led_session(64, dir.path()).await;
     let sampling = Recipe {
         method: methods::find("sampling").unwrap(),
         ..Default::default()
@@ -435,21 +435,8 @@ async fn a_head_s_reflectance_goes_onto_the_sphere_and_through_it_onto_an_ellips
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_transfer_from_an_uncharacterised_stack_says_what_to_run() {
     use reflectd_reconstruct::sampling::transfer::{SessionTransfer, transfer_session};
-    let profile = common::small_profile(32);
     let dir = tempfile::tempdir().unwrap();
-    let ps = Recipe {
-        method: methods::find("ps").unwrap(),
-        ..Default::default()
-    };
-    reflectd::scan::scan_simulated(
-        &profile,
-        dir.path(),
-        &ps,
-        &mut |_| {},
-        &CancellationToken::new(),
-    )
-    .await
-    .unwrap();
+    led_session(32, dir.path()).await;
     let out = tempfile::tempdir().unwrap();
     let e = transfer_session(
         dir.path(),

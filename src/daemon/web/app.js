@@ -313,6 +313,7 @@ function showProgress(p, state = $('live').dataset.state) {
 function stageText(stage) {
   if (!stage) return '';
   if (stage.stage === 'fit') return `: fit ${Math.floor((100 * stage.done) / Math.max(1, stage.total))} %`;
+  if (stage.stage === 'svd') return `: SVD ${Math.floor((100 * stage.done) / Math.max(1, stage.total))} %`;
   return `: ${stage.stage.replace('-', ' ')}`;
 }
 

@@ -94,6 +94,11 @@ pub enum Command {
         /// Session folder to create. Default: <output.root>/<time>-<profile name>.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Go on with the session in DIR that a crash or a kill interrupted: with the
+        /// plan and reconstruction it was started with (its session.json), from its first
+        /// frame that is not durable.
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["profile", "out"])]
+        resume: Option<PathBuf>,
         #[command(flatten)]
         recipe: RecipeArgs,
     },
@@ -583,12 +588,20 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Scan {
             profile,
             out,
+            resume,
             recipe,
         } => {
+            let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+            if let Some(dir) = resume {
+                return runtime.block_on(scan(ScanStart::Resume(dir)));
+            }
             let profile = load_profile(profile.as_deref())?;
             let dir = out.unwrap_or_else(|| crate::scan::default_session_dir(&profile));
-            let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-            runtime.block_on(scan(profile, dir, recipe.recipe()))
+            runtime.block_on(scan(ScanStart::New {
+                profile: Box::new(profile),
+                dir,
+                recipe: recipe.recipe(),
+            }))
         }
     }
 }
@@ -632,7 +645,43 @@ fn check_profiles(files: &[PathBuf]) -> ExitCode {
     }
 }
 
-async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<ExitCode> {
+/// A new session, or one to go on with.
+enum ScanStart {
+    New {
+        profile: Box<Profile>,
+        dir: PathBuf,
+        recipe: Recipe,
+    },
+    Resume(PathBuf),
+}
+
+async fn scan(start: ScanStart) -> anyhow::Result<ExitCode> {
+    let (profile, dir, recipe, reopened) = match start {
+        ScanStart::New {
+            profile,
+            dir,
+            recipe,
+        } => (*profile, dir, recipe, None),
+        ScanStart::Resume(dir) => {
+            let (record, session, reopened) = scan::reopen_session(&dir)?;
+            let (profile, recipe) = record.plan()?;
+            eprintln!(
+                "{}: {} frames durable; {} listed after them taken again{}",
+                dir.display(),
+                reopened.frames,
+                reopened.dropped_frames,
+                match &reopened.torn_tail {
+                    Some(_) =>
+                        "; the journal's last line was cut short by the crash and is dropped",
+                    None => "",
+                }
+            );
+            for why in &reopened.rejected {
+                eprintln!("  not trusted, taken again: {why}");
+            }
+            (profile, dir, recipe, Some((record, session)))
+        }
+    };
     tracing::info!(profile = %profile.name, dir = %dir.display(), "scan starting");
     let cancel = CancellationToken::new();
     {
@@ -673,9 +722,12 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
         cancel: &cancel,
         control: None,
     };
+    let lights = reopened
+        .as_ref()
+        .and_then(|(record, _)| record.lights.clone());
     let plan = scan::Plan {
         profile: &profile,
-        lights: None,
+        lights: lights.as_deref(),
         recipe: &recipe,
     };
     let mut operator = AtTheTerminal { bar: bar.clone() };
@@ -695,16 +747,31 @@ async fn scan(profile: Profile, dir: PathBuf, recipe: Recipe) -> anyhow::Result<
         let rig = scan::open_rig(&profile, source).await?;
         let pool = ReconstructionPool::start()?;
         let nobody = std::sync::Arc::new(|_| {});
-        scan::scan(
-            plan,
-            rig,
-            &dir,
-            Some(&mut operator),
-            steering,
-            &pool,
-            nobody,
-        )
-        .await
+        match reopened {
+            Some((_, session)) => {
+                let cancel = steering.cancel.clone();
+                let captured =
+                    scan::resume_capture(plan, rig, session, Some(&mut operator), steering).await?;
+                let report = pool.reconstruct(captured.intake, nobody, cancel).await?;
+                Ok(scan::ScanOutcome {
+                    dir: captured.dir,
+                    capture: captured.summary,
+                    report,
+                })
+            }
+            None => {
+                scan::scan(
+                    plan,
+                    rig,
+                    &dir,
+                    Some(&mut operator),
+                    steering,
+                    &pool,
+                    nobody,
+                )
+                .await
+            }
+        }
     }
     .await;
     bar.finish_and_clear();

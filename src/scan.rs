@@ -12,11 +12,14 @@ use std::path::{Path, PathBuf};
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
-use crate::capture::{self, Capture, CaptureError, CaptureEvent, CaptureSummary, Target};
+use crate::capture::{
+    self, Capture, CaptureError, CaptureEvent, CaptureSummary, FrameReady, Target,
+};
 use crate::pool::{self, OnStage, ReconstructionPool};
 use crate::store::StoreError;
+use crate::store::journal::JournalEvent;
 use crate::store::manifest::GroundTruthFiles;
-use crate::store::session::{SessionWriter, now_rfc3339};
+use crate::store::session::{Reopened, SessionWriter, now_rfc3339};
 use crate::store::{exr_io, png_io};
 use reflectd_core::image::Image;
 use reflectd_core::profile::Profile;
@@ -55,6 +58,8 @@ pub enum ScanError {
     Devices(reflectd_devices::DeviceError),
     #[error("the white board: {0}")]
     WhiteBoard(String),
+    #[error("resuming {}: {message}", dir.display())]
+    Resume { dir: PathBuf, message: String },
 }
 
 #[derive(Debug)]
@@ -416,24 +421,76 @@ pub async fn capture(
     plan: Plan<'_>,
     rig: OpenRig,
     dir: &Path,
+    operator: Option<&mut dyn Operator>,
+    steering: Steering<'_>,
+) -> Result<Captured, ScanError> {
+    let steps = plan.steps();
+    plan.check_lights(capture::planned_lights(plan.profile, &steps).len())?;
+    let mut session = new_session(&plan, dir, rig.description.clone())?;
+    if let Some(sim) = &rig.sim {
+        write_ground_truth(sim, &mut session)?;
+    }
+    take(plan, rig, session, operator, steering).await
+}
+
+/// Go on with a session a crash interrupted (`dir` holds its `session.json`, journal and
+/// manifest): what is durable is kept, every light after it taken as the uninterrupted
+/// session would have. Returns the plan it was made with and what was found.
+pub fn reopen_session(dir: &Path) -> Result<(SessionRecord, SessionWriter, Reopened), ScanError> {
+    let record = SessionRecord::read(dir)?;
+    let (session, reopened) = SessionWriter::reopen(dir).map_err(|e| ScanError::Resume {
+        dir: dir.to_owned(),
+        message: e.to_string(),
+    })?;
+    Ok((record, session, reopened))
+}
+
+/// [`capture`] for a reopened session: the white board's pass from its first missing
+/// flat field (where it was not finished), then the artwork from its first frame that is
+/// not durable; the intake is given the durable frames from disk first.
+pub async fn resume_capture(
+    plan: Plan<'_>,
+    rig: OpenRig,
+    mut session: SessionWriter,
+    operator: Option<&mut dyn Operator>,
+    steering: Steering<'_>,
+) -> Result<Captured, ScanError> {
+    if let Some(sim) = &rig.sim {
+        // The same bytes as the first time: the simulator's truth is fixed by its profile.
+        write_ground_truth(sim, &mut session)?;
+    }
+    session.journal(JournalEvent::Resumed { light: None })?;
+    take(plan, rig, session, operator, steering).await
+}
+
+/// The plan's lights in order, as light positions (what flat fields are filed by).
+fn light_order(steps: &[capture::Step]) -> Vec<usize> {
+    steps
+        .iter()
+        .filter_map(|s| match s {
+            capture::Step::Merge { light } => Some(*light),
+            _ => None,
+        })
+        .collect()
+}
+
+/// Take what `session` lacks of `plan`: its flat fields, then its frames.
+async fn take(
+    plan: Plan<'_>,
+    rig: OpenRig,
+    mut session: SessionWriter,
     mut operator: Option<&mut dyn Operator>,
     steering: Steering<'_>,
 ) -> Result<Captured, ScanError> {
     let steps = plan.steps();
     let planned = capture::planned_lights(plan.profile, &steps);
-    plan.check_lights(planned.len())?;
+    let order = light_order(&steps);
     let Plan {
         profile, recipe, ..
     } = plan;
     let OpenRig {
-        mut devices,
-        sim,
-        description,
+        mut devices, sim, ..
     } = rig;
-    let mut session = new_session(profile, dir, description)?;
-    if let Some(sim) = &sim {
-        write_ground_truth(sim, &mut session)?;
-    }
     let Steering {
         on_event,
         cancel,
@@ -451,7 +508,11 @@ pub async fn capture(
         positioner,
         camera,
     } = &mut devices;
-    if let Some(reflectance) = white_reflectance {
+    let flats_done = order
+        .iter()
+        .take_while(|l| session.flat_field(**l).is_some())
+        .count();
+    if let Some(reflectance) = white_reflectance.filter(|_| flats_done < order.len()) {
         white_board(
             profile,
             sim.as_ref(),
@@ -471,11 +532,21 @@ pub async fn capture(
             on_event: &mut *on_event,
             cancel,
             control,
+            from_light: flats_done,
         })
         .await?;
         white_board(profile, sim.as_ref(), &mut operator, BoardStep::TakeAway).await?;
     }
     let intake = pool::intake(session.dir().to_owned(), geometry, recipe.clone())?;
+    let frames_done = session.manifest().frames.len();
+    for index in 0..frames_done {
+        let ready = durable_frame(&session, index)?;
+        intake
+            .sender()
+            .send(ready)
+            .await
+            .map_err(|_| CaptureError::WorkerGone)?;
+    }
     let captured = capture::run(Capture {
         profile,
         target: Target::Object,
@@ -488,16 +559,31 @@ pub async fn capture(
         on_event,
         cancel,
         control,
+        from_light: frames_done,
     })
     .await;
     // The rig goes back before anything waits on the intake.
     drop(devices);
     let intake = intake.end().await;
-    let summary = captured?;
+    let mut summary = captured?;
+    summary.frames += frames_done;
     Ok(Captured {
         dir: session.dir().to_owned(),
         summary,
         intake: intake?,
+    })
+}
+
+/// A durable frame read back for the intake, as capture handed it over the first time.
+fn durable_frame(session: &SessionWriter, index: usize) -> Result<FrameReady, ScanError> {
+    let entry = &session.manifest().frames[index];
+    let path = session.dir().join(&entry.image);
+    let radiance = exr_io::read_rgb(&path)?;
+    Ok(FrameReady {
+        index,
+        path,
+        radiance: std::sync::Arc::new(radiance),
+        flat_field: entry.flat_field.as_ref().map(|f| session.dir().join(f)),
     })
 }
 
@@ -574,10 +660,11 @@ pub async fn scan_simulated_over(
 /// A session folder for `profile`, its metadata saying what made it, when, and `rig`'s
 /// fields (what the rig is and how it was reached).
 fn new_session(
-    profile: &Profile,
+    plan: &Plan<'_>,
     dir: &Path,
     rig: serde_json::Value,
-) -> Result<SessionWriter, StoreError> {
+) -> Result<SessionWriter, ScanError> {
+    let profile = plan.profile;
     let mut metadata = json!({
         "software": concat!("reflectd ", env!("CARGO_PKG_VERSION")),
         "profile": profile.name,
@@ -586,7 +673,139 @@ fn new_session(
     if let (Some(all), serde_json::Value::Object(rig)) = (metadata.as_object_mut(), rig) {
         all.extend(rig);
     }
-    SessionWriter::create(dir, profile.camera_model(), profile.surface, metadata)
+    // The plan goes in the manifest's first write: no crash leaves frames without it.
+    let record = serde_json::to_value(SessionRecord::of(plan)?).expect("serialises");
+    if let Some(all) = metadata.as_object_mut() {
+        all.insert(PLAN_KEY.into(), record);
+    }
+    Ok(SessionWriter::create(
+        dir,
+        profile.camera_model(),
+        profile.surface,
+        metadata,
+    )?)
+}
+
+/// What the session was asked to take (the whole rig profile as it was, the light
+/// positions) and how to reconstruct it: `capture.plan` in `stack.json`, in the manifest's
+/// first write, so that a session a crash interrupted goes on with the same plan
+/// (`reflectd scan --resume DIR`, or the daemon after a restart).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SessionRecord {
+    pub format: String,
+    /// The rig profile, TOML, with the plan's bracket or arm grid in it.
+    pub profile: String,
+    /// The light positions in order; None: all of the profile's.
+    pub lights: Option<Vec<usize>>,
+    /// The reconstruction: method, model and solver by name, where the §5.3 correction
+    /// applies, and the band rows asked for.
+    pub method: String,
+    pub model: String,
+    pub solver: String,
+    pub glossy: GlossyRecord,
+    pub band_rows: Option<u32>,
+}
+
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GlossyRecord {
+    None,
+    Detect,
+    Mask(PathBuf),
+}
+
+/// The record's key in the manifest's `capture`.
+pub const PLAN_KEY: &str = "plan";
+const SESSION_FORMAT: &str = "reflectd-session/1";
+
+impl SessionRecord {
+    fn of(plan: &Plan<'_>) -> Result<SessionRecord, ScanError> {
+        use reflectd_reconstruct::fit::Solver;
+        use reflectd_reconstruct::pipeline::{GlossyRegion, ModelChoice};
+        let recipe = plan.recipe;
+        let profile = toml::to_string(plan.profile).map_err(|e| ScanError::Resume {
+            dir: PathBuf::new(),
+            message: format!("the profile cannot be recorded as TOML: {e}"),
+        })?;
+        let model = ModelChoice::NAMES
+            .iter()
+            .find(|(_, m)| *m == recipe.model)
+            .map_or("auto", |(n, _)| n);
+        Ok(SessionRecord {
+            format: SESSION_FORMAT.into(),
+            profile,
+            lights: plan.lights.map(<[usize]>::to_vec),
+            method: recipe.method.name().into(),
+            model: model.into(),
+            solver: match recipe.solver {
+                Solver::NelderMead => "nelder-mead",
+                Solver::LevenbergMarquardt => "levenberg-marquardt",
+            }
+            .into(),
+            glossy: match &recipe.glossy {
+                GlossyRegion::None => GlossyRecord::None,
+                GlossyRegion::Detect => GlossyRecord::Detect,
+                GlossyRegion::Mask(path) => GlossyRecord::Mask(path.clone()),
+            },
+            band_rows: recipe.band_rows,
+        })
+    }
+
+    /// The record in the manifest of the session in `dir`.
+    pub fn read(dir: &Path) -> Result<SessionRecord, ScanError> {
+        let bad = |message: String| ScanError::Resume {
+            dir: dir.to_owned(),
+            message,
+        };
+        let manifest = reflectd_core::store::manifest::Stack::read_manifest(dir)
+            .map_err(|e| bad(e.to_string()))?;
+        let record = manifest
+            .capture
+            .as_ref()
+            .and_then(|c| c.get(PLAN_KEY))
+            .ok_or_else(|| {
+                bad("its stack.json has no capture.plan: only a session reflectd captured can be resumed".into())
+            })?;
+        let record: SessionRecord = serde_json::from_value(record.clone())
+            .map_err(|e| bad(format!("its capture.plan is not a session record: {e}")))?;
+        if record.format != SESSION_FORMAT {
+            return Err(bad(format!(
+                "its capture.plan is format {:?}; this reflectd resumes {SESSION_FORMAT}",
+                record.format
+            )));
+        }
+        Ok(record)
+    }
+
+    /// The profile and the recipe, as the session was started with them.
+    pub fn plan(&self) -> Result<(Profile, Recipe), ScanError> {
+        use reflectd_reconstruct::fit::Solver;
+        use reflectd_reconstruct::pipeline::{GlossyRegion, ModelChoice};
+        let bad = |message: String| ScanError::Resume {
+            dir: PathBuf::new(),
+            message,
+        };
+        let profile =
+            Profile::from_toml(&self.profile, Path::new("stack.json capture.plan.profile"))
+                .map_err(|e| bad(format!("its recorded profile: {e}")))?;
+        let recipe = Recipe {
+            method: methods::find(&self.method).map_err(|e| bad(e.to_string()))?,
+            model: self.model.parse::<ModelChoice>().map_err(bad)?,
+            solver: match self.solver.as_str() {
+                "nelder-mead" => Solver::NelderMead,
+                "levenberg-marquardt" => Solver::LevenbergMarquardt,
+                other => return Err(bad(format!("no solver {other:?}"))),
+            },
+            glossy: match &self.glossy {
+                GlossyRecord::None => GlossyRegion::None,
+                GlossyRecord::Detect => GlossyRegion::Detect,
+                GlossyRecord::Mask(path) => GlossyRegion::Mask(path.clone()),
+            },
+            band_rows: self.band_rows,
+        };
+        Ok((profile, recipe))
+    }
 }
 
 /// The simulator's maps go beside the frames, so any later `reconstruct` can score itself.

@@ -130,6 +130,9 @@ pub struct Capture<'a> {
     /// An operator steering the capture between lights (the daemon); None in the CLI,
     /// where a device fault ends the capture.
     pub control: Option<&'a dyn Control>,
+    /// Begin at the plan's `from_light`-th light (0: the first): a resumed capture's
+    /// first light that is not durable.
+    pub from_light: usize,
 }
 
 /// How an operator steers a running capture. Both calls come with every light off.
@@ -236,12 +239,14 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
         on_event,
         cancel,
         control,
+        from_light,
     } = c;
     let total = steps
         .iter()
         .filter(|s| matches!(s, Step::Merge { .. }))
         .count();
-    let mut walker = Walker::new(steps, places.len(), positioner.is_some(), control.is_some());
+    let mut walker = Walker::new(steps, places.len(), positioner.is_some(), control.is_some())
+        .from_light(*from_light);
     let mut bracket: Vec<RawFrame> = Vec::new();
     // When the light now lit went on; the last bracket's on-time and current.
     let mut lit_since = tokio::time::Instant::now();

@@ -53,6 +53,19 @@ impl SessionWriter {
                 ),
             });
         }
+        // The manifest first: a crash before it leaves an empty folder (scan into it
+        // again), one after it a session that resumes.
+        std::fs::create_dir_all(dir).map_err(write_err)?;
+        let manifest = StackManifest {
+            format: FORMAT.to_string(),
+            camera,
+            surface,
+            white_reflectance: None,
+            frames: Vec::new(),
+            ground_truth: None,
+            capture: Some(capture),
+        };
+        write_atomic(&dir.join(MANIFEST_FILE), manifest.to_json().as_bytes())?;
         std::fs::create_dir_all(dir.join("frames")).map_err(write_err)?;
         let journal_path = dir.join(JOURNAL_FILE);
         let journal = OpenOptions::new()
@@ -65,19 +78,10 @@ impl SessionWriter {
             })?;
         let mut session = SessionWriter {
             dir: dir.to_owned(),
-            manifest: StackManifest {
-                format: FORMAT.to_string(),
-                camera,
-                surface,
-                white_reflectance: None,
-                frames: Vec::new(),
-                ground_truth: None,
-                capture: Some(capture),
-            },
+            manifest,
             journal,
             flat_fields: Default::default(),
         };
-        session.write_manifest()?;
         session.journal(JournalEvent::SessionCreated)?;
         Ok(session)
     }
@@ -85,14 +89,41 @@ impl SessionWriter {
     /// Open a session folder written before (a capture that stopped part-way) to go on
     /// writing it, and what it holds: rebuilt from its journal and its manifest, trusting
     /// only what both record and what is on disk. A frame is kept when the journal lists
-    /// it, the manifest lists it, and its file is there; a flat field when the journal
-    /// lists it and its file is there. A journal line cut short by a crash is dropped
-    /// from the file (it recorded nothing).
+    /// it, the manifest lists it, and its file decodes whole at the camera's size (and so
+    /// is every frame before it); a flat field when the journal lists it and its file
+    /// decodes so. A journal line cut short by a crash is dropped from the file (it
+    /// recorded nothing).
     pub fn reopen(dir: &Path) -> Result<(SessionWriter, Reopened), ReopenError> {
         let mut manifest = Stack::read_manifest(dir)?;
         let journal_path = dir.join(JOURNAL_FILE);
-        let Journal { lines, torn_tail } = journal::read(&journal_path)?;
-        let on_disk = |name: &str| dir.join(name).is_file();
+        // A crash right after the manifest's first write leaves no journal: it had
+        // recorded nothing.
+        let Journal { lines, torn_tail } = match journal_path.exists() {
+            true => journal::read(&journal_path)?,
+            false => Journal::default(),
+        };
+        std::fs::create_dir_all(dir.join("frames")).map_err(|error| StoreError::Write {
+            path: dir.join("frames"),
+            error,
+        })?;
+        let size = (manifest.camera.width, manifest.camera.height);
+        let mut rejected = Vec::new();
+        // On disk, whole, and the manifest's size: a file that fails is reported and its
+        // light taken again, never trusted.
+        let mut sound = |name: &str| match exr_io::read_rgb(&dir.join(name)) {
+            Ok(image) if (image.width, image.height) == size => true,
+            Ok(image) => {
+                rejected.push(format!(
+                    "{name} is {}x{} but the stack's camera is {}x{}",
+                    image.width, image.height, size.0, size.1
+                ));
+                false
+            }
+            Err(e) => {
+                rejected.push(e.to_string());
+                false
+            }
+        };
         let mut journalled_frames = std::collections::BTreeSet::new();
         let mut flat_fields = std::collections::BTreeMap::new();
         for line in &lines {
@@ -100,7 +131,7 @@ impl SessionWriter {
                 JournalEvent::Frame { index, image } => {
                     journalled_frames.insert((*index, image.clone()));
                 }
-                JournalEvent::FlatField { led, image } if on_disk(image) => {
+                JournalEvent::FlatField { led, image } if sound(image) => {
                     flat_fields.insert(*led, image.clone());
                 }
                 _ => {}
@@ -113,12 +144,13 @@ impl SessionWriter {
             .iter()
             .enumerate()
             .take_while(|(i, f)| {
-                journalled_frames.contains(&(*i, f.image.clone())) && on_disk(&f.image)
+                journalled_frames.contains(&(*i, f.image.clone())) && sound(&f.image)
             })
             .count();
         let dropped = manifest.frames.len() - kept;
         manifest.frames.truncate(kept);
         let journal = OpenOptions::new()
+            .create(true)
             .append(true)
             .open(&journal_path)
             .map_err(|error| StoreError::Write {
@@ -136,6 +168,7 @@ impl SessionWriter {
             frames: kept,
             dropped_frames: dropped,
             torn_tail: torn_tail.map(|(_, text)| text),
+            rejected,
         };
         let session = SessionWriter {
             dir: dir.to_owned(),
@@ -245,6 +278,9 @@ pub struct Reopened {
     pub dropped_frames: usize,
     /// The end of the journal a crash cut short, dropped.
     pub torn_tail: Option<String>,
+    /// Frames and flat fields the journal lists whose file is missing, cut short, not an
+    /// EXR, or not the camera's size: why each is taken again.
+    pub rejected: Vec<String>,
 }
 
 /// Why a session folder cannot be reopened.
@@ -273,7 +309,8 @@ mod tests {
         let p = Profile::embedded_default();
         let mut s =
             SessionWriter::create(dir, p.camera_model(), p.surface, serde_json::json!({})).unwrap();
-        let image = Image::new(4, 3, 3);
+        let camera = p.camera_model();
+        let image = Image::new(camera.width, camera.height, 3);
         for led in 0..2 {
             s.add_flat_field(led, &image, 0.95).unwrap();
         }
@@ -342,6 +379,40 @@ mod tests {
         let (session, reopened) = SessionWriter::reopen(dir.path()).unwrap();
         assert_eq!((reopened.frames, reopened.dropped_frames), (1, 2));
         assert_eq!(session.manifest().frames.len(), 1);
+    }
+
+    #[test]
+    fn a_frame_cut_short_or_of_the_wrong_size_is_reported_and_taken_again() {
+        let dir = tempfile::tempdir().unwrap();
+        written(dir.path());
+        // Frame 1 half-written (a crash in a write the journal had not yet recorded
+        // would not be listed; a disk that lost its tail would); frame 2 the wrong size.
+        let one = dir.path().join("frames/light_01.exr");
+        let bytes = std::fs::read(&one).unwrap();
+        std::fs::write(&one, &bytes[..bytes.len() / 2]).unwrap();
+        exr_io::write(
+            &dir.path().join("frames/light_02.exr"),
+            &Image::new(4, 3, 3),
+        )
+        .unwrap();
+        let (session, reopened) = SessionWriter::reopen(dir.path()).unwrap();
+        assert_eq!((reopened.frames, reopened.dropped_frames), (1, 2));
+        assert_eq!(session.manifest().frames.len(), 1);
+        assert_eq!(reopened.rejected.len(), 1, "{:?}", reopened.rejected);
+        assert!(
+            reopened.rejected[0].contains("light_01"),
+            "{:?}",
+            reopened.rejected
+        );
+        // With frame 1 whole again, frame 2's size is what stops the trust.
+        std::fs::write(&one, &bytes).unwrap();
+        let (_, reopened) = SessionWriter::reopen(dir.path()).unwrap();
+        assert_eq!(reopened.frames, 2);
+        assert!(
+            reopened.rejected[0].contains("is 4x3 but the stack's camera is"),
+            "{:?}",
+            reopened.rejected
+        );
     }
 
     #[test]

@@ -13,6 +13,7 @@ mod hil_pty;
 mod panel_link;
 mod profiles;
 mod reconstruct_stack;
+mod resume;
 mod sampling;
 mod scan_sim;
 mod sim_arm;

@@ -237,6 +237,7 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
             on_event: &mut |e| events.push(e),
             cancel: &tokio_util::sync::CancellationToken::new(),
             control: None,
+            from_light: 0,
         })
         .await
         .unwrap();
@@ -373,6 +374,7 @@ async fn a_port_gone_past_the_drivers_patience_suspends_the_capture_until_resume
             on_event: &mut |e| events.push(e),
             cancel: &tokio_util::sync::CancellationToken::new(),
             control: control.map(|c| c as &dyn Control),
+            from_light: 0,
         })
         .await;
         assert_eq!(rig.lit(), None);

@@ -164,6 +164,7 @@ async fn capture_with(
         on_event: &mut on_event,
         cancel: &cancel,
         control: None,
+        from_light: 0,
     })
     .await;
     (result, rig.lit(), dir)

@@ -33,7 +33,6 @@ struct World {
     view: SceneView,
     sensor: Sensor,
     clock_ms: u64,
-    exposures_taken: u64,
     /// Reflectance of the white board when one lies over the painting (calibration).
     white_board: Option<f64>,
     /// A simulated arm or light ring carrying one lamp, where the rig has one.
@@ -47,6 +46,28 @@ struct World {
 
 /// What a render depends on: the lights and whether the board hides the painting.
 type RenderKey = (Vec<LightKey>, Option<f64>);
+
+/// The sensor's noise stream for an exposure (with the sensor's seed): drawn from the
+/// light that makes the frame (which lights, where, how bright, the white board) and the
+/// exposure time, never from how many frames came before. A session resumed after a crash
+/// so takes the same frames, bit for bit, as one never interrupted.
+fn noise_index(key: &RenderKey, exposure_s: f64) -> u64 {
+    // FNV-1a over the values' bits: stable across runs and platforms.
+    let mut hash = 0xcbf2_9ce4_8422_2325u64;
+    let mut add = |bits: u64| {
+        for byte in bits.to_le_bytes() {
+            hash = (hash ^ byte as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for (position, intensity) in &key.0 {
+        for v in [position.x, position.y, position.z, *intensity] {
+            add(v.to_bits());
+        }
+    }
+    add(key.1.map_or(u64::MAX, f64::to_bits));
+    add(exposure_s.to_bits());
+    hash
+}
 
 /// A light as the render cache compares it: position and intensity.
 type LightKey = (glam::DVec3, f64);
@@ -79,7 +100,8 @@ impl World {
         }
     }
 
-    fn radiance(&mut self) -> Arc<RadianceImage> {
+    /// What the camera sees now, and the key of the light that makes it.
+    fn radiance(&mut self) -> (Arc<RadianceImage>, RenderKey) {
         let mut lights: Vec<PointLight> = self
             .panel
             .as_ref()
@@ -92,7 +114,7 @@ impl World {
         );
         if let Some((cached, image)) = &self.cache {
             if *cached == key {
-                return image.clone();
+                return (image.clone(), key);
             }
         }
         let image = Arc::new(match self.white_board {
@@ -104,21 +126,20 @@ impl World {
             ),
             None => self.view.render(&lights),
         });
-        self.cache = Some((key, image.clone()));
-        image
+        self.cache = Some((key.clone(), image.clone()));
+        (image, key)
     }
 
     fn expose(&mut self, exposure_s: f64) -> RawFrame {
         // The shutter is open for the exposure: the panel's clock runs meanwhile, so an LED
         // that the firmware turns off mid-exposure is dark for the frame.
         self.advance((exposure_s * 1000.0).ceil() as u64);
-        let radiance = self.radiance();
+        let (radiance, key) = self.radiance();
         let cam = self.view.camera();
         let (cx, cy) = (cam.cx, cam.cy);
         let raw = self
             .sensor
-            .expose(&radiance, exposure_s, self.exposures_taken, cx, cy);
-        self.exposures_taken += 1;
+            .expose(&radiance, exposure_s, noise_index(&key, exposure_s), cx, cy);
         RawFrame {
             width: raw.width,
             height: raw.height,
@@ -249,7 +270,6 @@ impl SimRig {
                 view,
                 sensor,
                 clock_ms: 0,
-                exposures_taken: 0,
                 arm,
                 white_board: None,
                 cache: None,

@@ -224,10 +224,17 @@ impl Sessions {
             };
             // The folder is where this data folder keeps it, wherever it was before.
             view.dir = data_dir.join(&view.id);
-            if view.state != State::Idle && !view.state.is_final() {
-                view.state = State::Failed;
-                view.message =
-                    Some("the daemon stopped while this session ran; its frames so far are in its folder".into());
+            if !matches!(view.state, State::Idle | State::Interrupted) && !view.state.is_final() {
+                // The lights are off (the panel's watchdog, the lamp's controller); what
+                // is on disk is kept, and resuming goes on from there.
+                view.state = State::Interrupted;
+                view.message = Some(format!(
+                    "the daemon stopped while this session ran ({}); resume to go on from its first frame not on disk, or abort",
+                    match crate::store::session::SessionWriter::reopen(&view.dir) {
+                        Ok((_, r)) => format!("{} frames durable", r.frames),
+                        Err(_) => "nothing durable yet".into(),
+                    }
+                ));
                 view.allowed = view.state.allowed();
             }
             next = next.max(view.number + 1);
@@ -423,21 +430,24 @@ impl Sessions {
         message: Option<String>,
     ) -> Result<State, SessionError> {
         let mut sessions = self.lock();
-        if input == Input::Start {
-            if let Some(busy) = sessions.values().find(|s| s.view.state.holds_rig()) {
-                return Err(SessionError::RigBusy(busy.view.id.clone()));
-            }
-        }
-        let s = sessions
-            .get_mut(id)
-            .ok_or_else(|| SessionError::NotFound(id.into()))?;
-        let from = s.view.state;
+        let from = sessions
+            .get(id)
+            .ok_or_else(|| SessionError::NotFound(id.into()))?
+            .view
+            .state;
         let to = from.next(input).ok_or_else(|| SessionError::NotAllowed {
             id: id.into(),
             state: from,
             input,
             allowed: from.allowed(),
         })?;
+        // Taking the rig (a start, or resuming an interrupted session): one at a time.
+        if to.holds_rig() && !from.holds_rig() {
+            if let Some(busy) = sessions.values().find(|s| s.view.state.holds_rig()) {
+                return Err(SessionError::RigBusy(busy.view.id.clone()));
+            }
+        }
+        let s = sessions.get_mut(id).expect("found above");
         s.view.state = to;
         s.view.allowed = to.allowed();
         if message.is_some() || to == State::Running {
@@ -466,7 +476,16 @@ impl Sessions {
     }
 
     /// An operator's request: pause, resume or abort.
-    pub fn request(&self, id: &str, input: Input) -> Result<State, SessionError> {
+    pub fn request(self: &Arc<Self>, id: &str, input: Input) -> Result<State, SessionError> {
+        let interrupted = self.get(id)?.state == State::Interrupted;
+        if interrupted && input == Input::Resume {
+            return self.launch(id, Input::Resume, true);
+        }
+        self.steer(id, input)
+    }
+
+    /// A request to a session whose task runs (or that has none to run).
+    fn steer(&self, id: &str, input: Input) -> Result<State, SessionError> {
         let to = self.apply(id, input, None)?;
         if input == Input::Abort {
             if let Some(s) = self.lock().get(id) {
@@ -478,7 +497,18 @@ impl Sessions {
 
     /// Start session `id` on the rig, if the rig is free.
     pub fn start(self: &Arc<Self>, id: &str) -> Result<State, SessionError> {
-        let to = self.apply(id, Input::Start, None)?;
+        self.launch(id, Input::Start, false)
+    }
+
+    /// Take the rig for session `id` (`input` starts or resumes it) and run its task;
+    /// `resume` goes on with what its folder holds.
+    fn launch(
+        self: &Arc<Self>,
+        id: &str,
+        input: Input,
+        resume: bool,
+    ) -> Result<State, SessionError> {
+        let to = self.apply(id, input, None)?;
         let (plan, dir, cancel) = {
             let mut sessions = self.lock();
             let s = sessions.get_mut(id).expect("applied above");
@@ -488,7 +518,7 @@ impl Sessions {
         let sessions = self.clone();
         let id = id.to_string();
         self.tasks
-            .spawn(async move { sessions.run(id, plan, dir, cancel).await });
+            .spawn(async move { sessions.run(id, plan, dir, cancel, resume).await });
         Ok(to)
     }
 
@@ -577,6 +607,7 @@ impl Sessions {
         plan: ScanPlan,
         dir: PathBuf,
         cancel: CancellationToken,
+        resume: bool,
     ) {
         let started = std::time::Instant::now();
         let control = SessionControl {
@@ -584,7 +615,9 @@ impl Sessions {
             id: id.clone(),
             state: self.lock().get(&id).map(|s| s.state.subscribe()),
         };
-        let captured = self.capture(&id, &plan, &dir, &cancel, &control).await;
+        let captured = self
+            .capture(&id, &plan, &dir, &cancel, &control, resume)
+            .await;
         // Every exit of a capture ends with every light off.
         *self.lit.lock().unwrap_or_else(|e| e.into_inner()) = None;
         let result = match captured {
@@ -656,6 +689,7 @@ impl Sessions {
         dir: &std::path::Path,
         cancel: &CancellationToken,
         control: &SessionControl,
+        resume: bool,
     ) -> Result<scan::Captured, ScanError> {
         // Resolved when the session was made; the rig's profile has not changed since.
         let resolved = plan
@@ -680,6 +714,18 @@ impl Sessions {
             control: Some(control),
         };
         let mut operator = OperatorAtThePage { control };
+        // A session interrupted before its manifest's first write has nothing to keep.
+        if resume && dir.join(crate::store::manifest::MANIFEST_FILE).is_file() {
+            let (_, session, reopened) = scan::reopen_session(dir)?;
+            let durable = reopened.frames + session.flat_fields().len();
+            if let Some(s) = self.lock().get_mut(id) {
+                s.view.progress.frames_done = durable;
+            }
+            for why in &reopened.rejected {
+                tracing::warn!(session = id, "not trusted, taken again: {why}");
+            }
+            return scan::resume_capture(plan, rig, session, Some(&mut operator), steering).await;
+        }
         scan::capture(plan, rig, dir, Some(&mut operator), steering).await
     }
 
@@ -693,7 +739,7 @@ impl Sessions {
             .map(|v| v.id)
             .collect();
         for id in live {
-            let _ = self.request(&id, Input::Abort);
+            let _ = self.steer(&id, Input::Abort);
         }
         self.shutdown.cancel();
         self.tasks.close();

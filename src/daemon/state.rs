@@ -34,6 +34,10 @@ pub enum State {
     Aborted,
     /// Stopped by an error it cannot resume from.
     Failed,
+    /// The daemon stopped (a crash, a power cut) while the session ran: the frames on
+    /// disk are kept; `resume` goes on from the first that is not durable, as the
+    /// uninterrupted session would have.
+    Interrupted,
 }
 
 /// What can happen to a session: an operator's request, or the capture's report.
@@ -105,6 +109,9 @@ pub const TABLE: &[(State, Input, State)] = &[
     (Reconstructing, Abort, Aborted),
     (Reconstructing, Finished, Completed),
     (Reconstructing, Error, Failed),
+    // After a restart: the rig is free, so resuming takes it as a start would.
+    (Interrupted, Resume, Running),
+    (Interrupted, Abort, Aborted),
 ];
 
 impl State {
@@ -123,7 +130,7 @@ impl State {
 
     /// Holding the rig: a second session cannot start while one is here.
     pub fn holds_rig(self) -> bool {
-        !self.is_final() && !matches!(self, Idle | Reconstructing)
+        !self.is_final() && !matches!(self, Idle | Reconstructing | Interrupted)
     }
 
     /// The inputs this state allows, for messages that say what would be accepted.
@@ -140,7 +147,7 @@ impl State {
 mod tests {
     use super::*;
 
-    const ALL: [State; 11] = [
+    const ALL: [State; 12] = [
         Idle,
         Running,
         Pausing,
@@ -152,6 +159,7 @@ mod tests {
         Completed,
         Aborted,
         Failed,
+        Interrupted,
     ];
 
     #[test]

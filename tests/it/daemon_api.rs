@@ -388,8 +388,10 @@ async fn start_on(dir: &std::path::Path) -> (String, reqwest::Client) {
 }
 
 /// Queued scans run one after another, unattended; the queue survives a restart (here:
-/// a second daemon on a copy of the records taken while the first was mid-session), and
-/// the session that was running when the daemon went is failed, saying so.
+/// a second daemon on a copy of the records and folders taken while the first was
+/// mid-session), and the session that was running when the daemon went is interrupted,
+/// saying so; resumed, it ends with the frames an uninterrupted session takes, bit for
+/// bit.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_queue_runs_unattended_and_survives_a_restart() {
     let api = start().await;
@@ -410,9 +412,11 @@ async fn the_queue_runs_unattended_and_survives_a_restart() {
     assert_eq!(first["state"], "completed");
     assert_eq!(api.get("/queue").await.1, json!([]));
 
-    // A crash mid-session, as the records on disk would show it.
+    // A crash mid-session, as the records and folders on disk would show it.
     let running = api.create("R1").await;
     api.act(&running, "start").await;
+    let mut events = api.events(&running).await;
+    while events.next().await.0 != "frame" {}
     let (_, waiting) = api.post("/queue", plan("Q3")).await;
     let snapshot = tempfile::tempdir().unwrap();
     let records = snapshot.path().join(".reflectd-daemon/sessions");
@@ -420,6 +424,18 @@ async fn the_queue_runs_unattended_and_survives_a_restart() {
     for entry in std::fs::read_dir(api._dir.path().join(".reflectd-daemon/sessions")).unwrap() {
         let entry = entry.unwrap();
         std::fs::copy(entry.path(), records.join(entry.file_name())).unwrap();
+    }
+    // The folder as it was at that moment (a file may be caught half-written: resuming
+    // does not trust it).
+    let folder = snapshot.path().join(&running);
+    for sub in ["", "frames", "flat", "truth"] {
+        let from = api._dir.path().join(&running).join(sub);
+        std::fs::create_dir_all(folder.join(sub)).unwrap();
+        for entry in std::fs::read_dir(&from).into_iter().flatten().flatten() {
+            if entry.file_type().unwrap().is_file() {
+                std::fs::copy(entry.path(), folder.join(sub).join(entry.file_name())).unwrap();
+            }
+        }
     }
     let (base, http) = start_on(snapshot.path()).await;
     let get = |path: String| {
@@ -435,13 +451,10 @@ async fn the_queue_runs_unattended_and_survives_a_restart() {
         }
     };
     let crashed = get(format!("{base}/sessions/{running}")).await;
-    assert_eq!(crashed["state"], "failed");
-    assert!(
-        crashed["message"]
-            .as_str()
-            .unwrap()
-            .contains("the daemon stopped")
-    );
+    assert_eq!(crashed["state"], "interrupted");
+    assert_eq!(crashed["allowed"], json!(["resume", "abort"]));
+    let message = crashed["message"].as_str().unwrap();
+    assert!(message.contains("the daemon stopped"), "{message}");
     let waiting = waiting["id"].as_str().unwrap();
     for _ in 0..600 {
         if get(format!("{base}/sessions/{waiting}")).await["state"] == "completed" {
@@ -455,6 +468,26 @@ async fn the_queue_runs_unattended_and_survives_a_restart() {
     );
     let all = get(format!("{base}/sessions")).await;
     assert_eq!(all.as_array().unwrap().len(), 4);
+
+    // Resumed once the rig is free: the frames of an uninterrupted run of the same plan
+    // (the first session's).
+    let r = http
+        .post(format!("{base}/sessions/{running}/state"))
+        .json(&json!({ "action": "resume" }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 202, "{}", r.text().await.unwrap());
+    for _ in 0..1200 {
+        if get(format!("{base}/sessions/{running}")).await["state"] == "completed" {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let resumed = get(format!("{base}/sessions/{running}")).await;
+    assert_eq!(resumed["state"], "completed", "{resumed}");
+    let q1 = api._dir.path().join(first["id"].as_str().unwrap());
+    assert_eq!(common::assert_same_frames(&q1, &folder), 32);
 }
 
 /// A session gives the rig back when its capture ends, and its reconstruction runs in

@@ -775,6 +775,13 @@ async fn scan(start: ScanStart) -> anyhow::Result<ExitCode> {
     }
     .await;
     bar.finish_and_clear();
+    if outcome.is_err() && dir.join("stack.json").is_file() {
+        eprintln!(
+            "the frames taken so far are kept in {}: once the cause below is put right, `reflectd scan --resume {}` goes on from there",
+            dir.display(),
+            dir.display()
+        );
+    }
     let outcome = outcome.with_context(|| format!("scan into {}", dir.display()))?;
     tracing::info!(
         frames = outcome.capture.frames,

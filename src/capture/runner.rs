@@ -391,7 +391,11 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 let frame = summary.frames - 1;
                 let saturated_fraction = merged.saturated_fraction;
                 if let Target::WhiteBoard(reflectance) = *target {
-                    session.add_flat_field(light, &merged.radiance, reflectance)?;
+                    if let Err(e) = session.add_flat_field(light, &merged.radiance, reflectance) {
+                        summary.frames -= 1;
+                        walker.record(Outcome::NotStored(e))?;
+                        continue;
+                    }
                     on_event(CaptureEvent::FrameWritten {
                         frame,
                         of: total,
@@ -418,7 +422,14 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                         light_on_s: Some(on_time_s),
                         saturated_fraction: Some(saturated_fraction),
                     };
-                    let path = session.add_frame(&merged.radiance, entry)?;
+                    let path = match session.add_frame(&merged.radiance, entry) {
+                        Ok(path) => path,
+                        Err(e) => {
+                            summary.frames -= 1;
+                            walker.record(Outcome::NotStored(e))?;
+                            continue;
+                        }
+                    };
                     on_event(CaptureEvent::FrameWritten {
                         frame,
                         of: total,

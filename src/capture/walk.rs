@@ -41,6 +41,9 @@ pub enum Outcome {
     /// After the bracket (a `LightOff` step), the controller reported the light not as
     /// set, for this reason.
     LightChanged(String),
+    /// The merged frame could not be made durable (a full, read-only or vanished output
+    /// drive): a fault like a device's, but of the computer's.
+    NotStored(crate::store::StoreError),
 }
 
 /// The light on now, as the walk set it.
@@ -192,6 +195,7 @@ impl<'s> Walker<'s> {
                     error,
                 }),
                 Outcome::LightChanged(reason) => Err(self.bad_plan(&reason)),
+                Outcome::NotStored(error) => Err(CaptureError::Store(error)),
             };
         }
         let index = self.next;
@@ -240,17 +244,30 @@ impl<'s> Walker<'s> {
                 self.state = State::Retaking { light, reason };
                 Ok(())
             }
-            Outcome::Failed(error) => {
-                let failure = CaptureError::Device {
-                    step: format!("{step:?}"),
-                    error,
+            Outcome::Failed(_) | Outcome::NotStored(_) => {
+                let (failure, reason) = match outcome {
+                    Outcome::Failed(error) => {
+                        let failure = CaptureError::Device {
+                            step: format!("{step:?}"),
+                            error,
+                        };
+                        let reason = failure.to_string();
+                        (failure, reason)
+                    }
+                    Outcome::NotStored(error) => {
+                        let reason = format!(
+                            "{error}: the session's folder cannot be written (the drive is full, read-only or gone); what is already on disk is kept; make room or bring the drive back, then resume"
+                        );
+                        (CaptureError::Store(error), reason)
+                    }
+                    _ => unreachable!("matched above"),
                 };
                 if !self.suspends {
                     return Err(failure);
                 }
                 self.state = State::Suspending {
                     light: step_light(step),
-                    reason: failure.to_string(),
+                    reason,
                 };
                 // The runner switches every light off before it waits.
                 self.lit = None;
@@ -553,6 +570,74 @@ mod tests {
                 "9:merge 7"
             ]
         );
+    }
+
+    #[test]
+    fn a_frame_that_cannot_be_stored_suspends_and_its_light_is_taken_again() {
+        let steps = panel_steps(&[3, 7]);
+        let full = || {
+            Outcome::NotStored(crate::store::StoreError::Write {
+                path: "frames/light_07.exr".into(),
+                error: std::io::Error::from_raw_os_error(28),
+            })
+        };
+        // The disk is full once, at light 7's merge.
+        let mut failures = 0;
+        let (done, result) = walk(
+            &steps,
+            false,
+            true,
+            |index, _| {
+                if index == 9 && failures == 0 {
+                    failures += 1;
+                    full()
+                } else {
+                    Outcome::Done
+                }
+            },
+            true,
+        );
+        result.unwrap();
+        assert_eq!(
+            done[11..],
+            [
+                "9:merge 7",
+                "suspend Some(7)",
+                "boundary",
+                "5:on 7",
+                "6:expose",
+                "7:expose",
+                "8:off 7",
+                "9:merge 7"
+            ]
+        );
+        // Its reason says what happened and what to do.
+        let mut walker = Walker::new(&steps, 16, false, true);
+        loop {
+            match walker.next_action().unwrap() {
+                Action::Step { index: 9, .. } => break,
+                Action::Step { .. } => walker.record(Outcome::Done).unwrap(),
+                _ => {}
+            }
+        }
+        walker.record(full()).unwrap();
+        let Action::Suspend { reason, .. } = walker.next_action().unwrap() else {
+            panic!("a suspension")
+        };
+        assert!(reason.contains("No space left on device"), "{reason}");
+        assert!(
+            reason.contains("make room or bring the drive back, then resume"),
+            "{reason}"
+        );
+        // Without an operator the capture ends with the store's error.
+        let (_, result) = walk(
+            &steps,
+            false,
+            false,
+            |i, _| if i == 9 { full() } else { Outcome::Done },
+            true,
+        );
+        assert!(matches!(result, Err(CaptureError::Store(_))));
     }
 
     #[test]

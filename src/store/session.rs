@@ -196,7 +196,11 @@ impl SessionWriter {
             image: entry.image.clone(),
         })?;
         self.manifest.frames.push(entry);
-        self.write_manifest()?;
+        if let Err(e) = self.write_manifest() {
+            // Not listed after all: the light is taken again and listed then.
+            self.manifest.frames.pop();
+            return Err(e);
+        }
         Ok(path)
     }
 
@@ -221,9 +225,12 @@ impl SessionWriter {
             led,
             image: name.clone(),
         })?;
+        let before = self.manifest.white_reflectance.replace(white_reflectance);
+        if let Err(e) = self.write_manifest() {
+            self.manifest.white_reflectance = before;
+            return Err(e);
+        }
         self.flat_fields.insert(led, name);
-        self.manifest.white_reflectance = Some(white_reflectance);
-        self.write_manifest()?;
         Ok(path)
     }
 

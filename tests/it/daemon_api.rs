@@ -1124,3 +1124,76 @@ async fn a_sampling_session_serves_its_figures_and_the_sphere() {
         .await;
     assert_eq!(status, 404);
 }
+
+/// The output drive fills up mid-capture (a real small filesystem: a 300 KiB tmpfs, where
+/// the test may mount one): the session suspends, dark, saying what happened and what to
+/// do; nothing durable is lost; once there is room, resume takes the rest, and the stack
+/// is an uninterrupted run's, frame for frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_output_drive_suspends_the_session_dark_until_there_is_room() {
+    let drive = tempfile::tempdir().unwrap();
+    let mount = |options: &str| {
+        std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", options, "tmpfs"])
+            .arg(drive.path())
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if !mount("size=300k") {
+        eprintln!("skipped: cannot mount a tmpfs here (it needs root or CAP_SYS_ADMIN)");
+        return;
+    }
+    struct Unmount(std::path::PathBuf);
+    impl Drop for Unmount {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("umount")
+                .arg("-l")
+                .arg(&self.0)
+                .status();
+        }
+    }
+    let _unmount = Unmount(drive.path().to_owned());
+    let addr = common::serve(common::small_profile(32), drive.path()).await;
+    let api = Api {
+        base: format!("http://{addr}/api/v1"),
+        http: reqwest::Client::new(),
+        _dir: tempfile::tempdir().unwrap(),
+    };
+    let id = api.create("FULL-1").await;
+    let mut events = api.events(&id).await;
+    api.act(&id, "start").await;
+    events.until_state("suspended").await;
+    let (_, session) = api.get(&format!("/sessions/{id}")).await;
+    let message = session["message"].as_str().unwrap();
+    assert!(message.contains("No space left on device"), "{message}");
+    assert!(message.contains("make room"), "{message}");
+    let (_, rig) = api.get("/rig").await;
+    assert_eq!(
+        rig["lit"],
+        Value::Null,
+        "a light is on while suspended: {rig}"
+    );
+    let durable = reflectd::store::session::SessionWriter::reopen(&drive.path().join(&id))
+        .unwrap()
+        .1
+        .frames;
+
+    // Room again: the session resumes and completes.
+    assert!(mount("remount,size=16m"));
+    let (status, _) = api.act(&id, "resume").await;
+    assert_eq!(status, 202);
+    events.until_state("completed").await;
+    let folder = drive.path().join(&id);
+    let reference = tempfile::tempdir().unwrap();
+    reflectd::scan::scan_simulated(
+        &common::small_profile(32),
+        reference.path(),
+        &reflectd_reconstruct::pipeline::Recipe::default(),
+        &mut |_| {},
+        &tokio_util::sync::CancellationToken::new(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(common::assert_same_frames(reference.path(), &folder), 32);
+    eprintln!("the drive filled with {durable} frames of the painting durable; resumed to all 16");
+}

@@ -224,7 +224,9 @@ where
     let pty = transport::Pty::open().map_err(ScanError::Link)?;
     let served = server(pty.transport().map_err(ScanError::Link)?);
     let path = pty.path.clone();
-    tokio::spawn(async move {
+    // The simulated device is a microcontroller of its own: nothing the capture does
+    // may delay it either.
+    transport::spawn_link("simulated device", async move {
         // The pseudo-terminal lives as long as its server.
         let _pty = pty;
         served.await;

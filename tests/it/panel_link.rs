@@ -261,13 +261,14 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
             _ => None,
         })
         .collect();
-    assert_eq!(retaken.len(), 1, "{retaken:?}");
-    assert_eq!(retaken[0].0, 5);
+    // The outage's light, taken again for the watchdog (how many times, the outage's
+    // timing decides; no other light is).
+    assert!(!retaken.is_empty());
+    assert!(retaken.iter().all(|(light, _)| *light == 5), "{retaken:?}");
     assert!(retaken[0].1.contains("watchdog"), "{}", retaken[0].1);
-    // One bracket more than the clean run.
     assert_eq!(
         summary.exposures,
-        clean.exposures + profile.bracket.exposures.len()
+        clean.exposures + retaken.len() * profile.bracket.exposures.len()
     );
     for led in 0..16 {
         let read = |name: &str| {
@@ -279,21 +280,74 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
             .unwrap()
             .data
         };
-        let (a, b) = (read("clean"), read("outage"));
-        // The sensor's noise is drawn per exposure, and the retake took more exposures:
-        // the frames after it match within noise, not bit for bit.
-        let mean = a.iter().map(|v| v.abs() as f64).sum::<f64>() / a.len() as f64;
-        let diff = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs() as f64)
-            .sum::<f64>()
-            / a.len() as f64;
-        assert!(
-            diff < 0.03 * mean,
-            "LED {led}: mean difference {diff} of {mean}"
-        );
+        // The sensor's noise comes from the light and the exposure, so the retaken
+        // bracket gives the frame the clean run took, bit for bit.
+        assert!(read("clean") == read("outage"), "LED {led} differs");
     }
+}
+
+/// Every core busy (a spinning thread per core) through a whole capture over the wire
+/// link: the link's own thread keeps the firmware's watchdog fed, so no light goes out and
+/// no bracket is taken again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_capture_with_every_core_busy_trips_no_watchdog() {
+    use reflectd::capture::{self, Capture, CaptureEvent, Target};
+    use reflectd_devices::sim::SimRig;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let profile = common::small_profile(120);
+    let dir = tempfile::tempdir().unwrap();
+    let rig = SimRig::from_profile(&profile).unwrap();
+    let connector = Arc::new(SimPanelConnector::new(
+        Arc::new(rig.clone()),
+        Faults::default(),
+    ));
+    let mut lights = WirePanel::spawn(connector, LinkConfig::default());
+    let mut camera = rig.camera();
+    let mut session = common::session(&profile, &dir.path().join("busy"));
+    let steps = capture::plan(&profile, None);
+    let busy = Arc::new(AtomicBool::new(true));
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let spinners: Vec<_> = (0..cores)
+        .map(|_| {
+            let busy = busy.clone();
+            std::thread::spawn(move || {
+                let mut x = 1u64;
+                while busy.load(Ordering::Relaxed) {
+                    x = std::hint::black_box(
+                        x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1),
+                    );
+                }
+            })
+        })
+        .collect();
+    let mut events = Vec::new();
+    let summary = capture::run(Capture {
+        profile: &profile,
+        target: Target::Object,
+        steps: &steps,
+        lights: &mut lights,
+        positioner: None,
+        camera: &mut camera,
+        session: &mut session,
+        frames_out: None,
+        on_event: &mut |e| events.push(e),
+        cancel: &tokio_util::sync::CancellationToken::new(),
+        control: None,
+        from_light: 0,
+    })
+    .await;
+    busy.store(false, Ordering::Relaxed);
+    for s in spinners {
+        s.join().unwrap();
+    }
+    let summary = summary.unwrap();
+    assert_eq!(summary.frames, 16);
+    let retaken: Vec<_> = events
+        .iter()
+        .filter(|e| matches!(e, CaptureEvent::BracketRetaken { .. }))
+        .collect();
+    assert!(retaken.is_empty(), "{cores} cores busy: {retaken:?}");
+    assert_eq!(rig.lit(), None);
 }
 
 /// An operator steering the capture: it pauses at one light boundary, and resumes a

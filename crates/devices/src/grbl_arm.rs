@@ -318,7 +318,7 @@ impl Controller {
             halting: false,
             homing: false,
         };
-        tokio::spawn(task.run(requests_rx));
+        super::transport::spawn_link("grbl", task.run(requests_rx));
         let handle = Handle {
             requests,
             urgent,

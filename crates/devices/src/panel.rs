@@ -92,7 +92,7 @@ impl WirePanel {
             seq: 0,
             stats: stats.clone(),
         };
-        tokio::spawn(task.run(rx));
+        super::transport::spawn_link(&name, task.run(rx));
         WirePanel {
             name,
             requests,

@@ -30,7 +30,8 @@ const COMMAND_MS: u64 = 1;
 struct World {
     /// The LED panel; None on an arm rig.
     panel: Option<SimLedPanel>,
-    view: SceneView,
+    /// Shared, so a render runs outside the world's lock.
+    view: Arc<SceneView>,
     sensor: Sensor,
     clock_ms: u64,
     /// Reflectance of the white board when one lies over the painting (calibration).
@@ -100,8 +101,9 @@ impl World {
         }
     }
 
-    /// What the camera sees now, and the key of the light that makes it.
-    fn radiance(&mut self) -> (Arc<RadianceImage>, RenderKey) {
+    /// The light the camera sees now (the lit LEDs and the lamp), its key, and its render
+    /// where the last one was of the same light.
+    fn light_now(&self) -> (Vec<PointLight>, RenderKey, Option<Arc<RadianceImage>>) {
         let mut lights: Vec<PointLight> = self
             .panel
             .as_ref()
@@ -112,34 +114,57 @@ impl World {
             lights.iter().map(|l| (l.position, l.intensity)).collect(),
             self.white_board,
         );
-        if let Some((cached, image)) = &self.cache {
-            if *cached == key {
-                return (image.clone(), key);
-            }
-        }
-        let image = Arc::new(match self.white_board {
-            Some(reflectance) => render_white_board(
-                self.view.camera(),
-                &lights,
-                self.view.lighting(),
-                reflectance,
-            ),
-            None => self.view.render(&lights),
-        });
-        self.cache = Some((key.clone(), image.clone()));
-        (image, key)
+        let cached = self
+            .cache
+            .as_ref()
+            .filter(|(cached, _)| *cached == key)
+            .map(|(_, image)| image.clone());
+        (lights, key, cached)
     }
+}
 
-    fn expose(&mut self, exposure_s: f64) -> RawFrame {
-        // The shutter is open for the exposure: the panel's clock runs meanwhile, so an LED
-        // that the firmware turns off mid-exposure is dark for the frame.
-        self.advance((exposure_s * 1000.0).ceil() as u64);
-        let (radiance, key) = self.radiance();
-        let cam = self.view.camera();
-        let (cx, cy) = (cam.cx, cam.cy);
-        let raw = self
-            .sensor
-            .expose(&radiance, exposure_s, noise_index(&key, exposure_s), cx, cy);
+impl SimRig {
+    /// One exposure. The shutter's time on the clock and the light it sees are taken
+    /// under the world's lock; the render and the sensor's noise outside it, so the
+    /// panel's firmware (which shares the world) answers its link meanwhile, as a real
+    /// panel does while a camera works; a long render on a busy host never starves the
+    /// watchdog's heartbeat.
+    fn expose(&self, exposure_s: f64) -> RawFrame {
+        let (view, sensor, lights, key, cached) = {
+            let mut world = self.lock();
+            // The shutter is open for the exposure: the panel's clock runs meanwhile, so
+            // an LED that the firmware turns off mid-exposure is dark for the frame.
+            world.advance((exposure_s * 1000.0).ceil() as u64);
+            let (lights, key, cached) = world.light_now();
+            (
+                world.view.clone(),
+                world.sensor.clone(),
+                lights,
+                key,
+                cached,
+            )
+        };
+        let radiance = match cached {
+            Some(image) => image,
+            None => {
+                let image = Arc::new(match key.1 {
+                    Some(reflectance) => {
+                        render_white_board(view.camera(), &lights, view.lighting(), reflectance)
+                    }
+                    None => view.render(&lights),
+                });
+                self.lock().cache = Some((key.clone(), image.clone()));
+                image
+            }
+        };
+        let cam = view.camera();
+        let raw = sensor.expose(
+            &radiance,
+            exposure_s,
+            noise_index(&key, exposure_s),
+            cam.cx,
+            cam.cy,
+        );
         RawFrame {
             width: raw.width,
             height: raw.height,
@@ -251,7 +276,7 @@ impl SimRig {
             look_at: cam.pose.look_at,
             up: cam.pose.up,
         };
-        let view = scene_view(pinhole, scene);
+        let view = Arc::new(scene_view(pinhole, scene));
         let s = &cam.sensor;
         let sensor = Sensor {
             radiometric_scale: s.radiometric_scale,
@@ -440,7 +465,7 @@ impl Camera for SimCamera {
 
     async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, DeviceError> {
         let rig = self.rig.clone();
-        tokio::task::spawn_blocking(move || rig.lock().expose(exposure_s))
+        tokio::task::spawn_blocking(move || rig.expose(exposure_s))
             .await
             .map_err(|e| DeviceError::Failed {
                 device: "simulated camera".into(),

@@ -10,6 +10,39 @@ use std::time::Duration;
 use async_trait::async_trait;
 use tokio::sync::mpsc;
 
+/// Run a device link's task (a driver's, keeping a watchdog fed, or a simulated
+/// device's) where nothing heavy can starve it. On a multi-thread runtime (the daemon,
+/// the CLI) it gets a thread and a runtime of its own, so the capture's rendering, merging
+/// and writing and the fit's threads never delay a heartbeat; on a single-threaded
+/// runtime (the tests' paused clock) it shares that runtime, whose clock it must follow.
+/// The thread ends when the task does.
+pub fn spawn_link<F>(name: &str, task: F)
+where
+    F: std::future::Future<Output = ()> + Send + 'static,
+{
+    use tokio::runtime::{Handle, RuntimeFlavor};
+    let shared =
+        Handle::try_current().is_ok_and(|h| h.runtime_flavor() != RuntimeFlavor::MultiThread);
+    if shared {
+        tokio::spawn(task);
+        return;
+    }
+    let spawned = std::thread::Builder::new()
+        .name(format!("link {name}"))
+        .spawn(move || {
+            match tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            {
+                Ok(runtime) => runtime.block_on(task),
+                Err(e) => tracing::error!("cannot start a link's runtime: {e}"),
+            }
+        });
+    if let Err(e) = spawned {
+        tracing::error!("cannot start a link's thread: {e}");
+    }
+}
+
 /// An open byte link.
 #[async_trait]
 pub trait Transport: Send {

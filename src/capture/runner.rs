@@ -92,6 +92,10 @@ pub enum CaptureError {
         "light {light} would not stay lit through its bracket ({MAX_RETAKES} retakes): {reason}"
     )]
     LightUnstable { light: usize, reason: String },
+    #[error(
+        "light {light}: the camera would not take the bracket's exposures ({MAX_RETAKES} retakes): {reason}; check the camera's exposure mode (manual, no auto-exposure)"
+    )]
+    ExposureWrong { light: usize, reason: String },
     #[error("the reconstruction worker stopped taking frames")]
     WorkerGone,
     #[error("the plan is malformed at step {index}: {problem}")]
@@ -355,6 +359,15 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 outcome(set)
             }
             Step::Expose { exposure_s, .. } => match or_cancelled!(camera.capture(exposure_s)) {
+                // A frame is kept only at the exposure the step asked for, as the camera
+                // reports it (within 0.5 %: its shutter's own rounding).
+                Ok(frame) if (frame.exposure_s - exposure_s).abs() > 0.005 * exposure_s => {
+                    summary.exposures += 1;
+                    Outcome::WrongExposure(format!(
+                        "the camera reports a {} s exposure for the {} s asked",
+                        frame.exposure_s, exposure_s
+                    ))
+                }
                 Ok(frame) => {
                     bracket.push(frame);
                     summary.exposures += 1;

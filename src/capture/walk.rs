@@ -41,6 +41,9 @@ pub enum Outcome {
     /// After the bracket (a `LightOff` step), the controller reported the light not as
     /// set, for this reason.
     LightChanged(String),
+    /// At an `Expose` step, the camera reported another exposure than the step's: the
+    /// bracket is taken again (the light is still on).
+    WrongExposure(String),
     /// The merged frame could not be made durable (a full, read-only or vanished output
     /// drive): a fault like a device's, but of the computer's.
     NotStored(crate::store::StoreError),
@@ -196,6 +199,7 @@ impl<'s> Walker<'s> {
                 }),
                 Outcome::LightChanged(reason) => Err(self.bad_plan(&reason)),
                 Outcome::NotStored(error) => Err(CaptureError::Store(error)),
+                Outcome::WrongExposure(reason) => Err(self.bad_plan(&reason)),
             };
         }
         let index = self.next;
@@ -228,6 +232,20 @@ impl<'s> Walker<'s> {
                     Step::LightOff { .. } => self.lit = None,
                     _ => {}
                 }
+                Ok(())
+            }
+            Outcome::WrongExposure(reason) => {
+                let Step::Expose { light, .. } = *step else {
+                    return Err(
+                        self.bad_plan("an exposure report for a step that is not an exposure")
+                    );
+                };
+                self.retakes += 1;
+                if self.retakes > MAX_RETAKES {
+                    return Err(CaptureError::ExposureWrong { light, reason });
+                }
+                self.next = self.bracket_start;
+                self.state = State::Retaking { light, reason };
                 Ok(())
             }
             Outcome::LightChanged(reason) => {
@@ -638,6 +656,27 @@ mod tests {
             true,
         );
         assert!(matches!(result, Err(CaptureError::Store(_))));
+    }
+
+    #[test]
+    fn a_camera_that_keeps_taking_the_wrong_exposure_ends_the_capture_after_its_retakes() {
+        let steps = panel_steps(&[3, 7]);
+        let (done, result) = walk(
+            &steps,
+            false,
+            true,
+            |_, step| match step {
+                Step::Expose { light: 7, .. } => Outcome::WrongExposure("0.02 s for 0.01 s".into()),
+                _ => Outcome::Done,
+            },
+            true,
+        );
+        let retakes = done.iter().filter(|d| *d == "retake 7").count();
+        assert_eq!(retakes, MAX_RETAKES);
+        assert!(
+            matches!(result, Err(CaptureError::ExposureWrong { light: 7, .. })),
+            "{result:?}"
+        );
     }
 
     #[test]

@@ -69,11 +69,15 @@ pub fn session(profile: &Profile, dir: &Path) -> reflectd::store::session::Sessi
 }
 
 /// Assert that two session folders hold the same frames and flat fields, bit for bit;
-/// the number of files compared.
+/// the number of files compared (those of `a`: call it both ways to compare the sets).
 pub fn assert_same_frames(a: &Path, b: &Path) -> usize {
     let mut frames = 0;
     for sub in ["frames", "flat"] {
-        for entry in std::fs::read_dir(a.join(sub)).unwrap() {
+        // A capture of the artwork alone has no flat fields.
+        let Ok(entries) = std::fs::read_dir(a.join(sub)) else {
+            continue;
+        };
+        for entry in entries {
             let name = entry.unwrap().file_name();
             let read = |s: &Path| {
                 reflectd_core::store::exr_io::read_rgb(&s.join(sub).join(&name))

@@ -387,3 +387,68 @@ async fn a_cancelled_reconstruction_stops_its_fit_and_writes_nothing() {
     assert_eq!(report.lights, 16);
     assert!(dir.path().join("next/results/report.json").is_file());
 }
+
+/// A camera that takes its `wrong_at`-th exposure at twice the time asked (an
+/// auto-exposure that came back on, a shutter that rounded), and says so.
+struct WrongExposure {
+    inner: SimCamera,
+    taken: usize,
+    wrong_at: usize,
+}
+
+#[async_trait]
+impl Camera for WrongExposure {
+    fn resolution(&self) -> (u32, u32) {
+        self.inner.resolution()
+    }
+
+    async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, DeviceError> {
+        self.taken += 1;
+        let asked = if self.taken == self.wrong_at {
+            2.0 * exposure_s
+        } else {
+            exposure_s
+        };
+        self.inner.capture(asked).await
+    }
+}
+
+/// No frame is kept from an exposure the camera did not take as asked: the bracket is
+/// taken again, and the stack is the one a camera that never erred gives, bit for bit.
+#[tokio::test]
+async fn a_frame_at_the_wrong_exposure_is_taken_again() {
+    let rig = SimRig::from_profile(&common::small_profile(64)).unwrap();
+    let mut clean = rig.camera();
+    let (clean_result, _, clean_dir) = capture_with(&rig, &mut clean, None).await;
+    clean_result.unwrap();
+    let rig = SimRig::from_profile(&common::small_profile(64)).unwrap();
+    // The third exposure of the fourth light (LED 3).
+    let exposures = common::small_profile(64).bracket.exposures.len();
+    let mut camera = WrongExposure {
+        inner: rig.camera(),
+        taken: 0,
+        wrong_at: 3 * exposures + 3,
+    };
+    let (result, lit, dir) = capture_with(&rig, &mut camera, None).await;
+    let summary = result.unwrap();
+    assert_eq!(lit, None);
+    assert_eq!(summary.frames, 16);
+    // The bad exposure, and the ones of the bracket before it, were taken once more.
+    assert_eq!(camera.taken, 16 * exposures + 3);
+    let journal = std::fs::read_to_string(dir.path().join("s/journal.jsonl")).unwrap();
+    let retakes: Vec<&str> = journal
+        .lines()
+        .filter(|l| l.contains("bracket-retaken"))
+        .collect();
+    assert_eq!(retakes.len(), 1, "{retakes:?}");
+    assert!(retakes[0].contains("\"light\":3"), "{}", retakes[0]);
+    assert!(
+        retakes[0].contains("the camera reports a"),
+        "{}",
+        retakes[0]
+    );
+    assert_eq!(
+        common::assert_same_frames(&clean_dir.path().join("s"), &dir.path().join("s")),
+        16
+    );
+}

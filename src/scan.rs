@@ -25,7 +25,10 @@ use reflectd_core::image::Image;
 use reflectd_core::profile::Profile;
 use reflectd_devices::sim::SimRig;
 use reflectd_devices::{LightSource, Positioner, RigDevices};
-use reflectd_reconstruct::pipeline::{Intake, PipelineError, Recipe, Report};
+use reflectd_reconstruct::fit::Solver;
+use reflectd_reconstruct::pipeline::{
+    GlossyRegion, Intake, ModelChoice, PipelineError, Recipe, Report,
+};
 use reflectd_reconstruct::{ReconstructError, StackGeometry, methods};
 
 #[derive(Debug, thiserror::Error)]
@@ -700,21 +703,13 @@ pub struct SessionRecord {
     pub profile: String,
     /// The light positions in order; None: all of the profile's.
     pub lights: Option<Vec<usize>>,
-    /// The reconstruction: method, model and solver by name, where the §5.3 correction
-    /// applies, and the band rows asked for.
+    /// The reconstruction: the method by name, the model and solver, where the §5.3
+    /// correction applies, and the band rows asked for.
     pub method: String,
-    pub model: String,
-    pub solver: String,
-    pub glossy: GlossyRecord,
+    pub model: ModelChoice,
+    pub solver: Solver,
+    pub glossy: GlossyRegion,
     pub band_rows: Option<u32>,
-}
-
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum GlossyRecord {
-    None,
-    Detect,
-    Mask(PathBuf),
 }
 
 /// The record's key in the manifest's `capture`.
@@ -723,33 +718,19 @@ const SESSION_FORMAT: &str = "reflectd-session/1";
 
 impl SessionRecord {
     fn of(plan: &Plan<'_>) -> Result<SessionRecord, ScanError> {
-        use reflectd_reconstruct::fit::Solver;
-        use reflectd_reconstruct::pipeline::{GlossyRegion, ModelChoice};
         let recipe = plan.recipe;
         let profile = toml::to_string(plan.profile).map_err(|e| ScanError::Resume {
             dir: PathBuf::new(),
             message: format!("the profile cannot be recorded as TOML: {e}"),
         })?;
-        let model = ModelChoice::NAMES
-            .iter()
-            .find(|(_, m)| *m == recipe.model)
-            .map_or("auto", |(n, _)| n);
         Ok(SessionRecord {
             format: SESSION_FORMAT.into(),
             profile,
             lights: plan.lights.map(<[usize]>::to_vec),
             method: recipe.method.name().into(),
-            model: model.into(),
-            solver: match recipe.solver {
-                Solver::NelderMead => "nelder-mead",
-                Solver::LevenbergMarquardt => "levenberg-marquardt",
-            }
-            .into(),
-            glossy: match &recipe.glossy {
-                GlossyRegion::None => GlossyRecord::None,
-                GlossyRegion::Detect => GlossyRecord::Detect,
-                GlossyRegion::Mask(path) => GlossyRecord::Mask(path.clone()),
-            },
+            model: recipe.model,
+            solver: recipe.solver,
+            glossy: recipe.glossy.clone(),
             band_rows: recipe.band_rows,
         })
     }
@@ -782,8 +763,6 @@ impl SessionRecord {
 
     /// The profile and the recipe, as the session was started with them.
     pub fn plan(&self) -> Result<(Profile, Recipe), ScanError> {
-        use reflectd_reconstruct::fit::Solver;
-        use reflectd_reconstruct::pipeline::{GlossyRegion, ModelChoice};
         let bad = |message: String| ScanError::Resume {
             dir: PathBuf::new(),
             message,
@@ -793,17 +772,9 @@ impl SessionRecord {
                 .map_err(|e| bad(format!("its recorded profile: {e}")))?;
         let recipe = Recipe {
             method: methods::find(&self.method).map_err(|e| bad(e.to_string()))?,
-            model: self.model.parse::<ModelChoice>().map_err(bad)?,
-            solver: match self.solver.as_str() {
-                "nelder-mead" => Solver::NelderMead,
-                "levenberg-marquardt" => Solver::LevenbergMarquardt,
-                other => return Err(bad(format!("no solver {other:?}"))),
-            },
-            glossy: match &self.glossy {
-                GlossyRecord::None => GlossyRegion::None,
-                GlossyRecord::Detect => GlossyRegion::Detect,
-                GlossyRecord::Mask(path) => GlossyRegion::Mask(path.clone()),
-            },
+            model: self.model,
+            solver: self.solver,
+            glossy: self.glossy.clone(),
             band_rows: self.band_rows,
         };
         Ok((profile, recipe))

@@ -228,12 +228,11 @@ impl Sessions {
                 // The lights are off (the panel's watchdog, the lamp's controller); what
                 // is on disk is kept, and resuming goes on from there.
                 view.state = State::Interrupted;
+                // The manifest's count, read cheaply: resuming checks each frame.
+                let listed = crate::store::manifest::Stack::read_manifest(&view.dir)
+                    .map_or(0, |m| m.frames.len());
                 view.message = Some(format!(
-                    "the daemon stopped while this session ran ({}); resume to go on from its first frame not on disk, or abort",
-                    match crate::store::session::SessionWriter::reopen(&view.dir) {
-                        Ok((_, r)) => format!("{} frames durable", r.frames),
-                        Err(_) => "nothing durable yet".into(),
-                    }
+                    "the daemon stopped while this session ran ({listed} frames of the artwork on disk); resume to go on from its first frame not on disk, or abort"
                 ));
                 view.allowed = view.state.allowed();
             }

@@ -1074,30 +1074,15 @@ async fn a_sampling_session_serves_its_figures_and_the_sphere() {
         .iter()
         .map(|f| f.as_str().unwrap())
         .collect();
-    for (path, listed, kind) in [
-        ("sampling/sigma1.png", "sampling/sigma1.png", "image/png"),
-        (
-            "sampling/triplets.bin",
-            "sampling/triplets.bin",
-            "application/octet-stream",
-        ),
-        (
-            "sampling/retained_variability.svg",
-            "sampling/retained_variability.svg",
-            "image/svg+xml",
-        ),
-        (
-            "sampling/eigenspace.csv",
-            "sampling/eigenspace.csv",
-            "text/csv",
-        ),
-        (
-            "sampling/sphere/sheet.png",
-            "sampling/sphere/sheet.png",
-            "image/png",
-        ),
+    // Each file is listed in the report under the path the API serves it from.
+    for (path, kind) in [
+        ("sampling/sigma1.png", "image/png"),
+        ("sampling/triplets.bin", "application/octet-stream"),
+        ("sampling/retained_variability.svg", "image/svg+xml"),
+        ("sampling/eigenspace.csv", "text/csv"),
+        ("sampling/sphere/sheet.png", "image/png"),
     ] {
-        assert!(files.contains(&listed), "{listed} not in {files:?}");
+        assert!(files.contains(&path), "{path} not in {files:?}");
         let r = api
             .http
             .get(format!("{}/sessions/{id}/{path}", api.base))

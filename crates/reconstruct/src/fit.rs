@@ -26,7 +26,7 @@ pub use super::observation::{
 };
 
 /// The optimiser of the free fit.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Solver {
     /// The paper's downhill simplex: the plain scalar reference (through

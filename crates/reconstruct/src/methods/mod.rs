@@ -72,7 +72,7 @@ pub enum Stage {
 }
 
 /// Which reflectance model the fit uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ModelChoice {
     /// The paintings paper's simplified Torrance–Sparrow model (Eq. 7).
@@ -131,7 +131,8 @@ impl Default for Recipe {
 }
 
 /// The varnished region that the uniform-specular correction (§5.3) is applied to.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum GlossyRegion {
     /// No correction.
     None,

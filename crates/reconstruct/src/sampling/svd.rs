@@ -276,12 +276,8 @@ pub fn symmetric_eigen_jacobi(a: &mut [f64], n: usize, vectors: &mut [f64]) -> V
                 }
                 rotated = true;
                 let (app, aqq) = (a[p * n + p], a[q * n + q]);
-                // The rotation that zeroes a[p][q] (Golub & Van Loan, Alg. 8.4.1).
-                let tau = (aqq - app) / (2.0 * apq);
-                let t = tau.signum() / (tau.abs() + (1.0 + tau * tau).sqrt());
-                let t = if tau == 0.0 { 1.0 } else { t };
-                let c = 1.0 / (1.0 + t * t).sqrt();
-                let s = t * c;
+                // The rotation that zeroes a[p][q].
+                let (c, s) = jacobi_rotation((aqq - app) / (2.0 * apq));
                 for k in 0..n {
                     let (akp, akq) = (a[k * n + p], a[k * n + q]);
                     a[k * n + p] = c * akp - s * akq;
@@ -305,6 +301,18 @@ pub fn symmetric_eigen_jacobi(a: &mut [f64], n: usize, vectors: &mut [f64]) -> V
     }
     let values = (0..n).map(|i| a[i * n + i]).collect();
     sort_descending(values, vectors, n)
+}
+
+/// The cosine and sine of the Jacobi rotation for cot 2θ = `tau` (Golub & Van Loan,
+/// Alg. 8.4.1): the smaller of the two angles that zero the pair.
+fn jacobi_rotation(tau: f64) -> (f64, f64) {
+    let t = if tau == 0.0 {
+        1.0
+    } else {
+        tau.signum() / (tau.abs() + (1.0 + tau * tau).sqrt())
+    };
+    let c = 1.0 / (1.0 + t * t).sqrt();
+    (c, t * c)
 }
 
 /// The singular value decomposition of a `rows x cols` matrix: every singular value,
@@ -506,11 +514,7 @@ impl Svd {
                         continue;
                     }
                     rotated = true;
-                    let zeta = (beta - alpha) / (2.0 * gamma);
-                    let t = zeta.signum() / (zeta.abs() + (1.0 + zeta * zeta).sqrt());
-                    let t = if zeta == 0.0 { 1.0 } else { t };
-                    let c = 1.0 / (1.0 + t * t).sqrt();
-                    let s = c * t;
+                    let (c, s) = jacobi_rotation((beta - alpha) / (2.0 * gamma));
                     for k in 0..h {
                         let (x, y) = (a[k * w + p], a[k * w + q]);
                         a[k * w + p] = c * x - s * y;

@@ -363,6 +363,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     busy_for: std::time::Duration::from_millis(busy_ms),
                     stuck_axis: stuck_axis.map(|a| a.to_ascii_uppercase()),
                     alarm_at_move,
+                    ..Default::default()
                 };
                 let runtime =
                     tokio::runtime::Runtime::new().context("starting the async runtime")?;
@@ -799,7 +800,7 @@ struct AtTheTerminal {
 
 #[async_trait::async_trait]
 impl scan::Operator for AtTheTerminal {
-    async fn ask(&mut self, step: scan::BoardStep) -> Result<(), scan::ScanError> {
+    async fn ask(&mut self, step: scan::OperatorStep) -> Result<(), scan::ScanError> {
         let instruction = step.instruction();
         let mut ask = instruction[..1].to_uppercase();
         ask.push_str(&instruction[1..]);
@@ -809,11 +810,11 @@ impl scan::Operator for AtTheTerminal {
             std::io::stdin().read_line(&mut line).map(|n| n > 0)
         })
         .await
-        .map_err(|e| scan::ScanError::WhiteBoard(e.to_string()))?
-        .map_err(|e| scan::ScanError::WhiteBoard(e.to_string()))?;
-        answered.then_some(()).ok_or_else(|| {
-            scan::ScanError::WhiteBoard("no answer: standard input is closed".into())
-        })
+        .map_err(|e| scan::ScanError::Operator(e.to_string()))?
+        .map_err(|e| scan::ScanError::Operator(e.to_string()))?;
+        answered
+            .then_some(())
+            .ok_or_else(|| scan::ScanError::Operator("no answer: standard input is closed".into()))
     }
 }
 

@@ -59,8 +59,9 @@ pub enum ScanError {
     Link(std::io::Error),
     #[error("opening the rig: {0}")]
     Devices(reflectd_devices::DeviceError),
-    #[error("the white board: {0}")]
-    WhiteBoard(String),
+    /// A step the operator was asked to do could not be asked or answered.
+    #[error("asking the operator: {0}")]
+    Operator(String),
     #[error("resuming {}: {message}", dir.display())]
     Resume { dir: PathBuf, message: String },
 }
@@ -349,22 +350,26 @@ impl Plan<'_> {
     }
 }
 
-/// The white board goes down over the artwork, or comes away.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum BoardStep {
-    /// Lay the board of this reflectance over the artwork.
-    Lay(f64),
-    TakeAway,
+/// What the session asks of the operator at the rig.
+#[derive(Clone, Debug, PartialEq)]
+pub enum OperatorStep {
+    /// Lay the white board of this reflectance over the artwork.
+    LayBoard(f64),
+    TakeBoardAway,
+    /// Bring the lamp of an arm without homing switches to its park pose (the driver's
+    /// words), so that pose becomes the arm's origin.
+    BringLampToPark(String),
 }
 
-impl BoardStep {
+impl OperatorStep {
     /// What to do, in words for the operator.
     pub fn instruction(&self) -> String {
         match self {
-            BoardStep::Lay(r) => format!(
+            OperatorStep::LayBoard(r) => format!(
                 "lay the white board (reflectance {r}) over the artwork, in its plane, filling the camera's view"
             ),
-            BoardStep::TakeAway => "take the white board away from the artwork".into(),
+            OperatorStep::TakeBoardAway => "take the white board away from the artwork".into(),
+            OperatorStep::BringLampToPark(instruction) => instruction.clone(),
         }
     }
 }
@@ -374,34 +379,63 @@ impl BoardStep {
 #[async_trait::async_trait]
 pub trait Operator: Send {
     /// Return once `step` is done; an error stops the session.
-    async fn ask(&mut self, step: BoardStep) -> Result<(), ScanError>;
+    async fn ask(&mut self, step: OperatorStep) -> Result<(), ScanError>;
 }
 
-/// The white-board step, one way for every rig: the operator does it where the profile
-/// says they lay the board (always on a real rig), the simulator otherwise; on a
-/// simulated rig, the simulator's board then goes down or away.
+/// The white-board step, one way for every rig: the operator lays the board of this
+/// reflectance (`Some`) or takes it away (`None`) where the profile says they do
+/// (always on a real rig), the simulator otherwise; on a simulated rig, the simulator's
+/// board then goes down or away.
 async fn white_board(
     profile: &Profile,
     sim: Option<&SimRig>,
     operator: &mut Option<&mut dyn Operator>,
-    step: BoardStep,
+    board: Option<f64>,
 ) -> Result<(), ScanError> {
     if profile.calibration.operator_lays_board(sim.is_some()) {
         let operator = operator.as_deref_mut().ok_or_else(|| {
-            ScanError::WhiteBoard(
+            ScanError::Operator(
                 "the profile has the operator lay the white board, and there is no operator to ask"
                     .into(),
             )
         })?;
+        let step = match board {
+            Some(r) => OperatorStep::LayBoard(r),
+            None => OperatorStep::TakeBoardAway,
+        };
         operator.ask(step).await?;
     }
     if let Some(sim) = sim {
-        sim.place_white_board(match step {
-            BoardStep::Lay(r) => Some(r),
-            BoardStep::TakeAway => None,
-        });
+        sim.place_white_board(board);
     }
     Ok(())
+}
+
+/// An arm without homing switches learns its origin from the operator before it first
+/// moves: they are asked to bring the lamp to the park pose and confirm, and the driver
+/// declares that pose. On a simulated rig the simulator jogs the lamp there first, as
+/// the operator's hands. Nothing to do on any other rig.
+async fn arm_origin(
+    positioner: Option<&mut (dyn Positioner + '_)>,
+    sim: Option<&SimRig>,
+    operator: &mut Option<&mut dyn Operator>,
+) -> Result<(), ScanError> {
+    let Some(arm) = positioner else {
+        return Ok(());
+    };
+    let Some(instruction) = arm.origin_needed().await.map_err(ScanError::Devices)? else {
+        return Ok(());
+    };
+    let operator = operator.as_deref_mut().ok_or_else(|| {
+        ScanError::Operator(format!("{instruction}; there is no operator to ask"))
+    })?;
+    if let Some(sim) = sim {
+        sim.jog_lamp_to_park();
+    }
+    operator
+        .ask(OperatorStep::BringLampToPark(instruction))
+        .await?;
+    arm.declare_origin().await.map_err(ScanError::Devices)
 }
 
 /// Who hears of a session's progress and steers it: its events, the token that aborts
@@ -517,14 +551,9 @@ async fn take(
         .iter()
         .take_while(|l| session.flat_field(**l).is_some())
         .count();
+    arm_origin(positioner.as_deref_mut(), sim.as_ref(), &mut operator).await?;
     if let Some(reflectance) = white_reflectance.filter(|_| flats_done < order.len()) {
-        white_board(
-            profile,
-            sim.as_ref(),
-            &mut operator,
-            BoardStep::Lay(reflectance),
-        )
-        .await?;
+        white_board(profile, sim.as_ref(), &mut operator, Some(reflectance)).await?;
         capture::run(Capture {
             profile,
             target: Target::WhiteBoard(reflectance),
@@ -540,7 +569,7 @@ async fn take(
             from_light: flats_done,
         })
         .await?;
-        white_board(profile, sim.as_ref(), &mut operator, BoardStep::TakeAway).await?;
+        white_board(profile, sim.as_ref(), &mut operator, None).await?;
     }
     let intake = pool::intake(session.dir().to_owned(), geometry, recipe.clone())?;
     let frames_done = session.manifest().frames.len();

@@ -147,6 +147,27 @@ pub trait Control: Send + Sync {
     /// A device failed (`reason`) and the capture is suspended: return true when the
     /// operator resumes (the light is taken again from its start), false to give up.
     async fn suspended(&self, reason: &str) -> bool;
+    /// The operator must do `instruction` at the rig (bring an arm's lamp to its park
+    /// pose): return true once they confirm it is done, false if they cannot.
+    async fn confirm(&self, instruction: &str) -> bool {
+        let _ = instruction;
+        false
+    }
+}
+
+/// Home the arm. One without homing switches whose origin is lost (an alarm, a reset)
+/// first asks the operator, through `control`, to bring the lamp to its park pose, and
+/// declares that pose on their word; without an operator `home` says what is needed.
+async fn home_arm(
+    arm: &mut dyn Positioner,
+    control: Option<&dyn Control>,
+) -> Result<(), DeviceError> {
+    if let (Some(instruction), Some(control)) = (arm.origin_needed().await?, control) {
+        if control.confirm(&instruction).await {
+            arm.declare_origin().await?;
+        }
+    }
+    arm.home().await
 }
 
 /// Walk the steps, then turn every light off and check that they are, then park the arm
@@ -317,7 +338,7 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                     index: walker.position(),
                     problem: "homing on a rig without an arm".into(),
                 })?;
-                let homed = or_cancelled!(arm.home());
+                let homed = or_cancelled!(home_arm(arm, *control));
                 walker.record(outcome(homed))?;
                 continue;
             }
@@ -328,7 +349,7 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 let arm = positioner
                     .as_deref_mut()
                     .expect("the walker checks for an arm");
-                outcome(or_cancelled!(arm.home()))
+                outcome(or_cancelled!(home_arm(arm, *control)))
             }
             // A cancelled move stops here; `run` then halts the arm.
             Step::Move { pose, .. } => {

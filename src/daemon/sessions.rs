@@ -18,7 +18,7 @@ use super::plan::{PlanError, ScanPlan};
 use super::state::{Input, State};
 use crate::capture::{CaptureError, CaptureEvent, Control};
 use crate::pool::ReconstructionPool;
-use crate::scan::{self, BoardStep, Links, Operator, RigSource, ScanError, Steering};
+use crate::scan::{self, Links, Operator, OperatorStep, RigSource, ScanError, Steering};
 use reflectd_core::profile::Profile;
 use reflectd_devices::sim::SimRig;
 use reflectd_reconstruct::ReconstructError;
@@ -809,6 +809,11 @@ impl Control for SessionControl {
     async fn suspended(&self, reason: &str) -> bool {
         self.hold(Input::Fault, State::Suspended, reason).await
     }
+
+    async fn confirm(&self, instruction: &str) -> bool {
+        let ask = format!("{instruction}, then confirm");
+        self.hold(Input::Prompt, State::Waiting, &ask).await
+    }
 }
 
 impl SessionControl {
@@ -834,9 +839,8 @@ struct OperatorAtThePage<'a> {
 
 #[async_trait::async_trait]
 impl Operator for OperatorAtThePage<'_> {
-    async fn ask(&mut self, step: BoardStep) -> Result<(), ScanError> {
-        let ask = format!("{}, then confirm", step.instruction());
-        if !self.control.hold(Input::Prompt, State::Waiting, &ask).await {
+    async fn ask(&mut self, step: OperatorStep) -> Result<(), ScanError> {
+        if !self.control.confirm(&step.instruction()).await {
             return Err(ScanError::Capture(CaptureError::Cancelled));
         }
         Ok(())

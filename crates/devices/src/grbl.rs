@@ -24,19 +24,49 @@ pub enum Line {
     Banner(String),
     /// A `[MSG:...]` feedback message (or another bracketed report), without brackets.
     Message(String),
-    /// Anything else (settings listings, echo): not part of the exchange.
+    /// One line of the `$$` listing: `$N=value`.
+    Setting(u16, f64),
+    /// Anything else (echo, help): not part of the exchange.
     Other(String),
 }
 
-/// A status report.
+/// A status report, every field GRBL 1.1 may send that the driver uses.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Status {
     pub state: State,
-    /// Machine position, in the controller's units (degrees, for a rig mapped so).
-    pub machine: [f64; 3],
+    /// The position, in the controller's units (degrees, for a rig mapped so), in the
+    /// frame `$10` selects.
+    pub position: Position,
+    /// The work coordinate offset (`WCO:`, the sum of G54, G92 and tool offsets), which
+    /// GRBL sends only now and then: `WPos = MPos - WCO`.
+    pub wco: Option<[f64; 3]>,
     /// The spindle speed of the `FS:` field (a PWM-dimmed lamp's drive, in `$30` units).
     pub spindle_speed: f64,
-    pub accessories: Accessories,
+    /// The outputs of the `A:` field. GRBL sends `A:` only in a report that carries the
+    /// overrides (`Ov:`), and leaves it out when every output is off: without `Ov:` the
+    /// report says nothing of the outputs.
+    pub accessories: Option<Accessories>,
+    /// The feed, rapid and spindle overrides (`Ov:`), percent.
+    pub overrides: Option<[u16; 3]>,
+}
+
+/// Where a status report puts the axes: `MPos:` (machine) or `WPos:` (work) coordinates,
+/// as the controller's `$10` asks.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Position {
+    Machine([f64; 3]),
+    Work([f64; 3]),
+}
+
+impl Position {
+    /// The work position, given the last work coordinate offset the controller reported
+    /// (None if a machine position has no offset to go with yet).
+    pub fn work(&self, wco: Option<[f64; 3]>) -> Option<[f64; 3]> {
+        match *self {
+            Position::Work(w) => Some(w),
+            Position::Machine(m) => wco.map(|o| [m[0] - o[0], m[1] - o[1], m[2] - o[2]]),
+        }
+    }
 }
 
 /// The outputs the `A:` field reports on: spindle, flood and mist coolant.
@@ -47,24 +77,33 @@ pub struct Accessories {
     pub mist: bool,
 }
 
-/// A status report as GRBL 1.1 prints it (without the line ending).
+/// A status report as GRBL 1.1 prints it (without the line ending): the position, then
+/// `FS:`, then `WCO:` and `Ov:` (with `A:`, where an output is on) when present.
 pub fn format_status(status: &Status) -> String {
-    let [x, y, z] = status.machine;
-    let state = format!("{:?}", status.state);
     let state = match status.state {
         State::Hold => "Hold:0".to_string(),
-        _ => state,
+        state => format!("{state:?}"),
+    };
+    let (frame, [x, y, z]) = match status.position {
+        Position::Machine(p) => ("MPos", p),
+        Position::Work(p) => ("WPos", p),
     };
     let mut report = format!(
-        "<{state}|MPos:{x:.3},{y:.3},{z:.3}|FS:0,{:.0}",
+        "<{state}|{frame}:{x:.3},{y:.3},{z:.3}|FS:0,{:.0}",
         status.spindle_speed
     );
-    let a = status.accessories;
-    if a.spindle || a.flood || a.mist {
-        report.push_str("|A:");
-        for (on, letter) in [(a.spindle, 'S'), (a.flood, 'F'), (a.mist, 'M')] {
-            if on {
-                report.push(letter);
+    if let Some([x, y, z]) = status.wco {
+        report.push_str(&format!("|WCO:{x:.3},{y:.3},{z:.3}"));
+    }
+    if let Some([feed, rapid, spindle]) = status.overrides {
+        report.push_str(&format!("|Ov:{feed},{rapid},{spindle}"));
+        let a = status.accessories.unwrap_or_default();
+        if a.spindle || a.flood || a.mist {
+            report.push_str("|A:");
+            for (on, letter) in [(a.spindle, 'S'), (a.flood, 'F'), (a.mist, 'M')] {
+                if on {
+                    report.push(letter);
+                }
             }
         }
     }
@@ -108,7 +147,23 @@ pub fn parse_line(line: &str) -> Line {
         let message = message.strip_prefix("MSG:").unwrap_or(message);
         return Line::Message(message.into());
     }
+    if let Some((number, value)) = line.strip_prefix('$').and_then(|l| l.split_once('=')) {
+        // A comment after the value, as some builds print: `$110=1800.000 (x max rate)`.
+        let value = value.split_whitespace().next().unwrap_or("");
+        if let (Ok(number), Ok(value)) = (number.parse(), value.parse()) {
+            return Line::Setting(number, value);
+        }
+    }
     Line::Other(line.into())
+}
+
+fn axes(values: &str) -> Option<[f64; 3]> {
+    let mut out = [0.0; 3];
+    let mut values = values.split(',');
+    for axis in &mut out {
+        *axis = values.next()?.parse().ok()?;
+    }
+    Some(out)
 }
 
 fn parse_status(report: &str) -> Option<Status> {
@@ -126,31 +181,50 @@ fn parse_status(report: &str) -> Option<Status> {
         "Sleep" => State::Sleep,
         _ => return None,
     };
-    let (mut position, mut spindle_speed, mut accessories) = (None, 0.0, Accessories::default());
+    let mut position = None;
+    let mut status = Status {
+        state,
+        position: Position::Machine([0.0; 3]),
+        wco: None,
+        spindle_speed: 0.0,
+        accessories: None,
+        overrides: None,
+    };
+    // Fields other than the state and position may come in any order, or not at all.
     for field in fields {
-        if let Some(p) = field.strip_prefix("MPos:") {
-            let mut machine = [0.0; 3];
-            let mut values = p.split(',');
-            for axis in &mut machine {
-                *axis = values.next()?.parse().ok()?;
+        let Some((name, value)) = field.split_once(':') else {
+            continue;
+        };
+        match name {
+            "MPos" => position = Some(Position::Machine(axes(value)?)),
+            "WPos" => position = Some(Position::Work(axes(value)?)),
+            "WCO" => status.wco = Some(axes(value)?),
+            "FS" => status.spindle_speed = value.split(',').nth(1)?.parse().ok()?,
+            "Ov" => {
+                let mut percent = [0; 3];
+                let mut values = value.split(',');
+                for p in &mut percent {
+                    *p = values.next()?.parse().ok()?;
+                }
+                status.overrides = Some(percent);
             }
-            position = Some(machine);
-        } else if let Some(fs) = field.strip_prefix("FS:") {
-            spindle_speed = fs.split(',').nth(1)?.parse().ok()?;
-        } else if let Some(a) = field.strip_prefix("A:") {
-            accessories = Accessories {
-                spindle: a.contains('S') || a.contains('C'),
-                flood: a.contains('F'),
-                mist: a.contains('M'),
-            };
+            "A" => {
+                status.accessories = Some(Accessories {
+                    // `C` is a counter-clockwise spindle: lit all the same.
+                    spindle: value.contains('S') || value.contains('C'),
+                    flood: value.contains('F'),
+                    mist: value.contains('M'),
+                });
+            }
+            _ => {}
         }
     }
-    Some(Status {
-        state,
-        machine: position?,
-        spindle_speed,
-        accessories,
-    })
+    status.position = position?;
+    // With `Ov:` and no `A:`, every output is off.
+    if status.overrides.is_some() && status.accessories.is_none() {
+        status.accessories = Some(Accessories::default());
+    }
+    Some(status)
 }
 
 /// What an `error:N` means (GRBL 1.1's codes), for messages that say what to fix.
@@ -159,6 +233,7 @@ pub fn error_text(code: u8) -> &'static str {
         1 => "a G-code word has no letter",
         2 => "a number is missing or malformed",
         3 => "unknown $ command",
+        5 => "homing is not enabled in the controller's settings ($22=0)",
         8 => "a $ command needs the controller idle",
         9 => "G-code is locked out during an alarm: home ($H) or unlock ($X) first",
         15 => "the jog target exceeds the machine's travel",
@@ -166,6 +241,99 @@ pub fn error_text(code: u8) -> &'static str {
         22 => "no feed rate set",
         _ => "see GRBL's error codes",
     }
+}
+
+/// GRBL 1.1's `$$` settings, as the driver reads them on connecting: the controller, not
+/// the profile, decides how fast and how far the axes go, so the driver checks the two
+/// agree and times every move from these.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Settings {
+    values: std::collections::BTreeMap<u16, f64>,
+}
+
+impl Settings {
+    pub fn set(&mut self, number: u16, value: f64) {
+        self.values.insert(number, value);
+    }
+
+    pub fn get(&self, number: u16) -> Option<f64> {
+        self.values.get(&number).copied()
+    }
+
+    /// `$10` bit 0: status reports give machine positions (`MPos`), else work ones.
+    pub fn reports_machine_position(&self) -> bool {
+        self.get(10).is_none_or(|mask| mask as u32 & 1 == 1)
+    }
+
+    /// `$20`: the controller's own soft limits.
+    pub fn soft_limits(&self) -> Option<bool> {
+        self.get(20).map(|v| v != 0.0)
+    }
+
+    /// `$22`: homing cycle enabled (the board has homing switches).
+    pub fn homing(&self) -> Option<bool> {
+        self.get(22).map(|v| v != 0.0)
+    }
+
+    /// An axis's setting of a per-axis group (`$110` max rate, `$120` acceleration,
+    /// `$130` travel): X, Y, Z are `base`, `base + 1`, `base + 2`.
+    pub fn per_axis(&self, base: u16, axis: char) -> Option<f64> {
+        let offset = match axis.to_ascii_uppercase() {
+            'X' => 0,
+            'Y' => 1,
+            'Z' => 2,
+            _ => return None,
+        };
+        self.get(base + offset)
+    }
+
+    /// Maximum rate of each axis (`$110`-`$112`), units per minute.
+    pub fn max_rates(&self) -> [f64; 3] {
+        [0, 1, 2].map(|i| self.get(110 + i).unwrap_or(f64::INFINITY))
+    }
+
+    /// Acceleration of each axis (`$120`-`$122`), units per second squared.
+    pub fn accelerations(&self) -> [f64; 3] {
+        [0, 1, 2].map(|i| self.get(120 + i).unwrap_or(DEFAULT_ACCELERATION))
+    }
+}
+
+/// GRBL's default acceleration, units/s² (what `$120`-`$122` are out of the box).
+pub const DEFAULT_ACCELERATION: f64 = 10.0;
+
+/// How long GRBL's planner takes for one straight move from rest to rest, as GRBL 1.1
+/// plans it (`planner.c`): the feed is the speed along the path, capped where the path's
+/// direction would take an axis past its own maximum rate; the acceleration is the
+/// largest no axis exceeds; the speed then follows a trapezoid (a triangle when the move
+/// is too short to reach it). Positions in units, feed and rates in units per minute,
+/// accelerations in units per second squared.
+pub fn move_time(
+    from: [f64; 3],
+    to: [f64; 3],
+    feed_per_min: f64,
+    max_rate_per_min: [f64; 3],
+    acceleration: [f64; 3],
+) -> std::time::Duration {
+    let delta: Vec<f64> = (0..3).map(|i| to[i] - from[i]).collect();
+    let length = delta.iter().map(|d| d * d).sum::<f64>().sqrt();
+    if length == 0.0 {
+        return std::time::Duration::ZERO;
+    }
+    let (mut speed, mut accel) = (feed_per_min / 60.0, f64::INFINITY);
+    for i in 0..3 {
+        let share = delta[i].abs() / length;
+        if share > 0.0 {
+            speed = speed.min(max_rate_per_min[i] / 60.0 / share);
+            accel = accel.min(acceleration[i] / share);
+        }
+    }
+    let (speed, accel) = (speed.max(1e-6), accel.max(1e-6));
+    let seconds = if length >= speed * speed / accel {
+        length / speed + speed / accel
+    } else {
+        2.0 * (length / accel).sqrt()
+    };
+    std::time::Duration::from_secs_f64(seconds)
 }
 
 /// GRBL's soft-limit alarm: the target was beyond travel, the position is kept, and `$X`
@@ -179,6 +347,7 @@ pub fn alarm_text(code: u8) -> &'static str {
         2 => "soft limit: the target is outside the machine's travel (position kept)",
         3 => "reset while in motion: position lost, home again",
         6 => "homing failed: the cycle was reset",
+        7 => "homing failed: the safety door opened",
         8 => "homing failed: could not pull off the limit switch",
         9 => "homing failed: no limit switch found",
         _ => "see GRBL's alarm codes",
@@ -196,8 +365,19 @@ pub type AxisMap = reflectd_core::profile::ArmAxes;
 pub enum Command {
     /// `$H`: the homing cycle; its `ok` comes when the cycle ends.
     Home,
-    /// `$X`: leave an alarm that kept the position (a soft limit).
+    /// `$X`: leave an alarm that kept the position (a soft limit), or the power-up lock.
     Unlock,
+    /// `$$`: list the settings, one `$N=value` line each, then `ok`.
+    ReadSettings,
+    /// `G92 X.. Y..`: the lamp is where the operator says (the park pose): declare its
+    /// work coordinates so. G92, not `G10 L20`, because G92 is not written to the
+    /// controller's EEPROM: a reset or power cut forgets it, as the driver then must.
+    DeclarePosition {
+        azimuth_axis: char,
+        azimuth_deg: f64,
+        zenith_axis: char,
+        zenith_deg: f64,
+    },
     /// `G90 G1 X.. Y.. F..`: an absolute move at the feed, azimuth first.
     Move {
         azimuth_axis: char,
@@ -230,6 +410,16 @@ impl Command {
         }
     }
 
+    /// Declare the lamp's pose now to be `pose` (an operator brought it there).
+    pub fn declare(axes: &AxisMap, pose: &LampPose) -> Command {
+        Command::DeclarePosition {
+            azimuth_axis: axes.azimuth,
+            azimuth_deg: pose.azimuth_deg,
+            zenith_axis: axes.zenith,
+            zenith_deg: pose.zenith_deg,
+        }
+    }
+
     /// Switch the lamp wired to `output` on (at `current_ma`, on a spindle output) or off.
     pub fn lamp(output: LampOutput, on: bool, current_ma: u16) -> Command {
         match (output, on) {
@@ -246,6 +436,13 @@ impl Command {
         match *self {
             Command::Home => "$H".into(),
             Command::Unlock => "$X".into(),
+            Command::ReadSettings => "$$".into(),
+            Command::DeclarePosition {
+                azimuth_axis,
+                azimuth_deg,
+                zenith_axis,
+                zenith_deg,
+            } => format!("G92 {azimuth_axis}{azimuth_deg:.3} {zenith_axis}{zenith_deg:.3}"),
             Command::Move {
                 azimuth_axis,
                 azimuth_deg,
@@ -301,12 +498,12 @@ pub fn move_line(axes: &AxisMap, pose: &LampPose) -> String {
     Command::move_to(axes, pose).to_line()
 }
 
-/// The pose a status report puts the lamp at (`distance_m` is the rig's).
-pub fn pose_of(axes: &AxisMap, status: &Status, distance_m: f64) -> Option<LampPose> {
+/// The pose at work position `work` (`distance_m` is the rig's).
+pub fn pose_at(axes: &AxisMap, work: [f64; 3], distance_m: f64) -> Option<LampPose> {
     let axis = |letter: char| match letter.to_ascii_uppercase() {
-        'X' => Some(status.machine[0]),
-        'Y' => Some(status.machine[1]),
-        'Z' => Some(status.machine[2]),
+        'X' => Some(work[0]),
+        'Y' => Some(work[1]),
+        'Z' => Some(work[2]),
         _ => None,
     };
     Some(LampPose {

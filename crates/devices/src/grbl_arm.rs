@@ -11,12 +11,22 @@
 //! a halt during a two-minute homing acts at once, and the lamp's status is answered
 //! from what the task knows without waiting for the move (when idle, from a fresh `?`).
 //!
-//! On connecting, the driver soft-resets the controller and waits for its banner (a
-//! board still booting gets three tries). Moves are refused before they are sent when
-//! they break the profile's soft limits or keep-out ([`ArmLimits`]); a sent move is
-//! followed by `?` polling until the controller is `Idle` at the target. An alarm, a
-//! move that does not arrive in time (a stalled axis), or a report that stops short ends
-//! the move with an error that says what happened. After a soft-limit alarm the position
+//! On connecting, the driver drains whatever the line already holds (a banner sent before
+//! it opened is not the reset's), soft-resets the controller and waits for its banner (a
+//! board that resets when the port opens sends it a second or two later; one still
+//! booting gets three tries), confirms with a status report, then reads the settings
+//! (`$$`) and refuses, in words, a controller whose rates, limits or homing disagree
+//! with the profile ([`settings_problems`]). The arm finds its origin as the profile
+//! says: by homing (`$H`, watched with `?` so a lost line or an alarm is known within
+//! about a second), or from an operator who brings the lamp to the park pose and
+//! confirms, after which the driver declares that pose with `G92`. Positions are work
+//! coordinates, from `WPos` or from `MPos` less the last `WCO` the controller sent.
+//! Moves are refused before they are sent when they break the profile's soft limits or
+//! keep-out ([`ArmLimits`]); a sent move is followed by `?` polling until the controller
+//! is `Idle` at the target, within a time the controller's own rates and accelerations
+//! give ([`grbl::move_time`]). An alarm, a move that does not arrive in time (a stalled
+//! axis), or a report that stops short ends the move with an error that says what
+//! happened. After a soft-limit alarm the position
 //! is kept and the next move unlocks with `$X`; otherwise it is unknown and `park` homes
 //! again. `halt` is feed hold, then soft reset, which also switches GRBL's outputs, and
 //! so the lamp, off. When every handle is gone the task soft-resets the controller too:
@@ -29,11 +39,11 @@ use async_trait::async_trait;
 use tokio::sync::{mpsc, oneshot};
 use tokio::time::Instant;
 
-use super::grbl::{self, AxisMap, Command, Line, Realtime, State, Status};
+use super::grbl::{self, AxisMap, Command, Line, Realtime, Settings, State, Status};
 use super::transport::{Connector, Transport};
 use super::{DeviceError, LampPose, LightInfo, LightSource, LightStatus, Positioner};
 use reflectd_core::geometry::ArmLimits;
-use reflectd_core::profile::LampOutput;
+use reflectd_core::profile::{ArmOrigin, LampOutput};
 
 /// The arm as the profile describes it to the driver.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -46,6 +56,8 @@ pub struct GrblConfig {
     pub lamp_output: LampOutput,
     /// The lamp's drive current (sent as `S` on a spindle output; reported for a relay).
     pub lamp_current_ma: u16,
+    /// How the arm finds its origin.
+    pub origin: ArmOrigin,
     /// How long an ordinary line may wait for its `ok`.
     pub command_timeout: Duration,
     /// How long homing may take.
@@ -65,6 +77,7 @@ impl GrblConfig {
             park: arm.park_pose(),
             lamp_output: arm.lamp_output,
             lamp_current_ma: profile.lights.drive_current_ma,
+            origin: arm.origin,
             command_timeout: Duration::from_secs(2),
             homing_timeout: Duration::from_secs(120),
             poll_interval: Duration::from_millis(20),
@@ -72,19 +85,114 @@ impl GrblConfig {
     }
 
     /// How long a move from `from` to `to` may run before the driver calls it stuck:
-    /// twice its time at the feed, and a second more.
-    fn move_timeout(&self, from: &LampPose, to: &LampPose) -> Duration {
-        let degrees = (to.azimuth_deg - from.azimuth_deg)
-            .abs()
-            .max((to.zenith_deg - from.zenith_deg).abs());
-        let seconds = degrees / (self.axes.feed_deg_per_min / 60.0).max(1e-3);
-        Duration::from_secs_f64(2.0 * seconds + 1.0)
+    /// twice its time as the controller plans it (its feed capped by `$110`-`$112`, its
+    /// accelerations `$120`-`$122`), and a second more.
+    fn move_timeout(&self, settings: &Settings, from: &LampPose, to: &LampPose) -> Duration {
+        let (from, to) = (self.axes_of(from), self.axes_of(to));
+        let planned = grbl::move_time(
+            from,
+            to,
+            self.axes.feed_deg_per_min,
+            settings.max_rates(),
+            settings.accelerations(),
+        );
+        2 * planned + Duration::from_secs(1)
     }
 
-    /// How long one `?` waits for its report.
-    fn status_timeout(&self) -> Duration {
-        self.command_timeout.min(Duration::from_secs(1))
+    /// A pose as controller coordinates (X, Y, Z).
+    fn axes_of(&self, pose: &LampPose) -> [f64; 3] {
+        let mut at = [0.0; 3];
+        for (letter, value) in [
+            (self.axes.azimuth, pose.azimuth_deg),
+            (self.axes.zenith, pose.zenith_deg),
+        ] {
+            if let Some(i) = "XYZ".find(letter.to_ascii_uppercase()) {
+                at[i] = value;
+            }
+        }
+        at
     }
+
+    /// How long one `?` waits for its report: GRBL answers within 5-20 ms, so three
+    /// unanswered in a row (about a second) mean a dead controller or a lost link.
+    fn status_timeout(&self) -> Duration {
+        self.command_timeout.min(Duration::from_millis(350))
+    }
+
+    /// What the operator is asked to do before the arm can move, on an arm without
+    /// homing switches.
+    fn origin_instruction(&self) -> String {
+        format!(
+            "the arm has no homing switches (origin = \"operator\"): bring the lamp to its park pose (azimuth {:.1} deg, zenith {:.1} deg) with the controller's jog or by hand",
+            self.park.azimuth_deg, self.park.zenith_deg
+        )
+    }
+}
+
+/// What disagrees between a controller's settings and the profile, one sentence each
+/// saying what to change (empty when they agree). The driver refuses to run a rig whose
+/// controller would move faster or slower, or farther, than the profile plans.
+pub fn settings_problems(config: &GrblConfig, settings: &Settings) -> Vec<String> {
+    let mut problems = Vec::new();
+    let feed = config.axes.feed_deg_per_min;
+    let travel = [
+        (
+            config.axes.azimuth,
+            "azimuth",
+            config.limits.azimuth_travel_deg,
+        ),
+        (
+            config.axes.zenith,
+            "zenith",
+            config.limits.zenith_travel_deg,
+        ),
+    ];
+    for (axis, name, _) in travel {
+        let number = 110 + "XYZ".find(axis.to_ascii_uppercase()).unwrap_or(0) as u16;
+        match settings.per_axis(110, axis) {
+            Some(rate) if rate + 1e-6 < feed => problems.push(format!(
+                "the {name} axis's maximum rate ${number}={rate} deg/min is below the profile's feed of {feed} deg/min: raise ${number} or lower arm.axes.feed_deg_per_min"
+            )),
+            Some(_) => {}
+            None => problems.push(format!("the controller lists no ${number} ({name} axis maximum rate)")),
+        }
+    }
+    let homing = config.origin == ArmOrigin::Homing;
+    match (settings.homing(), homing) {
+        (Some(false), true) => problems.push(
+            "homing is disabled on the controller ($22=0) and the profile homes the arm (arm.origin = \"homing\"): set $22=1 if the arm has homing switches, or arm.origin = \"operator\" if it has none".into(),
+        ),
+        (Some(true), false) => problems.push(
+            "homing is enabled on the controller ($22=1) and the profile has the operator give the origin (arm.origin = \"operator\"): set $22=0, or arm.origin = \"homing\" if the arm has homing switches".into(),
+        ),
+        (None, _) => problems.push("the controller lists no $22 (homing cycle)".into()),
+        _ => {}
+    }
+    match (settings.soft_limits(), homing) {
+        // GRBL checks its soft limits only from a homed position.
+        (Some(false), true) => problems.push(
+            "the controller's soft limits are off ($20=0): set $20=1, with $130/$131 the profile's travel, so the controller stops a move beyond travel too".into(),
+        ),
+        (Some(true), false) => problems.push(
+            "the controller's soft limits are on ($20=1) without homing: GRBL needs homing for them; set $20=0 (the driver keeps the profile's limits and keep-out)".into(),
+        ),
+        (None, _) => problems.push("the controller lists no $20 (soft limits)".into()),
+        _ => {}
+    }
+    if homing && settings.soft_limits() == Some(true) {
+        for (axis, name, [lo, hi]) in travel {
+            let number = 130 + "XYZ".find(axis.to_ascii_uppercase()).unwrap_or(0) as u16;
+            let width = hi - lo;
+            match settings.per_axis(130, axis) {
+                Some(t) if (t - width).abs() > 0.01 => problems.push(format!(
+                    "the {name} axis's travel ${number}={t} deg does not match the profile's arm.{name}_travel_deg [{lo}, {hi}] ({width} deg): set ${number}={width} or fix the profile"
+                )),
+                Some(_) => {}
+                None => problems.push(format!("the controller lists no ${number} ({name} axis travel)")),
+            }
+        }
+    }
+    problems
 }
 
 /// A position the controller reports within this of the target has arrived, degrees
@@ -92,8 +200,23 @@ impl GrblConfig {
 const ARRIVED_DEG: f64 = 0.002;
 /// Soft resets tried when connecting before giving up on a silent controller.
 const RESET_TRIES: usize = 3;
-/// How long a soft reset may take to bring the banner.
-const BANNER_TIMEOUT: Duration = Duration::from_millis(1500);
+/// How long a soft reset may take to bring the banner: a board that resets when its port
+/// opens (an Arduino's DTR) prints its banner one to two seconds after, and hears
+/// nothing until then.
+const BANNER_TIMEOUT: Duration = Duration::from_millis(2500);
+/// On opening, what the line already holds is read and dropped until it has been quiet
+/// this long (at most [`DRAIN_MAX`]): a banner sent before the driver's reset is not the
+/// reset's.
+const DRAIN_QUIET: Duration = Duration::from_millis(100);
+const DRAIN_MAX: Duration = Duration::from_secs(1);
+/// How often `?` goes out while the controller homes.
+const HOMING_POLL: Duration = Duration::from_millis(250);
+/// A controller that answered `?` while homing and then stops answering for this long
+/// is gone.
+const HOMING_SILENCE: Duration = Duration::from_secs(1);
+/// Status reports asked for before a machine position without a work offset is given up
+/// on (GRBL sends `WCO:` at least every 30 reports, and in the first after a reset).
+const WCO_REPORTS: usize = 32;
 /// `?` sent before a status report is given up on.
 const STATUS_TRIES: u32 = 3;
 /// How long a feed hold may take to bring the arm to rest before the soft reset.
@@ -159,6 +282,23 @@ pub enum GrblError {
     /// The pose is at a distance the arm does not hold the lamp at.
     #[error("the arm holds the lamp {rig_m:.3} m from the centre; it cannot go to {asked_m:.3} m")]
     WrongDistance { rig_m: f64, asked_m: f64 },
+    /// The controller's settings disagree with the profile (each problem in words).
+    #[error("the arm controller on {port} is not set up as the profile says: {}", problems.join("; "))]
+    Settings { port: String, problems: Vec<String> },
+    /// An arm without homing switches whose origin is not known: the operator must bring
+    /// the lamp to the park pose and confirm.
+    #[error("{0}, and confirm")]
+    NeedsOrigin(String),
+    /// `declare_origin` on an arm that homes itself.
+    #[error(
+        "the arm finds its origin with its homing switches (arm.origin = \"homing\"): there is nothing to confirm"
+    )]
+    HomesItself,
+    /// The controller answered `?` in a state that shows a line never arrived.
+    #[error(
+        "the controller reports {state:?} and never started `{line}`: the line was lost on the way; try again"
+    )]
+    LostLine { line: String, state: State },
     /// A move before homing, or after an alarm lost the position.
     #[error("{}", match after_alarm {
         Some(code) => format!("position unknown after {}: home the arm first", alarm_name(*code)),
@@ -191,6 +331,9 @@ impl From<GrblError> for DeviceError {
         let arm = || "arm".to_string();
         match e {
             GrblError::Rejected { .. }
+            | GrblError::Settings { .. }
+            | GrblError::NeedsOrigin(_)
+            | GrblError::HomesItself
             | GrblError::OutsideLimits(_)
             | GrblError::WrongDistance { .. }
             | GrblError::NotHomed { .. }
@@ -228,6 +371,7 @@ impl From<GrblError> for DeviceError {
             | GrblError::AlarmInMove { .. }
             | GrblError::Stalled { .. }
             | GrblError::StoppedShort { .. }
+            | GrblError::LostLine { .. }
             | GrblError::DoorOpen
             | GrblError::NotConnected
             | GrblError::Axes
@@ -256,6 +400,10 @@ enum Request {
     Lamp(bool, Reply<()>),
     /// The controller's version (connecting first).
     Identify(Reply<String>),
+    /// What the operator must do before the arm can move, if anything.
+    OriginNeeded(Reply<Option<String>>),
+    /// The operator has brought the lamp to the park pose: declare it.
+    DeclareOrigin(Reply<()>),
 }
 
 /// What cannot wait behind a move: the task serves these while it waits on the controller.
@@ -308,6 +456,8 @@ impl Controller {
             link: None,
             pending: Vec::new(),
             version: String::new(),
+            settings: Settings::default(),
+            wco: None,
             homed: false,
             alarm: None,
             locked: false,
@@ -360,6 +510,14 @@ impl Positioner for GrblArm {
 
     async fn halt(&mut self) -> Result<(), DeviceError> {
         Ok(self.handle.urgent(Urgent::Halt).await?)
+    }
+
+    async fn origin_needed(&mut self) -> Result<Option<String>, DeviceError> {
+        Ok(self.handle.ask(Request::OriginNeeded).await?)
+    }
+
+    async fn declare_origin(&mut self) -> Result<(), DeviceError> {
+        Ok(self.handle.ask(Request::DeclareOrigin).await?)
     }
 }
 
@@ -450,7 +608,12 @@ struct Task {
     /// Bytes received and not yet a whole line.
     pending: Vec<u8>,
     version: String,
-    /// The controller's position is known (homed since the last reset or alarm).
+    /// The controller's settings, read on connecting.
+    settings: Settings,
+    /// The last work coordinate offset the controller reported.
+    wco: Option<[f64; 3]>,
+    /// The controller's position is known (homed, or declared by the operator, since the
+    /// last reset or alarm).
     homed: bool,
     /// The last alarm, until the arm is homed again.
     alarm: Option<u8>,
@@ -465,7 +628,7 @@ struct Task {
     /// The halt sequence is running: a halt that comes now joins it.
     halting: bool,
     /// A homing cycle may be running (`$H` sent, its `ok` not seen): GRBL then ignores a
-    /// feed hold and answers no `?` until it ends.
+    /// feed hold, and GRBL 1.1 answers no `?` until it ends.
     homing: bool,
 }
 
@@ -545,13 +708,21 @@ impl Task {
             Request::Park(reply) => answer!(reply, self.park()),
             Request::Lamp(on, reply) => answer!(reply, self.lamp(on)),
             Request::Identify(reply) => answer!(reply, self.identify()),
+            Request::OriginNeeded(reply) => {
+                let needed = (self.config.origin == ArmOrigin::Operator && !self.homed)
+                    .then(|| self.config.origin_instruction());
+                let _ = reply.send(Ok(needed));
+            }
+            Request::DeclareOrigin(reply) => answer!(reply, self.declare_origin()),
         }
     }
 
     /// The lamp's status: from `report` when there is a fresh one, else from what the
     /// task knows.
     fn lamp_status(&self, report: Option<&Status>) -> LightStatus {
-        let lit = report.map_or(self.lamp.lit(), |s| self.lamp_lit(s));
+        let lit = report
+            .and_then(|s| self.lamp_lit(s))
+            .unwrap_or(self.lamp.lit());
         LightStatus {
             lit: lit.then_some((0, self.config.lamp_current_ma)),
             on_time_ms: vec![self.lamp.on_time().as_millis().min(u32::MAX as u128) as u32],
@@ -684,7 +855,7 @@ impl Task {
         }
     }
 
-    /// Open the link if it is not, soft-reset the controller and read its banner.
+    /// Open the link if it is not, and start the controller up ([`Task::start_up`]).
     async fn connect(&mut self) -> Result<(), GrblError> {
         if self.link.is_some() {
             return Ok(());
@@ -698,22 +869,48 @@ impl Task {
                 reason: format!("{e}: is the controller plugged in and the path right?"),
             })?;
         self.link = Some(link);
-        (self.homed, self.homing) = (false, false);
-        match self.banner().await {
-            Ok(true) => Ok(()),
-            Ok(false) => {
-                self.link = None;
-                Err(GrblError::NoBanner {
-                    port: self.port.clone(),
-                    tries: RESET_TRIES,
-                    timeout: BANNER_TIMEOUT,
-                })
-            }
-            Err(e) => {
-                // Halted or gone mid-connect: the controller has had its reset, so
-                // nothing moves; the next request connects afresh.
-                self.link = None;
-                Err(e)
+        (self.homed, self.homing, self.locked, self.wco) = (false, false, false, None);
+        let started = self.start_up().await;
+        if started.is_err() {
+            // Halted, gone or refused mid-connect: the controller has had its reset, so
+            // nothing moves; the next request connects afresh.
+            self.link = None;
+        }
+        started
+    }
+
+    /// Drain the line, soft-reset the controller, wait for its banner, confirm with a
+    /// status report, then read its settings and check them against the profile.
+    async fn start_up(&mut self) -> Result<(), GrblError> {
+        self.drain().await?;
+        if !self.banner().await? {
+            return Err(GrblError::NoBanner {
+                port: self.port.clone(),
+                tries: RESET_TRIES,
+                timeout: BANNER_TIMEOUT,
+            });
+        }
+        // Up and answering: a line sent while it was still resetting would be lost.
+        self.query().await?;
+        self.read_settings().await?;
+        let problems = settings_problems(&self.config, &self.settings);
+        if !problems.is_empty() {
+            return Err(GrblError::Settings {
+                port: self.port.clone(),
+                problems,
+            });
+        }
+        Ok(())
+    }
+
+    /// Read and drop what the line holds until it has been quiet for [`DRAIN_QUIET`].
+    async fn drain(&mut self) -> Result<(), GrblError> {
+        let end = Instant::now() + DRAIN_MAX;
+        loop {
+            let quiet = (Instant::now() + DRAIN_QUIET).min(end);
+            if self.wait_bytes(quiet).await?.is_none() || Instant::now() >= end {
+                self.pending.clear();
+                return Ok(());
             }
         }
     }
@@ -733,6 +930,37 @@ impl Task {
             }
         }
         Ok(false)
+    }
+
+    /// `$$`: every setting, until its `ok`.
+    async fn read_settings(&mut self) -> Result<(), GrblError> {
+        let command = Command::ReadSettings;
+        self.write(&command.to_bytes()).await?;
+        let timeout = self.config.command_timeout;
+        let deadline = Instant::now() + timeout;
+        let mut settings = Settings::default();
+        loop {
+            match self.line(deadline).await? {
+                Some(Line::Setting(number, value)) => settings.set(number, value),
+                Some(Line::Ok) => break,
+                Some(Line::Error(code)) => {
+                    return Err(GrblError::Rejected {
+                        line: command.to_line(),
+                        code,
+                    });
+                }
+                Some(_) => {}
+                None => {
+                    return Err(GrblError::Timeout {
+                        waiting_for: "the settings listing to `$$`".into(),
+                        timeout,
+                    });
+                }
+            }
+        }
+        tracing::debug!(?settings, "GRBL settings");
+        self.settings = settings;
+        Ok(())
     }
 
     /// Send one line and wait for its `ok`.
@@ -765,15 +993,22 @@ impl Task {
         }
     }
 
-    /// Ask for a status report (`?`), asking again if one is lost.
+    /// Ask for a status report (`?`), asking again if one is lost; what it says of the
+    /// work offset and the lamp is kept.
     async fn status(&mut self) -> Result<Status, GrblError> {
+        self.connect().await?;
+        self.query().await
+    }
+
+    /// [`Task::status`] on the open link.
+    async fn query(&mut self) -> Result<Status, GrblError> {
         let per_try = self.config.status_timeout();
         for _ in 0..STATUS_TRIES {
-            self.send(&[Realtime::StatusQuery.to_byte()]).await?;
+            self.write(&[Realtime::StatusQuery.to_byte()]).await?;
             let deadline = Instant::now() + per_try;
             while let Some(line) = self.line(deadline).await? {
                 if let Line::Status(status) = line {
-                    self.lamp.see(self.lamp_lit(&status));
+                    self.heard(&status);
                     return Ok(status);
                 }
             }
@@ -784,22 +1019,46 @@ impl Task {
         })
     }
 
-    fn lamp_lit(&self, status: &Status) -> bool {
-        let a = status.accessories;
-        match self.config.lamp_output {
-            LampOutput::Flood => a.flood,
-            LampOutput::Mist => a.mist,
-            LampOutput::Spindle => a.spindle && status.spindle_speed > 0.0,
+    /// Keep what a report says of the work offset and the lamp (where it says it).
+    fn heard(&mut self, status: &Status) {
+        if let Some(wco) = status.wco {
+            self.wco = Some(wco);
+        }
+        if let Some(lit) = self.lamp_lit(status) {
+            self.lamp.see(lit);
         }
     }
 
-    fn pose_of(&self, status: &Status) -> Result<LampPose, GrblError> {
-        grbl::pose_of(&self.config.axes, status, self.config.distance_m).ok_or(GrblError::Axes)
+    /// Whether the report shows the lamp's output on; None if it does not say (GRBL
+    /// reports the outputs only with the overrides, every few reports).
+    fn lamp_lit(&self, status: &Status) -> Option<bool> {
+        let a = status.accessories?;
+        Some(match self.config.lamp_output {
+            LampOutput::Flood => a.flood,
+            LampOutput::Mist => a.mist,
+            LampOutput::Spindle => a.spindle && status.spindle_speed > 0.0,
+        })
+    }
+
+    /// A status report and the lamp's pose in it (work coordinates), asking again while
+    /// a machine position has no work offset to go with it yet.
+    async fn located(&mut self) -> Result<(Status, LampPose), GrblError> {
+        for _ in 0..WCO_REPORTS {
+            let status = self.status().await?;
+            if let Some(work) = status.position.work(self.wco) {
+                let pose = grbl::pose_at(&self.config.axes, work, self.config.distance_m)
+                    .ok_or(GrblError::Axes)?;
+                return Ok((status, pose));
+            }
+        }
+        Err(GrblError::Timeout {
+            waiting_for: format!("a work coordinate offset (WCO:) in {WCO_REPORTS} status reports"),
+            timeout: self.config.status_timeout() * WCO_REPORTS as u32,
+        })
     }
 
     async fn pose(&mut self) -> Result<LampPose, GrblError> {
-        let status = self.status().await?;
-        self.pose_of(&status)
+        Ok(self.located().await?.1)
     }
 
     async fn identify(&mut self) -> Result<String, GrblError> {
@@ -815,8 +1074,7 @@ impl Task {
     ) -> Result<(), GrblError> {
         let deadline = Instant::now() + timeout;
         loop {
-            let status = self.status().await?;
-            let at = self.pose_of(&status)?;
+            let (status, at) = self.located().await?;
             match status.state {
                 State::Idle => {
                     let off = (at.azimuth_deg - target.azimuth_deg)
@@ -854,11 +1112,18 @@ impl Task {
         }
     }
 
+    /// Find the origin as the profile says, and end at the park pose.
     async fn home(&mut self) -> Result<(), GrblError> {
         self.connect().await?;
+        if self.config.origin == ArmOrigin::Operator {
+            if !self.homed {
+                return Err(GrblError::NeedsOrigin(self.config.origin_instruction()));
+            }
+            return self.move_to(self.config.park).await;
+        }
         self.homing = true;
-        self.command(Command::Home, self.config.homing_timeout)
-            .await?;
+        self.alarm = None;
+        self.watched_homing().await?;
         // Only a finished cycle clears it: after a halt or a timeout GRBL may still home.
         self.homing = false;
         (self.homed, self.locked, self.alarm) = (true, false, None);
@@ -874,6 +1139,96 @@ impl Task {
         Ok(())
     }
 
+    /// `$H` and its `ok`, watching the controller with `?` meanwhile. GRBL 1.1 answers
+    /// no `?` during the cycle (the report comes when it ends; grblHAL and others report
+    /// `Home`), so silence is a cycle running. A report of any other state before the
+    /// `ok`, twice, means the line never arrived (or, after an `ALARM`, the cycle failed);
+    /// a controller that reported `Home` and then stops answering is gone.
+    async fn watched_homing(&mut self) -> Result<(), GrblError> {
+        let command = Command::Home;
+        self.send(&command.to_bytes()).await?;
+        let deadline = Instant::now() + self.config.homing_timeout;
+        let mut last_home_report: Option<Instant> = None;
+        let mut not_homing = 0;
+        let mut next_poll = Instant::now();
+        loop {
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(GrblError::Timeout {
+                    waiting_for: format!("waiting for `ok` to `{}`", command.to_line()),
+                    timeout: self.config.homing_timeout,
+                });
+            }
+            if last_home_report.is_some_and(|t| now.duration_since(t) > HOMING_SILENCE) {
+                return Err(GrblError::Timeout {
+                    waiting_for: "reports stopped while homing: is it powered?".into(),
+                    timeout: HOMING_SILENCE,
+                });
+            }
+            if now >= next_poll {
+                self.write(&[Realtime::StatusQuery.to_byte()]).await?;
+                next_poll = now + HOMING_POLL;
+            }
+            match self.line(next_poll.min(deadline)).await? {
+                Some(Line::Ok) => return Ok(()),
+                Some(Line::Error(code)) => {
+                    return Err(GrblError::Rejected {
+                        line: command.to_line(),
+                        code,
+                    });
+                }
+                Some(Line::Alarm(code)) => {
+                    return Err(GrblError::Alarm {
+                        line: command.to_line(),
+                        code,
+                    });
+                }
+                Some(Line::Status(status)) => {
+                    self.heard(&status);
+                    if status.state == State::Home {
+                        (last_home_report, not_homing) = (Some(Instant::now()), 0);
+                        continue;
+                    }
+                    // The first report may predate the cycle's start.
+                    not_homing += 1;
+                    if not_homing >= 2 {
+                        return Err(GrblError::LostLine {
+                            line: command.to_line(),
+                            state: status.state,
+                        });
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+
+    /// The operator has brought the lamp to the park pose and confirmed: unlock the
+    /// controller if an alarm locked it, and declare that pose (`G92`).
+    async fn declare_origin(&mut self) -> Result<(), GrblError> {
+        if self.config.origin != ArmOrigin::Operator {
+            return Err(GrblError::HomesItself);
+        }
+        self.connect().await?;
+        if self.status().await?.state == State::Alarm {
+            tracing::warn!(alarm = ?self.alarm, "unlocking the arm ($X) at the operator's word");
+            self.command(Command::Unlock, self.config.command_timeout)
+                .await?;
+        }
+        let park = self.config.park;
+        self.command(
+            Command::declare(&self.config.axes, &park),
+            self.config.command_timeout,
+        )
+        .await?;
+        // The offset changed: GRBL sends the new one in its next report.
+        self.wco = None;
+        (self.homed, self.locked, self.alarm) = (true, false, None);
+        let at = self.pose().await?;
+        tracing::info!(?at, "arm origin declared by the operator");
+        Ok(())
+    }
+
     async fn move_to(&mut self, pose: LampPose) -> Result<(), GrblError> {
         if (pose.distance_m - self.config.distance_m).abs() > 1e-6 {
             return Err(GrblError::WrongDistance {
@@ -885,8 +1240,16 @@ impl Task {
             return Err(GrblError::OutsideLimits(problem));
         }
         if !self.homed {
-            return Err(GrblError::NotHomed {
-                after_alarm: self.alarm,
+            return Err(match self.config.origin {
+                ArmOrigin::Operator => GrblError::NeedsOrigin(format!(
+                    "position unknown{}: {}",
+                    self.alarm
+                        .map_or(String::new(), |code| format!(" after {}", alarm_name(code))),
+                    self.config.origin_instruction()
+                )),
+                ArmOrigin::Homing => GrblError::NotHomed {
+                    after_alarm: self.alarm,
+                },
             });
         }
         if self.locked {
@@ -902,7 +1265,7 @@ impl Task {
             self.config.command_timeout,
         )
         .await?;
-        let timeout = self.config.move_timeout(&from, &pose);
+        let timeout = self.config.move_timeout(&self.settings, &from, &pose);
         self.wait_until_at(&pose, timeout).await
     }
 
@@ -961,6 +1324,13 @@ impl Task {
         self.connect().await?;
         if self.homed {
             return self.move_to(self.config.park).await;
+        }
+        if self.config.origin == ArmOrigin::Operator {
+            // No switches to find the way back by: only the operator can.
+            return Err(GrblError::NeedsOrigin(format!(
+                "position unknown: {}",
+                self.config.origin_instruction()
+            )));
         }
         // Position unknown: homing is the way back, and it ends at the park pose.
         if self.status().await?.state == State::Alarm {

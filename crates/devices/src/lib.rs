@@ -105,6 +105,19 @@ pub trait Positioner: Send {
     /// Stop any motion at once (an abort): the position may be lost, and `park` then
     /// homes.
     async fn halt(&mut self) -> Result<(), DeviceError>;
+    /// What an operator must do before the arm can home or move, in words: Some on an
+    /// arm without homing switches whose origin is not known (then `home` refuses).
+    async fn origin_needed(&mut self) -> Result<Option<String>, DeviceError> {
+        Ok(None)
+    }
+    /// The operator did what `origin_needed` asked (the lamp is at the park pose): that
+    /// pose is the origin from now on. Call it only on the operator's word.
+    async fn declare_origin(&mut self) -> Result<(), DeviceError> {
+        Err(DeviceError::Refused {
+            device: "arm".into(),
+            message: "this arm finds its origin by homing: there is nothing to confirm".into(),
+        })
+    }
 }
 
 pub use reflectd_core::image::RawFrame;

@@ -20,8 +20,8 @@ use super::{
 };
 use reflectd_core::geometry::ArmLimits;
 use reflectd_core::profile::{
-    ArmDevice, CameraDevice, LightDevice, Profile, SceneLighting, SceneMaterial, SceneObject,
-    SimScene,
+    ArmDevice, ArmOrigin, CameraDevice, LightDevice, Profile, SceneLighting, SceneMaterial,
+    SceneObject, SimScene,
 };
 
 /// Simulated time each command to the panel takes, ms.
@@ -357,6 +357,17 @@ impl SimRig {
             .or(lamp)
     }
 
+    /// What an operator does for an arm without homing switches: jog the lamp to its
+    /// park pose (the in-process arm goes there; a simulated GRBL controller's axes
+    /// follow on its next tick).
+    pub fn jog_lamp_to_park(&self) {
+        let mut world = self.lock();
+        if let Some(arm) = world.arm.as_mut() {
+            arm.pose = arm.config.park;
+            arm.jogged = Some(arm.config.park);
+        }
+    }
+
     /// Where the simulated arm holds the lamp now, and whether it has been homed (None
     /// on a panel rig).
     pub fn lamp_pose(&self) -> Option<(LampPose, bool)> {
@@ -488,6 +499,11 @@ pub struct SimArm {
     pub max_current_ma: u16,
     /// Where homing and parking leave the lamp.
     pub park: LampPose,
+    /// Homing switches, or an operator who brings the lamp to `park` and confirms (the
+    /// lamp then powers up off it, where [`GrblSimConfig`] puts it).
+    ///
+    /// [`GrblSimConfig`]: super::sim_grbl::GrblSimConfig
+    pub origin: ArmOrigin,
 }
 
 impl SimArm {
@@ -507,6 +523,7 @@ impl SimArm {
             reference_current_ma: profile.lights.drive_current_ma,
             max_current_ma: profile.lights.drive_current_ma.saturating_mul(2),
             park: arm.park_pose(),
+            origin: arm.origin,
         })
     }
 }
@@ -516,6 +533,8 @@ pub(crate) struct ArmState {
     pub(crate) config: SimArm,
     pub(crate) pose: LampPose,
     homed: bool,
+    /// Where the operator last jogged the lamp, not yet seen by a GRBL simulator.
+    jogged: Option<LampPose>,
     lamp_ma: Option<u16>,
     /// Accumulated lamp on-time, and when the lamp last went on (simulated clock).
     lamp_on_ms: u64,
@@ -524,10 +543,20 @@ pub(crate) struct ArmState {
 
 impl ArmState {
     fn parked(config: SimArm) -> ArmState {
+        let pose = match config.origin {
+            ArmOrigin::Homing => config.park,
+            // As the simulated GRBL controller powers up without switches.
+            ArmOrigin::Operator => LampPose {
+                azimuth_deg: config.park.azimuth_deg + 25.0,
+                zenith_deg: config.park.zenith_deg + 20.0,
+                ..config.park
+            },
+        };
         ArmState {
             config,
-            pose: config.park,
+            pose,
             homed: false,
+            jogged: None,
             lamp_ma: None,
             lamp_on_ms: 0,
             lamp_since_ms: 0,
@@ -610,6 +639,9 @@ pub struct SimPositioner {
 impl Positioner for SimPositioner {
     async fn home(&mut self) -> Result<(), DeviceError> {
         self.rig.with_arm_state(|arm, clock| {
+            if arm.config.origin == ArmOrigin::Operator && !arm.homed {
+                return Err(arm_error(NO_SWITCHES.into()));
+            }
             *clock += arm.travel_ms(arm.config.park);
             arm.pose = arm.config.park;
             arm.homed = true;
@@ -636,19 +668,37 @@ impl Positioner for SimPositioner {
     }
 
     async fn park(&mut self) -> Result<(), DeviceError> {
-        self.rig.with_arm_state(|arm, clock| {
-            *clock += arm.travel_ms(arm.config.park);
-            arm.pose = arm.config.park;
-            arm.homed = true;
-            Ok(())
-        })
+        self.home().await
     }
 
     async fn halt(&mut self) -> Result<(), DeviceError> {
         // In-process moves complete within their call: nothing is ever in motion here.
         Ok(())
     }
+
+    async fn origin_needed(&mut self) -> Result<Option<String>, DeviceError> {
+        self.rig.with_arm_state(|arm, _| {
+            Ok((arm.config.origin == ArmOrigin::Operator && !arm.homed)
+                .then(|| NO_SWITCHES.to_string()))
+        })
+    }
+
+    async fn declare_origin(&mut self) -> Result<(), DeviceError> {
+        self.rig.with_arm_state(|arm, _| {
+            if arm.config.origin != ArmOrigin::Operator {
+                return Err(arm_error("this arm homes itself".into()));
+            }
+            // The operator's word (the in-process arm's pose is the lamp's, so it has no
+            // coordinates to get wrong).
+            arm.homed = true;
+            Ok(())
+        })
+    }
 }
+
+/// What the in-process arm without homing switches asks of the operator.
+const NO_SWITCHES: &str =
+    "the arm has no homing switches (origin = \"operator\"): bring the lamp to its park pose";
 
 /// The arm's lamp as a light source with one light (index 0).
 pub struct SimLamp {
@@ -736,5 +786,11 @@ impl super::sim_grbl::ArmHost for SimRig {
             arm.switch_lamp(current_ma, *clock);
             Ok(())
         });
+    }
+
+    fn operator_jog(&self) -> Option<LampPose> {
+        self.with_arm_state(|arm, _| Ok(arm.jogged.take()))
+            .ok()
+            .flatten()
     }
 }

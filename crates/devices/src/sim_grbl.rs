@@ -1,10 +1,18 @@
 //! A GRBL 1.1-compatible controller for the simulated arm: it answers the lines and
 //! real-time bytes GRBL does (banner, `ok`, `error:N`, `ALARM:N`, `<...>` status reports,
-//! `$H`, `$X`, `G90`/`G91` `G0`/`G1` moves, coolant and spindle outputs, `!` `~` and
-//! soft reset), moves its axes in real time at the arm's speed, and puts the lamp where
-//! the axes are, so the camera renders what the controller was really told. Faults are
-//! injected per [`GrblFaults`]. It starts in the alarm state, as GRBL with homing
-//! enabled does after power-up.
+//! `$$`, `$H`, `$X`, `G90`/`G91` `G0`/`G1` moves, `G92`, coolant and spindle outputs, `!`
+//! `~` and soft reset), moves its axes in real time as GRBL's planner would (the feed
+//! capped by each axis's maximum rate, accelerating at its acceleration), and puts the
+//! lamp where the axes are, so the camera renders what the controller was really told.
+//!
+//! It behaves as boards in the field do: with homing enabled (`$22=1`) it starts in the
+//! alarm state and `$H` homes it; with homing disabled `$H` is `error:5` and the machine
+//! position is zero wherever the lamp was at power-up, until `G92` declares it; a soft
+//! reset takes a moment during which it hears nothing; status reports give `MPos` or
+//! `WPos` as `$10` says, with `WCO:` only every 10 or 30 reports (and at once after a
+//! change) and `Ov:` with `A:` every 10 or 20 (and at once after an output changes);
+//! GRBL 1.1 answers no `?` during homing (optionally it reports `Home`, as grblHAL
+//! does). Faults are injected per [`GrblFaults`].
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -13,31 +21,49 @@ use std::time::Duration;
 use tokio::time::Instant;
 
 use super::LampPose;
-use super::grbl::{Accessories, State, Status, format_status};
+use super::grbl::{self, Accessories, Position, State, Status, format_status};
 use super::transport::Transport;
-use reflectd_core::profile::LampOutput;
+use reflectd_core::profile::{ArmOrigin, LampOutput};
 
 /// What the controller drives: the lamp's pose and its output.
 pub trait ArmHost: Send + Sync + 'static {
-    /// Where the lamp is now; `homed` after a homing cycle ends, until an alarm or a
-    /// reset loses the position.
+    /// Where the lamp is now; `homed` once the controller knows where it is (a homing
+    /// cycle ended, or `G92` declared it), until an alarm or a reset loses the position.
     fn set_pose(&self, pose: LampPose, homed: bool);
     /// The lamp's drive current, or None when off.
     fn set_lamp(&self, current_ma: Option<u16>);
+    /// Where an operator has jogged the lamp since last asked (from a pendant wired to
+    /// the controller), if anywhere: the controller's axes follow.
+    fn operator_jog(&self) -> Option<LampPose> {
+        None
+    }
 }
 
 /// How the simulated controller is set up: which axes carry azimuth and zenith, their
-/// travel (GRBL's soft limits, `$130`/`$131`), the speed, where homing ends, and which
-/// output the lamp hangs on.
+/// travel (GRBL's soft limits, `$130`/`$131`), the speed and acceleration, how the arm
+/// finds its origin, and which output the lamp hangs on.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GrblSimConfig {
     pub azimuth_axis: char,
     pub zenith_axis: char,
     pub azimuth_travel_deg: [f64; 2],
     pub zenith_travel_deg: [f64; 2],
-    /// The axes' maximum rate (GRBL's `$110`), degrees per second.
+    /// The axes' maximum rate (GRBL's `$110`-`$112`), degrees per second.
     pub speed_deg_per_s: f64,
+    /// The axes' acceleration (`$120`-`$122`), degrees per second squared.
+    pub accel_deg_per_s2: f64,
+    /// Where homing ends (the park pose).
     pub home: LampPose,
+    /// Homing switches and `$22=1` (with soft limits, `$20=1`), or neither.
+    pub origin: ArmOrigin,
+    /// Where the lamp is when the controller powers up, on an arm without homing
+    /// switches (one with them powers up wherever, and homes).
+    pub power_up: LampPose,
+    /// `$10=0`: status reports give work positions (`WPos`), not machine ones.
+    pub reports_work_position: bool,
+    /// Answer `?` with `Home` during a homing cycle (grblHAL) instead of not at all
+    /// (GRBL 1.1).
+    pub reports_while_homing: bool,
     pub lamp_output: LampOutput,
     /// The current a relay-switched lamp draws, mA.
     pub relay_current_ma: u16,
@@ -48,18 +74,31 @@ impl GrblSimConfig {
     pub fn from_profile(profile: &reflectd_core::profile::Profile) -> Option<GrblSimConfig> {
         let arm = profile.arm.as_ref()?;
         let reflectd_core::profile::ArmDevice::Sim {
-            speed_deg_per_s, ..
+            speed_deg_per_s,
+            accel_deg_per_s2,
+            ..
         } = arm.device
         else {
             return None;
         };
+        let park = arm.park_pose();
         Some(GrblSimConfig {
             azimuth_axis: arm.axes.azimuth,
             zenith_axis: arm.axes.zenith,
             azimuth_travel_deg: arm.azimuth_travel_deg,
             zenith_travel_deg: arm.zenith_travel_deg,
             speed_deg_per_s,
-            home: arm.park_pose(),
+            accel_deg_per_s2,
+            home: park,
+            origin: arm.origin,
+            // Left off the park pose, so the operator has to bring it there.
+            power_up: LampPose {
+                azimuth_deg: park.azimuth_deg + 25.0,
+                zenith_deg: park.zenith_deg + 20.0,
+                ..park
+            },
+            reports_work_position: false,
+            reports_while_homing: false,
             lamp_output: arm.lamp_output,
             relay_current_ma: profile.lights.drive_current_ma,
         })
@@ -71,29 +110,72 @@ impl GrblSimConfig {
 pub struct GrblFaults {
     /// Every reply is this late (a slow controller, a long USB latency).
     pub reply_delay: Duration,
-    /// After the link opens the controller hears nothing for this long (still booting).
+    /// The board resets when the link opens (an Arduino's DTR): it hears nothing for
+    /// this long, then prints its banner. Zero: its banner is already in the line when
+    /// the link opens.
     pub busy_for: Duration,
     /// This axis's motor is stalled: it never moves, and the move never ends.
     pub stuck_axis: Option<char>,
     /// The n-th move (1-based) trips a hard limit halfway: `ALARM:1`, position lost.
     pub alarm_at_move: Option<usize>,
+    /// The first line that starts with this is lost on the way (never heard).
+    pub lose_line: Option<&'static str>,
+    /// After a line that starts with this, the controller goes dead: it answers nothing
+    /// more (a crashed board, a cable pulled on its side).
+    pub dies_after_line: Option<&'static str>,
 }
+
+/// How long a soft reset keeps the controller deaf before its banner.
+const RESET_TAKES: Duration = Duration::from_millis(50);
+/// GRBL's refresh counts (`config.h`): `WCO:` every 10 reports idle, 30 busy; `Ov:`
+/// every 10 idle, 20 busy.
+const WCO_REFRESH: [u8; 2] = [10, 30];
+const OVR_REFRESH: [u8; 2] = [10, 20];
 
 const BANNER: &str = "\r\nGrbl 1.1h ['$' for help]\r\n";
 const LOCKED: &str = "[MSG:'$H'|'$X' to unlock]\r\n";
 
-/// One motion in progress: from, to, when it started, how long it takes (machine
-/// coordinates, X Y Z degrees).
+/// One motion in progress, in machine coordinates (X Y Z degrees): a straight line at
+/// a trapezoid's speeds, as GRBL's planner runs a block from rest to rest.
 #[derive(Clone, Copy, Debug)]
 struct Motion {
     from: [f64; 3],
     to: [f64; 3],
     started: Instant,
     duration: Duration,
+    /// Cruise speed along the path, units/s, and the acceleration, units/s².
+    speed: f64,
+    accel: f64,
     /// A homing cycle: `ok` is sent when it ends.
     homing: bool,
     /// Trips a hard limit halfway.
     alarm: bool,
+}
+
+impl Motion {
+    /// The share of the path covered `t` seconds in.
+    fn progress(&self, t: f64) -> f64 {
+        let length = (0..3)
+            .map(|i| (self.to[i] - self.from[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        let total = self.duration.as_secs_f64();
+        if length == 0.0 || t >= total {
+            return 1.0;
+        }
+        // The speed the move reaches: the cruise, or the top of a triangle.
+        let top = self.speed.min((length * self.accel).sqrt());
+        let ramp = top / self.accel;
+        let covered = if t < ramp {
+            0.5 * self.accel * t * t
+        } else if t < total - ramp {
+            0.5 * top * ramp + top * (t - ramp)
+        } else {
+            let left = total - t;
+            length - 0.5 * self.accel * left * left
+        };
+        (covered / length).clamp(0.0, 1.0)
+    }
 }
 
 /// Work the planner holds behind the motion in progress.
@@ -109,7 +191,13 @@ struct Machine {
     config: GrblSimConfig,
     faults: GrblFaults,
     state: State,
+    /// Machine position.
     position: [f64; 3],
+    /// Where the lamp is, less the machine position: fixed by the motors, changed by a
+    /// homing cycle (the switches are where the park pose is).
+    hand: [f64; 3],
+    /// The G92 offset (the work coordinate offset: G54 and tool offsets are zero here).
+    g92: [f64; 3],
     motion: Option<Motion>,
     queue: VecDeque<Queued>,
     /// Held by `!`: when the hold began.
@@ -119,14 +207,63 @@ struct Machine {
     moves: usize,
     /// The lamp's drive current, or None.
     lamp: Option<u16>,
-    /// A homing cycle has ended and no alarm or reset mid-move has lost the position
-    /// since (a soft-limit alarm keeps it).
+    /// The position is known (homed, or declared with G92) and no alarm or reset
+    /// mid-move has lost it since (a soft-limit alarm keeps it).
     homed: bool,
     host: Arc<dyn ArmHost>,
     line: Vec<u8>,
+    /// Status reports until the next `WCO:` and `Ov:`.
+    wco_counter: u8,
+    ovr_counter: u8,
+    /// A `?` that came during homing, answered when the cycle ends.
+    report_owed: bool,
+    /// Hears nothing until then (booting, or resetting), and then prints its banner.
+    deaf_until: Option<Instant>,
+    lost_line: bool,
+    dead: bool,
 }
 
 impl Machine {
+    fn new(config: GrblSimConfig, faults: GrblFaults, host: Arc<dyn ArmHost>) -> Machine {
+        let mut machine = Machine {
+            config,
+            faults,
+            state: State::Idle,
+            position: [0.0; 3],
+            hand: [0.0; 3],
+            g92: [0.0; 3],
+            motion: None,
+            queue: VecDeque::new(),
+            held_since: None,
+            absolute: true,
+            feed_deg_per_min: config.speed_deg_per_s * 60.0,
+            moves: 0,
+            lamp: None,
+            homed: false,
+            host,
+            line: Vec::new(),
+            wco_counter: 0,
+            ovr_counter: 1,
+            report_owed: false,
+            deaf_until: None,
+            lost_line: false,
+            dead: false,
+        };
+        match config.origin {
+            // Homes first: with switches, power-up is the alarm lock (the lamp rests at
+            // the switches, where it was left).
+            ArmOrigin::Homing => {
+                machine.state = State::Alarm;
+                machine.position = machine.axes_of(&config.home);
+            }
+            // The machine position is zero wherever the lamp was.
+            ArmOrigin::Operator => machine.hand = machine.axes_of(&config.power_up),
+        }
+        machine.show_pose();
+        machine.host.set_lamp(None);
+        machine
+    }
+
     fn axis(letter: char) -> Option<usize> {
         match letter.to_ascii_uppercase() {
             'X' => Some(0),
@@ -136,24 +273,29 @@ impl Machine {
         }
     }
 
-    fn home_position(&self) -> [f64; 3] {
+    fn axes_of(&self, pose: &LampPose) -> [f64; 3] {
         let mut p = [0.0; 3];
         let c = &self.config;
         if let (Some(a), Some(z)) = (Self::axis(c.azimuth_axis), Self::axis(c.zenith_axis)) {
-            p[a] = c.home.azimuth_deg;
-            p[z] = c.home.zenith_deg;
+            p[a] = pose.azimuth_deg;
+            p[z] = pose.zenith_deg;
         }
         p
     }
 
+    /// The lamp's pose with the axes at `position` (machine coordinates).
     fn pose_at(&self, position: [f64; 3]) -> LampPose {
         let c = &self.config;
-        let get = |letter| Self::axis(letter).map_or(0.0, |i| position[i]);
+        let get = |letter| Self::axis(letter).map_or(0.0, |i| position[i] + self.hand[i]);
         LampPose {
             azimuth_deg: get(c.azimuth_axis),
             zenith_deg: get(c.zenith_axis),
             distance_m: c.home.distance_m,
         }
+    }
+
+    fn show_pose(&self) {
+        self.host.set_pose(self.pose_at(self.position), self.homed);
     }
 
     fn travel(&self, axis: usize) -> Option<[f64; 2]> {
@@ -167,20 +309,76 @@ impl Machine {
         }
     }
 
+    /// The settings `$$` lists (the ones a GRBL 1.1 board prints, these rigs' values).
+    fn settings(&self) -> Vec<(u16, f64)> {
+        let c = &self.config;
+        let homing = c.origin == ArmOrigin::Homing;
+        let rate = c.speed_deg_per_s * 60.0;
+        let width = |axis: usize| self.travel(axis).map_or(0.0, |[lo, hi]| hi - lo);
+        vec![
+            (0, 10.0),
+            (1, 25.0),
+            (2, 0.0),
+            (3, 0.0),
+            (4, 0.0),
+            (5, 0.0),
+            (6, 0.0),
+            (10, if c.reports_work_position { 0.0 } else { 1.0 }),
+            (11, 0.010),
+            (12, 0.002),
+            (13, 0.0),
+            (20, if homing { 1.0 } else { 0.0 }),
+            (21, 0.0),
+            (22, if homing { 1.0 } else { 0.0 }),
+            (23, 0.0),
+            (24, 25.0),
+            (25, 500.0),
+            (26, 250.0),
+            (27, 1.0),
+            (30, 1000.0),
+            (31, 0.0),
+            (32, 0.0),
+            (100, 80.0),
+            (101, 80.0),
+            (102, 80.0),
+            (110, rate),
+            (111, rate),
+            (112, rate),
+            (120, c.accel_deg_per_s2),
+            (121, c.accel_deg_per_s2),
+            (122, c.accel_deg_per_s2),
+            (130, width(0)),
+            (131, width(1)),
+            (132, width(2)),
+        ]
+    }
+
     fn start(&mut self, to: [f64; 3], homing: bool, alarm: bool, now: Instant) {
-        let degrees = (0..3)
-            .map(|i| (to[i] - self.position[i]).abs())
-            .fold(0.0, f64::max);
-        let rate = if homing {
-            self.config.speed_deg_per_s
-        } else {
-            (self.feed_deg_per_min / 60.0).min(self.config.speed_deg_per_s)
-        };
+        let rate = self.config.speed_deg_per_s * 60.0;
+        let feed = if homing { rate } else { self.feed_deg_per_min };
+        let accel = self.config.accel_deg_per_s2;
+        let duration = grbl::move_time(self.position, to, feed, [rate; 3], [accel; 3]);
+        let length = (0..3)
+            .map(|i| (to[i] - self.position[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        // The cruise speed along this path, as `move_time` plans it.
+        let mut speed = feed / 60.0;
+        let mut path_accel = f64::INFINITY;
+        for i in 0..3 {
+            let share = (to[i] - self.position[i]).abs() / length.max(1e-12);
+            if share > 0.0 {
+                speed = speed.min(rate / 60.0 / share);
+                path_accel = path_accel.min(accel / share);
+            }
+        }
         self.motion = Some(Motion {
             from: self.position,
             to,
             started: now,
-            duration: Duration::from_secs_f64(degrees / rate.max(1e-3)),
+            duration,
+            speed: speed.max(1e-6),
+            accel: path_accel.clamp(1e-6, f64::MAX),
             homing,
             alarm,
         });
@@ -188,6 +386,10 @@ impl Machine {
     }
 
     fn output(&mut self, lamp: Option<u16>) {
+        if lamp != self.lamp {
+            // GRBL reports an output change in the very next report.
+            self.ovr_counter = 0;
+        }
         self.lamp = lamp;
         self.host.set_lamp(lamp);
     }
@@ -195,17 +397,24 @@ impl Machine {
     /// Advance the motion to `now`; the lines it produces (a homing `ok`, an alarm, the
     /// `ok` of a synchronised output) go into `out`.
     fn step(&mut self, now: Instant, out: &mut String) {
+        if let Some(pose) = self.host.operator_jog() {
+            // The operator's jog: the motors move the lamp, the machine position follows.
+            let (to, at) = (
+                self.axes_of(&pose),
+                self.axes_of(&self.pose_at(self.position)),
+            );
+            for i in 0..3 {
+                self.position[i] += to[i] - at[i];
+            }
+            self.show_pose();
+        }
         loop {
             if let Some(m) = self.motion {
                 let elapsed = match self.held_since {
                     Some(since) => since.duration_since(m.started),
                     None => now.duration_since(m.started),
                 };
-                let t = if m.duration.is_zero() {
-                    1.0
-                } else {
-                    (elapsed.as_secs_f64() / m.duration.as_secs_f64()).min(1.0)
-                };
+                let t = m.progress(elapsed.as_secs_f64());
                 let stuck = self.faults.stuck_axis.and_then(Self::axis);
                 for i in 0..3 {
                     if Some(i) != stuck {
@@ -217,13 +426,13 @@ impl Machine {
                         };
                     }
                 }
-                self.host.set_pose(self.pose_at(self.position), self.homed);
+                self.show_pose();
                 if m.alarm && t >= 0.5 {
                     self.motion = None;
                     self.queue.clear();
                     self.state = State::Alarm;
                     self.homed = false;
-                    self.host.set_pose(self.pose_at(self.position), false);
+                    self.show_pose();
                     self.output(None);
                     out.push_str("ALARM:1\r\n");
                     return;
@@ -236,7 +445,12 @@ impl Machine {
                 if m.homing {
                     self.state = State::Idle;
                     self.homed = true;
-                    self.host.set_pose(self.pose_at(self.position), true);
+                    // The switches are where the park pose is: the lamp is there now.
+                    self.hand = [0.0; 3];
+                    self.show_pose();
+                    if std::mem::take(&mut self.report_owed) {
+                        out.push_str(&self.status());
+                    }
                     out.push_str("ok\r\n");
                 }
             }
@@ -256,46 +470,83 @@ impl Machine {
         }
     }
 
-    fn status(&self) -> String {
+    /// A status report, with `WCO:` and `Ov:` (and `A:`) when GRBL would send them.
+    fn status(&mut self) -> String {
         let lit = self.lamp.is_some();
         let wired = self.config.lamp_output;
-        let accessories = Accessories {
-            spindle: lit && wired == LampOutput::Spindle,
-            flood: lit && wired == LampOutput::Flood,
-            mist: lit && wired == LampOutput::Mist,
-        };
-        let spindle_speed = match wired {
-            LampOutput::Spindle => self.lamp.unwrap_or(0) as f64,
-            _ => 0.0,
-        };
         let state = if self.held_since.is_some() {
             State::Hold
         } else {
             self.state
         };
+        let busy = usize::from(matches!(
+            state,
+            State::Home | State::Run | State::Hold | State::Jog | State::Door
+        ));
+        let wco = if self.wco_counter == 0 {
+            self.wco_counter = WCO_REFRESH[busy] - 1;
+            if self.ovr_counter == 0 {
+                // Never both in one report: the overrides wait one.
+                self.ovr_counter = 1;
+            }
+            Some(self.g92)
+        } else {
+            self.wco_counter -= 1;
+            None
+        };
+        let overrides = if wco.is_none() && self.ovr_counter == 0 {
+            self.ovr_counter = OVR_REFRESH[busy] - 1;
+            Some([100, 100, 100])
+        } else {
+            self.ovr_counter = self.ovr_counter.saturating_sub(u8::from(wco.is_none()));
+            None
+        };
+        let position = if self.config.reports_work_position {
+            Position::Work([0, 1, 2].map(|i| self.position[i] - self.g92[i]))
+        } else {
+            Position::Machine(self.position)
+        };
         let status = Status {
             state,
-            machine: self.position,
-            spindle_speed,
-            accessories,
+            position,
+            wco,
+            spindle_speed: match wired {
+                LampOutput::Spindle => self.lamp.unwrap_or(0) as f64,
+                _ => 0.0,
+            },
+            accessories: overrides.map(|_| Accessories {
+                spindle: lit && wired == LampOutput::Spindle,
+                flood: lit && wired == LampOutput::Flood,
+                mist: lit && wired == LampOutput::Mist,
+            }),
+            overrides,
         };
         format!("{}\r\n", format_status(&status))
     }
 
-    /// A soft reset: motion stops (position lost if it was moving), outputs off, banner.
-    fn reset(&mut self, out: &mut String) {
+    /// A soft reset: motion stops (position lost if it was moving), outputs off, G92
+    /// forgotten; the banner comes once the controller has restarted.
+    fn reset(&mut self, now: Instant, out: &mut String) {
         let moving = self.motion.is_some();
         self.motion = None;
         self.queue.clear();
         self.held_since = None;
+        self.report_owed = false;
         self.output(None);
         self.line.clear();
+        self.g92 = [0.0; 3];
+        (self.wco_counter, self.ovr_counter) = (0, 1);
         if moving {
             self.state = State::Alarm;
             self.homed = false;
-            self.host.set_pose(self.pose_at(self.position), false);
+            self.show_pose();
             out.push_str("ALARM:3\r\n");
         }
+        self.deaf_until = Some(now + RESET_TAKES);
+    }
+
+    /// The restart is over: the banner (and the alarm lock's message).
+    fn restarted(&mut self, out: &mut String) {
         out.push_str(BANNER);
         if self.state == State::Alarm {
             out.push_str(LOCKED);
@@ -306,10 +557,16 @@ impl Machine {
         match b {
             b'?' => {
                 self.step(now, out);
-                out.push_str(&self.status());
+                if self.state == State::Home && !self.config.reports_while_homing {
+                    self.report_owed = true;
+                } else {
+                    let report = self.status();
+                    out.push_str(&report);
+                }
             }
             b'!' => {
-                if self.motion.is_some() && self.held_since.is_none() {
+                // GRBL ignores a feed hold while homing.
+                if self.motion.is_some_and(|m| !m.homing) && self.held_since.is_none() {
                     self.held_since = Some(now);
                 }
             }
@@ -318,11 +575,26 @@ impl Machine {
                     m.started += now.duration_since(since);
                 }
             }
-            0x18 => self.reset(out),
+            0x18 => self.reset(now, out),
             b'\n' | b'\r' => {
                 let line = String::from_utf8_lossy(&std::mem::take(&mut self.line)).to_string();
-                if !line.trim().is_empty() {
-                    self.line_in(line.trim(), now, out);
+                let line = line.trim();
+                if line.is_empty() {
+                    return;
+                }
+                if let Some(lost) = self.faults.lose_line {
+                    if !self.lost_line && line.starts_with(lost) {
+                        self.lost_line = true;
+                        return;
+                    }
+                }
+                self.line_in(line, now, out);
+                if self
+                    .faults
+                    .dies_after_line
+                    .is_some_and(|dies| line.starts_with(dies))
+                {
+                    self.dead = true;
                 }
             }
             _ => self.line.push(b),
@@ -333,12 +605,17 @@ impl Machine {
         let upper = line.to_ascii_uppercase().replace(' ', "");
         match upper.as_str() {
             "$H" => {
+                if self.config.origin != ArmOrigin::Homing {
+                    // Homing cycle not enabled ($22=0).
+                    out.push_str("error:5\r\n");
+                    return;
+                }
                 if self.motion.is_some() {
                     out.push_str("error:8\r\n");
                     return;
                 }
                 self.state = State::Home;
-                let home = self.home_position();
+                let home = self.axes_of(&self.config.home);
                 self.start(home, true, false, now);
                 return;
             }
@@ -346,6 +623,17 @@ impl Machine {
                 if self.state == State::Alarm {
                     self.state = State::Idle;
                     out.push_str("[MSG:Caution: Unlocked]\r\n");
+                }
+                out.push_str("ok\r\n");
+                return;
+            }
+            "$$" => {
+                for (number, value) in self.settings() {
+                    if value.fract() == 0.0 && number < 100 {
+                        out.push_str(&format!("${number}={value}\r\n"));
+                    } else {
+                        out.push_str(&format!("${number}={value:.3}\r\n"));
+                    }
                 }
                 out.push_str("ok\r\n");
                 return;
@@ -393,13 +681,14 @@ impl Machine {
             let value: f64 = number.parse().map_err(|_| 2u8)?;
             words.push((letter, value));
         }
+        // Work coordinates throughout: machine = work + the G92 offset.
         let mut target = if self.absolute {
-            self.position_target()
+            self.work(self.position_target())
         } else {
             [0.0; 3]
         };
-        let (mut motion, mut lamp, mut spindle_speed) = (false, None, None);
-        // M-codes: which output, on or off.
+        let (mut motion, mut declare, mut lamp, mut spindle_speed) = (false, false, None, None);
+        let mut axes_given = [None; 3];
         for (letter, value) in words {
             match (letter, value as u32) {
                 ('G', 90) => self.absolute = true,
@@ -407,11 +696,12 @@ impl Machine {
                     self.absolute = false;
                     target = [0.0; 3];
                 }
-                ('G', 0) | ('G', 1) => {}
-                ('G', 21) => {}
+                ('G', 0) | ('G', 1) | ('G', 21) => {}
+                ('G', 92) if value.fract() == 0.0 => declare = true,
                 ('X' | 'Y' | 'Z', _) => {
                     let axis = Self::axis(letter).ok_or(20u8)?;
                     target[axis] = value;
+                    axes_given[axis] = Some(value);
                     motion = true;
                 }
                 ('F', _) => self.feed_deg_per_min = value,
@@ -424,21 +714,41 @@ impl Machine {
                 _ => return Err(20),
             }
         }
+        if declare {
+            // G92 syncs the planner first (GRBL 1.1), then sets the offset so that the
+            // position now reads as the given work coordinates.
+            if self.motion.is_some() || !self.queue.is_empty() {
+                return Err(8);
+            }
+            for (axis, value) in axes_given.iter().enumerate() {
+                if let Some(v) = value {
+                    self.g92[axis] = self.position[axis] - v;
+                }
+            }
+            self.homed = true;
+            self.wco_counter = 0;
+            self.show_pose();
+            return Ok(Some("ok\r\n"));
+        }
         if motion {
             if !self.absolute {
-                let base = self.position_target();
+                let base = self.work(self.position_target());
                 for (t, b) in target.iter_mut().zip(base) {
                     *t += b;
                 }
             }
-            for (axis, value) in target.iter().enumerate() {
-                if let Some([lo, hi]) = self.travel(axis) {
-                    if !(lo..=hi).contains(value) {
-                        // GRBL's soft limit: everything stops, position kept.
-                        self.queue.clear();
-                        self.motion = None;
-                        self.state = State::Alarm;
-                        return Ok(Some("ALARM:2\r\n"));
+            let target = [0, 1, 2].map(|i| target[i] + self.g92[i]);
+            // GRBL's soft limits ($20=1, only with homing), in machine coordinates.
+            if self.config.origin == ArmOrigin::Homing {
+                for (axis, value) in target.iter().enumerate() {
+                    if let Some([lo, hi]) = self.travel(axis) {
+                        if !(lo..=hi).contains(value) {
+                            // Everything stops, position kept.
+                            self.queue.clear();
+                            self.motion = None;
+                            self.state = State::Alarm;
+                            return Ok(Some("ALARM:2\r\n"));
+                        }
                     }
                 }
             }
@@ -456,7 +766,12 @@ impl Machine {
         }
     }
 
-    /// Where the planner will be once its queue is done.
+    /// Work coordinates of a machine position.
+    fn work(&self, machine: [f64; 3]) -> [f64; 3] {
+        [0, 1, 2].map(|i| machine[i] - self.g92[i])
+    }
+
+    /// Where the planner will be once its queue is done (machine coordinates).
     fn position_target(&self) -> [f64; 3] {
         self.queue
             .iter()
@@ -505,54 +820,41 @@ pub async fn serve(
     config: GrblSimConfig,
     faults: GrblFaults,
 ) {
-    let mut machine = Machine {
-        config,
-        faults,
-        state: State::Alarm,
-        position: [0.0; 3],
-        motion: None,
-        queue: VecDeque::new(),
-        held_since: None,
-        absolute: true,
-        feed_deg_per_min: config.speed_deg_per_s * 60.0,
-        moves: 0,
-        lamp: None,
-        homed: false,
-        host,
-        line: Vec::new(),
-    };
-    machine.position = machine.home_position();
-    machine
-        .host
-        .set_pose(machine.pose_at(machine.position), false);
-    machine.host.set_lamp(None);
-    let deaf_until = Instant::now() + faults.busy_for;
+    let mut machine = Machine::new(config, faults, host);
     let mut out = String::new();
     if faults.busy_for.is_zero() {
-        machine.reset(&mut out);
+        // Its banner is in the line before anyone asks.
+        machine.restarted(&mut out);
+    } else {
+        machine.deaf_until = Some(Instant::now() + faults.busy_for);
     }
     loop {
-        if !out.is_empty() {
+        if !out.is_empty() && !machine.dead {
             if !faults.reply_delay.is_zero() {
                 tokio::time::sleep(faults.reply_delay).await;
             }
             if transport.send(out.as_bytes()).await.is_err() {
                 break;
             }
-            out.clear();
         }
+        out.clear();
         let bytes = tokio::select! {
             bytes = transport.recv() => match bytes {
                 Ok(bytes) => bytes,
                 Err(_) => break,
             },
             _ = tokio::time::sleep(Duration::from_millis(5)) => {
-                machine.step(Instant::now(), &mut out);
+                let now = Instant::now();
+                if machine.deaf_until.is_some_and(|t| now >= t) {
+                    machine.deaf_until = None;
+                    machine.restarted(&mut out);
+                }
+                machine.step(now, &mut out);
                 continue;
             }
         };
         let now = Instant::now();
-        if now < deaf_until {
+        if machine.deaf_until.is_some_and(|t| now < t) || machine.dead {
             continue;
         }
         for b in bytes {

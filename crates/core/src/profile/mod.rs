@@ -277,7 +277,24 @@ pub struct ArmConfig {
     pub axes: ArmAxes,
     /// The controller output that switches the lamp.
     pub lamp_output: LampOutput,
+    /// How the arm finds its origin: its homing switches, or an operator.
+    #[serde(default)]
+    pub origin: ArmOrigin,
     pub device: ArmDevice,
+}
+
+/// How an arm learns where it is.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ArmOrigin {
+    /// Homing switches: the controller's homing cycle (`$H`, with `$22=1`) ends at the
+    /// park pose.
+    #[default]
+    Homing,
+    /// No homing switches (many light rings and turntables; GRBL's `$22=0`): the
+    /// operator brings the lamp to the park pose and confirms, and the driver declares
+    /// that pose the origin. The profile's soft limits and keep-out hold from there.
+    Operator,
 }
 
 #[derive(Clone, Copy, Debug, Deserialize, Serialize)]
@@ -318,6 +335,10 @@ pub enum ArmDevice {
     Sim {
         /// Axis speed, degrees per second.
         speed_deg_per_s: f64,
+        /// The simulated controller's acceleration (its `$120`/`$121`), degrees per
+        /// second squared; GRBL's own default is 10.
+        #[serde(default = "default_sim_acceleration")]
+        accel_deg_per_s2: f64,
         #[serde(default)]
         link: SimLink,
     },
@@ -327,6 +348,10 @@ pub enum ArmDevice {
         #[serde(default = "default_baud")]
         baud: u32,
     },
+}
+
+fn default_sim_acceleration() -> f64 {
+    1000.0
 }
 
 fn default_baud() -> u32 {

@@ -488,14 +488,25 @@ fn check_arm(c: &mut Checks, p: &Profile, surface_ok: bool) {
     );
     match &arm.device {
         ArmDevice::Sim {
-            speed_deg_per_s, ..
-        } => c.range(
-            "arm.device.speed_deg_per_s",
-            *speed_deg_per_s,
-            1.0,
-            3600.0,
-            " deg/s",
-        ),
+            speed_deg_per_s,
+            accel_deg_per_s2,
+            ..
+        } => {
+            c.range(
+                "arm.device.speed_deg_per_s",
+                *speed_deg_per_s,
+                1.0,
+                3600.0,
+                " deg/s",
+            );
+            c.range(
+                "arm.device.accel_deg_per_s2",
+                *accel_deg_per_s2,
+                0.1,
+                100_000.0,
+                " deg/s²",
+            );
+        }
         ArmDevice::Grbl { baud, .. } => c.range(
             "arm.device.baud",
             *baud as f64,

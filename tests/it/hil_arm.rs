@@ -22,6 +22,8 @@ use tokio_util::sync::CancellationToken;
 struct Recorder {
     pose: Mutex<Option<LampPose>>,
     lamp: Mutex<Option<u16>>,
+    /// Where the operator has jogged the lamp, for the controller to pick up.
+    jogged: Mutex<Option<LampPose>>,
 }
 
 impl ArmHost for Recorder {
@@ -31,6 +33,9 @@ impl ArmHost for Recorder {
     fn set_lamp(&self, current_ma: Option<u16>) {
         *self.lamp.lock().unwrap() = current_ma;
     }
+    fn operator_jog(&self) -> Option<LampPose> {
+        self.jogged.lock().unwrap().take()
+    }
 }
 
 impl Recorder {
@@ -39,6 +44,11 @@ impl Recorder {
     }
     fn lamp(&self) -> Option<u16> {
         *self.lamp.lock().unwrap()
+    }
+    /// The operator jogs the lamp to `pose` (the controller's axes follow on its next
+    /// tick).
+    fn jog(&self, pose: LampPose) {
+        *self.jogged.lock().unwrap() = Some(pose);
     }
 }
 
@@ -441,15 +451,16 @@ async fn a_120_light_arm_stack_is_fitted_and_a_larger_one_refused_up_front() {
     assert!(!dir.path().join("130").exists());
 }
 
-/// Where the controller's travel is shorter than the profile says, GRBL's own soft limit
-/// stops the move (`ALARM:2`, position kept): the move fails saying so, and the next one
-/// unlocks the controller with `$X` and goes, with no homing.
+/// Where the controller's travel is as long as the profile's (`$130` agrees) but lies
+/// elsewhere (its machine origin is off by 100 degrees), GRBL's own soft limit stops the
+/// move (`ALARM:2`, position kept): the move fails saying so, and the next one unlocks
+/// the controller with `$X` and goes, with no homing.
 #[tokio::test(start_paused = true)]
 async fn a_soft_limit_alarm_keeps_the_position_and_is_unlocked() {
     let profile = common::small_arm_profile(32, "pty");
     let recorder = Arc::new(Recorder::default());
     let mut controller = GrblSimConfig::from_profile(&profile).unwrap();
-    controller.azimuth_travel_deg = [0.0, 180.0];
+    controller.azimuth_travel_deg = [95.0, 465.0];
     let (mut arm, _lamp) = Controller::open(
         Arc::new(SimGrbl {
             host: recorder.clone(),
@@ -459,16 +470,12 @@ async fn a_soft_limit_alarm_keeps_the_position_and_is_unlocked() {
         GrblConfig::from_profile(&profile).unwrap(),
     );
     arm.home().await.unwrap();
-    arm.move_to(pose(90.0, 40.0)).await.unwrap();
-    let e = arm
-        .move_to(pose(270.0, 40.0))
-        .await
-        .unwrap_err()
-        .to_string();
+    arm.move_to(pose(120.0, 40.0)).await.unwrap();
+    let e = arm.move_to(pose(60.0, 40.0)).await.unwrap_err().to_string();
     assert!(e.contains("ALARM:2") && e.contains("soft limit"), "{e}");
-    assert_eq!(recorder.pose(), pose(90.0, 40.0));
-    arm.move_to(pose(120.0, 20.0)).await.unwrap();
-    assert_eq!(recorder.pose(), pose(120.0, 20.0));
+    assert_eq!(recorder.pose(), pose(120.0, 40.0));
+    arm.move_to(pose(150.0, 20.0)).await.unwrap();
+    assert_eq!(recorder.pose(), pose(150.0, 20.0));
 }
 
 /// Resumes a suspended capture at once, and counts how often it was asked.
@@ -553,4 +560,253 @@ async fn an_alarm_mid_capture_suspends_it_and_resuming_homes_and_goes_on() {
         };
         assert!(read(&clean) == read(&alarmed), "light {light} differs");
     }
+}
+
+/// The hil-arm rig's driver and controller with the controller's set-up changed by
+/// `controller` and the profile by `profile` (a table edit); the recorder sees the arm
+/// and can jog it as an operator would.
+fn field_rig(
+    profile: impl FnOnce(&mut toml::Table),
+    controller: impl FnOnce(&mut GrblSimConfig),
+    faults: GrblFaults,
+) -> (
+    reflectd_devices::grbl_arm::GrblArm,
+    reflectd_devices::grbl_arm::GrblLamp,
+    Arc<Recorder>,
+) {
+    let mut t: toml::Table = include_str!("../../rig-profiles/hil-arm.toml")
+        .parse()
+        .unwrap();
+    profile(&mut t);
+    let profile = common::parse(&common::scaled(t, 32)).unwrap();
+    let mut config = GrblSimConfig::from_profile(&profile).unwrap();
+    controller(&mut config);
+    let recorder = Arc::new(Recorder::default());
+    let connector = SimGrbl {
+        host: recorder.clone(),
+        config,
+        faults,
+    };
+    let (arm, lamp) = Controller::open(
+        Arc::new(connector),
+        GrblConfig::from_profile(&profile).unwrap(),
+    );
+    (arm, lamp, recorder)
+}
+
+fn operator_origin(t: &mut toml::Table) {
+    common::set(t, "arm.origin", "operator".into());
+}
+
+/// A ring without homing switches (`$22=0`: `$H` would be `error:5`): the driver asks
+/// for the operator instead of homing, and once they have jogged the lamp to the park
+/// pose and confirmed, it declares that pose (G92) and every move lands where it should,
+/// in either position mode, with the profile's limits still in force.
+#[tokio::test(start_paused = true)]
+async fn a_controller_without_homing_switches_scans_after_the_operators_word() {
+    for work_positions in [false, true] {
+        let (mut arm, mut lamp, seen) = field_rig(
+            operator_origin,
+            |c| c.reports_work_position = work_positions,
+            GrblFaults::default(),
+        );
+        // Powered up off the park pose; the machine position reads zero there, which
+        // is all the driver can know.
+        assert_eq!(arm.pose().await.unwrap(), pose(0.0, 0.0));
+        assert_eq!(seen.pose(), pose(25.0, 20.0));
+        let asked = arm.origin_needed().await.unwrap().expect("an instruction");
+        assert!(asked.contains("bring the lamp to its park pose"), "{asked}");
+        let e = arm.home().await.unwrap_err().to_string();
+        assert!(
+            e.contains("no homing switches") && e.contains("confirm"),
+            "{e}"
+        );
+        let e = arm.move_to(pose(30.0, 20.0)).await.unwrap_err().to_string();
+        assert!(e.contains("position unknown"), "{e}");
+        assert_eq!(seen.pose(), pose(25.0, 20.0), "it moved before the origin");
+        // The operator jogs the lamp to park: the machine position is now (-25, -20).
+        seen.jog(pose(0.0, 0.0));
+        arm.declare_origin().await.unwrap();
+        assert_eq!(arm.origin_needed().await.unwrap(), None);
+        assert_eq!(arm.pose().await.unwrap(), pose(0.0, 0.0));
+        arm.home().await.unwrap();
+        for (azimuth, zenith) in [(30.0, 20.0), (330.0, 60.0), (90.0, 40.0)] {
+            arm.move_to(pose(azimuth, zenith)).await.unwrap();
+            assert_eq!(
+                seen.pose(),
+                pose(azimuth, zenith),
+                "$10 work: {work_positions}"
+            );
+        }
+        lamp.set(0, 350).await.unwrap();
+        assert_eq!(lamp.status().await.unwrap().lit, Some((0, 350)));
+        lamp.all_off().await.unwrap();
+        assert_eq!(lamp.status().await.unwrap().lit, None);
+        // The profile's soft limits hold from the declared origin (zenith travel 0..80).
+        let e = arm.move_to(pose(90.0, 85.0)).await.unwrap_err().to_string();
+        assert!(e.contains("zenith"), "{e}");
+        arm.park().await.unwrap();
+        assert_eq!(seen.pose(), pose(0.0, 0.0));
+    }
+}
+
+/// A `$H` lost on the line: the controller's reports show it never started, and the
+/// driver says so within about a second, not at the 120 s homing timeout. A controller
+/// that reports while homing and then dies is found as fast.
+#[tokio::test(start_paused = true)]
+async fn a_lost_line_or_a_dead_controller_is_known_within_a_second() {
+    let (mut arm, _lamp, _) = field_rig(
+        |_| {},
+        |_| {},
+        GrblFaults {
+            lose_line: Some("$H"),
+            ..GrblFaults::default()
+        },
+    );
+    arm.pose().await.unwrap(); // connected
+    let started = tokio::time::Instant::now();
+    let e = arm.home().await.unwrap_err().to_string();
+    let took = started.elapsed();
+    assert!(e.contains("never started `$H`"), "{e}");
+    assert!(took <= Duration::from_millis(1000), "{took:?}");
+    // Asked again, it homes.
+    arm.home().await.unwrap();
+
+    // Homing from where the lamp powered up takes most of a second at 30 deg/s.
+    let (mut arm, _lamp, _) = field_rig(
+        |t| common::set(t, "arm.axes.feed_deg_per_min", 1800.0.into()),
+        |c| {
+            c.reports_while_homing = true;
+            c.speed_deg_per_s = 30.0;
+        },
+        GrblFaults {
+            dies_after_line: Some("$H"),
+            ..GrblFaults::default()
+        },
+    );
+    arm.pose().await.unwrap();
+    let started = tokio::time::Instant::now();
+    let e = arm.home().await.unwrap_err().to_string();
+    // It dies half a second into the cycle.
+    let took = started.elapsed() - Duration::from_millis(500);
+    assert!(e.contains("reports stopped while homing"), "{e}");
+    assert!(took <= Duration::from_millis(1300), "{took:?}");
+
+    // Dead mid-move (half a second in): three unanswered `?`, about a second.
+    let (mut arm, _lamp, _) = field_rig(
+        |_| {},
+        |_| {},
+        GrblFaults {
+            dies_after_line: Some("G90"),
+            ..GrblFaults::default()
+        },
+    );
+    arm.home().await.unwrap();
+    let started = tokio::time::Instant::now();
+    let e = arm
+        .move_to(pose(300.0, 60.0))
+        .await
+        .unwrap_err()
+        .to_string();
+    let took = started.elapsed() - Duration::from_millis(500);
+    assert!(e.contains("no status report"), "{e}");
+    assert!(took <= Duration::from_millis(1200), "{took:?}");
+}
+
+/// On connecting: the banner already in the line is not the reset's (the controller
+/// takes a moment to restart, and a line sent then would be lost), and a board that
+/// resets when its port opens is waited for.
+#[tokio::test(start_paused = true)]
+async fn the_driver_waits_out_the_reset_and_a_board_that_boots_on_open() {
+    for busy in [Duration::ZERO, Duration::from_millis(1500)] {
+        let (mut arm, _lamp, seen) = field_rig(
+            |_| {},
+            |_| {},
+            GrblFaults {
+                busy_for: busy,
+                ..GrblFaults::default()
+            },
+        );
+        let started = tokio::time::Instant::now();
+        arm.home().await.unwrap();
+        arm.move_to(pose(30.0, 20.0)).await.unwrap();
+        assert_eq!(seen.pose(), pose(30.0, 20.0));
+        // Connected without a reset tried twice: well under the banner's timeout each.
+        assert!(
+            started.elapsed() < busy + Duration::from_secs(3),
+            "{busy:?}"
+        );
+    }
+}
+
+/// The controller's own settings are read (`$$`) and a rig whose controller disagrees
+/// with its profile is refused, saying what to change.
+#[tokio::test(start_paused = true)]
+async fn a_controller_set_up_unlike_the_profile_is_refused_in_words() {
+    let refused = async |profile: fn(&mut toml::Table), controller: fn(&mut GrblSimConfig)| {
+        let (mut arm, _lamp, seen) = field_rig(profile, controller, GrblFaults::default());
+        let e = arm.home().await.unwrap_err().to_string();
+        let at = seen.pose();
+        assert!(arm.move_to(pose(30.0, 20.0)).await.is_err());
+        assert_eq!(seen.pose(), at, "it moved");
+        e
+    };
+    // Maximum rates below the feed (hil-arm's is 36000 deg/min).
+    let e = refused(|_| {}, |c| c.speed_deg_per_s = 30.0).await;
+    assert!(
+        e.contains("$110=1800")
+            && e.contains("$111=1800")
+            && e.contains("below the profile's feed"),
+        "{e}"
+    );
+    // Homing switches on the profile's word, none on the controller's.
+    let e = refused(
+        |_| {},
+        |c| c.origin = reflectd_core::profile::ArmOrigin::Operator,
+    )
+    .await;
+    assert!(e.contains("$22=0") && e.contains("arm.origin"), "{e}");
+    assert!(e.contains("$20=0"), "{e}");
+    // Travel.
+    let e = refused(|_| {}, |c| c.zenith_travel_deg = [0.0, 90.0]).await;
+    assert!(
+        e.contains("$131=90") && e.contains("zenith_travel_deg"),
+        "{e}"
+    );
+}
+
+/// The first move of a controller at GRBL's default acceleration (10 deg/s²): 10
+/// degrees take 2 s, not the 0.33 s the feed alone gives, and the driver, timing it from
+/// the controller's settings, does not call it stalled. A stalled axis still is.
+#[tokio::test(start_paused = true)]
+async fn moves_are_timed_from_the_controllers_rates_and_accelerations() {
+    let (mut arm, _lamp, seen) = field_rig(
+        |t| common::set(t, "arm.axes.feed_deg_per_min", 1800.0.into()),
+        |c| {
+            c.speed_deg_per_s = 30.0;
+            c.accel_deg_per_s2 = 10.0;
+        },
+        GrblFaults::default(),
+    );
+    arm.home().await.unwrap();
+    let started = tokio::time::Instant::now();
+    arm.move_to(pose(0.0, 10.0)).await.unwrap();
+    let took = started.elapsed();
+    assert!(took >= Duration::from_secs(2), "{took:?}");
+    assert_eq!(seen.pose(), pose(0.0, 10.0));
+
+    let (mut arm, _lamp, _) = field_rig(
+        |t| common::set(t, "arm.axes.feed_deg_per_min", 1800.0.into()),
+        |c| {
+            c.speed_deg_per_s = 30.0;
+            c.accel_deg_per_s2 = 10.0;
+        },
+        GrblFaults {
+            stuck_axis: Some('Y'),
+            ..GrblFaults::default()
+        },
+    );
+    arm.home().await.unwrap();
+    let e = arm.move_to(pose(0.0, 10.0)).await.unwrap_err().to_string();
+    assert!(e.contains("stalled") && e.contains("within 5.0 s"), "{e}");
 }

@@ -31,6 +31,7 @@ fn arm() -> SimArm {
             zenith_deg: 0.0,
             distance_m: 0.6,
         },
+        origin: reflectd_core::profile::ArmOrigin::Homing,
     }
 }
 

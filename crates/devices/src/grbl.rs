@@ -530,62 +530,121 @@ mod tests {
             parse_line("[MSG:'$H'|'$X' to unlock]"),
             Line::Message("'$H'|'$X' to unlock".into())
         );
+        assert_eq!(parse_line("$130=360.000"), Line::Setting(130, 360.0));
+        assert_eq!(parse_line("$22=0"), Line::Setting(22, 0.0));
+        assert_eq!(
+            parse_line("$110=1800.000 (x max rate, mm/min)"),
+            Line::Setting(110, 1800.0)
+        );
+        // A report without `Ov:` says nothing of the outputs.
         assert_eq!(
             parse_line("<Idle|MPos:30.000,45.500,0.000|FS:0,0>"),
             Line::Status(Status {
                 state: State::Idle,
-                machine: [30.0, 45.5, 0.0],
+                position: Position::Machine([30.0, 45.5, 0.0]),
+                wco: None,
                 spindle_speed: 0.0,
-                accessories: Accessories::default(),
+                accessories: None,
+                overrides: None,
             })
         );
+        // With `Ov:` and no `A:`, every output is off.
+        let Line::Status(off) = parse_line("<Idle|WPos:1.000,2.000,3.000|FS:0,0|Ov:100,100,100>")
+        else {
+            panic!("not a report")
+        };
+        assert_eq!(off.accessories, Some(Accessories::default()));
+        assert_eq!(off.position, Position::Work([1.0, 2.0, 3.0]));
         let held = Status {
             state: State::Hold,
-            machine: [-1.25, 2.0, 0.0],
+            position: Position::Machine([-1.25, 2.0, 0.0]),
+            wco: Some([-40.0, -30.0, 0.0]),
             spindle_speed: 350.0,
-            accessories: Accessories {
+            accessories: Some(Accessories {
                 spindle: true,
                 flood: true,
                 mist: false,
-            },
+            }),
+            overrides: Some([100, 100, 100]),
         };
+        // GRBL 1.1's fields in its order, with the ones the driver does not use.
         assert_eq!(
-            parse_line("<Hold:0|MPos:-1.250,2.000,0.000|FS:0,350|WCO:0.000,0.000,0.000|A:SF>"),
+            parse_line(
+                "<Hold:0|MPos:-1.250,2.000,0.000|Bf:15,128|FS:0,350|Pn:X|WCO:-40.000,-30.000,0.000|Ov:100,100,100|A:SF>"
+            ),
             Line::Status(held)
         );
         // What the simulator prints is what the driver reads.
         assert_eq!(
             format_status(&held),
-            "<Hold:0|MPos:-1.250,2.000,0.000|FS:0,350|A:SF>"
+            "<Hold:0|MPos:-1.250,2.000,0.000|FS:0,350|WCO:-40.000,-30.000,0.000|Ov:100,100,100|A:SF>"
         );
         assert_eq!(parse_line(&format_status(&held)), Line::Status(held));
+        // WPos = MPos - WCO; a machine position waits for an offset.
+        assert_eq!(held.position.work(held.wco), Some([38.75, 32.0, 0.0]));
+        assert_eq!(held.position.work(None), None);
         // Malformed reports are not mistaken for positions.
         assert!(matches!(parse_line("<Idle|MPos:1,2>"), Line::Other(_)));
+        assert!(matches!(parse_line("<Idle|FS:0,0>"), Line::Other(_)));
         assert!(matches!(parse_line("<Dance|MPos:1,2,3>"), Line::Other(_)));
+        assert!(matches!(
+            parse_line("<Idle|MPos:1,2,3|WCO:x>"),
+            Line::Other(_)
+        ));
         assert!(matches!(parse_line("error:x"), Line::Other(_)));
-        assert!(matches!(parse_line("$130=360.000"), Line::Other(_)));
+        assert!(matches!(parse_line("$N0="), Line::Other(_)));
+    }
+
+    /// GRBL's planner: a move too short to reach the feed is a triangle, a long one a
+    /// trapezoid, and the feed is the speed along the path, capped by each axis's rate.
+    #[test]
+    fn moves_take_the_time_grbls_planner_gives_them() {
+        let secs =
+            |from, to, feed, rate, accel| move_time(from, to, feed, rate, accel).as_secs_f64();
+        let (origin, ten) = ([0.0; 3], [10.0, 0.0, 0.0]);
+        // 10 degrees at 30 deg/s with GRBL's default 10 deg/s²: it never reaches 30 deg/s
+        // (that takes 45 degrees), so 2 sqrt(10 / 10) = 2 s, not 10 / 30 = 0.33 s.
+        assert!((secs(origin, ten, 1800.0, [1e9; 3], [10.0; 3]) - 2.0).abs() < 1e-9);
+        // 300 degrees: 3 s up and 3 s down (45 degrees each), 210 at 30 deg/s: 13 s.
+        let far = [300.0, 0.0, 0.0];
+        assert!((secs(origin, far, 1800.0, [1e9; 3], [10.0; 3]) - 13.0).abs() < 1e-9);
+        // $110 below the feed caps it: 300 degrees at 10 deg/s, 1 s of ramps: 31 s.
+        let capped = secs(origin, far, 1800.0, [600.0, 1e9, 1e9], [10.0; 3]);
+        assert!((capped - 31.0).abs() < 1e-9, "{capped}");
+        // Two axes together: the path is the diagonal, at the feed along it.
+        let diagonal = secs(origin, [30.0, 40.0, 0.0], 1800.0, [1e9; 3], [1e6; 3]);
+        assert!((diagonal - 50.0 / 30.0).abs() < 1e-3, "{diagonal}");
+        assert_eq!(
+            move_time(ten, ten, 1800.0, [1e9; 3], [10.0; 3]),
+            std::time::Duration::ZERO
+        );
     }
 
     #[test]
-    fn a_pose_maps_to_a_move_and_back() {
-        let map = AxisMap {
-            azimuth: 'X',
-            zenith: 'Y',
-            feed_deg_per_min: 1800.0,
-        };
-        let pose = LampPose {
-            azimuth_deg: 112.5,
-            zenith_deg: 36.0,
-            distance_m: 0.6,
-        };
-        assert_eq!(move_line(&map, &pose), "G90 G1 X112.500 Y36.000 F1800");
-        let status = Status {
-            state: State::Idle,
-            machine: [112.5, 36.0, 0.0],
-            spindle_speed: 0.0,
-            accessories: Accessories::default(),
-        };
-        assert_eq!(pose_of(&map, &status, 0.6), Some(pose));
+    fn settings_answer_by_axis() {
+        let mut settings = Settings::default();
+        for (n, v) in [
+            (10, 0.0),
+            (20, 1.0),
+            (22, 0.0),
+            (110, 900.0),
+            (121, 25.0),
+            (131, 80.0),
+        ] {
+            settings.set(n, v);
+        }
+        assert!(!settings.reports_machine_position());
+        assert_eq!(settings.soft_limits(), Some(true));
+        assert_eq!(settings.homing(), Some(false));
+        assert_eq!(settings.per_axis(110, 'x'), Some(900.0));
+        assert_eq!(settings.per_axis(131, 'Y'), None);
+        assert_eq!(settings.per_axis(130, 'Y'), Some(80.0));
+        assert_eq!(settings.per_axis(110, 'A'), None);
+        assert_eq!(settings.max_rates(), [900.0, f64::INFINITY, f64::INFINITY]);
+        assert_eq!(
+            settings.accelerations(),
+            [DEFAULT_ACCELERATION, 25.0, DEFAULT_ACCELERATION]
+        );
     }
 
     /// The exact bytes the driver puts on the wire: what the old string-built lines were,
@@ -602,9 +661,14 @@ mod tests {
             zenith_deg,
             distance_m: 0.6,
         };
-        let golden: [(Command, &[u8]); 12] = [
+        let golden: [(Command, &[u8]); 14] = [
             (Command::Home, b"$H\n"),
             (Command::Unlock, b"$X\n"),
+            (Command::ReadSettings, b"$$\n"),
+            (
+                Command::declare(&map, &pose(0.0, 0.0)),
+                b"G92 X0.000 Y0.000\n",
+            ),
             (
                 Command::move_to(&map, &pose(112.5, 36.0)),
                 b"G90 G1 X112.500 Y36.000 F1800\n",

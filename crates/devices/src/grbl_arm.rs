@@ -1433,9 +1433,14 @@ mod tests {
                 azimuth_axis: 'X',
                 zenith_axis: 'Y',
                 azimuth_travel_deg: [-360.0, 360.0],
-                zenith_travel_deg: [0.0, 90.0],
+                zenith_travel_deg: [0.0, 80.0],
                 speed_deg_per_s: 30.0,
+                accel_deg_per_s2: 1000.0,
                 home: pose(0.0, 0.0),
+                origin: ArmOrigin::Homing,
+                power_up: pose(0.0, 0.0),
+                reports_work_position: false,
+                reports_while_homing: false,
                 lamp_output: LampOutput::Spindle,
                 relay_current_ma: 350,
             };
@@ -1476,6 +1481,7 @@ mod tests {
             park: pose(0.0, 0.0),
             lamp_output: LampOutput::Spindle,
             lamp_current_ma: 350,
+            origin: ArmOrigin::Homing,
             command_timeout: Duration::from_secs(2),
             homing_timeout: Duration::from_secs(120),
             poll_interval: Duration::from_millis(20),
@@ -1514,7 +1520,11 @@ mod tests {
         let home = tokio::spawn(async move { homing.home().await });
         tokio::time::sleep(Duration::from_secs(1)).await;
         let before = wire.lock().unwrap().len();
-        assert_eq!(writes(&wire, before - 1)[0].1, b"$H\n");
+        // `$H`, then `?` every quarter second, which GRBL 1.1 leaves unanswered while it
+        // homes.
+        let sent: Vec<Vec<u8>> = writes(&wire, before - 5).into_iter().map(|w| w.1).collect();
+        assert_eq!(sent[0], b"$H\n");
+        assert!(sent[1..].iter().all(|w| w == b"?"), "{sent:?}");
         let asked = Instant::now();
         arm.halt().await.unwrap();
         // GRBL's real-time bytes, the moment the halt was asked for: no `?` between, as
@@ -1690,7 +1700,7 @@ mod tests {
             DeviceError::Timeout {
                 device: "arm controller on /dev/ttyUSB0 (no GRBL banner after 3 soft resets)"
                     .into(),
-                timeout_ms: 4500,
+                timeout_ms: 7500,
             }
         );
         let e = DeviceError::from(GrblError::Disconnected {

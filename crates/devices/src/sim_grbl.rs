@@ -56,8 +56,8 @@ pub struct GrblSimConfig {
     pub home: LampPose,
     /// Homing switches and `$22=1` (with soft limits, `$20=1`), or neither.
     pub origin: ArmOrigin,
-    /// Where the lamp is when the controller powers up, on an arm without homing
-    /// switches (one with them powers up wherever, and homes).
+    /// Where the lamp is when the controller powers up (its machine position then reads
+    /// zero).
     pub power_up: LampPose,
     /// `$10=0`: status reports give work positions (`WPos`), not machine ones.
     pub reports_work_position: bool,
@@ -91,7 +91,7 @@ impl GrblSimConfig {
             accel_deg_per_s2,
             home: park,
             origin: arm.origin,
-            // Left off the park pose, so the operator has to bring it there.
+            // Left off the park pose: homing, or the operator, has to bring it there.
             power_up: LampPose {
                 azimuth_deg: park.azimuth_deg + 25.0,
                 zenith_deg: park.zenith_deg + 20.0,
@@ -114,14 +114,15 @@ pub struct GrblFaults {
     /// this long, then prints its banner. Zero: its banner is already in the line when
     /// the link opens.
     pub busy_for: Duration,
-    /// This axis's motor is stalled: it never moves, and the move never ends.
+    /// This axis's motor stalls on every move: it never moves, and the move never ends
+    /// (the homing cycle's slow seek still finds its switch).
     pub stuck_axis: Option<char>,
     /// The n-th move (1-based) trips a hard limit halfway: `ALARM:1`, position lost.
     pub alarm_at_move: Option<usize>,
     /// The first line that starts with this is lost on the way (never heard).
     pub lose_line: Option<&'static str>,
-    /// After a line that starts with this, the controller goes dead: it answers nothing
-    /// more (a crashed board, a cable pulled on its side).
+    /// Half a second after a line that starts with this, the controller goes dead: it
+    /// answers nothing more (a crashed board, a cable pulled on its side).
     pub dies_after_line: Option<&'static str>,
 }
 
@@ -220,7 +221,8 @@ struct Machine {
     /// Hears nothing until then (booting, or resetting), and then prints its banner.
     deaf_until: Option<Instant>,
     lost_line: bool,
-    dead: bool,
+    /// When it goes dead, per [`GrblFaults::dies_after_line`].
+    dies_at: Option<Instant>,
 }
 
 impl Machine {
@@ -247,17 +249,13 @@ impl Machine {
             report_owed: false,
             deaf_until: None,
             lost_line: false,
-            dead: false,
+            dies_at: None,
         };
-        match config.origin {
-            // Homes first: with switches, power-up is the alarm lock (the lamp rests at
-            // the switches, where it was left).
-            ArmOrigin::Homing => {
-                machine.state = State::Alarm;
-                machine.position = machine.axes_of(&config.home);
-            }
-            // The machine position is zero wherever the lamp was.
-            ArmOrigin::Operator => machine.hand = machine.axes_of(&config.power_up),
+        // The machine position is zero wherever the lamp was; with homing switches,
+        // power-up is the alarm lock until a homing cycle.
+        machine.hand = machine.axes_of(&config.power_up);
+        if config.origin == ArmOrigin::Homing {
+            machine.state = State::Alarm;
         }
         machine.show_pose();
         machine.host.set_lamp(None);
@@ -415,7 +413,10 @@ impl Machine {
                     None => now.duration_since(m.started),
                 };
                 let t = m.progress(elapsed.as_secs_f64());
-                let stuck = self.faults.stuck_axis.and_then(Self::axis);
+                let stuck = match m.homing {
+                    true => None,
+                    false => self.faults.stuck_axis.and_then(Self::axis),
+                };
                 for i in 0..3 {
                     if Some(i) != stuck {
                         // At the end, exactly the target (no rounding from the blend).
@@ -594,7 +595,7 @@ impl Machine {
                     .dies_after_line
                     .is_some_and(|dies| line.starts_with(dies))
                 {
-                    self.dead = true;
+                    self.dies_at.get_or_insert(now + Duration::from_millis(500));
                 }
             }
             _ => self.line.push(b),
@@ -615,6 +616,11 @@ impl Machine {
                     return;
                 }
                 self.state = State::Home;
+                // The cycle runs to the switches from where the lamp really is.
+                for i in 0..3 {
+                    self.position[i] += self.hand[i];
+                }
+                self.hand = [0.0; 3];
                 let home = self.axes_of(&self.config.home);
                 self.start(home, true, false, now);
                 return;
@@ -829,7 +835,8 @@ pub async fn serve(
         machine.deaf_until = Some(Instant::now() + faults.busy_for);
     }
     loop {
-        if !out.is_empty() && !machine.dead {
+        let dead = machine.dies_at.is_some_and(|t| Instant::now() >= t);
+        if !out.is_empty() && !dead {
             if !faults.reply_delay.is_zero() {
                 tokio::time::sleep(faults.reply_delay).await;
             }
@@ -854,7 +861,7 @@ pub async fn serve(
             }
         };
         let now = Instant::now();
-        if machine.deaf_until.is_some_and(|t| now < t) || machine.dead {
+        if machine.deaf_until.is_some_and(|t| now < t) || dead {
             continue;
         }
         for b in bytes {

@@ -1182,3 +1182,46 @@ async fn a_full_output_drive_suspends_the_session_dark_until_there_is_room() {
     assert_eq!(common::assert_same_frames(reference.path(), &folder), 32);
     eprintln!("the drive filled with {durable} frames of the painting durable; resumed to all 16");
 }
+
+/// A ring without homing switches (`arm.origin = "operator"`, the simulated GRBL
+/// controller at `$22=0`) through the real GRBL driver over a pseudo-terminal: before
+/// the arm first moves, the session waits, dark, for the operator to bring the lamp to
+/// its park pose; once they confirm, the driver declares that pose and the whole session
+/// runs on the lamp where it should be (the normals say so).
+#[cfg(unix)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_ring_without_homing_switches_waits_for_the_operator_then_scans() {
+    let mut t: toml::Table = include_str!("../../rig-profiles/hil-arm.toml")
+        .parse()
+        .unwrap();
+    common::set(&mut t, "arm.origin", "operator".into());
+    let api = start_with(common::parse(&common::scaled(t, 96)).unwrap()).await;
+    let (_, session) = api
+        .post(
+            "/queue",
+            json!({ "artwork": { "accession_number": "2026.51" } }),
+        )
+        .await;
+    let id = session["id"].as_str().unwrap().to_string();
+    let mut events = api.events(&id).await;
+    assert_eq!(events.until_state("waiting").await, 0);
+    let (_, now) = api.get(&format!("/sessions/{id}")).await;
+    let message = now["message"].as_str().unwrap();
+    assert!(
+        message.contains("no homing switches")
+            && message.contains("bring the lamp to its park pose"),
+        "{message}"
+    );
+    let (_, rig) = api.get("/rig").await;
+    assert_eq!(rig["lit"], Value::Null, "lit while waiting: {rig}");
+    let (status, now) = api.act(&id, "confirm").await;
+    assert_eq!((status, &now["state"]), (202, &json!("running")), "{now}");
+    // The white board's 36 flat fields, then the painting's 36 frames.
+    assert_eq!(events.until_state("completed").await, 72);
+    let (_, report) = api.get(&format!("/sessions/{id}/report")).await;
+    let mean = report["ground_truth"]["all"]["normal"]["mean_deg"]
+        .as_f64()
+        .unwrap();
+    // Off by the power-up offset (25 and 20 degrees), the normals would be far out.
+    assert!(mean < 3.0, "mean normal error {mean} deg");
+}

@@ -478,43 +478,64 @@ async fn a_soft_limit_alarm_keeps_the_position_and_is_unlocked() {
     assert_eq!(recorder.pose(), pose(150.0, 20.0));
 }
 
-/// Resumes a suspended capture at once, and counts how often it was asked.
-#[derive(Default)]
-struct ResumeAtOnce(std::sync::atomic::AtomicUsize);
+/// Resumes a suspended capture at once; asked to bring the lamp to its park pose, jogs
+/// the simulated lamp there and confirms. Counts both.
+struct OperatorAtTheRing {
+    sim: SimRig,
+    resumes: std::sync::atomic::AtomicUsize,
+    confirms: Mutex<Vec<String>>,
+}
 
 #[async_trait::async_trait]
-impl reflectd::capture::Control for ResumeAtOnce {
+impl reflectd::capture::Control for OperatorAtTheRing {
     async fn boundary(&self) {}
     async fn suspended(&self, _reason: &str) -> bool {
-        self.0.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        self.resumes
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        true
+    }
+    async fn confirm(&self, instruction: &str) -> bool {
+        self.confirms.lock().unwrap().push(instruction.to_string());
+        self.sim.jog_lamp_to_park();
         true
     }
 }
 
 /// A hard-limit alarm on the fifth move of an arm capture: with an operator, the capture
 /// suspends (position lost), and on resume homes the arm and takes that light again, so
-/// every frame is there, and the same as an undisturbed capture's.
+/// every frame is there, and the same as an undisturbed capture's. On a ring without
+/// homing switches the operator is asked to bring the lamp to its park pose, before the
+/// first move and again after the alarm, and the frames are the same again.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_alarm_mid_capture_suspends_it_and_resuming_homes_and_goes_on() {
     use reflectd::capture::{self, Capture, CaptureEvent, Target};
-    let profile = common::small_arm_profile(32, "pty");
+    let homing = common::small_arm_profile(32, "pty");
+    let mut t: toml::Table = include_str!("../../rig-profiles/hil-arm.toml")
+        .parse()
+        .unwrap();
+    common::set(&mut t, "arm.origin", "operator".into());
+    let no_switches = common::parse(&common::scaled(t, 32)).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let capture_into = async |name: &str, faults: GrblFaults| {
-        let sim = SimRig::from_profile(&profile).unwrap();
+    let capture_into = async |name: &str, profile: &reflectd_core::profile::Profile, faults| {
+        let sim = SimRig::from_profile(profile).unwrap();
         let (mut arm, mut lamp) = Controller::open(
             Arc::new(SimGrbl {
                 host: Arc::new(sim.clone()),
-                config: GrblSimConfig::from_profile(&profile).unwrap(),
+                config: GrblSimConfig::from_profile(profile).unwrap(),
                 faults,
             }),
-            GrblConfig::from_profile(&profile).unwrap(),
+            GrblConfig::from_profile(profile).unwrap(),
         );
-        let mut session = common::session(&profile, &dir.path().join(name));
-        let steps = capture::plan(&profile, None);
-        let operator = ResumeAtOnce::default();
+        let mut session = common::session(profile, &dir.path().join(name));
+        let steps = capture::plan(profile, None);
+        let operator = OperatorAtTheRing {
+            sim: sim.clone(),
+            resumes: Default::default(),
+            confirms: Default::default(),
+        };
         let mut suspended = Vec::new();
         let summary = capture::run(Capture {
-            profile: &profile,
+            profile,
             target: Target::Object,
             steps: &steps,
             lights: &mut lamp,
@@ -534,31 +555,38 @@ async fn an_alarm_mid_capture_suspends_it_and_resuming_homes_and_goes_on() {
         .await
         .unwrap();
         assert_eq!(sim.lamp().status().await.unwrap().lit, None);
-        (summary.frames, suspended, dir.path().join(name))
+        let confirms = operator.confirms.lock().unwrap().clone();
+        (summary.frames, suspended, confirms, dir.path().join(name))
     };
-    let (frames, suspended, clean) = capture_into("clean", GrblFaults::default()).await;
-    assert_eq!((frames, suspended.len()), (36, 0));
-    let (frames, suspended, alarmed) = capture_into(
-        "alarm",
-        GrblFaults {
-            alarm_at_move: Some(5),
+    let (frames, suspended, confirms, clean) =
+        capture_into("clean", &homing, GrblFaults::default()).await;
+    assert_eq!((frames, suspended.len(), confirms.len()), (36, 0, 0));
+    // Without switches, "homing" is a move to the park pose from the declared origin.
+    for (name, profile, alarm_at_move, asked) in [
+        ("alarm", &homing, 5, 0),
+        ("no-switches", &no_switches, 6, 2),
+    ] {
+        let alarm = GrblFaults {
+            alarm_at_move: Some(alarm_at_move),
             ..GrblFaults::default()
-        },
-    )
-    .await;
-    assert_eq!(frames, 36);
-    assert_eq!(suspended.len(), 1, "{suspended:?}");
-    // The fifth move goes to the fifth light (light 4).
-    assert_eq!(suspended[0].0, Some(4));
-    assert!(suspended[0].1.contains("ALARM:1"), "{}", suspended[0].1);
-    // The noise is drawn per exposure and the alarm cost none: the frames match exactly.
-    for light in 0..36 {
-        let read = |d: &std::path::Path| {
-            reflectd_core::store::exr_io::read_rgb(&d.join(format!("frames/light_{light:02}.exr")))
-                .unwrap()
-                .data
         };
-        assert!(read(&clean) == read(&alarmed), "light {light} differs");
+        let (frames, suspended, confirms, alarmed) = capture_into(name, profile, alarm).await;
+        assert_eq!(frames, 36);
+        assert_eq!(suspended.len(), 1, "{suspended:?}");
+        // The alarmed move goes to the fifth light (light 4).
+        assert_eq!(suspended[0].0, Some(4));
+        assert!(suspended[0].1.contains("ALARM:1"), "{}", suspended[0].1);
+        // Before the first move, and after the alarm lost the position.
+        assert_eq!(confirms.len(), asked, "{confirms:?}");
+        assert!(
+            confirms
+                .iter()
+                .all(|c| c.contains("bring the lamp to its park pose")),
+            "{confirms:?}"
+        );
+        // The noise is drawn per exposure and the alarm cost none: the frames match
+        // exactly.
+        assert_eq!(common::assert_same_frames(&clean, &alarmed), 36, "{name}");
     }
 }
 

@@ -301,12 +301,79 @@ impl Settings {
 /// GRBL's default acceleration, units/s² (what `$120`-`$122` are out of the box).
 pub const DEFAULT_ACCELERATION: f64 = 10.0;
 
-/// How long GRBL's planner takes for one straight move from rest to rest, as GRBL 1.1
-/// plans it (`planner.c`): the feed is the speed along the path, capped where the path's
-/// direction would take an axis past its own maximum rate; the acceleration is the
-/// largest no axis exceeds; the speed then follows a trapezoid (a triangle when the move
-/// is too short to reach it). Positions in units, feed and rates in units per minute,
-/// accelerations in units per second squared.
+/// One straight move as GRBL 1.1's planner runs it from rest to rest (`planner.c`): the
+/// feed is the speed along the path, capped where the path's direction would take an axis
+/// past its own maximum rate; the acceleration is the largest no axis exceeds; the speed
+/// then follows a trapezoid (a triangle when the move is too short to reach it).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Block {
+    /// Path length, units.
+    pub length: f64,
+    /// Cruise speed along the path, units per second.
+    pub speed: f64,
+    /// Acceleration along the path, units per second squared.
+    pub accel: f64,
+    pub duration: std::time::Duration,
+}
+
+impl Block {
+    /// Positions in units, feed and rates in units per minute, accelerations in units
+    /// per second squared.
+    pub fn plan(
+        from: [f64; 3],
+        to: [f64; 3],
+        feed_per_min: f64,
+        max_rate_per_min: [f64; 3],
+        acceleration: [f64; 3],
+    ) -> Block {
+        let delta = [0, 1, 2].map(|i| to[i] - from[i]);
+        let length = delta.iter().map(|d| d * d).sum::<f64>().sqrt();
+        let (mut speed, mut accel) = (feed_per_min / 60.0, f64::INFINITY);
+        for ((d, rate), a) in delta.iter().zip(max_rate_per_min).zip(acceleration) {
+            let share = d.abs() / length.max(f64::MIN_POSITIVE);
+            if share > 0.0 {
+                speed = speed.min(rate / 60.0 / share);
+                accel = accel.min(a / share);
+            }
+        }
+        let (speed, accel) = (speed.max(1e-6), accel.clamp(1e-6, f64::MAX));
+        let seconds = if length == 0.0 {
+            0.0
+        } else if length >= speed * speed / accel {
+            length / speed + speed / accel
+        } else {
+            2.0 * (length / accel).sqrt()
+        };
+        Block {
+            length,
+            speed,
+            accel,
+            duration: std::time::Duration::from_secs_f64(seconds),
+        }
+    }
+
+    /// The share of the path covered `t` seconds in.
+    pub fn progress(&self, t: f64) -> f64 {
+        let total = self.duration.as_secs_f64();
+        if self.length == 0.0 || t >= total {
+            return 1.0;
+        }
+        // The speed the move reaches: the cruise, or the top of a triangle.
+        let top = self.speed.min((self.length * self.accel).sqrt());
+        let ramp = top / self.accel;
+        let covered = if t < ramp {
+            0.5 * self.accel * t * t
+        } else if t < total - ramp {
+            0.5 * top * ramp + top * (t - ramp)
+        } else {
+            let left = total - t;
+            self.length - 0.5 * self.accel * left * left
+        };
+        (covered / self.length).clamp(0.0, 1.0)
+    }
+}
+
+/// How long [`Block::plan`]'s move takes.
 pub fn move_time(
     from: [f64; 3],
     to: [f64; 3],
@@ -314,26 +381,7 @@ pub fn move_time(
     max_rate_per_min: [f64; 3],
     acceleration: [f64; 3],
 ) -> std::time::Duration {
-    let delta: Vec<f64> = (0..3).map(|i| to[i] - from[i]).collect();
-    let length = delta.iter().map(|d| d * d).sum::<f64>().sqrt();
-    if length == 0.0 {
-        return std::time::Duration::ZERO;
-    }
-    let (mut speed, mut accel) = (feed_per_min / 60.0, f64::INFINITY);
-    for i in 0..3 {
-        let share = delta[i].abs() / length;
-        if share > 0.0 {
-            speed = speed.min(max_rate_per_min[i] / 60.0 / share);
-            accel = accel.min(acceleration[i] / share);
-        }
-    }
-    let (speed, accel) = (speed.max(1e-6), accel.max(1e-6));
-    let seconds = if length >= speed * speed / accel {
-        length / speed + speed / accel
-    } else {
-        2.0 * (length / accel).sqrt()
-    };
-    std::time::Duration::from_secs_f64(seconds)
+    Block::plan(from, to, feed_per_min, max_rate_per_min, acceleration).duration
 }
 
 /// GRBL's soft-limit alarm: the target was beyond travel, the position is kept, and `$X`

@@ -136,47 +136,18 @@ const OVR_REFRESH: [u8; 2] = [10, 20];
 const BANNER: &str = "\r\nGrbl 1.1h ['$' for help]\r\n";
 const LOCKED: &str = "[MSG:'$H'|'$X' to unlock]\r\n";
 
-/// One motion in progress, in machine coordinates (X Y Z degrees): a straight line at
-/// a trapezoid's speeds, as GRBL's planner runs a block from rest to rest.
+/// One motion in progress, in machine coordinates (X Y Z degrees), as GRBL's planner
+/// runs it.
 #[derive(Clone, Copy, Debug)]
 struct Motion {
     from: [f64; 3],
     to: [f64; 3],
     started: Instant,
-    duration: Duration,
-    /// Cruise speed along the path, units/s, and the acceleration, units/s².
-    speed: f64,
-    accel: f64,
+    block: grbl::Block,
     /// A homing cycle: `ok` is sent when it ends.
     homing: bool,
     /// Trips a hard limit halfway.
     alarm: bool,
-}
-
-impl Motion {
-    /// The share of the path covered `t` seconds in.
-    fn progress(&self, t: f64) -> f64 {
-        let length = (0..3)
-            .map(|i| (self.to[i] - self.from[i]).powi(2))
-            .sum::<f64>()
-            .sqrt();
-        let total = self.duration.as_secs_f64();
-        if length == 0.0 || t >= total {
-            return 1.0;
-        }
-        // The speed the move reaches: the cruise, or the top of a triangle.
-        let top = self.speed.min((length * self.accel).sqrt());
-        let ramp = top / self.accel;
-        let covered = if t < ramp {
-            0.5 * self.accel * t * t
-        } else if t < total - ramp {
-            0.5 * top * ramp + top * (t - ramp)
-        } else {
-            let left = total - t;
-            length - 0.5 * self.accel * left * left
-        };
-        (covered / length).clamp(0.0, 1.0)
-    }
 }
 
 /// Work the planner holds behind the motion in progress.
@@ -355,28 +326,11 @@ impl Machine {
         let rate = self.config.speed_deg_per_s * 60.0;
         let feed = if homing { rate } else { self.feed_deg_per_min };
         let accel = self.config.accel_deg_per_s2;
-        let duration = grbl::move_time(self.position, to, feed, [rate; 3], [accel; 3]);
-        let length = (0..3)
-            .map(|i| (to[i] - self.position[i]).powi(2))
-            .sum::<f64>()
-            .sqrt();
-        // The cruise speed along this path, as `move_time` plans it.
-        let mut speed = feed / 60.0;
-        let mut path_accel = f64::INFINITY;
-        for i in 0..3 {
-            let share = (to[i] - self.position[i]).abs() / length.max(1e-12);
-            if share > 0.0 {
-                speed = speed.min(rate / 60.0 / share);
-                path_accel = path_accel.min(accel / share);
-            }
-        }
         self.motion = Some(Motion {
             from: self.position,
             to,
             started: now,
-            duration,
-            speed: speed.max(1e-6),
-            accel: path_accel.clamp(1e-6, f64::MAX),
+            block: grbl::Block::plan(self.position, to, feed, [rate; 3], [accel; 3]),
             homing,
             alarm,
         });
@@ -412,7 +366,7 @@ impl Machine {
                     Some(since) => since.duration_since(m.started),
                     None => now.duration_since(m.started),
                 };
-                let t = m.progress(elapsed.as_secs_f64());
+                let t = m.block.progress(elapsed.as_secs_f64());
                 let stuck = match m.homing {
                     true => None,
                     false => self.faults.stuck_axis.and_then(Self::axis),

@@ -384,6 +384,23 @@ impl From<GrblError> for DeviceError {
     }
 }
 
+/// What `line` answers to `command`: its `ok`, its `error:N`, or an alarm it raised; None
+/// for any other line.
+fn answer_to(command: &Command, line: &Line) -> Option<Result<(), GrblError>> {
+    match *line {
+        Line::Ok => Some(Ok(())),
+        Line::Error(code) => Some(Err(GrblError::Rejected {
+            line: command.to_line(),
+            code,
+        })),
+        Line::Alarm(code) => Some(Err(GrblError::Alarm {
+            line: command.to_line(),
+            code,
+        })),
+        _ => None,
+    }
+}
+
 /// An alarm as the operator reads it: `ALARM:1 (hard limit triggered: ...)`.
 fn alarm_name(code: u8) -> String {
     format!("ALARM:{code} ({})", grbl::alarm_text(code))
@@ -969,20 +986,11 @@ impl Task {
         let deadline = Instant::now() + timeout;
         loop {
             match self.line(deadline).await? {
-                Some(Line::Ok) => return Ok(()),
-                Some(Line::Error(code)) => {
-                    return Err(GrblError::Rejected {
-                        line: command.to_line(),
-                        code,
-                    });
+                Some(line) => {
+                    if let Some(answer) = answer_to(&command, &line) {
+                        return answer;
+                    }
                 }
-                Some(Line::Alarm(code)) => {
-                    return Err(GrblError::Alarm {
-                        line: command.to_line(),
-                        code,
-                    });
-                }
-                Some(_) => {}
                 None => {
                     return Err(GrblError::Timeout {
                         waiting_for: format!("waiting for `ok` to `{}`", command.to_line()),
@@ -1169,36 +1177,25 @@ impl Task {
                 self.write(&[Realtime::StatusQuery.to_byte()]).await?;
                 next_poll = now + HOMING_POLL;
             }
-            match self.line(next_poll.min(deadline)).await? {
-                Some(Line::Ok) => return Ok(()),
-                Some(Line::Error(code)) => {
-                    return Err(GrblError::Rejected {
-                        line: command.to_line(),
-                        code,
-                    });
-                }
-                Some(Line::Alarm(code)) => {
-                    return Err(GrblError::Alarm {
-                        line: command.to_line(),
-                        code,
-                    });
-                }
-                Some(Line::Status(status)) => {
-                    self.heard(&status);
-                    if status.state == State::Home {
-                        (last_home_report, not_homing) = (Some(Instant::now()), 0);
-                        continue;
-                    }
-                    // The first report may predate the cycle's start.
-                    not_homing += 1;
-                    if not_homing >= 2 {
-                        return Err(GrblError::LostLine {
-                            line: command.to_line(),
-                            state: status.state,
-                        });
-                    }
-                }
-                _ => {}
+            let line = self.line(next_poll.min(deadline)).await?;
+            if let Some(answer) = line.as_ref().and_then(|l| answer_to(&command, l)) {
+                return answer;
+            }
+            let Some(Line::Status(status)) = line else {
+                continue;
+            };
+            self.heard(&status);
+            if status.state == State::Home {
+                (last_home_report, not_homing) = (Some(Instant::now()), 0);
+                continue;
+            }
+            // The first report may predate the cycle's start.
+            not_homing += 1;
+            if not_homing >= 2 {
+                return Err(GrblError::LostLine {
+                    line: command.to_line(),
+                    state: status.state,
+                });
             }
         }
     }

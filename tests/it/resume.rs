@@ -173,3 +173,199 @@ fn long_sweep_of_kills_on_both_rigs() {
     let arm = kill_and_resume(&common::scaled(t, 32), 100, 22);
     eprintln!("LED {led:?}\narm {arm:?}");
 }
+
+/// What happens to the output drive mid-capture, on the camera's `at`-th exposure.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum DriveFault {
+    /// The session's folder turns read-only (a read-only bind mount laid over it).
+    ReadOnly,
+    /// The drive is unplugged: the mount holding the sessions goes (lazily, as the
+    /// kernel does when a USB drive vanishes), leaving an empty folder in its place.
+    Unplugged,
+}
+
+fn run(program: &str, args: &[&str]) -> bool {
+    Command::new(program)
+        .args(args)
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+/// A camera that does `fault` to the drive at its `at`-th exposure.
+struct DriveFaulting {
+    camera: reflectd_devices::sim::SimCamera,
+    fault: DriveFault,
+    root: PathBuf,
+    session: PathBuf,
+    at: usize,
+    taken: usize,
+}
+
+#[async_trait::async_trait]
+impl reflectd_devices::Camera for DriveFaulting {
+    fn resolution(&self) -> (u32, u32) {
+        self.camera.resolution()
+    }
+
+    async fn capture(
+        &mut self,
+        exposure_s: f64,
+    ) -> Result<reflectd_core::image::RawFrame, reflectd_devices::DeviceError> {
+        self.taken += 1;
+        if self.taken == self.at {
+            let session = self.session.to_str().unwrap();
+            let done = match self.fault {
+                DriveFault::ReadOnly => {
+                    run("mount", &["--bind", session, session])
+                        && run("mount", &["-o", "remount,bind,ro", session])
+                }
+                DriveFault::Unplugged => run("umount", &["-l", self.root.to_str().unwrap()]),
+            };
+            assert!(done, "{:?} could not be done", self.fault);
+        }
+        self.camera.capture(exposure_s).await
+    }
+}
+
+/// The operator who puts the drive right while the capture is suspended, and checks it
+/// is dark meanwhile.
+struct MendsTheDrive {
+    rig: reflectd_devices::sim::SimRig,
+    fault: DriveFault,
+    backing: PathBuf,
+    root: PathBuf,
+    session: PathBuf,
+    reasons: std::sync::Mutex<Vec<(String, Option<(usize, u16)>)>>,
+}
+
+#[async_trait::async_trait]
+impl reflectd::capture::Control for MendsTheDrive {
+    async fn boundary(&self) {}
+    async fn suspended(&self, reason: &str) -> bool {
+        self.reasons
+            .lock()
+            .unwrap()
+            .push((reason.to_string(), self.rig.lit()));
+        let mended = match self.fault {
+            DriveFault::ReadOnly => run("umount", &[self.session.to_str().unwrap()]),
+            DriveFault::Unplugged => run(
+                "mount",
+                &[
+                    "--bind",
+                    self.backing.to_str().unwrap(),
+                    self.root.to_str().unwrap(),
+                ],
+            ),
+        };
+        assert!(mended, "{:?} could not be mended", self.fault);
+        true
+    }
+}
+
+/// The session's folder turns read-only, or its drive is unplugged, in the middle of a
+/// capture: the capture suspends dark, saying what happened and what to do; what was
+/// durable stays; once the drive is right again, resume takes the light again and the
+/// stack is an uninterrupted capture's, frame for frame. Real mounts (a bind mount of
+/// the sessions' folder), where the test may make them; skipped with a reason elsewhere.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_folder_turned_read_only_or_an_unplugged_drive_suspends_dark_until_mended() {
+    use reflectd::capture::{self, Capture, Target};
+    use reflectd_devices::sim::SimRig;
+    let profile = common::small_profile(48);
+    let exposures = profile.bracket.exposures.len();
+    let clean = tempfile::tempdir().unwrap();
+    let capture_into =
+        async |dir: &Path,
+               camera: &mut dyn reflectd_devices::Camera,
+               rig: &SimRig,
+               control: Option<&dyn reflectd::capture::Control>| {
+            let mut session = common::session(&profile, dir);
+            let steps = capture::plan(&profile, None);
+            capture::run(Capture {
+                profile: &profile,
+                target: Target::Object,
+                steps: &steps,
+                lights: &mut rig.lights(),
+                positioner: None,
+                camera,
+                session: &mut session,
+                frames_out: None,
+                on_event: &mut |_| {},
+                cancel: &tokio_util::sync::CancellationToken::new(),
+                control,
+                from_light: 0,
+            })
+            .await
+            .unwrap()
+        };
+    let rig = SimRig::from_profile(&profile).unwrap();
+    capture_into(&clean.path().join("s"), &mut rig.camera(), &rig, None).await;
+    for fault in [DriveFault::ReadOnly, DriveFault::Unplugged] {
+        let backing = tempfile::tempdir().unwrap();
+        let root = tempfile::tempdir().unwrap();
+        let (backing_path, root_path) = (backing.path().to_owned(), root.path().to_owned());
+        if !run(
+            "mount",
+            &[
+                "--bind",
+                backing_path.to_str().unwrap(),
+                root_path.to_str().unwrap(),
+            ],
+        ) {
+            eprintln!("skipped: cannot make a bind mount here (it needs root or CAP_SYS_ADMIN)");
+            return;
+        }
+        let session = root_path.join("s");
+        // Whatever an assertion leaves mounted goes with the test.
+        struct Unmount(Vec<PathBuf>);
+        impl Drop for Unmount {
+            fn drop(&mut self) {
+                for path in &self.0 {
+                    let _ = run("umount", &["-l", path.to_str().unwrap()]);
+                }
+            }
+        }
+        let _unmount = Unmount(vec![session.clone(), root_path.clone()]);
+        let rig = SimRig::from_profile(&profile).unwrap();
+        let mut camera = DriveFaulting {
+            camera: rig.camera(),
+            fault,
+            root: root_path.clone(),
+            session: session.clone(),
+            // The second exposure of the sixth light.
+            at: 5 * exposures + 2,
+            taken: 0,
+        };
+        let operator = MendsTheDrive {
+            rig: rig.clone(),
+            fault,
+            backing: backing_path.clone(),
+            root: root_path.clone(),
+            session: session.clone(),
+            reasons: Default::default(),
+        };
+        let summary = capture_into(&session, &mut camera, &rig, Some(&operator)).await;
+        assert_eq!(summary.frames, 16, "{fault:?}");
+        assert_eq!(rig.lit(), None);
+        let reasons = operator.reasons.lock().unwrap().clone();
+        assert_eq!(reasons.len(), 1, "{fault:?}: {reasons:?}");
+        let (reason, lit) = &reasons[0];
+        assert_eq!(*lit, None, "lit while suspended for {fault:?}");
+        let said = match fault {
+            DriveFault::ReadOnly => "Read-only file system",
+            DriveFault::Unplugged => "No such file or directory",
+        };
+        assert!(reason.contains(said), "{fault:?}: {reason}");
+        assert!(
+            reason.contains("bring the drive back, then resume"),
+            "{reason}"
+        );
+        // Every frame is on the drive's own folder, as an uninterrupted capture took it.
+        assert_eq!(
+            common::assert_same_frames(&clean.path().join("s"), &backing_path.join("s")),
+            16,
+            "{fault:?}"
+        );
+    }
+}

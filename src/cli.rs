@@ -580,6 +580,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Reconstruct { dir, recipe } => {
+            // Nothing else runs beside a single-shot reconstruction: rayon's global pool
+            // takes every core (the daemon's pool leaves one to a capture; `pool::Threads`).
             let report = reflectd_reconstruct::pipeline::reconstruct_dir(&dir, &recipe.recipe())
                 .with_context(|| format!("reconstructing {}", dir.display()))?;
             print_report(&dir, &report);
@@ -745,7 +747,8 @@ async fn scan(start: ScanStart) -> anyhow::Result<ExitCode> {
             None => scan::RigSource::Real,
         };
         let rig = scan::open_rig(&profile, source).await?;
-        let pool = ReconstructionPool::start()?;
+        // One scan: its fit starts only after its capture ends, so it takes every core.
+        let pool = ReconstructionPool::start(crate::pool::Threads::EveryCore)?;
         let nobody = std::sync::Arc::new(|_| {});
         match reopened {
             Some((_, session)) => {

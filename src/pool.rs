@@ -73,6 +73,33 @@ impl IntakeThread {
     }
 }
 
+/// How many threads a [`ReconstructionPool`]'s rayon pool runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Threads {
+    /// Every core: for a single scan, whose fit starts only once its capture is over.
+    EveryCore,
+    /// Every core but one (one on a one-core machine): for the daemon, whose queue starts
+    /// the next capture while this fit runs. The core left free is the capture's: its
+    /// renders, merges and durable writes, and the device links' threads, so a fit
+    /// never makes a light wait through a bracket.
+    LeaveOneCore,
+}
+
+impl Threads {
+    /// The pool's size on a machine with `cores` cores.
+    pub fn on(self, cores: usize) -> usize {
+        match self {
+            Threads::EveryCore => cores.max(1),
+            Threads::LeaveOneCore => cores.saturating_sub(1).max(1),
+        }
+    }
+
+    /// The pool's size on this machine.
+    pub fn here(self) -> usize {
+        self.on(std::thread::available_parallelism().map_or(1, |n| n.get()))
+    }
+}
+
 /// The daemon's reconstructions: one thread and one rayon pool, jobs in order.
 #[derive(Clone)]
 pub struct ReconstructionPool {
@@ -104,10 +131,11 @@ impl Listener for Watched {
 }
 
 impl ReconstructionPool {
-    /// Start the pool's thread; it ends once every handle is dropped and its queue is
-    /// done.
-    pub fn start() -> Result<ReconstructionPool, PipelineError> {
+    /// Start the pool's thread, its rayon pool `threads` wide; it ends once every handle
+    /// is dropped and its queue is done.
+    pub fn start(threads: Threads) -> Result<ReconstructionPool, PipelineError> {
         let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.here())
             .thread_name(|i| format!("reconstruct-{i}"))
             .build()
             .map_err(|e| {
@@ -187,4 +215,18 @@ fn join<T>(handle: std::thread::JoinHandle<Result<T, PipelineError>>) -> Result<
             crate::capture::runner::panic_message(&*panic),
         ))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Threads;
+
+    /// The daemon's pool leaves a core to the capture wherever there is one to leave.
+    #[test]
+    fn the_daemons_pool_leaves_one_core_and_a_single_scan_takes_them_all() {
+        for (cores, every, leave_one) in [(0, 1, 1), (1, 1, 1), (2, 2, 1), (16, 16, 15)] {
+            assert_eq!(Threads::EveryCore.on(cores), every, "{cores} cores");
+            assert_eq!(Threads::LeaveOneCore.on(cores), leave_one, "{cores} cores");
+        }
+    }
 }

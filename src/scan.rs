@@ -644,7 +644,8 @@ pub async fn scan_simulated_over(
     plan.check()?;
     let sim = build_sim_rig(profile).await?;
     let rig = open_rig(profile, RigSource::Simulated { rig: &sim, links }).await?;
-    let pool = ReconstructionPool::start()?;
+    // One scan, its fit after its capture: every core.
+    let pool = ReconstructionPool::start(crate::pool::Threads::EveryCore)?;
     let steering = Steering {
         on_event,
         cancel,

@@ -135,7 +135,8 @@ impl Daemon {
                 error,
             })?;
         let addr = listener.local_addr().map_err(ServeError::Io)?;
-        let pool = crate::pool::ReconstructionPool::start()?;
+        // Sessions fit while the queue's next one captures: the pool leaves it a core.
+        let pool = crate::pool::ReconstructionPool::start(crate::pool::Threads::LeaveOneCore)?;
         Ok(Daemon {
             addr,
             sessions: sessions::Sessions::open(config.profile, rig, config.data_dir, pool)?,

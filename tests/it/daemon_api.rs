@@ -181,6 +181,13 @@ async fn a_whole_session_runs_through_the_api_and_a_second_start_is_refused() {
     let (status, report) = api.get(&format!("/sessions/{id}/report")).await;
     assert_eq!(status, 200);
     assert_eq!(report["lights"], 16);
+    // The daemon's fit leaves a core to the queue's next capture (where there are two).
+    let cores = std::thread::available_parallelism().unwrap().get();
+    assert_eq!(
+        report["threads"],
+        cores.saturating_sub(1).max(1),
+        "{cores} cores"
+    );
     let mean = report["ground_truth"]["all"]["normal"]["mean_deg"]
         .as_f64()
         .unwrap();

@@ -178,6 +178,9 @@ fn point_lights_with_intensity_give_absolute_maps() {
     assert_eq!(report["method"], "fit");
     assert_eq!(report["irradiance"], "absolute");
     assert_eq!(report["lights"], 8);
+    // A single-shot `reflectd reconstruct` has the machine to itself: every core.
+    let cores = std::thread::available_parallelism().unwrap().get();
+    assert_eq!(report["threads"], cores);
 }
 
 #[test]

@@ -335,7 +335,7 @@ async fn a_cancelled_reconstruction_stops_its_fit_and_writes_nothing() {
         lights: None,
         recipe: &recipe,
     };
-    let pool = ReconstructionPool::start().unwrap();
+    let pool = ReconstructionPool::start(reflectd::pool::Threads::EveryCore).unwrap();
     let mut captures = Vec::new();
     for name in ["aborted", "next"] {
         let rig = scan::open_rig(

@@ -209,7 +209,8 @@ pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".into())
 }
 
-/// Why the light is not as the bracket set it, or None when it is.
+/// Why the light is not as the bracket set it (what the controller reports, beside what
+/// was set), or None when it is: another source, another current, or none at all.
 async fn light_changed(
     lights: &mut dyn LightSource,
     set: Option<Lit>,
@@ -219,13 +220,21 @@ async fn light_changed(
     if status.lit == expected {
         return Ok(None);
     }
-    let now = match status.lit {
-        Some((source, ma)) => format!("light {source} at {ma} mA"),
+    // Sources by the controller's numbering (an LED, or an arm's lamp, 0), which is not
+    // the light position's where a plan takes a subset.
+    let shown = |lit: Option<(usize, u16)>| match lit {
+        Some((source, ma)) => format!("source {source} at {ma} mA"),
         None => "all off".into(),
     };
+    let said = format!(
+        "the controller reports {} (set: {})",
+        shown(status.lit),
+        shown(expected)
+    );
     Ok(Some(match status.last_fault {
-        Some(fault) => format!("the controller reports {now}: {fault}"),
-        None => format!("the controller reports {now}"),
+        // Never cleared by the controller: the last it took, perhaps not this one.
+        Some(fault) => format!("{said}; its last safety action: {fault}"),
+        None => said,
     }))
 }
 

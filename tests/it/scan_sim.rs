@@ -3,11 +3,13 @@
 
 use crate::common;
 
+use std::sync::{Arc, Mutex};
+
 use async_trait::async_trait;
 use reflectd::capture::{self, Capture, CaptureError, CaptureEvent, Target};
 use reflectd_core::store::manifest::Stack;
-use reflectd_devices::sim::{SimCamera, SimRig};
-use reflectd_devices::{Camera, DeviceError, RawFrame};
+use reflectd_devices::sim::{SimCamera, SimLights, SimRig};
+use reflectd_devices::{Camera, DeviceError, LightInfo, LightSource, LightStatus, RawFrame};
 use tokio_util::sync::CancellationToken;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -138,12 +140,25 @@ async fn capture_with(
     Option<(usize, u16)>,
     tempfile::TempDir,
 ) {
+    capture_lit_by(rig, &mut rig.lights(), camera, cancel_at_light).await
+}
+
+/// [`capture_with`], the rig's lights driven through `lights`.
+async fn capture_lit_by(
+    rig: &SimRig,
+    lights: &mut dyn LightSource,
+    camera: &mut dyn Camera,
+    cancel_at_light: Option<usize>,
+) -> (
+    Result<capture::CaptureSummary, CaptureError>,
+    Option<(usize, u16)>,
+    tempfile::TempDir,
+) {
     let profile = common::small_profile(64);
     let dir = tempfile::tempdir().unwrap();
     let mut session = common::session(&profile, &dir.path().join("s"));
     let steps = capture::plan(&profile, None);
     let cancel = CancellationToken::new();
-    let mut lights = rig.lights();
     let trigger = cancel.clone();
     let mut on_event = move |e: CaptureEvent| {
         if let (CaptureEvent::LightStarted { frame, .. }, Some(at)) = (e, cancel_at_light) {
@@ -156,7 +171,7 @@ async fn capture_with(
         profile: &profile,
         target: Target::Object,
         steps: &steps,
-        lights: &mut lights,
+        lights,
         positioner: None,
         camera,
         session: &mut session,
@@ -324,7 +339,6 @@ async fn a_cancelled_reconstruction_stops_its_fit_and_writes_nothing() {
     use reflectd::scan::{self, Links, Plan, RigSource, Steering};
     use reflectd_reconstruct::ReconstructError;
     use reflectd_reconstruct::pipeline::{PipelineError, Recipe, Stage};
-    use std::sync::Arc;
 
     let profile = common::small_profile(64);
     let dir = tempfile::tempdir().unwrap();
@@ -451,4 +465,165 @@ async fn a_frame_at_the_wrong_exposure_is_taken_again() {
         common::assert_same_frames(&clean_dir.path().join("s"), &dir.path().join("s")),
         16
     );
+}
+
+/// How a controller gets one bracket's light wrong.
+#[derive(Clone, Copy, Debug)]
+enum WrongLight {
+    /// It lights the next LED instead.
+    OtherLed,
+    /// It lights the right LED at half the current.
+    HalfCurrent,
+    /// It lights the right LED, which goes out after this many of the bracket's
+    /// exposures: the firmware's watchdog trips (to it the host fell silent too long).
+    OutAfter(usize),
+}
+
+/// The simulated panel getting its `at`-th `set` wrong as `wrong` says: the firmware
+/// really lights what it says, so the camera renders it and the status reports it.
+struct Miswired {
+    inner: SimLights,
+    sets: usize,
+    at: usize,
+    wrong: WrongLight,
+    /// Exposures left before the light goes out, counted down by [`Watching`].
+    out_in: Arc<Mutex<Option<usize>>>,
+}
+
+#[async_trait]
+impl LightSource for Miswired {
+    async fn identify(&mut self) -> Result<LightInfo, DeviceError> {
+        self.inner.identify().await
+    }
+
+    async fn set(&mut self, index: usize, current_ma: u16) -> Result<(), DeviceError> {
+        self.sets += 1;
+        if self.sets != self.at {
+            return self.inner.set(index, current_ma).await;
+        }
+        match self.wrong {
+            WrongLight::OtherLed => self.inner.set((index + 1) % 16, current_ma).await,
+            WrongLight::HalfCurrent => self.inner.set(index, current_ma / 2).await,
+            WrongLight::OutAfter(exposures) => {
+                *self.out_in.lock().unwrap() = Some(exposures);
+                self.inner.set(index, current_ma).await
+            }
+        }
+    }
+
+    async fn all_off(&mut self) -> Result<(), DeviceError> {
+        self.inner.all_off().await
+    }
+
+    async fn status(&mut self) -> Result<LightStatus, DeviceError> {
+        self.inner.status().await
+    }
+}
+
+/// The simulated camera, before the exposure [`Miswired`] chose, letting the rig's
+/// clock run past the panel's watchdog with no command, so its LED goes out.
+struct Watching {
+    inner: SimCamera,
+    rig: SimRig,
+    watchdog_ms: u64,
+    out_in: Arc<Mutex<Option<usize>>>,
+    taken: usize,
+}
+
+#[async_trait]
+impl Camera for Watching {
+    fn resolution(&self) -> (u32, u32) {
+        self.inner.resolution()
+    }
+
+    async fn capture(&mut self, exposure_s: f64) -> Result<RawFrame, DeviceError> {
+        self.taken += 1;
+        let out = {
+            let mut left = self.out_in.lock().unwrap();
+            match *left {
+                Some(0) => left.take().is_some(),
+                Some(n) => {
+                    *left = Some(n - 1);
+                    false
+                }
+                None => false,
+            }
+        };
+        if out {
+            self.rig.advance_ms(self.watchdog_ms + 1);
+            assert_eq!(self.rig.lit(), None, "the watchdog did not trip");
+        }
+        self.inner.capture(exposure_s).await
+    }
+}
+
+/// No frame is kept under a light other than its own: the controller lights another LED
+/// for one bracket, or the right one at another current, or the light goes out after
+/// two of the bracket's four exposures. Each time the bracket is taken again, the
+/// journal says which light and what the controller reported, and the stack is the one
+/// a controller that never erred gives, bit for bit.
+#[tokio::test]
+async fn a_frame_under_the_wrong_light_is_taken_again() {
+    let profile = common::small_profile(64);
+    let exposures = profile.bracket.exposures.len();
+    let reflectd_core::profile::LightDevice::Sim { watchdog_ms, .. } = profile.lights.device else {
+        panic!("the small rig's panel is simulated");
+    };
+    let rig = SimRig::from_profile(&profile).unwrap();
+    let (clean_result, _, clean_dir) = capture_with(&rig, &mut rig.camera(), None).await;
+    clean_result.unwrap();
+    for (wrong, reported) in [
+        (
+            WrongLight::OtherLed,
+            "the controller reports source 5 at 350 mA (set: source 4 at 350 mA)",
+        ),
+        (
+            WrongLight::HalfCurrent,
+            "the controller reports source 4 at 175 mA (set: source 4 at 350 mA)",
+        ),
+        (
+            WrongLight::OutAfter(2),
+            "the controller reports all off (set: source 4 at 350 mA); its last safety action: watchdog expired",
+        ),
+    ] {
+        let rig = SimRig::from_profile(&profile).unwrap();
+        let out_in = Arc::new(Mutex::new(None));
+        // The fifth light's (LED 4's) set.
+        let mut lights = Miswired {
+            inner: rig.lights(),
+            sets: 0,
+            at: 5,
+            wrong,
+            out_in: out_in.clone(),
+        };
+        let mut camera = Watching {
+            inner: rig.camera(),
+            rig: rig.clone(),
+            watchdog_ms: watchdog_ms.into(),
+            out_in,
+            taken: 0,
+        };
+        let (result, lit, dir) = capture_lit_by(&rig, &mut lights, &mut camera, None).await;
+        assert_eq!(result.unwrap().frames, 16, "{wrong:?}");
+        assert_eq!(lit, None, "{wrong:?}");
+        // The wrong bracket was taken whole, then again; no other was.
+        assert_eq!(
+            (lights.sets, camera.taken),
+            (17, 17 * exposures),
+            "{wrong:?}"
+        );
+        let journal = std::fs::read_to_string(dir.path().join("s/journal.jsonl")).unwrap();
+        let retakes: Vec<&str> = journal
+            .lines()
+            .filter(|l| l.contains("bracket-retaken"))
+            .collect();
+        assert_eq!(retakes.len(), 1, "{wrong:?}: {retakes:?}");
+        assert!(retakes[0].contains("\"light\":4"), "{}", retakes[0]);
+        assert!(retakes[0].contains(reported), "{wrong:?}: {}", retakes[0]);
+        assert_eq!(
+            common::assert_same_frames(&clean_dir.path().join("s"), &dir.path().join("s")),
+            16,
+            "{wrong:?}"
+        );
+    }
 }

@@ -363,6 +363,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     busy_for: std::time::Duration::from_millis(busy_ms),
                     stuck_axis: stuck_axis.map(|a| a.to_ascii_uppercase()),
                     alarm_at_move,
+                    ..Default::default()
                 };
                 let runtime =
                     tokio::runtime::Runtime::new().context("starting the async runtime")?;

@@ -1,4 +1,4 @@
-//! Every integration test in one binary (one link instead of eleven, as rust-analyzer
+//! Every integration test in one binary (one link instead of fourteen, as rust-analyzer
 //! does), a module per boundary; `common` holds the one helper each boundary needs
 //! (a simulated rig's profile, a daemon on a free port, a panel on a pseudo-terminal, a
 //! session folder).
@@ -17,4 +17,5 @@ mod resume;
 mod sampling;
 mod scan_sim;
 mod sim_arm;
+mod soak;
 mod web_page;

@@ -77,6 +77,16 @@ pub struct GrblFaults {
     pub stuck_axis: Option<char>,
     /// The n-th move (1-based) trips a hard limit halfway: `ALARM:1`, position lost.
     pub alarm_at_move: Option<usize>,
+    /// As `alarm_at_move`, for every move n (1 to 128) whose bit n - 1 is set.
+    pub alarm_moves: u128,
+    /// On every move n (1 to 128) whose bit n - 1 is set, every axis stalls: the arm
+    /// stays put and the move never ends (homing is never stalled).
+    pub stall_moves: u128,
+}
+
+/// Whether bit n - 1 of `moves` is set, for a move n of 1 to 128.
+fn nth(moves: u128, n: usize) -> bool {
+    (1..=128).contains(&n) && (moves >> (n - 1)) & 1 == 1
 }
 
 const BANNER: &str = "\r\nGrbl 1.1h ['$' for help]\r\n";
@@ -207,8 +217,10 @@ impl Machine {
                     (elapsed.as_secs_f64() / m.duration.as_secs_f64()).min(1.0)
                 };
                 let stuck = self.faults.stuck_axis.and_then(Self::axis);
+                // Moves are carried out one at a time: `moves` numbers the one running.
+                let stalled = !m.homing && nth(self.faults.stall_moves, self.moves);
                 for i in 0..3 {
-                    if Some(i) != stuck {
+                    if Some(i) != stuck && !stalled {
                         // At the end, exactly the target (no rounding from the blend).
                         self.position[i] = if t >= 1.0 {
                             m.to[i]
@@ -228,7 +240,7 @@ impl Machine {
                     out.push_str("ALARM:1\r\n");
                     return;
                 }
-                let arrived = t >= 1.0 && stuck.is_none_or(|i| m.from[i] == m.to[i]);
+                let arrived = t >= 1.0 && !stalled && stuck.is_none_or(|i| m.from[i] == m.to[i]);
                 if !arrived {
                     return;
                 }
@@ -443,7 +455,8 @@ impl Machine {
                 }
             }
             self.moves += 1;
-            let alarm = self.faults.alarm_at_move == Some(self.moves);
+            let alarm = self.faults.alarm_at_move == Some(self.moves)
+                || nth(self.faults.alarm_moves, self.moves);
             if self.motion.is_none() && self.queue.is_empty() {
                 self.start(target, false, alarm, now);
             } else {

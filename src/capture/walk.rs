@@ -193,10 +193,20 @@ impl<'s> Walker<'s> {
                     self.state = State::Walking;
                     Ok(())
                 }
-                Outcome::Failed(error) => Err(CaptureError::Device {
-                    step: "Home (after resuming)".into(),
-                    error,
-                }),
+                // A device fault like any other (homing follows a resume, so an operator
+                // is there): suspended again, it homes again when resumed.
+                Outcome::Failed(error) => {
+                    let failure = CaptureError::Device {
+                        step: "Home (after resuming)".into(),
+                        error,
+                    };
+                    self.state = State::Suspending {
+                        light: self.steps.get(self.next).and_then(step_light),
+                        reason: failure.to_string(),
+                    };
+                    self.failure = Some(failure);
+                    Ok(())
+                }
                 Outcome::LightChanged(reason) => Err(self.bad_plan(&reason)),
                 Outcome::NotStored(error) => Err(CaptureError::Store(error)),
                 Outcome::WrongExposure(reason) => Err(self.bad_plan(&reason)),
@@ -385,8 +395,20 @@ mod tests {
         steps: &[Step],
         has_arm: bool,
         suspends: bool,
+        script: impl FnMut(usize, &Step) -> Outcome,
+        resume: bool,
+    ) -> (Vec<String>, Result<(), CaptureError>) {
+        walk_homing(steps, has_arm, suspends, script, resume, || Outcome::Done)
+    }
+
+    /// [`walk`], each homing after a resume answered by `home`.
+    fn walk_homing(
+        steps: &[Step],
+        has_arm: bool,
+        suspends: bool,
         mut script: impl FnMut(usize, &Step) -> Outcome,
         resume: bool,
+        mut home: impl FnMut() -> Outcome,
     ) -> (Vec<String>, Result<(), CaptureError>) {
         let mut walker = Walker::new(steps, 16, has_arm, suspends);
         let mut done = Vec::new();
@@ -407,7 +429,7 @@ mod tests {
             let recorded = match action {
                 Action::Step { index, step } => walker.record(script(index, step)),
                 Action::Suspend { .. } => walker.resume(resume),
-                Action::HomeAfterResume => walker.record(Outcome::Done),
+                Action::HomeAfterResume => walker.record(home()),
                 _ => Ok(()),
             };
             if let Err(e) = recorded {
@@ -702,6 +724,50 @@ mod tests {
             [
                 "boundary",
                 "6:move 1",
+                "suspend Some(1)",
+                "home-after-resume",
+                "boundary",
+                "6:move 1",
+                "7:on 1",
+                "8:expose",
+                "9:off 1",
+                "10:merge 1"
+            ]
+        );
+    }
+
+    /// The homing after a resume fails (the controller does not finish it): the capture
+    /// suspends again, at the same light, and the next resume homes again and goes on.
+    #[test]
+    fn a_homing_that_fails_after_a_resume_suspends_again() {
+        let steps = arm_steps();
+        let mut failures = 0;
+        let mut homes = 0;
+        let (done, result) = walk_homing(
+            &steps,
+            true,
+            true,
+            |_, step| match step {
+                Step::Move { light: 1, .. } if failures == 0 => {
+                    failures += 1;
+                    failed()
+                }
+                _ => Outcome::Done,
+            },
+            true,
+            || {
+                homes += 1;
+                if homes == 1 { failed() } else { Outcome::Done }
+            },
+        );
+        result.unwrap();
+        assert_eq!(
+            done[8..],
+            [
+                "boundary",
+                "6:move 1",
+                "suspend Some(1)",
+                "home-after-resume",
                 "suspend Some(1)",
                 "home-after-resume",
                 "boundary",

@@ -5,7 +5,8 @@
 //! corrupted and dropped bytes, a panel that boots slowly at every connect, its port
 //! vanishing (for less than the driver waits, or for longer), and camera frames that
 //! time out or come at the wrong exposure; on the arm rig, through the real GRBL driver,
-//! hard-limit alarms and stalled moves, and the same camera faults. An operator resumes
+//! hard-limit alarms, stalled moves and a homing that does not finish, and the same
+//! camera faults. An operator resumes
 //! every suspension. Every session must complete with every frame of its plan on disk,
 //! each bit for bit the fault-free run's (the simulated sensor's noise comes from the
 //! light and the exposure), every light off and no frame lost; a table says what
@@ -130,6 +131,42 @@ impl Camera for SoakCamera {
     }
 }
 
+/// The GRBL arm, whose `fail_home`-th homing (1-based: the plan's first, then one after
+/// each resume) does not finish in time.
+struct SoakArm {
+    inner: reflectd_devices::grbl_arm::GrblArm,
+    homes: usize,
+    fail_home: Option<usize>,
+    failed: usize,
+}
+
+#[async_trait::async_trait]
+impl Positioner for SoakArm {
+    async fn home(&mut self) -> Result<(), DeviceError> {
+        self.homes += 1;
+        if Some(self.homes) == self.fail_home {
+            self.failed += 1;
+            return Err(DeviceError::Timeout {
+                device: "soak arm (homing)".into(),
+                timeout_ms: 120_000,
+            });
+        }
+        self.inner.home().await
+    }
+    async fn move_to(&mut self, pose: reflectd_devices::LampPose) -> Result<(), DeviceError> {
+        self.inner.move_to(pose).await
+    }
+    async fn pose(&mut self) -> Result<reflectd_devices::LampPose, DeviceError> {
+        self.inner.pose().await
+    }
+    async fn park(&mut self) -> Result<(), DeviceError> {
+        self.inner.park().await
+    }
+    async fn halt(&mut self) -> Result<(), DeviceError> {
+        self.inner.halt().await
+    }
+}
+
 /// The operator: resumes every suspension after a while, noting its reason and whether
 /// the rig was dark while it waited.
 struct Operator {
@@ -181,6 +218,8 @@ struct Injection {
     link: Faults,
     grbl: GrblFaults,
     camera: BTreeMap<usize, Fault>,
+    /// The arm's homing (1-based) that fails.
+    fail_home: Option<usize>,
     resume_after: Duration,
 }
 
@@ -214,6 +253,7 @@ impl Injection {
             link,
             grbl: GrblFaults::default(),
             camera,
+            fail_home: None,
             resume_after: Duration::from_millis(rng.random_range(0..4000)),
         }
     }
@@ -236,6 +276,9 @@ impl Injection {
         let alarm_moves = bits(&mut rng, 0, alarms);
         let stalls = rng.random_range(1..=2);
         let stall_moves = bits(&mut rng, alarm_moves, stalls);
+        // The homing after the first or second resume (there are at least two: an alarm
+        // and a stall), where there is one.
+        let fail_home = [None, Some(2), Some(3)][rng.random_range(0..3)];
         let camera = schedule(&mut rng, bracket, exposures, |rng| {
             match rng.random_range(0..2) {
                 0 => Fault::CameraTimeout,
@@ -250,6 +293,7 @@ impl Injection {
                 ..GrblFaults::default()
             },
             camera,
+            fail_home,
             resume_after: Duration::from_millis(rng.random_range(0..4000)),
         }
     }
@@ -308,6 +352,12 @@ async fn session(profile: &Profile, dir: &Path, inject: &Injection) -> Row {
             };
             let (a, l) =
                 Controller::open(Arc::new(link), GrblConfig::from_profile(profile).unwrap());
+            let a = SoakArm {
+                inner: a,
+                homes: 0,
+                fail_home: inject.fail_home,
+                failed: 0,
+            };
             (arm, lamp) = (Some(a), Some(l));
         }
     }
@@ -363,6 +413,12 @@ async fn session(profile: &Profile, dir: &Path, inject: &Injection) -> Row {
     assert_eq!(lines("bracket-retaken"), retakes, "{dir:?}");
     assert_eq!(lines("suspended"), suspended.len(), "{dir:?}");
     assert_eq!(lines("resumed"), suspended.len(), "{dir:?}");
+    let mut faults = camera.injected;
+    if let Some(arm) = &arm {
+        if arm.failed > 0 {
+            faults.insert("homing fails", arm.failed);
+        }
+    }
     if let Some((pose, homed)) = rig.lamp_pose() {
         let park = profile.arm.as_ref().unwrap().park_pose();
         assert_eq!((pose, homed), (park, true), "{dir:?}: not parked");
@@ -373,7 +429,7 @@ async fn session(profile: &Profile, dir: &Path, inject: &Injection) -> Row {
         on_disk: writer.manifest().frames.len(),
         exposures: summary.exposures,
         bracket: profile.bracket.exposures.len(),
-        faults: camera.injected,
+        faults,
         retakes,
         suspensions: suspended.len(),
         // The panel driver's own count of what the line did to it.
@@ -466,10 +522,16 @@ async fn soak(seeds: std::ops::Range<u64>) {
             // suspension (the arm homed on resume), each wrong exposure one retake.
             assert_eq!(
                 row.suspensions,
-                n("camera timeout") + n("arm alarm") + n("arm stall"),
+                n("camera timeout") + n("arm alarm") + n("arm stall") + n("homing fails"),
                 "{what}"
             );
             assert_eq!(row.retakes, n("wrong exposure"), "{what}");
+            // The chosen homing was reached.
+            assert_eq!(
+                n("homing fails"),
+                usize::from(inject.fail_home.is_some()),
+                "{what}"
+            );
         }
         // A retake takes again at least the exposure that failed.
         assert!(
@@ -487,8 +549,17 @@ fn print_table(rows: &[(Row, Injection)]) {
         "port gone > patience",
         "arm alarm",
         "arm stall",
+        "homing fails",
     ];
-    let short = ["timeout", "wrong-exp", "port<", "port>", "alarm", "stall"];
+    let short = [
+        "timeout",
+        "wrong-exp",
+        "port<",
+        "port>",
+        "alarm",
+        "stall",
+        "home-fail",
+    ];
     let mut head = format!(
         "{:<4} {:>4} {:>6} {:>7} {:>5}",
         "rig", "seed", "frames", "on-disk", "exps"

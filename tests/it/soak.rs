@@ -1,17 +1,18 @@
 //! A fault soak on every device at once, seeded and on tokio's paused clock (the
 //! simulated camera renders on the blocking pool, which holds the clock still meanwhile;
 //! the device links share the test's one thread). Each session draws its faults from
-//! its seed: on the LED rig, through the real panel driver over a simulated link,
-//! corrupted and dropped bytes, a panel that boots slowly at every connect, its port
-//! vanishing (for less than the driver waits, or for longer), and camera frames that
-//! time out or come at the wrong exposure; on the arm rig, through the real GRBL driver,
-//! hard-limit alarms, stalled moves and a homing that does not finish, and the same
-//! camera faults. An operator resumes
-//! every suspension. Every session must complete with every frame of its plan on disk,
-//! each bit for bit the fault-free run's (the simulated sensor's noise comes from the
-//! light and the exposure), every light off and no frame lost; a table says what
-//! happened. `soak_bounded` runs in the default tests; `soak_long` (ignored) runs many
-//! more seeds with the same code:
+//! its seed. On the LED rig, through the real panel driver over a simulated link:
+//! corrupted, dropped and late bytes, a panel that boots slowly at every connect, its
+//! port vanishing (for less than the driver waits, or for longer), a controller that
+//! lights the wrong LED or the right one at the wrong current. On the arm rig, through
+//! the real GRBL driver: hard-limit alarms, stalled moves, a homing that does not
+//! finish, a slow boot. On both, camera frames that time out or come at the wrong
+//! exposure, and an operator who pauses at some light boundaries and resumes every
+//! suspension. Every session must complete with every frame of its plan on disk, each
+//! bit for bit the fault-free run's (the simulated sensor's noise comes from the light
+//! and the exposure), dark whenever the operator looks, every light off at the end and
+//! no frame lost; a table says what happened. `soak_bounded` runs in the default tests;
+//! `soak_long` (ignored) runs many more seeds with the same code:
 //! `cargo test --test it soak -- --include-ignored --nocapture`.
 
 use crate::common;
@@ -167,18 +168,79 @@ impl Positioner for SoakArm {
     }
 }
 
-/// The operator: resumes every suspension after a while, noting its reason and whether
-/// the rig was dark while it waited.
+/// How a controller gets a `set` wrong.
+#[derive(Clone, Copy, Debug)]
+enum WrongSet {
+    /// It lights the next LED.
+    OtherLed,
+    /// It lights the LED asked at half the current.
+    HalfCurrent,
+}
+
+/// The panel's driver, whose chosen `set` calls (1-based) the panel gets wrong: what it
+/// lights is what the camera renders and the status reports.
+struct Miswired<'a> {
+    inner: &'a mut dyn LightSource,
+    sets: usize,
+    wrong: BTreeMap<usize, WrongSet>,
+    injected: BTreeMap<&'static str, usize>,
+}
+
+#[async_trait::async_trait]
+impl LightSource for Miswired<'_> {
+    async fn identify(&mut self) -> Result<reflectd_devices::LightInfo, DeviceError> {
+        self.inner.identify().await
+    }
+
+    async fn set(&mut self, index: usize, current_ma: u16) -> Result<(), DeviceError> {
+        self.sets += 1;
+        let (index, current_ma) = match self.wrong.get(&self.sets) {
+            None => (index, current_ma),
+            Some(WrongSet::OtherLed) => {
+                *self.injected.entry("wrong LED").or_default() += 1;
+                ((index + 1) % 16, current_ma)
+            }
+            Some(WrongSet::HalfCurrent) => {
+                *self.injected.entry("wrong current").or_default() += 1;
+                (index, current_ma / 2)
+            }
+        };
+        self.inner.set(index, current_ma).await
+    }
+
+    async fn all_off(&mut self) -> Result<(), DeviceError> {
+        self.inner.all_off().await
+    }
+
+    async fn status(&mut self) -> Result<reflectd_devices::LightStatus, DeviceError> {
+        self.inner.status().await
+    }
+}
+
+/// The operator: pauses at chosen light boundaries, and resumes every suspension after
+/// a while, noting each reason and whether the rig was dark while it waited.
 struct Operator {
     rig: SimRig,
     resume_after: Duration,
+    /// Light boundaries (1-based) to pause at, and for how long.
+    pauses: Vec<usize>,
+    pause_for: Duration,
+    boundaries: std::sync::atomic::AtomicUsize,
     reasons: Mutex<Vec<String>>,
     dark: Mutex<Vec<bool>>,
 }
 
 #[async_trait::async_trait]
 impl Control for Operator {
-    async fn boundary(&self) {}
+    async fn boundary(&self) {
+        let n = 1 + self
+            .boundaries
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        if self.pauses.contains(&n) {
+            self.dark.lock().unwrap().push(self.rig.lit().is_none());
+            tokio::time::sleep(self.pause_for).await;
+        }
+    }
 
     async fn suspended(&self, reason: &str) -> bool {
         self.reasons.lock().unwrap().push(reason.to_string());
@@ -220,7 +282,24 @@ struct Injection {
     camera: BTreeMap<usize, Fault>,
     /// The arm's homing (1-based) that fails.
     fail_home: Option<usize>,
+    /// The panel's `set` calls (1-based) that light the wrong thing.
+    wrong_sets: BTreeMap<usize, WrongSet>,
     resume_after: Duration,
+    /// Light boundaries (1-based) the operator pauses at, and for how long.
+    pauses: Vec<usize>,
+    pause_for: Duration,
+}
+
+/// `count` distinct numbers from 1 to `max`.
+fn some_of(rng: &mut ChaCha8Rng, max: usize, count: usize) -> Vec<usize> {
+    let mut picked = Vec::new();
+    while picked.len() < count.min(max) {
+        let n = rng.random_range(1..=max);
+        if !picked.contains(&n) {
+            picked.push(n);
+        }
+    }
+    picked
 }
 
 impl Injection {
@@ -229,15 +308,27 @@ impl Injection {
         Injection::default()
     }
 
-    fn led(seed: u64, bracket: usize, exposures: usize) -> Injection {
+    /// `lights`: the plan's lights (as many boundaries and `set` calls, at least).
+    fn led(seed: u64, bracket: usize, exposures: usize, lights: usize) -> Injection {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let link = Faults {
             corrupt: rng.random_range(0.0..0.01),
             drop: rng.random_range(0.0..0.005),
             seed,
-            reply_delay: Duration::ZERO,
+            reply_delay: Duration::from_millis(rng.random_range(0..60)),
             busy_for: Duration::from_millis(rng.random_range(0..1000)),
         };
+        let wrong = rng.random_range(0..=2);
+        let wrong_sets = some_of(&mut rng, lights, wrong)
+            .into_iter()
+            .map(|n| {
+                let how = match rng.random_bool(0.5) {
+                    true => WrongSet::OtherLed,
+                    false => WrongSet::HalfCurrent,
+                };
+                (n, how)
+            })
+            .collect();
         let camera = schedule(&mut rng, bracket, exposures, |rng| {
             let ms = |rng: &mut ChaCha8Rng, range: std::ops::Range<u64>| {
                 Duration::from_millis(rng.random_range(range))
@@ -254,13 +345,19 @@ impl Injection {
             grbl: GrblFaults::default(),
             camera,
             fail_home: None,
+            wrong_sets,
             resume_after: Duration::from_millis(rng.random_range(0..4000)),
+            pauses: {
+                let pauses = rng.random_range(0..=2);
+                some_of(&mut rng, lights, pauses)
+            },
+            pause_for: Duration::from_millis(rng.random_range(0..3000)),
         }
     }
 
     /// `moves`: the plan's moves; alarms and stalls strike among them (each once: a
     /// move taken again after a resume has a later number).
-    fn arm(seed: u64, bracket: usize, exposures: usize, moves: usize) -> Injection {
+    fn arm(seed: u64, bracket: usize, exposures: usize, moves: usize, lights: usize) -> Injection {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xa11);
         let bits = |rng: &mut ChaCha8Rng, taken: u128, count: usize| {
             let mut mask = 0u128;
@@ -290,11 +387,19 @@ impl Injection {
             grbl: GrblFaults {
                 alarm_moves,
                 stall_moves,
+                busy_for: Duration::from_millis(rng.random_range(0..1500)),
+                reply_delay: Duration::from_millis(rng.random_range(0..20)),
                 ..GrblFaults::default()
             },
             camera,
             fail_home,
+            wrong_sets: BTreeMap::new(),
             resume_after: Duration::from_millis(rng.random_range(0..4000)),
+            pauses: {
+                let pauses = rng.random_range(0..=2);
+                some_of(&mut rng, lights, pauses)
+            },
+            pause_for: Duration::from_millis(rng.random_range(0..3000)),
         }
     }
 }
@@ -361,10 +466,15 @@ async fn session(profile: &Profile, dir: &Path, inject: &Injection) -> Row {
             (arm, lamp) = (Some(a), Some(l));
         }
     }
-    let lights: &mut dyn LightSource = match (&mut panel, &mut lamp) {
-        (Some(panel), _) => panel,
-        (_, Some(lamp)) => lamp,
-        _ => unreachable!("a rig has a panel or an arm's lamp"),
+    let mut lights = Miswired {
+        inner: match (&mut panel, &mut lamp) {
+            (Some(panel), _) => panel,
+            (_, Some(lamp)) => lamp,
+            _ => unreachable!("a rig has a panel or an arm's lamp"),
+        },
+        sets: 0,
+        wrong: inject.wrong_sets.clone(),
+        injected: BTreeMap::new(),
     };
     let mut camera = SoakCamera {
         inner: rig.camera(),
@@ -376,6 +486,9 @@ async fn session(profile: &Profile, dir: &Path, inject: &Injection) -> Row {
     let operator = Operator {
         rig: rig.clone(),
         resume_after: inject.resume_after,
+        pauses: inject.pauses.clone(),
+        pause_for: inject.pause_for,
+        boundaries: Default::default(),
         reasons: Mutex::default(),
         dark: Mutex::default(),
     };
@@ -385,7 +498,7 @@ async fn session(profile: &Profile, dir: &Path, inject: &Injection) -> Row {
         profile,
         target: Target::Object,
         steps: &steps,
-        lights,
+        lights: &mut lights,
         positioner: arm.as_mut().map(|a| a as &mut dyn Positioner),
         camera: &mut camera,
         session: &mut writer,
@@ -402,10 +515,18 @@ async fn session(profile: &Profile, dir: &Path, inject: &Injection) -> Row {
     .await;
     let summary = summary.unwrap_or_else(|e| panic!("{dir:?}: the capture failed: {e}"));
     assert_eq!(summary.frames, planned, "{dir:?}");
-    // Every light off at the end, and while each suspension waited for the operator.
+    // Every light off at the end, and while the operator paused or looked at a fault.
     assert_eq!(rig.lit(), None, "{dir:?}: a light was left on");
     let dark = operator.dark.lock().unwrap();
-    assert!(dark.iter().all(|d| *d), "{dir:?}: lit while suspended");
+    assert!(
+        dark.iter().all(|d| *d),
+        "{dir:?}: lit while paused or suspended"
+    );
+    assert_eq!(
+        dark.len(),
+        inject.pauses.len() + suspended.len(),
+        "{dir:?}: a pause was not reached"
+    );
     // Each suspension reached the operator with its reason, and the journal has them all.
     assert_eq!(*operator.reasons.lock().unwrap(), suspended, "{dir:?}");
     let journal = std::fs::read_to_string(dir.join("journal.jsonl")).unwrap();
@@ -414,6 +535,7 @@ async fn session(profile: &Profile, dir: &Path, inject: &Injection) -> Row {
     assert_eq!(lines("suspended"), suspended.len(), "{dir:?}");
     assert_eq!(lines("resumed"), suspended.len(), "{dir:?}");
     let mut faults = camera.injected;
+    faults.extend(lights.injected);
     if let Some(arm) = &arm {
         if arm.failed > 0 {
             faults.insert("homing fails", arm.failed);
@@ -469,8 +591,8 @@ async fn soak(seeds: std::ops::Range<u64>) {
         assert_eq!((row.retakes, row.suspensions), (0, 0), "a fault-free run");
         for seed in seeds.clone() {
             let inject = match profile.arm {
-                None => Injection::led(seed, bracket, exposures),
-                Some(_) => Injection::arm(seed, bracket, exposures, moves),
+                None => Injection::led(seed, bracket, exposures, planned),
+                Some(_) => Injection::arm(seed, bracket, exposures, moves, planned),
             };
             let faulted = dir.path().join(format!("{name}-{seed}"));
             let mut row = session(&profile, &faulted, &inject).await;
@@ -500,6 +622,12 @@ async fn soak(seeds: std::ops::Range<u64>) {
         assert_eq!(row.on_disk, row.planned, "{what}");
         assert_eq!(row.lost, 0, "{what}");
         let n = |kind| row.faults.get(kind).copied().unwrap_or(0);
+        // Every wrong light the soak chose was lit (all lie within the plan's lights).
+        assert_eq!(
+            n("wrong LED") + n("wrong current"),
+            inject.wrong_sets.len(),
+            "{what}"
+        );
         // Every scheduled camera fault struck (all lie within the plan's exposures).
         assert_eq!(
             n("camera timeout")
@@ -550,6 +678,8 @@ fn print_table(rows: &[(Row, Injection)]) {
         "arm alarm",
         "arm stall",
         "homing fails",
+        "wrong LED",
+        "wrong current",
     ];
     let short = [
         "timeout",
@@ -559,6 +689,8 @@ fn print_table(rows: &[(Row, Injection)]) {
         "alarm",
         "stall",
         "home-fail",
+        "wrong-led",
+        "wrong-ma",
     ];
     let mut head = format!(
         "{:<4} {:>4} {:>6} {:>7} {:>5}",
@@ -632,7 +764,7 @@ fn print_table(rows: &[(Row, Injection)]) {
 /// A few seeds of each rig: part of the default tests.
 #[tokio::test(start_paused = true)]
 async fn soak_bounded() {
-    soak(0..3).await;
+    soak(0..5).await;
 }
 
 /// Many seeds of each rig, the same code.

@@ -18,7 +18,7 @@
 use crate::common;
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -608,19 +608,17 @@ async fn soak(seeds: std::ops::Range<u64>) {
                 row.faults.insert("arm stall", stalls);
             }
             row.lost = lost(&clean, &faulted, planned);
-            assert_eq!(
-                common::assert_same_frames(&faulted, &clean),
-                planned,
-                "{faulted:?}"
-            );
-            rows.push((row, inject));
+            rows.push((row, inject, clean.clone(), faulted));
         }
     }
     print_table(&rows);
-    for (row, inject) in &rows {
+    for (row, inject, clean, faulted) in &rows {
         let what = format!("{} seed {}: {row:?}", row.rig, row.seed);
         assert_eq!(row.on_disk, row.planned, "{what}");
         assert_eq!(row.lost, 0, "{what}");
+        // Both ways: no frame more, none less, each the same.
+        assert_eq!(common::assert_same_frames(faulted, clean), row.planned);
+        assert_eq!(common::assert_same_frames(clean, faulted), row.planned);
         let n = |kind| row.faults.get(kind).copied().unwrap_or(0);
         // Every wrong light the soak chose was lit (all lie within the plan's lights).
         assert_eq!(
@@ -669,7 +667,7 @@ async fn soak(seeds: std::ops::Range<u64>) {
     }
 }
 
-fn print_table(rows: &[(Row, Injection)]) {
+fn print_table(rows: &[(Row, Injection, PathBuf, PathBuf)]) {
     let kinds = [
         "camera timeout",
         "wrong exposure",
@@ -713,7 +711,7 @@ fn print_table(rows: &[(Row, Injection)]) {
     );
     eprintln!("{head}");
     let mut total = Row::default();
-    for (row, inject) in rows {
+    for (row, inject, _, _) in rows {
         let mut line = format!(
             "{:<4} {:>4} {:>6} {:>7} {:>5}",
             row.rig, row.seed, row.planned, row.on_disk, row.exposures

@@ -1131,9 +1131,19 @@ impl Task {
         }
         self.homing = true;
         self.alarm = None;
-        self.watched_homing().await?;
-        // Only a finished cycle clears it: after a halt or a timeout GRBL may still home.
-        self.homing = false;
+        let homed = self.watched_homing().await;
+        // A cycle that ended (its `ok`, a refusal, an alarm, a lost line) clears it; after
+        // a halt, a timeout or a lost link GRBL may still be homing.
+        if matches!(
+            homed,
+            Ok(())
+                | Err(GrblError::Rejected { .. }
+                    | GrblError::Alarm { .. }
+                    | GrblError::LostLine { .. })
+        ) {
+            self.homing = false;
+        }
+        homed?;
         (self.homed, self.locked, self.alarm) = (true, false, None);
         let park = self.config.park;
         let at = self.pose().await?;

@@ -228,6 +228,9 @@ impl reflectd_devices::Camera for DriveFaulting {
     }
 }
 
+/// Why a capture was suspended, and what was lit meanwhile.
+type Suspension = (String, Option<(usize, u16)>);
+
 /// The operator who puts the drive right while the capture is suspended, and checks it
 /// is dark meanwhile.
 struct MendsTheDrive {
@@ -236,7 +239,7 @@ struct MendsTheDrive {
     backing: PathBuf,
     root: PathBuf,
     session: PathBuf,
-    reasons: std::sync::Mutex<Vec<(String, Option<(usize, u16)>)>>,
+    reasons: std::sync::Mutex<Vec<Suspension>>,
 }
 
 #[async_trait::async_trait]

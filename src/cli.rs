@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use reflectd_core::store::metadata::Artwork;
 use tokio_util::sync::CancellationToken;
 
 use crate::capture::CaptureEvent;
@@ -99,6 +100,12 @@ pub enum Command {
         /// frame that is not durable.
         #[arg(long, value_name = "DIR", conflicts_with_all = ["profile", "out"])]
         resume: Option<PathBuf>,
+        /// The museum's number for the object: in the manifest and every result file.
+        #[arg(long, conflicts_with = "resume")]
+        accession: Option<String>,
+        /// The object's title, beside its number.
+        #[arg(long, requires = "accession")]
+        title: Option<String>,
         #[command(flatten)]
         recipe: RecipeArgs,
     },
@@ -592,6 +599,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             profile,
             out,
             resume,
+            accession,
+            title,
             recipe,
         } => {
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
@@ -600,10 +609,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             let profile = load_profile(profile.as_deref())?;
             let dir = out.unwrap_or_else(|| crate::scan::default_session_dir(&profile));
+            let artwork = accession.map(|accession_number| Artwork {
+                accession_number,
+                title: title.unwrap_or_default(),
+            });
             runtime.block_on(scan(ScanStart::New {
                 profile: Box::new(profile),
                 dir,
                 recipe: recipe.recipe(),
+                artwork,
             }))
         }
     }
@@ -654,17 +668,19 @@ enum ScanStart {
         profile: Box<Profile>,
         dir: PathBuf,
         recipe: Recipe,
+        artwork: Option<Artwork>,
     },
     Resume(PathBuf),
 }
 
 async fn scan(start: ScanStart) -> anyhow::Result<ExitCode> {
-    let (profile, dir, recipe, reopened) = match start {
+    let (profile, dir, recipe, artwork, reopened) = match start {
         ScanStart::New {
             profile,
             dir,
             recipe,
-        } => (*profile, dir, recipe, None),
+            artwork,
+        } => (*profile, dir, recipe, artwork, None),
         ScanStart::Resume(dir) => {
             let (record, session, reopened) = scan::reopen_session(&dir)?;
             let (profile, recipe) = record.plan()?;
@@ -682,7 +698,8 @@ async fn scan(start: ScanStart) -> anyhow::Result<ExitCode> {
             for why in &reopened.rejected {
                 eprintln!("  not trusted, taken again: {why}");
             }
-            (profile, dir, recipe, Some((record, session)))
+            // The artwork is in the manifest already.
+            (profile, dir, recipe, None, Some((record, session)))
         }
     };
     tracing::info!(profile = %profile.name, dir = %dir.display(), "scan starting");
@@ -732,6 +749,7 @@ async fn scan(start: ScanStart) -> anyhow::Result<ExitCode> {
         profile: &profile,
         lights: lights.as_deref(),
         recipe: &recipe,
+        artwork: artwork.as_ref(),
     };
     let mut operator = AtTheTerminal { bar: bar.clone() };
     let outcome = async {

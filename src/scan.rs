@@ -23,6 +23,7 @@ use crate::store::session::{Reopened, SessionWriter, now_rfc3339};
 use crate::store::{exr_io, png_io};
 use reflectd_core::image::Image;
 use reflectd_core::profile::Profile;
+use reflectd_core::store::metadata::Artwork;
 use reflectd_devices::sim::SimRig;
 use reflectd_devices::{LightSource, Positioner, RigDevices};
 use reflectd_reconstruct::fit::Solver;
@@ -317,6 +318,8 @@ pub struct Plan<'a> {
     pub profile: &'a Profile,
     pub lights: Option<&'a [usize]>,
     pub recipe: &'a Recipe,
+    /// The object imaged, where it is known: its manifest, and every result file, say so.
+    pub artwork: Option<&'a Artwork>,
 }
 
 impl Plan<'_> {
@@ -669,6 +672,7 @@ pub async fn scan_simulated_over(
         profile,
         lights: None,
         recipe,
+        artwork: None,
     };
     plan.check()?;
     let sim = build_sim_rig(profile).await?;
@@ -705,6 +709,9 @@ fn new_session(
         "profile": profile.name,
         "started": now_rfc3339(),
     });
+    if let (Some(all), Some(artwork)) = (metadata.as_object_mut(), plan.artwork) {
+        all.insert("artwork".into(), json!(artwork));
+    }
     if let (Some(all), serde_json::Value::Object(rig)) = (metadata.as_object_mut(), rig) {
         all.extend(rig);
     }

@@ -94,6 +94,8 @@ pub struct Resolved {
     /// The light positions, in order; None: all of them.
     pub lights: Option<Vec<usize>>,
     pub recipe: Recipe,
+    /// The object, as the manifest and the result files name it.
+    pub artwork: reflectd_core::store::metadata::Artwork,
 }
 
 impl Resolved {
@@ -109,6 +111,7 @@ impl Resolved {
             profile: &self.profile,
             lights: self.lights.as_deref(),
             recipe: &self.recipe,
+            artwork: Some(&self.artwork),
         }
     }
 }
@@ -191,6 +194,10 @@ impl ScanPlan {
             profile,
             lights,
             recipe,
+            artwork: reflectd_core::store::metadata::Artwork {
+                accession_number: self.artwork.accession_number.trim().to_string(),
+                title: self.artwork.title.clone(),
+            },
         };
         resolved
             .plan()

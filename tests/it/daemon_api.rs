@@ -199,6 +199,8 @@ async fn a_whole_session_runs_through_the_api_and_a_second_start_is_refused() {
     // The data: the manifest, frame previews, maps, and renders under a new light.
     let (_, stack) = api.get(&format!("/sessions/{id}/stack")).await;
     assert_eq!(stack["frames"].as_array().unwrap().len(), 16);
+    // The plan's artwork is in the manifest, so every result file names it too.
+    assert_eq!(stack["capture"]["artwork"]["accession_number"], "2026.14.1");
     let bytes = |path: String| {
         let http = api.http.clone();
         let url = format!("{}{path}", api.base);

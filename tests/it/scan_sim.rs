@@ -348,6 +348,7 @@ async fn a_cancelled_reconstruction_stops_its_fit_and_writes_nothing() {
         profile: &profile,
         lights: None,
         recipe: &recipe,
+        artwork: None,
     };
     let pool = ReconstructionPool::start(reflectd::pool::Threads::EveryCore).unwrap();
     let mut captures = Vec::new();

@@ -23,6 +23,7 @@ use crate::{correct, height};
 use reflectd_core::geometry::CameraModel;
 use reflectd_core::image::Image;
 use reflectd_core::store::manifest::{Stack, StackError};
+use reflectd_core::store::metadata::Metadata;
 use reflectd_core::store::{StoreError, exr_io, png_io};
 
 mod relit;
@@ -406,11 +407,23 @@ fn write_results(
     listener.stage(Stage::Writing);
     let t = Instant::now();
     let results = stack.dir.join(RESULTS_DIR);
-    let mut files = write_maps(&results, &maps, pixel_pitch)?;
+    let parameters = serde_json::json!({
+        "detail": report.method_detail,
+        "report": &report.method,
+    });
+    let metadata = Metadata::of_stack(&stack.manifest, report.method.name(), &parameters);
+    let mut files = write_maps(&results, &maps, pixel_pitch, &metadata)?;
     for (name, mask) in &masks {
         let pixels: Vec<u8> = mask.iter().map(|m| if *m { 255 } else { 0 }).collect();
         let file = format!("{name}.png");
-        png_io::write(&results.join(&file), maps.width, maps.height, 1, &pixels)?;
+        png_io::write_described(
+            &results.join(&file),
+            maps.width,
+            maps.height,
+            1,
+            &pixels,
+            Some(&metadata),
+        )?;
         files.push(file);
     }
     files.extend(report.method.files().iter().cloned());

@@ -9,29 +9,46 @@ use serde::Serialize;
 use crate::Maps;
 use reflectd_core::image::Image;
 use reflectd_core::store::manifest::StackError;
+use reflectd_core::store::metadata::Metadata;
 use reflectd_core::store::png_io::{self, srgb8, unorm8};
 use reflectd_core::store::{StoreError, exr_io, write_atomic};
 
 pub const RESULTS_DIR: &str = "results";
 pub const REPORT_FILE: &str = "report.json";
 
-/// Write every map and its preview; returns the file names written.
-/// `pitch` is one pixel's size on the surface (metres), for the shaded height preview.
-pub fn write_maps(dir: &Path, maps: &Maps, pitch: (f64, f64)) -> Result<Vec<String>, StoreError> {
+/// Write every map and its preview, each carrying `metadata`; returns the file names
+/// written. `pitch` is one pixel's size on the surface (metres), for the shaded height
+/// preview.
+pub fn write_maps(
+    dir: &Path,
+    maps: &Maps,
+    pitch: (f64, f64),
+    metadata: &Metadata,
+) -> Result<Vec<String>, StoreError> {
     std::fs::create_dir_all(dir).map_err(|error| StoreError::Write {
         path: dir.to_owned(),
         error,
     })?;
     let (w, h) = (maps.width, maps.height);
     let mut written = Vec::new();
+    // Each file carries the metadata, and goes on the list once written.
     let mut put_exr = |name: &str, image: &Image| -> Result<(), StoreError> {
-        exr_io::write(&dir.join(name), image)?;
+        exr_io::write_described(&dir.join(name), image, Some(metadata))?;
         written.push(name.to_string());
         Ok(())
     };
     put_exr("normal.exr", &Image::from_rgb(w, h, &maps.normal))?;
     put_exr("albedo.exr", &Image::from_rgb(w, h, &maps.albedo))?;
     put_exr("residual.exr", &scalar(w, h, &maps.residual))?;
+    for channel in &maps.channels {
+        put_exr(
+            &format!("{}.exr", channel.name),
+            &scalar(w, h, &channel.values),
+        )?;
+    }
+    if let Some(height) = &maps.height_map {
+        put_exr("height.exr", &scalar(w, h, height))?;
+    }
 
     let normal_png: Vec<u8> = maps
         .normal
@@ -52,29 +69,23 @@ pub fn write_maps(dir: &Path, maps: &Maps, pitch: (f64, f64)) -> Result<Vec<Stri
         .iter()
         .map(|r| if r.is_finite() { unorm8(r / top) } else { 255 })
         .collect();
-    for (name, channels, pixels) in [
-        ("normal.png", 3, &normal_png),
-        ("albedo.png", 3, &albedo_png),
-        ("residual.png", 1, &residual_png),
-    ] {
-        png_io::write(&dir.join(name), w, h, channels, pixels)?;
-        written.push(name.to_string());
-    }
+    let mut previews: Vec<(String, usize, Vec<u8>)> = vec![
+        ("normal.png".into(), 3, normal_png),
+        ("albedo.png".into(), 3, albedo_png),
+        ("residual.png".into(), 1, residual_png),
+    ];
     // Scalar parameter maps: [0, 1] to grey as the paper's Fig. 4(c), (d).
     for channel in &maps.channels {
-        let (stem, map) = (&channel.name, &channel.values);
-        exr_io::write(&dir.join(format!("{stem}.exr")), &scalar(w, h, map))?;
-        let grey: Vec<u8> = map.iter().map(|v| unorm8(*v)).collect();
-        png_io::write(&dir.join(format!("{stem}.png")), w, h, 1, &grey)?;
-        written.push(format!("{stem}.exr"));
-        written.push(format!("{stem}.png"));
+        let grey: Vec<u8> = channel.values.iter().map(|v| unorm8(*v)).collect();
+        previews.push((format!("{}.png", channel.name), 1, grey));
     }
     if let Some(height) = &maps.height_map {
-        exr_io::write(&dir.join("height.exr"), &scalar(w, h, height))?;
         let shaded = crate::height::shaded_preview(height, w as usize, h as usize, pitch);
-        png_io::write(&dir.join("height.png"), w, h, 1, &shaded)?;
-        written.push("height.exr".into());
-        written.push("height.png".into());
+        previews.push(("height.png".into(), 1, shaded));
+    }
+    for (name, channels, pixels) in previews {
+        png_io::write_described(&dir.join(&name), w, h, channels, &pixels, Some(metadata))?;
+        written.push(name);
     }
     Ok(written)
 }

@@ -6,11 +6,22 @@ use std::path::Path;
 
 use exr::prelude::*;
 
+use super::metadata::Metadata;
 use super::{StoreError, write_atomic};
 use crate::image::Image;
 
 /// Write a 1- or 3-channel image as an RLE-compressed f32 EXR, durably.
 pub fn write(path: &Path, image: &crate::image::Image) -> std::result::Result<(), StoreError> {
+    write_described(path, image, None)
+}
+
+/// [`write`], with what the file is (the artwork, rig, capture and method) in its header:
+/// OpenEXR's standard attributes where one fits, text attributes otherwise.
+pub fn write_described(
+    path: &Path,
+    image: &crate::image::Image,
+    metadata: Option<&Metadata>,
+) -> std::result::Result<(), StoreError> {
     let (w, h) = (image.width as usize, image.height as usize);
     let n = w * h;
     let plane =
@@ -24,11 +35,34 @@ pub fn write(path: &Path, image: &crate::image::Image) -> std::result::Result<()
     } else {
         smallvec::smallvec![AnyChannel::new("Y", FlatSamples::F32(plane(0)))]
     };
-    let exr_image = exr::image::Image::from_encoded_channels(
+    let mut exr_image = exr::image::Image::from_encoded_channels(
         (w, h),
         Encoding::FAST_LOSSLESS,
         AnyChannels::sort(channels),
     );
+    if let Some(metadata) = metadata {
+        let attributes = &mut exr_image.layer_data.attributes;
+        for (name, value) in metadata.exr_text() {
+            // OpenEXR's strings are bytes (a length, then the bytes, no terminator in a
+            // string attribute); OpenEXR 3 and its Python binding read them as UTF-8, so
+            // a title in any script survives. A NUL would end it early in C readers.
+            let value = value.replace('\0', "");
+            let text = Text::from_slice_unchecked(value.as_bytes());
+            match name {
+                "comments" => attributes.comments = Some(text),
+                "capDate" => {
+                    attributes.capture_date = Some(text);
+                    attributes.utc_offset = Some(0.0);
+                }
+                "software" => attributes.software_name = Some(text),
+                _ => {
+                    attributes
+                        .other
+                        .insert(Text::from(name), AttributeValue::Text(text));
+                }
+            }
+        }
+    }
     let mut bytes = Cursor::new(Vec::with_capacity(n * image.channels * 4 + 4096));
     exr_image
         .write()

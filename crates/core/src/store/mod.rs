@@ -2,6 +2,7 @@
 
 pub mod exr_io;
 pub mod manifest;
+pub mod metadata;
 pub mod png_io;
 
 use std::path::PathBuf;

@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use super::metadata::Metadata;
 use super::{StoreError, write_atomic};
 
 /// Write 8-bit pixels with 1 (grey) or 3 (RGB) channels.
@@ -12,9 +13,24 @@ pub fn write(
     channels: usize,
     pixels: &[u8],
 ) -> Result<(), StoreError> {
-    let bytes = encode(width, height, channels, pixels).map_err(|e| StoreError::Encode {
-        path: path.to_owned(),
-        message: e.to_string(),
+    write_described(path, width, height, channels, pixels, None)
+}
+
+/// [`write`], with what the image is (the artwork, rig, capture and method) as text
+/// chunks.
+pub fn write_described(
+    path: &Path,
+    width: u32,
+    height: u32,
+    channels: usize,
+    pixels: &[u8],
+    metadata: Option<&Metadata>,
+) -> Result<(), StoreError> {
+    let bytes = encode_described(width, height, channels, pixels, metadata).map_err(|e| {
+        StoreError::Encode {
+            path: path.to_owned(),
+            message: e.to_string(),
+        }
     })?;
     write_atomic(path, &bytes)
 }
@@ -26,9 +42,23 @@ pub fn encode(
     channels: usize,
     pixels: &[u8],
 ) -> Result<Vec<u8>, png::EncodingError> {
+    encode_described(width, height, channels, pixels, None)
+}
+
+fn encode_described(
+    width: u32,
+    height: u32,
+    channels: usize,
+    pixels: &[u8],
+    metadata: Option<&Metadata>,
+) -> Result<Vec<u8>, png::EncodingError> {
     let mut bytes = Vec::new();
     {
         let mut encoder = png::Encoder::new(&mut bytes, width, height);
+        for (keyword, text) in metadata.map(Metadata::png_text).unwrap_or_default() {
+            // International text (UTF-8): a title may be in any script.
+            encoder.add_itxt_chunk(keyword.to_string(), text)?;
+        }
         encoder.set_color(if channels == 3 {
             png::ColorType::Rgb
         } else {

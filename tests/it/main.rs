@@ -10,6 +10,7 @@ mod fit_sim;
 mod hdr;
 mod hil_arm;
 mod hil_pty;
+mod mesh;
 mod metadata;
 mod panel_link;
 mod profiles;

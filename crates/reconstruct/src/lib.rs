@@ -15,6 +15,7 @@ pub mod hdr;
 pub mod height;
 pub mod kernel;
 pub mod loo;
+pub mod mesh;
 pub mod methods;
 pub mod model;
 pub mod nelder_mead;
@@ -71,6 +72,14 @@ pub enum ReconstructError {
     #[error("frame {index} is {found:?} but the camera is {expected:?}")]
     FrameSize {
         index: usize,
+        expected: (u32, u32),
+        found: (u32, u32),
+    },
+    #[error(
+        "results/{map} is {found:?} but the camera is {expected:?}: reconstruct the stack again"
+    )]
+    MapSize {
+        map: &'static str,
         expected: (u32, u32),
         found: (u32, u32),
     },

@@ -48,7 +48,7 @@ fn read_ply(bytes: &[u8]) -> Parsed {
         ]
     );
     let mut at = end;
-    let mut f32_at = |at: &mut usize| {
+    let f32_at = |at: &mut usize| {
         let v = f32::from_le_bytes(bytes[*at..*at + 4].try_into().unwrap());
         *at += 4;
         v
@@ -74,7 +74,10 @@ fn read_ply(bytes: &[u8]) -> Parsed {
     (p, n, c, f)
 }
 
-fn read_obj(text: &str) -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<[u32; 3]>) {
+/// An OBJ's vertices, normals and faces (0-based).
+type ParsedObj = (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<[u32; 3]>);
+
+fn read_obj(text: &str) -> ParsedObj {
     let (mut v, mut vn, mut f) = (Vec::new(), Vec::new(), Vec::new());
     for line in text.lines() {
         let mut words = line.split_whitespace();

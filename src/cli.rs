@@ -105,8 +105,32 @@ pub enum Command {
     /// Reconstruct normal and albedo maps from a folder holding stack.json and its frames.
     Reconstruct {
         dir: PathBuf,
+        /// Import this .lp or .dome capture into DIR first (DIR new or empty), as
+        /// `import-lp FILE --out DIR` does.
+        #[arg(long, value_name = "FILE")]
+        lp: Option<PathBuf>,
+        /// With --lp: every image's encoding, overriding what the files say.
+        #[arg(long, requires = "lp")]
+        encoding: Option<crate::import::Encoding>,
         #[command(flatten)]
         recipe: RecipeArgs,
+    },
+    /// Turn an archive's RTI capture (JPEG, PNG or TIFF frames with a relight/RTIBuilder
+    /// .lp, or a relight .dome) into a stack folder that `reconstruct` runs on.
+    ImportLp {
+        /// The .lp (its images named in it) or .dome (the image files of its folder,
+        /// sorted by name).
+        file: PathBuf,
+        /// Stack folder to create (new or empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// Every image's encoding, overriding what the files say (PNG sRGB/iCCP/gAMA,
+        /// ICC profiles; otherwise sRGB).
+        #[arg(long)]
+        encoding: Option<crate::import::Encoding>,
+        /// A .dome's image folder (default: the .dome's own).
+        #[arg(long, value_name = "DIR")]
+        images: Option<PathBuf>,
     },
     /// The photometric-sampling paper's characterisation (§2): every pixel's luminance
     /// matrix (azimuth x zenith, per channel) and its SVD, into DIR/results/sampling/
@@ -580,7 +604,37 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             eigenspace(&sessions, &out)?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Reconstruct { dir, recipe } => {
+        Command::ImportLp {
+            file,
+            out,
+            encoding,
+            images,
+        } => {
+            let options = crate::import::ImportOptions { encoding, images };
+            let done = crate::import::import(&file, &out, &options)?;
+            println!(
+                "{}: {} frames of {}x{} px imported from {}",
+                out.display(),
+                done.frames,
+                done.width,
+                done.height,
+                file.display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Reconstruct {
+            dir,
+            lp,
+            encoding,
+            recipe,
+        } => {
+            if let Some(file) = lp {
+                let options = crate::import::ImportOptions {
+                    encoding,
+                    images: None,
+                };
+                crate::import::import(&file, &dir, &options)?;
+            }
             // Nothing else runs beside a single-shot reconstruction: rayon's global pool
             // takes every core (the daemon's pool leaves one to a capture; `pool::Threads`).
             let report = reflectd_reconstruct::pipeline::reconstruct_dir(&dir, &recipe.recipe())

@@ -10,6 +10,7 @@ mod fit_sim;
 mod hdr;
 mod hil_arm;
 mod hil_pty;
+mod import;
 mod panel_link;
 mod profiles;
 mod reconstruct_stack;

@@ -279,3 +279,329 @@ fn imported_captures_reconstruct_to_the_simulated_normals() {
         errors[2] - errors[0]
     );
 }
+
+/// A small archive folder: four 8 x 6 8-bit PNGs (no colour chunks: sRGB) and the
+/// `.lp` lines naming them.
+fn small_archive(dir: &Path) -> Vec<String> {
+    std::fs::create_dir_all(dir).unwrap();
+    let directions = [
+        DVec3::new(0.5, 0.0, 0.866),
+        DVec3::new(-0.5, 0.0, 0.866),
+        DVec3::new(0.0, 0.5, 0.866),
+        DVec3::new(0.0, 0.0, 1.0),
+    ];
+    let mut lines = Vec::new();
+    for (k, d) in directions.iter().enumerate() {
+        write_png8(&dir.join(format!("img_{k}.png")), 8, 6, k as u8);
+        lines.push(format!("img_{k}.png {} {} {}", d.x, d.y, d.z));
+    }
+    lines
+}
+
+fn write_png8(path: &Path, w: u32, h: u32, seed: u8) {
+    let file = std::fs::File::create(path).unwrap();
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    encoder.set_color(png::ColorType::Rgb);
+    let bytes: Vec<u8> = (0..w * h * 3)
+        .map(|i| {
+            40 + (i as u8)
+                .wrapping_mul(7)
+                .wrapping_add(seed.wrapping_mul(31))
+                % 180
+        })
+        .collect();
+    encoder
+        .write_header()
+        .unwrap()
+        .write_image_data(&bytes)
+        .unwrap();
+}
+
+fn lp_of(lines: &[String]) -> String {
+    format!("{}\n{}\n", lines.len(), lines.join("\n"))
+}
+
+/// Import `text` as `dir/capture.lp` into `dir/out`: the error's message, after checking
+/// that nothing was left behind (no stack, no staging folder).
+fn refused(dir: &Path, text: &str) -> String {
+    let lp = dir.join("capture.lp");
+    std::fs::write(&lp, text).unwrap();
+    let out = dir.join("out");
+    let err = import(&lp, &out, &ImportOptions::default()).unwrap_err();
+    assert!(
+        !out.exists(),
+        "{err}: a stack was left at {}",
+        out.display()
+    );
+    let staging: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains("importing"))
+        .collect();
+    assert!(staging.is_empty(), "{err}: staging left: {staging:?}");
+    err.to_string()
+}
+
+#[test]
+fn odd_files_are_refused_saying_what_to_fix() {
+    let root = tempfile::tempdir().unwrap();
+    let dir = root.path();
+    let lines = small_archive(dir);
+    let with = |k: usize, line: &str| {
+        let mut l = lines.clone();
+        l[k] = line.to_string();
+        lp_of(&l)
+    };
+
+    let m = refused(dir, "");
+    assert!(
+        m.contains("is empty: a .lp starts with the image count"),
+        "{m}"
+    );
+    let m = refused(dir, &format!("5\n{}\n", lines.join("\n")));
+    assert!(
+        m.contains("declares 5 images but has 4 lines after the count"),
+        "{m}"
+    );
+    let m = refused(dir, &format!("four\n{}\n", lines.join("\n")));
+    assert!(
+        m.contains("line 1 (\"four\"): the first line must be the image count"),
+        "{m}"
+    );
+    let m = refused(dir, &with(2, "gone.png 0 0.5 0.866"));
+    assert!(m.contains("line 4: image \"gone.png\" not found"), "{m}");
+    std::fs::write(dir.join("junk.png"), b"not a png").unwrap();
+    let m = refused(dir, &with(1, "junk.png -0.5 0 0.866"));
+    assert!(m.contains("junk.png is not a readable image: PNG:"), "{m}");
+    let m = refused(dir, &with(0, "img_0.png 0 0 0"));
+    assert!(
+        m.contains("line 2 (\"img_0.png 0 0 0\"): the direction [0, 0, 0] is (close to) zero"),
+        "{m}"
+    );
+    let m = refused(dir, &with(0, "img_0.png nan 0 1"));
+    assert!(m.contains("is not finite"), "{m}");
+    let m = refused(dir, &with(0, "img_0.png 0.5 0 -0.866"));
+    assert!(m.contains("points at or below the surface plane"), "{m}");
+    let m = refused(dir, &with(3, "img_3.png 0.1 y 0.9"));
+    assert!(
+        m.contains("line 5 (\"img_3.png 0.1 y 0.9\"): y is \"y\", not a number"),
+        "{m}"
+    );
+    let m = refused(dir, &with(3, "0.1 0.2 0.9"));
+    assert!(
+        m.contains("has 3 fields; each line is `filename x y z`"),
+        "{m}"
+    );
+    write_png8(&dir.join("wide.png"), 10, 6, 9);
+    let m = refused(dir, &with(3, "wide.png 0 0 1"));
+    assert!(
+        m.contains("wide.png is 10x6 but")
+            && m.contains("img_0.png is 8x6; every image of a capture must be the same size"),
+        "{m}"
+    );
+    // Three lights in one plane with the surface normal: the stack's own check, before
+    // anything is put in place.
+    let m = refused(
+        dir,
+        &lp_of(&[
+            "img_0.png 0.5 0 0.866".into(),
+            "img_1.png -0.5 0 0.866".into(),
+            "img_3.png 0 0 1".into(),
+        ]),
+    );
+    assert!(
+        m.contains("the imported stack does not open") && m.contains("lie in one plane"),
+        "{m}"
+    );
+
+    // An existing non-empty --out is left alone; an empty one is used.
+    let lp = dir.join("capture.lp");
+    std::fs::write(&lp, lp_of(&lines)).unwrap();
+    let out = dir.join("taken");
+    std::fs::create_dir(&out).unwrap();
+    std::fs::write(out.join("notes.txt"), "keep").unwrap();
+    let m = import(&lp, &out, &ImportOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        m.contains("taken is not empty; give --out a new or empty folder"),
+        "{m}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("notes.txt")).unwrap(),
+        "keep"
+    );
+    let empty = dir.join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    assert_eq!(
+        import(&lp, &empty, &ImportOptions::default())
+            .unwrap()
+            .frames,
+        4
+    );
+    assert!(matches!(
+        import(
+            &dir.join("capture.txt"),
+            &dir.join("x"),
+            &ImportOptions::default()
+        ),
+        Err(ImportError::UnknownLightFile { .. })
+    ));
+}
+
+fn dome_json(directions: &[[f64; 3]], adjust: &[[f64; 3]]) -> String {
+    let xyz: Vec<_> = directions
+        .iter()
+        .map(|d| serde_json::json!({"x": d[0], "y": d[1], "z": d[2]}))
+        .collect();
+    let rgb: Vec<_> = adjust
+        .iter()
+        .map(|c| serde_json::json!({"r": c[0], "g": c[1], "b": c[2]}))
+        .collect();
+    serde_json::json!({
+        "label": "test dome", "notes": "", "imageWidth": 0.0, "domeDiameter": 0.0,
+        "verticalOffset": 0.0, "lightConfiguration": "directional",
+        "directions": xyz, "positionsSphere": [], "positions3d": [], "ledAdjust": rgb,
+    })
+    .to_string()
+}
+
+/// A `.dome` (relight's JSON) gives the stack its equivalent `.lp` gives, and applies
+/// each light's `ledAdjust` (intensity and white balance) to that light's radiance.
+#[test]
+fn a_dome_imports_as_its_lp_does() {
+    let root = tempfile::tempdir().unwrap();
+    let images = root.path().join("images");
+    let lines = small_archive(&images);
+    let lp = images.join("capture.lp");
+    std::fs::write(&lp, lp_of(&lines)).unwrap();
+    let directions: Vec<[f64; 3]> = lines
+        .iter()
+        .map(|l| {
+            let f: Vec<f64> = l.split(' ').skip(1).map(|v| v.parse().unwrap()).collect();
+            [f[0], f[1], f[2]]
+        })
+        .collect();
+    let from_lp = root.path().join("lp");
+    import(&lp, &from_lp, &ImportOptions::default()).unwrap();
+
+    let dome = root.path().join("capture.dome");
+    std::fs::write(&dome, dome_json(&directions, &[[1.0; 3]; 4])).unwrap();
+    let options = ImportOptions {
+        images: Some(images.clone()),
+        ..Default::default()
+    };
+    let from_dome = root.path().join("dome");
+    import(&dome, &from_dome, &options).unwrap();
+    let (a, b) = (
+        Stack::open(&from_lp).unwrap(),
+        Stack::open(&from_dome).unwrap(),
+    );
+    assert_eq!(a.manifest.camera, b.manifest.camera);
+    assert_eq!(a.manifest.surface, b.manifest.surface);
+    for k in 0..4 {
+        assert_eq!(a.manifest.frames[k].light, b.manifest.frames[k].light);
+        let (fa, fb) = (
+            exr_io::read_rgb(&a.frame_path(k)).unwrap(),
+            exr_io::read_rgb(&b.frame_path(k)).unwrap(),
+        );
+        assert_eq!(fa, fb, "frame {k}");
+    }
+
+    // Light 1 twice as red and half as blue: its frame, and only its, scaled.
+    let mut adjust = [[1.0; 3]; 4];
+    adjust[1] = [2.0, 1.0, 0.5];
+    std::fs::write(&dome, dome_json(&directions, &adjust)).unwrap();
+    let adjusted = root.path().join("adjusted");
+    import(&dome, &adjusted, &options).unwrap();
+    let c = Stack::open(&adjusted).unwrap();
+    for k in 0..4 {
+        let (fa, fc) = (
+            exr_io::read_rgb(&a.frame_path(k)).unwrap(),
+            exr_io::read_rgb(&c.frame_path(k)).unwrap(),
+        );
+        for (pa, pc) in fa.data.chunks(3).zip(fc.data.chunks(3)) {
+            for ch in 0..3 {
+                assert_eq!(pc[ch], pa[ch] * adjust[k][ch] as f32, "frame {k}");
+            }
+        }
+    }
+
+    // Fewer images than lights, and an ledAdjust list of the wrong length.
+    std::fs::write(&dome, dome_json(&directions[..3], &[])).unwrap();
+    let m = import(&dome, &root.path().join("x"), &options)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        m.contains("declares 3 images but has 4 image files in"),
+        "{m}"
+    );
+    std::fs::write(&dome, dome_json(&directions, &adjust[..2])).unwrap();
+    let m = import(&dome, &root.path().join("x"), &options)
+        .unwrap_err()
+        .to_string();
+    assert!(m.contains("ledAdjust: has 2 entries for 4 lights"), "{m}");
+    assert!(!root.path().join("x").exists());
+}
+
+/// The commands: `import-lp FILE --out DIR`, and `reconstruct DIR --lp FILE`, which
+/// imports into DIR and reconstructs it.
+#[test]
+fn import_lp_and_reconstruct_lp_commands() {
+    let root = tempfile::tempdir().unwrap();
+    let images = root.path().join("images");
+    let lp = images.join("capture.lp");
+    std::fs::write(&lp, lp_of(&small_archive(&images))).unwrap();
+    let reflectd = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_reflectd"))
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let stack = root.path().join("stack");
+    let run = reflectd(&[
+        "reconstruct".as_ref(),
+        stack.as_os_str(),
+        "--lp".as_ref(),
+        lp.as_os_str(),
+        "--method".as_ref(),
+        "ps".as_ref(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(stack.join("results/normal.exr").is_file());
+    let again = reflectd(&[
+        "import-lp".as_ref(),
+        lp.as_os_str(),
+        "--out".as_ref(),
+        stack.as_os_str(),
+    ]);
+    assert!(!again.status.success());
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        stderr.contains("is not empty; give --out a new or empty folder"),
+        "{stderr}"
+    );
+    let linear = root.path().join("linear");
+    let run = reflectd(&[
+        "import-lp".as_ref(),
+        lp.as_os_str(),
+        "--out".as_ref(),
+        linear.as_os_str(),
+        "--encoding".as_ref(),
+        "linear".as_ref(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let manifest = std::fs::read_to_string(linear.join("stack.json")).unwrap();
+    assert!(
+        manifest.contains("\"encoding\": \"linear\"")
+            && manifest.contains("\"decided_by\": \"--encoding\"")
+    );
+}

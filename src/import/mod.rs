@@ -232,8 +232,8 @@ fn write_stack(
         };
         if entry.gain != [1.0; 3] {
             for px in image.data.chunks_exact_mut(3) {
-                for c in 0..3 {
-                    px[c] = (px[c] as f64 * entry.gain[c]) as f32;
+                for (v, g) in px.iter_mut().zip(entry.gain) {
+                    *v = (*v as f64 * g) as f32;
                 }
             }
         }

@@ -515,14 +515,14 @@ fn a_dome_imports_as_its_lp_does() {
     let adjusted = root.path().join("adjusted");
     import(&dome, &adjusted, &options).unwrap();
     let c = Stack::open(&adjusted).unwrap();
-    for k in 0..4 {
+    for (k, gain) in adjust.iter().enumerate() {
         let (fa, fc) = (
             exr_io::read_rgb(&a.frame_path(k)).unwrap(),
             exr_io::read_rgb(&c.frame_path(k)).unwrap(),
         );
         for (pa, pc) in fa.data.chunks(3).zip(fc.data.chunks(3)) {
             for ch in 0..3 {
-                assert_eq!(pc[ch], pa[ch] * adjust[k][ch] as f32, "frame {k}");
+                assert_eq!(pc[ch], pa[ch] * gain[ch] as f32, "frame {k}");
             }
         }
     }

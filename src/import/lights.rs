@@ -46,7 +46,9 @@ pub const IMAGE_EXTENSIONS: [&str; 5] = ["jpg", "jpeg", "png", "tif", "tiff"];
 pub fn read_lp(path: &Path) -> Result<Lights, ImportError> {
     let text = read_text(path)?;
     let dir = path.parent().unwrap_or(Path::new("."));
+    // A byte-order mark from a Windows editor is not part of the count.
     let mut lines = text
+        .trim_start_matches('\u{feff}')
         .lines()
         .enumerate()
         .map(|(k, l)| (k + 1, l.trim()))

@@ -363,6 +363,17 @@ fn odd_files_are_refused_saying_what_to_fix() {
         m.contains("declares 5 images but has 4 lines after the count"),
         "{m}"
     );
+    // A byte-order mark and Windows line ends are what Notepad leaves: accepted.
+    let bom = format!("\u{feff}4\r\n{}\r\n", lines.join("\r\n"));
+    std::fs::write(dir.join("bom.lp"), bom).unwrap();
+    let out = dir.join("bom");
+    assert_eq!(
+        import(&dir.join("bom.lp"), &out, &ImportOptions::default())
+            .unwrap()
+            .frames,
+        4
+    );
+    std::fs::remove_dir_all(&out).unwrap();
     let m = refused(dir, &format!("four\n{}\n", lines.join("\n")));
     assert!(
         m.contains("line 1 (\"four\"): the first line must be the image count"),
@@ -526,6 +537,34 @@ fn a_dome_imports_as_its_lp_does() {
             }
         }
     }
+
+    // Lights at positions on the dome (mm, as imageWidth): point lights in metres, over
+    // a camera whose pixel is imageWidth / width.
+    let positions: Vec<_> = directions
+        .iter()
+        .map(|d| serde_json::json!({"x": d[0] * 200.0, "y": d[1] * 200.0, "z": d[2] * 200.0}))
+        .collect();
+    let spherical = serde_json::json!({
+        "lightConfiguration": "spherical", "imageWidth": 80.0,
+        "directions": [], "positionsSphere": positions,
+    });
+    std::fs::write(&dome, spherical.to_string()).unwrap();
+    let points = root.path().join("points");
+    import(&dome, &points, &options).unwrap();
+    let p = Stack::open(&points).unwrap();
+    let LightSpec::Point {
+        position,
+        intensity: None,
+    } = p.manifest.frames[0].light
+    else {
+        panic!("{:?}", p.manifest.frames[0].light)
+    };
+    assert!(
+        (position - DVec3::new(0.1, 0.0, 0.1732)).length() < 1e-9,
+        "{position}"
+    );
+    let pitch = reflectd_reconstruct::StackGeometry::from_manifest(&p.manifest).pixel_pitch();
+    assert!((pitch.0 - 0.080 / 8.0).abs() < 1e-12, "{pitch:?}");
 
     // Fewer images than lights, and an ledAdjust list of the wrong length.
     std::fs::write(&dome, dome_json(&directions[..3], &[])).unwrap();

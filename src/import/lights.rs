@@ -336,3 +336,39 @@ fn read_text(path: &Path) -> Result<String, ImportError> {
     // RTIBuilder on Windows may write Latin-1 names: keep what decodes.
     Ok(String::from_utf8_lossy(&bytes).into_owned())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lp_image_names_from_other_machines_are_found() {
+        let root = tempfile::tempdir().unwrap();
+        let (assembly, exports) = (
+            root.path().join("assembly-files"),
+            root.path().join("jpeg-exports"),
+        );
+        std::fs::create_dir_all(&assembly).unwrap();
+        std::fs::create_dir_all(exports.join("sub")).unwrap();
+        std::fs::write(exports.join("a.jpg"), b"").unwrap();
+        std::fs::write(exports.join("sub/b.jpg"), b"").unwrap();
+        std::fs::write(assembly.join("c.jpg"), b"").unwrap();
+        let found = |name: &str| resolve(&assembly, name).map(|p| p.canonicalize().unwrap());
+        let a = Some(exports.join("a.jpg").canonicalize().unwrap());
+        assert_eq!(found(r"..\jpeg-exports\a.jpg"), a);
+        assert_eq!(found(r"C:\Users\rti\Object\jpeg-exports\a.jpg"), a);
+        assert_eq!(found("/home/rti/Object/jpeg-exports/a.jpg"), a);
+        // A bare name is looked for beside the .lp and in the folder above, not in siblings.
+        assert_eq!(found("a.jpg"), None);
+        assert_eq!(resolve(&exports, "c.jpg"), None);
+        assert_eq!(
+            found(r"D:\x\jpeg-exports\sub\b.jpg"),
+            Some(exports.join("sub/b.jpg").canonicalize().unwrap())
+        );
+        assert_eq!(
+            found(r"E:\elsewhere\c.jpg"),
+            Some(assembly.join("c.jpg").canonicalize().unwrap())
+        );
+        assert_eq!(found(r"C:\nowhere\d.jpg"), None);
+    }
+}

@@ -232,6 +232,19 @@ pub enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// The reconstructed surface as a mesh for Blender, MeshLab and 3D viewers: binary PLY
+    /// or OBJ by the file's extension, metres in the world frame, with normals and albedo
+    /// colours.
+    Mesh {
+        /// A stack folder with results/ from `reconstruct` or `scan`.
+        dir: PathBuf,
+        /// The mesh file: .ply or .obj.
+        #[arg(long)]
+        out: PathBuf,
+        /// Keep every N-th pixel in both directions (1: every pixel).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=1024))]
+        step: u32,
+    },
     /// Leave-one-out test (paintings paper §5.3): fit without each light in turn, predict
     /// it, report the image error per light and the spread of F0 and roughness.
     Evaluate {
@@ -542,6 +555,19 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             for path in written {
                 println!("{}", path.display());
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Mesh { dir, out, step } => {
+            let mesh = reflectd_reconstruct::mesh::of_stack(&dir, step as usize)
+                .with_context(|| format!("meshing {}", dir.display()))?;
+            mesh.write(&out)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "{}: {} vertices, {} triangles",
+                out.display(),
+                mesh.positions.len(),
+                mesh.faces.len()
+            );
             Ok(ExitCode::SUCCESS)
         }
         Command::Svd {

@@ -201,6 +201,23 @@ async fn the_height_map_is_a_mesh_in_metres_that_faces_the_camera() {
             f.len()
         );
     }
+    // The command writes the same mesh.
+    let out = dir.path().join("cli.ply");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_reflectd"))
+        .args(["mesh", "--step", "3", "--out"])
+        .arg(&out)
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert_eq!(
+        std::fs::read(&out).unwrap(),
+        std::fs::read(dir.path().join("surface-3.ply")).unwrap()
+    );
     // Anything but .ply or .obj is refused, saying so.
     let e = mesh::of_stack(dir.path(), 2)
         .unwrap()

@@ -12,8 +12,7 @@ use std::time::Duration;
 use reflectd::scan::{ArmLink, Links};
 use reflectd_devices::grbl_arm::{Controller, GrblConfig};
 use reflectd_devices::sim::SimRig;
-use reflectd_devices::sim_grbl::{self, ArmHost, GrblFaults, GrblSimConfig};
-use reflectd_devices::transport::{Connector, PipeTransport, Transport};
+use reflectd_devices::sim_grbl::{ArmHost, GrblFaults, GrblSimConfig};
 use reflectd_devices::{LampPose, LightSource, Positioner};
 use tokio_util::sync::CancellationToken;
 
@@ -52,29 +51,7 @@ impl Recorder {
     }
 }
 
-/// In-memory links to a simulated GRBL controller.
-struct SimGrbl {
-    host: Arc<dyn ArmHost>,
-    config: GrblSimConfig,
-    faults: GrblFaults,
-}
-
-#[async_trait::async_trait]
-impl Connector for SimGrbl {
-    fn name(&self) -> String {
-        "simulated GRBL".into()
-    }
-    async fn connect(&self) -> std::io::Result<Box<dyn Transport>> {
-        let (host, device) = PipeTransport::pair();
-        tokio::spawn(sim_grbl::serve(
-            device,
-            self.host.clone(),
-            self.config,
-            self.faults,
-        ));
-        Ok(Box::new(host))
-    }
-}
+use reflectd_devices::sim_grbl::SimGrblConnector as SimGrbl;
 
 fn pose(azimuth_deg: f64, zenith_deg: f64) -> LampPose {
     LampPose {

@@ -29,9 +29,8 @@ use reflectd_core::profile::Profile;
 use reflectd_devices::grbl_arm::{Controller, GrblConfig};
 use reflectd_devices::panel::{LinkConfig, LinkStats, WirePanel};
 use reflectd_devices::sim::{SimCamera, SimRig};
-use reflectd_devices::sim_grbl::{self, ArmHost, GrblFaults, GrblSimConfig};
+use reflectd_devices::sim_grbl::{GrblFaults, GrblSimConfig};
 use reflectd_devices::sim_wire::{Faults, SimPanelConnector};
-use reflectd_devices::transport::{Connector, PipeTransport, Transport};
 use reflectd_devices::{Camera, DeviceError, LightSource, Positioner, RawFrame};
 use tokio_util::sync::CancellationToken;
 
@@ -256,29 +255,7 @@ impl Control for Operator {
     }
 }
 
-/// In-memory links to the simulated GRBL controller.
-struct GrblLink {
-    host: Arc<dyn ArmHost>,
-    config: GrblSimConfig,
-    faults: GrblFaults,
-}
-
-#[async_trait::async_trait]
-impl Connector for GrblLink {
-    fn name(&self) -> String {
-        "simulated GRBL".into()
-    }
-    async fn connect(&self) -> std::io::Result<Box<dyn Transport>> {
-        let (host, device) = PipeTransport::pair();
-        tokio::spawn(sim_grbl::serve(
-            device,
-            self.host.clone(),
-            self.config,
-            self.faults,
-        ));
-        Ok(Box::new(host))
-    }
-}
+use reflectd_devices::sim_grbl::SimGrblConnector as GrblLink;
 
 /// What the soak does to one session, drawn from its seed.
 #[derive(Clone, Debug, Default)]

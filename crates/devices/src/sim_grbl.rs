@@ -786,6 +786,27 @@ impl Machine {
     }
 }
 
+/// Opens in-memory links to a simulated controller, each served by [`serve`] from
+/// power-up (as a board its port's DTR resets starts afresh with each connection).
+pub struct SimGrblConnector {
+    pub host: Arc<dyn ArmHost>,
+    pub config: GrblSimConfig,
+    pub faults: GrblFaults,
+}
+
+#[async_trait::async_trait]
+impl super::transport::Connector for SimGrblConnector {
+    fn name(&self) -> String {
+        "simulated GRBL".into()
+    }
+
+    async fn connect(&self) -> std::io::Result<Box<dyn Transport>> {
+        let (host, device) = super::transport::PipeTransport::pair();
+        tokio::spawn(serve(device, self.host.clone(), self.config, self.faults));
+        Ok(Box::new(host))
+    }
+}
+
 /// Serve the controller on `transport` until the link closes.
 pub async fn serve(
     mut transport: impl Transport,

@@ -10,6 +10,7 @@
 pub mod bands;
 pub mod correct;
 pub mod evaluate;
+pub mod export;
 pub mod fit;
 pub mod hdr;
 pub mod height;

@@ -183,6 +183,26 @@ pub enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Write what RTI viewers open: a PTM, an HSH .rti, the lights as .lp and .dome.
+    Export {
+        /// A stack folder (stack.json + frames).
+        dir: PathBuf,
+        /// PTM 1.2 LRGB (RTIViewer, relight) fitted from the frames.
+        #[arg(long, value_name = "FILE")]
+        ptm: Option<PathBuf>,
+        /// Hemispherical-harmonics .rti as RTIBuilder writes it.
+        #[arg(long, value_name = "FILE")]
+        rti: Option<PathBuf>,
+        /// HSH order for --rti: 2 (4 terms) or 3 (9 terms).
+        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u8).range(2..=3))]
+        hsh_order: u8,
+        /// Light directions, RTIBuilder/relight .lp.
+        #[arg(long, value_name = "FILE")]
+        lp: Option<PathBuf>,
+        /// Light positions, relight .dome (JSON, millimetres).
+        #[arg(long, value_name = "FILE")]
+        dome: Option<PathBuf>,
+    },
     /// Render a reconstructed stack under a new light (PNG preview and linear EXR).
     Relight {
         /// A stack folder with results/ from `reconstruct` or `scan`.
@@ -493,6 +513,44 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 println!(
                     "  F0: mean {:.5} min {:.5} max {:.5} std {:.5}; roughness: mean {:.5} min {:.5} max {:.5} std {:.5}",
                     f0.mean, f0.min, f0.max, f0.std, s.mean, s.min, s.max, s.std
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Export {
+            dir,
+            ptm,
+            rti,
+            hsh_order,
+            lp,
+            dome,
+        } => {
+            use reflectd_reconstruct::export::{HshOrder, Request, export_dir};
+            let request = Request {
+                ptm,
+                rti,
+                hsh_order: if hsh_order == 2 {
+                    HshOrder::Two
+                } else {
+                    HshOrder::Three
+                },
+                lp,
+                dome,
+            };
+            let report = export_dir(&dir, &request)
+                .with_context(|| format!("exporting {}", dir.display()))?;
+            if let Some(white) = report.white {
+                eprintln!(
+                    "read the stack in {:.2} s; response {white:.4} is white (255)",
+                    report.load_s
+                );
+            }
+            for w in &report.written {
+                println!(
+                    "{} ({} bytes, {:.2} s)",
+                    w.path.display(),
+                    w.bytes,
+                    w.seconds
                 );
             }
             Ok(ExitCode::SUCCESS)

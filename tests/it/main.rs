@@ -6,6 +6,7 @@
 mod common;
 
 mod daemon_api;
+mod export;
 mod fit_sim;
 mod hdr;
 mod hil_arm;

@@ -43,8 +43,11 @@ pub fn basis(order: usize, d: DVec3, out: &mut [f64]) {
     }
 }
 
-/// Fit one pixel: `values[k * 3 + c]` (already over the white) by least squares in the
-/// basis of `terms` terms; the result is channel-major, R's terms, then G's, then B's.
+/// Ridge weight, relative to the mean diagonal of the normal equations.
+pub const RIDGE: f64 = 1e-3;
+
+/// Fit one pixel: `values[k * 3 + c]` (already over the white) by ridge-regularised least
+/// squares ([`RIDGE`]) in the basis of `terms` terms; the result is channel-major, R's terms, then G's, then B's.
 pub fn fit_pixel(terms: usize, dirs: &[DVec3], values: &[f32]) -> Vec<f32> {
     let order = if terms == 4 { 2 } else { 3 };
     let mut ata = [0.0f64; 81];
@@ -60,6 +63,13 @@ pub fn fit_pixel(terms: usize, dirs: &[DVec3], values: &[f32]) -> Vec<f32> {
                 ata[i * terms + j] += b[i] * b[j];
             }
         }
+    }
+    // Ridge: a panel's lights lie on few zenith rings, so the 9-term basis is close to
+    // singular at some pixels; unbounded coefficients there would stretch every term's
+    // 8-bit range and wash out the rest of the image.
+    let ridge = RIDGE * (0..terms).map(|i| ata[i * terms + i]).sum::<f64>() / terms as f64;
+    for i in 0..terms {
+        ata[i * terms + i] += ridge;
     }
     let mut out = Vec::with_capacity(3 * terms);
     for rhs in &mut atb {

@@ -4,6 +4,9 @@
 //! independent least-squares fit, and the files relit under the stack's own lights and
 //! compared with its frames.
 
+// Loops run over the formats' numbered coefficients, indexing several arrays by them.
+#![allow(clippy::needless_range_loop)]
+
 use crate::common;
 
 use std::path::{Path, PathBuf};
@@ -20,28 +23,27 @@ use tokio_util::sync::CancellationToken;
 
 /// One simulated session 64 px wide (flat fields, 16 point lights), captured once.
 fn stack() -> &'static Path {
-    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
-    DIR.get_or_init(|| {
+    static DIR: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    &DIR.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let recipe = Recipe {
             method: &reflectd_reconstruct::methods::PhotometricStereo,
             ..Default::default()
         };
+        let s = dir.path().join("s");
         tokio::runtime::Runtime::new()
             .unwrap()
             .block_on(reflectd::scan::scan_simulated(
                 &common::small_profile(64),
-                &dir.path().join("s"),
+                &s,
                 &recipe,
                 &mut |_| {},
                 &CancellationToken::new(),
             ))
             .unwrap();
-        dir
+        (dir, s)
     })
-    .path()
-    .join("s")
-    .leak()
+    .1
 }
 
 fn manifest(dir: &Path) -> StackManifest {

@@ -17,6 +17,9 @@
 //! `make_hsh_matrix`, with `phi = atan2(ly, lx)` in [0, 2 pi) and `theta = acos(lz)` of
 //! the unit light direction in RTI axes. Unlike PTM, HSH rows run top to bottom.
 
+// Loops run over the formats' numbered coefficients, indexing several arrays by them.
+#![allow(clippy::needless_range_loop)]
+
 use glam::DVec3;
 use std::f64::consts::PI;
 

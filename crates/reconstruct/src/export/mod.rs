@@ -261,6 +261,7 @@ pub(crate) fn solve(a: &mut [f64], b: &mut [f64]) -> bool {
 }
 
 #[cfg(test)]
+#[allow(clippy::needless_range_loop)] // indices of the coefficients being compared
 mod tests {
     use super::*;
 

@@ -14,6 +14,9 @@
 //! - (lu, lv) is the unit light vector projected onto the image's (u, v): u to the right,
 //!   v up the image (see `lights.rs` for the axes).
 
+// Loops run over the formats' numbered coefficients, indexing several arrays by them.
+#![allow(clippy::needless_range_loop)]
+
 use glam::DVec3;
 
 use super::solve;

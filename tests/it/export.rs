@@ -586,3 +586,42 @@ fn export_paper_size_timings() {
         export(&s, &dir.path().join("out"), order);
     }
 }
+
+/// Every reconstruction leaves its lights as `results/lights.lp` and `lights.dome`
+/// (listed in the report), the same lights `export` writes, named from `results/`.
+#[test]
+fn every_reconstruction_writes_its_lights_for_rti_tools() {
+    let dir = stack();
+    let out = tempfile::tempdir().unwrap();
+    export_dir(
+        dir,
+        &Request {
+            lp: Some(out.path().join("a.lp")),
+            dome: Some(out.path().join("a.dome")),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("results/report.json")).unwrap())
+            .unwrap();
+    let files = report["files"].as_array().unwrap();
+    assert!(files.contains(&"lights.lp".into()) && files.contains(&"lights.dome".into()));
+    let session = std::fs::read_to_string(dir.join("results/lights.lp")).unwrap();
+    let exported = std::fs::read_to_string(out.path().join("a.lp")).unwrap();
+    let (mut ours, mut theirs) = (session.lines(), exported.lines());
+    assert_eq!(ours.next(), theirs.next());
+    for (a, b) in ours.zip(theirs) {
+        let (name, rest) = a.split_once(' ').unwrap();
+        let (exported_name, exported_rest) = b.split_once(' ').unwrap();
+        assert_eq!(name, format!("../{exported_name}"));
+        assert!(dir.join("results").join(name).exists(), "{name}");
+        assert_eq!(rest, exported_rest);
+    }
+    let session: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("results/lights.dome")).unwrap())
+            .unwrap();
+    let exported: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.path().join("a.dome")).unwrap()).unwrap();
+    assert_eq!(session["positions3d"], exported["positions3d"]);
+}

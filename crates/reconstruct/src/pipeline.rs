@@ -426,12 +426,44 @@ fn write_results(
         )?;
         files.push(file);
     }
+    files.extend(write_light_files(stack, &results)?);
     files.extend(report.method.files().iter().cloned());
     files.push(crate::results::REPORT_FILE.to_string());
     report.files = files;
     report.timings.write_s = t.elapsed().as_secs_f64();
     write_report(&results, &report)?;
     Ok(report)
+}
+
+/// Every reconstruction's light positions as RTIBuilder's `.lp` and relight's `.dome`
+/// (`results/lights.lp`, `lights.dome`), so the session opens in the tools labs already
+/// use; the image names are the frames', from `results/`. (The lights need a camera
+/// with image axes and frames, which every stack that reconstructs has; one without
+/// gets no files, and the report's list says so.)
+fn write_light_files(stack: &Stack, results: &Path) -> Result<Vec<String>, PipelineError> {
+    use crate::export::lights;
+    let Ok((mut entries, image_width_mm)) = lights::lights(&stack.manifest) else {
+        return Ok(Vec::new());
+    };
+    for entry in &mut entries {
+        entry.image = format!("../{}", entry.image);
+    }
+    let label = stack
+        .dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("stack");
+    let files = [
+        ("lights.lp", lights::lp_text(&entries)),
+        (
+            "lights.dome",
+            lights::dome_json(&entries, image_width_mm, label),
+        ),
+    ];
+    for (name, text) in &files {
+        reflectd_core::store::write_atomic(&results.join(name), text.as_bytes())?;
+    }
+    Ok(files.iter().map(|(name, _)| name.to_string()).collect())
 }
 
 /// Render a reconstructed stack under a new light: `out` (PNG, exposure scaled so the

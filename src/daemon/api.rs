@@ -49,6 +49,7 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
         .routes(routes!(map_file))
         .routes(routes!(sampling_file))
         .routes(routes!(sphere_file))
+        .routes(routes!(export_file))
         .routes(routes!(relight))
         .routes(routes!(viewer_model))
         .routes(routes!(metrics))
@@ -429,6 +430,111 @@ async fn sphere_file(
     Path((id, file)): Path<(String, String)>,
 ) -> Result<Response, Problem> {
     results_file(&sessions, &id, "results/sampling/sphere", &file).await
+}
+
+/// The files a finished session exports for the tools labs already use, by name: what
+/// each is and its type.
+const EXPORTS: [(&str, &str); 7] = [
+    ("surface.ply", "application/octet-stream"),
+    ("surface.obj", "model/obj"),
+    ("surface.ptm", "application/octet-stream"),
+    ("surface-hsh2.rti", "application/octet-stream"),
+    ("surface-hsh3.rti", "application/octet-stream"),
+    ("lights.lp", "text/plain"),
+    ("lights.dome", "application/json"),
+];
+
+/// Meshes are kept to about this many vertices (every n-th pixel), so a 24-megapixel
+/// session's is still a file a viewer opens.
+const MESH_VERTICES: usize = 1_000_000;
+
+/// A completed session exported for the tools labs already use: the surface as a mesh
+/// (binary PLY, OBJ; metres, world frame), a PTM (RTIViewer), an HSH `.rti` (RTIBuilder's,
+/// order 2 or 3), and the lights as `.lp` and relight `.dome`. Made on first asking and
+/// kept under `results/exports/`; sent as a download.
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/exports/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "One of surface.ply, surface.obj, surface.ptm, surface-hsh2.rti, surface-hsh3.rti, lights.lp, lights.dome")), responses((status = 200, description = "The file, as an attachment", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not an export's name", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "The session has not completed", body = ProblemBody, content_type = "application/problem+json"), (status = 500, description = "The export could not be made", body = ProblemBody, content_type = "application/problem+json")))]
+async fn export_file(
+    AxumState(sessions): Shared,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, Problem> {
+    let Some(&(name, content_type)) = EXPORTS.iter().find(|(name, _)| *name == file) else {
+        let names: Vec<&str> = EXPORTS.iter().map(|(name, _)| *name).collect();
+        return Err(Problem::new(
+            StatusCode::BAD_REQUEST,
+            "not an export",
+            format!("{file:?}: give one of {}", names.join(", ")),
+        ));
+    };
+    let view = completed(&sessions, &id, "it exports")?;
+    let bytes = blocking(
+        StatusCode::INTERNAL_SERVER_ERROR,
+        "cannot export",
+        move || make_export(&view.dir, name),
+    )
+    .await?;
+    let disposition = format!("attachment; filename=\"{id}-{name}\"");
+    Ok((
+        [
+            (header::CONTENT_TYPE, content_type.to_string()),
+            (header::CONTENT_DISPOSITION, disposition),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+/// The bytes of export `name` of the stack in `dir`, made once into `results/exports/`.
+fn make_export(dir: &std::path::Path, name: &str) -> Result<Vec<u8>, String> {
+    use reflectd_reconstruct::export::{HshOrder, Request, export_dir};
+    let path = dir.join("results/exports").join(name);
+    if let Ok(bytes) = std::fs::read(&path) {
+        return Ok(bytes);
+    }
+    std::fs::create_dir_all(path.parent().expect("under results")).map_err(|e| e.to_string())?;
+    let asked = Some(path.clone());
+    let request = match name {
+        "surface.ply" | "surface.obj" => None,
+        "surface.ptm" => Some(Request {
+            ptm: asked,
+            ..Default::default()
+        }),
+        "surface-hsh2.rti" | "surface-hsh3.rti" => Some(Request {
+            rti: asked,
+            hsh_order: if name == "surface-hsh2.rti" {
+                HshOrder::Two
+            } else {
+                HshOrder::Three
+            },
+            ..Default::default()
+        }),
+        "lights.lp" => Some(Request {
+            lp: asked,
+            ..Default::default()
+        }),
+        _ => Some(Request {
+            dome: asked,
+            ..Default::default()
+        }),
+    };
+    match request {
+        Some(request) => {
+            export_dir(dir, &request).map_err(|e| e.to_string())?;
+        }
+        None => {
+            let manifest =
+                crate::store::manifest::Stack::read_manifest(dir).map_err(|e| e.to_string())?;
+            let pixels = manifest.camera.width as usize * manifest.camera.height as usize;
+            let step = (pixels as f64 / MESH_VERTICES as f64)
+                .sqrt()
+                .ceil()
+                .max(1.0) as usize;
+            reflectd_reconstruct::mesh::of_stack(dir, step)
+                .map_err(|e| e.to_string())?
+                .write(&path)
+                .map_err(|e| e.to_string())?;
+        }
+    }
+    std::fs::read(&path).map_err(|e| e.to_string())
 }
 
 /// A plain file name (lowercase letters, digits, `-` and `_`, one known extension) of a

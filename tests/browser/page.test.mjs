@@ -7,6 +7,7 @@
 // emergency stop. Run by tests/it/web_page.rs: `node page.test.mjs http://127.0.0.1:PORT`.
 // Prints one JSON line of what it measured; exits non-zero on the first failure.
 
+import { readFileSync } from 'node:fs';
 import { chromium } from 'playwright-core';
 
 const base = process.argv[2];
@@ -71,7 +72,7 @@ const browser = await chromium.launch({
 const measured = {};
 let failed = false;
 try {
-  const page = await browser.newPage({ viewport: { width: 1280, height: 1600 } });
+  const page = await browser.newPage({ viewport: { width: 1280, height: 1600 }, acceptDownloads: true });
   page.setDefaultTimeout(TIMEOUT_MS);
   const errors = [];
   page.on('pageerror', (e) => errors.push(`page error: ${e.message}`));
@@ -108,6 +109,18 @@ try {
   check(await page.locator('#live-frame').isVisible(), 'the live view shows no frame');
   check((await page.textContent('#live-counts')).startsWith(`${total} of ${total} frames`), 'the live progress is not complete');
   measured.frames = frames;
+
+  // The gallery's card offers the exports: the mesh downloads as a PLY named for the
+  // session.
+  const [download] = await Promise.all([
+    page.waitForEvent('download'),
+    page.click('#gallery .card[data-id] [data-export="surface.ply"]'),
+  ]);
+  const downloaded = download.suggestedFilename();
+  check(downloaded.endsWith('-surface.ply'), `the mesh downloads as ${downloaded}`);
+  const head = readFileSync(await download.path()).subarray(0, 4).toString();
+  check(head === 'ply\n', `the downloaded mesh starts ${JSON.stringify(head)}`);
+  measured.download = downloaded;
 
   // The gallery's card opens the viewer.
   await page.click('#gallery .card[data-id] .open-viewer');

@@ -226,6 +226,38 @@ async fn a_whole_session_runs_through_the_api_and_a_second_start_is_refused() {
         bytes(format!("/sessions/{id}/maps/nothing.png")).await.0,
         404
     );
+    // The exports for the tools labs already use, each a download starting as its format
+    // does (the formats' own tests read them whole: tests/it/export.rs, mesh.rs).
+    for (file, magic) in [
+        ("surface.ply", &b"ply\nformat binary_little_endian"[..]),
+        ("surface.obj", b"# reflectd"),
+        ("surface.ptm", b"PTM_1.2"),
+        ("surface-hsh2.rti", b"#HSH1.2"),
+        ("surface-hsh3.rti", b"#HSH1.2"),
+        ("lights.lp", b"16\n"),
+        ("lights.dome", b"{"),
+    ] {
+        let url = format!("{}/sessions/{id}/exports/{file}", api.base);
+        let response = api.http.get(url).send().await.unwrap();
+        assert_eq!(response.status().as_u16(), 200, "{file}");
+        let disposition = response.headers()["content-disposition"].to_str().unwrap();
+        assert_eq!(disposition, format!("attachment; filename=\"{id}-{file}\""));
+        let body = response.bytes().await.unwrap();
+        assert!(
+            body.starts_with(magic),
+            "{file}: {:?}",
+            &body[..16.min(body.len())]
+        );
+        // Kept: asked again, the same bytes.
+        assert_eq!(
+            bytes(format!("/sessions/{id}/exports/{file}")).await.1,
+            body
+        );
+    }
+    assert_eq!(
+        bytes(format!("/sessions/{id}/exports/surface.stl")).await.0,
+        400
+    );
     let (status, east) = bytes(format!("/sessions/{id}/relight?x=0.4&y=0&z=0.2")).await;
     assert_eq!((status, &east[..4]), (200, PNG));
     let (_, west) = bytes(format!("/sessions/{id}/relight?x=-0.4&y=0&z=0.2")).await;

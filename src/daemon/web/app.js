@@ -275,7 +275,35 @@ function refreshGallery() {
       ...figures,
       element('p', {}, element('strong', {}, s.plan.artwork.accession_number), ` ${s.plan.artwork.title}`),
       element('button', { type: 'button', class: 'open-viewer', onclick: () => openViewer(s) }, 'Relight'),
+      element('p', { class: 'downloads' }, 'Download: ', ...EXPORTS.map(([file, label]) =>
+        element('button', { type: 'button', class: 'link', dataset: { export: file }, onclick: () => download(s.id, file) }, label))),
     ));
+  }
+}
+
+// What a finished session exports for the tools labs already use (the API's
+// /sessions/{id}/exports/{file}).
+const EXPORTS = [
+  ['surface.ply', 'mesh (PLY)'],
+  ['surface.obj', 'mesh (OBJ)'],
+  ['surface.ptm', 'PTM'],
+  ['surface-hsh3.rti', 'RTI (HSH)'],
+  ['lights.lp', '.lp'],
+  ['lights.dome', '.dome'],
+];
+
+// A download through fetch, so the token goes along (a plain link cannot send it).
+async function download(id, file) {
+  try {
+    const blob = await (await api(`/sessions/${id}/exports/${file}`)).blob();
+    const url = URL.createObjectURL(blob);
+    const a = element('a', { href: url, download: `${id}-${file}` });
+    document.body.append(a);
+    a.click();
+    a.remove();
+    setTimeout(() => URL.revokeObjectURL(url), 60_000);
+  } catch (e) {
+    log(`export ${file}: ${e.message}`, 'error');
   }
 }
 

@@ -239,19 +239,7 @@ fn write_stack(
         }
         let name = format!("frames/light_{index:03}.exr");
         exr_io::write(&dir.join(&name), &image)?;
-        frames.push(FrameEntry {
-            image: name,
-            light: entry.light,
-            flat_field: None,
-            exposures_s: None,
-            led: None,
-            azimuth_deg: None,
-            zenith_deg: None,
-            current_ma: None,
-            captured_at: None,
-            light_on_s: None,
-            saturated_fraction: None,
-        });
+        frames.push(FrameEntry::new(name, entry.light));
         record.push(serde_json::json!({
             "source": entry.image.display().to_string(),
             "encoding": decoded.encoding,

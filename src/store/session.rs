@@ -323,20 +323,14 @@ mod tests {
         }
         for light in 0..3 {
             let entry = FrameEntry {
-                image: format!("frames/light_{light:02}.exr"),
-                light: LightSpec::Directional {
-                    direction: glam::DVec3::Z,
-                    intensity: None,
-                },
-                flat_field: None,
-                exposures_s: None,
                 led: Some(light),
-                azimuth_deg: None,
-                zenith_deg: None,
-                current_ma: None,
-                captured_at: None,
-                light_on_s: None,
-                saturated_fraction: None,
+                ..FrameEntry::new(
+                    format!("frames/light_{light:02}.exr"),
+                    LightSpec::Directional {
+                        direction: glam::DVec3::Z,
+                        intensity: None,
+                    },
+                )
             };
             s.add_frame(&image, entry).unwrap();
         }

@@ -123,20 +123,15 @@ fn characterise_stack_256(bencher: divan::Bencher) {
             )
             .unwrap();
             frames.push(FrameEntry {
-                image,
-                light: LightSpec::Directional {
-                    direction: l,
-                    intensity: None,
-                },
-                flat_field: None,
-                exposures_s: None,
-                led: None,
                 azimuth_deg: Some(a as f64 * 30.0),
                 zenith_deg: Some(10.0 + 7.0 * z as f64),
-                current_ma: None,
-                captured_at: None,
-                light_on_s: None,
-                saturated_fraction: None,
+                ..FrameEntry::new(
+                    image,
+                    LightSpec::Directional {
+                        direction: l,
+                        intensity: None,
+                    },
+                )
             });
         }
     }

@@ -64,6 +64,26 @@ pub struct FrameEntry {
     pub saturated_fraction: Option<f64>,
 }
 
+impl FrameEntry {
+    /// A frame of `image` under `light` with nothing else recorded (no capture: an
+    /// imported or transferred stack); set the optional fields that apply.
+    pub fn new(image: String, light: LightSpec) -> FrameEntry {
+        FrameEntry {
+            image,
+            light,
+            flat_field: None,
+            exposures_s: None,
+            led: None,
+            azimuth_deg: None,
+            zenith_deg: None,
+            current_ma: None,
+            captured_at: None,
+            light_on_s: None,
+            saturated_fraction: None,
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum LightSpec {

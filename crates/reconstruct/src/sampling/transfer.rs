@@ -566,20 +566,15 @@ fn write_database(
                 theta.cos(),
             );
             Ok(FrameEntry {
-                image,
-                light: LightSpec::Directional {
-                    direction,
-                    intensity: None,
-                },
-                flat_field: None,
-                exposures_s: None,
-                led: None,
                 azimuth_deg: Some(az),
                 zenith_deg: Some(zen),
-                current_ma: None,
-                captured_at: None,
-                light_on_s: None,
-                saturated_fraction: None,
+                ..FrameEntry::new(
+                    image,
+                    LightSpec::Directional {
+                        direction,
+                        intensity: None,
+                    },
+                )
             })
         })
         .collect::<Result<_, TransferError>>()?;

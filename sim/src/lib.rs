@@ -2,7 +2,8 @@
 //!
 //! The simulator is reflectd's stand-in for a museum: a procedural oil
 //! painting with known ground truth ([`scene`]), the photometric-sampling paper's
-//! sphere and head in four materials ([`objects`]), a physically based
+//! sphere and head in four materials ([`objects`]), the roughness paper's printed,
+//! glossy sheet with embossing, dents and a fold ([`sheet`]), a physically based
 //! reflectance model fuller than the one the reconstruction fits ([`brdf`]),
 //! a pinhole camera and point lights that render noise-free radiance
 //! ([`camera`]), a raw sensor with shot and read noise and a 12-bit ADC
@@ -23,8 +24,10 @@ pub mod objects;
 pub mod panel;
 pub mod scene;
 pub mod sensor;
+pub mod sheet;
 
 pub use camera::{GroundTruth, Lighting, Pinhole, PointLight, RadianceImage, SceneView, Surface};
 pub use objects::{Material, ObjectScene, ObjectSpec, Shape};
 pub use scene::{Painting, PaintingSpec, SurfaceSample};
 pub use sensor::{RawFrame, Sensor};
+pub use sheet::{Sheet, SheetSpec};

@@ -14,6 +14,7 @@ use reflectd_sim::objects::{Material, ObjectScene, ObjectSpec, Shape};
 use reflectd_sim::panel::SimLedPanel;
 use reflectd_sim::scene::{Painting, PaintingSpec};
 use reflectd_sim::sensor::Sensor;
+use reflectd_sim::sheet::{Sheet, SheetSpec};
 
 use super::{
     Camera, DeviceError, LampPose, LightInfo, LightSource, LightStatus, Positioner, RawFrame,
@@ -178,6 +179,11 @@ impl SimRig {
 fn scene_view(pinhole: reflectd_sim::camera::Pinhole, scene: &SimScene) -> SceneView {
     let surface: Arc<dyn Surface> = match scene.object {
         SceneObject::Painting => Arc::new(Painting::generate(&PaintingSpec {
+            seed: scene.seed,
+            width_m: scene.width,
+            height_m: scene.height,
+        })),
+        SceneObject::Sheet => Arc::new(Sheet::generate(&SheetSpec {
             seed: scene.seed,
             width_m: scene.width,
             height_m: scene.height,

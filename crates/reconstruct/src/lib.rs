@@ -26,6 +26,7 @@ pub mod ps;
 pub mod relight;
 pub mod results;
 pub mod sampling;
+pub mod ward;
 
 use glam::DVec3;
 use rayon::prelude::*;
@@ -95,6 +96,8 @@ pub enum ReconstructError {
     /// A band of the stack could not be read from disk.
     #[error(transparent)]
     Stack(#[from] reflectd_core::store::manifest::StackError),
+    #[error("only {found} pixels see the surface with enough lights; this needs at least {needed}")]
+    TooFewPixels { found: usize, needed: usize },
     #[error("the reconstruction was cancelled")]
     Cancelled,
     /// The photometric-sampling method's stack or files.

@@ -323,6 +323,7 @@ pub(crate) fn read_frame(
 struct Reconstruction {
     maps: Maps,
     masks: Vec<(&'static str, Vec<bool>)>,
+    images: Vec<(&'static str, Vec<[f32; 3]>)>,
     pixel_pitch: (f64, f64),
     report: Report,
 }
@@ -371,6 +372,7 @@ fn reconstruct(
     Ok(Reconstruction {
         maps,
         masks: out.masks,
+        images: out.images,
         pixel_pitch: bands.geometry().pixel_pitch(),
         report,
     })
@@ -386,6 +388,7 @@ fn write_results(
     let Reconstruction {
         mut maps,
         masks,
+        images,
         pixel_pitch,
         mut report,
     } = done;
@@ -425,6 +428,16 @@ fn write_results(
             Some(&metadata),
         )?;
         files.push(file);
+    }
+    for (name, image) in &images {
+        files.extend(crate::results::write_colour_map(
+            &results,
+            name,
+            maps.width,
+            maps.height,
+            image,
+            &metadata,
+        )?);
     }
     files.extend(write_light_files(stack, &results)?);
     files.extend(report.method.files().iter().cloned());

@@ -90,6 +90,27 @@ pub fn write_maps(
     Ok(written)
 }
 
+/// A colour map beyond the albedo as `<name>.exr` (linear) and an sRGB `<name>.png`;
+/// returns the file names written.
+pub fn write_colour_map(
+    dir: &Path,
+    name: &str,
+    width: u32,
+    height: u32,
+    pixels: &[[f32; 3]],
+    metadata: &Metadata,
+) -> Result<Vec<String>, StoreError> {
+    let (exr, png) = (format!("{name}.exr"), format!("{name}.png"));
+    exr_io::write_described(
+        &dir.join(&exr),
+        &Image::from_rgb(width, height, pixels),
+        Some(metadata),
+    )?;
+    let srgb: Vec<u8> = pixels.iter().flat_map(|a| a.map(srgb8)).collect();
+    png_io::write_described(&dir.join(&png), width, height, 3, &srgb, Some(metadata))?;
+    Ok(vec![exr, png])
+}
+
 fn scalar(width: u32, height: u32, values: &[f32]) -> Image {
     Image {
         width,

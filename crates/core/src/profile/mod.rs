@@ -149,6 +149,9 @@ pub enum SceneObject {
     Sphere,
     /// A mannequin-like head: a dome with a nose, brow, cheeks, eye sockets and a mouth.
     Head,
+    /// The roughness-to-displacements paper's sample: a flat sheet of glossy printed
+    /// paper (text, an illustration, a halftone) with an embossed seal, dents and a fold.
+    Sheet,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize, Serialize)]

@@ -12,10 +12,12 @@
 pub(crate) mod paintings_fit;
 mod photometric_sampling;
 mod photometric_stereo;
+pub mod ward_bump;
 
 pub use paintings_fit::{FitReport, FitSummary, PaintingsFit};
 pub use photometric_sampling::PhotometricSampling;
 pub use photometric_stereo::PhotometricStereo;
+pub use ward_bump::{WardBump, WardReport};
 
 use std::path::PathBuf;
 
@@ -27,7 +29,12 @@ use crate::{Maps, ReconstructError};
 use reflectd_core::store::manifest::Stack;
 
 /// Every method, by the name sessions, the CLI and reports use.
-pub static METHODS: &[&dyn Method] = &[&PaintingsFit, &PhotometricStereo, &PhotometricSampling];
+pub static METHODS: &[&dyn Method] = &[
+    &PaintingsFit,
+    &PhotometricStereo,
+    &PhotometricSampling,
+    &WardBump,
+];
 
 /// The method called `name`.
 pub fn find(name: &str) -> Result<&'static dyn Method, UnknownMethod> {
@@ -213,6 +220,9 @@ pub struct Output {
     pub maps: Maps,
     /// Per-pixel masks written as `<name>.png` (255 inside) for the operator to check.
     pub masks: Vec<(&'static str, Vec<bool>)>,
+    /// Colour maps beyond the albedo (linear RGB), written as `<name>.exr` with an sRGB
+    /// `<name>.png` preview.
+    pub images: Vec<(&'static str, Vec<[f32; 3]>)>,
     pub report: MethodReport,
     /// How the method ran, in a sentence, for the report.
     pub detail: &'static str,
@@ -230,6 +240,11 @@ pub enum MethodReport {
     Sampling {
         sampling: Box<crate::sampling::characterise::SamplingReport>,
     },
+    /// Nested as the sampling report is, under `"ward"`.
+    #[serde(rename = "ward-bump")]
+    Ward {
+        ward: Box<WardReport>,
+    },
 }
 
 impl MethodReport {
@@ -237,7 +252,7 @@ impl MethodReport {
     pub fn files(&self) -> &[String] {
         match self {
             MethodReport::Sampling { sampling } => &sampling.files,
-            MethodReport::Ps | MethodReport::Fit(_) => &[],
+            MethodReport::Ps | MethodReport::Fit(_) | MethodReport::Ward { .. } => &[],
         }
     }
 
@@ -247,6 +262,7 @@ impl MethodReport {
             MethodReport::Ps => "ps",
             MethodReport::Fit(_) => "fit",
             MethodReport::Sampling { .. } => "sampling",
+            MethodReport::Ward { .. } => "ward-bump",
         }
     }
 }

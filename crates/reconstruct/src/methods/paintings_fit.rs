@@ -160,6 +160,7 @@ impl Method for PaintingsFit {
             masks: region
                 .map(|(region, _)| vec![("glossy_region", region)])
                 .unwrap_or_default(),
+            images: Vec::new(),
             report: MethodReport::Fit(Box::new(FitReport {
                 model: options.model,
                 model_selection,

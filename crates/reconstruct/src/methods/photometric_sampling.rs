@@ -64,6 +64,7 @@ impl Method for PhotometricSampling {
         Ok(Output {
             maps,
             masks: Vec::new(),
+            images: Vec::new(),
             report: MethodReport::Sampling {
                 sampling: Box::new(report),
             },

@@ -29,6 +29,7 @@ impl Method for PhotometricStereo {
         Ok(Output {
             maps,
             masks: Vec::new(),
+            images: Vec::new(),
             report: MethodReport::Ps,
             detail: DETAIL,
         })

@@ -22,4 +22,5 @@ mod sampling;
 mod scan_sim;
 mod sim_arm;
 mod soak;
+mod ward;
 mod web_page;

@@ -9,6 +9,7 @@
 
 pub mod bands;
 pub mod correct;
+pub mod enhance;
 pub mod evaluate;
 pub mod export;
 pub mod fit;

@@ -28,7 +28,9 @@ use reflectd_core::store::{StoreError, exr_io, png_io};
 
 mod relit;
 mod tiles;
-pub use relit::{ViewerHeader, ViewerModel, relight_image, viewer_model, white_point};
+pub use relit::{
+    ViewerHeader, ViewerModel, relight_image, relight_mode, viewer_model, white_point,
+};
 pub use tiles::TiledStack;
 
 #[derive(Debug, thiserror::Error)]

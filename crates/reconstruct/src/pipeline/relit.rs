@@ -8,6 +8,7 @@ use glam::DVec3;
 use serde::Serialize;
 
 use super::PipelineError;
+use crate::enhance::{self, Mode};
 use crate::model::Model;
 use crate::results::{REPORT_FILE, RESULTS_DIR, read_maps};
 use crate::{Maps, StackGeometry, evaluate};
@@ -98,34 +99,13 @@ impl Relightable {
     /// Where the surface plane meets the camera's optical axis: the centre lights are
     /// placed around.
     fn centre(&self) -> DVec3 {
-        let camera = &self.geometry.camera;
-        camera
-            .basis()
-            .and_then(|basis| {
-                let k = &camera.intrinsics;
-                let ray = camera.ray_direction(&basis, k.cx, k.cy);
-                self.geometry.surface.intersect(camera.pose.position, ray)
-            })
-            .unwrap_or(self.geometry.surface.point)
+        enhance::centre(&self.geometry)
     }
 
     /// The stack's lights' mean distance from the centre (the camera's, for a stack of
     /// directional lights).
     fn light_distance(&self, centre: DVec3) -> f64 {
-        let distances: Vec<f64> = self
-            .geometry
-            .lights
-            .iter()
-            .filter_map(|l| match l {
-                LightSpec::Point { position, .. } => Some((*position - centre).length()),
-                _ => None,
-            })
-            .collect();
-        if distances.is_empty() {
-            (self.geometry.camera.pose.position - centre).length()
-        } else {
-            distances.iter().sum::<f64>() / distances.len() as f64
-        }
+        enhance::light_distance(&self.geometry, centre)
     }
 }
 
@@ -137,9 +117,46 @@ pub fn relight_image(
     intensity: Option<f64>,
     directional: bool,
 ) -> Result<Image, PipelineError> {
-    let relightable = Relightable::open(dir)?;
-    let spec = relightable.light(light, intensity, directional)?;
-    Ok(relightable.render(&spec))
+    relight_mode(dir, Some((light, directional)), intensity, &Mode::Plain)
+}
+
+/// The stack's fitted maps rendered in `mode` ([`crate::enhance`]) under `light` (a
+/// position, or with its flag a direction toward it); [`Mode::Raking`] places its own
+/// light ([`enhance::raking_light`]) and takes none here.
+pub fn relight_mode(
+    dir: &Path,
+    light: Option<(DVec3, bool)>,
+    intensity: Option<f64>,
+    mode: &Mode,
+) -> Result<Image, PipelineError> {
+    let r = Relightable::open(dir)?;
+    let spec = match (mode, light) {
+        (
+            Mode::Raking {
+                azimuth_deg,
+                elevation_deg,
+            },
+            None,
+        ) => r.light(
+            enhance::raking_light(&r.geometry, *azimuth_deg, *elevation_deg),
+            intensity,
+            false,
+        )?,
+        (Mode::Raking { .. }, Some(_)) => {
+            return Err(PipelineError::BadLight(
+                "the raking mode places its own light: give its elevation and azimuth, not a light"
+                    .into(),
+            ));
+        }
+        (_, Some((light, directional))) => r.light(light, intensity, directional)?,
+        (_, None) => {
+            return Err(PipelineError::BadLight(format!(
+                "mode {} needs a light: give its position (or direction)",
+                mode.name()
+            )));
+        }
+    };
+    Ok(enhance::render(&r.geometry, &r.maps, r.model, &spec, mode))
 }
 
 /// The radiance a render's preview maps to white: its 99.5th percentile.
@@ -176,6 +193,16 @@ pub struct ViewerHeader {
     /// The three RGBA f32 textures that follow, in order, each `width * height * 4`
     /// little-endian floats, rows from the top.
     pub textures: [&'static str; 3],
+    /// The rendering modes ([`crate::enhance::MODES`]) with each parameter's range and
+    /// default, as `/relight` takes them: the page builds its controls from these.
+    pub modes: Vec<ViewerMode>,
+}
+
+/// A rendering mode as the viewer offers it.
+#[derive(Clone, Debug, Serialize)]
+pub struct ViewerMode {
+    pub name: &'static str,
+    pub params: &'static [enhance::Param],
 }
 
 /// A finished session's model for the viewer: a header and three RGBA f32 textures,
@@ -267,6 +294,10 @@ pub fn viewer_model(dir: &Path, max_side: u32) -> Result<ViewerModel, PipelineEr
         default_light: default_light.to_array(),
         white,
         textures: ["point_valid", "normal_f0", "albedo_roughness"],
+        modes: enhance::MODES
+            .iter()
+            .map(|(name, params)| ViewerMode { name, params })
+            .collect(),
     };
     Ok(ViewerModel { header, textures })
 }

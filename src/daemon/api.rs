@@ -606,14 +606,20 @@ async fn frame_preview(
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
 }
 
-/// A light to render under, in the world frame (metres).
+/// A light to render under, in the world frame (metres), and the mode to render in
+/// (RTIViewer's enhancements on the fitted model; `reflectd_reconstruct::enhance` has
+/// the formulas). Each mode takes only its own parameters; one left out takes its
+/// default.
 #[derive(Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 struct LightQuery {
-    x: f64,
-    y: f64,
-    z: f64,
+    /// The light's position (or with `directional` the direction toward it), metres in
+    /// the world frame: x, y and z together, for every mode but `raking`, which places
+    /// its own light and takes none.
+    x: Option<f64>,
+    y: Option<f64>,
+    z: Option<f64>,
     /// A direction toward the light instead of a position.
     #[serde(default)]
     directional: bool,
@@ -622,10 +628,124 @@ struct LightQuery {
     /// The radiance shown as white; default: the render's 99.5th percentile. Give the
     /// viewer's `white` to expose renders under different lights alike.
     white: Option<f32>,
+    /// The rendering mode (default `plain`, the fitted model): `specular` (specular
+    /// enhancement: a grey surface with a narrow Blinn-Phong lobe on the fitted normals;
+    /// takes `kd`, `ks`, `exponent`), `diffuse-gain` (RTIViewer's diffuse gain on the
+    /// Lambertian response; takes `gain`), `unsharp` (normal unsharp masking, then the
+    /// fitted model; takes `gain`, `radius`), `raking` (a light `elevation` degrees
+    /// above the surface at `azimuth`, exposure 1/cos of its incidence at the centre).
+    #[param(inline)]
+    mode: Option<RelightMode>,
+    /// `specular`: the albedo's colour mixed in, 0..=1 (default 0: grey).
+    #[param(minimum = 0.0, maximum = 1.0)]
+    kd: Option<f64>,
+    /// `specular`: the lobe's strength, 0..=1 (default 0.7).
+    #[param(minimum = 0.0, maximum = 1.0)]
+    ks: Option<f64>,
+    /// `specular`: the lobe's Blinn-Phong exponent, 1..=500 (default 75; higher is
+    /// narrower).
+    #[param(minimum = 1.0, maximum = 500.0)]
+    exponent: Option<f64>,
+    /// `diffuse-gain`: the curvature gain, 1..=10 (default 2; 1 is Lambertian);
+    /// `unsharp`: the gain on the normals less their blur, 0..=10 (default 1; 0 is the
+    /// plain render).
+    #[param(minimum = 0.0, maximum = 10.0)]
+    gain: Option<f64>,
+    /// `unsharp`: the blur's Gaussian sigma, pixels, 0.5..=16 (default 3).
+    #[param(minimum = 0.5, maximum = 16.0)]
+    radius: Option<f64>,
+    /// `raking`: the light's elevation above the surface plane, degrees, 1..=45
+    /// (default 12).
+    #[param(minimum = 1.0, maximum = 45.0)]
+    elevation: Option<f64>,
+    /// `raking`: the light's azimuth round the surface normal, degrees, -360..=360
+    /// (default 0: from the image's right; 90: from its top).
+    #[param(minimum = -360.0, maximum = 360.0)]
+    azimuth: Option<f64>,
 }
 
-/// The finished session's maps rendered under the light in the query, as PNG.
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/relight", tag = "data", params(("id" = String, Path, description = "The session id"), LightQuery), responses((status = 200, description = "The fitted maps rendered under the light", body = Binary, content_type = "image/png"), (status = 400, description = "A bad light", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not completed", body = ProblemBody, content_type = "application/problem+json")))]
+/// The rendering modes of `/relight` (and the page's viewer).
+#[derive(Clone, Copy, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "kebab-case")]
+enum RelightMode {
+    Plain,
+    Specular,
+    DiffuseGain,
+    Unsharp,
+    Raking,
+}
+
+impl LightQuery {
+    /// The mode with its parameters, checked (a 400 that says what to fix), and the
+    /// light where the mode takes one.
+    #[allow(clippy::type_complexity)]
+    fn mode(
+        &self,
+    ) -> Result<
+        (
+            reflectd_reconstruct::enhance::Mode,
+            Option<(glam::DVec3, bool)>,
+        ),
+        Problem,
+    > {
+        use reflectd_reconstruct::enhance::Mode;
+        let bad = |detail: String| Problem::new(StatusCode::BAD_REQUEST, "bad mode", detail);
+        let name = match self.mode.unwrap_or(RelightMode::Plain) {
+            RelightMode::Plain => "plain",
+            RelightMode::Specular => "specular",
+            RelightMode::DiffuseGain => "diffuse-gain",
+            RelightMode::Unsharp => "unsharp",
+            RelightMode::Raking => "raking",
+        };
+        let given: Vec<(&str, f64)> = [
+            ("kd", self.kd),
+            ("ks", self.ks),
+            ("exponent", self.exponent),
+            ("gain", self.gain),
+            ("radius", self.radius),
+            ("elevation", self.elevation),
+            ("azimuth", self.azimuth),
+        ]
+        .into_iter()
+        .filter_map(|(n, v)| v.map(|v| (n, v)))
+        .collect();
+        let mode = Mode::from_params(name, &given).map_err(|e| bad(e.to_string()))?;
+        let light = match (self.x, self.y, self.z) {
+            (Some(x), Some(y), Some(z)) => Some(glam::DVec3::new(x, y, z)),
+            (None, None, None) => None,
+            _ => {
+                return Err(Problem::new(
+                    StatusCode::BAD_REQUEST,
+                    "bad light",
+                    "give the light's x, y and z together, in metres (world frame)",
+                ));
+            }
+        };
+        match (&mode, light) {
+            (Mode::Raking { .. }, Some(_)) => Err(bad(
+                "mode=raking places its own light: give elevation and azimuth (degrees), not x, y, z"
+                    .into(),
+            )),
+            (Mode::Raking { .. }, None) if self.directional => Err(bad(
+                "mode=raking's light is a point at the stack's lights' distance: leave out directional"
+                    .into(),
+            )),
+            (Mode::Raking { .. }, None) => Ok((mode, None)),
+            (_, Some(light)) => Ok((mode, Some((light, self.directional)))),
+            (_, None) => Err(Problem::new(
+                StatusCode::BAD_REQUEST,
+                "bad light",
+                format!(
+                    "mode={name} renders under a light: give ?x=..&y=..&z=.. in metres (world frame)"
+                ),
+            )),
+        }
+    }
+}
+
+/// The finished session's maps rendered under the light in the query, in its mode, as
+/// PNG.
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/relight", tag = "data", params(("id" = String, Path, description = "The session id"), LightQuery), responses((status = 200, description = "The fitted maps rendered under the light, in the mode asked", body = Binary, content_type = "image/png"), (status = 400, description = "A bad light, mode or mode parameter (the detail says which and its range)", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not completed", body = ProblemBody, content_type = "application/problem+json")))]
 async fn relight(
     AxumState(sessions): Shared,
     Path(id): Path<String>,
@@ -636,11 +756,12 @@ async fn relight(
             StatusCode::BAD_REQUEST,
             "bad light",
             format!(
-                "{}: give ?x=..&y=..&z=.. in metres (world frame), and optionally directional=true, intensity=W/sr",
+                "{}: give ?x=..&y=..&z=.. in metres (world frame), and optionally directional=true, intensity=W/sr, white=, mode=plain|specular|diffuse-gain|unsharp|raking with its parameters (the OpenAPI document lists them)",
                 e.body_text()
             ),
         )
     })?;
+    let (mode, light) = q.mode()?;
     let view = sessions.get(&id)?;
     if view.state != super::state::State::Completed {
         return Err(Problem::new(
@@ -659,15 +780,15 @@ async fn relight(
             "white must be a radiance above zero",
         ));
     }
-    let light = glam::DVec3::new(q.x, q.y, q.z);
     let png = blocking(StatusCode::BAD_REQUEST, "cannot relight", move || {
-        reflectd_reconstruct::pipeline::relight_image(&view.dir, light, q.intensity, q.directional)
-            .map(|image| {
+        reflectd_reconstruct::pipeline::relight_mode(&view.dir, light, q.intensity, &mode).map(
+            |image| {
                 let white = q
                     .white
                     .unwrap_or_else(|| reflectd_reconstruct::pipeline::white_point(&image));
                 reflectd_reconstruct::pipeline::preview_png_at(&image, white)
-            })
+            },
+        )
     })
     .await?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())

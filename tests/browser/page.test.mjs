@@ -3,7 +3,8 @@
 // asks and confirm it (twice: board down, board away), watch it finish, open
 // the relighting viewer, check that its WebGL render is the daemon's own render of the
 // fitted model under the same light, drag the light and check that the canvas changes
-// (and still matches), switch to a map, then queue another scan and stop it with the
+// (and still matches), render each enhancement mode and check it against the daemon's
+// render of the same mode, switch to a map, then queue another scan and stop it with the
 // emergency stop. Run by tests/it/web_page.rs: `node page.test.mjs http://127.0.0.1:PORT`.
 // Prints one JSON line of what it measured; exits non-zero on the first failure.
 
@@ -47,14 +48,22 @@ function compare(a, b, tolerance = 3) {
 }
 
 // The viewer's canvas now, and the daemon's /relight render under the same light and
-// white point, both as RGBA bytes, rows from the top.
+// white point, in the same mode with the same parameters, both as RGBA bytes, rows from
+// the top. The raking mode's light is placed by each from its azimuth and elevation.
 async function canvasAndServer(page) {
   return page.evaluate(async () => {
     const { viewer, viewing, api } = window.reflectd;
     const state = viewer.state();
     const canvas = Array.from(viewer.pixels());
-    const [x, y, z] = state.light;
-    const r = await api(`/sessions/${viewing.session.id}/relight?x=${x}&y=${y}&z=${z}&white=${state.white}`);
+    const query = new URLSearchParams();
+    if (state.mode !== 'raking') {
+      const [x, y, z] = state.light;
+      Object.entries({ x, y, z }).forEach(([k, v]) => query.set(k, v));
+    }
+    query.set('white', state.white);
+    if (state.mode !== 'plain') query.set('mode', state.mode);
+    Object.entries(state.params).forEach(([k, v]) => query.set(k, v));
+    const r = await api(`/sessions/${viewing.session.id}/relight?${query}`);
     const bitmap = await createImageBitmap(await r.blob(), { colorSpaceConversion: 'none', premultiplyAlpha: 'none' });
     const c = new OffscreenCanvas(bitmap.width, bitmap.height);
     const g = c.getContext('2d');
@@ -158,6 +167,62 @@ try {
   if (process.env.SCREENSHOT) await page.screenshot({ path: process.env.SCREENSHOT, fullPage: true });
   const readout = await page.textContent('#viewer-readout');
   check(readout.includes(`azimuth ${after.state.azimuthDeg.toFixed(0)}°`), `the readout says ${readout}`);
+
+  // Each enhancement mode, with some of its parameters changed from their defaults
+  // (filled in as an operator would): the canvas is the daemon's render of the same
+  // mode, light and parameters to the same tolerance as the plain render, and differs
+  // from the plain render. The light goes to zenith 20 deg at the dragged azimuth, where
+  // the lobe's highlights and the diffuse gain's shading fall on the painting; raking
+  // keeps the azimuth.
+  await page.evaluate(({ azimuth }) => window.reflectd.viewer.setAngles(azimuth, 20), { azimuth: after.state.azimuthDeg });
+  const plain20 = await canvasAndServer(page);
+  const baseSame = compare(plain20.canvas, plain20.server);
+  check(baseSame.mean < 1.0 && baseSame.off < 0.01, `at zenith 20 deg the WebGL render differs from the daemon's: ${JSON.stringify(baseSame)}`);
+  const modes = {
+    specular: { exponent: '50' },
+    'diffuse-gain': { gain: '3' },
+    unsharp: { gain: '2', radius: '2' },
+    raking: { elevation: '10' },
+  };
+  measured.modes = {};
+  for (const [mode, fields] of Object.entries(modes)) {
+    await page.selectOption('#viewer-mode', mode);
+    for (const [name, value] of Object.entries(fields)) await page.fill(`#viewer-params input[name=${name}]`, value);
+    const got = await canvasAndServer(page);
+    check(got.state.mode === mode, `the viewer is in mode ${got.state.mode}, not ${mode}`);
+    for (const [name, value] of Object.entries(fields)) {
+      check(got.state.params[name] === Number(value), `${mode}: ${name} is ${got.state.params[name]}, not ${value}`);
+    }
+    const agree = compare(got.canvas, got.server);
+    const changed = compare(plain20.canvas, got.canvas, 8);
+    // The share of pixels lit (any channel above 8 levels), so a dark render cannot
+    // agree trivially.
+    let lit = 0;
+    for (let i = 0; i < got.canvas.length; i += 4) if (Math.max(...got.canvas.slice(i, i + 3)) > 8) lit++;
+    lit /= got.canvas.length / 4;
+    measured.modes[mode] = { ...agree, changed: changed.mean, lit, params: got.state.params };
+    check(lit > 0.5, `in mode ${mode} only ${lit} of the canvas is lit`);
+    check(agree.mean < 1.0 && agree.off < 0.01, `in mode ${mode} the WebGL render differs from the daemon's: ${JSON.stringify(agree)}`);
+    check(changed.mean > 2, `mode ${mode} barely changed the canvas: ${JSON.stringify(changed)}`);
+    if (mode === 'specular') {
+      // No colour: every pixel grey to within a level.
+      let coloured = 0;
+      for (let i = 0; i < got.canvas.length; i += 4) {
+        const [r, g, b] = got.canvas.slice(i, i + 3);
+        if (Math.max(r, g, b) - Math.min(r, g, b) > 1) coloured++;
+      }
+      measured.modes.specular.coloured = coloured;
+      check(coloured === 0, `specular enhancement left ${coloured} pixels coloured`);
+    }
+    if (mode === 'raking') {
+      check(Math.abs(got.state.azimuthDeg - after.state.azimuthDeg) < 1e-9 && Math.abs(got.state.zenithDeg - 80) < 1e-9,
+        `the raking light is at azimuth ${got.state.azimuthDeg}, zenith ${got.state.zenithDeg}`);
+    }
+  }
+  // Back to the fitted model: the canvas is the plain render again.
+  await page.selectOption('#viewer-mode', 'plain');
+  const plainAgain = await canvasAndServer(page);
+  check(compare(plainAgain.canvas, plain20.canvas, 0).off === 0, 'back in the plain mode the canvas is not the plain render');
 
   // Switch to the normal map.
   await page.click('#viewer-maps button[data-map=normal]');

@@ -277,6 +277,56 @@ async fn a_whole_session_runs_through_the_api_and_a_second_start_is_refused() {
         "{problem}"
     );
     assert_eq!(api.get(&format!("/sessions/{id}/relight?x=0")).await.0, 400);
+    // The enhancement modes: each renders another image than the plain one under the
+    // same light; raking places its own light; a bad mode or parameter is a 400 that
+    // names what to fix.
+    for mode in [
+        "mode=specular",
+        "mode=specular&kd=0.5&ks=1&exponent=20",
+        "mode=diffuse-gain&gain=4",
+        "mode=unsharp&gain=3&radius=1.5",
+    ] {
+        let (status, png) = bytes(format!(
+            "/sessions/{id}/relight?x=0.4&y=0&z=0.2&white=0.1&{mode}"
+        ))
+        .await;
+        assert_eq!((status, &png[..4]), (200, PNG), "{mode}");
+        let (_, plain) = bytes(format!("/sessions/{id}/relight?x=0.4&y=0&z=0.2&white=0.1")).await;
+        assert_ne!(png, plain, "{mode} renders the plain image");
+    }
+    let (status, raking) = bytes(format!(
+        "/sessions/{id}/relight?mode=raking&elevation=8&azimuth=180"
+    ))
+    .await;
+    assert_eq!((status, &raking[..4]), (200, PNG));
+    for (query, says) in [
+        ("mode=emboss&x=0&y=0&z=1", "unknown variant `emboss`"),
+        (
+            "mode=specular&gain=2&x=0&y=0&z=1",
+            "gain is not a parameter of mode=specular: it takes kd, ks, exponent",
+        ),
+        (
+            "mode=raking&elevation=0.5",
+            "elevation = 0.5 is outside 1..=45",
+        ),
+        (
+            "mode=raking&x=0&y=0&z=1",
+            "mode=raking places its own light",
+        ),
+        (
+            "mode=unsharp&radius=40&x=0&y=0&z=1",
+            "radius = 40 is outside 0.5..=16",
+        ),
+        (
+            "mode=diffuse-gain",
+            "renders under a light: give ?x=..&y=..&z=..",
+        ),
+    ] {
+        let (status, problem) = api.get(&format!("/sessions/{id}/relight?{query}")).await;
+        assert_eq!(status, 400, "{query}: {problem}");
+        let detail = problem["detail"].as_str().unwrap();
+        assert!(detail.contains(says), "{query}: {detail}");
+    }
 
     // What Prometheus scrapes.
     let metrics = api

@@ -4,7 +4,9 @@
 //! driven by playwright-core): a scan queued from the form, watched to completion,
 //! with the white board laid by the operator at the page's asking, relit in the WebGL
 //! viewer (the canvas checked against the daemon's own render under
-//! the same light, before and after dragging the light), and an emergency stop.
+//! the same light, before and after dragging the light, and in each enhancement mode:
+//! specular enhancement, diffuse gain, normal unsharp masking, raking light), and an
+//! emergency stop.
 //!
 //! Needs Debian's `chromium` and `npm ci --prefix tests/browser` (the README's test
 //! line and `.ci/run` install both).
@@ -231,6 +233,17 @@ async fn in_chromium_the_page_queues_a_scan_watches_it_and_relights_it() {
     assert!(measured["default_light"]["mean"].as_f64().unwrap() < 1.0);
     assert!(measured["dragged_light"]["mean"].as_f64().unwrap() < 1.0);
     assert!(measured["drag"]["changed"]["mean"].as_f64().unwrap() > 3.0);
+    // Each enhancement mode matched the daemon's render of it (mean under a level of
+    // 255, under 1 % of pixels more than 3 levels off), changed the canvas (a mean of
+    // over 2 levels from the plain render under the same light) and lit most of it.
+    for mode in ["specular", "diffuse-gain", "unsharp", "raking"] {
+        let m = &measured["modes"][mode];
+        assert!(m["mean"].as_f64().unwrap() < 1.0, "{mode}: {m}");
+        assert!(m["off"].as_f64().unwrap() < 0.01, "{mode}: {m}");
+        assert!(m["changed"].as_f64().unwrap() > 2.0, "{mode}: {m}");
+        assert!(m["lit"].as_f64().unwrap() > 0.5, "{mode}: {m}");
+    }
+    assert_eq!(measured["modes"]["specular"]["coloured"], 0);
     assert_eq!(measured["frames"], 16);
 }
 

@@ -29,7 +29,7 @@ use reflectd_core::store::{StoreError, exr_io, png_io};
 mod relit;
 mod tiles;
 pub use relit::{
-    ViewerHeader, ViewerModel, relight_image, relight_mode, viewer_model, white_point,
+    ViewerHeader, ViewerMode, ViewerModel, relight_image, relight_mode, viewer_model, white_point,
 };
 pub use tiles::TiledStack;
 

@@ -398,6 +398,7 @@ async function openViewer(session) {
     const model = parseModel(await (await api(`/sessions/${session.id}/model`)).arrayBuffer());
     viewing = { session, header: model.header };
     viewer.show(model);
+    buildModes(model.header.modes);
     for (const b of $('viewer-maps').children) {
       b.disabled = (b.dataset.map === 'f0' || b.dataset.map === 'roughness') && !model.header.specular;
     }
@@ -408,6 +409,67 @@ async function openViewer(session) {
     $('viewer-problem').textContent = e.message;
   }
 }
+
+// The modes' names and their parameters' labels on the page (the daemon's header gives
+// each parameter's range and default).
+const MODE_LABELS = {
+  plain: 'Fitted model',
+  specular: 'Specular enhancement',
+  'diffuse-gain': 'Diffuse gain',
+  unsharp: 'Normal unsharp masking',
+  raking: 'Raking light',
+};
+const PARAM_LABELS = {
+  kd: 'Diffuse colour', ks: 'Specularity', exponent: 'Highlight exponent', gain: 'Gain',
+  radius: 'Radius (px)', elevation: 'Elevation (°)',
+};
+// Raking's azimuth is the light's, set by dragging: no field of its own.
+const DRAGGED = ['azimuth'];
+
+// The mode selector and, for the mode chosen, a field per parameter.
+function buildModes(modes) {
+  const select = $('viewer-mode');
+  const chosen = select.value || 'plain';
+  select.replaceChildren(...modes.map((m) => element('option', { value: m.name }, MODE_LABELS[m.name] || m.name)));
+  select.value = modes.some((m) => m.name === chosen) ? chosen : 'plain';
+  viewing.modes = modes;
+  showParams();
+}
+
+function showParams() {
+  const mode = viewing.modes.find((m) => m.name === $('viewer-mode').value);
+  const fields = mode.params.filter((p) => !DRAGGED.includes(p.name)).map((p) => element('label', { title: p.what },
+    `${PARAM_LABELS[p.name] || p.name} `,
+    element('input', {
+      type: 'number', name: p.name, min: p.min, max: p.max, value: p.default,
+      step: p.max - p.min > 20 ? 1 : 0.05, required: true,
+    })));
+  $('viewer-params').replaceChildren(...fields);
+  applyMode();
+}
+
+// Render in the chosen mode with the fields' values; a value out of its range is
+// marked and not taken.
+function applyMode() {
+  if (!viewer || !viewing) return;
+  const mode = viewing.modes.find((m) => m.name === $('viewer-mode').value);
+  const params = {};
+  for (const p of mode.params) {
+    if (DRAGGED.includes(p.name)) continue;
+    const input = $('viewer-params').querySelector(`input[name="${p.name}"]`);
+    const value = Number(input.value);
+    if (input.value === '' || !Number.isFinite(value) || value < p.min || value > p.max) {
+      $('viewer-problem').textContent = `${PARAM_LABELS[p.name] || p.name}: give a value from ${p.min} to ${p.max}`;
+      return;
+    }
+    params[p.name] = value;
+  }
+  $('viewer-problem').textContent = '';
+  viewer.setMode(mode.name, params);
+}
+
+$('viewer-mode').addEventListener('change', () => viewing && showParams());
+$('viewer-params').addEventListener('input', applyMode);
 
 function showMap(name) {
   for (const b of $('viewer-maps').children) b.classList.toggle('on', b.dataset.map === name);
@@ -427,8 +489,9 @@ $('viewer-maps').addEventListener('click', (e) => {
 $('viewer-exposure').addEventListener('input', (e) => viewer && viewer.setExposure(Number(e.target.value)));
 $('viewer-close').addEventListener('click', () => { $('viewer-panel').hidden = true; });
 $('viewer-canvas').addEventListener('light', (e) => {
-  const { azimuthDeg, zenithDeg, light } = e.detail;
-  $('viewer-readout').textContent = `Light: azimuth ${azimuthDeg.toFixed(0)}°, zenith ${zenithDeg.toFixed(0)}°, at (${light.map((v) => v.toFixed(3)).join(', ')}) m. Drag on the image to move it.`;
+  const { azimuthDeg, zenithDeg, light, mode } = e.detail;
+  const shown = mode === 'plain' ? '' : `${MODE_LABELS[mode] || mode}. `;
+  $('viewer-readout').textContent = `${shown}Light: azimuth ${azimuthDeg.toFixed(0)}°, zenith ${zenithDeg.toFixed(0)}°, at (${light.map((v) => v.toFixed(3)).join(', ')}) m. Drag on the image to move it.`;
 });
 
 // For tests and the console: the viewer, the session it shows, and the API.

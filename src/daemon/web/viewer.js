@@ -4,6 +4,14 @@
 // `terms`; radiance as src/reconstruct/relight.rs gives it), under a point light the
 // operator drags. The same light through `/relight?...&white=` renders the same image
 // on the daemon; the browser test compares the two.
+//
+// The enhancement modes (crates/reconstruct/src/enhance.rs has the formulas and what
+// RTIViewer does) are the same math: `specular` (a grey Blinn-Phong lobe on the
+// fitted normals), `diffuse-gain` (the Lambertian response's fall-off from the normal
+// scaled by the gain), `unsharp` (the normals less their Gaussian blur, scaled and
+// added back, computed here in JavaScript as `enhance::unsharp_normals` does, then the
+// fitted model), `raking` (the light at a low elevation, exposure 1/cos of its
+// incidence at the centre). `/relight?mode=...` renders each on the daemon.
 
 const VERTEX = `#version 300 es
 in vec2 corner;
@@ -20,6 +28,10 @@ uniform vec3 uCamera;
 uniform float uIntensity;        // W/sr
 uniform float uWhite;            // radiance shown as white
 uniform int uModel;              // 0: the paper's Eq. 7, 1: microfacet
+uniform sampler2D uSharp;        // mode 3: the unsharp-masked normals xyz
+uniform int uMode;               // 0 plain, 1 specular, 2 diffuse gain, 3 unsharp, 4 raking
+uniform float uKd, uKs, uExponent, uGain; // specular; diffuse gain
+uniform float uExposureGain;     // raking: 1 / cos of the light's incidence at the centre
 out vec4 outColor;
 const float PI = 3.141592653589793;
 
@@ -56,7 +68,7 @@ void main() {
   if (point.w < 0.5) { outColor = vec4(0.0, 0.0, 0.0, 1.0); return; }
   vec4 nf = texelFetch(uNormalF0, p, 0);
   vec4 ar = texelFetch(uAlbedoRough, p, 0);
-  vec3 n = normalize(nf.xyz);
+  vec3 n = normalize(uMode == 3 ? texelFetch(uSharp, p, 0).xyz : nf.xyz);
   float f0 = nf.w, sigma = ar.w;
   vec3 toLight = uLight - point.xyz;
   float r2 = dot(toLight, toLight);
@@ -64,7 +76,15 @@ void main() {
   vec3 v = normalize(uCamera - point.xyz);
   float cl = dot(n, l), cv = dot(n, v);
   vec3 radiance = vec3(0.0);
-  if (cl > 0.0 && cv > 0.0) {
+  if (cl > 0.0 && cv > 0.0 && uMode == 1) {
+    // Specular enhancement: (n.l) (kd albedo + ks (n.h)^exponent), no colour at kd 0.
+    float ch = clamp(dot(n, normalize(l + v)), 0.0, 1.0);
+    float lobe = uKs * pow(ch, uExponent);
+    radiance = cl * (uKd * ar.rgb + lobe) * (uIntensity / r2) / PI;
+  } else if (cl > 0.0 && cv > 0.0 && uMode == 2) {
+    // Diffuse gain: albedo max(0, 1 - gain (1 - n.l)).
+    radiance = ar.rgb * max(0.0, 1.0 - uGain * (1.0 - cl)) * (uIntensity / r2) / PI;
+  } else if (cl > 0.0 && cv > 0.0) {
     vec3 h = normalize(l + v);
     float ch = clamp(dot(n, h), -1.0, 1.0);
     float diffuse, specular;
@@ -78,7 +98,7 @@ void main() {
       specular = ch > 0.0 ? PI * f * beckmann(ch, sigma) * g / (4.0 * cv) : 0.0;
       diffuse = (1.0 - dielectric(cl, f0)) * (1.0 - dielectric(cv, f0)) / (1.0 - f0) * cl;
     }
-    radiance = (diffuse * ar.rgb + specular) * (uIntensity / r2) / PI;
+    radiance = (diffuse * ar.rgb + specular) * (uIntensity / r2) / PI * uExposureGain;
   }
   vec3 shown = radiance / uWhite;
   outColor = vec4(srgb(shown.r), srgb(shown.g), srgb(shown.b), 1.0);
@@ -87,7 +107,13 @@ void main() {
 // The highest zenith angle a drag reaches, degrees: the rim of the canvas.
 const MAX_ZENITH_DEG = 80;
 
+// sin 1 deg: the smallest cosine of incidence the raking exposure divides by
+// (enhance::raking_exposure).
+const MIN_INCIDENCE_COS = 0.017452406437283512;
+
 const add = (a, b) => a.map((v, i) => v + b[i]);
+const sub = (a, b) => a.map((v, i) => v - b[i]);
+const dot = (a, b) => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
 const scale = (a, k) => a.map((v) => v * k);
 const cross = (a, b) => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
 const normalize = (a) => scale(a, 1 / Math.hypot(...a));
@@ -102,11 +128,75 @@ export function parseModel(buffer) {
   return { header, textures };
 }
 
+// The unsharp-masked normals, as `enhance::unsharp_normals` makes them (the same sums
+// in the same order, in doubles): each valid texel's normal n, normalised; n̄ its blur by
+// a Gaussian of sigma `radius` texels (weights exp(-k^2 / 2 sigma^2) for |k| <= ceil(3
+// sigma), along rows then columns, over valid texels only, divided by the weights'
+// sum, normalised); n' = normalize(n + gain (n - n̄)). RGBA f32, zero where invalid.
+// Where the model is sampled every `step` pixels the page gives radius / step.
+export function unsharpNormals(pointValid, normalF0, width, height, radius, gain) {
+  const texels = width * height;
+  const reach = Math.ceil(3 * radius);
+  const weights = [];
+  for (let k = -reach; k <= reach; k++) weights.push(Math.exp(-(k * k) / (2 * radius * radius)));
+  const valid = new Uint8Array(texels);
+  const n = new Float64Array(texels * 3);
+  for (let t = 0; t < texels; t++) {
+    if (!(pointValid[t * 4 + 3] >= 0.5)) continue;
+    valid[t] = 1;
+    const [x, y, z] = [normalF0[t * 4], normalF0[t * 4 + 1], normalF0[t * 4 + 2]];
+    const length = Math.sqrt(x * x + y * y + z * z);
+    const r = 1 / length;
+    if (Number.isFinite(r) && r > 0) n.set([x * r, y * r, z * r], t * 3);
+  }
+  // Rows: the weighted sums of normals and of weights.
+  const across = new Float64Array(texels * 4);
+  for (let row = 0; row < height; row++) {
+    for (let col = 0; col < width; col++) {
+      let sx = 0; let sy = 0; let sz = 0; let sw = 0;
+      for (let k = -reach; k <= reach; k++) {
+        const c = col + k;
+        if (c < 0 || c >= width) continue;
+        const t = row * width + c;
+        if (!valid[t]) continue;
+        const w = weights[k + reach];
+        sx += n[t * 3] * w; sy += n[t * 3 + 1] * w; sz += n[t * 3 + 2] * w; sw += w;
+      }
+      across.set([sx, sy, sz, sw], (row * width + col) * 4);
+    }
+  }
+  const out = new Float32Array(texels * 4);
+  for (let row = 0; row < height; row++) {
+    for (let col = 0; col < width; col++) {
+      const t = row * width + col;
+      if (!valid[t]) continue;
+      let sx = 0; let sy = 0; let sz = 0; let total = 0;
+      for (let k = -reach; k <= reach; k++) {
+        const r = row + k;
+        if (r < 0 || r >= height) continue;
+        const a = (r * width + col) * 4;
+        const w = weights[k + reach];
+        sx += across[a] * w; sy += across[a + 1] * w; sz += across[a + 2] * w; total += across[a + 3] * w;
+      }
+      let m = total > 0 ? [sx / total, sy / total, sz / total] : [0, 0, 0];
+      const own = [n[t * 3], n[t * 3 + 1], n[t * 3 + 2]];
+      const ml = Math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
+      m = ml > 0 ? m.map((v) => v * (1 / ml)) : own;
+      const e = own.map((v, i) => v + (v - m[i]) * gain);
+      const r = 1 / Math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]);
+      if (Number.isFinite(r) && r > 0) out.set([e[0] * r, e[1] * r, e[2] * r, 0], t * 4);
+    }
+  }
+  return out;
+}
+
 export class Viewer {
   constructor(canvas, dot) {
     this.canvas = canvas;
     this.dot = dot;
     this.exposure = 1;
+    this.mode = { name: 'plain', params: {} };
+    this.sharp = null;
     const gl = canvas.getContext('webgl2', { antialias: false, preserveDrawingBuffer: true });
     if (!gl) throw new Error('this browser has no WebGL2: the relighting viewer needs it');
     this.gl = gl;
@@ -146,23 +236,54 @@ export class Viewer {
       gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, header.width, header.height, 0, gl.RGBA, gl.FLOAT, data);
       return t;
     });
+    this.sharpFor = null;
     // The surface's own axes: across the canvas to the right, and up it.
     const n = normalize(header.surface_normal);
     const right = normalize(cross([0, 1, 0], n));
     this.axes = { n, right, up: cross(n, right) };
+    this.model = { textures };
+    if (this.mode.name === 'unsharp') this.sharpen();
     this.setAngles(0, 0);
+  }
+
+  // Render in mode `name` (header.modes lists them) with `params` (its parameters by
+  // their API names; raking's azimuth is the drag's).
+  setMode(name, params = {}) {
+    this.mode = { name, params: { ...params } };
+    if (name === 'unsharp') this.sharpen();
+    // The light the operator last put, so leaving the raking mode gives its zenith back.
+    this.setAngles(this.asked.azimuthDeg, this.asked.zenithDeg);
+  }
+
+  // The unsharp-masked normals as a texture, remade when the radius or gain changes.
+  sharpen() {
+    const { radius, gain } = this.mode.params;
+    const key = `${radius} ${gain}`;
+    if (this.sharpFor === key) return;
+    const gl = this.gl;
+    const h = this.header;
+    const data = unsharpNormals(this.model.textures[0], this.model.textures[1], h.width, h.height, radius / h.step, gain);
+    if (!this.sharp) this.sharp = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D, this.sharp);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
+    gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA32F, h.width, h.height, 0, gl.RGBA, gl.FLOAT, data);
+    this.sharpFor = key;
   }
 
   // Put the light at `zenithDeg` from the surface normal and `azimuthDeg` round it
   // (0: to the right, 90: up), at the stack's lights' distance from the centre.
+  // In the raking mode the zenith is the preset's: 90 deg less the elevation.
   setAngles(azimuthDeg, zenithDeg) {
+    this.asked = { azimuthDeg, zenithDeg };
+    if (this.mode.name === 'raking') zenithDeg = 90 - this.mode.params.elevation;
     const { n, right, up } = this.axes;
     const az = (azimuthDeg * Math.PI) / 180;
     const zen = (zenithDeg * Math.PI) / 180;
     const dir = add(add(scale(right, Math.sin(zen) * Math.cos(az)), scale(up, Math.sin(zen) * Math.sin(az))), scale(n, Math.cos(zen)));
     this.angles = { azimuthDeg, zenithDeg };
     this.light = add(this.header.centre, scale(dir, this.header.light_distance));
-    const r = zenithDeg / MAX_ZENITH_DEG;
+    const r = Math.min(1, zenithDeg / MAX_ZENITH_DEG);
     this.dot.style.left = `${50 + 50 * r * Math.cos(az)}%`;
     this.dot.style.top = `${50 - 50 * r * Math.sin(az)}%`;
     this.render();
@@ -203,13 +324,35 @@ export class Viewer {
     gl.uniform1f(gl.getUniformLocation(this.program, 'uIntensity'), h.intensity ?? 1);
     gl.uniform1f(gl.getUniformLocation(this.program, 'uWhite'), this.white());
     gl.uniform1i(gl.getUniformLocation(this.program, 'uModel'), h.model === 'microfacet' ? 1 : 0);
+    const { name, params } = this.mode;
+    const modeIndex = ['plain', 'specular', 'diffuse-gain', 'unsharp', 'raking'].indexOf(name);
+    gl.activeTexture(gl.TEXTURE3);
+    gl.bindTexture(gl.TEXTURE_2D, name === 'unsharp' ? this.sharp : this.textures[1]);
+    gl.uniform1i(gl.getUniformLocation(this.program, 'uSharp'), 3);
+    gl.uniform1i(gl.getUniformLocation(this.program, 'uMode'), modeIndex);
+    gl.uniform1f(gl.getUniformLocation(this.program, 'uKd'), params.kd ?? 0);
+    gl.uniform1f(gl.getUniformLocation(this.program, 'uKs'), params.ks ?? 0);
+    gl.uniform1f(gl.getUniformLocation(this.program, 'uExponent'), params.exponent ?? 1);
+    gl.uniform1f(gl.getUniformLocation(this.program, 'uGain'), params.gain ?? 1);
+    gl.uniform1f(gl.getUniformLocation(this.program, 'uExposureGain'), name === 'raking' ? this.rakingExposure() : 1);
     gl.drawArrays(gl.TRIANGLE_STRIP, 0, 4);
   }
 
-  // The light now, and the white it is shown against.
+  // The raking exposure (enhance::raking_exposure): 1 / cos of the light's incidence on
+  // the surface plane at the centre.
+  rakingExposure() {
+    const toLight = sub(this.light, this.header.centre);
+    const cos = dot(this.axes.n, scale(toLight, 1 / Math.hypot(...toLight)));
+    return 1 / Math.max(cos, MIN_INCIDENCE_COS);
+  }
+
+  // The light now, the white it is shown against, and the mode with its parameters as
+  // `/relight` takes them (raking's azimuth is the light's).
   state() {
     const { width, height } = this.header;
-    return { light: this.light, ...this.angles, white: this.white(), width, height };
+    const params = { ...this.mode.params };
+    if (this.mode.name === 'raking') params.azimuth = this.angles.azimuthDeg;
+    return { light: this.light, ...this.angles, white: this.white(), width, height, mode: this.mode.name, params };
   }
 
   // What the canvas shows: RGBA bytes, rows from the top.

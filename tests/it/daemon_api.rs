@@ -1094,6 +1094,30 @@ async fn the_openapi_document_is_valid_and_every_route_in_it_answers() {
             _ => {}
         }
     }
+    // `/relight`'s modes and their parameters' ranges are in the document.
+    let relight = doc["paths"]["/api/v1/sessions/{id}/relight"]["get"]["parameters"]
+        .as_array()
+        .unwrap();
+    let param = |name: &str| relight.iter().find(|p| p["name"] == name).unwrap().clone();
+    let modes = param("mode").to_string();
+    for mode in ["plain", "specular", "diffuse-gain", "unsharp", "raking"] {
+        assert!(modes.contains(&format!("\"{mode}\"")), "{modes}");
+    }
+    for (name, min, max) in [
+        ("kd", 0.0, 1.0),
+        ("ks", 0.0, 1.0),
+        ("exponent", 1.0, 500.0),
+        ("gain", 0.0, 10.0),
+        ("radius", 0.5, 16.0),
+        ("elevation", 1.0, 45.0),
+    ] {
+        let schema = &param(name)["schema"];
+        assert_eq!(
+            (schema["minimum"].as_f64(), schema["maximum"].as_f64()),
+            (Some(min), Some(max)),
+            "{name}: {schema}"
+        );
+    }
     let mut all = Vec::new();
     refs(&doc, &mut all);
     assert!(!all.is_empty());

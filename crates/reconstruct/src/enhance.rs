@@ -309,7 +309,7 @@ pub fn raking_light(geometry: &StackGeometry, azimuth_deg: f64, elevation_deg: f
 
 /// The smallest cosine of incidence the raking exposure divides by: sin 1°, the
 /// preset's lowest elevation.
-const MIN_INCIDENCE_COS: f64 = 0.017_452_406_437_283_512;
+const MIN_INCIDENCE_COS: f64 = 0.017_452_406_437_283_51;
 
 /// The raking mode's exposure for `light`: 1 / cos θ, θ the light's incidence on the
 /// surface plane at the centre (at most 1 / sin 1°).

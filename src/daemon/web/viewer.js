@@ -109,7 +109,7 @@ const MAX_ZENITH_DEG = 80;
 
 // sin 1 deg: the smallest cosine of incidence the raking exposure divides by
 // (enhance::raking_exposure).
-const MIN_INCIDENCE_COS = 0.017452406437283512;
+const MIN_INCIDENCE_COS = 0.01745240643728351;
 
 const add = (a, b) => a.map((v, i) => v + b[i]);
 const sub = (a, b) => a.map((v, i) => v - b[i]);

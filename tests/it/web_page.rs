@@ -138,6 +138,28 @@ async fn the_viewer_model_is_the_fitted_maps() {
     assert_eq!(header["model"], report["model"]);
     assert_eq!(header["specular"], true);
     assert_eq!(header["lights"].as_array().unwrap().len(), 16);
+    // The rendering modes the page builds its controls from, with their parameters'
+    // ranges and defaults.
+    let modes: Vec<&str> = header["modes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        modes,
+        ["plain", "specular", "diffuse-gain", "unsharp", "raking"]
+    );
+    let elevation = &header["modes"][4]["params"][0];
+    assert_eq!(
+        (
+            &elevation["name"],
+            &elevation["min"],
+            &elevation["max"],
+            &elevation["default"]
+        ),
+        (&json!("elevation"), &json!(1.0), &json!(45.0), &json!(12.0))
+    );
 
     let maps =
         reflectd_reconstruct::results::read_maps(&dir.path().join(id).join("results")).unwrap();

@@ -144,10 +144,9 @@ export function unsharpNormals(pointValid, normalF0, width, height, radius, gain
   for (let t = 0; t < texels; t++) {
     if (!(pointValid[t * 4 + 3] >= 0.5)) continue;
     valid[t] = 1;
-    const [x, y, z] = [normalF0[t * 4], normalF0[t * 4 + 1], normalF0[t * 4 + 2]];
-    const length = Math.sqrt(x * x + y * y + z * z);
-    const r = 1 / length;
-    if (Number.isFinite(r) && r > 0) n.set([x * r, y * r, z * r], t * 3);
+    const x = normalF0[t * 4]; const y = normalF0[t * 4 + 1]; const z = normalF0[t * 4 + 2];
+    const r = 1 / Math.sqrt(x * x + y * y + z * z);
+    if (Number.isFinite(r) && r > 0) { n[t * 3] = x * r; n[t * 3 + 1] = y * r; n[t * 3 + 2] = z * r; }
   }
   // Rows: the weighted sums of normals and of weights.
   const across = new Float64Array(texels * 4);
@@ -162,7 +161,8 @@ export function unsharpNormals(pointValid, normalF0, width, height, radius, gain
         const w = weights[k + reach];
         sx += n[t * 3] * w; sy += n[t * 3 + 1] * w; sz += n[t * 3 + 2] * w; sw += w;
       }
-      across.set([sx, sy, sz, sw], (row * width + col) * 4);
+      const a = (row * width + col) * 4;
+      across[a] = sx; across[a + 1] = sy; across[a + 2] = sz; across[a + 3] = sw;
     }
   }
   const out = new Float32Array(texels * 4);
@@ -178,13 +178,23 @@ export function unsharpNormals(pointValid, normalF0, width, height, radius, gain
         const w = weights[k + reach];
         sx += across[a] * w; sy += across[a + 1] * w; sz += across[a + 2] * w; total += across[a + 3] * w;
       }
-      let m = total > 0 ? [sx / total, sy / total, sz / total] : [0, 0, 0];
-      const own = [n[t * 3], n[t * 3 + 1], n[t * 3 + 2]];
-      const ml = Math.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
-      m = ml > 0 ? m.map((v) => v * (1 / ml)) : own;
-      const e = own.map((v, i) => v + (v - m[i]) * gain);
-      const r = 1 / Math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]);
-      if (Number.isFinite(r) && r > 0) out.set([e[0] * r, e[1] * r, e[2] * r, 0], t * 4);
+      let mx = 0; let my = 0; let mz = 0;
+      if (total > 0) { mx = sx / total; my = sy / total; mz = sz / total; }
+      const [ox, oy, oz] = [n[t * 3], n[t * 3 + 1], n[t * 3 + 2]];
+      const ml = Math.sqrt(mx * mx + my * my + mz * mz);
+      if (ml > 0) {
+        const inv = 1 / ml;
+        mx *= inv; my *= inv; mz *= inv;
+      } else {
+        mx = ox; my = oy; mz = oz;
+      }
+      const ex = ox + (ox - mx) * gain;
+      const ey = oy + (oy - my) * gain;
+      const ez = oz + (oz - mz) * gain;
+      const r = 1 / Math.sqrt(ex * ex + ey * ey + ez * ez);
+      if (Number.isFinite(r) && r > 0) {
+        out[t * 4] = ex * r; out[t * 4 + 1] = ey * r; out[t * 4 + 2] = ez * r;
+      }
     }
   }
   return out;

@@ -277,6 +277,56 @@ async fn a_whole_session_runs_through_the_api_and_a_second_start_is_refused() {
         "{problem}"
     );
     assert_eq!(api.get(&format!("/sessions/{id}/relight?x=0")).await.0, 400);
+    // The enhancement modes: each renders another image than the plain one under the
+    // same light; raking places its own light; a bad mode or parameter is a 400 that
+    // names what to fix.
+    for mode in [
+        "mode=specular",
+        "mode=specular&kd=0.5&ks=1&exponent=20",
+        "mode=diffuse-gain&gain=4",
+        "mode=unsharp&gain=3&radius=1.5",
+    ] {
+        let (status, png) = bytes(format!(
+            "/sessions/{id}/relight?x=0.4&y=0&z=0.2&white=0.1&{mode}"
+        ))
+        .await;
+        assert_eq!((status, &png[..4]), (200, PNG), "{mode}");
+        let (_, plain) = bytes(format!("/sessions/{id}/relight?x=0.4&y=0&z=0.2&white=0.1")).await;
+        assert_ne!(png, plain, "{mode} renders the plain image");
+    }
+    let (status, raking) = bytes(format!(
+        "/sessions/{id}/relight?mode=raking&elevation=8&azimuth=180"
+    ))
+    .await;
+    assert_eq!((status, &raking[..4]), (200, PNG));
+    for (query, says) in [
+        ("mode=emboss&x=0&y=0&z=1", "unknown variant `emboss`"),
+        (
+            "mode=specular&gain=2&x=0&y=0&z=1",
+            "gain is not a parameter of mode=specular: it takes kd, ks, exponent",
+        ),
+        (
+            "mode=raking&elevation=0.5",
+            "elevation = 0.5 is outside 1..=45",
+        ),
+        (
+            "mode=raking&x=0&y=0&z=1",
+            "mode=raking places its own light",
+        ),
+        (
+            "mode=unsharp&radius=40&x=0&y=0&z=1",
+            "radius = 40 is outside 0.5..=16",
+        ),
+        (
+            "mode=diffuse-gain",
+            "renders under a light: give ?x=..&y=..&z=..",
+        ),
+    ] {
+        let (status, problem) = api.get(&format!("/sessions/{id}/relight?{query}")).await;
+        assert_eq!(status, 400, "{query}: {problem}");
+        let detail = problem["detail"].as_str().unwrap();
+        assert!(detail.contains(says), "{query}: {detail}");
+    }
 
     // What Prometheus scrapes.
     let metrics = api
@@ -1043,6 +1093,30 @@ async fn the_openapi_document_is_valid_and_every_route_in_it_answers() {
             Value::Array(a) => a.iter().for_each(|v| refs(v, out)),
             _ => {}
         }
+    }
+    // `/relight`'s modes and their parameters' ranges are in the document.
+    let relight = doc["paths"]["/api/v1/sessions/{id}/relight"]["get"]["parameters"]
+        .as_array()
+        .unwrap();
+    let param = |name: &str| relight.iter().find(|p| p["name"] == name).unwrap().clone();
+    let modes = param("mode").to_string();
+    for mode in ["plain", "specular", "diffuse-gain", "unsharp", "raking"] {
+        assert!(modes.contains(&format!("\"{mode}\"")), "{modes}");
+    }
+    for (name, min, max) in [
+        ("kd", 0.0, 1.0),
+        ("ks", 0.0, 1.0),
+        ("exponent", 1.0, 500.0),
+        ("gain", 0.0, 10.0),
+        ("radius", 0.5, 16.0),
+        ("elevation", 1.0, 45.0),
+    ] {
+        let schema = &param(name)["schema"];
+        assert_eq!(
+            (schema["minimum"].as_f64(), schema["maximum"].as_f64()),
+            (Some(min), Some(max)),
+            "{name}: {schema}"
+        );
     }
     let mut all = Vec::new();
     refs(&doc, &mut all);

@@ -1340,3 +1340,49 @@ async fn a_ring_without_homing_switches_waits_for_the_operator_then_scans() {
     // Off by the power-up offset (25 and 20 degrees), the normals would be far out.
     assert!(mean < 3.0, "mean normal error {mean} deg");
 }
+
+/// A ward-bump session on the roughness paper's sample (five lights over the glossy
+/// printed sheet): the method's report, its bump normals against the truth, and its
+/// figures (Fig. 4's variance, the candidates, Fig. 5(a)'s texture) served as maps.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_ward_bump_session_on_the_sheet_serves_its_maps() {
+    let t: toml::Table = include_str!("../../rig-profiles/sim-led5-sheet.toml")
+        .parse()
+        .unwrap();
+    let api = start_with(common::parse(&common::scaled(t, 200)).unwrap()).await;
+    let plan = json!({
+        "artwork": { "accession_number": "2026.77", "title": "Embossed letter" },
+        "method": "ward-bump",
+    });
+    let (status, session) = api.post("/queue", plan).await;
+    assert_eq!(status, 201, "{session}");
+    let id = session["id"].as_str().unwrap().to_string();
+    let mut events = api.events(&id).await;
+    // The white board's five flat fields, then the sheet's five frames.
+    assert_eq!(events.until_state("completed").await, 10);
+    let (_, report) = api.get(&format!("/sessions/{id}/report")).await;
+    assert_eq!(report["method"], "ward-bump", "{report}");
+    let ward = &report["ward"];
+    assert!(ward["candidates"].as_u64().unwrap() > 0, "{ward}");
+    let rho_s = ward["lobe"]["rho_s"].as_f64().unwrap();
+    assert!((0.04..0.07).contains(&rho_s), "{ward}");
+    let mean = report["ground_truth"]["all"]["normal"]["mean_deg"]
+        .as_f64()
+        .unwrap();
+    assert!(mean < 0.3, "mean normal error {mean} deg");
+    for map in [
+        "texture_variance.png",
+        "displacement_candidates.png",
+        "texture_uncorrected.png",
+        "texture_uncorrected.exr",
+    ] {
+        let r = api
+            .http
+            .get(format!("{}/sessions/{id}/maps/{map}", api.base))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 200, "{map}");
+        assert!(!r.bytes().await.unwrap().is_empty(), "{map}");
+    }
+}

@@ -260,16 +260,14 @@ function refreshGallery() {
     const img = element('img', { alt: `albedo of ${s.plan.artwork.accession_number}` });
     setImage(img, `/sessions/${s.id}/maps/albedo.png`).catch(() => {});
     // The photometric-sampling method's figures: σ1 (Fig. 4), the reflectance on the
-    // paper's sphere (Fig. 7) and the retained variability (Fig. 11).
-    const figures = s.plan.method === 'sampling' ? [
-      ['σ1', `/sessions/${s.id}/sampling/sigma1.png`],
-      ['on the sphere', `/sessions/${s.id}/sampling/sphere/sheet.png`],
-      ['retained variability', `/sessions/${s.id}/sampling/retained_variability.png`],
-    ].map(([caption, path]) => {
+    // paper's sphere (Fig. 7) and the retained variability (Fig. 11); ward-bump's: the
+    // texture's variance across lights (Fig. 4), the pixels annealed, and the texture
+    // before the bumps were found (Fig. 5(a); the card's albedo is Fig. 5(b)).
+    const figures = (METHOD_FIGURES[s.plan.method] || []).map(([caption, path]) => {
       const figure = element('img', { alt: `${caption} of ${s.plan.artwork.accession_number}`, class: 'figure', title: caption });
-      setImage(figure, path).catch(() => {});
+      setImage(figure, `/sessions/${s.id}/${path}`).catch(() => {});
       return figure;
-    }) : [];
+    });
     gallery.prepend(element('div', { class: 'card', dataset: { id: s.id } },
       img,
       ...figures,
@@ -280,6 +278,20 @@ function refreshGallery() {
     ));
   }
 }
+
+// Each method's own figures on a gallery card: caption, and path under the session.
+const METHOD_FIGURES = {
+  sampling: [
+    ['σ1', 'sampling/sigma1.png'],
+    ['on the sphere', 'sampling/sphere/sheet.png'],
+    ['retained variability', 'sampling/retained_variability.png'],
+  ],
+  'ward-bump': [
+    ['texture variance', 'maps/texture_variance.png'],
+    ['displacement candidates', 'maps/displacement_candidates.png'],
+    ['texture before the bumps', 'maps/texture_uncorrected.png'],
+  ],
+};
 
 // What a finished session exports for the tools labs already use (the API's
 // /sessions/{id}/exports/{file}).

@@ -1385,4 +1385,31 @@ async fn a_ward_bump_session_on_the_sheet_serves_its_maps() {
         assert_eq!(r.status().as_u16(), 200, "{map}");
         assert!(!r.bytes().await.unwrap().is_empty(), "{map}");
     }
+    // The page's viewer relights it with the Ward lobe: ρs and α in every texel's F0
+    // and roughness, and no F0 or roughness maps to show.
+    let bytes = api
+        .http
+        .get(format!("{}/sessions/{id}/model?max_side=64", api.base))
+        .send()
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let length = u32::from_le_bytes(bytes[..4].try_into().unwrap()) as usize;
+    let header: Value = serde_json::from_slice(&bytes[4..4 + length]).unwrap();
+    assert_eq!(
+        (&header["model"], &header["specular"]),
+        (&json!("ward"), &json!(false))
+    );
+    let floats: Vec<f32> = bytes[4 + length..]
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    let texels = floats.len() / 12;
+    // The middle texel's (normal, F0) and (albedo, roughness).
+    let k = texels / 2 + header["width"].as_u64().unwrap() as usize / 2;
+    assert!((floats[texels * 4 + k * 4 + 3] as f64 - rho_s).abs() < 1e-6);
+    let alpha = ward["lobe"]["alpha"].as_f64().unwrap();
+    assert!((floats[texels * 8 + k * 4 + 3] as f64 - alpha).abs() < 1e-6);
 }

@@ -314,3 +314,51 @@ fn ward_bump_repeats_exactly_whatever_the_threads() {
     assert_eq!(one.albedo, all.albedo);
     assert_eq!(one.height_map, all.height_map);
 }
+
+/// A ward-bump result relights with its Ward lobe: under a frame's own light the render
+/// matches the captured frame, highlight and all, where the same maps without the lobe
+/// (a Lambertian surface) miss the highlight.
+#[test]
+fn a_ward_bump_result_relights_with_its_lobe_like_the_captured_frame() {
+    let stack_dir = session().join("s");
+    let stack = reflectd_core::store::manifest::Stack::open(&stack_dir).unwrap();
+    let geometry = reflectd_reconstruct::StackGeometry::from_manifest(&stack.manifest);
+    let maps = read_maps(&stack_dir.join(RESULTS_DIR)).unwrap();
+    // The light beside the camera: its highlight fills the middle of the view.
+    let frame = &stack.manifest.frames[4];
+    let reflectd_core::store::manifest::LightSpec::Point { position, .. } = frame.light else {
+        panic!("the sheet's rig has point lights");
+    };
+    let captured = exr_io::read_rgb(&stack_dir.join(&frame.image)).unwrap();
+    let ward =
+        reflectd_reconstruct::pipeline::relight_image(&stack_dir, position, None, false).unwrap();
+    let lambert = reflectd_reconstruct::relight::render(
+        &geometry,
+        &maps,
+        reflectd_reconstruct::model::Model::Paper,
+        &frame.light,
+    );
+    // The LEDs' true intensities differ from nominal by up to 10 % (the white board
+    // calibrated that away in the reconstruction): compare after the one best scale.
+    let misfit = |render: &[f32]| {
+        let (mut num, mut den) = (0.0, 0.0);
+        for (r, c) in render.iter().zip(&captured.data) {
+            num += *r as f64 * *c as f64;
+            den += *r as f64 * *r as f64;
+        }
+        let k = num / den;
+        let err: f64 = render
+            .iter()
+            .zip(&captured.data)
+            .map(|(r, c)| (k * *r as f64 - *c as f64).powi(2))
+            .sum();
+        let total: f64 = captured.data.iter().map(|c| (*c as f64).powi(2)).sum();
+        (err / total).sqrt()
+    };
+    let (with_lobe, without) = (misfit(&ward.data), misfit(&lambert.data));
+    eprintln!(
+        "relit under light 4: relative RMS {with_lobe:.4} with the Ward lobe, {without:.4} without"
+    );
+    assert!(with_lobe < 0.03, "{with_lobe}");
+    assert!(without > 3.0 * with_lobe, "{without} vs {with_lobe}");
+}

@@ -285,3 +285,35 @@ async fn in_chromium_a_sampling_session_s_card_shows_its_figures() {
     assert_eq!(size("on the sphere"), (6 * 150, 3 * 150));
     assert!(size("retained variability").0 > 0);
 }
+
+/// A ward-bump session from the page on the roughness paper's rig: its card's figures,
+/// and the viewer relighting with the Ward lobe as the daemon does.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn in_chromium_a_ward_bump_session_relights_with_its_lobe() {
+    let dir = tempfile::tempdir().unwrap();
+    let t: toml::Table = include_str!("../../rig-profiles/sim-led5-sheet.toml")
+        .parse()
+        .unwrap();
+    let base = start_with(dir.path(), common::parse(&common::scaled(t, 128)).unwrap()).await;
+    let measured = in_chromium("ward.test.mjs", &base).await;
+    let titles: Vec<&str> = measured["figures"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["title"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        titles,
+        [
+            "texture variance",
+            "displacement candidates",
+            "texture before the bumps"
+        ]
+    );
+    assert_eq!(measured["model"], "ward");
+    for light in ["default_light", "near_camera"] {
+        let m = &measured[light];
+        assert!(m["mean"].as_f64().unwrap() < 1.0, "{light}: {m}");
+        assert!(m["off"].as_f64().unwrap() < 0.01, "{light}: {m}");
+    }
+}

@@ -769,7 +769,7 @@ mod tests {
     fn recovers_the_parameters_of_data_from_its_own_model() {
         let lights = rig_lights();
         let frame = SurfaceFrame::new(DVec3::Z);
-        for model in [Model::Paper, Model::Microfacet] {
+        for model in [Model::Paper, Model::Microfacet, Model::Ward] {
             // A broad lobe the rig's lights sample well.
             let normal = DVec3::new(0.12, -0.08, 1.0).normalize();
             let responses = render(model, normal, [0.6, 0.35, 0.15], 0.06, 0.3, &lights);

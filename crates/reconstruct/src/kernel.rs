@@ -293,6 +293,26 @@ impl AtParams {
                     (s, s_l, s_v, s_h, s_f0, s_sigma) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
                 }
             }
+            Model::Ward => {
+                d = cos_l;
+                (d_l, d_v, d_f0) = (1.0, 0.0, 0.0);
+                let c2 = cos_h * cos_h;
+                let inv_a2 = inv_sigma * inv_sigma;
+                let tan2 = (1.0 - c2) / c2.max(1e-300);
+                if cos_h > 0.0 && tan2 * inv_a2 < LOBE_CUTOFF {
+                    // s = ρs e^(-tan²/α²) / (4α²) √(cos_l / cos_v)
+                    let base = (-tan2 * inv_a2).exp() * 0.25 * inv_a2 * (cos_l / cos_v).sqrt();
+                    s = f0 * base;
+                    s_f0 = base;
+                    s_l = 0.5 * s / cos_l;
+                    s_v = -0.5 * s / cos_v;
+                    // d tan² / d cos_h = -2 / cos_h³.
+                    s_h = s * 2.0 * inv_a2 / (c2 * cos_h);
+                    s_sigma = s * inv_sigma * (2.0 * tan2 * inv_a2 - 2.0);
+                } else {
+                    (s, s_l, s_v, s_h, s_f0, s_sigma) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+                }
+            }
         }
         let dv = self.dcos_v;
         LightTerms {
@@ -658,7 +678,7 @@ mod tests {
         let lights = lights();
         let view = DVec3::new(0.1, -0.05, 1.0).normalize();
         let frame = SurfaceFrame::new(DVec3::Z);
-        for model in [Model::Paper, Model::Microfacet] {
+        for model in [Model::Paper, Model::Microfacet, Model::Ward] {
             let data = responses(
                 model,
                 DVec3::new(0.1, 0.2, 1.0).normalize(),
@@ -710,7 +730,7 @@ mod tests {
         let lights = lights();
         let view = DVec3::new(-0.08, 0.04, 1.0).normalize();
         let frame = SurfaceFrame::new(DVec3::Z);
-        for model in [Model::Paper, Model::Microfacet] {
+        for model in [Model::Paper, Model::Microfacet, Model::Ward] {
             // Gain 2.2 puts the red albedo at 1.3, where Eq. 16's penalty acts.
             let data = responses(
                 model,
@@ -787,7 +807,7 @@ mod tests {
         let view = DVec3::Z;
         let frame = SurfaceFrame::new(DVec3::Z);
         let truth = DVec3::new(0.12, -0.08, 1.0).normalize();
-        for model in [Model::Paper, Model::Microfacet] {
+        for model in [Model::Paper, Model::Microfacet, Model::Ward] {
             let data: Vec<f32> = lights
                 .iter()
                 .flat_map(|l| {

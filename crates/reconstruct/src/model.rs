@@ -9,7 +9,11 @@
 //!   reflectance at the half vector (the index of refraction implied by F0) and separable
 //!   Smith shadowing-masking, and a Lambert diffuse attenuated by Fresnel transmission in
 //!   and out, (1 - F(n·l))(1 - F(n·v)) / (1 - F0), so that at normal incidence both models
-//!   have the same diffuse term and σ means the same slope spread. (Schlick's
+//!   have the same diffuse term and σ means the same slope spread.
+//! - [`Model::Ward`]: the roughness-to-displacements paper's isotropic Ward model (its
+//!   Eqs. 5–6), Lambert diffuse with the albedo as ρd and the lobe
+//!   ρs exp(-tan²δ/α²) / (4πα² √(cos θi cos θr)); F0 stands for ρs and σ for α. The
+//!   `ward-bump` method fits it to a whole sample; results relight with it. (Schlick's
 //!   approximation was measured too: on the simulated painting it left the matte region's
 //!   mean normal error at 0.23° against 0.17° with the exact Fresnel term.)
 
@@ -23,6 +27,8 @@ pub enum Model {
     Paper,
     /// Beckmann + dielectric Fresnel + Smith shadowing, Fresnel-attenuated diffuse.
     Microfacet,
+    /// The isotropic Ward model (roughness-to-displacements paper, Eqs. 5–6).
+    Ward,
 }
 
 impl std::fmt::Display for Model {
@@ -36,6 +42,7 @@ impl Model {
         match self {
             Model::Paper => "paper",
             Model::Microfacet => "microfacet",
+            Model::Ward => "ward",
         }
     }
 }
@@ -83,6 +90,21 @@ pub fn terms(model: Model, n: DVec3, l: DVec3, v: DVec3, f0: f64, sigma: f64) ->
             };
             Terms {
                 diffuse: (1.0 - fl) * (1.0 - fv) / (1.0 - f0) * cos_l,
+                specular,
+            }
+        }
+        Model::Ward => {
+            // π f_s cos θi with f_s of Eq. 5: ρs e^(-tan²δ/α²) / (4α²) √(cos θi / cos θr).
+            let specular = if cos_h > 0.0 {
+                let c2 = cos_h * cos_h;
+                let tan2 = (1.0 - c2) / c2;
+                f0 * (-tan2 / (sigma * sigma)).exp() / (4.0 * sigma * sigma)
+                    * (cos_l / cos_v).sqrt()
+            } else {
+                0.0
+            };
+            Terms {
+                diffuse: cos_l,
                 specular,
             }
         }

@@ -27,7 +27,7 @@ uniform vec3 uLight;             // point light position, world frame
 uniform vec3 uCamera;
 uniform float uIntensity;        // W/sr
 uniform float uWhite;            // radiance shown as white
-uniform int uModel;              // 0: the paper's Eq. 7, 1: microfacet
+uniform int uModel;              // 0: the paper's Eq. 7, 1: microfacet, 2: Ward
 uniform sampler2D uSharp;        // mode 3: the unsharp-masked normals xyz
 uniform int uMode;               // 0 plain, 1 specular, 2 diffuse gain, 3 unsharp, 4 raking
 uniform float uKd, uKs, uExponent, uGain; // specular; diffuse gain
@@ -92,6 +92,12 @@ void main() {
       float x = acos(ch) / sigma;
       diffuse = (1.0 - f0) * cl;
       specular = f0 * exp(-x * x) / (4.0 * sigma * sigma * cv);
+    } else if (uModel == 2) {
+      // Ward (ward-bump's lobe): f0 is rho_s and sigma alpha.
+      float c2 = max(ch, 0.0) * max(ch, 0.0);
+      float tan2 = (1.0 - c2) / max(c2, 1e-30);
+      diffuse = cl;
+      specular = ch > 0.0 ? f0 * exp(-tan2 / (sigma * sigma)) / (4.0 * sigma * sigma) * sqrt(cl / cv) : 0.0;
     } else {
       float f = dielectric(max(dot(v, h), 0.0), f0);
       float g = smithG1(cl, sigma) * smithG1(cv, sigma);
@@ -333,7 +339,7 @@ export class Viewer {
     gl.uniform3fv(gl.getUniformLocation(this.program, 'uCamera'), h.camera);
     gl.uniform1f(gl.getUniformLocation(this.program, 'uIntensity'), h.intensity ?? 1);
     gl.uniform1f(gl.getUniformLocation(this.program, 'uWhite'), this.white());
-    gl.uniform1i(gl.getUniformLocation(this.program, 'uModel'), h.model === 'microfacet' ? 1 : 0);
+    gl.uniform1i(gl.getUniformLocation(this.program, 'uModel'), ['paper', 'microfacet', 'ward'].indexOf(h.model));
     const { name, params } = this.mode;
     const modeIndex = ['plain', 'specular', 'diffuse-gain', 'unsharp', 'raking'].indexOf(name);
     gl.activeTexture(gl.TEXTURE3);

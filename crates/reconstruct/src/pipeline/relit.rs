@@ -11,7 +11,7 @@ use super::PipelineError;
 use crate::enhance::{self, Mode};
 use crate::model::Model;
 use crate::results::{REPORT_FILE, RESULTS_DIR, read_maps};
-use crate::{Maps, StackGeometry, evaluate};
+use crate::{Channel, F0, Maps, ROUGHNESS, StackGeometry, evaluate};
 use reflectd_core::geometry::surface_points;
 use reflectd_core::image::Image;
 use reflectd_core::store::manifest::{LightSpec, Stack};
@@ -24,6 +24,9 @@ struct Relightable {
     geometry: StackGeometry,
     maps: Maps,
     model: Model,
+    /// Whether the method mapped F0 and roughness per pixel (the fit), rather than one
+    /// lobe for the whole sample (ward-bump) or none (photometric stereo).
+    mapped_specular: bool,
 }
 
 impl Relightable {
@@ -31,19 +34,36 @@ impl Relightable {
         let stack = Stack::open(dir)?;
         let geometry = StackGeometry::from_manifest(&stack.manifest);
         let results = dir.join(RESULTS_DIR);
-        let maps = read_maps(&results)?;
+        let mut maps = read_maps(&results)?;
         let report: serde_json::Value = std::fs::read_to_string(results.join(REPORT_FILE))
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
             .unwrap_or_default();
-        let model = match report["model"].as_str() {
-            Some("microfacet") => Model::Microfacet,
-            _ => Model::Paper,
+        let mapped_specular = maps.specular().is_some();
+        let lobe = &report["ward"]["lobe"];
+        let model = match (lobe["rho_s"].as_f64(), lobe["alpha"].as_f64()) {
+            // ward-bump's one lobe for the whole sample, as every pixel's.
+            (Some(rho_s), Some(alpha)) if report["method"] == "ward-bump" => {
+                let n = maps.normal.len();
+                for (name, value) in [(F0, rho_s), (ROUGHNESS, alpha)] {
+                    maps.channels.retain(|c| c.name != name);
+                    maps.channels.push(Channel {
+                        name: name.into(),
+                        values: vec![value as f32; n],
+                    });
+                }
+                Model::Ward
+            }
+            _ => match report["model"].as_str() {
+                Some("microfacet") => Model::Microfacet,
+                _ => Model::Paper,
+            },
         };
         Ok(Relightable {
             geometry,
             maps,
             model,
+            mapped_specular,
         })
     }
 
@@ -172,9 +192,11 @@ pub struct ViewerHeader {
     pub width: u32,
     pub height: u32,
     pub step: u32,
-    /// `paper` (Eq. 7) or `microfacet`: the model the fit chose.
+    /// `paper` (Eq. 7) or `microfacet`: the model the fit chose; `ward` for ward-bump
+    /// (its lobe's ρs and α in every pixel's F0 and roughness).
     pub model: &'static str,
-    /// Whether the maps have F0 and roughness (a fit; photometric stereo has not).
+    /// Whether the maps have F0 and roughness files (a fit; photometric stereo and
+    /// ward-bump have not).
     pub specular: bool,
     /// World frame, metres.
     pub camera: [f64; 3],
@@ -272,11 +294,8 @@ pub fn viewer_model(dir: &Path, max_side: u32) -> Result<ViewerModel, PipelineEr
         width,
         height,
         step,
-        model: match r.model {
-            Model::Paper => "paper",
-            Model::Microfacet => "microfacet",
-        },
-        specular: maps.specular().is_some(),
+        model: r.model.name(),
+        specular: r.mapped_specular,
         camera: r.geometry.camera.pose.position.to_array(),
         centre: centre.to_array(),
         surface_normal: normal.to_array(),

@@ -239,15 +239,25 @@ pub enum Command {
         /// A stack folder with results/ from `reconstruct` or `scan`.
         dir: PathBuf,
         /// Light position in metres, world frame (x right, y up, z toward the camera),
-        /// or with --directional the direction toward the light.
+        /// or with --directional the direction toward the light. Not with `--mode
+        /// raking`, which places its own.
         #[arg(long, value_parser = parse_vec3, allow_hyphen_values = true)]
-        light: glam::DVec3,
+        light: Option<glam::DVec3>,
         /// Radiant intensity of the light (default 1, or the mean of the stack's lights).
         #[arg(long)]
         intensity: Option<f64>,
         /// Treat --light as a direction (a distant light).
         #[arg(long)]
         directional: bool,
+        /// RTIViewer's enhancement modes: plain, specular (a strong narrow lobe, no
+        /// colour), diffuse-gain, unsharp (normal unsharp masking) or raking.
+        #[arg(long, default_value = "plain")]
+        mode: String,
+        /// A parameter of the mode, NAME=VALUE (repeat for more): specular takes kd, ks
+        /// and exponent; diffuse-gain gain; unsharp gain and radius; raking elevation and
+        /// azimuth (degrees).
+        #[arg(long = "param", value_parser = parse_param)]
+        params: Vec<(String, f64)>,
         /// Output PNG; the EXR goes beside it. Default: DIR/results/relit.png.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -604,11 +614,16 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             light,
             intensity,
             directional,
+            mode,
+            params,
             out,
         } => {
+            let given: Vec<(&str, f64)> = params.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+            let mode = reflectd_reconstruct::enhance::Mode::from_params(&mode, &given)?;
             let out = out.unwrap_or_else(|| dir.join("results/relit.png"));
+            let light = light.map(|l| (l, directional));
             let written =
-                reflectd_reconstruct::pipeline::relight(&dir, light, intensity, directional, &out)
+                reflectd_reconstruct::pipeline::relight(&dir, light, intensity, &mode, &out)
                     .with_context(|| format!("relighting {}", dir.display()))?;
             for path in written {
                 println!("{}", path.display());
@@ -759,6 +774,18 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }))
         }
     }
+}
+
+/// NAME=VALUE, a mode's parameter.
+fn parse_param(text: &str) -> Result<(String, f64), String> {
+    let (name, value) = text
+        .split_once('=')
+        .ok_or_else(|| format!("{text:?}: give NAME=VALUE, such as exponent=75"))?;
+    let value = value
+        .trim()
+        .parse()
+        .map_err(|_| format!("{text:?}: the value of {name} is not a number"))?;
+    Ok((name.trim().to_string(), value))
 }
 
 fn parse_vec3(text: &str) -> Result<glam::DVec3, String> {

@@ -410,4 +410,58 @@ fn relight_renders_the_fitted_maps_under_a_new_light() {
         .unwrap();
     assert_eq!(refused.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&refused.stderr).contains("behind the surface"));
+
+    // The enhancement modes from the command line: the same image the library renders
+    // for the mode and its parameters.
+    let relit = |args: &[&str], out: &std::path::Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_reflectd"))
+            .arg("relight")
+            .arg(dir.path())
+            .args(args)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    use reflectd_reconstruct::enhance::Mode;
+    for (args, light, mode) in [
+        (
+            vec![
+                "--light=-0.3,0.1,0.3",
+                "--mode=specular",
+                "--param=exponent=40",
+            ],
+            Some((glam::DVec3::new(-0.3, 0.1, 0.3), false)),
+            Mode::from_params("specular", &[("exponent", 40.0)]).unwrap(),
+        ),
+        (
+            vec![
+                "--mode=raking",
+                "--param=elevation=8",
+                "--param=azimuth=200",
+            ],
+            None,
+            Mode::from_params("raking", &[("elevation", 8.0), ("azimuth", 200.0)]).unwrap(),
+        ),
+    ] {
+        let out = dir.path().join("mode.png");
+        let run = relit(&args, &out);
+        assert!(
+            run.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let cli = reflectd_core::store::exr_io::read_rgb(&out.with_extension("exr")).unwrap();
+        let lib =
+            reflectd_reconstruct::pipeline::relight_mode(dir.path(), light, None, &mode).unwrap();
+        assert_eq!(cli.data, lib.data, "{args:?}");
+    }
+    // A parameter of another mode is refused, naming those the mode takes.
+    let refused = relit(
+        &["--light=0,0,1", "--mode=specular", "--param=gain=2"],
+        &dir.path().join("x.png"),
+    );
+    assert_eq!(refused.status.code(), Some(1));
+    let message = String::from_utf8_lossy(&refused.stderr);
+    assert!(message.contains("it takes kd, ks, exponent"), "{message}");
 }

@@ -481,16 +481,18 @@ fn write_light_files(stack: &Stack, results: &Path) -> Result<Vec<String>, Pipel
     Ok(files.iter().map(|(name, _)| name.to_string()).collect())
 }
 
-/// Render a reconstructed stack under a new light: `out` (PNG, exposure scaled so the
-/// 99.5th percentile is near white, sRGB) and the linear EXR beside it.
+/// Render a reconstructed stack under a new light (a position, or with the flag a
+/// direction; none for the raking mode, which places its own) in an enhancement mode:
+/// `out` (PNG, exposure scaled so the 99.5th percentile is near white, sRGB) and the
+/// linear EXR beside it.
 pub fn relight(
     dir: &Path,
-    light: glam::DVec3,
+    light: Option<(glam::DVec3, bool)>,
     intensity: Option<f64>,
-    directional: bool,
+    mode: &crate::enhance::Mode,
     out: &Path,
 ) -> Result<Vec<PathBuf>, PipelineError> {
-    let image = relight_image(dir, light, intensity, directional)?;
+    let image = relight_mode(dir, light, intensity, mode)?;
     if let Some(parent) = out.parent() {
         std::fs::create_dir_all(parent).map_err(|error| StoreError::Write {
             path: parent.to_owned(),

@@ -302,8 +302,10 @@ mod tests {
             .collect();
         let t = ptm::fit_texel(&dirs, &values);
         assert_eq!(t.rgb, [255; 3]);
+        // Within a twentieth of a unit (the 8-bit file's steps are coarser): the ridge
+        // moves these nine near-zenith lights' ill-conditioned fit by about a hundredth.
         for i in 0..6 {
-            assert!((t.coefficients[i] as f64 - a[i]).abs() < 1e-3, "{t:?}");
+            assert!((t.coefficients[i] as f64 - a[i]).abs() < 0.05, "{t:?}");
         }
     }
 }

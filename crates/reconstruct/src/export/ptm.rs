@@ -28,6 +28,9 @@ pub fn basis(lu: f64, lv: f64) -> [f64; TERMS] {
     [lu * lu, lv * lv, lu * lv, lu, lv, 1.0]
 }
 
+/// The ridge of the texel fit, relative to each normal equation's diagonal.
+pub const RIDGE: f64 = 1e-6;
+
 /// One texel: the luminance polynomial (0..255 units) and its colour.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Texel {
@@ -38,7 +41,8 @@ pub struct Texel {
 /// Fit one pixel. `values[k * 3 + c]` is channel c under light k, already divided by the
 /// white (1.0 shows as 255); `dirs` are the unit light directions in RTI axes. The colour
 /// is the pixel's mean chromaticity over the lights, its largest channel 255, and L
-/// carries the rest: `RGB * L / 255 = 255 * value`, fitted by least squares.
+/// carries the rest: `RGB * L / 255 = 255 * value`, fitted by least squares (with a
+/// vanishing ridge, [`RIDGE`]).
 pub fn fit_texel(dirs: &[DVec3], values: &[f32]) -> Texel {
     let n = dirs.len();
     let mut sums = [0.0f64; 3];
@@ -67,6 +71,13 @@ pub fn fit_texel(dirs: &[DVec3], values: &[f32]) -> Texel {
                 ata[i * TERMS + j] += b[i] * b[j];
             }
         }
+    }
+    // Lights on one zenith ring make the system singular (u² + v² is a multiple of the
+    // constant term). A ridge in Marquardt's scaling (each diagonal term grown by a
+    // fraction of itself: the monomials' scales differ by orders of magnitude) picks
+    // one of the equal fits there, and moves a well-posed one by about that fraction.
+    for i in 0..TERMS {
+        ata[i * TERMS + i] *= 1.0 + RIDGE;
     }
     if !solve(&mut ata, &mut atb) {
         atb = [0.0; TERMS];
@@ -142,4 +153,35 @@ pub fn encode(width: u32, height: u32, texels: &[Option<Texel>]) -> (Vec<u8>, Qu
         }
     }
     (out, q)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Lights on one ring make PTM's normal equations singular (u² + v² is constant);
+    /// the ridge still gives a texel that reproduces the pixel under those lights.
+    #[test]
+    fn a_texel_from_one_ring_of_lights_reproduces_the_pixel() {
+        let dirs: Vec<DVec3> = (0..8)
+            .map(|k| {
+                let a = k as f64 * std::f64::consts::FRAC_PI_4;
+                DVec3::new(0.7 * a.cos(), 0.7 * a.sin(), 0.714)
+            })
+            .collect();
+        // A grey Lambertian pixel tilted toward +u.
+        let n = DVec3::new(0.2, 0.0, 1.0).normalize();
+        let values: Vec<f32> = dirs
+            .iter()
+            .flat_map(|d| [(0.5 * n.dot(*d)) as f32; 3])
+            .collect();
+        let t = fit_texel(&dirs, &values);
+        assert!(t.coefficients.iter().any(|c| *c != 0.0));
+        for (d, v) in dirs.iter().zip(values.chunks(3)) {
+            let b = basis(d.x, d.y);
+            let l: f64 = (0..TERMS).map(|i| b[i] * t.coefficients[i] as f64).sum();
+            let want = 255.0 * v[0] as f64;
+            assert!((l - want).abs() < 0.01 * want, "{l} vs {want}");
+        }
+    }
 }

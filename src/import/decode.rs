@@ -1,12 +1,13 @@
 //! Archive frames (JPEG, PNG, TIFF; 8 or 16 bit, or float TIFF) decoded to linear RGB.
 //!
-//! Whether a file's samples are sRGB-encoded or linear is decided per file from what it
-//! says, in this order: an explicit `--encoding` override; PNG's `sRGB` chunk (sRGB),
-//! then an ICC profile (PNG `iCCP`, TIFF tag 34675, JPEG `APP2`) whose red (or grey)
-//! tone curve is the identity (linear) or anything else (sRGB), then PNG's `gAMA` (1.0 is
-//! linear, any other value sRGB); TIFF float samples are linear. A file that says nothing
-//! is sRGB, as cameras and raw converters write them. sRGB is linearised with the exact
-//! IEC 61966-2-1 curve; other gamma curves are read as sRGB (close, not exact).
+//! How a file's samples encode light ([`Curve`]) is decided per file from what it says,
+//! in this order: an explicit `--encoding` override; PNG's `sRGB` chunk (sRGB), then an
+//! ICC profile (PNG `iCCP`, TIFF tag 34675, JPEG `APP2`) by its red (or grey) tone curve:
+//! the identity is linear, a single gamma (`curv` with one entry, `para` of function type
+//! 0) that power law, and any other curve (a table, or a `para` with a linear toe, as sRGB
+//! profiles write theirs) sRGB; then PNG's `gAMA` (the power law it states, linear at
+//! 1.0); TIFF float samples are linear. A file that says nothing is sRGB, as cameras and
+//! raw converters write them. sRGB is linearised with the exact IEC 61966-2-1 curve.
 
 use std::io::Cursor;
 use std::path::Path;
@@ -21,13 +22,53 @@ pub enum Encoding {
     Linear,
 }
 
+/// The transfer curve a file's samples were decoded with.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Curve {
+    /// IEC 61966-2-1.
+    Srgb,
+    Linear,
+    /// A pure power law: linear = code ^ gamma (code in [0, 1]).
+    Gamma(f64),
+}
+
+impl From<Encoding> for Curve {
+    fn from(e: Encoding) -> Curve {
+        match e {
+            Encoding::Srgb => Curve::Srgb,
+            Encoding::Linear => Curve::Linear,
+        }
+    }
+}
+
+impl Curve {
+    /// A power law of `gamma`, or linear where it is 1.
+    fn power(gamma: f64) -> Curve {
+        if (gamma - 1.0).abs() < 0.01 {
+            Curve::Linear
+        } else {
+            Curve::Gamma(gamma)
+        }
+    }
+
+    /// The linear value of a code value in [0, 1].
+    pub fn linearise(self, v: f64) -> f64 {
+        match self {
+            Curve::Srgb => srgb_to_linear(v),
+            Curve::Linear => v,
+            Curve::Gamma(g) => v.max(0.0).powf(g),
+        }
+    }
+}
+
 /// A decoded frame: linear RGB in [0, 1] (float TIFFs as stored), interleaved, row-major.
 #[derive(Clone, Debug)]
 pub struct Decoded {
     pub width: u32,
     pub height: u32,
     pub rgb: Vec<f32>,
-    pub encoding: Encoding,
+    pub encoding: Curve,
     /// What decided the encoding, for the manifest's record.
     pub why: String,
 }
@@ -51,19 +92,19 @@ pub fn decode(path: &Path, forced: Option<Encoding>) -> Result<Decoded, String> 
         }
     };
     let (encoding, why) = match forced {
-        Some(e) => (e, "--encoding".to_string()),
+        Some(e) => (e.into(), "--encoding".to_string()),
         None => raw.said,
     };
     let rgb = match (&raw.samples, encoding) {
         (Samples::Float(v), _) => v.clone(),
-        (Samples::Int { values, max }, Encoding::Linear) => {
+        (Samples::Int { values, max }, Curve::Linear) => {
             let scale = 1.0 / *max as f32;
             values.iter().map(|v| *v as f32 * scale).collect()
         }
-        (Samples::Int { values, max }, Encoding::Srgb) => {
+        (Samples::Int { values, max }, curve) => {
             // One table entry per code value: exact and quick for 8 and 16 bits.
             let table: Vec<f32> = (0..=*max)
-                .map(|v| srgb_to_linear(v as f64 / *max as f64) as f32)
+                .map(|v| curve.linearise(v as f64 / *max as f64) as f32)
                 .collect();
             values.iter().map(|v| table[*v as usize]).collect()
         }
@@ -115,7 +156,7 @@ struct Raw {
     width: u32,
     height: u32,
     samples: Samples,
-    said: (Encoding, String),
+    said: (Curve, String),
 }
 
 /// Interleaved samples of `channels` per pixel to RGB: grey copied, alpha dropped.
@@ -136,8 +177,8 @@ fn to_rgb<T: Copy>(values: &[T], channels: usize) -> Result<Vec<T>, String> {
     }
 }
 
-fn default_srgb(what: &str) -> (Encoding, String) {
-    (Encoding::Srgb, format!("{what}: sRGB assumed"))
+fn default_srgb(what: &str) -> (Curve, String) {
+    (Curve::Srgb, format!("{what}: sRGB assumed"))
 }
 
 fn jpeg(bytes: &[u8]) -> Result<Raw, String> {
@@ -170,16 +211,13 @@ fn png(bytes: &[u8]) -> Result<Raw, String> {
     let said = {
         let info = reader.info();
         if info.srgb.is_some() {
-            (Encoding::Srgb, "PNG sRGB chunk".to_string())
+            (Curve::Srgb, "PNG sRGB chunk".to_string())
         } else if let Some(icc) = &info.icc_profile {
             icc_encoding(icc)
-        } else if let Some(g) = info.gama_chunk {
+        } else if let Some(g) = info.gama_chunk.filter(|g| g.into_value() > 0.0) {
+            // gAMA is the encoding exponent (0.45455 for a 2.2 power law).
             let g = g.into_value() as f64;
-            if (g - 1.0).abs() < 0.01 {
-                (Encoding::Linear, format!("PNG gAMA {g:.5}"))
-            } else {
-                (Encoding::Srgb, format!("PNG gAMA {g:.5}"))
-            }
+            (Curve::power(1.0 / g), format!("PNG gAMA {g:.5}"))
         } else {
             default_srgb("PNG without sRGB, iCCP or gAMA")
         }
@@ -254,7 +292,7 @@ fn tiff(bytes: &[u8]) -> Result<Raw, String> {
         ),
         DecodingResult::F32(v) => (
             Samples::Float(to_rgb(&v, channels)?),
-            (Encoding::Linear, "TIFF float samples".to_string()),
+            (Curve::Linear, "TIFF float samples".to_string()),
         ),
         _ => return Err("TIFF: samples are neither 8 or 16-bit unsigned nor 32-bit float".into()),
     };
@@ -266,24 +304,32 @@ fn tiff(bytes: &[u8]) -> Result<Raw, String> {
     })
 }
 
-/// What an ICC profile's tone curve says: the identity is linear, any other curve sRGB.
-fn icc_encoding(icc: &[u8]) -> (Encoding, String) {
-    match icc_gamma(icc) {
-        Some(g) if (g - 1.0).abs() < 0.01 => (
-            Encoding::Linear,
-            "ICC profile with a linear tone curve".into(),
-        ),
-        Some(g) => (
-            Encoding::Srgb,
+/// What an ICC profile's tone curve says (see the module doc).
+fn icc_encoding(icc: &[u8]) -> (Curve, String) {
+    match icc_curve(icc) {
+        Some(IccCurve::Gamma(g)) => (
+            Curve::power(g),
             format!("ICC profile with a tone curve of gamma {g:.2}"),
+        ),
+        Some(IccCurve::Other) => (
+            Curve::Srgb,
+            "ICC profile with a tone-curve table or a toed curve: read as sRGB".into(),
         ),
         None => default_srgb("ICC profile without a readable tone curve"),
     }
 }
 
-/// The gamma of an ICC profile's rTRC (or kTRC for grey): `curv` with 0 entries is the
-/// identity, 1 entry a gamma, more a table (gamma from its midpoint); `para` its g.
-fn icc_gamma(icc: &[u8]) -> Option<f64> {
+enum IccCurve {
+    /// The identity (1) or a pure power law.
+    Gamma(f64),
+    /// A table of more than one entry, or a parametric curve with a linear segment.
+    Other,
+}
+
+/// The rTRC (or kTRC for grey) of an ICC profile: `curv` with 0 entries is the identity,
+/// 1 entry a gamma (u8Fixed8), more a table; `para` of function type 0 a gamma
+/// (s15Fixed16), other types a curve with a toe.
+fn icc_curve(icc: &[u8]) -> Option<IccCurve> {
     let u32_at =
         |o: usize| -> Option<u32> { Some(u32::from_be_bytes(icc.get(o..o + 4)?.try_into().ok()?)) };
     let u16_at =
@@ -296,15 +342,14 @@ fn icc_gamma(icc: &[u8]) -> Option<f64> {
     })? as usize;
     match icc.get(offset..offset + 4)? {
         b"curv" => match u32_at(offset + 8)? {
-            0 => Some(1.0),
-            1 => Some(u16_at(offset + 12)? as f64 / 256.0),
-            n => {
-                let mid = u16_at(offset + 12 + 2 * (n as usize / 2))? as f64 / 65535.0;
-                let x = (n / 2) as f64 / (n - 1) as f64;
-                (mid > 0.0 && mid < 1.0).then(|| mid.ln() / x.ln())
-            }
+            0 => Some(IccCurve::Gamma(1.0)),
+            1 => Some(IccCurve::Gamma(u16_at(offset + 12)? as f64 / 256.0)),
+            _ => Some(IccCurve::Other),
         },
-        b"para" => Some(u32_at(offset + 12)? as f64 / 65536.0),
+        b"para" => match u16_at(offset + 8)? {
+            0 => Some(IccCurve::Gamma(u32_at(offset + 12)? as f64 / 65536.0)),
+            _ => Some(IccCurve::Other),
+        },
         _ => None,
     }
 }
@@ -339,10 +384,20 @@ mod tests {
     #[test]
     fn icc_tone_curves() {
         let identity = profile(b"curv\0\0\0\0\0\0\0\0");
-        assert_eq!(icc_encoding(&identity).0, Encoding::Linear);
+        assert_eq!(icc_encoding(&identity).0, Curve::Linear);
+        // 2.2 in u8Fixed8 is 2 + 51/256 = 2.199.
         let g22 = profile(&[b"curv".as_slice(), &[0; 4], &1u32.to_be_bytes(), &[2, 51]].concat());
-        assert!((icc_gamma(&g22).unwrap() - 2.2).abs() < 0.01);
-        assert_eq!(icc_encoding(&g22).0, Encoding::Srgb);
+        assert_eq!(icc_encoding(&g22).0, Curve::Gamma(2.0 + 51.0 / 256.0));
+        let table = profile(
+            &[
+                b"curv".as_slice(),
+                &[0; 4],
+                &3u32.to_be_bytes(),
+                &[0, 0, 0x40, 0, 0xff, 0xff],
+            ]
+            .concat(),
+        );
+        assert_eq!(icc_encoding(&table).0, Curve::Srgb);
         let para1 = profile(
             &[
                 b"para".as_slice(),
@@ -352,7 +407,50 @@ mod tests {
             ]
             .concat(),
         );
-        assert_eq!(icc_encoding(&para1).0, Encoding::Linear);
-        assert_eq!(icc_encoding(b"junk").0, Encoding::Srgb);
+        assert_eq!(icc_encoding(&para1).0, Curve::Linear);
+        // sRGB's own parametric curve (function type 3: a linear toe) is sRGB.
+        let para3 = profile(
+            &[
+                b"para".as_slice(),
+                &[0; 4],
+                &[0, 3, 0, 0],
+                &(157286u32).to_be_bytes(),
+            ]
+            .concat(),
+        );
+        assert_eq!(icc_encoding(&para3).0, Curve::Srgb);
+        assert_eq!(icc_encoding(b"junk").0, Curve::Srgb);
+        assert!((Curve::Gamma(2.2).linearise(0.5) - 0.5f64.powf(2.2)).abs() < 1e-12);
+    }
+
+    /// A PNG that states a 2.2 power law (gAMA 0.45455, no sRGB chunk) is decoded by it,
+    /// not by the sRGB curve (which gives 1.7 % less at mid-grey).
+    #[test]
+    fn a_png_gama_power_law_is_decoded_by_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("g22.png");
+        let file = std::fs::File::create(&path).unwrap();
+        let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), 2, 1);
+        encoder.set_color(png::ColorType::Rgb);
+        encoder.set_depth(png::BitDepth::Eight);
+        encoder.set_source_gamma(png::ScaledFloat::new(1.0 / 2.2));
+        let mut writer = encoder.write_header().unwrap();
+        writer
+            .write_image_data(&[128, 128, 128, 255, 64, 0])
+            .unwrap();
+        writer.finish().unwrap();
+        let d = decode(&path, None).unwrap();
+        let Curve::Gamma(g) = d.encoding else {
+            panic!("{:?}: {}", d.encoding, d.why);
+        };
+        assert!((g - 2.2).abs() < 1e-3, "{g}");
+        let want = (128.0f64 / 255.0).powf(g);
+        assert!(
+            (d.rgb[0] as f64 - want).abs() < 1e-6,
+            "{} vs {want}",
+            d.rgb[0]
+        );
+        assert!((d.rgb[0] as f64 - srgb_to_linear(128.0 / 255.0)).abs() > 0.003);
+        assert_eq!((d.rgb[3], d.rgb[5]), (1.0, 0.0));
     }
 }

@@ -27,7 +27,7 @@ use reflectd_core::store::manifest::{
 };
 use reflectd_core::store::{StoreError, exr_io, write_atomic};
 
-pub use decode::Encoding;
+pub use decode::{Curve, Encoding};
 
 /// The pixel pitch assumed where the archive gives no scale, metres.
 pub const NOMINAL_PITCH_M: f64 = 1e-4;
@@ -106,7 +106,7 @@ pub struct Imported {
     pub width: u32,
     pub height: u32,
     /// Each image's encoding as decided (the same list is in `stack.json`'s `capture`).
-    pub encodings: Vec<Encoding>,
+    pub encodings: Vec<Curve>,
 }
 
 /// Import the `.lp` or `.dome` at `light_file` into a new stack folder `out` (absent or

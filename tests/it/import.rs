@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use glam::DVec3;
 use reflectd::import::decode::linear_to_srgb;
-use reflectd::import::{Encoding, ImportError, ImportOptions, import};
+use reflectd::import::{Curve, Encoding, ImportError, ImportOptions, import};
 use reflectd_core::store::exr_io;
 use reflectd_core::store::manifest::{LightSpec, Stack};
 use reflectd_reconstruct::pipeline::{Recipe, reconstruct_dir};
@@ -212,11 +212,11 @@ fn imported_captures_reconstruct_to_the_simulated_normals() {
     let jpeg = root.path().join("stacks/jpeg");
     let done = import(&jpeg_lp, &jpeg, &ImportOptions::default()).unwrap();
     assert_eq!((done.frames, done.width, done.height), (24, W, H));
-    assert!(done.encodings.iter().all(|e| *e == Encoding::Srgb));
+    assert!(done.encodings.iter().all(|e| *e == Curve::Srgb));
     let png = root.path().join("stacks/png");
     let done = import(&png_lp, &png, &ImportOptions::default()).unwrap();
     assert!(
-        done.encodings.iter().all(|e| *e == Encoding::Linear),
+        done.encodings.iter().all(|e| *e == Curve::Linear),
         "gAMA 1.0 is linear"
     );
     let tiff = root.path().join("stacks/tiff");
@@ -227,7 +227,7 @@ fn imported_captures_reconstruct_to_the_simulated_normals() {
     )
     .unwrap();
     assert!(
-        said.encodings.iter().all(|e| *e == Encoding::Srgb),
+        said.encodings.iter().all(|e| *e == Curve::Srgb),
         "a TIFF that says nothing is sRGB"
     );
     let options = ImportOptions {

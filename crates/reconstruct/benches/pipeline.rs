@@ -90,3 +90,87 @@ fn hdr_merge_bracket(bencher: divan::Bencher) {
         .counter(ItemsCount::new(w as usize * h as usize))
         .bench(|| hdr::merge(&bracket, &p.camera.sensor).unwrap());
 }
+
+/// The export fits' per-pixel kernels, on the default panel's 16 directions and
+/// smoothly varying values (the work does not depend on them): texels per second.
+fn export_inputs() -> (Vec<glam::DVec3>, Vec<Vec<f32>>) {
+    let p = Profile::embedded_default();
+    let dirs: Vec<glam::DVec3> = p
+        .lights
+        .leds
+        .iter()
+        .map(|l| l.position.normalize())
+        .collect();
+    let pixels = (0..10_000)
+        .map(|k| {
+            (0..dirs.len() * 3)
+                .map(|i| 0.3 + 0.1 * ((k * 7 + i) as f32 * 0.01).sin())
+                .collect()
+        })
+        .collect();
+    (dirs, pixels)
+}
+
+#[divan::bench]
+fn ptm_texel_fit(bencher: divan::Bencher) {
+    let (dirs, pixels) = export_inputs();
+    bencher.counter(ItemsCount::new(pixels.len())).bench(|| {
+        pixels
+            .iter()
+            .map(|v| reflectd_reconstruct::export::ptm::fit_texel(&dirs, v).rgb[0] as u64)
+            .sum::<u64>()
+    });
+}
+
+#[divan::bench(args = [4, 9])]
+fn hsh_pixel_fit(bencher: divan::Bencher, terms: usize) {
+    let (dirs, pixels) = export_inputs();
+    bencher.counter(ItemsCount::new(pixels.len())).bench(|| {
+        pixels
+            .iter()
+            .map(|v| reflectd_reconstruct::export::hsh::fit_pixel(terms, &dirs, v)[0])
+            .sum::<f32>()
+    });
+}
+
+/// ward-bump's annealing of one displacement candidate (the grid, the chain), five
+/// lights as the sheet's rig: candidates per second, on one thread.
+#[divan::bench]
+fn ward_annealing(bencher: divan::Bencher) {
+    use glam::DVec3;
+    use reflectd_reconstruct::observation::{Observation, SurfaceFrame};
+    use reflectd_reconstruct::ward::{Annealing, Estimates, WardLobe};
+    let lobe = WardLobe {
+        rho_s: 0.05,
+        alpha: 0.15,
+    };
+    let mut lights: Vec<DVec3> = (0..4)
+        .map(|k| {
+            let a = k as f64 * std::f64::consts::FRAC_PI_2;
+            DVec3::new(0.5 * a.cos(), 0.5 * a.sin(), 0.866)
+        })
+        .collect();
+    lights.push(DVec3::new(0.06, 0.06, 1.0).normalize());
+    let n = DVec3::new(0.15, -0.1, 1.0).normalize();
+    let v = DVec3::Z;
+    let responses: Vec<f32> = lights
+        .iter()
+        .flat_map(|l| {
+            let s = std::f64::consts::PI * lobe.specular(n, *l, v);
+            [0.2, 0.4, 0.6].map(|r| (n.dot(*l) * (r + s)) as f32)
+        })
+        .collect();
+    let obs = Observation {
+        responses: &responses,
+        lights: &lights,
+        view: v,
+    };
+    let frame = SurfaceFrame::new(DVec3::Z);
+    let sa = Annealing::default();
+    bencher.counter(ItemsCount::new(100usize)).bench(|| {
+        let mut e = Estimates::default();
+        (0..100)
+            .map(|p| sa.run(p, &obs, &frame, &lobe, 1e-5, &mut e).unwrap().end)
+            .sum::<f64>()
+    });
+}

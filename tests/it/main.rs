@@ -8,6 +8,7 @@ mod common;
 mod daemon_api;
 mod export;
 mod fit_sim;
+mod fuzz;
 mod hdr;
 mod hil_arm;
 mod hil_pty;

@@ -324,6 +324,10 @@ fn validate(m: &StackManifest, dir: &Path, path: &Path) -> Result<(), StackError
             ));
         }
         directions.push(d);
+        inside(&frame.image).map_err(|p| invalid(&format!("frames[{index}].image"), p))?;
+        if let Some(flat) = &frame.flat_field {
+            inside(flat).map_err(|p| invalid(&format!("frames[{index}].flat_field"), p))?;
+        }
         let image = dir.join(&frame.image);
         if !image.is_file() {
             return Err(StackError::MissingFrame {
@@ -341,6 +345,20 @@ fn validate(m: &StackManifest, dir: &Path, path: &Path) -> Result<(), StackError
             }
         }
     }
+    if let Some(truth) = &m.ground_truth {
+        let named = [
+            ("normal", Some(&truth.normal)),
+            ("albedo", Some(&truth.albedo)),
+            ("f0", truth.f0.as_ref()),
+            ("roughness", truth.roughness.as_ref()),
+            ("glossy_mask", truth.glossy_mask.as_ref()),
+        ];
+        for (key, name) in named {
+            if let Some(name) = name {
+                inside(name).map_err(|p| invalid(&format!("ground_truth.{key}"), p))?;
+            }
+        }
+    }
     if m.frames.iter().any(|f| f.flat_field.is_some()) && m.white_reflectance.is_none() {
         return Err(invalid(
             "white_reflectance",
@@ -354,6 +372,26 @@ fn validate(m: &StackManifest, dir: &Path, path: &Path) -> Result<(), StackError
         ));
     }
     Ok(())
+}
+
+/// A file name in a manifest must stay inside the stack's folder: a relative path of
+/// plain components, no `..`, no root or drive, and no backslash (which Windows would
+/// take for a separator). What is wrong, otherwise.
+pub fn inside(name: &str) -> Result<(), String> {
+    use std::path::Component;
+    let plain = !name.is_empty()
+        && !name.contains('\\')
+        && !name.contains('\0')
+        && Path::new(name)
+            .components()
+            .all(|c| matches!(c, Component::Normal(_) | Component::CurDir));
+    if plain {
+        Ok(())
+    } else {
+        Err(format!(
+            "{name:?} is not a file inside the stack folder; give a relative path such as frames/light_00.exr"
+        ))
+    }
 }
 
 impl StackManifest {

@@ -99,8 +99,9 @@ impl Access {
             })
     }
 
-    /// Whether `client` may make another request now.
-    fn admit(&self, client: IpAddr) -> bool {
+    /// Whether `client` may make another request now; where not, how long until its
+    /// next window.
+    fn admit(&self, client: IpAddr) -> Result<(), Duration> {
         let mut clients = self.limiter.lock().unwrap_or_else(|e| e.into_inner());
         let now = Instant::now();
         let (since, count) = clients.entry(client).or_insert((now, 0));
@@ -108,7 +109,10 @@ impl Access {
             (*since, *count) = (now, 0);
         }
         *count += 1;
-        *count <= self.requests_per_window
+        match *count <= self.requests_per_window {
+            true => Ok(()),
+            false => Err(self.window.saturating_sub(now.duration_since(*since))),
+        }
     }
 }
 
@@ -119,17 +123,23 @@ pub async fn check(State(access): State<Arc<Access>>, request: Request, next: Ne
         .get::<ConnectInfo<std::net::SocketAddr>>()
         .map(|c| c.0.ip());
     if let Some(client) = client {
-        if !access.admit(client) {
-            return Problem::new(
+        if let Err(wait) = access.admit(client) {
+            // Whole seconds, rounded up (`Retry-After` takes no fractions).
+            let retry = wait.as_secs() + u64::from(wait.subsec_nanos() > 0);
+            let mut response = Problem::new(
                 StatusCode::TOO_MANY_REQUESTS,
                 "too many requests",
                 format!(
-                    "at most {} requests per {} s from one client",
+                    "at most {} requests per {} s from one client: try again in {retry} s",
                     access.requests_per_window,
                     access.window.as_secs()
                 ),
             )
             .into_response();
+            response
+                .headers_mut()
+                .insert(header::RETRY_AFTER, retry.max(1).into());
+            return response;
         }
     }
     let authorization = request
@@ -193,8 +203,15 @@ mod tests {
     fn a_client_past_its_rate_waits_for_the_next_window() {
         let access = Access::new(None, 3);
         let client: IpAddr = "10.0.0.7".parse().unwrap();
-        assert!((0..3).all(|_| access.admit(client)));
-        assert!(!access.admit(client));
-        assert!(access.admit("10.0.0.8".parse().unwrap()), "per client");
+        assert!((0..3).all(|_| access.admit(client).is_ok()));
+        let wait = access.admit(client).unwrap_err();
+        assert!(
+            wait <= access.window && wait > Duration::from_secs(9),
+            "{wait:?}"
+        );
+        assert!(
+            access.admit("10.0.0.8".parse().unwrap()).is_ok(),
+            "per client"
+        );
     }
 }

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use axum::Json;
 use axum::Router;
-use axum::extract::{Path, Query, State as AxumState};
+use axum::extract::State as AxumState;
 use axum::http::{StatusCode, header};
 use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
@@ -16,6 +16,7 @@ use futures::Stream;
 use serde::Deserialize;
 use serde_json::json;
 
+use super::extract::{Body, Path, Query};
 use super::plan::{PlanError, ScanPlan};
 use super::problem::{Problem, ProblemBody};
 use super::rig::RigView;
@@ -54,7 +55,10 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
         .routes(routes!(viewer_model))
         .routes(routes!(metrics))
         .split_for_parts();
-    let doc = Arc::new(doc);
+    // What the handlers check beyond the types (this rig's plans, the statuses every
+    // route can answer, the links from a new session to its routes): src/daemon/contract.rs.
+    let doc = serde_json::to_value(&doc).expect("the document serialises");
+    let doc = Arc::new(super::contract::document(doc, sessions.profile()));
     routes
         .route(
             "/api/v1/openapi.json",
@@ -152,24 +156,6 @@ async fn list(AxumState(sessions): Shared) -> impl IntoResponse {
     Json(sessions.list())
 }
 
-/// A JSON body, with a problem that names what is wrong where it is not what we take.
-struct Body<T>(T);
-
-impl<S: Send + Sync, T: serde::de::DeserializeOwned> axum::extract::FromRequest<S> for Body<T> {
-    type Rejection = Problem;
-
-    async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, Problem> {
-        match Json::<T>::from_request(req, state).await {
-            Ok(Json(value)) => Ok(Body(value)),
-            Err(e) => Err(Problem::new(
-                StatusCode::BAD_REQUEST,
-                "malformed request body",
-                e.body_text(),
-            )),
-        }
-    }
-}
-
 impl From<PlanError> for Problem {
     fn from(e: PlanError) -> Problem {
         Problem::new(
@@ -219,7 +205,7 @@ struct DeleteQuery {
     confirm: bool,
 }
 
-#[utoipa::path(delete, path = "/api/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path, description = "The session id"), ("confirm" = bool, Query, description = "Must be true: deleting removes the frames and results")), responses((status = 204, description = "Deleted"), (status = 400, description = "Not confirmed", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not finished", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(delete, path = "/api/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path, description = "The session id"), ("confirm" = bool, Query, description = "Must be true: deleting removes the frames and results")), responses((status = 204, description = "Deleted"), (status = 400, description = "Not confirmed", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not finished", body = ProblemBody, content_type = "application/problem+json"), (status = 500, description = "Its folder could not be removed (the detail says why)", body = ProblemBody, content_type = "application/problem+json")))]
 async fn delete(
     AxumState(sessions): Shared,
     Path(id): Path<String>,
@@ -242,7 +228,19 @@ async fn delete(
 struct StateChange {
     /// `start`, `pause`, `resume`, `abort`, or `confirm` (what a waiting session's
     /// message asked of the operator is done).
+    #[schema(schema_with = action_schema)]
     action: String,
+}
+
+/// The actions an operator may ask for, as `change_state` takes them.
+const ACTIONS: [&str; 5] = ["start", "pause", "resume", "abort", "confirm"];
+
+fn action_schema() -> utoipa::openapi::Object {
+    utoipa::openapi::ObjectBuilder::new()
+        .schema_type(utoipa::openapi::schema::Type::String)
+        .enum_values(Some(ACTIONS))
+        .description(Some("`start`, `pause`, `resume`, `abort`, or `confirm` (what a waiting session's message asked of the operator is done)."))
+        .build()
 }
 
 #[utoipa::path(post, path = "/api/v1/sessions/{id}/state", tag = "sessions", params(("id" = String, Path, description = "The session id")), request_body = StateChange, responses((status = 202, description = "Accepted: the session as it is now (a pause takes effect at the next light boundary)", body = SessionView), (status = 400, description = "Unknown action", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not allowed in this state, or the rig is busy", body = ProblemBody, content_type = "application/problem+json")))]
@@ -261,9 +259,7 @@ async fn change_state(
             return Err(Problem::new(
                 StatusCode::BAD_REQUEST,
                 "unknown action",
-                format!(
-                    "action {other:?} is not one of \"start\", \"pause\", \"resume\", \"abort\", \"confirm\""
-                ),
+                format!("action {other:?} is not one of {ACTIONS:?}"),
             ));
         }
     };
@@ -358,49 +354,96 @@ fn sse(name: &str, data: &impl serde::Serialize) -> SseEvent {
         })
 }
 
-/// A file of the session's folder, or a 404 that says when it will be there.
+/// A file of the session's folder (`named`: one the client named, a map or a figure),
+/// or a problem that says when it will be there.
 async fn session_file(
     sessions: &Sessions,
     id: &str,
     relative: &str,
     content_type: &'static str,
+    named: bool,
 ) -> Result<Response, Problem> {
+    use super::state::State;
     let view = sessions.get(id)?;
     match tokio::fs::read(view.dir.join(relative)).await {
         Ok(bytes) => Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response()),
+        // The session is there and its file is not (yet): a 409, as for any request
+        // the session's state does not allow, so a client told of a new session is not
+        // told it is gone. A 404 only for a file named by the client that a finished
+        // session did not make (a map its method has not).
+        Err(_)
+            if !named
+                || !matches!(
+                    view.state,
+                    State::Completed | State::Aborted | State::Failed
+                ) =>
+        {
+            Err(Problem::new(
+                StatusCode::CONFLICT,
+                "not there yet",
+                format!(
+                    "session {id} is {:?} and has no {relative} yet: stack.json comes with its first frame, results when it completes",
+                    view.state
+                ),
+            ))
+        }
         Err(_) => Err(Problem::new(
             StatusCode::NOT_FOUND,
-            "not there yet",
+            "no such file",
             format!(
-                "session {id} is {:?} and has no {relative} yet: stack.json comes with its first frame, results when it completes",
+                "session {id} is {:?} and has no {relative}: its method did not make it, or its capture ended before",
                 view.state
             ),
         )),
     }
 }
 
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/report", tag = "data", params(("id" = String, Path, description = "The session id")), responses((status = 200, description = "report.json", body = serde_json::Value), (status = 404, description = "Not there yet", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/report", tag = "data", params(("id" = String, Path, description = "The session id")), responses((status = 200, description = "report.json", body = serde_json::Value), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not there yet: report.json comes when the session completes", body = ProblemBody, content_type = "application/problem+json")))]
 async fn report(AxumState(sessions): Shared, Path(id): Path<String>) -> Result<Response, Problem> {
-    session_file(&sessions, &id, "results/report.json", "application/json").await
+    session_file(
+        &sessions,
+        &id,
+        "results/report.json",
+        "application/json",
+        false,
+    )
+    .await
 }
 
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/stack", tag = "data", params(("id" = String, Path, description = "The session id")), responses((status = 200, description = "stack.json, the stack manifest", body = serde_json::Value), (status = 404, description = "Not there yet", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/stack", tag = "data", params(("id" = String, Path, description = "The session id")), responses((status = 200, description = "stack.json, the stack manifest", body = serde_json::Value), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not there yet: stack.json comes with the first frame", body = ProblemBody, content_type = "application/problem+json")))]
 async fn stack(AxumState(sessions): Shared, Path(id): Path<String>) -> Result<Response, Problem> {
-    session_file(&sessions, &id, "stack.json", "application/json").await
+    session_file(&sessions, &id, "stack.json", "application/json", false).await
+}
+
+/// A map's file types, by extension (the document's pattern and types come from here).
+pub(super) const MAP_TYPES: [(&str, &str); 2] = [("exr", "image/x-exr"), ("png", "image/png")];
+
+/// A results folder's file types, by extension.
+pub(super) const RESULTS_TYPES: [(&str, &str); 6] = [
+    ("png", "image/png"),
+    ("svg", "image/svg+xml"),
+    ("exr", "image/x-exr"),
+    ("json", "application/json"),
+    ("csv", "text/csv"),
+    ("bin", "application/octet-stream"),
+];
+
+/// The type of a file of extension `kind` in `types`; empty where it has none.
+fn content_type(types: &[(&str, &'static str)], kind: &str) -> &'static str {
+    types
+        .iter()
+        .find(|(extension, _)| *extension == kind)
+        .map_or("", |(_, content_type)| content_type)
 }
 
 /// A result map or its preview: `normal.exr`, `albedo.png`, ...
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/maps/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "A result file: normal.exr, albedo.png, f0.exr, roughness.exr, height.exr, residual.exr, ...")), responses((status = 200, description = "The map (image/x-exr) or its preview (image/png)", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not a map name", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "Not there yet", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/maps/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "A result file: normal.exr, albedo.png, f0.exr, roughness.exr, height.exr, residual.exr, ...")), responses((status = 200, description = "The map (image/x-exr) or its preview (image/png)", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not a map name", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session, or a finished session without this map (its method did not make it)", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not there yet: the session has not finished", body = ProblemBody, content_type = "application/problem+json")))]
 async fn map_file(
     AxumState(sessions): Shared,
     Path((id, file)): Path<(String, String)>,
 ) -> Result<Response, Problem> {
     let (stem, kind) = file.rsplit_once('.').unwrap_or((&file, ""));
-    let content_type = match kind {
-        "exr" => "image/x-exr",
-        "png" => "image/png",
-        _ => "",
-    };
+    let content_type = content_type(&MAP_TYPES, kind);
     let plain = !stem.is_empty() && stem.chars().all(|c| c.is_ascii_lowercase() || c == '_');
     if content_type.is_empty() || !plain {
         return Err(Problem::new(
@@ -409,12 +452,19 @@ async fn map_file(
             format!("{file:?}: give a map file such as normal.exr, albedo.png or height.exr"),
         ));
     }
-    session_file(&sessions, &id, &format!("results/{file}"), content_type).await
+    session_file(
+        &sessions,
+        &id,
+        &format!("results/{file}"),
+        content_type,
+        true,
+    )
+    .await
 }
 
 /// A file of the photometric-sampling method's results (`results/sampling/`): Figs. 3 and
 /// 4 as PNG, `triplets.bin`, `sampling.json`, the eigenspace's CSVs and plots.
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/sampling/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "A file the report's `files` lists under sampling/: sigma1.png, u1-azimuth-0.png, triplets.bin, sampling.json, eigenspace.csv, retained_variability.svg, ...")), responses((status = 200, description = "The file (image/png, image/svg+xml, text/csv, application/json or application/octet-stream)", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not a sampling file name", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "Not there: the session has not completed, or did not use the sampling method", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/sampling/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "A file the report's `files` lists under sampling/: sigma1.png, u1-azimuth-0.png, triplets.bin, sampling.json, eigenspace.csv, retained_variability.svg, ...")), responses((status = 200, description = "The file (image/png, image/svg+xml, text/csv, application/json or application/octet-stream)", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not a sampling file name", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session, or a finished one without this file (it did not use the sampling method)", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not there yet: the session has not finished", body = ProblemBody, content_type = "application/problem+json")))]
 async fn sampling_file(
     AxumState(sessions): Shared,
     Path((id, file)): Path<(String, String)>,
@@ -424,7 +474,7 @@ async fn sampling_file(
 
 /// A file of the session's reflectance transferred onto the paper's sphere (Fig. 7,
 /// `results/sampling/sphere/`, a stack of its own).
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/sampling/sphere/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "sheet.png (a contact sheet of its frames), stack.json, normals.exr")), responses((status = 200, description = "The file", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not a file name of the sphere's database", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "Not there: the session has not completed, or did not use the sampling method", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/sampling/sphere/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "sheet.png (a contact sheet of its frames), stack.json, normals.exr")), responses((status = 200, description = "The file", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not a file name of the sphere's database", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session, or a finished one without this file (it did not use the sampling method)", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not there yet: the session has not finished", body = ProblemBody, content_type = "application/problem+json")))]
 async fn sphere_file(
     AxumState(sessions): Shared,
     Path((id, file)): Path<(String, String)>,
@@ -434,7 +484,7 @@ async fn sphere_file(
 
 /// The files a finished session exports for the tools labs already use, by name: what
 /// each is and its type.
-const EXPORTS: [(&str, &str); 7] = [
+pub(super) const EXPORTS: [(&str, &str); 7] = [
     ("surface.ply", "application/octet-stream"),
     ("surface.obj", "model/obj"),
     ("surface.ptm", "application/octet-stream"),
@@ -452,7 +502,7 @@ const MESH_VERTICES: usize = 1_000_000;
 /// (binary PLY, OBJ; metres, world frame), a PTM (RTIViewer), an HSH `.rti` (RTIBuilder's,
 /// order 2 or 3), and the lights as `.lp` and relight `.dome`. Made on first asking and
 /// kept under `results/exports/`; sent as a download.
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/exports/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "One of surface.ply, surface.obj, surface.ptm, surface-hsh2.rti, surface-hsh3.rti, lights.lp, lights.dome")), responses((status = 200, description = "The file, as an attachment", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not an export's name", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "The session has not completed", body = ProblemBody, content_type = "application/problem+json"), (status = 500, description = "The export could not be made", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/exports/{file}", tag = "data", params(("id" = String, Path, description = "The session id"), ("file" = String, Path, description = "One of surface.ply, surface.obj, surface.ptm, surface-hsh2.rti, surface-hsh3.rti, lights.lp, lights.dome")), responses((status = 200, description = "The file, as an attachment", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "Not an export's name", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "The session has not completed, or cannot make this export (too few lights for the format; maps its method did not make)", body = ProblemBody, content_type = "application/problem+json"), (status = 500, description = "The export could not be made", body = ProblemBody, content_type = "application/problem+json")))]
 async fn export_file(
     AxumState(sessions): Shared,
     Path((id, file)): Path<(String, String)>,
@@ -466,12 +516,22 @@ async fn export_file(
         ));
     };
     let view = completed(&sessions, &id, "it exports")?;
-    let bytes = blocking(
+    let made = blocking(
         StatusCode::INTERNAL_SERVER_ERROR,
         "cannot export",
-        move || make_export(&view.dir, name),
+        move || Ok::<_, String>(make_export(&view.dir, name)),
     )
     .await?;
+    let bytes = made.map_err(|e| match e {
+        ExportFailure::Cannot(detail) => Problem::new(
+            StatusCode::CONFLICT,
+            "this session cannot make this export",
+            detail,
+        ),
+        ExportFailure::Failed(detail) => {
+            Problem::new(StatusCode::INTERNAL_SERVER_ERROR, "cannot export", detail)
+        }
+    })?;
     let disposition = format!("attachment; filename=\"{id}-{name}\"");
     Ok((
         [
@@ -483,14 +543,28 @@ async fn export_file(
         .into_response())
 }
 
+/// Why an export was not made: the session cannot make it (409: too few lights for
+/// the format, maps its method did not make), or making it failed (500).
+enum ExportFailure {
+    Cannot(String),
+    Failed(String),
+}
+
+impl ExportFailure {
+    fn failed(e: impl std::fmt::Display) -> ExportFailure {
+        ExportFailure::Failed(e.to_string())
+    }
+}
+
 /// The bytes of export `name` of the stack in `dir`, made once into `results/exports/`.
-fn make_export(dir: &std::path::Path, name: &str) -> Result<Vec<u8>, String> {
-    use reflectd_reconstruct::export::{HshOrder, Request, export_dir};
+fn make_export(dir: &std::path::Path, name: &str) -> Result<Vec<u8>, ExportFailure> {
+    use reflectd_reconstruct::export::{ExportError, HshOrder, Request, export_dir};
     let path = dir.join("results/exports").join(name);
     if let Ok(bytes) = std::fs::read(&path) {
         return Ok(bytes);
     }
-    std::fs::create_dir_all(path.parent().expect("under results")).map_err(|e| e.to_string())?;
+    std::fs::create_dir_all(path.parent().expect("under results"))
+        .map_err(ExportFailure::failed)?;
     let asked = Some(path.clone());
     let request = match name {
         "surface.ply" | "surface.obj" => None,
@@ -517,24 +591,40 @@ fn make_export(dir: &std::path::Path, name: &str) -> Result<Vec<u8>, String> {
         }),
     };
     match request {
-        Some(request) => {
-            export_dir(dir, &request).map_err(|e| e.to_string())?;
-        }
+        Some(request) => export_dir(dir, &request).map_err(|e| match e {
+            ExportError::TooFewLights { .. } | ExportError::NoLights | ExportError::BadCamera => {
+                ExportFailure::Cannot(e.to_string())
+            }
+            e => ExportFailure::failed(e),
+        })?,
         None => {
+            // The mesh is of the height, normal and albedo maps: a method that did
+            // not make them has no mesh.
+            let missing: Vec<&str> = ["height.exr", "normal.exr", "albedo.exr"]
+                .into_iter()
+                .filter(|map| !dir.join("results").join(map).is_file())
+                .collect();
+            if !missing.is_empty() {
+                return Err(ExportFailure::Cannot(format!(
+                    "the mesh is made from the height, normal and albedo maps, and this session has no {}",
+                    missing.join(", ")
+                )));
+            }
             let manifest =
-                crate::store::manifest::Stack::read_manifest(dir).map_err(|e| e.to_string())?;
+                crate::store::manifest::Stack::read_manifest(dir).map_err(ExportFailure::failed)?;
             let pixels = manifest.camera.width as usize * manifest.camera.height as usize;
             let step = (pixels as f64 / MESH_VERTICES as f64)
                 .sqrt()
                 .ceil()
                 .max(1.0) as usize;
             reflectd_reconstruct::mesh::of_stack(dir, step)
-                .map_err(|e| e.to_string())?
+                .map_err(ExportFailure::failed)?
                 .write(&path)
-                .map_err(|e| e.to_string())?;
+                .map_err(ExportFailure::failed)?;
+            return std::fs::read(&path).map_err(ExportFailure::failed);
         }
-    }
-    std::fs::read(&path).map_err(|e| e.to_string())
+    };
+    std::fs::read(&path).map_err(ExportFailure::failed)
 }
 
 /// A plain file name (lowercase letters, digits, `-` and `_`, one known extension) of a
@@ -546,15 +636,7 @@ async fn results_file(
     file: &str,
 ) -> Result<Response, Problem> {
     let (stem, kind) = file.rsplit_once('.').unwrap_or((file, ""));
-    let content_type = match kind {
-        "png" => "image/png",
-        "svg" => "image/svg+xml",
-        "exr" => "image/x-exr",
-        "json" => "application/json",
-        "csv" => "text/csv",
-        "bin" => "application/octet-stream",
-        _ => "",
-    };
+    let content_type = content_type(&RESULTS_TYPES, kind);
     let plain = !stem.is_empty()
         && stem
             .chars()
@@ -568,14 +650,21 @@ async fn results_file(
             ),
         ));
     }
-    session_file(sessions, id, &format!("{folder}/{file}"), content_type).await
+    session_file(
+        sessions,
+        id,
+        &format!("{folder}/{file}"),
+        content_type,
+        true,
+    )
+    .await
 }
 
 /// Frame `index` of the stack (its HDR frame exposed for viewing) as PNG.
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/frames/{index}", tag = "data", params(("id" = String, Path, description = "The session id"), ("index" = usize, Path, description = "Frame number in stack.json, from 0")), responses((status = 200, description = "The HDR frame exposed for viewing", body = Binary, content_type = "image/png"), (status = 404, description = "No such frame", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/frames/{index}", tag = "data", params(("id" = String, Path, description = "The session id"), ("index" = u32, Path, description = "Frame number in stack.json, from 0")), responses((status = 200, description = "The HDR frame exposed for viewing", body = Binary, content_type = "image/png"), (status = 404, description = "No such frame", body = ProblemBody, content_type = "application/problem+json")))]
 async fn frame_preview(
     AxumState(sessions): Shared,
-    Path((id, index)): Path<(String, usize)>,
+    Path((id, index)): Path<(String, u32)>,
 ) -> Result<Response, Problem> {
     let view = sessions.get(&id)?;
     let png = blocking(StatusCode::NOT_FOUND, "no such frame", move || {
@@ -583,7 +672,7 @@ async fn frame_preview(
         let manifest =
             crate::store::manifest::Stack::read_manifest(&view.dir).map_err(|e| e.to_string())?;
         let count = manifest.frames.len();
-        let Some(frame) = manifest.frames.get(index) else {
+        let Some(frame) = manifest.frames.get(index as usize) else {
             return Err(format!(
                 "the session has {count} frames so far; frames are numbered from 0"
             ));
@@ -626,8 +715,9 @@ struct LightQuery {
     /// Radiant intensity (W/sr); default: the stack's lights' mean.
     intensity: Option<f64>,
     /// The radiance shown as white; default: the render's 99.5th percentile. Give the
-    /// viewer's `white` to expose renders under different lights alike.
-    white: Option<f32>,
+    /// viewer's `white` to expose renders under different lights alike. Read as f64 and
+    /// checked to be a positive normal f32 ([`WHITE_RANGE`]), what the preview takes.
+    white: Option<f64>,
     /// The rendering mode (default `plain`, the fitted model): `specular` (specular
     /// enhancement: a grey surface with a narrow Blinn-Phong lobe on the fitted normals;
     /// takes `kd`, `ks`, `exponent`), `diffuse-gain` (RTIViewer's diffuse gain on the
@@ -663,6 +753,9 @@ struct LightQuery {
     #[param(minimum = -360.0, maximum = 360.0)]
     azimuth: Option<f64>,
 }
+
+/// The radiance `white` may be: a positive normal f32, the preview's own type.
+pub(super) const WHITE_RANGE: (f64, f64) = (f32::MIN_POSITIVE as f64, f32::MAX as f64);
 
 /// The rendering modes of `/relight` (and the page's viewer).
 #[derive(Clone, Copy, Deserialize, utoipa::ToSchema)]
@@ -710,6 +803,31 @@ impl LightQuery {
         .filter_map(|(n, v)| v.map(|v| (n, v)))
         .collect();
         let mode = Mode::from_params(name, &given).map_err(|e| bad(e.to_string()))?;
+        // Numbers in a query are text: "NaN" and "inf" parse, and are not numbers.
+        for (what, value) in [("x", self.x), ("y", self.y), ("z", self.z)] {
+            if value.is_some_and(|v| !v.is_finite()) {
+                return Err(Problem::new(
+                    StatusCode::BAD_REQUEST,
+                    "bad light",
+                    format!("{what} must be a finite number of metres"),
+                ));
+            }
+        }
+        if self.intensity.is_some_and(|i| !(i.is_finite() && i > 0.0)) {
+            return Err(Problem::new(
+                StatusCode::BAD_REQUEST,
+                "bad light",
+                "intensity must be a radiant intensity above zero, W/sr",
+            ));
+        }
+        let (lo, hi) = WHITE_RANGE;
+        if self.white.is_some_and(|w| !(lo..=hi).contains(&w)) {
+            return Err(Problem::new(
+                StatusCode::BAD_REQUEST,
+                "bad light",
+                format!("white must be a radiance from {lo:e} to {hi:e} (an f32 above zero)"),
+            ));
+        }
         let light = match (self.x, self.y, self.z) {
             (Some(x), Some(y), Some(z)) => Some(glam::DVec3::new(x, y, z)),
             (None, None, None) => None,
@@ -745,13 +863,13 @@ impl LightQuery {
 
 /// The finished session's maps rendered under the light in the query, in its mode, as
 /// PNG.
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/relight", tag = "data", params(("id" = String, Path, description = "The session id"), LightQuery), responses((status = 200, description = "The fitted maps rendered under the light, in the mode asked", body = Binary, content_type = "image/png"), (status = 400, description = "A bad light, mode or mode parameter (the detail says which and its range)", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not completed", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/relight", tag = "data", params(("id" = String, Path, description = "The session id"), LightQuery), responses((status = 200, description = "The fitted maps rendered under the light, in the mode asked", body = Binary, content_type = "image/png"), (status = 400, description = "A bad light, mode or mode parameter (the detail says which and its range)", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not completed, or its method made no maps to relight (fit makes them)", body = ProblemBody, content_type = "application/problem+json")))]
 async fn relight(
     AxumState(sessions): Shared,
     Path(id): Path<String>,
-    query: Result<Query<LightQuery>, axum::extract::rejection::QueryRejection>,
+    query: Result<axum::extract::Query<LightQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, Problem> {
-    let Query(q) = query.map_err(|e| {
+    let axum::extract::Query(q) = query.map_err(|e| {
         Problem::new(
             StatusCode::BAD_REQUEST,
             "bad light",
@@ -773,24 +891,35 @@ async fn relight(
             ),
         ));
     }
-    if q.white.is_some_and(|w| !(w.is_finite() && w > 0.0)) {
-        return Err(Problem::new(
-            StatusCode::BAD_REQUEST,
-            "bad light",
-            "white must be a radiance above zero",
-        ));
-    }
-    let png = blocking(StatusCode::BAD_REQUEST, "cannot relight", move || {
-        reflectd_reconstruct::pipeline::relight_mode(&view.dir, light, q.intensity, &mode).map(
-            |image| {
-                let white = q
-                    .white
-                    .unwrap_or_else(|| reflectd_reconstruct::pipeline::white_point(&image));
-                reflectd_reconstruct::pipeline::preview_png_at(&image, white)
-            },
-        )
-    })
+    let rendered = blocking(
+        StatusCode::INTERNAL_SERVER_ERROR,
+        "cannot relight",
+        move || {
+            Ok::<_, String>(
+                reflectd_reconstruct::pipeline::relight_mode(&view.dir, light, q.intensity, &mode)
+                    .map(|image| {
+                        let white = q.white.map_or_else(
+                            || reflectd_reconstruct::pipeline::white_point(&image),
+                            |w| w as f32,
+                        );
+                        reflectd_reconstruct::pipeline::preview_png_at(&image, white)
+                    }),
+            )
+        },
+    )
     .await?;
+    use reflectd_reconstruct::pipeline::PipelineError;
+    let png = rendered.map_err(|e| match e {
+        PipelineError::BadLight(_) => {
+            Problem::new(StatusCode::BAD_REQUEST, "bad light", e.to_string())
+        }
+        // The session's maps: one its method did not make, or cannot be read.
+        e => Problem::new(
+            StatusCode::CONFLICT,
+            "cannot relight this session",
+            format!("{e}: a session is relit from the fit's maps (method fit)"),
+        ),
+    })?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
 }
 
@@ -824,21 +953,22 @@ fn completed(sessions: &Sessions, id: &str, what: &str) -> Result<SessionView, P
 #[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 struct ModelQuery {
-    /// The largest texture side, pixels (default 1024): the maps are sampled every
-    /// `step` pixels to fit it.
+    /// The largest texture side, pixels, 16..=8192 (default 1024): the maps are sampled
+    /// every `step` pixels to fit it.
+    #[param(minimum = 16, maximum = 8192)]
     max_side: Option<u32>,
 }
 
 /// The fitted model for the page's relighting viewer: a little-endian u32 header
 /// length, the header (JSON: size, model, camera, lights, the white point), then three
 /// RGBA f32 textures: (surface point, valid), (normal, F0), (albedo, roughness).
-#[utoipa::path(get, path = "/api/v1/sessions/{id}/model", tag = "data", params(("id" = String, Path, description = "The session id"), ModelQuery), responses((status = 200, description = "Header and textures of the fitted model", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "A bad size", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not completed", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(get, path = "/api/v1/sessions/{id}/model", tag = "data", params(("id" = String, Path, description = "The session id"), ModelQuery), responses((status = 200, description = "Header and textures of the fitted model", body = Binary, content_type = "application/octet-stream"), (status = 400, description = "A bad size", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Not completed", body = ProblemBody, content_type = "application/problem+json"), (status = 500, description = "The model could not be read", body = ProblemBody, content_type = "application/problem+json")))]
 async fn viewer_model(
     AxumState(sessions): Shared,
     Path(id): Path<String>,
-    query: Result<Query<ModelQuery>, axum::extract::rejection::QueryRejection>,
+    query: Result<axum::extract::Query<ModelQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, Problem> {
-    let Query(q) = query.map_err(|e| {
+    let axum::extract::Query(q) = query.map_err(|e| {
         Problem::new(
             StatusCode::BAD_REQUEST,
             "bad size",

@@ -8,6 +8,8 @@
 
 pub mod access;
 pub mod api;
+mod contract;
+mod extract;
 pub mod metrics;
 pub mod notify;
 pub mod plan;
@@ -152,6 +154,8 @@ impl Daemon {
     ) -> Result<(), ServeError> {
         let app = api::router(self.sessions.clone(), self.access.clone())
             .merge(web::router())
+            // Every error the daemon sends is a problem, axum's own included.
+            .layer(axum::middleware::from_fn(problem::errors_as_problems))
             .into_make_service_with_connect_info::<SocketAddr>();
         tracing::info!(addr = %self.addr, "serving");
         // What was queued before a restart runs now.

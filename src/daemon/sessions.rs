@@ -298,6 +298,7 @@ impl Sessions {
     /// A new session, to start by hand (`queued` false) or to run from the queue; the
     /// plan is refused where it cannot run on this rig.
     pub fn create(&self, plan: ScanPlan, queued: bool) -> Result<SessionView, PlanError> {
+        let plan = plan.normalised();
         let lights = plan.resolve(&self.profile)?.light_count();
         let id = uuid::Uuid::new_v4().simple().to_string()[..12].to_string();
         let number = self

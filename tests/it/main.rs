@@ -5,6 +5,7 @@
 
 mod common;
 
+mod api_contract;
 mod daemon_api;
 mod export;
 mod fit_sim;

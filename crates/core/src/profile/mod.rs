@@ -12,7 +12,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::{ArmGeometry, ArmLimits, CameraModel, Intrinsics, LampPose, Plane, Pose};
 
-pub use validate::Violation;
+pub use validate::{
+    AZIMUTH_START_RANGE_DEG, AZIMUTH_STEPS, EXPOSURE_RANGE_S, MAX_CIRCLES, MAX_EXPOSURES, Violation,
+};
 
 /// The embedded default rig: the simulated 16-LED panel.
 pub const DEFAULT_PROFILE_NAME: &str = "sim-led16.toml";

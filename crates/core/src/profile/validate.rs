@@ -230,16 +230,27 @@ fn check_camera(c: &mut Checks, p: &Profile, surface_ok: bool) {
     }
 }
 
+/// The most exposures a bracket takes.
+pub const MAX_EXPOSURES: usize = 16;
+/// The shortest and longest exposure time of a bracket, seconds (inclusive).
+pub const EXPOSURE_RANGE_S: (f64, f64) = (1e-6, 60.0);
+/// The most zenith circles of an arm's grid, and its azimuth steps per circle.
+pub const MAX_CIRCLES: usize = 30;
+pub const AZIMUTH_STEPS: std::ops::RangeInclusive<u32> = 1..=360;
+/// The range of an arm grid's first azimuth, degrees (inclusive).
+pub const AZIMUTH_START_RANGE_DEG: (f64, f64) = (-360.0, 360.0);
+
 fn check_bracket(c: &mut Checks, p: &Profile) {
     let e = &p.bracket.exposures;
-    if e.is_empty() || e.len() > 16 {
+    if e.is_empty() || e.len() > MAX_EXPOSURES {
         c.fail(
             "bracket.exposures",
-            format!("has {} exposures; allowed is 1 to 16", e.len()),
+            format!("has {} exposures; allowed is 1 to {MAX_EXPOSURES}", e.len()),
         );
     }
+    let (lo, hi) = EXPOSURE_RANGE_S;
     for (i, t) in e.iter().enumerate() {
-        c.range(&format!("bracket.exposures[{i}]"), *t, 1e-6, 60.0, " s");
+        c.range(&format!("bracket.exposures[{i}]"), *t, lo, hi, " s");
     }
     if e.windows(2).any(|w| w[1] <= w[0]) {
         c.fail(
@@ -430,23 +441,31 @@ fn check_arm(c: &mut Checks, p: &Profile, surface_ok: bool) {
         5.0,
         " m",
     );
-    if arm.zenith_deg.is_empty() || arm.zenith_deg.len() > 30 {
+    if arm.zenith_deg.is_empty() || arm.zenith_deg.len() > MAX_CIRCLES {
         c.fail(
             "arm.zenith_deg",
-            format!("lists {} circles; allowed is 1 to 30", arm.zenith_deg.len()),
+            format!(
+                "lists {} circles; allowed is 1 to {MAX_CIRCLES}",
+                arm.zenith_deg.len()
+            ),
         );
     }
-    if !(1..=360).contains(&arm.azimuth_steps) {
+    if !AZIMUTH_STEPS.contains(&arm.azimuth_steps) {
         c.fail(
             "arm.azimuth_steps",
-            format!("is {}; allowed is 1 to 360", arm.azimuth_steps),
+            format!(
+                "is {}; allowed is {} to {}",
+                arm.azimuth_steps,
+                AZIMUTH_STEPS.start(),
+                AZIMUTH_STEPS.end()
+            ),
         );
     }
     c.range(
         "arm.azimuth_start_deg",
         arm.azimuth_start_deg,
-        -360.0,
-        360.0,
+        AZIMUTH_START_RANGE_DEG.0,
+        AZIMUTH_START_RANGE_DEG.1,
         " deg",
     );
     for (key, [lo, hi]) in [

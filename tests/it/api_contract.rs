@@ -20,18 +20,26 @@ use std::time::Duration;
 
 use reflectd::daemon::{Config, Daemon};
 
-/// Test cases per operation and phase (schemathesis's `--max-examples`).
-const EXAMPLES: u32 = 25;
+/// Test cases per operation and phase (schemathesis's `--max-examples`): about 2,300
+/// requests in all, some 30 s on a 2-core machine.
+const EXAMPLES: u32 = 50;
 /// The most the schemathesis run may take, seconds, before the test fails.
-const LIMIT_S: u64 = 240;
+const LIMIT_S: u64 = 180;
+
+/// schemathesis's command line, as the interpreter `tests/setup` installs it into runs
+/// it (whatever is on PATH).
+fn schemathesis() -> Command {
+    let mut command = Command::new("python3");
+    command.args(["-m", "schemathesis.cli"]);
+    command
+}
 
 /// schemathesis's version, or a failure that says how to install it.
-fn schemathesis() -> String {
-    let installed = Command::new("schemathesis").arg("--version").output();
-    match installed {
+fn schemathesis_version() -> String {
+    match schemathesis().arg("--version").output() {
         Ok(out) if out.status.success() => String::from_utf8_lossy(&out.stdout).trim().to_string(),
         _ => panic!(
-            "schemathesis is not installed (or not on PATH): run `bash tests/setup`, which \
+            "schemathesis is not installed for python3: run `bash tests/setup`, which \
              pip-installs it (schemathesis 4), then run this test again"
         ),
     }
@@ -39,7 +47,7 @@ fn schemathesis() -> String {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn schemathesis_finds_the_daemon_as_its_openapi_document_says() {
-    let version = schemathesis();
+    let version = schemathesis_version();
     assert!(
         version.contains(" 4."),
         "{version}: this test runs schemathesis 4's command line (`bash tests/setup`)"
@@ -62,7 +70,7 @@ async fn schemathesis_finds_the_daemon_as_its_openapi_document_says() {
 
     let work = dir.path().to_owned();
     let run = tokio::task::spawn_blocking(move || {
-        let mut child = Command::new("schemathesis")
+        let mut child = schemathesis()
             .arg("run")
             .arg(format!("http://{addr}/api/v1/openapi.json"))
             .args(["--checks", "all"])
@@ -70,7 +78,10 @@ async fn schemathesis_finds_the_daemon_as_its_openapi_document_says() {
             .args(["--exclude-path-regex", "/events$"])
             .args(["--max-examples", &EXAMPLES.to_string()])
             .args(["--seed", "16"])
-            .args(["--workers", "2"])
+            // One worker: with two, CPython 3.11's `ast.parse` (hypothesis describes its
+            // strategies with it) fails now and then across threads ("AST constructor
+            // recursion depth mismatch"), an error of the tool, not of the daemon.
+            .args(["--workers", "1"])
             .args(["--request-timeout", "30"])
             .args(["--generation-database", "none"])
             .arg("--no-color")
@@ -118,9 +129,31 @@ async fn schemathesis_finds_the_daemon_as_its_openapi_document_says() {
         out.status.success(),
         "schemathesis found the daemon and its document disagree:\n{text}"
     );
-    // It ran what it should: every operation but the two streams, and the stateful
-    // sequences over the links.
-    assert!(text.contains("Tested: 20"), "{summary}");
-    assert!(text.contains("Stateful"), "{summary}");
-    assert!(!text.contains("failures"), "{summary}");
+    // It ran what it should: every operation but the two streams, each tested, and the
+    // stateful sequences over the links.
+    let count = |after: &str| -> Vec<usize> {
+        let at = text
+            .find(after)
+            .unwrap_or_else(|| panic!("{after:?} in {summary}"));
+        text[at + after.len()..]
+            .split(|c: char| !c.is_ascii_digit())
+            .filter(|n| !n.is_empty())
+            .take(2)
+            .map(|n| n.parse().unwrap())
+            .collect()
+    };
+    let selected = count("Selected: ");
+    assert_eq!(
+        selected[0] + 2,
+        selected[1],
+        "all but the two event streams: {summary}"
+    );
+    assert_eq!(count("Tested: ")[0], selected[0], "{summary}");
+    assert!(
+        text.contains("✅ Stateful") && text.contains("API Links:"),
+        "{summary}"
+    );
+    let cases = count("Test cases:");
+    assert!(cases[0] >= 1000, "{summary}");
+    assert_eq!(cases[0], cases[1], "every generated case passed: {summary}");
 }

@@ -1094,30 +1094,44 @@ async fn the_openapi_document_is_valid_and_every_route_in_it_answers() {
             _ => {}
         }
     }
-    // `/relight`'s modes and their parameters' ranges are in the document.
+    // `/relight`'s modes and their parameters' ranges are in the document: its query is
+    // one object per mode (form, exploded), each with its own parameters.
     let relight = doc["paths"]["/api/v1/sessions/{id}/relight"]["get"]["parameters"]
         .as_array()
         .unwrap();
-    let param = |name: &str| relight.iter().find(|p| p["name"] == name).unwrap().clone();
-    let modes = param("mode").to_string();
-    for mode in ["plain", "specular", "diffuse-gain", "unsharp", "raking"] {
-        assert!(modes.contains(&format!("\"{mode}\"")), "{modes}");
-    }
-    for (name, min, max) in [
-        ("kd", 0.0, 1.0),
-        ("ks", 0.0, 1.0),
-        ("exponent", 1.0, 500.0),
-        ("gain", 0.0, 10.0),
-        ("radius", 0.5, 16.0),
-        ("elevation", 1.0, 45.0),
+    let light = relight.iter().find(|p| p["name"] == "light").unwrap();
+    assert_eq!(
+        (&light["style"], &light["explode"]),
+        (&json!("form"), &json!(true))
+    );
+    let modes = light["schema"]["oneOf"].as_array().unwrap();
+    let mode = |name: &str| {
+        modes
+            .iter()
+            .find(|m| m["properties"]["mode"]["enum"] == json!([name]))
+            .unwrap_or_else(|| panic!("mode {name}"))
+    };
+    for (name, param, min, max) in [
+        ("specular", "kd", 0.0, 1.0),
+        ("specular", "ks", 0.0, 1.0),
+        ("specular", "exponent", 1.0, 500.0),
+        ("diffuse-gain", "gain", 1.0, 10.0),
+        ("unsharp", "gain", 0.0, 10.0),
+        ("unsharp", "radius", 0.5, 16.0),
+        ("raking", "elevation", 1.0, 45.0),
+        ("raking", "azimuth", -360.0, 360.0),
     ] {
-        let schema = &param(name)["schema"];
+        let schema = &mode(name)["properties"][param];
         assert_eq!(
             (schema["minimum"].as_f64(), schema["maximum"].as_f64()),
             (Some(min), Some(max)),
-            "{name}: {schema}"
+            "{name} {param}: {schema}"
         );
     }
+    // Each takes only its own parameters, and a light but for raking.
+    assert_eq!(mode("plain")["additionalProperties"], false);
+    assert_eq!(mode("plain")["required"], json!(["x", "y", "z"]));
+    assert!(mode("raking")["properties"]["x"].is_null());
     let mut all = Vec::new();
     refs(&doc, &mut all);
     assert!(!all.is_empty());

@@ -267,7 +267,13 @@ pub fn schemas(rig: &Profile) -> [(&'static str, serde_json::Value); 2] {
     };
     // Each method's light counts on this rig: a subset's (from MIN_LIGHTS to every
     // light position) and whether it takes them all.
-    let mut groups: Vec<(Option<(usize, usize)>, bool, Vec<&'static str>)> = Vec::new();
+    /// The methods that take the same lights: a subset's count range, whether all.
+    struct Group {
+        subset: Option<(usize, usize)>,
+        all: bool,
+        names: Vec<&'static str>,
+    }
+    let mut groups: Vec<Group> = Vec::new();
     for name in methods::names() {
         let method = methods::find(name).expect("a registered method");
         let ok: Vec<usize> = (MIN_LIGHTS..=count)
@@ -282,16 +288,20 @@ pub fn schemas(rig: &Profile) -> [(&'static str, serde_json::Value); 2] {
         let all = method.check(count).is_ok();
         match groups
             .iter_mut()
-            .find(|(s, a, _)| *s == subset && *a == all)
+            .find(|g| g.subset == subset && g.all == all)
         {
-            Some((_, _, names)) => names.push(name),
-            None => groups.push((subset, all, vec![name])),
+            Some(group) => group.names.push(name),
+            None => groups.push(Group {
+                subset,
+                all,
+                names: vec![name],
+            }),
         }
     }
     let (lo, hi) = reflectd_core::profile::EXPOSURE_RANGE_S;
     let branches: Vec<serde_json::Value> = groups
         .into_iter()
-        .filter_map(|(subset, all, names)| {
+        .filter_map(|Group { subset, all, names }| {
             let lights = variants(subset, all);
             if lights.is_empty() {
                 return None;

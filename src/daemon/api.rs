@@ -367,34 +367,40 @@ async fn session_file(
     let view = sessions.get(id)?;
     match tokio::fs::read(view.dir.join(relative)).await {
         Ok(bytes) => Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response()),
-        // The session is there and its file is not (yet): a 409, as for any request
-        // the session's state does not allow, so a client told of a new session is not
-        // told it is gone. A 404 only for a file named by the client that a finished
-        // session did not make (a map its method has not).
-        Err(_)
-            if !named
-                || !matches!(
-                    view.state,
-                    State::Completed | State::Aborted | State::Failed
-                ) =>
-        {
-            Err(Problem::new(
-                StatusCode::CONFLICT,
-                "not there yet",
-                format!(
-                    "session {id} is {:?} and has no {relative} yet: stack.json comes with its first frame, results when it completes",
-                    view.state
+        // The session is there and its file is not: a 409, as for any request the
+        // session's state does not allow, so a client told of a new session is not told
+        // it is gone. A 404 only for a file named by the client that a finished session
+        // did not make (a map its method has not).
+        Err(_) => {
+            let finished = matches!(
+                view.state,
+                State::Completed | State::Aborted | State::Failed
+            );
+            let state = view.state;
+            Err(match (finished, named) {
+                (false, _) => Problem::new(
+                    StatusCode::CONFLICT,
+                    "not there yet",
+                    format!(
+                        "session {id} is {state:?} and has no {relative} yet: stack.json comes with its first frame, results when it completes"
+                    ),
                 ),
-            ))
+                (true, false) => Problem::new(
+                    StatusCode::CONFLICT,
+                    "not made",
+                    format!(
+                        "session {id} is {state:?}: it ended without {relative} (a session stopped before its end has no results)"
+                    ),
+                ),
+                (true, true) => Problem::new(
+                    StatusCode::NOT_FOUND,
+                    "no such file",
+                    format!(
+                        "session {id} is {state:?} and has no {relative}: its method did not make it, or its capture ended before"
+                    ),
+                ),
+            })
         }
-        Err(_) => Err(Problem::new(
-            StatusCode::NOT_FOUND,
-            "no such file",
-            format!(
-                "session {id} is {:?} and has no {relative}: its method did not make it, or its capture ended before",
-                view.state
-            ),
-        )),
     }
 }
 

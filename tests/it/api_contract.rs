@@ -157,3 +157,133 @@ async fn schemathesis_finds_the_daemon_as_its_openapi_document_says() {
     assert!(cases[0] >= 1000, "{summary}");
     assert_eq!(cases[0], cases[1], "every generated case passed: {summary}");
 }
+
+/// Each promise on its own, as a client meets it: axum's own rejections are problems
+/// (a method a route does not take, with its `Allow`; a malformed path or query), a
+/// schema-valid plan is taken (a bracket in any order, taken shortest first; a subset
+/// as JSON Schema's integers), a file a session has not made yet is a 409, numbers that
+/// are not numbers are refused, and past the rate limit a 429 says when to come back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_error_is_a_problem_and_every_valid_request_is_taken() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = Config::local(
+        "127.0.0.1:0".parse().unwrap(),
+        common::small_profile(64),
+        dir.path().to_owned(),
+    );
+    config.requests_per_10s = 40;
+    let daemon = Daemon::bind(config).await.unwrap();
+    let base = format!("http://{}/api/v1", daemon.addr);
+    tokio::spawn(daemon.serve(std::future::pending()));
+    let http = reqwest::Client::new();
+    let problem = |r: reqwest::Response| async move {
+        let status = r.status().as_u16();
+        let headers = r.headers().clone();
+        assert_eq!(
+            headers[reqwest::header::CONTENT_TYPE],
+            "application/problem+json",
+            "{status}"
+        );
+        let body: serde_json::Value = r.json().await.unwrap();
+        assert_eq!(body["status"], status, "{body}");
+        (
+            status,
+            headers,
+            body["detail"].as_str().unwrap().to_string(),
+        )
+    };
+
+    let r = http.patch(format!("{base}/sessions")).send().await.unwrap();
+    let (status, headers, detail) = problem(r).await;
+    assert_eq!(status, 405);
+    assert_eq!(headers[reqwest::header::ALLOW], "GET,HEAD,POST");
+    assert!(detail.contains("does not take PATCH"), "{detail}");
+    let r = http
+        .get(format!("{base}/sessions/x/frames/-1"))
+        .send()
+        .await
+        .unwrap();
+    let (status, _, detail) = problem(r).await;
+    assert_eq!(status, 400);
+    assert!(detail.contains("`-1`"), "{detail}");
+    let r = http
+        .delete(format!("{base}/sessions/x?confirm=maybe"))
+        .send()
+        .await
+        .unwrap();
+    let (status, _, detail) = problem(r).await;
+    assert_eq!(status, 400);
+    assert!(detail.contains("confirm"), "{detail}");
+    let r = http
+        .post(format!("{base}/sessions"))
+        .header("content-type", "text/plain")
+        .body("{}")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(problem(r).await.0, 400);
+
+    let plan = serde_json::json!({
+        "artwork": { "accession_number": "2026.16" },
+        "lights": { "kind": "subset", "lights": [0, 5.0, 10] },
+        "bracket_s": [0.016, 0.001, 0.004],
+    });
+    let r = http
+        .post(format!("{base}/sessions"))
+        .json(&plan)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 201);
+    let session: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(
+        session["plan"]["bracket_s"],
+        serde_json::json!([0.001, 0.004, 0.016])
+    );
+    assert_eq!(
+        session["plan"]["lights"]["lights"],
+        serde_json::json!([0, 5, 10])
+    );
+    let id = session["id"].as_str().unwrap();
+    let r = http
+        .get(format!("{base}/sessions/{id}/stack"))
+        .send()
+        .await
+        .unwrap();
+    let (status, _, detail) = problem(r).await;
+    assert_eq!(status, 409);
+    assert!(
+        detail.contains("is Idle and has no stack.json yet"),
+        "{detail}"
+    );
+    for query in [
+        "x=NaN&y=0&z=1",
+        "x=0&y=0&z=1&intensity=-1",
+        "x=0&y=0&z=1&white=1e39",
+    ] {
+        let r = http
+            .get(format!("{base}/sessions/{id}/relight?{query}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(problem(r).await.0, 400, "{query}");
+    }
+
+    // 40 requests per 10 s: the rest of this window is refused, with when to retry.
+    let mut refused = None;
+    for _ in 0..40 {
+        let r = http.get(format!("{base}/rig")).send().await.unwrap();
+        if r.status().as_u16() == 429 {
+            refused = Some(r);
+            break;
+        }
+    }
+    let (_, headers, detail) = problem(refused.expect("a 429 within 40 requests")).await;
+    let retry: u64 = headers[reqwest::header::RETRY_AFTER]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!((1..=10).contains(&retry), "{retry}");
+    assert!(detail.contains("at most 40 requests per 10 s"), "{detail}");
+}

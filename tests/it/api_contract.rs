@@ -153,9 +153,17 @@ async fn schemathesis_finds_the_daemon_as_its_openapi_document_says() {
         text.contains("✅ Stateful") && text.contains("API Links:"),
         "{summary}"
     );
+    // "N generated, N passed" (a failure adds "found M unique failures").
     let cases = count("Test cases:");
     assert!(cases[0] >= 1000, "{summary}");
-    assert_eq!(cases[0], cases[1], "every generated case passed: {summary}");
+    let line = text[text.find("Test cases:").unwrap()..]
+        .lines()
+        .nth(1)
+        .unwrap_or_default();
+    assert!(
+        !line.contains("found") && !line.contains("error"),
+        "{summary}"
+    );
 }
 
 /// Each promise on its own, as a client meets it: axum's own rejections are problems

@@ -519,17 +519,29 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let data_dir = data
                 .or(file.data)
                 .unwrap_or_else(|| profile.output.root.clone());
+            // The certificate's files are named relative to the configuration's folder.
+            let beside =
+                |p: std::path::PathBuf| match config.as_deref().and_then(std::path::Path::parent) {
+                    Some(dir) if p.is_relative() => dir.join(p),
+                    _ => p,
+                };
+            let tls = file.tls.map(|t| crate::daemon::tls::TlsFiles {
+                cert: beside(t.cert),
+                key: beside(t.key),
+            });
             let config = crate::daemon::Config {
                 bind: bind.unwrap_or(file.bind),
                 profile,
                 data_dir,
                 tokens: file.tokens,
                 requests_per_10s: file.requests_per_10s,
+                tls,
             };
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(async {
                 let daemon = crate::daemon::Daemon::bind(config).await?;
-                println!("serving on http://{}/api/v1/", daemon.addr);
+                let scheme = if daemon.is_tls() { "https" } else { "http" };
+                println!("serving on {scheme}://{}/api/v1/", daemon.addr);
                 daemon.serve(shutdown_signal()).await
             })?;
             Ok(ExitCode::SUCCESS)

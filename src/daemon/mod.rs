@@ -17,6 +17,7 @@ pub mod problem;
 pub mod rig;
 pub mod sessions;
 pub mod state;
+pub mod tls;
 pub mod web;
 
 use std::net::SocketAddr;
@@ -36,6 +37,8 @@ pub struct Config {
     pub tokens: Vec<access::TokenEntry>,
     /// Requests one client may make per 10 s.
     pub requests_per_10s: u32,
+    /// Serve HTTPS with this certificate; None: plain HTTP.
+    pub tls: Option<tls::TlsFiles>,
 }
 
 impl Config {
@@ -47,6 +50,7 @@ impl Config {
             data_dir,
             tokens: Vec::new(),
             requests_per_10s: DEFAULT_REQUESTS_PER_10S,
+            tls: None,
         }
     }
 }
@@ -68,6 +72,9 @@ pub struct ConfigFile {
     pub requests_per_10s: u32,
     #[serde(default)]
     pub tokens: Vec<access::TokenEntry>,
+    /// HTTPS: `[tls] cert = "server.pem"`, `key = "server.key"` (PEM; relative to the
+    /// configuration file's folder).
+    pub tls: Option<tls::TlsFiles>,
 }
 
 fn default_bind() -> SocketAddr {
@@ -102,6 +109,8 @@ pub enum ServeError {
     Rig(#[from] crate::scan::ScanError),
     #[error("serving: {0}")]
     Io(std::io::Error),
+    #[error(transparent)]
+    Tls(#[from] tls::TlsError),
     #[error("the session records: {0}")]
     Store(#[from] crate::store::StoreError),
     #[error(transparent)]
@@ -115,6 +124,8 @@ pub struct Daemon {
     pub sessions: Arc<sessions::Sessions>,
     access: Arc<access::Access>,
     listener: tokio::net::TcpListener,
+    /// Where the configuration named a certificate.
+    tls: Option<tokio_rustls::TlsAcceptor>,
 }
 
 impl Daemon {
@@ -122,6 +133,14 @@ impl Daemon {
     pub async fn bind(config: Config) -> Result<Daemon, ServeError> {
         if !config.bind.ip().is_loopback() && config.tokens.is_empty() {
             return Err(ServeError::NoTokens(config.bind));
+        }
+        // The certificate is read before anything else starts: a wrong one stops here.
+        let tls = config.tls.as_ref().map(tls::acceptor).transpose()?;
+        if tls.is_none() && !config.bind.ip().is_loopback() {
+            tracing::warn!(
+                bind = %config.bind,
+                "serving plain HTTP beyond this machine: bearer tokens cross the network in the clear; name a certificate in [tls], or bind 127.0.0.1 behind a TLS reverse proxy"
+            );
         }
         let tokens = (!config.tokens.is_empty()).then(|| config.tokens.clone());
         let access = access::Access::new(tokens, config.requests_per_10s);
@@ -144,7 +163,13 @@ impl Daemon {
             sessions: sessions::Sessions::open(config.profile, rig, config.data_dir, pool)?,
             access,
             listener,
+            tls,
         })
+    }
+
+    /// Whether it serves HTTPS.
+    pub fn is_tls(&self) -> bool {
+        self.tls.is_some()
     }
 
     /// Serve until `shutdown`; then abort what runs and wait for its lights to go off.
@@ -155,8 +180,7 @@ impl Daemon {
         let app = api::router(self.sessions.clone(), self.access.clone())
             .merge(web::router())
             // Every error the daemon sends is a problem, axum's own included.
-            .layer(axum::middleware::from_fn(problem::errors_as_problems))
-            .into_make_service_with_connect_info::<SocketAddr>();
+            .layer(axum::middleware::from_fn(problem::errors_as_problems));
         tracing::info!(addr = %self.addr, "serving");
         // What was queued before a restart runs now.
         self.sessions.schedule();
@@ -167,10 +191,18 @@ impl Daemon {
             }
             n.spawn_watchdog()
         });
-        let result = axum::serve(self.listener, app)
-            .with_graceful_shutdown(shutdown)
-            .await
-            .map_err(ServeError::Io);
+        let result = match self.tls {
+            Some(acceptor) => tls::serve(self.listener, acceptor, app, shutdown).await,
+            None => {
+                axum::serve(
+                    self.listener,
+                    app.into_make_service_with_connect_info::<SocketAddr>(),
+                )
+                .with_graceful_shutdown(shutdown)
+                .await
+            }
+        }
+        .map_err(ServeError::Io);
         if let Some(n) = &notifier {
             let _ = n.send("STOPPING=1");
         }

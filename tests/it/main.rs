@@ -24,5 +24,6 @@ mod sampling;
 mod scan_sim;
 mod sim_arm;
 mod soak;
+mod tls;
 mod ward;
 mod web_page;

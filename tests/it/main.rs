@@ -14,6 +14,7 @@ mod hdr;
 mod hil_arm;
 mod hil_pty;
 mod import;
+mod load;
 mod mesh;
 mod metadata;
 mod panel_link;

@@ -1,0 +1,171 @@
+//! The daemon under load (ignored by default: it takes a few minutes; run with
+//! `cargo test --test it load -- --ignored --nocapture`): a simulated scan of the embedded
+//! 16-LED rig is timed alone, then again while 200 clients hold the rig's event stream
+//! and status requests arrive at 1,000 a second on loopback. Every request must be
+//! answered, every stream must stay open and keep receiving the scan's events, and the
+//! loaded capture must take within 5 % of the mean of two unloaded ones (before and
+//! after, so the machine's own drift is bracketed). The simulated rig's camera renders
+//! on the same cores as the load, so in simulation the capture is as CPU-bound as the
+//! load: a real camera is not.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use futures::StreamExt;
+use reflectd::daemon::{Config, Daemon};
+use reflectd_core::profile::Profile;
+use serde_json::{Value, json};
+
+const STREAMS: usize = 200;
+const STATUS_PER_S: u64 = 1000;
+
+/// Queue a scan and wait until its capture is over (the rig is free again); how long
+/// that took from the request.
+async fn capture(http: &reqwest::Client, base: &str, accession: &str) -> (String, Duration) {
+    let started = Instant::now();
+    let created: Value = http
+        .post(format!("{base}/queue"))
+        .json(&json!({ "artwork": { "accession_number": accession }, "method": "ps" }))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = created["id"].as_str().unwrap().to_string();
+    loop {
+        let s: Value = http
+            .get(format!("{base}/sessions/{id}"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        match s["state"].as_str().unwrap() {
+            "reconstructing" | "completed" => return (id, started.elapsed()),
+            "failed" | "aborted" => panic!("{s}"),
+            _ => tokio::time::sleep(Duration::from_millis(20)).await,
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "a few minutes of load; run by hand"]
+async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
+    let data = tempfile::tempdir().unwrap();
+    let config = Config {
+        // The load is one client: its limit is raised for the run.
+        requests_per_10s: u32::MAX,
+        ..Config::local(
+            "127.0.0.1:0".parse().unwrap(),
+            Profile::embedded_default(),
+            data.path().to_owned(),
+        )
+    };
+    let daemon = Daemon::bind(config).await.unwrap();
+    let base = format!("http://{}/api/v1", daemon.addr);
+    tokio::spawn(daemon.serve(std::future::pending()));
+    let http = reqwest::Client::builder()
+        .pool_max_idle_per_host(256)
+        .build()
+        .unwrap();
+
+    let (_, alone) = capture(&http, &base, "LOAD-0").await;
+    eprintln!("unloaded capture: {alone:.2?}");
+    // Let the first reconstruction finish, so both captures share the machine alike.
+    tokio::time::sleep(Duration::from_secs(5)).await;
+
+    // 200 clients on the rig's event stream, each counting the events it receives.
+    let events = Arc::new(AtomicU64::new(0));
+    let mut streams = Vec::new();
+    for _ in 0..STREAMS {
+        let r = http.get(format!("{base}/rig/events")).send().await.unwrap();
+        assert_eq!(r.status(), 200);
+        let events = events.clone();
+        streams.push(tokio::spawn(async move {
+            let mut body = r.bytes_stream();
+            let mut mine = 0u64;
+            while let Some(chunk) = body.next().await {
+                let Ok(chunk) = chunk else { break };
+                let n = chunk.windows(7).filter(|w| *w == b"event: ").count() as u64;
+                mine += n;
+                events.fetch_add(n, Ordering::Relaxed);
+            }
+            mine
+        }));
+    }
+    // Status requests at 1,000 a second, each on its own task, each timed.
+    let (sent, answered) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+    let latencies = Arc::new(std::sync::Mutex::new(Vec::<Duration>::new()));
+    let load = {
+        let (http, base) = (http.clone(), base.clone());
+        let (sent, answered, latencies) = (sent.clone(), answered.clone(), latencies.clone());
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_micros(1_000_000 / STATUS_PER_S));
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+            let mut inflight = tokio::task::JoinSet::new();
+            loop {
+                tick.tick().await;
+                sent.fetch_add(1, Ordering::Relaxed);
+                let (http, base) = (http.clone(), base.clone());
+                let (answered, latencies) = (answered.clone(), latencies.clone());
+                inflight.spawn(async move {
+                    let t = Instant::now();
+                    if let Ok(r) = http.get(format!("{base}/rig")).send().await
+                        && r.status() == 200
+                        && r.bytes().await.is_ok()
+                    {
+                        answered.fetch_add(1, Ordering::Relaxed);
+                        latencies.lock().unwrap().push(t.elapsed());
+                    }
+                });
+                while inflight.try_join_next().is_some() {}
+            }
+        })
+    };
+    let events_before = events.load(Ordering::Relaxed);
+    let load_started = Instant::now();
+    let (_, loaded) = capture(&http, &base, "LOAD-1").await;
+    let load_s = load_started.elapsed().as_secs_f64();
+    load.abort();
+    // The requests in flight when the load stopped are given time to land.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let (sent, answered) = (
+        sent.load(Ordering::Relaxed),
+        answered.load(Ordering::Relaxed),
+    );
+    let mut lat = latencies.lock().unwrap().clone();
+    lat.sort();
+    let q = |p: f64| lat[((lat.len() - 1) as f64 * p) as usize];
+    let open = streams.iter().filter(|s| !s.is_finished()).count();
+    let received = events.load(Ordering::Relaxed) - events_before;
+    eprintln!(
+        "loaded capture: {loaded:.2?} ({:+.1} %); {sent} status requests in {load_s:.1} s ({:.0}/s), {answered} answered, latency p50 {:.2?} p99 {:.2?} max {:.2?}; {open} of {STREAMS} streams open, {received} events delivered ({:.0} per stream)",
+        100.0 * (loaded.as_secs_f64() / alone.as_secs_f64() - 1.0),
+        sent as f64 / load_s,
+        q(0.5),
+        q(0.99),
+        lat[lat.len() - 1],
+        received as f64 / STREAMS as f64,
+    );
+    assert_eq!(answered, sent, "requests went unanswered");
+    assert_eq!(open, STREAMS, "event streams closed under load");
+    assert!(received >= STREAMS as u64 * 32, "{received} events");
+    // The machine's own drift is bracketed: one more capture alone, after the load.
+    for s in streams {
+        s.abort();
+    }
+    tokio::time::sleep(Duration::from_secs(5)).await;
+    let (_, after) = capture(&http, &base, "LOAD-2").await;
+    let unloaded = (alone + after) / 2;
+    eprintln!(
+        "unloaded again: {after:.2?}; loaded against their mean: {:+.1} %",
+        100.0 * (loaded.as_secs_f64() / unloaded.as_secs_f64() - 1.0)
+    );
+    assert!(
+        loaded.as_secs_f64() <= 1.05 * unloaded.as_secs_f64(),
+        "the capture took {loaded:.2?} under load against {unloaded:.2?} alone"
+    );
+}

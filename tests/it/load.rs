@@ -99,14 +99,15 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
     // Status requests at 1,000 a second, each on its own task, each timed.
     let (sent, answered) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
     let latencies = Arc::new(std::sync::Mutex::new(Vec::<Duration>::new()));
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let load = {
-        let (http, base) = (http.clone(), base.clone());
+        let (http, base, stop) = (http.clone(), base.clone(), stop.clone());
         let (sent, answered, latencies) = (sent.clone(), answered.clone(), latencies.clone());
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_micros(1_000_000 / STATUS_PER_S));
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
             let mut inflight = tokio::task::JoinSet::new();
-            loop {
+            while !stop.load(Ordering::Relaxed) {
                 tick.tick().await;
                 sent.fetch_add(1, Ordering::Relaxed);
                 let (http, base) = (http.clone(), base.clone());
@@ -123,15 +124,16 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
                 });
                 while inflight.try_join_next().is_some() {}
             }
+            // Every request sent is waited for: one not answered is the daemon's.
+            while inflight.join_next().await.is_some() {}
         })
     };
     let events_before = events.load(Ordering::Relaxed);
     let load_started = Instant::now();
     let (_, loaded) = capture(&http, &base, "LOAD-1").await;
     let load_s = load_started.elapsed().as_secs_f64();
-    load.abort();
-    // The requests in flight when the load stopped are given time to land.
-    tokio::time::sleep(Duration::from_secs(3)).await;
+    stop.store(true, Ordering::Relaxed);
+    load.await.unwrap();
     let (sent, answered) = (
         sent.load(Ordering::Relaxed),
         answered.load(Ordering::Relaxed),

@@ -152,3 +152,47 @@ pub async fn serve(profile: Profile, data: &Path) -> std::net::SocketAddr {
     tokio::spawn(daemon.serve(std::future::pending()));
     addr
 }
+
+/// A copy of the stack in `from` (its manifest, frames, flat fields and ground truth, no
+/// results) in a fresh folder, so a test writes its own results.
+pub fn copy_of_stack(from: &Path) -> tempfile::TempDir {
+    let to = tempfile::tempdir().unwrap();
+    for sub in ["", "frames", "flat", "truth"] {
+        std::fs::create_dir_all(to.path().join(sub)).unwrap();
+        let Ok(entries) = std::fs::read_dir(from.join(sub)) else {
+            continue;
+        };
+        for entry in entries {
+            let entry = entry.unwrap();
+            if entry.file_type().unwrap().is_file() {
+                std::fs::copy(entry.path(), to.path().join(sub).join(entry.file_name())).unwrap();
+            }
+        }
+    }
+    to
+}
+
+/// Poll session `id` of the API at `base` until its state is one of `states` (a minute
+/// at most); the session as it then is.
+pub async fn until_state(
+    http: &reqwest::Client,
+    base: &str,
+    id: &str,
+    states: &[&str],
+) -> serde_json::Value {
+    for _ in 0..1200 {
+        let s: serde_json::Value = http
+            .get(format!("{base}/sessions/{id}"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if states.contains(&s["state"].as_str().unwrap_or("")) {
+            return s;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    panic!("session {id} never reached {states:?}");
+}

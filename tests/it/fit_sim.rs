@@ -35,20 +35,9 @@ fn session() -> &'static std::path::Path {
     .path()
 }
 
-/// Copy the session's frames into a fresh folder, so each test writes its own results.
+/// The session's frames in a fresh folder, for a reconstruction of its own.
 fn copy_of_session() -> tempfile::TempDir {
-    let to = tempfile::tempdir().unwrap();
-    let from = session().join("s");
-    for sub in ["", "frames", "flat", "truth"] {
-        std::fs::create_dir_all(to.path().join(sub)).unwrap();
-        for entry in std::fs::read_dir(from.join(sub)).unwrap() {
-            let entry = entry.unwrap();
-            if entry.file_type().unwrap().is_file() {
-                std::fs::copy(entry.path(), to.path().join(sub).join(entry.file_name())).unwrap();
-            }
-        }
-    }
-    to
+    crate::common::copy_of_stack(&session().join("s"))
 }
 
 #[test]

@@ -425,23 +425,8 @@ async fn scan_plans_through_the_api() {
                     .json(&serde_json::json!({"action": "abort"}))
                     .send()
                     .await;
-                for _ in 0..600 {
-                    pace().await;
-                    let s: serde_json::Value = http
-                        .get(format!("{base}/sessions/{id}"))
-                        .send()
-                        .await
-                        .unwrap()
-                        .json()
-                        .await
-                        .unwrap();
-                    if ["aborted", "failed", "completed"]
-                        .contains(&s["state"].as_str().unwrap_or(""))
-                    {
-                        break;
-                    }
-                    tokio::time::sleep(Duration::from_millis(100)).await;
-                }
+                crate::common::until_state(&http, &base, id, &["aborted", "failed", "completed"])
+                    .await;
             }
         }
     }
@@ -523,20 +508,7 @@ async fn api_paths_cannot_leave_the_data_folder() {
         .await
         .unwrap();
     let id = created["id"].as_str().unwrap().to_string();
-    for _ in 0..600 {
-        let s: serde_json::Value = http
-            .get(format!("{base}/sessions/{id}"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        if s["state"] == "completed" {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    crate::common::until_state(&http, &base, &id, &["completed"]).await;
     let climbs = [
         "..%2Fsecret.json",
         "..%2F..%2Fsecret.json",

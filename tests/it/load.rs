@@ -34,21 +34,18 @@ async fn capture(http: &reqwest::Client, base: &str, accession: &str) -> (String
         .await
         .unwrap();
     let id = created["id"].as_str().unwrap().to_string();
-    loop {
-        let s: Value = http
-            .get(format!("{base}/sessions/{id}"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        match s["state"].as_str().unwrap() {
-            "reconstructing" | "completed" => return (id, started.elapsed()),
-            "failed" | "aborted" => panic!("{s}"),
-            _ => tokio::time::sleep(Duration::from_millis(20)).await,
-        }
-    }
+    let s = crate::common::until_state(
+        http,
+        base,
+        &id,
+        &["reconstructing", "completed", "failed", "aborted"],
+    )
+    .await;
+    assert!(
+        !["failed", "aborted"].contains(&s["state"].as_str().unwrap()),
+        "{s}"
+    );
+    (id, started.elapsed())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

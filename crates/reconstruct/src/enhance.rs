@@ -46,6 +46,7 @@ use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 
 use super::model::{Model, terms};
+use super::relight::incidence;
 use super::{Maps, StackGeometry};
 use reflectd_core::geometry::surface_points;
 use reflectd_core::image::Image;
@@ -507,24 +508,6 @@ fn reflectance(
             let shading = (1.0 - gain * (1.0 - cos_l)).max(0.0);
             albedo.map(|a| a * shading)
         }
-    }
-}
-
-/// Direction to the light from `x`, and the irradiance on a surface facing it (as
-/// [`crate::relight::render`] takes it).
-fn incidence(light: &LightSpec, x: DVec3) -> (DVec3, f64) {
-    match *light {
-        LightSpec::Point {
-            position,
-            intensity,
-        } => (
-            (position - x).normalize(),
-            intensity.unwrap_or(1.0) / (position - x).length_squared(),
-        ),
-        LightSpec::Directional {
-            direction,
-            intensity,
-        } => (direction.normalize(), intensity.unwrap_or(1.0)),
     }
 }
 

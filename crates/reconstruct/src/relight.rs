@@ -46,7 +46,7 @@ pub fn render(geometry: &StackGeometry, maps: &Maps, model: Model, light: &Light
 }
 
 /// Direction to the light from `x`, and the irradiance on a surface facing it.
-fn incidence(light: &LightSpec, x: DVec3) -> (DVec3, f64) {
+pub(crate) fn incidence(light: &LightSpec, x: DVec3) -> (DVec3, f64) {
     match *light {
         LightSpec::Point {
             position,

@@ -106,6 +106,21 @@ pub enum Command {
         /// The object's title, beside its number.
         #[arg(long, requires = "accession")]
         title: Option<String>,
+        /// Record every frame's light dose in this light-dose ledger (SQLite; the
+        /// daemon's `[dose] database`, by default `<data>/.reflectd-daemon/dose.sqlite`)
+        /// under --accession, and refuse the scan, before any light, where its predicted
+        /// dose exceeds what the artwork's budget has left (stopping dark at it).
+        #[arg(long, value_name = "FILE", requires = "accession", conflicts_with = "resume")]
+        ledger: Option<PathBuf>,
+        /// With --ledger: the artwork's sensitivity category (CIE 157:2004), whose
+        /// default budget applies: high (15,000 lx·h a year), medium (150,000), low
+        /// (600,000), irresponsive (no limit).
+        #[arg(long, requires = "ledger", value_parser = parse_sensitivity, default_value = "high")]
+        sensitivity: crate::dose::Sensitivity,
+        /// With --ledger: the artwork's own budget, lx·h per twelve months, instead of
+        /// its category's.
+        #[arg(long, requires = "ledger")]
+        light_budget_lx_h: Option<f64>,
         #[command(flatten)]
         recipe: RecipeArgs,
     },
@@ -525,6 +540,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 data_dir,
                 tokens: file.tokens,
                 requests_per_10s: file.requests_per_10s,
+                dose: file.dose,
             };
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(async {
@@ -754,11 +770,28 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             resume,
             accession,
             title,
+            ledger,
+            sensitivity,
+            light_budget_lx_h,
             recipe,
         } => {
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             if let Some(dir) = resume {
-                return runtime.block_on(scan(ScanStart::Resume(dir)));
+                return runtime.block_on(scan(ScanStart::Resume(dir), None));
+            }
+            let ledger = ledger.map(|path| CliLedgerArgs {
+                path,
+                budget_lx_h: light_budget_lx_h
+                    .or_else(|| crate::dose::Budgets::default().of(sensitivity)),
+                budget_from: match light_budget_lx_h {
+                    Some(_) => "--light-budget-lx-h".into(),
+                    None => format!("sensitivity {}", sensitivity.name()),
+                },
+            });
+            if let Some(b) = light_budget_lx_h.filter(|b| !(b.is_finite() && *b >= 0.0)) {
+                anyhow::bail!(
+                    "--light-budget-lx-h is {b}; give the artwork's budget in lx·h per twelve months, 0 or more"
+                );
             }
             let profile = load_profile(profile.as_deref())?;
             let dir = out.unwrap_or_else(|| crate::scan::default_session_dir(&profile));
@@ -766,14 +799,113 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 accession_number,
                 title: title.unwrap_or_default(),
             });
-            runtime.block_on(scan(ScanStart::New {
-                profile: Box::new(profile),
-                dir,
-                recipe: recipe.recipe(),
-                artwork,
-            }))
+            runtime.block_on(scan(
+                ScanStart::New {
+                    profile: Box::new(profile),
+                    dir,
+                    recipe: recipe.recipe(),
+                    artwork,
+                },
+                ledger,
+            ))
         }
     }
+}
+
+fn parse_sensitivity(text: &str) -> Result<crate::dose::Sensitivity, String> {
+    serde_json::from_value(serde_json::Value::String(text.to_string()))
+        .map_err(|_| format!("{text:?}: give high, medium, low or irresponsive"))
+}
+
+/// `reflectd scan --ledger FILE`: the ledger, and the artwork's budget.
+struct CliLedgerArgs {
+    path: PathBuf,
+    budget_lx_h: Option<f64>,
+    budget_from: String,
+}
+
+/// The CLI's scan commits each bracket's dose to the ledger under the artwork's number.
+struct CliLedger {
+    ledger: crate::dose::ledger::Ledger,
+    session: String,
+    accession_number: String,
+}
+
+impl crate::dose::DoseSink for CliLedger {
+    fn record(&mut self, dose: &crate::dose::FrameDose) -> Result<(), String> {
+        self.ledger
+            .record(&self.session, &self.accession_number, dose)
+            .map_err(|e| e.to_string())
+    }
+}
+
+/// The scan's light dose: a meter for its capture, guarded by the ledger's budget where
+/// `--ledger` was given (the plan refused here, before any light, if it would not fit),
+/// and the account it starts from.
+fn cli_meter(
+    profile: &Profile,
+    dir: &std::path::Path,
+    artwork: Option<&Artwork>,
+    ledger: Option<CliLedgerArgs>,
+) -> anyhow::Result<(Option<crate::dose::Meter>, crate::dose::SessionDose)> {
+    use crate::dose::{LUX_S_PER_LUX_H, SessionDose};
+    let prediction = crate::dose::predict(profile, None);
+    let predicted_lx_h = prediction
+        .as_ref()
+        .map(|p| p.total_lux_s() / LUX_S_PER_LUX_H);
+    let (Some(args), Some(artwork)) = (ledger, artwork) else {
+        let account = SessionDose {
+            predicted_lx_h,
+            budget_from: "none: no --ledger".into(),
+            ..SessionDose::default()
+        };
+        return Ok((crate::dose::Meter::new(profile, None, None), account));
+    };
+    let mut ledger = crate::dose::ledger::Ledger::open(&args.path)?;
+    let used_lx_h = ledger.artwork(&artwork.accession_number)?.last_12_months_lx_h;
+    let left_lx_h = args.budget_lx_h.map(|b| (b - used_lx_h).max(0.0));
+    if let Some(budget_lx_h) = args.budget_lx_h {
+        let Some(needed_lx_h) = predicted_lx_h else {
+            return Err(crate::daemon::plan::PlanError::NoIlluminance {
+                accession_number: artwork.accession_number.clone(),
+                budget_lx_h,
+            }
+            .into());
+        };
+        let left = left_lx_h.unwrap_or(0.0);
+        if needed_lx_h > left {
+            return Err(crate::daemon::plan::PlanError::OverBudget {
+                accession_number: artwork.accession_number.clone(),
+                needed_lx_h,
+                left_lx_h: left,
+                budget_lx_h,
+                used_lx_h,
+                fits: crate::dose::what_fits(profile, None, left * LUX_S_PER_LUX_H),
+            }
+            .into());
+        }
+    }
+    let session = format!("cli:{}", dir.display());
+    ledger.begin_session(&session, &artwork.accession_number, args.budget_lx_h)?;
+    let sink = CliLedger {
+        ledger,
+        session,
+        accession_number: artwork.accession_number.clone(),
+    };
+    let account = SessionDose {
+        predicted_lx_h,
+        budget_lx_h: args.budget_lx_h,
+        budget_from: args.budget_from,
+        used_lx_h,
+        left_lx_h,
+        ..SessionDose::default()
+    };
+    let meter = crate::dose::Meter::new(
+        profile,
+        left_lx_h.map(|l| l * LUX_S_PER_LUX_H),
+        Some(Box::new(sink)),
+    );
+    Ok((meter, account))
 }
 
 /// NAME=VALUE, a mode's parameter.
@@ -838,7 +970,7 @@ enum ScanStart {
     Resume(PathBuf),
 }
 
-async fn scan(start: ScanStart) -> anyhow::Result<ExitCode> {
+async fn scan(start: ScanStart, ledger: Option<CliLedgerArgs>) -> anyhow::Result<ExitCode> {
     let (profile, dir, recipe, artwork, reopened) = match start {
         ScanStart::New {
             profile,
@@ -902,10 +1034,13 @@ async fn scan(start: ScanStart) -> anyhow::Result<ExitCode> {
         // Without a control (the CLI), a device fault ends the capture instead.
         CaptureEvent::Suspended { reason, .. } => bar.println(format!("suspended: {reason}")),
     };
+    // The dose is reckoned on every scan; with --ledger it is recorded and guarded.
+    let (mut meter, mut account) = cli_meter(&profile, &dir, artwork.as_ref(), ledger)?;
     let steering = Steering {
         on_event: &mut on_event,
         cancel: &cancel,
         control: None,
+        dose: meter.as_mut(),
     };
     let lights = reopened
         .as_ref()
@@ -962,6 +1097,26 @@ async fn scan(start: ScanStart) -> anyhow::Result<ExitCode> {
     }
     .await;
     bar.finish_and_clear();
+    if let Some(meter) = &meter {
+        let frames = std::fs::read_to_string(dir.join("stack.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<crate::store::manifest::StackManifest>(&t).ok())
+            .map_or(0, |m| m.frames.len());
+        account.add(meter.spent_lux_s());
+        account.frames = frames as u64;
+        eprintln!(
+            "light dose: {:.6} lx·h at the artwork's brightest point ({} frames{})",
+            account.session_lx_h,
+            frames,
+            match account.left_lx_h {
+                Some(left) => format!(", {left:.4} lx·h of its budget left"),
+                None => String::new(),
+            }
+        );
+        if let Err(e) = crate::dose::add_to_report(&dir, &account) {
+            eprintln!("the report's light dose: {e}");
+        }
+    }
     if outcome.is_err() && dir.join("stack.json").is_file() {
         eprintln!(
             "the frames taken so far are kept in {}: once the cause below is put right, `reflectd scan --resume {}` goes on from there",

@@ -10,6 +10,7 @@
 pub mod capture;
 pub mod cli;
 pub mod daemon;
+pub mod dose;
 pub mod import;
 pub mod pool;
 pub mod scan;

@@ -447,6 +447,9 @@ pub struct Steering<'a> {
     pub on_event: &'a mut (dyn FnMut(CaptureEvent) + Send),
     pub cancel: &'a CancellationToken,
     pub control: Option<&'a dyn crate::capture::Control>,
+    /// The artwork's light dose, reckoned and guarded frame by frame (None: not
+    /// reckoned).
+    pub dose: Option<&'a mut crate::dose::Meter>,
 }
 
 /// A finished capture: the rig is given back, and its stack is ready to reconstruct.
@@ -537,6 +540,7 @@ async fn take(
         on_event,
         cancel,
         control,
+        mut dose,
     } = steering;
     let white_reflectance = profile.calibration.white_board;
     let geometry = StackGeometry {
@@ -570,6 +574,7 @@ async fn take(
             cancel,
             control,
             from_light: flats_done,
+            dose: dose.as_deref_mut(),
         })
         .await?;
         white_board(profile, sim.as_ref(), &mut operator, None).await?;
@@ -597,6 +602,7 @@ async fn take(
         cancel,
         control,
         from_light: frames_done,
+        dose,
     })
     .await;
     // The rig goes back before anything waits on the intake.
@@ -683,6 +689,7 @@ pub async fn scan_simulated_over(
         on_event,
         cancel,
         control: None,
+        dose: None,
     };
     scan(
         plan,

@@ -106,6 +106,19 @@ pub enum CaptureError {
     LightsNotOff(String),
     #[error("the arm could not be parked after capture: {0}")]
     NotParked(DeviceError),
+    /// The artwork's light budget would be exceeded by the next frame: the capture
+    /// stopped before that light went on, every light off.
+    #[error(
+        "stopped dark at the artwork's light budget: light {light}'s frame would need {needed:.4} lx·h and {left:.4} lx·h is left ({spent:.4} lx·h spent by this capture); the frames before it are kept",
+        light = .0.light,
+        needed = .0.needed_lux_s / crate::dose::LUX_S_PER_LUX_H,
+        left = .0.left_lux_s / crate::dose::LUX_S_PER_LUX_H,
+        spent = .0.spent_lux_s / crate::dose::LUX_S_PER_LUX_H
+    )]
+    OverBudget(crate::dose::OverBudget),
+    /// A frame's dose could not be committed to the ledger: the capture stops, dark.
+    #[error("the light dose could not be recorded, so the capture stopped dark: {0}")]
+    DoseNotRecorded(String),
 }
 
 /// What the camera is looking at during a capture.
@@ -137,6 +150,10 @@ pub struct Capture<'a> {
     /// Begin at the plan's `from_light`-th light (0: the first): a resumed capture's
     /// first light that is not durable.
     pub from_light: usize,
+    /// The artwork's light dose: each frame's reckoned from the controller's on-time
+    /// and committed as it accrues, and the capture stopped dark before a frame that
+    /// would exceed the budget. None: not reckoned (the profile gives no illuminance).
+    pub dose: Option<&'a mut crate::dose::Meter>,
 }
 
 /// How an operator steers a running capture. Both calls come with every light off.
@@ -187,6 +204,17 @@ pub async fn run(mut capture: Capture<'_>) -> Result<CaptureSummary, CaptureErro
         }
     }
     let off = lights_off(capture.lights).await;
+    // A light the walk left on the artwork (an error, a cancel) is accounted now it is off.
+    if let Some(meter) = capture.dose.as_deref_mut() {
+        let counters = capture.lights.status().await.ok().map(|s| s.on_time_ms);
+        if let Err(e) = meter.settle(counters.as_deref()) {
+            if result.is_ok() {
+                result = Err(CaptureError::DoseNotRecorded(e));
+            } else {
+                tracing::error!("recording the last light's dose: {e}");
+            }
+        }
+    }
     let parked = match capture.positioner.as_deref_mut() {
         Some(arm) => arm.park().await.map_err(CaptureError::NotParked),
         None => Ok(()),
@@ -274,6 +302,7 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
         cancel,
         control,
         from_light,
+        dose,
     } = c;
     let total = steps
         .iter()
@@ -285,6 +314,9 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
     // When the light now lit went on; the last bracket's on-time and current.
     let mut lit_since = tokio::time::Instant::now();
     let (mut on_time_s, mut current_ma) = (0.0, 0);
+    // The last bracket's dose on the artwork, as the controller accounted it.
+    let mut last_dose: Option<crate::dose::FrameDose> = None;
+    let on_artwork = matches!(target, Target::Object);
     let mut summary = CaptureSummary {
         frames: 0,
         exposures: 0,
@@ -323,6 +355,13 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 // Suspended: dark while the operator looks.
                 if let Err(e) = lights.all_off().await {
                     tracing::error!("switching off on suspension: {e}");
+                }
+                // What the light gave the artwork before the fault counts.
+                if let Some(meter) = dose.as_deref_mut() {
+                    let counters = lights.status().await.ok().map(|s| s.on_time_ms);
+                    meter
+                        .settle(counters.as_deref())
+                        .map_err(CaptureError::DoseNotRecorded)?;
                 }
                 tracing::warn!(?light, %reason, "capture suspended");
                 let _ = session.journal(JournalEvent::Suspended {
@@ -378,8 +417,39 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                     light,
                 });
                 bracket.clear();
+                if let Some(meter) = dose.as_deref_mut() {
+                    if on_artwork {
+                        // The frame's flat field, where one was captured, says how much
+                        // brighter the brightest point is than the metered centre.
+                        if !meter.has_flat(light) {
+                            if let Some(name) = session.flat_field(light) {
+                                match crate::store::exr_io::read_rgb(&session.dir().join(name))
+                                {
+                                    Ok(flat) => meter.flat_field(profile, light, &flat),
+                                    Err(e) => tracing::warn!(
+                                        light,
+                                        "the flat field cannot be read for the dose ({e}); the light's geometry is used"
+                                    ),
+                                }
+                            }
+                        }
+                        // Before the light goes on: stop here, dark, if its frame would
+                        // exceed the budget.
+                        meter
+                            .allow(light, current_ma, &profile.bracket.exposures)
+                            .map_err(CaptureError::OverBudget)?;
+                    }
+                    if meter.needs_counters() {
+                        if let Ok(status) = lights.status().await {
+                            meter.observe(&status.on_time_ms);
+                        }
+                    }
+                }
                 let set = lights.set(source, current_ma).await;
                 if set.is_ok() {
+                    if let (Some(meter), true) = (dose.as_deref_mut(), on_artwork) {
+                        meter.lit(light, source, current_ma, &profile.bracket.exposures);
+                    }
                     lit_since = tokio::time::Instant::now();
                     on_event(CaptureEvent::Light {
                         light,
@@ -408,7 +478,7 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
             Step::LightOff { light } => {
                 // Every exposure of the bracket must have seen the light as set: if the
                 // controller is not still lighting it, when it stopped is unknown.
-                match light_changed(&mut **lights, walker.lit()).await {
+                let done = match light_changed(&mut **lights, walker.lit()).await {
                     Err(e) => Outcome::Failed(e),
                     Ok(Some(reason)) => Outcome::LightChanged(reason),
                     Ok(None) => {
@@ -425,7 +495,17 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                         }
                         outcome(off)
                     }
+                };
+                // The bracket's dose, from the controller's own on-time counter (read
+                // now the light is off), committed before anything else happens. A
+                // bracket taken again lit the artwork too.
+                if let Some(meter) = dose.as_deref_mut() {
+                    let counters = lights.status().await.ok().map(|s| s.on_time_ms);
+                    last_dose = meter
+                        .settle(counters.as_deref())
+                        .map_err(CaptureError::DoseNotRecorded)?;
                 }
+                done
             }
             Step::Merge { light } => {
                 let merged = hdr::merge(&bracket, &profile.camera.sensor)
@@ -448,6 +528,7 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 } else {
                     let frame_index = session.manifest().frames.len();
                     let flat_field = session.flat_field(light).map(str::to_string);
+                    let this_dose = last_dose.as_ref().filter(|d| d.light == light);
                     let (led, pose) = match places[light] {
                         Place::Led(led) => (Some(led as u32), None),
                         Place::Pose { pose, .. } => (None, Some(pose)),
@@ -463,6 +544,9 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                         current_ma: Some(current_ma),
                         captured_at: Some(now_rfc3339()),
                         light_on_s: Some(on_time_s),
+                        controller_on_s: this_dose.map(|d| d.on_s),
+                        lux: this_dose.map(|d| d.lux),
+                        dose_lux_s: this_dose.map(|d| d.lux_s),
                         saturated_fraction: Some(saturated_fraction),
                     };
                     let path = match session.add_frame(&merged.radiance, entry) {

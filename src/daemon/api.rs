@@ -53,6 +53,7 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
         .routes(routes!(relight))
         .routes(routes!(viewer_model))
         .routes(routes!(metrics))
+        .routes(routes!(artwork_dose))
         .split_for_parts();
     let doc = Arc::new(doc);
     routes
@@ -187,6 +188,25 @@ async fn create(
     Body(plan): Body<ScanPlan>,
 ) -> Result<impl IntoResponse, Problem> {
     Ok((StatusCode::CREATED, Json(sessions.create(plan, false)?)))
+}
+
+/// An artwork's light dose as the ledger holds it: the last twelve months' (what its
+/// budget is checked against) and every session's.
+#[utoipa::path(get, path = "/api/v1/artworks/{accession_number}/dose", tag = "sessions", params(("accession_number" = String, Path, description = "The artwork's accession number")), responses((status = 200, description = "The artwork's dose in lx·h: the last twelve months and all", body = crate::dose::ledger::ArtworkDose), (status = 500, description = "The ledger cannot be read", body = ProblemBody, content_type = "application/problem+json")))]
+async fn artwork_dose(
+    AxumState(sessions): Shared,
+    Path(accession_number): Path<String>,
+) -> Result<Json<crate::dose::ledger::ArtworkDose>, Problem> {
+    sessions
+        .artwork_dose(&accession_number)
+        .map(Json)
+        .map_err(|e| {
+            Problem::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                "the light-dose ledger cannot be read",
+                e.to_string(),
+            )
+        })
 }
 
 /// A session for the queue: it runs unattended when the sessions before it are done.

@@ -16,6 +16,7 @@ struct Counts {
     device_faults: u64,
     bracket_retakes: u64,
     light_dose_s: f64,
+    light_dose_lux_s: f64,
 }
 
 #[derive(Debug, Default)]
@@ -43,6 +44,11 @@ impl Metrics {
 
     pub fn retake(&self) {
         self.with(|c| c.bracket_retakes += 1);
+    }
+
+    /// A bracket gave an artwork `lux_s` lx·s (the ledger has committed it).
+    pub fn dose(&self, lux_s: f64) {
+        self.with(|c| c.light_dose_lux_s += lux_s);
     }
 
     /// A session ended after `capture_s` of capture and `reconstruction_s` of fitting,
@@ -109,6 +115,11 @@ impl Metrics {
             "reflectd_light_dose_seconds_total",
             "Seconds of light on artworks (every frame's on-time).",
             &[("", c.light_dose_s)],
+        );
+        counter(
+            "reflectd_light_dose_lux_hours_total",
+            "Light dose given to artworks at their brightest point, lx·h (every bracket, from the controllers' on-time).",
+            &[("", c.light_dose_lux_s / crate::dose::LUX_S_PER_LUX_H)],
         );
         out
     }

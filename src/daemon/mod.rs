@@ -34,6 +34,8 @@ pub struct Config {
     pub tokens: Vec<access::TokenEntry>,
     /// Requests one client may make per 10 s.
     pub requests_per_10s: u32,
+    /// The light-dose ledger and the artworks' budgets.
+    pub dose: crate::dose::DoseConfig,
 }
 
 impl Config {
@@ -45,6 +47,7 @@ impl Config {
             data_dir,
             tokens: Vec::new(),
             requests_per_10s: DEFAULT_REQUESTS_PER_10S,
+            dose: crate::dose::DoseConfig::default(),
         }
     }
 }
@@ -66,6 +69,9 @@ pub struct ConfigFile {
     pub requests_per_10s: u32,
     #[serde(default)]
     pub tokens: Vec<access::TokenEntry>,
+    /// The light-dose ledger's file and the budgets of the sensitivity categories.
+    #[serde(default)]
+    pub dose: crate::dose::DoseConfig,
 }
 
 fn default_bind() -> SocketAddr {
@@ -79,8 +85,13 @@ fn default_rate() -> u32 {
 impl ConfigFile {
     pub fn from_toml(text: &str) -> Result<ConfigFile, String> {
         let de = toml::Deserializer::new(text);
-        serde_path_to_error::deserialize(de)
-            .map_err(|e| format!("key `{}`: {}", e.path(), e.inner()))
+        let file: ConfigFile = serde_path_to_error::deserialize(de)
+            .map_err(|e| format!("key `{}`: {}", e.path(), e.inner()))?;
+        let problems = file.dose.budgets_lx_h.problems();
+        if !problems.is_empty() {
+            return Err(problems.join("; "));
+        }
+        Ok(file)
     }
 }
 
@@ -104,6 +115,8 @@ pub enum ServeError {
     Store(#[from] crate::store::StoreError),
     #[error(transparent)]
     Pool(#[from] reflectd_reconstruct::pipeline::PipelineError),
+    #[error(transparent)]
+    Ledger(#[from] crate::dose::ledger::LedgerError),
 }
 
 /// A daemon listening and ready: its address, and the future that serves until
@@ -139,7 +152,13 @@ impl Daemon {
         let pool = crate::pool::ReconstructionPool::start(crate::pool::Threads::LeaveOneCore)?;
         Ok(Daemon {
             addr,
-            sessions: sessions::Sessions::open(config.profile, rig, config.data_dir, pool)?,
+            sessions: sessions::Sessions::open(
+                config.profile,
+                rig,
+                config.data_dir,
+                pool,
+                config.dose,
+            )?,
             access,
             listener,
         })

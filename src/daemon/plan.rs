@@ -62,6 +62,16 @@ pub struct Artwork {
     pub owner: String,
     #[serde(default)]
     pub notes: String,
+    /// How the artwork responds to light, CIE 157:2004's category: its light budget per
+    /// rolling twelve months is the daemon's for that category (`[dose.budgets_lx_h]`).
+    /// Absent: the daemon's `dose.default_sensitivity` (`high` unless configured).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensitivity: Option<crate::dose::Sensitivity>,
+    /// The artwork's own light budget, lx·h per rolling twelve months, as its conservator
+    /// gives it; replaces the category's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0)]
+    pub light_budget_lx_h: Option<f64>,
 }
 
 /// The light positions a session takes.
@@ -136,6 +146,34 @@ pub enum PlanError {
     /// The method cannot reconstruct what the plan takes (the session flow's check).
     #[error("{0}")]
     Recipe(String),
+    #[error(
+        "artwork.light_budget_lx_h is {0}; give the artwork's light budget in lx·h per twelve months, 0 or more"
+    )]
+    BadBudget(f64),
+    /// The profile has no illuminance, so a budget cannot be kept.
+    #[error(
+        "the rig profile gives no illuminance for its lights (lights.leds[i].lux, or lights.lamp_lux on an arm), so this scan's light dose cannot be known before it runs, and artwork {accession_number:?} has a budget of {budget_lx_h} lx·h per twelve months; measure the lights (README, \"Light dose\") and add them to the profile, or give the artwork sensitivity \"irresponsive\" if it has no budget"
+    )]
+    NoIlluminance {
+        accession_number: String,
+        budget_lx_h: f64,
+    },
+    /// The plan's predicted dose is more than the artwork's budget has left.
+    #[error(
+        "the plan would give artwork {accession_number:?} {needed_lx_h:.4} lx·h of light and {left_lx_h:.4} lx·h is left of its budget ({budget_lx_h} lx·h per twelve months, {used_lx_h:.4} lx·h used in the last twelve months): {fits}"
+    )]
+    OverBudget {
+        accession_number: String,
+        needed_lx_h: f64,
+        left_lx_h: f64,
+        budget_lx_h: f64,
+        used_lx_h: f64,
+        /// Which plan would fit, in words.
+        fits: String,
+    },
+    /// The ledger could not be read, so the budget cannot be checked.
+    #[error("{0}")]
+    Ledger(String),
 }
 
 /// The fewest lights a reconstruction can use: photometric stereo needs three.
@@ -146,6 +184,13 @@ impl ScanPlan {
     pub fn resolve(&self, rig: &Profile) -> Result<Resolved, PlanError> {
         if self.artwork.accession_number.trim().is_empty() {
             return Err(PlanError::NoAccessionNumber);
+        }
+        if let Some(budget) = self
+            .artwork
+            .light_budget_lx_h
+            .filter(|b| !(b.is_finite() && *b >= 0.0))
+        {
+            return Err(PlanError::BadBudget(budget));
         }
         if let Some(asked) = &self.profile {
             if *asked != rig.name {

@@ -24,6 +24,9 @@ use reflectd_devices::sim::SimRig;
 use reflectd_reconstruct::ReconstructError;
 use reflectd_reconstruct::pipeline::{PipelineError, Stage};
 
+use crate::dose::ledger::{ArtworkDose, Ledger};
+use crate::dose::{DoseConfig, DoseSink, FrameDose, LUX_S_PER_LUX_H, SessionDose};
+
 /// How far a session has come.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Progress {
@@ -60,6 +63,10 @@ pub struct SessionView {
     pub created: String,
     /// The inputs the state allows now.
     pub allowed: Vec<Input>,
+    /// The artwork's light dose: predicted, this session's so far, the budget, used and
+    /// left (lx·h at its brightest point).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dose: Option<SessionDose>,
 }
 
 /// One event of a session's stream.
@@ -98,6 +105,8 @@ pub enum Event {
         #[serde(flatten)]
         stage: Stage,
     },
+    /// A bracket's light dose was committed to the ledger: the session's account now.
+    Dose { dose: SessionDose },
 }
 
 impl Event {
@@ -110,6 +119,7 @@ impl Event {
             Event::Progress { .. } => "progress",
             Event::Reconstruction { .. } => "reconstruction",
             Event::Light { .. } => "light",
+            Event::Dose { .. } => "dose",
         }
     }
 }
@@ -159,7 +169,14 @@ pub struct Sessions {
     tasks: TaskTracker,
     /// The parent of every session's token.
     shutdown: CancellationToken,
+    /// The artworks' budgets.
+    dose_config: DoseConfig,
+    /// Every frame's dose on every artwork, durable across restarts.
+    ledger: Mutex<Ledger>,
 }
+
+/// Where the ledger lives by default, inside the data folder.
+const LEDGER: &str = ".reflectd-daemon/dose.sqlite";
 
 /// Where the daemon keeps its session records (one JSON file each), inside the data
 /// folder.
@@ -199,7 +216,8 @@ impl Sessions {
         rig: Option<SimRig>,
         data_dir: PathBuf,
         pool: ReconstructionPool,
-    ) -> Result<Arc<Sessions>, crate::store::StoreError> {
+        dose_config: DoseConfig,
+    ) -> Result<Arc<Sessions>, super::ServeError> {
         let shutdown = CancellationToken::new();
         let records = data_dir.join(RECORDS);
         std::fs::create_dir_all(&records).map_err(|error| crate::store::StoreError::Write {
@@ -250,6 +268,11 @@ impl Sessions {
                 },
             );
         }
+        let ledger_path = dose_config
+            .database
+            .clone()
+            .unwrap_or_else(|| data_dir.join(LEDGER));
+        let ledger = Ledger::open(&ledger_path)?;
         let sessions = Arc::new(Sessions {
             profile,
             rig,
@@ -262,6 +285,8 @@ impl Sessions {
             pool,
             tasks: TaskTracker::new(),
             shutdown,
+            dose_config,
+            ledger: Mutex::new(ledger),
         });
         for view in sessions.list() {
             sessions.persist(&view);
@@ -298,7 +323,10 @@ impl Sessions {
     /// A new session, to start by hand (`queued` false) or to run from the queue; the
     /// plan is refused where it cannot run on this rig.
     pub fn create(&self, plan: ScanPlan, queued: bool) -> Result<SessionView, PlanError> {
-        let lights = plan.resolve(&self.profile)?.light_count();
+        let resolved = plan.resolve(&self.profile)?;
+        let lights = resolved.light_count();
+        // Before anything is made: refused where its dose would exceed the budget.
+        let dose = self.dose_check(&plan, &resolved)?;
         let id = uuid::Uuid::new_v4().simple().to_string()[..12].to_string();
         let number = self
             .next_number
@@ -318,6 +346,7 @@ impl Sessions {
             message: None,
             created: crate::store::session::now_rfc3339(),
             allowed: State::Idle.allowed(),
+            dose: Some(dose),
         };
         let (events, _) = broadcast::channel(256);
         let (state, _) = watch::channel(State::Idle);
@@ -333,6 +362,99 @@ impl Sessions {
         );
         self.persist(&view);
         Ok(view)
+    }
+
+    /// The budget of the plan's artwork, lx·h per twelve months (None: unlimited), and
+    /// where it comes from.
+    fn budget_of(&self, plan: &ScanPlan) -> (Option<f64>, String) {
+        if let Some(budget) = plan.artwork.light_budget_lx_h {
+            return (Some(budget), "plan".into());
+        }
+        let sensitivity = plan
+            .artwork
+            .sensitivity
+            .unwrap_or(self.dose_config.default_sensitivity);
+        (
+            self.dose_config.budgets_lx_h.of(sensitivity),
+            format!("sensitivity {}", sensitivity.name()),
+        )
+    }
+
+    fn ledger(&self) -> std::sync::MutexGuard<'_, Ledger> {
+        self.ledger.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// An artwork's account in the ledger.
+    pub fn artwork_dose(
+        &self,
+        accession_number: &str,
+    ) -> Result<ArtworkDose, crate::dose::ledger::LedgerError> {
+        self.ledger().artwork(accession_number)
+    }
+
+    /// The plan's dose against its artwork's budget: the account it starts with, or why
+    /// it cannot run (its predicted dose is more than is left, or it cannot be known).
+    pub fn dose_check(
+        &self,
+        plan: &ScanPlan,
+        resolved: &super::plan::Resolved,
+    ) -> Result<SessionDose, PlanError> {
+        let accession_number = resolved.artwork.accession_number.clone();
+        let (budget_lx_h, budget_from) = self.budget_of(plan);
+        let used_lx_h = self
+            .artwork_dose(&accession_number)
+            .map_err(|e| PlanError::Ledger(e.to_string()))?
+            .last_12_months_lx_h;
+        let prediction = crate::dose::predict(&resolved.profile, resolved.lights.as_deref());
+        let predicted_lx_h = prediction
+            .as_ref()
+            .map(|p| p.total_lux_s() / LUX_S_PER_LUX_H);
+        let left_lx_h = budget_lx_h.map(|b| (b - used_lx_h).max(0.0));
+        match (budget_lx_h, predicted_lx_h, left_lx_h) {
+            (Some(budget_lx_h), None, _) => {
+                return Err(PlanError::NoIlluminance {
+                    accession_number,
+                    budget_lx_h,
+                });
+            }
+            (Some(budget_lx_h), Some(needed_lx_h), Some(left_lx_h)) if needed_lx_h > left_lx_h => {
+                return Err(PlanError::OverBudget {
+                    fits: crate::dose::what_fits(
+                        &resolved.profile,
+                        resolved.lights.as_deref(),
+                        left_lx_h * LUX_S_PER_LUX_H,
+                    ),
+                    accession_number,
+                    needed_lx_h,
+                    left_lx_h,
+                    budget_lx_h,
+                    used_lx_h,
+                });
+            }
+            _ => {}
+        }
+        Ok(SessionDose {
+            predicted_lx_h,
+            budget_lx_h,
+            budget_from,
+            used_lx_h,
+            left_lx_h,
+            ..SessionDose::default()
+        })
+    }
+
+    /// A bracket's dose was committed: the session's account, its stream and the
+    /// counters.
+    fn on_dose(&self, id: &str, dose: &FrameDose) {
+        self.metrics.dose(dose.lux_s);
+        let mut sessions = self.lock();
+        let Some(s) = sessions.get_mut(id) else {
+            return;
+        };
+        let account = s.view.dose.get_or_insert_with(SessionDose::default);
+        account.add(dose.lux_s);
+        let dose = account.clone();
+        self.publish(&s.events, id, Event::Dose { dose });
     }
 
     /// Every session, in creation order.
@@ -675,6 +797,7 @@ impl Sessions {
             Err(e) => tracing::error!(session = id, "{e}"),
             Ok(_) => {}
         }
+        self.dose_ended(&id, &dir);
         // The rig is free (if a failed capture held it until now): the queue goes on.
         self.schedule();
     }
@@ -695,6 +818,7 @@ impl Sessions {
             .resolve(&self.profile)
             .map_err(|e| ScanError::Plan(e.to_string()))?;
         // `resolve` ran the recipe check; `scan::capture` runs it again on what it takes.
+        let scan_plan: &ScanPlan = plan;
         let plan = resolved.plan();
         let source = match &self.rig {
             Some(rig) => RigSource::Simulated {
@@ -703,6 +827,52 @@ impl Sessions {
             },
             None => RigSource::Real,
         };
+        // The artwork's account as it is now (another session may have lit it since this
+        // one was made): a new session's whole plan must still fit, and every frame of
+        // it, resumed or not, is guarded as it goes.
+        let fresh = !(resume && dir.join(crate::store::manifest::MANIFEST_FILE).is_file());
+        let mut account = match self.dose_check(scan_plan, &resolved) {
+            Ok(account) => account,
+            Err(PlanError::OverBudget { .. } | PlanError::NoIlluminance { .. }) if !fresh => {
+                // Resumed: what is left of the plan is guarded frame by frame.
+                let (budget_lx_h, budget_from) = self.budget_of(scan_plan);
+                let used_lx_h = self
+                    .artwork_dose(&resolved.artwork.accession_number)
+                    .map_err(|e| ScanError::Plan(e.to_string()))?
+                    .last_12_months_lx_h;
+                SessionDose {
+                    budget_lx_h,
+                    budget_from,
+                    used_lx_h,
+                    left_lx_h: budget_lx_h.map(|b| (b - used_lx_h).max(0.0)),
+                    ..SessionDose::default()
+                }
+            }
+            Err(e) => return Err(ScanError::Plan(e.to_string())),
+        };
+        let accession_number = resolved.artwork.accession_number.clone();
+        {
+            let mut ledger = self.ledger();
+            ledger
+                .begin_session(id, &accession_number, account.budget_lx_h)
+                .map_err(|e| ScanError::Plan(e.to_string()))?;
+            // A resumed session's account goes on from what the ledger holds.
+            let (lux_s, frames) = ledger
+                .session_lux_s(id)
+                .map_err(|e| ScanError::Plan(e.to_string()))?;
+            account.session_lx_h = lux_s / LUX_S_PER_LUX_H;
+            account.frames = frames;
+        }
+        let left_lux_s = account.left_lx_h.map(|l| l * LUX_S_PER_LUX_H);
+        if let Some(s) = self.lock().get_mut(id) {
+            s.view.dose = Some(account);
+        }
+        let sink = LedgerSink {
+            sessions: self.clone(),
+            id: id.to_string(),
+            accession_number,
+        };
+        let mut meter = crate::dose::Meter::new(&resolved.profile, left_lux_s, Some(Box::new(sink)));
         let rig = scan::open_rig(&resolved.profile, source).await?;
         let events = self.clone();
         let event_id = id.to_string();
@@ -711,6 +881,7 @@ impl Sessions {
             on_event: &mut on_event,
             cancel,
             control: Some(control),
+            dose: meter.as_mut(),
         };
         let mut operator = OperatorAtThePage { control };
         // A session interrupted before its manifest's first write has nothing to keep.
@@ -743,6 +914,48 @@ impl Sessions {
         self.shutdown.cancel();
         self.tasks.close();
         self.tasks.wait().await;
+    }
+}
+
+impl Sessions {
+    /// A session ended: the ledger says how, and its report carries its dose.
+    fn dose_ended(&self, id: &str, dir: &std::path::Path) {
+        let Ok(view) = self.get(id) else {
+            return;
+        };
+        let state = serde_json::to_value(view.state)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default();
+        if let Err(e) = self.ledger().end_session(id, &state) {
+            tracing::error!(session = id, "{e}");
+        }
+        if let Some(dose) = &view.dose {
+            if let Err(e) = crate::dose::add_to_report(dir, dose) {
+                tracing::warn!(session = id, "the report's light dose: {e}");
+            }
+        }
+        // The record keeps the final account.
+        self.persist(&view);
+    }
+}
+
+/// Where a session's meter commits each bracket's dose: the daemon's ledger (its own
+/// transaction, before the next light), then the session's account.
+struct LedgerSink {
+    sessions: Arc<Sessions>,
+    id: String,
+    accession_number: String,
+}
+
+impl DoseSink for LedgerSink {
+    fn record(&mut self, dose: &FrameDose) -> Result<(), String> {
+        self.sessions
+            .ledger()
+            .record(&self.id, &self.accession_number, dose)
+            .map_err(|e| e.to_string())?;
+        self.sessions.on_dose(&self.id, dose);
+        Ok(())
     }
 }
 

@@ -321,6 +321,7 @@ async fn an_abort_mid_move_halts_the_arm_and_parks_it_dark() {
         cancel: &cancel,
         control: None,
         from_light: 0,
+        dose: None,
     })
     .await;
     assert!(matches!(result, Err(CaptureError::Cancelled)), "{result:?}");
@@ -528,6 +529,7 @@ async fn an_alarm_mid_capture_suspends_it_and_resuming_homes_and_goes_on() {
             cancel: &CancellationToken::new(),
             control: Some(&operator),
             from_light: 0,
+            dose: None,
         })
         .await
         .unwrap();

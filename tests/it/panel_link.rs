@@ -238,6 +238,7 @@ async fn a_port_gone_for_three_seconds_mid_capture_loses_no_frame() {
             cancel: &tokio_util::sync::CancellationToken::new(),
             control: None,
             from_light: 0,
+            dose: None,
         })
         .await
         .unwrap();
@@ -334,6 +335,7 @@ async fn a_capture_with_every_core_busy_trips_no_watchdog() {
         cancel: &tokio_util::sync::CancellationToken::new(),
         control: None,
         from_light: 0,
+        dose: None,
     })
     .await;
     busy.store(false, Ordering::Relaxed);
@@ -429,6 +431,7 @@ async fn a_port_gone_past_the_drivers_patience_suspends_the_capture_until_resume
             cancel: &tokio_util::sync::CancellationToken::new(),
             control: control.map(|c| c as &dyn Control),
             from_light: 0,
+            dose: None,
         })
         .await;
         assert_eq!(rig.lit(), None);

@@ -298,6 +298,7 @@ async fn a_folder_turned_read_only_or_an_unplugged_drive_suspends_dark_until_men
                 cancel: &tokio_util::sync::CancellationToken::new(),
                 control,
                 from_light: 0,
+                dose: None,
             })
             .await
             .unwrap()

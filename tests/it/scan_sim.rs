@@ -180,6 +180,7 @@ async fn capture_lit_by(
         cancel: &cancel,
         control: None,
         from_light: 0,
+        dose: None,
     })
     .await;
     (result, rig.lit(), dir)
@@ -366,6 +367,7 @@ async fn a_cancelled_reconstruction_stops_its_fit_and_writes_nothing() {
             on_event: &mut |_| {},
             cancel: &CancellationToken::new(),
             control: None,
+            dose: None,
         };
         let captured = scan::capture(plan, rig, &dir.path().join(name), None, steering)
             .await

@@ -494,6 +494,7 @@ async fn session(profile: &Profile, dir: &Path, inject: &Injection) -> Row {
         cancel: &CancellationToken::new(),
         control: Some(&operator),
         from_light: 0,
+        dose: None,
     })
     .await;
     let summary = summary.unwrap_or_else(|e| panic!("{dir:?}: the capture failed: {e}"));

@@ -193,6 +193,12 @@ pub struct Lights {
     /// The panel's LEDs; empty on an arm rig.
     #[serde(default)]
     pub leds: Vec<Led>,
+    /// An arm rig's lamp: its measured illuminance at the artwork's centre, lux, at
+    /// `drive_current_ma`, with the lux meter's cell facing the lamp at `arm.distance_m`
+    /// (the README's "Light dose" says how to measure it). A panel gives each LED's `lux`
+    /// instead.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lamp_lux: Option<f64>,
     pub device: LightDevice,
 }
 
@@ -204,6 +210,13 @@ pub struct Led {
     /// Calibrated relative intensity of this LED (1.0 = nominal).
     #[serde(default = "unit_gain")]
     pub gain: f64,
+    /// Measured illuminance at the artwork's centre (where the camera's optical axis
+    /// meets the surface), lux, with this LED alone lit at `lights.drive_current_ma`
+    /// and the lux meter's cell lying in the artwork's plane. The light dose of every
+    /// frame is reckoned from it (see the README's "Light dose"); every LED gives it, or
+    /// none does.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lux: Option<f64>,
 }
 
 fn unit_gain() -> f64 {
@@ -520,6 +533,25 @@ impl Profile {
             LightDevice::Serial { .. } | LightDevice::Usb { .. } => false,
         };
         camera && lights
+    }
+
+    /// The measured illuminance at the artwork's centre of light position `light` (an
+    /// LED, or any pose of an arm's lamp) at `lights.drive_current_ma`, lux; None where
+    /// the profile does not give it.
+    pub fn centre_lux(&self, light: usize) -> Option<f64> {
+        match &self.arm {
+            Some(_) => self.lights.lamp_lux,
+            None => self.lights.leds.get(light).and_then(|l| l.lux),
+        }
+    }
+
+    /// Whether the profile gives the illuminance of every light position (the light
+    /// dose can be predicted and reckoned).
+    pub fn has_lux(&self) -> bool {
+        match &self.arm {
+            Some(_) => self.lights.lamp_lux.is_some(),
+            None => !self.lights.leds.is_empty() && self.lights.leds.iter().all(|l| l.lux.is_some()),
+        }
     }
 
     /// How many light positions a full capture takes: the LEDs, or the arm's poses.

@@ -26,6 +26,12 @@ const ARM_LAMP_MAX_MA: u16 = 5000;
 /// The arm's keep-out may not be set nearer the artwork than this, metres.
 const MIN_ARM_CLEARANCE_M: f64 = 0.02;
 
+/// The most illuminance a light may give at the artwork, lux (about full daylight): a
+/// larger value is a typo, not a measurement.
+const MAX_LUX: f64 = 200_000.0;
+/// The least: a reading below it is not a light the camera could image by.
+const MIN_LUX: f64 = 0.1;
+
 /// LEDs must sit at least this far in front of the surface plane.
 const MIN_LED_HEIGHT_M: f64 = 0.02;
 /// The optical axis may be at most this far from the surface's inward normal.
@@ -339,6 +345,7 @@ fn check_lights(c: &mut Checks, p: &Profile, surface_ok: bool) {
             ARM_LAMP_MAX_MA
         }
     };
+    check_lux(c, p);
     if p.arm.is_some() {
         if !matches!(l.device, LightDevice::ArmLamp) {
             c.fail(
@@ -415,6 +422,44 @@ fn check_lights(c: &mut Checks, p: &Profile, surface_ok: bool) {
         c.fail(
             "lights.leds",
             "light directions from surface.point all lie in one plane (or line); photometric stereo needs at least three LEDs that are not coplanar with the surface point",
+        );
+    }
+}
+
+/// The lights' measured illuminance: in range, for every LED or none, and on the rig
+/// that has that kind of light.
+fn check_lux(c: &mut Checks, p: &Profile) {
+    let l = &p.lights;
+    let unit = " lx";
+    if let Some(lux) = l.lamp_lux {
+        if p.arm.is_none() {
+            c.fail(
+                "lights.lamp_lux",
+                "is for an arm rig's lamp; on an LED panel give each LED's illuminance as lights.leds[i].lux",
+            );
+        } else {
+            c.range("lights.lamp_lux", lux, MIN_LUX, MAX_LUX, unit);
+        }
+    }
+    let given: Vec<usize> = (0..l.leds.len()).filter(|&i| l.leds[i].lux.is_some()).collect();
+    for &i in &given {
+        if let Some(lux) = l.leds[i].lux {
+            c.range(&format!("lights.leds[{i}].lux"), lux, MIN_LUX, MAX_LUX, unit);
+        }
+    }
+    if !given.is_empty() && given.len() < l.leds.len() {
+        let missing: Vec<String> = (0..l.leds.len())
+            .filter(|i| !given.contains(i))
+            .map(|i| i.to_string())
+            .collect();
+        c.fail(
+            "lights.leds",
+            format!(
+                "{} of {} LEDs give their illuminance (lux); give it for every LED or for none (missing: LEDs {})",
+                given.len(),
+                l.leds.len(),
+                missing.join(", ")
+            ),
         );
     }
 }

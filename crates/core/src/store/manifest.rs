@@ -56,9 +56,22 @@ pub struct FrameEntry {
     /// RFC 3339 time the light went off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub captured_at: Option<String>,
-    /// Light on-time for this frame, seconds (for the artwork's light-dose record).
+    /// Light on-time for this frame on the computer's clock, seconds.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub light_on_s: Option<f64>,
+    /// Light on-time for this frame as the light's controller accounts it (the
+    /// firmware's per-LED on-time counter, the simulated clock, the lamp's driver),
+    /// seconds: what the light dose is reckoned from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controller_on_s: Option<f64>,
+    /// The light's illuminance at the frame's brightest point of the artwork at
+    /// `current_ma`, lux (the rig's metered lux, scaled by current and flat field).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lux: Option<f64>,
+    /// The frame's light dose at the artwork's brightest point: `lux` x
+    /// `controller_on_s`, lx·s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dose_lux_s: Option<f64>,
     /// Fraction of samples saturated in every exposure of the bracket.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub saturated_fraction: Option<f64>,
@@ -79,6 +92,9 @@ impl FrameEntry {
             current_ma: None,
             captured_at: None,
             light_on_s: None,
+            controller_on_s: None,
+            lux: None,
+            dose_lux_s: None,
             saturated_fraction: None,
         }
     }

@@ -849,7 +849,8 @@ fn cli_meter(
     ledger: Option<CliLedgerArgs>,
 ) -> anyhow::Result<(Option<crate::dose::Meter>, crate::dose::SessionDose)> {
     use crate::dose::{LUX_S_PER_LUX_H, SessionDose};
-    let prediction = crate::dose::predict(profile, None);
+    let allowance = crate::dose::ALLOWANCE_S_PER_EXPOSURE;
+    let prediction = crate::dose::predict(profile, None, allowance);
     let predicted_lx_h = prediction
         .as_ref()
         .map(|p| p.total_lux_s() / LUX_S_PER_LUX_H);
@@ -859,7 +860,10 @@ fn cli_meter(
             budget_from: "none: no --ledger".into(),
             ..SessionDose::default()
         };
-        return Ok((crate::dose::Meter::new(profile, None, None), account));
+        return Ok((
+            crate::dose::Meter::new(profile, None, None, allowance),
+            account,
+        ));
     };
     let mut ledger = crate::dose::ledger::Ledger::open(&args.path)?;
     let used_lx_h = ledger.artwork(&artwork.accession_number)?.last_12_months_lx_h;
@@ -880,7 +884,7 @@ fn cli_meter(
                 left_lx_h: left,
                 budget_lx_h,
                 used_lx_h,
-                fits: crate::dose::what_fits(profile, None, left * LUX_S_PER_LUX_H),
+                fits: crate::dose::what_fits(profile, None, left * LUX_S_PER_LUX_H, allowance),
             }
             .into());
         }
@@ -904,6 +908,7 @@ fn cli_meter(
         profile,
         left_lx_h.map(|l| l * LUX_S_PER_LUX_H),
         Some(Box::new(sink)),
+        allowance,
     );
     Ok((meter, account))
 }

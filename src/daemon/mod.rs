@@ -87,7 +87,13 @@ impl ConfigFile {
         let de = toml::Deserializer::new(text);
         let file: ConfigFile = serde_path_to_error::deserialize(de)
             .map_err(|e| format!("key `{}`: {}", e.path(), e.inner()))?;
-        let problems = file.dose.budgets_lx_h.problems();
+        let mut problems = file.dose.budgets_lx_h.problems();
+        let allowance = file.dose.allowance_s_per_exposure;
+        if !(allowance.is_finite() && (0.0..=10.0).contains(&allowance)) {
+            problems.push(format!(
+                "dose.allowance_s_per_exposure is {allowance}; allowed range is 0 to 10 seconds"
+            ));
+        }
         if !problems.is_empty() {
             return Err(problems.join("; "));
         }

@@ -405,7 +405,9 @@ impl Sessions {
             .artwork_dose(&accession_number)
             .map_err(|e| PlanError::Ledger(e.to_string()))?
             .last_12_months_lx_h;
-        let prediction = crate::dose::predict(&resolved.profile, resolved.lights.as_deref());
+        let allowance = self.dose_config.allowance_s_per_exposure;
+        let prediction =
+            crate::dose::predict(&resolved.profile, resolved.lights.as_deref(), allowance);
         let predicted_lx_h = prediction
             .as_ref()
             .map(|p| p.total_lux_s() / LUX_S_PER_LUX_H);
@@ -423,6 +425,7 @@ impl Sessions {
                         &resolved.profile,
                         resolved.lights.as_deref(),
                         left_lx_h * LUX_S_PER_LUX_H,
+                        allowance,
                     ),
                     accession_number,
                     needed_lx_h,
@@ -872,7 +875,12 @@ impl Sessions {
             id: id.to_string(),
             accession_number,
         };
-        let mut meter = crate::dose::Meter::new(&resolved.profile, left_lux_s, Some(Box::new(sink)));
+        let mut meter = crate::dose::Meter::new(
+            &resolved.profile,
+            left_lux_s,
+            Some(Box::new(sink)),
+            self.dose_config.allowance_s_per_exposure,
+        );
         let rig = scan::open_rig(&resolved.profile, source).await?;
         let events = self.clone();
         let event_id = id.to_string();

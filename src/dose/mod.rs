@@ -30,9 +30,9 @@ use reflectd_core::profile::Profile;
 pub const LUX_S_PER_LUX_H: f64 = 3600.0;
 
 /// What a bracket's on-time is predicted to exceed its exposures by, per exposure, before
-/// a capture has measured any (the camera's readout and the commands between): seconds.
-/// Once a bracket of the capture has been measured, the largest overhead measured so far
-/// is used instead.
+/// a capture has measured any (the camera's readout and the commands between): seconds
+/// (the default of `[dose] allowance_s_per_exposure`). Once a bracket of the capture has
+/// been measured, the largest overhead measured so far is used instead.
 pub const ALLOWANCE_S_PER_EXPOSURE: f64 = 0.05;
 
 /// How an artwork responds to light: the four categories of CIE 157:2004, *Control of
@@ -150,6 +150,14 @@ pub struct DoseConfig {
     pub default_sensitivity: Sensitivity,
     #[serde(default)]
     pub budgets_lx_h: Budgets,
+    /// What a bracket's on-time is predicted to exceed its exposures by, seconds per
+    /// exposure, before a capture has measured one (see [`ALLOWANCE_S_PER_EXPOSURE`]).
+    #[serde(default = "default_allowance")]
+    pub allowance_s_per_exposure: f64,
+}
+
+fn default_allowance() -> f64 {
+    ALLOWANCE_S_PER_EXPOSURE
 }
 
 fn default_sensitivity() -> Sensitivity {
@@ -163,6 +171,7 @@ impl Default for DoseConfig {
             database: None,
             default_sensitivity: default_sensitivity(),
             budgets_lx_h: Budgets::default(),
+            allowance_s_per_exposure: ALLOWANCE_S_PER_EXPOSURE,
         }
     }
 }
@@ -308,9 +317,14 @@ impl Prediction {
 
 /// The dose `profile` (with the plan's bracket or grid in it) is predicted to give the
 /// artwork when it takes `lights` (None: all), from each light's illuminance at the
-/// brightest point, its current, and the bracket with its allowance
-/// ([`ALLOWANCE_S_PER_EXPOSURE`]); None where the profile gives no illuminance.
-pub fn predict(profile: &Profile, lights: Option<&[usize]>) -> Option<Prediction> {
+/// brightest point, its current, and the bracket with `allowance_s` per exposure
+/// ([`ALLOWANCE_S_PER_EXPOSURE`] by default); None where the profile gives no
+/// illuminance.
+pub fn predict(
+    profile: &Profile,
+    lights: Option<&[usize]>,
+    allowance_s: f64,
+) -> Option<Prediction> {
     let lux = peak_lux(profile)?;
     let steps = plan(profile, lights);
     let mut out = Vec::new();
@@ -328,7 +342,7 @@ pub fn predict(profile: &Profile, lights: Option<&[usize]>) -> Option<Prediction
             Step::Expose { exposure_s, .. } => exposures.push(exposure_s),
             Step::LightOff { .. } => {
                 if let Some((light, current_ma)) = current.take() {
-                    let t = predicted_on_s(&exposures, None);
+                    let t = predicted_on_s(&exposures, None, allowance_s);
                     on_s = t;
                     let l = at_current(lux[light], current_ma, profile.lights.drive_current_ma);
                     out.push((light, l * t));
@@ -343,9 +357,14 @@ pub fn predict(profile: &Profile, lights: Option<&[usize]>) -> Option<Prediction
 /// Which plans would fit `left_lux_s`, in words for the operator: the first light
 /// positions of the plan that fit (at least three, for a reconstruction), and the
 /// plan's bracket without its longest exposures that fits with every light.
-pub fn what_fits(profile: &Profile, lights: Option<&[usize]>, left_lux_s: f64) -> String {
+pub fn what_fits(
+    profile: &Profile,
+    lights: Option<&[usize]>,
+    left_lux_s: f64,
+    allowance_s: f64,
+) -> String {
     let mut options = Vec::new();
-    if let Some(prediction) = predict(profile, lights) {
+    if let Some(prediction) = predict(profile, lights, allowance_s) {
         let mut sum = 0.0;
         let fit: Vec<usize> = prediction
             .lights
@@ -367,7 +386,7 @@ pub fn what_fits(profile: &Profile, lights: Option<&[usize]>, left_lux_s: f64) -
     let mut shorter = profile.clone();
     while shorter.bracket.exposures.len() > 1 {
         shorter.bracket.exposures.pop();
-        if let Some(p) = predict(&shorter, lights) {
+        if let Some(p) = predict(&shorter, lights, allowance_s) {
             if p.total_lux_s() <= left_lux_s {
                 options.push(format!(
                     "a shorter bracket: \"bracket_s\": {:?} with every light, {:.4} lx·h",
@@ -386,12 +405,15 @@ pub fn what_fits(profile: &Profile, lights: Option<&[usize]>, left_lux_s: f64) -
 }
 
 /// A bracket's predicted on-time: its exposures plus the overhead measured so far in
-/// the capture (seconds per bracket), or before any, [`ALLOWANCE_S_PER_EXPOSURE`] per
-/// exposure.
-pub fn predicted_on_s(exposures: &[f64], measured_overhead_s: Option<f64>) -> f64 {
+/// the capture (seconds per bracket), or before any, `allowance_s` per exposure.
+pub fn predicted_on_s(
+    exposures: &[f64],
+    measured_overhead_s: Option<f64>,
+    allowance_s: f64,
+) -> f64 {
     let sum: f64 = exposures.iter().sum();
     sum + measured_overhead_s
-        .unwrap_or(ALLOWANCE_S_PER_EXPOSURE * exposures.len() as f64)
+        .unwrap_or(allowance_s * exposures.len() as f64)
         .max(0.0)
 }
 
@@ -496,6 +518,8 @@ pub struct Meter {
     spent_lux_s: f64,
     /// The largest bracket overhead measured (on-time less exposures), seconds.
     overhead_s: Option<f64>,
+    /// The overhead allowed per exposure before one is measured, seconds.
+    allowance_s: f64,
     sink: Option<Box<dyn DoseSink>>,
     /// The controller's on-time counters as last read (ms per source).
     counters: Option<Vec<u32>>,
@@ -538,6 +562,7 @@ impl Meter {
         profile: &Profile,
         left_lux_s: Option<f64>,
         sink: Option<Box<dyn DoseSink>>,
+        allowance_s: f64,
     ) -> Option<Meter> {
         let lux = peak_lux(profile)?;
         Some(Meter {
@@ -548,6 +573,7 @@ impl Meter {
             left_lux_s,
             spent_lux_s: 0.0,
             overhead_s: None,
+            allowance_s,
             sink,
             counters: None,
             pending: None,
@@ -671,7 +697,8 @@ impl Meter {
         let Some(left) = self.left_lux_s else {
             return Ok(());
         };
-        let needed = self.lux(light, current_ma) * predicted_on_s(exposures, self.overhead_s);
+        let needed = self.lux(light, current_ma)
+            * predicted_on_s(exposures, self.overhead_s, self.allowance_s);
         let remaining = left - self.spent_lux_s;
         if needed > remaining {
             return Err(OverBudget {
@@ -744,9 +771,10 @@ mod tests {
     fn the_default_rigs_predicted_dose_is_its_lux_times_the_bracket() {
         let p = Profile::embedded_default();
         let lux = peak_lux(&p).unwrap();
-        // LED 0 at 25 degrees: 792 lx at the centre; the frame's nearest edge is brighter.
-        assert!(lux[0] > 792.0 && lux[0] < 792.0 * 1.5, "{}", lux[0]);
-        let prediction = predict(&p, None).unwrap();
+        // LED 0 at 25 degrees: 792 lx at the centre; the frame's nearest edge, at a
+        // steeper incidence and nearer, nearly twice that.
+        assert!(lux[0] > 792.0 * 1.8 && lux[0] < 792.0 * 2.0, "{}", lux[0]);
+        let prediction = predict(&p, None, ALLOWANCE_S_PER_EXPOSURE).unwrap();
         assert_eq!(prediction.lights.len(), 16);
         // 1 + 4 + 16 + 64 ms, and 4 x 50 ms of allowance.
         assert!((prediction.on_s - 0.285).abs() < 1e-12);
@@ -773,7 +801,7 @@ mod tests {
     #[test]
     fn the_meter_stops_before_the_frame_that_would_exceed() {
         let p = Profile::embedded_default();
-        let mut m = Meter::new(&p, Some(1000.0), None).unwrap();
+        let mut m = Meter::new(&p, Some(1000.0), None, ALLOWANCE_S_PER_EXPOSURE).unwrap();
         let bracket = &p.bracket.exposures;
         let lux = m.lux(0, 350);
         let per_frame = lux * 0.087;

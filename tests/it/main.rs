@@ -6,6 +6,7 @@
 mod common;
 
 mod daemon_api;
+mod dose;
 mod export;
 mod fit_sim;
 mod hdr;

@@ -110,7 +110,12 @@ pub enum Command {
         /// daemon's `[dose] database`, by default `<data>/.reflectd-daemon/dose.sqlite`)
         /// under --accession, and refuse the scan, before any light, where its predicted
         /// dose exceeds what the artwork's budget has left (stopping dark at it).
-        #[arg(long, value_name = "FILE", requires = "accession", conflicts_with = "resume")]
+        #[arg(
+            long,
+            value_name = "FILE",
+            requires = "accession",
+            conflicts_with = "resume"
+        )]
         ledger: Option<PathBuf>,
         /// With --ledger: the artwork's sensitivity category (CIE 157:2004), whose
         /// default budget applies: high (15,000 lx·h a year), medium (150,000), low
@@ -866,7 +871,9 @@ fn cli_meter(
         ));
     };
     let mut ledger = crate::dose::ledger::Ledger::open(&args.path)?;
-    let used_lx_h = ledger.artwork(&artwork.accession_number)?.last_12_months_lx_h;
+    let used_lx_h = ledger
+        .artwork(&artwork.accession_number)?
+        .last_12_months_lx_h;
     let left_lx_h = args.budget_lx_h.map(|b| (b - used_lx_h).max(0.0));
     if let Some(budget_lx_h) = args.budget_lx_h {
         let Some(needed_lx_h) = predicted_lx_h else {

@@ -423,8 +423,7 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                         // brighter the brightest point is than the metered centre.
                         if !meter.has_flat(light) {
                             if let Some(name) = session.flat_field(light) {
-                                match crate::store::exr_io::read_rgb(&session.dir().join(name))
-                                {
+                                match crate::store::exr_io::read_rgb(&session.dir().join(name)) {
                                     Ok(flat) => meter.flat_field(profile, light, &flat),
                                     Err(e) => tracing::warn!(
                                         light,

@@ -106,7 +106,9 @@ pub enum Event {
         stage: Stage,
     },
     /// A bracket's light dose was committed to the ledger: the session's account now.
-    Dose { dose: SessionDose },
+    Dose {
+        dose: SessionDose,
+    },
 }
 
 impl Event {
@@ -784,6 +786,10 @@ impl Sessions {
             fit_s,
             light_dose_s(&dir),
         );
+        // The report carries the dose before anyone hears the session is complete.
+        if result.is_ok() {
+            self.dose_to_report(&id, &dir);
+        }
         let outcome = match result {
             _ if aborted => Ok(State::Aborted),
             Ok(_) => self.apply(&id, Input::Finished, None),
@@ -800,7 +806,7 @@ impl Sessions {
             Err(e) => tracing::error!(session = id, "{e}"),
             Ok(_) => {}
         }
-        self.dose_ended(&id, &dir);
+        self.dose_ended(&id);
         // The rig is free (if a failed capture held it until now): the queue goes on.
         self.schedule();
     }
@@ -926,8 +932,17 @@ impl Sessions {
 }
 
 impl Sessions {
-    /// A session ended: the ledger says how, and its report carries its dose.
-    fn dose_ended(&self, id: &str, dir: &std::path::Path) {
+    /// The session's dose into its `report.json`.
+    fn dose_to_report(&self, id: &str, dir: &std::path::Path) {
+        if let Some(dose) = self.get(id).ok().and_then(|v| v.dose) {
+            if let Err(e) = crate::dose::add_to_report(dir, &dose) {
+                tracing::warn!(session = id, "the report's light dose: {e}");
+            }
+        }
+    }
+
+    /// A session ended: the ledger says how, and its record keeps its final account.
+    fn dose_ended(&self, id: &str) {
         let Ok(view) = self.get(id) else {
             return;
         };
@@ -938,12 +953,6 @@ impl Sessions {
         if let Err(e) = self.ledger().end_session(id, &state) {
             tracing::error!(session = id, "{e}");
         }
-        if let Some(dose) = &view.dose {
-            if let Err(e) = crate::dose::add_to_report(dir, dose) {
-                tracing::warn!(session = id, "the report's light dose: {e}");
-            }
-        }
-        // The record keeps the final account.
         self.persist(&view);
     }
 }

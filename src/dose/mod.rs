@@ -21,8 +21,8 @@ pub mod ledger;
 
 use serde::{Deserialize, Serialize};
 
-use crate::capture::{Step, plan};
 use crate::capture::plan::Place;
+use crate::capture::{Step, plan};
 use reflectd_core::image::Image;
 use reflectd_core::profile::Profile;
 
@@ -194,10 +194,7 @@ pub fn geometric_peak(profile: &Profile, position: glam::DVec3, facing: bool) ->
         return 1.0;
     };
     let at = |u: f64, v: f64| {
-        surface.intersect(
-            camera.pose.position,
-            camera.ray_direction(&basis, u, v),
-        )
+        surface.intersect(camera.pose.position, camera.ray_direction(&basis, u, v))
     };
     let k = camera.intrinsics;
     let Some(centre) = at(k.cx, k.cy) else {
@@ -594,10 +591,7 @@ impl Meter {
     /// Light `light` (the controller's `source`) went on at `current_ma` on the artwork
     /// for a bracket of `exposures`.
     pub fn lit(&mut self, light: usize, source: usize, current_ma: u16, exposures: &[f64]) {
-        let counter_ms = self
-            .counters
-            .as_ref()
-            .and_then(|c| c.get(source).copied());
+        let counter_ms = self.counters.as_ref().and_then(|c| c.get(source).copied());
         self.pending = Some(Pending {
             light,
             source,
@@ -751,10 +745,10 @@ fn centre_cosine(profile: &Profile, light: usize) -> f64 {
         return 1.0;
     };
     let k = camera.intrinsics;
-    let Some(centre) = profile
-        .surface
-        .intersect(camera.pose.position, camera.ray_direction(&basis, k.cx, k.cy))
-    else {
+    let Some(centre) = profile.surface.intersect(
+        camera.pose.position,
+        camera.ray_direction(&basis, k.cx, k.cy),
+    ) else {
         return 1.0;
     };
     (position - centre)

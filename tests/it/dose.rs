@@ -36,7 +36,11 @@ fn no_board_profile() -> Profile {
 /// exposure (whole ms, rounded up) and for the two commands while the LED is lit (the
 /// status read that checks it, then the switch-off).
 fn sim_on_ms(bracket: &[f64]) -> u32 {
-    bracket.iter().map(|e| (e * 1000.0).ceil() as u32).sum::<u32>() + 2
+    bracket
+        .iter()
+        .map(|e| (e * 1000.0).ceil() as u32)
+        .sum::<u32>()
+        + 2
 }
 
 /// A camera that takes 60 ms of real time for each exposure, whatever its length.
@@ -155,14 +159,14 @@ async fn a_plan_over_its_budget_is_refused_before_any_light_and_says_what_fits()
     let lux = dose::peak_lux(&profile).unwrap();
     let needed_lx_h: f64 = lux.iter().map(|l| l * 0.285).sum::<f64>() / LUX_S_PER_LUX_H;
     assert!((2.0..3.0).contains(&needed_lx_h), "{needed_lx_h}");
-    let plan = |budget: f64| {
-        json!({ "artwork": { "accession_number": "1890.4", "light_budget_lx_h": budget } })
-    };
+    let plan = |budget: f64| json!({ "artwork": { "accession_number": "1890.4", "light_budget_lx_h": budget } });
     let (status, problem) = post(&base, "/sessions", plan(0.5)).await;
     assert_eq!(status, 400, "{problem}");
     let detail = problem["detail"].as_str().unwrap();
     assert!(
-        detail.contains(&format!("{needed_lx_h:.4} lx·h of light and 0.5000 lx·h is left")),
+        detail.contains(&format!(
+            "{needed_lx_h:.4} lx·h of light and 0.5000 lx·h is left"
+        )),
         "{detail}"
     );
     // Which plan would fit: the first lights whose doses add up to no more than 0.5 lx·h.
@@ -174,7 +178,16 @@ async fn a_plan_over_its_budget_is_refused_before_any_light_and_says_what_fits()
         })
         .collect();
     assert!(fit.len() >= 3, "{fit:?}");
-    assert!(detail.contains(&format!("\"lights\": [{}]", fit.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(", "))) || detail.contains(&format!("\"lights\": {fit:?}")), "{detail}");
+    assert!(
+        detail.contains(&format!(
+            "\"lights\": [{}]",
+            fit.iter()
+                .map(|i| i.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        )) || detail.contains(&format!("\"lights\": {fit:?}")),
+        "{detail}"
+    );
     assert!(detail.contains("a shorter bracket"), "{detail}");
     // Nothing was made, and no light went on: the rig stream's first view is dark.
     let (_, sessions) = get(&base, "/sessions").await;
@@ -203,7 +216,12 @@ async fn a_plan_over_its_budget_is_refused_before_any_light_and_says_what_fits()
     // A budget that is not a number of lx·h is refused, saying so.
     let (status, problem) = post(&base, "/sessions", plan(-1.0)).await;
     assert_eq!(status, 400);
-    assert!(problem["detail"].as_str().unwrap().contains("light_budget_lx_h is -1"));
+    assert!(
+        problem["detail"]
+            .as_str()
+            .unwrap()
+            .contains("light_budget_lx_h is -1")
+    );
     // A category's budget: high responsivity, 15,000 lx·h a year, takes the whole plan.
     let (status, view) = post(
         &base,
@@ -248,7 +266,7 @@ fn manifest(dir: &Path) -> reflectd_core::store::manifest::StackManifest {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_session_whose_dose_outruns_its_prediction_stops_dark_before_the_frame_that_would_exceed()
- {
+{
     // No allowance: the plan is predicted at its bare 1 ms exposure, while the panel's
     // firmware accounts 3 ms a frame (the commands while lit). The budget is between the
     // two, so the plan is taken and the session must stop on its way.
@@ -291,7 +309,12 @@ async fn a_session_whose_dose_outruns_its_prediction_stops_dark_before_the_frame
     .await;
     assert_eq!(status, 201, "{view}");
     let id = view["id"].as_str().unwrap().to_string();
-    let (status, _) = post(&base, &format!("/sessions/{id}/state"), json!({"action": "start"})).await;
+    let (status, _) = post(
+        &base,
+        &format!("/sessions/{id}/state"),
+        json!({"action": "start"}),
+    )
+    .await;
     assert_eq!(status, 202);
     let ended = until_state(&base, &id, "failed").await;
     let message = ended["message"].as_str().unwrap();
@@ -318,9 +341,14 @@ async fn a_session_whose_dose_outruns_its_prediction_stops_dark_before_the_frame
     assert_eq!(account["frames"], stop as u64);
     assert!((account["session_lx_h"].as_f64().unwrap() - kept / LUX_S_PER_LUX_H).abs() < 1e-12);
     let left = account["left_lx_h"].as_f64().unwrap();
-    assert!((left - (budget_lux_s - kept) / LUX_S_PER_LUX_H).abs() < 1e-12, "{account}");
+    assert!(
+        (left - (budget_lux_s - kept) / LUX_S_PER_LUX_H).abs() < 1e-12,
+        "{account}"
+    );
     let (_, artwork) = get(&base, "/artworks/1911.7/dose").await;
-    assert!((artwork["last_12_months_lx_h"].as_f64().unwrap() - kept / LUX_S_PER_LUX_H).abs() < 1e-12);
+    assert!(
+        (artwork["last_12_months_lx_h"].as_f64().unwrap() - kept / LUX_S_PER_LUX_H).abs() < 1e-12
+    );
     // The counters: lux-hours on /metrics.
     let metrics = reqwest::get(format!("{}/metrics", base.trim_end_matches("/api/v1")))
         .await
@@ -395,8 +423,11 @@ fn ledger_rows(db: &Path, accession: &str) -> Vec<f64> {
 async fn the_ledgers_totals_survive_a_sigkill_of_the_daemon() {
     let dir = tempfile::tempdir().unwrap();
     let rig = dir.path().join("rig.toml");
-    std::fs::write(&rig, toml::to_string(&common::scaled(common::default_table(), 64)).unwrap())
-        .unwrap();
+    std::fs::write(
+        &rig,
+        toml::to_string(&common::scaled(common::default_table(), 64)).unwrap(),
+    )
+    .unwrap();
     let db = dir.path().join("ledger").join("dose.sqlite");
     let data = dir.path().join("data");
     let config = dir.path().join("reflectd.toml");
@@ -423,7 +454,12 @@ async fn the_ledgers_totals_survive_a_sigkill_of_the_daemon() {
         .await
         .unwrap()
         .bytes_stream();
-    post(&base, &format!("/sessions/{id}/state"), json!({"action": "start"})).await;
+    post(
+        &base,
+        &format!("/sessions/{id}/state"),
+        json!({"action": "start"}),
+    )
+    .await;
     // Five frames' doses committed (the white board's pass first, which lights no
     // artwork), then SIGKILL, mid-session.
     let mut doses = 0;
@@ -452,12 +488,21 @@ async fn the_ledgers_totals_survive_a_sigkill_of_the_daemon() {
     assert_eq!(status, 200, "{artwork}");
     assert_eq!(artwork["frames"], rows.len() as u64);
     let api = artwork["last_12_months_lx_h"].as_f64().unwrap() * LUX_S_PER_LUX_H;
-    assert!((api - committed).abs() < 1e-9, "API {api} lx·s, ledger {committed}");
+    assert!(
+        (api - committed).abs() < 1e-9,
+        "API {api} lx·s, ledger {committed}"
+    );
     assert!(rows.len() >= 5, "{rows:?}");
     // Every frame durable on disk has its dose in the ledger, in order; at most the one
     // bracket the kill cut off before its frame was written is in the ledger alone.
     let frames = manifest(&data.join(&id)).frames;
-    assert!(rows.len() == frames.len() || rows.len() == frames.len() + 1, "{} rows, {} frames", rows.len(), frames.len());
+    let (committed_rows, durable_frames) = (rows.len(), frames.len());
+    assert!(
+        rows.len() == frames.len() || rows.len() == frames.len() + 1,
+        "{} rows, {} frames",
+        rows.len(),
+        frames.len()
+    );
     for (i, f) in frames.iter().enumerate() {
         // stack.json's decimal, read back, to the last bit or so.
         let manifest = f.dose_lux_s.unwrap();
@@ -465,6 +510,38 @@ async fn the_ledgers_totals_survive_a_sigkill_of_the_daemon() {
     }
     let (_, view) = get(&base, &format!("/sessions/{id}")).await;
     assert_eq!(view["state"], "interrupted", "{view}");
+    // Resumed, it goes on from its first frame not on disk, into the same account; its
+    // report carries the session's whole dose, every bracket the ledger holds.
+    let (status, _) = post(
+        &base,
+        &format!("/sessions/{id}/state"),
+        json!({"action": "resume"}),
+    )
+    .await;
+    assert_eq!(status, 202);
+    until_state(&base, &id, "completed").await;
+    let rows = ledger_rows(&db, "1850.3");
+    assert!(rows.len() >= 16, "{}", rows.len());
+    let (_, report) = get(&base, &format!("/sessions/{id}/report")).await;
+    let dose = &report["light_dose"];
+    assert_eq!(dose["frames"], rows.len() as u64, "{dose}");
+    let session_lux_s = dose["session_lx_h"].as_f64().unwrap() * LUX_S_PER_LUX_H;
+    let all: f64 = rows.iter().sum();
+    assert!(
+        (session_lux_s - all).abs() < 1e-9 * all,
+        "{session_lux_s} vs {all}"
+    );
+    assert_eq!(dose["budget_lx_h"], 600000.0);
+    let (_, artwork) = get(&base, "/artworks/1850.3/dose").await;
+    let api = artwork["last_12_months_lx_h"].as_f64().unwrap() * LUX_S_PER_LUX_H;
+    assert!((api - all).abs() < 1e-9 * all);
+    eprintln!(
+        "SIGKILL after {} brackets committed ({} frames durable); resumed to {} brackets, {all:.3} lx·s = {:.6} lx·h",
+        committed_rows,
+        durable_frames,
+        rows.len(),
+        all / LUX_S_PER_LUX_H
+    );
 }
 
 #[test]
@@ -472,24 +549,40 @@ fn the_profiles_illuminance_is_checked_key_by_key() {
     let mut t = common::default_table();
     let leds = t["lights"]["leds"].as_array().unwrap().len();
     {
-        let led = t["lights"].as_table_mut().unwrap()["leds"].as_array_mut().unwrap()[3]
+        let led = t["lights"].as_table_mut().unwrap()["leds"]
+            .as_array_mut()
+            .unwrap()[3]
             .as_table_mut()
             .unwrap();
         led.insert("lux".into(), 1e7.into());
     }
     let e = common::parse(&t).unwrap_err().to_string();
-    assert!(e.contains("lights.leds[3].lux: is 10000000 lx; allowed range is 0.1 lx to 200000 lx"), "{e}");
-    t["lights"].as_table_mut().unwrap()["leds"].as_array_mut().unwrap()[3]
+    assert!(
+        e.contains("lights.leds[3].lux: is 10000000 lx; allowed range is 0.1 lx to 200000 lx"),
+        "{e}"
+    );
+    t["lights"].as_table_mut().unwrap()["leds"]
+        .as_array_mut()
+        .unwrap()[3]
         .as_table_mut()
         .unwrap()
         .remove("lux");
     let e = common::parse(&t).unwrap_err().to_string();
-    assert!(e.contains(&format!("{} of {leds} LEDs give their illuminance", leds - 1)), "{e}");
+    assert!(
+        e.contains(&format!(
+            "{} of {leds} LEDs give their illuminance",
+            leds - 1
+        )),
+        "{e}"
+    );
     assert!(e.contains("missing: LEDs 3"), "{e}");
     let mut t = common::default_table();
     common::set(&mut t, "lights.lamp_lux", 1000.0.into());
     let e = common::parse(&t).unwrap_err().to_string();
-    assert!(e.contains("lights.lamp_lux: is for an arm rig's lamp"), "{e}");
+    assert!(
+        e.contains("lights.lamp_lux: is for an arm rig's lamp"),
+        "{e}"
+    );
     // Every rig profile shipped gives its lights' illuminance.
     for entry in std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/rig-profiles")).unwrap() {
         let path = entry.unwrap().path();
@@ -498,4 +591,24 @@ fn the_profiles_illuminance_is_checked_key_by_key() {
             assert!(p.has_lux(), "{} gives no lux", path.display());
         }
     }
+}
+
+#[test]
+fn the_dose_configuration_is_checked() {
+    use reflectd::daemon::ConfigFile;
+    use reflectd::dose::Sensitivity;
+    let c = ConfigFile::from_toml(include_str!("../../deploy/reflectd.toml")).unwrap();
+    let budgets = &c.dose.budgets_lx_h;
+    assert_eq!(budgets.of(Sensitivity::High), Some(15_000.0));
+    assert_eq!(budgets.of(Sensitivity::Medium), Some(150_000.0));
+    assert_eq!(budgets.of(Sensitivity::Low), Some(600_000.0));
+    assert_eq!(budgets.of(Sensitivity::Irresponsive), None);
+    // With no [dose] at all: the same CIE 157 table.
+    let defaults = ConfigFile::from_toml("").unwrap().dose;
+    assert_eq!(defaults.budgets_lx_h, *budgets);
+    assert_eq!(defaults.database, None);
+    let e = ConfigFile::from_toml("[dose.budgets_lx_h]\nhigh = -3.0\n").unwrap_err();
+    assert!(e.contains("dose.budgets_lx_h.high is -3"), "{e}");
+    let e = ConfigFile::from_toml("[dose]\nallowance_s_per_exposure = 99.0\n").unwrap_err();
+    assert!(e.contains("allowance_s_per_exposure is 99"), "{e}");
 }

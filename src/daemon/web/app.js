@@ -185,6 +185,8 @@ $('queue-form').addEventListener('submit', async (e) => {
     profile: rig ? rig.profile : undefined,
     method: f.get('method'),
   };
+  if (f.get('sensitivity')) plan.artwork.sensitivity = f.get('sensitivity');
+  if (f.get('light_budget_lx_h').trim()) plan.artwork.light_budget_lx_h = Number(f.get('light_budget_lx_h'));
   const kind = f.get('light_kind');
   if (kind === 'subset') plan.lights = { kind, lights: numbers(f.get('subset')) };
   if (kind === 'grid') {
@@ -192,9 +194,9 @@ $('queue-form').addEventListener('submit', async (e) => {
   }
   if (f.get('bracket').trim()) plan.bracket_s = numbers(f.get('bracket'));
   $('form-problem').textContent = '';
-  const bad = [...(plan.lights?.lights || []), ...(plan.lights?.zenith_deg || []), ...(plan.bracket_s || [])].some(Number.isNaN);
+  const bad = [...(plan.lights?.lights || []), ...(plan.lights?.zenith_deg || []), ...(plan.bracket_s || []), plan.artwork.light_budget_lx_h ?? 0].some(Number.isNaN);
   if (bad) {
-    $('form-problem').textContent = 'Lights, zenith angles and exposures are numbers, separated by commas.';
+    $('form-problem').textContent = 'Lights, zenith angles, exposures and the light budget are numbers (lists separated by commas).';
     return;
   }
   try {
@@ -336,6 +338,19 @@ function showState(session) {
   $('live-message').textContent = session.message || '';
   $('live-actions').replaceChildren(...actions(session));
   showProgress(session.progress, session.state);
+  showDose(session.dose);
+}
+
+// The artwork's light dose: this session's, and its budget, used and left (lx·h).
+function showDose(d) {
+  if (!d) { $('live-dose').textContent = ''; return; }
+  const lxh = (v) => `${v < 10 ? v.toFixed(4) : v.toFixed(1)} lx·h`;
+  let text = `Light dose: ${lxh(d.session_lx_h)} this session`;
+  if (d.predicted_lx_h != null) text += ` (predicted ${lxh(d.predicted_lx_h)})`;
+  text += d.budget_lx_h == null
+    ? ` · no budget (${d.budget_from})`
+    : ` · budget ${lxh(d.budget_lx_h)} a year (${d.budget_from}), used ${lxh(d.used_lx_h)}, left ${lxh(d.left_lx_h)}`;
+  $('live-dose').textContent = text;
 }
 
 function showProgress(p, state = $('live').dataset.state) {
@@ -375,6 +390,8 @@ async function watch(id) {
         if (FINAL.includes(data.session.state)) refreshSessions();
       } else if (event === 'progress') {
         showProgress(data.progress);
+      } else if (event === 'dose') {
+        showDose(data.dose);
       } else if (event === 'reconstruction') {
         const p = { ...live.progress, reconstructing: true, stage: data };
         showProgress(p);

@@ -550,7 +550,9 @@ impl Profile {
     pub fn has_lux(&self) -> bool {
         match &self.arm {
             Some(_) => self.lights.lamp_lux.is_some(),
-            None => !self.lights.leds.is_empty() && self.lights.leds.iter().all(|l| l.lux.is_some()),
+            None => {
+                !self.lights.leds.is_empty() && self.lights.leds.iter().all(|l| l.lux.is_some())
+            }
         }
     }
 

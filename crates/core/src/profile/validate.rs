@@ -441,10 +441,18 @@ fn check_lux(c: &mut Checks, p: &Profile) {
             c.range("lights.lamp_lux", lux, MIN_LUX, MAX_LUX, unit);
         }
     }
-    let given: Vec<usize> = (0..l.leds.len()).filter(|&i| l.leds[i].lux.is_some()).collect();
+    let given: Vec<usize> = (0..l.leds.len())
+        .filter(|&i| l.leds[i].lux.is_some())
+        .collect();
     for &i in &given {
         if let Some(lux) = l.leds[i].lux {
-            c.range(&format!("lights.leds[{i}].lux"), lux, MIN_LUX, MAX_LUX, unit);
+            c.range(
+                &format!("lights.leds[{i}].lux"),
+                lux,
+                MIN_LUX,
+                MAX_LUX,
+                unit,
+            );
         }
     }
     if !given.is_empty() && given.len() < l.leds.len() {

@@ -204,7 +204,7 @@ pub fn geometric_peak(profile: &Profile, position: glam::DVec3, facing: bool) ->
         true => 1.0 / (position - centre).length_squared(),
         false => irradiance(centre),
     };
-    if !(reference > 0.0) {
+    if reference.is_nan() || reference <= 0.0 {
         return 1.0;
     }
     const STEPS: u32 = 32;
@@ -258,7 +258,7 @@ pub fn flat_peak(flat: &Image) -> Option<f64> {
         (w / 2).saturating_sub(block / 2),
         (h / 2).saturating_sub(block / 2),
     );
-    if !(centre > 0.0) {
+    if centre.is_nan() || centre <= 0.0 {
         return None;
     }
     let mut peak: f64 = 0.0;

@@ -115,6 +115,12 @@ async fn a_frames_dose_is_lux_times_the_controllers_on_time_not_the_computers() 
     // nearly twice as bright for an LED at 25 degrees (cos / d²).
     assert!(lux[0] > 1.8 * 792.0 && lux[0] < 2.0 * 792.0, "{}", lux[0]);
     assert!((meter.spent_lux_s() - total).abs() < 1e-9);
+    eprintln!(
+        "LED 0: {:.1} lx at its brightest point x {expected_ms} ms of the firmware's on-time = {:.3} lx·s; the computer's clock said {:.3} s",
+        lux[0],
+        manifest.frames[0].dose_lux_s.unwrap(),
+        manifest.frames[0].light_on_s.unwrap()
+    );
     // Not other LEDs' time: the ones the plan left out were never lit.
     assert_eq!(counters[1], 0);
 }
@@ -178,6 +184,10 @@ async fn a_plan_over_its_budget_is_refused_before_any_light_and_says_what_fits()
         })
         .collect();
     assert!(fit.len() >= 3, "{fit:?}");
+    eprintln!(
+        "refused: needs {needed_lx_h:.4} lx·h, 0.5 left; the first {} lights fit",
+        fit.len()
+    );
     assert!(
         detail.contains(&format!(
             "\"lights\": [{}]",
@@ -298,6 +308,9 @@ async fn a_session_whose_dose_outruns_its_prediction_stops_dark_before_the_frame
         spent += l * on_s;
     }
     let stop = stop.unwrap();
+    eprintln!(
+        "budget {budget_lux_s:.3} lx·s (predicted plan {predicted_lux_s:.3}, actual {actual_lux_s:.3}): stops before light {stop}, {spent:.3} lx·s spent"
+    );
     assert!((4..12).contains(&stop), "stops at {stop}");
     let budget_lx_h = budget_lux_s / LUX_S_PER_LUX_H;
     let (status, view) = post(

@@ -891,7 +891,13 @@ fn cli_meter(
                 left_lx_h: left,
                 budget_lx_h,
                 used_lx_h,
-                fits: crate::dose::what_fits(profile, None, left * LUX_S_PER_LUX_H, allowance),
+                fits: crate::dose::what_fits(
+                    profile,
+                    None,
+                    left * LUX_S_PER_LUX_H,
+                    allowance,
+                    crate::dose::FitsAs::Profile,
+                ),
             }
             .into());
         }

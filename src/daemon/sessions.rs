@@ -428,6 +428,7 @@ impl Sessions {
                         resolved.lights.as_deref(),
                         left_lx_h * LUX_S_PER_LUX_H,
                         allowance,
+                        crate::dose::FitsAs::Plan,
                     ),
                     accession_number,
                     needed_lx_h,

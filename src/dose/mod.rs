@@ -208,7 +208,9 @@ pub fn geometric_peak(profile: &Profile, position: glam::DVec3, facing: bool) ->
         return 1.0;
     }
     const STEPS: u32 = 32;
-    let mut peak: f64 = 1.0;
+    // An LED's centre is itself a point of the frame (1); a lamp metered square to it
+    // may light every point of an oblique frame less than that.
+    let mut peak: f64 = if facing { 0.0 } else { 1.0 };
     for j in 0..=STEPS {
         for i in 0..=STEPS {
             let u = camera.width as f64 * i as f64 / STEPS as f64;
@@ -218,7 +220,7 @@ pub fn geometric_peak(profile: &Profile, position: glam::DVec3, facing: bool) ->
             }
         }
     }
-    peak
+    if peak > 0.0 { peak } else { 1.0 }
 }
 
 /// Side of the blocks a flat field is averaged over before its brightest block is
@@ -351,6 +353,14 @@ pub fn predict(
     Some(Prediction { lights: out, on_s })
 }
 
+/// How [`what_fits`] words a plan: as the daemon's scan plan (JSON keys), or as the
+/// profile `reflectd scan` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FitsAs {
+    Plan,
+    Profile,
+}
+
 /// Which plans would fit `left_lux_s`, in words for the operator: the first light
 /// positions of the plan that fit (at least three, for a reconstruction), and the
 /// plan's bracket without its longest exposures that fits with every light.
@@ -359,6 +369,7 @@ pub fn what_fits(
     lights: Option<&[usize]>,
     left_lux_s: f64,
     allowance_s: f64,
+    said_as: FitsAs,
 ) -> String {
     let mut options = Vec::new();
     if let Some(prediction) = predict(profile, lights, allowance_s) {
@@ -373,11 +384,18 @@ pub fn what_fits(
             .map(|(l, _)| *l)
             .collect();
         if fit.len() >= 3 {
-            options.push(format!(
-                "fewer lights: the plan's first {} light positions fit, \"lights\": {{\"kind\": \"subset\", \"lights\": {:?}}}",
-                fit.len(),
-                fit
-            ));
+            options.push(match said_as {
+                FitsAs::Plan => format!(
+                    "fewer lights: the plan's first {} light positions fit, \"lights\": {{\"kind\": \"subset\", \"lights\": {:?}}}",
+                    fit.len(),
+                    fit
+                ),
+                FitsAs::Profile => format!(
+                    "fewer lights: the first {} light positions fit ({:?}; a daemon plan takes them as a subset)",
+                    fit.len(),
+                    fit
+                ),
+            });
         }
     }
     let mut shorter = profile.clone();
@@ -385,8 +403,12 @@ pub fn what_fits(
         shorter.bracket.exposures.pop();
         if let Some(p) = predict(&shorter, lights, allowance_s) {
             if p.total_lux_s() <= left_lux_s {
+                let key = match said_as {
+                    FitsAs::Plan => "\"bracket_s\":",
+                    FitsAs::Profile => "the profile's bracket.exposures =",
+                };
                 options.push(format!(
-                    "a shorter bracket: \"bracket_s\": {:?} with every light, {:.4} lx·h",
+                    "a shorter bracket: {key} {:?} with every light, {:.4} lx·h",
                     shorter.bracket.exposures,
                     p.total_lux_s() / LUX_S_PER_LUX_H
                 ));

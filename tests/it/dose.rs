@@ -625,3 +625,52 @@ fn the_dose_configuration_is_checked() {
     let e = ConfigFile::from_toml("[dose]\nallowance_s_per_exposure = 99.0\n").unwrap_err();
     assert!(e.contains("allowance_s_per_exposure is 99"), "{e}");
 }
+
+#[test]
+fn reflectd_scan_records_its_dose_in_the_ledger_and_is_refused_over_budget() {
+    let dir = tempfile::tempdir().unwrap();
+    let rig = dir.path().join("rig.toml");
+    std::fs::write(&rig, toml::to_string(&no_board_table()).unwrap()).unwrap();
+    let db = dir.path().join("dose.sqlite");
+    let scan = |out: &str, budget: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_reflectd"))
+            .args(["scan", "--method", "ps", "--profile"])
+            .arg(&rig)
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .args(["--accession", "1776.2", "--ledger"])
+            .arg(&db)
+            .args(budget)
+            .output()
+            .unwrap()
+    };
+    // Over budget: refused before any folder is made or light goes on.
+    let refused = scan("over", &["--light-budget-lx-h", "0.5"]);
+    assert!(!refused.status.success());
+    let said = String::from_utf8_lossy(&refused.stderr);
+    assert!(said.contains("0.5000 lx·h is left of its budget"), "{said}");
+    assert!(
+        said.contains("a shorter bracket: the profile's bracket.exposures = [0.001]"),
+        "{said}"
+    );
+    assert!(!dir.path().join("over").exists());
+    assert!(ledger_rows(&db, "1776.2").is_empty());
+    // Within its category's budget: every frame in the ledger, the total in the report.
+    let done = scan("ok", &["--sensitivity", "medium"]);
+    let said = String::from_utf8_lossy(&done.stderr);
+    assert!(done.status.success(), "{said}");
+    let rows = ledger_rows(&db, "1776.2");
+    assert_eq!(rows.len(), 16);
+    let frames = manifest(&dir.path().join("ok")).frames;
+    let total: f64 = frames.iter().map(|f| f.dose_lux_s.unwrap()).sum();
+    let ledger: f64 = rows.iter().sum();
+    assert!((total - ledger).abs() < 1e-9 * ledger);
+    let report: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("ok/results/report.json")).unwrap(),
+    )
+    .unwrap();
+    let dose = &report["light_dose"];
+    assert!((dose["session_lx_h"].as_f64().unwrap() * LUX_S_PER_LUX_H - ledger).abs() < 1e-9);
+    assert_eq!(dose["budget_lx_h"], 150000.0);
+    assert!(said.contains("light dose: "), "{said}");
+}

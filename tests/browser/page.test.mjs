@@ -53,6 +53,7 @@ try {
   await page.check('input[name=light_kind][value=subset]');
   await page.fill('input[name=subset]', '0, 2, 4, 6, 8, 10, 12, 14');
   await page.fill('input[name=bracket]', '0.002, 0.008, 0.032');
+  await page.selectOption('select[name=sensitivity]', 'low');
   await page.click('#queue-submit');
   await page.waitForSelector('#sessions tbody tr[data-state]');
   await confirmWhenAsked(page, 'lay the white board (reflectance 0.95)');
@@ -70,6 +71,9 @@ try {
   check(stack.frames.every((f) => f.exposures_s.join(',') === '0.002,0.008,0.032'), 'the stack was not taken with the bracket from the form');
   check(await page.locator('#live-frame').isVisible(), 'the live view shows no frame');
   check((await page.textContent('#live-counts')).startsWith(`${total} of ${total} frames`), 'the live progress is not complete');
+  // The artwork's light dose: this session's, its category's budget, used and left.
+  const dose = await page.textContent('#live-dose');
+  check(/^Light dose: \d+\.\d{4} lx·h this session \(predicted \d+\.\d{4} lx·h\) · budget 600000\.0 lx·h a year \(sensitivity low\), used \d+\.\d{4} lx·h, left 599999\.\d lx·h$/.test(dose), `the live dose reads ${dose}`);
   measured.frames = frames;
 
   // The gallery's card offers the exports: the mesh downloads as a PLY named for the

@@ -798,6 +798,32 @@ mod tests {
     }
 
     #[test]
+    fn a_lamp_metered_square_to_it_lights_an_oblique_frame_less() {
+        let text = include_str!("../../rig-profiles/sim-arm-halogen.toml");
+        let p = Profile::from_toml(text, std::path::Path::new("sim-arm-halogen.toml")).unwrap();
+        let d = p.arm.as_ref().unwrap().distance_m;
+        // Straight above the centre: the centre is the brightest point, and square to it.
+        let overhead = geometric_peak(&p, glam::DVec3::new(0.0, 0.0, d), true);
+        assert!((overhead - 1.0).abs() < 1e-9, "{overhead}");
+        // At 60 degrees the centre gets cos 60 of the metered value; the near edge more,
+        // but less than square-on.
+        let (s, c) = 60f64.to_radians().sin_cos();
+        let oblique = geometric_peak(&p, glam::DVec3::new(d * s, 0.0, d * c), true);
+        assert!(oblique > 0.5 && oblique < 1.0, "{oblique}");
+        // Every pose's brightest point: near the metered value for the steep circles (a
+        // point of the frame nearer the lamp than the centre up to a tenth above it),
+        // well below it for the low ones.
+        let lamp = p.lights.lamp_lux.unwrap();
+        let lux = peak_lux(&p).unwrap();
+        assert!(
+            lux.iter().all(|l| *l > 0.3 * lamp && *l < 1.15 * lamp),
+            "{lux:?}"
+        );
+        assert!(lux[0] > lamp, "{}", lux[0]);
+        assert!(lux[lux.len() - 1] < 0.6 * lamp, "{}", lux[lux.len() - 1]);
+    }
+
+    #[test]
     fn a_flat_fields_peak_is_its_brightest_block_over_its_centre() {
         let mut img = Image::new(64, 48, 3);
         for v in img.data.iter_mut() {

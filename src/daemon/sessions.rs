@@ -325,6 +325,7 @@ impl Sessions {
     /// A new session, to start by hand (`queued` false) or to run from the queue; the
     /// plan is refused where it cannot run on this rig.
     pub fn create(&self, plan: ScanPlan, queued: bool) -> Result<SessionView, PlanError> {
+        let plan = plan.normalised();
         let resolved = plan.resolve(&self.profile)?;
         let lights = resolved.light_count();
         // Before anything is made: refused where its dose would exceed the budget.

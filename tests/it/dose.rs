@@ -167,7 +167,13 @@ async fn a_plan_over_its_budget_is_refused_before_any_light_and_says_what_fits()
     assert!((2.0..3.0).contains(&needed_lx_h), "{needed_lx_h}");
     let plan = |budget: f64| json!({ "artwork": { "accession_number": "1890.4", "light_budget_lx_h": budget } });
     let (status, problem) = post(&base, "/sessions", plan(0.5)).await;
-    assert_eq!(status, 400, "{problem}");
+    // Well-formed, but more than the artwork's account has left: a conflict with the
+    // ledger's state (as the API's other state-dependent refusals are), problem+json.
+    assert_eq!(status, 409, "{problem}");
+    assert_eq!(
+        problem["title"],
+        "the artwork's light budget would be exceeded"
+    );
     let detail = problem["detail"].as_str().unwrap();
     assert!(
         detail.contains(&format!(

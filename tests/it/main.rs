@@ -5,14 +5,17 @@
 
 mod common;
 
+mod api_contract;
 mod daemon_api;
 mod dose;
 mod export;
 mod fit_sim;
+mod fuzz;
 mod hdr;
 mod hil_arm;
 mod hil_pty;
 mod import;
+mod load;
 mod mesh;
 mod metadata;
 mod panel_link;
@@ -23,5 +26,6 @@ mod sampling;
 mod scan_sim;
 mod sim_arm;
 mod soak;
+mod tls;
 mod ward;
 mod web_page;

@@ -54,6 +54,7 @@ pub fn router(sessions: Arc<Sessions>, access: Arc<super::access::Access>) -> Ro
         .routes(routes!(relight))
         .routes(routes!(viewer_model))
         .routes(routes!(metrics))
+        .routes(routes!(artwork_dose))
         .split_for_parts();
     // What the handlers check beyond the types (this rig's plans, the statuses every
     // route can answer, the links from a new session to its routes): src/daemon/contract.rs.
@@ -158,6 +159,15 @@ async fn list(AxumState(sessions): Shared) -> impl IntoResponse {
 
 impl From<PlanError> for Problem {
     fn from(e: PlanError) -> Problem {
+        // A well-formed plan that the artwork's light account cannot take now (the
+        // ledger's state, as a file not yet made is): a 409, before anything is made.
+        if matches!(e, PlanError::OverBudget { .. }) {
+            return Problem::new(
+                StatusCode::CONFLICT,
+                "the artwork's light budget would be exceeded",
+                e.to_string(),
+            );
+        }
         Problem::new(
             StatusCode::BAD_REQUEST,
             "the plan cannot run on this rig",
@@ -167,7 +177,7 @@ impl From<PlanError> for Problem {
 }
 
 /// A session to start by hand (`"action": "start"`).
-#[utoipa::path(post, path = "/api/v1/sessions", tag = "sessions", request_body = ScanPlan, responses((status = 201, description = "Created, idle: start it with the state action", body = SessionView), (status = 400, description = "A malformed plan", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A viewer token", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/sessions", tag = "sessions", request_body = ScanPlan, responses((status = 201, description = "Created, idle: start it with the state action", body = SessionView), (status = 400, description = "A malformed plan", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A viewer token", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Its predicted light dose is more than the artwork's budget has left (the detail says how much it needs, how much is left, and a plan that fits)", body = ProblemBody, content_type = "application/problem+json")))]
 async fn create(
     AxumState(sessions): Shared,
     Body(plan): Body<ScanPlan>,
@@ -175,8 +185,27 @@ async fn create(
     Ok((StatusCode::CREATED, Json(sessions.create(plan, false)?)))
 }
 
+/// An artwork's light dose as the ledger holds it: the last twelve months' (what its
+/// budget is checked against) and every session's.
+#[utoipa::path(get, path = "/api/v1/artworks/{accession_number}/dose", tag = "sessions", params(("accession_number" = String, Path, description = "The artwork's accession number")), responses((status = 200, description = "The artwork's dose in lx·h: the last twelve months and all", body = crate::dose::ledger::ArtworkDose), (status = 500, description = "The ledger cannot be read", body = ProblemBody, content_type = "application/problem+json")))]
+async fn artwork_dose(
+    AxumState(sessions): Shared,
+    Path(accession_number): Path<String>,
+) -> Result<Json<crate::dose::ledger::ArtworkDose>, Problem> {
+    sessions
+        .artwork_dose(&accession_number)
+        .map(Json)
+        .map_err(|e| {
+            Problem::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                "the light-dose ledger cannot be read",
+                e.to_string(),
+            )
+        })
+}
+
 /// A session for the queue: it runs unattended when the sessions before it are done.
-#[utoipa::path(post, path = "/api/v1/queue", tag = "sessions", request_body = ScanPlan, responses((status = 201, description = "Queued (running at once if the rig is free)", body = SessionView), (status = 400, description = "A malformed plan", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A viewer token", body = ProblemBody, content_type = "application/problem+json")))]
+#[utoipa::path(post, path = "/api/v1/queue", tag = "sessions", request_body = ScanPlan, responses((status = 201, description = "Queued (running at once if the rig is free)", body = SessionView), (status = 400, description = "A malformed plan", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A viewer token", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Its predicted light dose is more than the artwork's budget has left (the detail says how much it needs, how much is left, and a plan that fits)", body = ProblemBody, content_type = "application/problem+json")))]
 async fn enqueue(
     AxumState(sessions): Shared,
     Body(plan): Body<ScanPlan>,

@@ -39,6 +39,8 @@ pub struct Config {
     pub requests_per_10s: u32,
     /// Serve HTTPS with this certificate; None: plain HTTP.
     pub tls: Option<tls::TlsFiles>,
+    /// The light-dose ledger and the artworks' budgets.
+    pub dose: crate::dose::DoseConfig,
 }
 
 impl Config {
@@ -51,6 +53,7 @@ impl Config {
             tokens: Vec::new(),
             requests_per_10s: DEFAULT_REQUESTS_PER_10S,
             tls: None,
+            dose: crate::dose::DoseConfig::default(),
         }
     }
 }
@@ -75,6 +78,9 @@ pub struct ConfigFile {
     /// HTTPS: `[tls] cert = "server.pem"`, `key = "server.key"` (PEM; relative to the
     /// configuration file's folder).
     pub tls: Option<tls::TlsFiles>,
+    /// The light-dose ledger's file and the budgets of the sensitivity categories.
+    #[serde(default)]
+    pub dose: crate::dose::DoseConfig,
 }
 
 fn default_bind() -> SocketAddr {
@@ -88,8 +94,19 @@ fn default_rate() -> u32 {
 impl ConfigFile {
     pub fn from_toml(text: &str) -> Result<ConfigFile, String> {
         let de = toml::Deserializer::new(text);
-        serde_path_to_error::deserialize(de)
-            .map_err(|e| format!("key `{}`: {}", e.path(), e.inner()))
+        let file: ConfigFile = serde_path_to_error::deserialize(de)
+            .map_err(|e| format!("key `{}`: {}", e.path(), e.inner()))?;
+        let mut problems = file.dose.budgets_lx_h.problems();
+        let allowance = file.dose.allowance_s_per_exposure;
+        if !(allowance.is_finite() && (0.0..=10.0).contains(&allowance)) {
+            problems.push(format!(
+                "dose.allowance_s_per_exposure is {allowance}; allowed range is 0 to 10 seconds"
+            ));
+        }
+        if !problems.is_empty() {
+            return Err(problems.join("; "));
+        }
+        Ok(file)
     }
 }
 
@@ -115,6 +132,8 @@ pub enum ServeError {
     Store(#[from] crate::store::StoreError),
     #[error(transparent)]
     Pool(#[from] reflectd_reconstruct::pipeline::PipelineError),
+    #[error(transparent)]
+    Ledger(#[from] crate::dose::ledger::LedgerError),
 }
 
 /// A daemon listening and ready: its address, and the future that serves until
@@ -160,7 +179,13 @@ impl Daemon {
         let pool = crate::pool::ReconstructionPool::start(crate::pool::Threads::LeaveOneCore)?;
         Ok(Daemon {
             addr,
-            sessions: sessions::Sessions::open(config.profile, rig, config.data_dir, pool)?,
+            sessions: sessions::Sessions::open(
+                config.profile,
+                rig,
+                config.data_dir,
+                pool,
+                config.dose,
+            )?,
             access,
             listener,
             tls,

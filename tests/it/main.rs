@@ -7,6 +7,7 @@ mod common;
 
 mod api_contract;
 mod daemon_api;
+mod dose;
 mod export;
 mod fit_sim;
 mod fuzz;

@@ -65,6 +65,8 @@ pub struct Estimates {
     rho_d: [f64; 3 * MAX_LIGHTS],
     cos_i: [f64; MAX_LIGHTS],
     used: usize,
+    /// The sum of p / cos θi over the usable lights and channels (see [`Spread::level`]).
+    level_sum: f64,
 }
 
 impl Default for Estimates {
@@ -73,6 +75,7 @@ impl Default for Estimates {
             rho_d: [0.0; 3 * MAX_LIGHTS],
             cos_i: [0.0; MAX_LIGHTS],
             used: 0,
+            level_sum: 0.0,
         }
     }
 }
@@ -96,6 +99,7 @@ impl Estimates {
     /// three lights face the surface (or the camera does not).
     pub fn compute(&mut self, obs: &Observation<'_>, n: DVec3, lobe: &WardLobe) -> bool {
         self.used = 0;
+        self.level_sum = 0.0;
         if n.dot(obs.view) < MIN_COS {
             return false;
         }
@@ -106,9 +110,13 @@ impl Estimates {
             }
             let spec = std::f64::consts::PI * lobe.specular(n, *l, obs.view);
             let u = self.used;
+            let mut seen_sum = 0.0;
             for c in 0..3 {
-                self.rho_d[u * 3 + c] = obs.responses[k * 3 + c] as f64 / cos_i - spec;
+                let seen = obs.responses[k * 3 + c] as f64 / cos_i;
+                seen_sum += seen;
+                self.rho_d[u * 3 + c] = seen - spec;
             }
+            self.level_sum += seen_sum;
             self.cos_i[u] = cos_i;
             self.used += 1;
         }
@@ -133,26 +141,9 @@ impl Estimates {
         Spread {
             mean,
             variance: squares / (3.0 * (k as f64 - 1.0)),
-            level: 0.0,
+            level: self.level_sum / (3.0 * k as f64),
             lights: k,
         }
-    }
-
-    /// The spread, with the level the sensor saw (the estimates plus the lobe back).
-    pub fn spread_with_level(&self, obs: &Observation<'_>, n: DVec3) -> Spread {
-        let mut s = self.spread();
-        let mut level = 0.0;
-        for (k, l) in obs.lights.iter().enumerate() {
-            let cos_i = n.dot(*l);
-            if cos_i >= MIN_COS {
-                level += obs.responses[k * 3..k * 3 + 3]
-                    .iter()
-                    .map(|p| *p as f64 / cos_i)
-                    .sum::<f64>();
-            }
-        }
-        s.level = level / (3.0 * s.lights.max(1) as f64);
-        s
     }
 
     /// RMS misfit in response units of the model cos θi (ρd + π f_s) with ρd = `mean`.

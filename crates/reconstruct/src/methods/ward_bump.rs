@@ -153,7 +153,7 @@ impl Method for WardBump {
         let flat_pixels = bands::map_pixels(bands, |_, obs| {
             let mut e = Estimates::default();
             e.compute(obs, flat, &lobe).then(|| {
-                let s = e.spread_with_level(obs, flat);
+                let s = e.spread();
                 (s, e.residual(&s.mean) as f32)
             })
         })?;
@@ -199,7 +199,7 @@ impl Method for WardBump {
             let a = annealing.run(pixel, obs, &frame, &lobe, noise_at(pixel)?, &mut e)?;
             solve(obs, a, &mut e)
         })?;
-        let width = cam_width(bands);
+        let width = bands.geometry().camera.width as usize;
         let mut reruns = 0;
         for pass in 1..=RERUN_PASSES {
             check_cancelled(listener)?;
@@ -366,14 +366,10 @@ impl Solved {
     }
 }
 
-fn cam_width(bands: &dyn crate::bands::Bands) -> usize {
-    bands.geometry().camera.width as usize
-}
-
 /// A pixel's spread under `n` with `lobe`, with the level it saw.
 fn spread_at(obs: &Observation<'_>, n: DVec3, lobe: &WardLobe) -> Option<Spread> {
     let mut e = Estimates::default();
-    e.compute(obs, n, lobe).then(|| e.spread_with_level(obs, n))
+    e.compute(obs, n, lobe).then(|| e.spread())
 }
 
 fn learn_noise<'a>(spreads: impl Iterator<Item = &'a Spread>) -> Option<NoiseCurve> {

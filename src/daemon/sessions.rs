@@ -575,6 +575,13 @@ impl Sessions {
                 return Err(SessionError::RigBusy(busy.view.id.clone()));
             }
         }
+        // The ledger hears how a session ended before anyone hears it ended: whoever
+        // sees the final state sees the ledger closed.
+        if to.is_final() && !from.is_final() {
+            if let Err(e) = self.ledger().end_session(id, &to.name()) {
+                tracing::error!(session = id, "{e}");
+            }
+        }
         let s = sessions.get_mut(id).expect("found above");
         s.view.state = to;
         s.view.allowed = to.allowed();
@@ -808,7 +815,6 @@ impl Sessions {
             Err(e) => tracing::error!(session = id, "{e}"),
             Ok(_) => {}
         }
-        self.dose_ended(&id);
         // The rig is free (if a failed capture held it until now): the queue goes on.
         self.schedule();
     }
@@ -941,21 +947,6 @@ impl Sessions {
                 tracing::warn!(session = id, "the report's light dose: {e}");
             }
         }
-    }
-
-    /// A session ended: the ledger says how, and its record keeps its final account.
-    fn dose_ended(&self, id: &str) {
-        let Ok(view) = self.get(id) else {
-            return;
-        };
-        let state = serde_json::to_value(view.state)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_string))
-            .unwrap_or_default();
-        if let Err(e) = self.ledger().end_session(id, &state) {
-            tracing::error!(session = id, "{e}");
-        }
-        self.persist(&view);
     }
 }
 

@@ -123,6 +123,14 @@ impl State {
             .map(|(_, _, to)| *to)
     }
 
+    /// Its name, as the API and the ledger write it.
+    pub fn name(self) -> String {
+        match serde_json::to_value(self) {
+            Ok(serde_json::Value::String(name)) => name,
+            _ => format!("{self:?}"),
+        }
+    }
+
     /// A finished session: nothing leads out of it, and its data may be deleted.
     pub fn is_final(self) -> bool {
         matches!(self, Completed | Aborted | Failed)

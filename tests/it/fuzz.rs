@@ -395,8 +395,10 @@ async fn scan_plans_through_the_api() {
         // The daemon's session records live in the data folder too.
         let before = snapshot(data.path());
         pace().await;
+        // `POST /sessions` reads a plan as `POST /queue` does (one `Sessions::create`),
+        // and leaves an accepted one idle: nothing runs to write beside the next check.
         let r = http
-            .post(format!("{base}/queue"))
+            .post(format!("{base}/sessions"))
             .header("content-type", "application/json")
             .body(bytes.clone())
             .send()
@@ -415,19 +417,6 @@ async fn scan_plans_through_the_api() {
             );
         } else {
             accepted += 1;
-            // Stop it at once, and wait until it has, so the next refusal is checked
-            // against a data folder nothing is writing to.
-            let id: serde_json::Value = r.json().await.unwrap();
-            if let Some(id) = id["id"].as_str() {
-                pace().await;
-                let _ = http
-                    .post(format!("{base}/sessions/{id}/state"))
-                    .json(&serde_json::json!({"action": "abort"}))
-                    .send()
-                    .await;
-                crate::common::until_state(&http, &base, id, &["aborted", "failed", "completed"])
-                    .await;
-            }
         }
     }
     eprintln!("scan plans: {refused} refused, {accepted} accepted");

@@ -903,6 +903,7 @@ fn cli_meter(
                 left_lx_h: left,
                 budget_lx_h,
                 used_lx_h,
+                held: String::new(),
                 fits: crate::dose::what_fits(
                     profile,
                     None,

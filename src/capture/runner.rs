@@ -479,7 +479,19 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 // controller is not still lighting it, when it stopped is unknown.
                 let done = match light_changed(&mut **lights, walker.lit()).await {
                     Err(e) => Outcome::Failed(e),
-                    Ok(Some(reason)) => Outcome::LightChanged(reason),
+                    Ok(Some(reason)) => {
+                        // Dark before anything else: the bracket is taken again (or the
+                        // budget refuses it) from a light the controller switches on
+                        // anew, and what this one gave is settled below with it off.
+                        match lights.all_off().await {
+                            Ok(()) => on_event(CaptureEvent::Light {
+                                light,
+                                current_ma: None,
+                            }),
+                            Err(e) => tracing::error!("switching off a changed light: {e}"),
+                        }
+                        Outcome::LightChanged(reason)
+                    }
                     Ok(None) => {
                         let off = lights.all_off().await;
                         if off.is_ok() {

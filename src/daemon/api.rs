@@ -319,48 +319,39 @@ async fn events(
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
 }
 
-/// How often the rig stream looks at the rig for a change (what is lit, the arm's
-/// pose, who holds it), seconds.
-const RIG_POLL_S: f64 = 0.2;
-
 /// The rig's own stream: `rig` (first, and whenever the rig changes: a light on or off,
 /// the arm moved, a session took it or let it go), then every session's events with
-/// its `session_id`.
+/// its `session_id`. The changes come from the daemon's one rig watcher
+/// ([`Sessions::watch_rig`]), not from a poll per stream.
 #[utoipa::path(get, path = "/api/v1/rig/events", tag = "rig", responses((status = 200, description = "Server-sent events: `rig` (the rig now: first, and at every change), then every session's `state`, `light`, `frame`, `progress`, `warning` and `reconstruction`, each with `session_id`", body = String, content_type = "text/event-stream")))]
 async fn rig_events(
     AxumState(sessions): Shared,
 ) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>>> {
+    // Subscribed before the first view is taken: a change in between is not missed.
     let rx = sessions.subscribe_rig();
-    let mut poll = tokio::time::interval(std::time::Duration::from_secs_f64(RIG_POLL_S));
-    poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let first = sessions.rig_view();
     let stream = futures::stream::unfold(
-        (sessions, rx, poll, None::<RigView>),
-        |(sessions, mut rx, mut poll, mut shown)| async move {
+        (rx, Some(first), None::<RigView>),
+        |(mut rx, first, mut shown)| async move {
+            if let Some(first) = first {
+                let item = sse("rig", &first);
+                return Some((Ok(item), (rx, None, Some(first))));
+            }
             let item = loop {
-                tokio::select! {
-                    received = rx.recv() => match received {
-                        Ok(RigItem::Session(e)) => break sse(e.event.name(), &e),
-                        Ok(RigItem::Rig(now)) => {
-                            if shown.as_ref() != Some(&*now) {
-                                let item = sse("rig", &*now);
-                                shown = Some(*now);
-                                break item;
-                            }
-                        }
-                        Err(RecvError::Lagged(n)) => break sse("warning", &lagged(n)),
-                        Err(RecvError::Closed) => return None,
-                    },
-                    _ = poll.tick() => {
-                        let now = sessions.rig_view();
-                        if shown.as_ref() != Some(&now) {
-                            let item = sse("rig", &now);
-                            shown = Some(now);
+                match rx.recv().await {
+                    Ok(RigItem::Session(e)) => break sse(e.event.name(), &e),
+                    Ok(RigItem::Rig(now)) => {
+                        if shown.as_ref() != Some(&*now) {
+                            let item = sse("rig", &*now);
+                            shown = Some(*now);
                             break item;
                         }
                     }
+                    Err(RecvError::Lagged(n)) => break sse("warning", &lagged(n)),
+                    Err(RecvError::Closed) => return None,
                 }
             };
-            Some((Ok(item), (sessions, rx, poll, shown)))
+            Some((Ok(item), (rx, None, shown)))
         },
     );
     Sse::new(stream).keep_alive(KeepAlive::default())

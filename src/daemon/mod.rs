@@ -209,6 +209,7 @@ impl Daemon {
         tracing::info!(addr = %self.addr, "serving");
         // What was queued before a restart runs now.
         self.sessions.schedule();
+        self.sessions.watch_rig();
         let notifier = notify::Notifier::from_env();
         let watchdog = notifier.as_ref().and_then(|n| {
             if let Err(e) = n.send("READY=1") {

@@ -204,14 +204,19 @@ pub enum PlanError {
     },
     /// The plan's predicted dose is more than the artwork's budget has left.
     #[error(
-        "the plan would give artwork {accession_number:?} {needed_lx_h:.4} lx·h of light and {left_lx_h:.4} lx·h is left of its budget ({budget_lx_h} lx·h per twelve months, {used_lx_h:.4} lx·h used in the last twelve months): {fits}"
+        "the plan would give artwork {accession_number:?} {needed_lx_h:.4} lx·h of light and {left_lx_h:.4} lx·h is left of its budget ({budget_lx_h} lx·h per twelve months, {used_lx_h:.4} lx·h used in the last twelve months{held}): {fits}"
     )]
     OverBudget {
         accession_number: String,
         needed_lx_h: f64,
+        /// The budget less what was used and what is held for the artwork's other
+        /// sessions.
         left_lx_h: f64,
         budget_lx_h: f64,
         used_lx_h: f64,
+        /// What is held for the artwork's other sessions not yet ended, in words (empty:
+        /// none).
+        held: String,
         /// Which plan would fit, in words.
         fits: String,
     },

@@ -151,6 +151,9 @@ struct Session {
     started: Option<std::time::Instant>,
 }
 
+/// How often the rig watcher looks at the rig for a change, seconds.
+const RIG_WATCH_S: f64 = 0.2;
+
 /// Every session of this daemon's rig.
 pub struct Sessions {
     profile: Profile,
@@ -175,6 +178,8 @@ pub struct Sessions {
     dose_config: DoseConfig,
     /// Every frame's dose on every artwork, durable across restarts.
     ledger: Mutex<Ledger>,
+    /// Held while a plan is checked against its artwork's budget and made a session.
+    admission: Mutex<()>,
 }
 
 /// Where the ledger lives by default, inside the data folder.
@@ -289,6 +294,7 @@ impl Sessions {
             shutdown,
             dose_config,
             ledger: Mutex::new(ledger),
+            admission: Mutex::new(()),
         });
         for view in sessions.list() {
             sessions.persist(&view);
@@ -328,8 +334,11 @@ impl Sessions {
         let plan = plan.normalised();
         let resolved = plan.resolve(&self.profile)?;
         let lights = resolved.light_count();
+        // One admission at a time: two plans for one artwork cannot both be promised
+        // the same part of its budget.
+        let _admission = self.admission.lock().unwrap_or_else(|e| e.into_inner());
         // Before anything is made: refused where its dose would exceed the budget.
-        let dose = self.dose_check(&plan, &resolved)?;
+        let dose = self.dose_check(&plan, &resolved, None)?;
         let id = uuid::Uuid::new_v4().simple().to_string()[..12].to_string();
         let number = self
             .next_number
@@ -395,12 +404,37 @@ impl Sessions {
         self.ledger().artwork(accession_number)
     }
 
-    /// The plan's dose against its artwork's budget: the account it starts with, or why
-    /// it cannot run (its predicted dose is more than is left, or it cannot be known).
+    /// What the artwork's sessions not yet ended (made, queued, running, interrupted),
+    /// other than `except`, are still predicted to give it, lx·h, and which they are: a
+    /// budget is promised to the plans already accepted before a new one is.
+    fn held_for(&self, accession_number: &str, except: Option<&str>) -> (f64, Vec<String>) {
+        let mut held = (0.0, Vec::new());
+        for s in self.lock().values() {
+            let v = &s.view;
+            if v.state.is_final()
+                || Some(v.id.as_str()) == except
+                || v.plan.artwork.accession_number != accession_number
+            {
+                continue;
+            }
+            let Some(dose) = &v.dose else { continue };
+            let still = dose.predicted_lx_h.unwrap_or(0.0) - dose.session_lx_h;
+            if still > 0.0 {
+                held.0 += still;
+                held.1.push(v.id.clone());
+            }
+        }
+        held
+    }
+
+    /// The plan's dose against its artwork's budget, less what is held for the artwork's
+    /// other sessions (all of them but `session`'s own): the account it starts with, or
+    /// why it cannot run (its predicted dose is more than is left, or it cannot be known).
     pub fn dose_check(
         &self,
         plan: &ScanPlan,
         resolved: &super::plan::Resolved,
+        session: Option<&str>,
     ) -> Result<SessionDose, PlanError> {
         let accession_number = resolved.artwork.accession_number.clone();
         let (budget_lx_h, budget_from) = self.budget_of(plan);
@@ -408,6 +442,7 @@ impl Sessions {
             .artwork_dose(&accession_number)
             .map_err(|e| PlanError::Ledger(e.to_string()))?
             .last_12_months_lx_h;
+        let (held_lx_h, held_for) = self.held_for(&accession_number, session);
         let allowance = self.dose_config.allowance_s_per_exposure;
         let prediction =
             crate::dose::predict(&resolved.profile, resolved.lights.as_deref(), allowance);
@@ -415,7 +450,8 @@ impl Sessions {
             .as_ref()
             .map(|p| p.total_lux_s() / LUX_S_PER_LUX_H);
         let left_lx_h = budget_lx_h.map(|b| (b - used_lx_h).max(0.0));
-        match (budget_lx_h, predicted_lx_h, left_lx_h) {
+        let unheld_lx_h = left_lx_h.map(|l| (l - held_lx_h).max(0.0));
+        match (budget_lx_h, predicted_lx_h, unheld_lx_h) {
             (Some(budget_lx_h), None, _) => {
                 return Err(PlanError::NoIlluminance {
                     accession_number,
@@ -436,6 +472,14 @@ impl Sessions {
                     left_lx_h,
                     budget_lx_h,
                     used_lx_h,
+                    held: match held_for.len() {
+                        0 => String::new(),
+                        n => format!(
+                            ", {held_lx_h:.4} lx·h held for its {n} other session{} not yet ended: {}",
+                            if n == 1 { "" } else { "s" },
+                            held_for.join(", ")
+                        ),
+                    },
                 });
             }
             _ => {}
@@ -508,6 +552,36 @@ impl Sessions {
             .get(id)
             .ok_or_else(|| SessionError::NotFound(id.into()))?;
         Ok((s.view.clone(), s.events.subscribe()))
+    }
+
+    /// Watch the rig for what no session event tells (a real rig's lights as the capture
+    /// reports them, the simulated arm's pose) and tell the rig streams when it changes;
+    /// one watcher for every stream, idle while none listens. It ends at shutdown.
+    pub fn watch_rig(self: &Arc<Self>) {
+        let sessions = self.clone();
+        let shutdown = self.shutdown.clone();
+        self.tasks.spawn(async move {
+            let mut tick = tokio::time::interval(std::time::Duration::from_secs_f64(RIG_WATCH_S));
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            let mut told: Option<super::rig::RigView> = None;
+            loop {
+                tokio::select! {
+                    _ = shutdown.cancelled() => return,
+                    _ = tick.tick() => {}
+                }
+                if sessions.rig_events.receiver_count() == 0 {
+                    told = None;
+                    continue;
+                }
+                let now = sessions.rig_view();
+                if told.as_ref() != Some(&now) {
+                    let _ = sessions
+                        .rig_events
+                        .send(RigItem::Rig(Box::new(now.clone())));
+                    told = Some(now);
+                }
+            }
+        });
     }
 
     /// Every session's events from here on.
@@ -848,7 +922,7 @@ impl Sessions {
         // one was made): a new session's whole plan must still fit, and every frame of
         // it, resumed or not, is guarded as it goes.
         let fresh = !(resume && dir.join(crate::store::manifest::MANIFEST_FILE).is_file());
-        let mut account = match self.dose_check(scan_plan, &resolved) {
+        let mut account = match self.dose_check(scan_plan, &resolved, Some(id)) {
             Ok(account) => account,
             Err(PlanError::OverBudget { .. } | PlanError::NoIlluminance { .. }) if !fresh => {
                 // Resumed: what is left of the plan is guarded frame by frame.
@@ -880,7 +954,11 @@ impl Sessions {
             account.session_lx_h = lux_s / LUX_S_PER_LUX_H;
             account.frames = frames;
         }
-        let left_lux_s = account.left_lx_h.map(|l| l * LUX_S_PER_LUX_H);
+        // The artwork's other sessions keep what they were promised.
+        let (held_lx_h, _) = self.held_for(&accession_number, Some(id));
+        let left_lux_s = account
+            .left_lx_h
+            .map(|l| (l - held_lx_h).max(0.0) * LUX_S_PER_LUX_H);
         if let Some(s) = self.lock().get_mut(id) {
             s.view.dose = Some(account);
         }

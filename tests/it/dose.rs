@@ -125,6 +125,105 @@ async fn a_frames_dose_is_lux_times_the_controllers_on_time_not_the_computers() 
     assert_eq!(counters[1], 0);
 }
 
+/// A panel whose controller reports `led` at half the current it was set to (as one that
+/// derated it on its own would), while the LED stays lit and its on-time counter runs.
+struct Derating<L> {
+    inner: L,
+    led: usize,
+}
+
+#[async_trait]
+impl<L: LightSource> LightSource for Derating<L> {
+    async fn identify(&mut self) -> Result<reflectd_devices::LightInfo, DeviceError> {
+        self.inner.identify().await
+    }
+
+    async fn set(&mut self, index: usize, current_ma: u16) -> Result<(), DeviceError> {
+        self.inner.set(index, current_ma).await
+    }
+
+    async fn all_off(&mut self) -> Result<(), DeviceError> {
+        self.inner.all_off().await
+    }
+
+    async fn status(&mut self) -> Result<reflectd_devices::LightStatus, DeviceError> {
+        let mut status = self.inner.status().await?;
+        if let Some((source, ma)) = status.lit
+            && source == self.led
+        {
+            status.lit = Some((source, ma / 2));
+        }
+        Ok(status)
+    }
+}
+
+/// A light the controller changed is switched off before its bracket is taken again;
+/// when the budget then refuses the retake, every millisecond the firmware counted for
+/// it is in the dose, and the rig is dark.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_retake_refused_for_the_budget_counts_all_the_changed_lights_on_time() {
+    let profile = no_board_profile();
+    let rig = SimRig::from_profile(&profile).unwrap();
+    let led = 3;
+    let mut lights = Derating {
+        inner: rig.lights(),
+        led,
+    };
+    let mut camera = rig.camera();
+    let dir = tempfile::tempdir().unwrap();
+    let mut session = common::session(&profile, &dir.path().join("s"));
+    let steps = capture::plan(&profile, Some(&[led]));
+    let lux = dose::peak_lux(&profile).unwrap()[led];
+    // Room for the first bracket as predicted before any is taken (85 ms of exposure and
+    // 4 x 50 ms of allowance) and a little more: from then on a bracket is predicted as
+    // the first was taken (87 ms), so two retakes fit and the third is refused.
+    let predicted_s = 0.085 + 4.0 * 0.05;
+    let left_lux_s = lux * (predicted_s + 0.5 * 0.087);
+    let mut meter = dose::Meter::new(&profile, Some(left_lux_s), None, 0.05).unwrap();
+    let mut events = Vec::new();
+    let result = capture::run(Capture {
+        profile: &profile,
+        target: Target::Object,
+        steps: &steps,
+        lights: &mut lights,
+        positioner: None,
+        camera: &mut camera,
+        session: &mut session,
+        frames_out: None,
+        on_event: &mut |e| events.push(e),
+        cancel: &CancellationToken::new(),
+        control: None,
+        from_light: 0,
+        dose: Some(&mut meter),
+    })
+    .await;
+    let Err(capture::CaptureError::OverBudget(over)) = result else {
+        panic!("{result:?}");
+    };
+    assert_eq!(over.light, led);
+    let retakes = events
+        .iter()
+        .filter(
+            |e| matches!(e, capture::CaptureEvent::BracketRetaken { light, .. } if *light == led),
+        )
+        .count();
+    assert_eq!(retakes, 3, "three retakes asked, the third refused");
+    assert_eq!(rig.lit(), None, "the rig is dark");
+    // The firmware's own count of the LED's on-time, all of it in the dose.
+    let on_ms = lights.status().await.unwrap().on_time_ms[led];
+    assert_eq!(on_ms, 3 * sim_on_ms(&profile.bracket.exposures));
+    let counted = meter.spent_lux_s();
+    eprintln!(
+        "changed light, retake refused: the firmware counted {on_ms} ms; the dose {counted:.3} lx·s = {:.3} lx x {:.3} s",
+        lux,
+        counted / lux
+    );
+    assert!(
+        (counted - lux * on_ms as f64 / 1000.0).abs() < 1e-9,
+        "{counted} lx·s counted for {on_ms} ms at {lux} lx"
+    );
+}
+
 /// The daemon on a free port with `profile` and `dose`, sessions and ledger in `dir`.
 async fn daemon_with(profile: Profile, dir: &Path, dose: reflectd::dose::DoseConfig) -> String {
     let mut config = Config::local("127.0.0.1:0".parse().unwrap(), profile, dir.to_owned());
@@ -229,6 +328,32 @@ async fn a_plan_over_its_budget_is_refused_before_any_light_and_says_what_fits()
     let predicted = view["dose"]["predicted_lx_h"].as_f64().unwrap();
     assert!(predicted <= 0.5 && predicted > 0.0, "{view}");
     assert_eq!(view["dose"]["left_lx_h"], 0.5);
+    // The same plan again, while the first is not yet run: the budget is promised to the
+    // first, so the second is refused, naming the session that holds it.
+    let first_id = view["id"].as_str().unwrap().to_string();
+    let again = json!({ "artwork": { "accession_number": "1890.4", "light_budget_lx_h": 0.5 },
+                        "lights": { "kind": "subset", "lights": fit } });
+    let (status, problem) = post(&base, "/queue", again.clone()).await;
+    assert_eq!(status, 409, "{problem}");
+    let detail = problem["detail"].as_str().unwrap();
+    assert!(
+        detail.contains(&format!(
+            "{:.4} lx·h is left of its budget (0.5 lx·h per twelve months, 0.0000 lx·h used in the last twelve months, {predicted:.4} lx·h held for its 1 other session not yet ended: {first_id})",
+            0.5 - predicted
+        )),
+        "{detail}"
+    );
+    eprintln!("a second plan for the artwork, refused: {detail}");
+    // Aborted before it ran, the first holds nothing: the second is taken.
+    let (status, _) = post(
+        &base,
+        &format!("/sessions/{first_id}/state"),
+        json!({ "action": "abort" }),
+    )
+    .await;
+    assert_eq!(status, 202);
+    let (status, view) = post(&base, "/sessions", again).await;
+    assert_eq!(status, 201, "{view}");
     // A budget that is not a number of lx·h is refused, saying so.
     let (status, problem) = post(&base, "/sessions", plan(-1.0)).await;
     assert_eq!(status, 400);
@@ -248,32 +373,6 @@ async fn a_plan_over_its_budget_is_refused_before_any_light_and_says_what_fits()
     assert_eq!(status, 201, "{view}");
     assert_eq!(view["dose"]["budget_lx_h"], 15000.0);
     assert_eq!(view["dose"]["budget_from"], "sensitivity high");
-}
-
-/// Events of a session's stream until `state`; the state's session view.
-async fn until_state(base: &str, id: &str, state: &str) -> Value {
-    let mut stream = reqwest::get(format!("{base}/sessions/{id}/events"))
-        .await
-        .unwrap()
-        .bytes_stream();
-    let mut buffer = String::new();
-    loop {
-        while let Some(end) = buffer.find("\n\n") {
-            let block: String = buffer.drain(..end + 2).collect();
-            if let Some(data) = block.lines().find_map(|l| l.strip_prefix("data: ")) {
-                let v: Value = serde_json::from_str(data).unwrap();
-                if v["session"]["state"] == state {
-                    return v["session"].clone();
-                }
-            }
-        }
-        let chunk = tokio::time::timeout(Duration::from_secs(120), stream.next())
-            .await
-            .expect("an event within two minutes")
-            .unwrap()
-            .unwrap();
-        buffer.push_str(&String::from_utf8_lossy(&chunk));
-    }
 }
 
 fn manifest(dir: &Path) -> reflectd_core::store::manifest::StackManifest {
@@ -335,7 +434,7 @@ async fn a_session_whose_dose_outruns_its_prediction_stops_dark_before_the_frame
     )
     .await;
     assert_eq!(status, 202);
-    let ended = until_state(&base, &id, "failed").await;
+    let ended = common::until_state(&reqwest::Client::new(), &base, &id, &["failed"]).await;
     let message = ended["message"].as_str().unwrap();
     assert!(
         message.contains(&format!(
@@ -538,7 +637,7 @@ async fn the_ledgers_totals_survive_a_sigkill_of_the_daemon() {
     )
     .await;
     assert_eq!(status, 202);
-    until_state(&base, &id, "completed").await;
+    common::until_state(&reqwest::Client::new(), &base, &id, &["completed"]).await;
     let rows = ledger_rows(&db, "1850.3");
     assert!(rows.len() >= 16, "{}", rows.len());
     let (_, report) = get(&base, &format!("/sessions/{id}/report")).await;

@@ -1,9 +1,10 @@
-//! The daemon under load (ignored by default: it takes a few minutes; run with
-//! `cargo test --test it load -- --ignored --nocapture`): a simulated scan of the embedded
-//! 16-LED rig is timed alone, then again while 200 clients hold the rig's event stream
-//! and status requests arrive at 1,000 a second on loopback. Every request must be
-//! answered, every stream must stay open and keep receiving the scan's events, and the
-//! loaded capture must take within 5 % of the mean of two unloaded ones (before and
+//! The daemon under load (ignored by default: it takes about four minutes; run with
+//! `cargo test --test it load -- --ignored --nocapture`): simulated scans of the embedded
+//! 16-LED rig are queued back to back for a minute alone, then as many again while 200
+//! clients hold the rig's event stream and status requests arrive at 1,000 a second on
+//! loopback (a minute or more of load), then as many alone again. Every request must be
+//! answered, every stream must stay open and keep receiving the scans' events, and the
+//! loaded captures must take within 5 % of the mean of the unloaded runs (before and
 //! after, so the machine's own drift is bracketed). The simulated rig's camera renders
 //! on the same cores as the load, so in simulation the capture is as CPU-bound as the
 //! load: a real camera is not.
@@ -19,6 +20,8 @@ use serde_json::{Value, json};
 
 const STREAMS: usize = 200;
 const STATUS_PER_S: u64 = 1000;
+/// Each run of scans lasts at least this long.
+const RUN: Duration = Duration::from_secs(60);
 
 /// Queue a scan and wait until its capture is over (the rig is free again); how long
 /// that took from the request.
@@ -48,6 +51,17 @@ async fn capture(http: &reqwest::Client, base: &str, accession: &str) -> (String
     (id, started.elapsed())
 }
 
+/// `count` scans queued one after another (each as the last one's capture ends, as the
+/// queue runs them, so a capture overlaps the last one's reconstruction); their captures'
+/// total time.
+async fn captures(http: &reqwest::Client, base: &str, run: &str, count: usize) -> Duration {
+    let mut total = Duration::ZERO;
+    for k in 0..count {
+        total += capture(http, base, &format!("LOAD-{run}-{k}")).await.1;
+    }
+    total
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "a few minutes of load; run by hand"]
 async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
@@ -69,9 +83,18 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
         .build()
         .unwrap();
 
-    let (_, alone) = capture(&http, &base, "LOAD-0").await;
-    eprintln!("unloaded capture: {alone:.2?}");
-    // Let the first reconstruction finish, so both captures share the machine alike.
+    // Scans alone until a minute has passed: the run every other one repeats.
+    let mut count = 0;
+    let mut alone = Duration::ZERO;
+    let before = Instant::now();
+    while before.elapsed() < RUN {
+        alone += capture(&http, &base, &format!("LOAD-alone-{count}"))
+            .await
+            .1;
+        count += 1;
+    }
+    eprintln!("unloaded: {count} captures in {alone:.2?}");
+    // Let the last reconstruction finish, so every run starts on an idle machine.
     tokio::time::sleep(Duration::from_secs(5)).await;
 
     // 200 clients on the rig's event stream, each counting the events it receives.
@@ -127,7 +150,7 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
     };
     let events_before = events.load(Ordering::Relaxed);
     let load_started = Instant::now();
-    let (_, loaded) = capture(&http, &base, "LOAD-1").await;
+    let loaded = captures(&http, &base, "loaded", count).await;
     let load_s = load_started.elapsed().as_secs_f64();
     stop.store(true, Ordering::Relaxed);
     load.await.unwrap();
@@ -141,7 +164,7 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
     let open = streams.iter().filter(|s| !s.is_finished()).count();
     let received = events.load(Ordering::Relaxed) - events_before;
     eprintln!(
-        "loaded capture: {loaded:.2?} ({:+.1} %); {sent} status requests in {load_s:.1} s ({:.0}/s), {answered} answered, latency p50 {:.2?} p99 {:.2?} max {:.2?}; {open} of {STREAMS} streams open, {received} events delivered ({:.0} per stream)",
+        "loaded: {count} captures in {loaded:.2?} ({:+.1} %); {sent} status requests in {load_s:.1} s ({:.0}/s), {answered} answered, latency p50 {:.2?} p99 {:.2?} max {:.2?}; {open} of {STREAMS} streams open, {received} events delivered ({:.0} per stream)",
         100.0 * (loaded.as_secs_f64() / alone.as_secs_f64() - 1.0),
         sent as f64 / load_s,
         q(0.5),
@@ -151,13 +174,20 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
     );
     assert_eq!(answered, sent, "requests went unanswered");
     assert_eq!(open, STREAMS, "event streams closed under load");
-    assert!(received >= STREAMS as u64 * 32, "{received} events");
+    assert!(
+        received >= (STREAMS * count) as u64 * 32,
+        "{received} events"
+    );
+    assert!(
+        load_s >= RUN.as_secs_f64() * 0.9,
+        "the load lasted {load_s:.1} s"
+    );
     // The machine's own drift is bracketed: one more capture alone, after the load.
     for s in streams {
         s.abort();
     }
     tokio::time::sleep(Duration::from_secs(5)).await;
-    let (_, after) = capture(&http, &base, "LOAD-2").await;
+    let after = captures(&http, &base, "after", count).await;
     let unloaded = (alone + after) / 2;
     eprintln!(
         "unloaded again: {after:.2?}; loaded against their mean: {:+.1} %",
@@ -165,6 +195,6 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
     );
     assert!(
         loaded.as_secs_f64() <= 1.05 * unloaded.as_secs_f64(),
-        "the capture took {loaded:.2?} under load against {unloaded:.2?} alone"
+        "the captures took {loaded:.2?} under load against {unloaded:.2?} alone"
     );
 }

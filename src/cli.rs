@@ -854,6 +854,12 @@ impl crate::dose::DoseSink for CliLedger {
             .record(&self.session, &self.accession_number, dose)
             .map_err(|e| e.to_string())
     }
+
+    fn end(&mut self, outcome: &str) -> Result<(), String> {
+        self.ledger
+            .end_session(&self.session, outcome)
+            .map_err(|e| e.to_string())
+    }
 }
 
 /// The scan's light dose: a meter for its capture, guarded by the ledger's budget where
@@ -1128,7 +1134,15 @@ async fn scan(start: ScanStart, ledger: Option<CliLedgerArgs>) -> anyhow::Result
     }
     .await;
     bar.finish_and_clear();
-    if let Some(meter) = &meter {
+    if let Some(meter) = &mut meter {
+        let how = match &outcome {
+            Ok(_) => "completed",
+            Err(e) if e.is_cancelled() => "aborted",
+            Err(_) => "failed",
+        };
+        if let Err(e) = meter.end(how) {
+            eprintln!("the ledger's end of this session: {e}");
+        }
         let frames = std::fs::read_to_string(dir.join("stack.json"))
             .ok()
             .and_then(|t| serde_json::from_str::<crate::store::manifest::StackManifest>(&t).ok())

@@ -67,6 +67,17 @@ pub enum ScanError {
     Resume { dir: PathBuf, message: String },
 }
 
+impl ScanError {
+    /// Whether it ended the session because it was aborted (cancelled).
+    pub fn is_cancelled(&self) -> bool {
+        matches!(
+            self,
+            ScanError::Capture(CaptureError::Cancelled)
+                | ScanError::Reconstruct(PipelineError::Reconstruct(ReconstructError::Cancelled))
+        )
+    }
+}
+
 #[derive(Debug)]
 pub struct ScanOutcome {
     pub dir: PathBuf,

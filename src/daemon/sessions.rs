@@ -21,8 +21,7 @@ use crate::pool::ReconstructionPool;
 use crate::scan::{self, Links, Operator, OperatorStep, RigSource, ScanError, Steering};
 use reflectd_core::profile::Profile;
 use reflectd_devices::sim::SimRig;
-use reflectd_reconstruct::ReconstructError;
-use reflectd_reconstruct::pipeline::{PipelineError, Stage};
+use reflectd_reconstruct::pipeline::Stage;
 
 use crate::dose::ledger::{ArtworkDose, Ledger};
 use crate::dose::{DoseConfig, DoseSink, FrameDose, LUX_S_PER_LUX_H, SessionDose};
@@ -860,7 +859,7 @@ impl Sessions {
         let how = match &result {
             _ if aborted => super::metrics::Ended::Aborted,
             Ok(_) => super::metrics::Ended::Completed,
-            Err(e) if cancelled(e) => super::metrics::Ended::Aborted,
+            Err(e) if e.is_cancelled() => super::metrics::Ended::Aborted,
             Err(_) => super::metrics::Ended::Failed,
         };
         self.metrics.ended(
@@ -876,7 +875,7 @@ impl Sessions {
         let outcome = match result {
             _ if aborted => Ok(State::Aborted),
             Ok(_) => self.apply(&id, Input::Finished, None),
-            Err(e) if cancelled(&e) => self.apply(&id, Input::Stopped, None),
+            Err(e) if e.is_cancelled() => self.apply(&id, Input::Stopped, None),
             Err(e) => {
                 let message = format!("{e:#}");
                 tracing::error!(session = id, %message, "session failed");
@@ -1045,15 +1044,6 @@ impl DoseSink for LedgerSink {
         self.sessions.on_dose(&self.id, dose);
         Ok(())
     }
-}
-
-/// Whether a session ended because it was aborted.
-fn cancelled(e: &ScanError) -> bool {
-    matches!(
-        e,
-        ScanError::Capture(CaptureError::Cancelled)
-            | ScanError::Reconstruct(PipelineError::Reconstruct(ReconstructError::Cancelled))
-    )
 }
 
 /// Seconds the session's lights were on, from its manifest (white-board frames are not

@@ -28,6 +28,11 @@ pub enum LedgerError {
         path: PathBuf,
         error: rusqlite::Error,
     },
+    #[error(
+        "the light-dose ledger {} is of schema version {found}, newer than this reflectd's {SCHEMA_VERSION}: it was written by a newer reflectd; run that one, or set [dose] database to another file (this one is left as it is)",
+        path.display()
+    )]
+    NewerSchema { path: PathBuf, found: i64 },
     #[error("the light-dose ledger {}: {error}", path.display())]
     Sql {
         path: PathBuf,
@@ -54,6 +59,12 @@ pub struct Ledger {
     path: PathBuf,
     conn: Connection,
 }
+
+/// The ledger's layout, in SQLite's `user_version`: a later reflectd that changes the
+/// tables raises it and migrates older files in [`Ledger::open`]; this one refuses a file
+/// of a later version rather than write into tables it does not know. (0, a file from
+/// before the version was kept, has the same tables as 1.)
+pub const SCHEMA_VERSION: i64 = 1;
 
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS sessions (
@@ -108,7 +119,20 @@ impl Ledger {
         // Every commit reaches the disk before the frame goes on.
         conn.execute_batch("PRAGMA synchronous = FULL;")
             .map_err(open_error)?;
-        conn.execute_batch(SCHEMA).map_err(open_error)?;
+        let found: i64 = conn
+            .query_row("PRAGMA user_version", [], |r| r.get(0))
+            .map_err(open_error)?;
+        if found > SCHEMA_VERSION {
+            return Err(LedgerError::NewerSchema {
+                path: path.to_owned(),
+                found,
+            });
+        }
+        // The tables and the version in one transaction: a crash leaves neither half.
+        conn.execute_batch(&format!(
+            "BEGIN IMMEDIATE; {SCHEMA} PRAGMA user_version = {SCHEMA_VERSION}; COMMIT;"
+        ))
+        .map_err(open_error)?;
         Ok(Ledger {
             path: path.to_owned(),
             conn,
@@ -280,5 +304,35 @@ mod tests {
         assert_eq!(l.session_lux_s("s2").unwrap(), (7200.0, 1));
         assert_eq!(l.session_budget("s1").unwrap(), Some(15_000.0));
         assert_eq!(l.artwork("nothing").unwrap().frames, 0);
+    }
+
+    #[test]
+    fn a_ledger_of_a_newer_schema_is_refused_and_left_as_it_is() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("dose.sqlite");
+        drop(Ledger::open(&path).unwrap());
+        let version = |path: &Path| -> i64 {
+            Connection::open(path)
+                .unwrap()
+                .query_row("PRAGMA user_version", [], |r| r.get(0))
+                .unwrap()
+        };
+        assert_eq!(version(&path), SCHEMA_VERSION);
+        // As a later reflectd would leave it.
+        Connection::open(&path)
+            .unwrap()
+            .execute_batch("PRAGMA user_version = 7; CREATE TABLE later (x);")
+            .unwrap();
+        let before = std::fs::read(&path).unwrap();
+        let Err(e) = Ledger::open(&path) else {
+            panic!("a version-7 ledger was opened");
+        };
+        let said = e.to_string();
+        assert!(
+            said.contains("schema version 7, newer than this reflectd's 1"),
+            "{said}"
+        );
+        assert_eq!(version(&path), 7);
+        assert_eq!(std::fs::read(&path).unwrap(), before);
     }
 }

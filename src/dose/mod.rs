@@ -519,6 +519,12 @@ pub struct FrameDose {
 /// error stops the capture, dark.
 pub trait DoseSink: Send {
     fn record(&mut self, dose: &FrameDose) -> Result<(), String>;
+
+    /// The session ended (`outcome`: completed, aborted or failed), for a sink that
+    /// keeps sessions (the CLI's ledger; the daemon's ends its own with the state).
+    fn end(&mut self, _outcome: &str) -> Result<(), String> {
+        Ok(())
+    }
 }
 
 /// The capture runner's account of the dose: each light position's illuminance at the
@@ -655,6 +661,14 @@ impl Meter {
         };
         self.accrue(p.light, p.current_ma, &p.exposures, on_s, controller_clock)
             .map(Some)
+    }
+
+    /// The session ended (`outcome`: how): its sink hears it.
+    pub fn end(&mut self, outcome: &str) -> Result<(), String> {
+        match &mut self.sink {
+            Some(sink) => sink.end(outcome),
+            None => Ok(()),
+        }
     }
 
     /// What this capture has spent, lx·s.

@@ -778,4 +778,15 @@ fn reflectd_scan_records_its_dose_in_the_ledger_and_is_refused_over_budget() {
     assert!((dose["session_lx_h"].as_f64().unwrap() * LUX_S_PER_LUX_H - ledger).abs() < 1e-9);
     assert_eq!(dose["budget_lx_h"], 150000.0);
     assert!(said.contains("light dose: "), "{said}");
+    // The session's row says when it ended and how.
+    let conn = rusqlite::Connection::open(&db).unwrap();
+    let (started, ended, outcome): (f64, Option<f64>, Option<String>) = conn
+        .query_row(
+            "SELECT started_unix_s, ended_unix_s, outcome FROM sessions WHERE accession_number = '1776.2'",
+            [],
+            |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?)),
+        )
+        .unwrap();
+    assert_eq!(outcome.as_deref(), Some("completed"));
+    assert!(ended.is_some_and(|e| e >= started), "{started} {ended:?}");
 }

@@ -78,7 +78,7 @@ impl RecipeArgs {
             solver: if self.reference_simplex {
                 Solver::NelderMead
             } else {
-                Solver::LevenbergMarquardt
+                Solver::preferred()
             },
             band_rows: self.band_rows,
         }

@@ -32,11 +32,31 @@ pub enum Solver {
     /// The paper's downhill simplex: the plain scalar reference (through
     /// [`Problem::cost`]), about 10x slower.
     NelderMead,
-    /// The default: Levenberg–Marquardt with the analytic Jacobian of [`kernel`], the
+    /// Levenberg–Marquardt with the analytic Jacobian of [`kernel`] in f64, the
     /// albedo eliminated. The simplex finishes a pixel where it stalls, drives σ (or F0)
     /// to a bound, or stops at a misfit far above the noise. On the seeded simulated
     /// stacks it is as accurate as the simplex (tested in `tests/it/fit_sim.rs`).
     LevenbergMarquardt,
+    /// The same Levenberg–Marquardt fit, several pixels at once in f32 SIMD lanes
+    /// ([`kernel::simd`]) where a whole run of pixels is fitted
+    /// ([`Accumulator::fit_some_pixels`], [`fit_stack`], [`fit_observations`]); a single
+    /// pixel ([`fit_pixel`]), the §5.3 refit and the Ward model take the f64 path. What LM
+    /// leaves to the simplex goes on in f64. The default where the CPU has vector lanes
+    /// ([`Solver::preferred`]).
+    SimdLevenbergMarquardt,
+}
+
+impl Solver {
+    /// The fastest solver this CPU has: the SIMD lanes where it has vectors of 4 f32 or
+    /// more (SSE-only or unknown CPUs get pulp's one-lane portable fallback, no faster
+    /// than f64), else the f64 fast path.
+    pub fn preferred() -> Solver {
+        if kernel::simd::instruction_set().lanes >= 4 {
+            Solver::SimdLevenbergMarquardt
+        } else {
+            Solver::LevenbergMarquardt
+        }
+    }
 }
 
 /// How the normal is started.
@@ -78,7 +98,7 @@ impl Default for FitOptions {
             reject_shadows: true,
             albedo_penalty: true,
             lights: LightMask::MAX,
-            solver: Solver::LevenbergMarquardt,
+            solver: Solver::preferred(),
             tolerances: Tolerances {
                 x_tol: 1e-4,
                 f_tol: 1e-12,
@@ -327,73 +347,242 @@ fn minimise(
 ) -> PixelFit {
     let problem = Problem::new(obs, options, mask);
     let (a, b) = frame.slopes(normal);
-    let simplex = |from: [f64; 4], tolerances: Tolerances| {
-        nelder_mead::minimize::<4, 5>(
-            |x| {
-                let (f0, wall_f0) = bounded(x[2], F0_RANGE);
-                let (sigma, wall_sigma) = bounded(x[3], SIGMA_RANGE);
-                problem.cost(frame.normal(x[0], x[1]), f0, sigma).0 + wall_f0 + wall_sigma
-            },
-            from,
-            [0.05, 0.05, 0.02, 0.1],
-            tolerances,
-        )
-    };
+    let start = [a, b, f0, sigma];
     let (x, evals) = match options.solver {
         Solver::NelderMead => {
-            let m = simplex([a, b, f0, sigma], options.tolerances);
+            let m = simplex(&problem, frame, start, options.tolerances);
             (m.x, m.evals)
         }
-        Solver::LevenbergMarquardt => {
+        // One pixel alone has no lanes to share: the f64 fast path.
+        Solver::LevenbergMarquardt | Solver::SimdLevenbergMarquardt => {
             let pixel = kernel::Pixel::new(obs, mask);
-            let setup = kernel::Setup {
-                model: options.model,
-                albedo_penalty: options.albedo_penalty,
-                prior: Some(kernel::Prior {
-                    f0: options.f0_start,
-                    sigma: options.sigma_start,
-                    f0_weight: LM_PRIOR_WEIGHTS.0,
-                    sigma_weight: LM_PRIOR_WEIGHTS.1,
-                }),
-            };
-            let m =
-                kernel::minimize::<4>(&setup, frame, &pixel, [a, b, f0, sigma], options.lm_stop);
-            // A lobe driven to a σ bound has left the lights behind (or F0 to its top, where
-            // the diffuse vanishes): no gradient brings it back. The simplex, from the same
-            // start, does better there.
-            let at_bound = m.x[3] <= SIGMA_RANGE.0 * 1.0001
-                || m.x[3] >= SIGMA_RANGE.1 * 0.9999
-                || m.x[2] >= F0_RANGE.1 * 0.9999;
-            // Or it stopped at a misfit well above the noise: perhaps a worse minimum.
-            let poor = m.cost > LM_POOR_FIT * pixel.signal();
-            if at_bound || poor || !m.converged {
-                // From the start, or from where it stopped if it was still going.
-                let loose = Tolerances {
-                    x_tol: FALLBACK_X_TOL,
-                    f_tol: FALLBACK_F_TOL * m.cost,
-                    ..options.tolerances
-                };
-                let n = simplex(if m.converged { [a, b, f0, sigma] } else { m.x }, loose);
-                // Polished by LM from where the simplex ended, so both ends are compared
-                // on the same cost.
-                let p = kernel::minimize::<4>(&setup, frame, &pixel, n.x, options.lm_stop);
-                let evals = m.evals + n.evals + p.evals;
-                if p.cost < m.cost {
-                    (p.x, evals)
-                } else {
-                    (m.x, evals)
-                }
+            let setup = lm_setup(options);
+            let m = kernel::minimize::<4>(&setup, frame, &pixel, start, options.lm_stop);
+            if needs_simplex(&m, pixel.signal()) {
+                simplex_fallback(&problem, frame, options, &setup, &pixel, start, &m)
             } else {
                 (m.x, m.evals)
             }
         }
     };
+    fit_at_params(&problem, frame, x, evals)
+}
+
+/// The fit at the optimiser's parameters, F0 and σ within their ranges.
+fn fit_at_params(problem: &Problem<'_>, frame: &SurfaceFrame, x: [f64; 4], evals: usize) -> PixelFit {
     problem.fit_at(
         frame.normal(x[0], x[1]),
         x[2].clamp(F0_RANGE.0, F0_RANGE.1),
         x[3].clamp(SIGMA_RANGE.0, SIGMA_RANGE.1),
         evals,
     )
+}
+
+/// The paper's simplex on Eq. 16 over (a, b, F0, σ), walls at the ranges.
+fn simplex(
+    problem: &Problem<'_>,
+    frame: &SurfaceFrame,
+    from: [f64; 4],
+    tolerances: Tolerances,
+) -> nelder_mead::Minimum<4> {
+    nelder_mead::minimize::<4, 5>(
+        |x| {
+            let (f0, wall_f0) = bounded(x[2], F0_RANGE);
+            let (sigma, wall_sigma) = bounded(x[3], SIGMA_RANGE);
+            problem.cost(frame.normal(x[0], x[1]), f0, sigma).0 + wall_f0 + wall_sigma
+        },
+        from,
+        [0.05, 0.05, 0.02, 0.1],
+        tolerances,
+    )
+}
+
+/// The fast path's regularised problem (see [`kernel::Setup::prior`]).
+fn lm_setup(options: &FitOptions) -> kernel::Setup {
+    kernel::Setup {
+        model: options.model,
+        albedo_penalty: options.albedo_penalty,
+        prior: Some(kernel::Prior {
+            f0: options.f0_start,
+            sigma: options.sigma_start,
+            f0_weight: LM_PRIOR_WEIGHTS.0,
+            sigma_weight: LM_PRIOR_WEIGHTS.1,
+        }),
+    }
+}
+
+/// Whether a Levenberg–Marquardt minimum is checked with the simplex. A lobe driven to a
+/// σ bound has left the lights behind (or F0 to its top, where the diffuse vanishes): no
+/// gradient brings it back, and the simplex, from the same start, does better there. Or
+/// it stopped at a misfit well above the noise (perhaps a worse minimum), or was still
+/// going at its evaluation budget.
+fn needs_simplex(m: &kernel::Minimum, signal: f64) -> bool {
+    let at_bound = m.x[3] <= SIGMA_RANGE.0 * 1.0001
+        || m.x[3] >= SIGMA_RANGE.1 * 0.9999
+        || m.x[2] >= F0_RANGE.1 * 0.9999;
+    let poor = m.cost > LM_POOR_FIT * signal;
+    at_bound || poor || !m.converged
+}
+
+/// The simplex from the start, or from where LM stopped if it was still going, polished
+/// by LM so that both ends are compared on the same cost; the better of that and `m`.
+fn simplex_fallback(
+    problem: &Problem<'_>,
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+    setup: &kernel::Setup,
+    pixel: &kernel::Pixel,
+    start: [f64; 4],
+    m: &kernel::Minimum,
+) -> ([f64; 4], usize) {
+    let loose = Tolerances {
+        x_tol: FALLBACK_X_TOL,
+        f_tol: FALLBACK_F_TOL * m.cost,
+        ..options.tolerances
+    };
+    let n = simplex(problem, frame, if m.converged { start } else { m.x }, loose);
+    let p = kernel::minimize::<4>(setup, frame, pixel, n.x, options.lm_stop);
+    let evals = m.evals + n.evals + p.evals;
+    if p.cost < m.cost {
+        (p.x, evals)
+    } else {
+        (m.x, evals)
+    }
+}
+
+/// Whether `options` fit in f32 SIMD lanes ([`Solver::SimdLevenbergMarquardt`] and a model
+/// the lanes cover; the other models keep the f64 fast path).
+fn uses_lanes(options: &FitOptions) -> bool {
+    options.solver == Solver::SimdLevenbergMarquardt && kernel::simd::supports(options.model)
+}
+
+/// Fit a run of pixels in SIMD lanes (§4.2 as [`fit_pixel`] does it: the start, the fit,
+/// the simplex where LM needs it, cast shadows dropped and refitted); None where a pixel
+/// has no observation or no start. The lanes take the Levenberg–Marquardt iterations of
+/// the first fit, then those of the shadow refits; what LM leaves to the simplex goes on
+/// in f64, pixel by pixel, as on the f64 path.
+fn fit_run_in_lanes(
+    observations: &[Option<Observation<'_>>],
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+) -> Vec<Option<PixelFit>> {
+    let lights = observations
+        .iter()
+        .flatten()
+        .map(|o| o.lights.len().min(MAX_LIGHTS))
+        .max()
+        .unwrap_or(0);
+    let setup = lm_setup(options);
+    let mut fits = vec![None; observations.len()];
+    // The first fit: every light, from the photometric-stereo start.
+    let mut batch = kernel::simd::Batch::new(lights);
+    let mut pending = Vec::new();
+    for (i, obs) in observations.iter().enumerate() {
+        let Some(obs) = obs else { continue };
+        let Some(normal) = start_normal(obs, options.start) else {
+            continue;
+        };
+        let mask = all_lights(obs.lights.len().min(MAX_LIGHTS)) & options.lights;
+        let (a, b) = frame.slopes(normal);
+        let start = [a, b, options.f0_start, options.sigma_start];
+        batch.push(obs, mask, start);
+        pending.push((i, mask, start));
+    }
+    let minima = kernel::simd::minimize(&setup, frame, &batch, options.lm_stop);
+    let mut refits = kernel::simd::Batch::new(lights);
+    let mut refit_pending = Vec::new();
+    for (k, (&(i, mask, start), m)) in pending.iter().zip(minima).enumerate() {
+        let obs = observations[i].as_ref().expect("pending pixels are observed");
+        let fit = finish_lanes_fit(obs, frame, options, &setup, mask, start, m, batch.signal(k));
+        if options.reject_shadows {
+            let shadows = shadowed(obs, &fit, options.model);
+            if shadows != 0 && (fit.mask & !shadows).count_ones() >= 4 {
+                // From the first fit's normal but fresh specular values (as `fit_from`).
+                let mask = fit.mask & !shadows;
+                let (a, b) = frame.slopes(fit.normal);
+                let start = [a, b, options.f0_start, options.sigma_start];
+                refits.push(obs, mask, start);
+                refit_pending.push((i, mask, start, fit.evals));
+            }
+        }
+        fits[i] = Some(fit);
+    }
+    if !refits.is_empty() {
+        let minima = kernel::simd::minimize(&setup, frame, &refits, options.lm_stop);
+        for (k, (&(i, mask, start, evals), m)) in refit_pending.iter().zip(minima).enumerate() {
+            let obs = observations[i].as_ref().expect("pending pixels are observed");
+            let refit =
+                finish_lanes_fit(obs, frame, options, &setup, mask, start, m, refits.signal(k));
+            fits[i] = Some(PixelFit {
+                evals: evals + refit.evals,
+                ..refit
+            });
+        }
+    }
+    fits
+}
+
+/// A pixel's fit from its lanes minimum: checked as the f64 path checks its own, and
+/// handed to the simplex (in f64) where that asks for it.
+#[allow(clippy::too_many_arguments)]
+fn finish_lanes_fit(
+    obs: &Observation<'_>,
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+    setup: &kernel::Setup,
+    mask: LightMask,
+    start: [f64; 4],
+    m: kernel::Minimum,
+    signal: f64,
+) -> PixelFit {
+    let problem = Problem::new(obs, options, mask);
+    let (x, evals) = if needs_simplex(&m, signal) {
+        let pixel = kernel::Pixel::new(obs, mask);
+        // The lanes' minimum at f64's cost, comparable with the polished simplex's.
+        let m = kernel::Minimum {
+            cost: kernel::evaluate::<4>(setup, frame, &pixel, &m.x).cost,
+            ..m
+        };
+        simplex_fallback(&problem, frame, options, setup, &pixel, start, &m)
+    } else {
+        (m.x, m.evals)
+    };
+    fit_at_params(&problem, frame, x, evals)
+}
+
+/// Fit a run of observations with `options`' solver: in lanes where it uses them, else
+/// pixel by pixel.
+fn fit_run(
+    observations: &[Option<Observation<'_>>],
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+) -> Vec<Option<PixelFit>> {
+    if uses_lanes(options) {
+        fit_run_in_lanes(observations, frame, options)
+    } else {
+        observations
+            .iter()
+            .map(|obs| fit_pixel(obs.as_ref()?, frame, options))
+            .collect()
+    }
+}
+
+/// Fit every observation (§4.2, as [`fit_pixel`]), in parallel runs of
+/// [`PIXELS_PER_TASK`]; in SIMD lanes with [`Solver::SimdLevenbergMarquardt`]. A pixel's
+/// fit does not depend on the others or on the threads.
+pub fn fit_observations(
+    observations: &[Observation<'_>],
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+) -> Vec<Option<PixelFit>> {
+    observations
+        .par_chunks(PIXELS_PER_TASK)
+        .map(|run| {
+            let run: Vec<Option<Observation<'_>>> = run.iter().copied().map(Some).collect();
+            fit_run(&run, frame, options)
+        })
+        .flatten_iter()
+        .collect()
 }
 
 /// The simplex fallback stops when its vertices are within 1e-3 of each other and their
@@ -455,7 +644,7 @@ pub fn refit_normal(
             let m = simplex([a, b]);
             (m.x, m.evals)
         }
-        Solver::LevenbergMarquardt => {
+        Solver::LevenbergMarquardt | Solver::SimdLevenbergMarquardt => {
             let setup = kernel::Setup {
                 model: options.model,
                 albedo_penalty: options.albedo_penalty,
@@ -493,6 +682,67 @@ pub struct StackFit {
 }
 
 impl Accumulator {
+    /// Fit the listed pixels (§4.2, as [`fit_pixel`] fits one), results in the list's
+    /// order; None where the ray misses the surface or no start exists. The batched
+    /// counterpart of `map_some_pixels(pixels, |_, obs| fit_pixel(obs, frame, options))`:
+    /// with [`Solver::SimdLevenbergMarquardt`] each pool task's run of pixels is fitted in
+    /// SIMD lanes. A pixel's fit does not depend on the others or on the threads.
+    pub fn fit_some_pixels(
+        &self,
+        pixels: &[usize],
+        frame: &SurfaceFrame,
+        options: &FitOptions,
+    ) -> Vec<Option<PixelFit>> {
+        self.fit_some_pixels_reporting(pixels, frame, options, &|_| true)
+    }
+
+    /// [`Accumulator::fit_some_pixels`], telling `before_run` each run's pixel count before
+    /// the run is fitted; a run it answers false to is not fitted (None).
+    fn fit_some_pixels_reporting(
+        &self,
+        pixels: &[usize],
+        frame: &SurfaceFrame,
+        options: &FitOptions,
+        before_run: &(dyn Fn(usize) -> bool + Sync),
+    ) -> Vec<Option<PixelFit>> {
+        let n = self.geometry.lights.len();
+        let camera = self.geometry.camera.pose.position;
+        pixels
+            .par_chunks(PIXELS_PER_TASK)
+            .map(|run| {
+                if !before_run(run.len()) {
+                    return vec![None; run.len()];
+                }
+                // The run's light directions side by side, so that its observations can
+                // be held together for the lanes.
+                let mut dirs = vec![DVec3::ZERO; run.len() * n];
+                let mut views = vec![None; run.len()];
+                let mut one = Vec::with_capacity(n);
+                for (k, &pixel) in run.iter().enumerate() {
+                    if let Some(x) = self.points.get(pixel) {
+                        self.light_directions(x, &mut one);
+                        dirs[k * n..(k + 1) * n].copy_from_slice(&one);
+                        views[k] = Some((camera - x).normalize());
+                    }
+                }
+                let observations: Vec<Option<Observation<'_>>> = run
+                    .iter()
+                    .zip(&views)
+                    .enumerate()
+                    .map(|(k, (&pixel, view))| {
+                        Some(Observation {
+                            responses: &self.responses[pixel * n * 3..(pixel + 1) * n * 3],
+                            lights: &dirs[k * n..(k + 1) * n],
+                            view: (*view)?,
+                        })
+                    })
+                    .collect();
+                fit_run(&observations, frame, options)
+            })
+            .flatten_iter()
+            .collect()
+    }
+
     /// Run `f` for every pixel's observation, in parallel; None where the ray misses.
     pub fn map_pixels<T: Send>(
         &self,
@@ -639,22 +889,21 @@ pub fn fit_stack_reporting<B: Bands + ?Sized>(
     let mut fits = Vec::new();
     bands.visit(&mut |band, _| {
         band.check_complete()?;
+        let pixels: Vec<usize> = (0..band.geometry().camera.pixel_count()).collect();
+        let before_run = |run: usize| {
+            let before = fitted.fetch_add(run, std::sync::atomic::Ordering::Relaxed);
+            if (before + run) / every > before / every {
+                if cancelled() {
+                    stopped.store(true, std::sync::atomic::Ordering::Relaxed);
+                }
+                progress((before + run).min(total), total);
+            }
+            // Once cancelled, the rest of the frame's runs cost next to nothing.
+            !stopped.load(std::sync::atomic::Ordering::Relaxed)
+        };
         super::bands::append(
             &mut fits,
-            band.map_pixels(|_, obs| {
-                let done = fitted.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                if done % every == 0 {
-                    if cancelled() {
-                        stopped.store(true, std::sync::atomic::Ordering::Relaxed);
-                    }
-                    progress(done, total);
-                }
-                // Once cancelled, the rest of the frame's pixels cost next to nothing.
-                if stopped.load(std::sync::atomic::Ordering::Relaxed) {
-                    return None;
-                }
-                fit_pixel(obs, &frame, options)
-            }),
+            band.fit_some_pixels_reporting(&pixels, &frame, options, &before_run),
         );
         Ok(())
     })?;

@@ -11,6 +11,8 @@
 //! derivative of the residuals with the albedo held, projected off the diffuse direction,
 //! which reduces the 7-parameter normal equations to 4 x 4 (normal slopes, F0, σ).
 
+pub mod simd;
+
 use glam::DVec3;
 
 use super::model::Model;
@@ -508,7 +510,7 @@ impl Stop {
 }
 
 /// The largest step in each parameter per iteration.
-const MAX_STEP: Params = [0.1, 0.1, 0.05, 0.1];
+pub(crate) const MAX_STEP: Params = [0.1, 0.1, 0.05, 0.1];
 
 /// Minimise over the first `K` parameters (4: all; 2: the normal, F0 and σ held at
 /// `x0`'s), Levenberg–Marquardt with Marquardt's diagonal scaling and Nielsen's damping

@@ -131,7 +131,7 @@ impl Default for Recipe {
             method: &PaintingsFit,
             model: ModelChoice::Auto,
             glossy: GlossyRegion::Detect,
-            solver: Solver::LevenbergMarquardt,
+            solver: Solver::preferred(),
             band_rows: None,
         }
     }

@@ -169,7 +169,7 @@ impl Method for PaintingsFit {
                 glossy_detection,
             })),
             detail: match options.solver {
-                Solver::LevenbergMarquardt => DETAIL_LM,
+                Solver::LevenbergMarquardt | Solver::SimdLevenbergMarquardt => DETAIL_LM,
                 Solver::NelderMead => DETAIL_NM,
             },
         })

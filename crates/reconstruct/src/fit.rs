@@ -1093,6 +1093,158 @@ mod tests {
         }
     }
 
+    /// `count` seeded pixels of `model` seen from near above: normals up to about 30°
+    /// from the plane's, random albedo, F0 in [0.02, 0.08], broad and narrow lobes, 1 %
+    /// Gaussian noise, and one pixel in twenty with a cast shadow. Each with its true
+    /// normal.
+    fn noisy_pixels(model: Model, count: usize, seed: u64) -> Vec<(Vec<f32>, DVec3, DVec3)> {
+        use rand::{Rng, SeedableRng};
+        let lights = rig_lights();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let gauss = move |rng: &mut rand_chacha::ChaCha8Rng| {
+            // Box–Muller.
+            let (u, v): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        (0..count)
+            .map(|_| {
+                let normal = DVec3::new(rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5), 1.0)
+                    .normalize();
+                let view = DVec3::new(rng.random_range(-0.15..0.15), rng.random_range(-0.15..0.15), 1.0)
+                    .normalize();
+                let albedo: [f64; 3] = std::array::from_fn(|_| rng.random_range(0.1..0.9));
+                let f0 = rng.random_range(0.02..0.08);
+                let sigma = if rng.random_bool(0.3) {
+                    rng.random_range(0.06..0.15)
+                } else {
+                    rng.random_range(0.2..0.6)
+                };
+                let shadow = rng.random_bool(0.05).then(|| rng.random_range(0..lights.len()));
+                let mut responses = Vec::with_capacity(lights.len() * 3);
+                for (n, l) in lights.iter().enumerate() {
+                    let t = terms(model, normal, *l, view, f0, sigma);
+                    for a in albedo {
+                        let p = a * t.diffuse + t.specular;
+                        let p = p * (1.0 + 0.01 * gauss(&mut rng));
+                        responses.push(if shadow == Some(n) { p * 0.05 } else { p } as f32);
+                    }
+                }
+                (responses, view, normal)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_simd_lanes_make_the_maps_of_the_f64_fast_path() {
+        let lights = rig_lights();
+        let frame = SurfaceFrame::new(DVec3::Z);
+        for (model, seed) in [(Model::Paper, 3), (Model::Microfacet, 4)] {
+            let pixels = noisy_pixels(model, 3000, seed);
+            let observations: Vec<Observation<'_>> = pixels
+                .iter()
+                .map(|(responses, view, _)| Observation {
+                    responses,
+                    lights: &lights,
+                    view: *view,
+                })
+                .collect();
+            let fit = |solver| {
+                fit_observations(
+                    &observations,
+                    &frame,
+                    &FitOptions {
+                        model,
+                        solver,
+                        ..FitOptions::default()
+                    },
+                )
+            };
+            let (lanes, f64_path) = (
+                fit(Solver::SimdLevenbergMarquardt),
+                fit(Solver::LevenbergMarquardt),
+            );
+            let mut apart = Vec::new();
+            let (mut f0_apart, mut sigma_apart, mut albedo_apart) = (Vec::new(), Vec::new(), Vec::new());
+            let (mut error_lanes, mut error_f64) = (0.0, 0.0);
+            for ((l, f), (_, _, truth)) in lanes.iter().zip(&f64_path).zip(&pixels) {
+                let (l, f) = (l.unwrap(), f.unwrap());
+                apart.push(l.normal.angle_between(f.normal).to_degrees());
+                error_lanes += l.normal.angle_between(*truth).to_degrees();
+                error_f64 += f.normal.angle_between(*truth).to_degrees();
+                f0_apart.push((l.f0 - f.f0).abs());
+                sigma_apart.push((l.sigma / f.sigma - 1.0).abs());
+                albedo_apart.push((0..3).map(|c| (l.albedo[c] - f.albedo[c]).abs()).fold(0.0, f64::max));
+            }
+            let count = pixels.len() as f64;
+            let (error_lanes, error_f64) = (error_lanes / count, error_f64 / count);
+            let quantile = |values: &mut Vec<f64>, q: f64| {
+                values.sort_by(f64::total_cmp);
+                values[((values.len() - 1) as f64 * q) as usize]
+            };
+            let normal = [0.5, 0.99, 1.0].map(|q| quantile(&mut apart, q));
+            let show = |v: &[f64]| v.iter().map(|v| format!("{v:.2e}")).collect::<Vec<_>>().join(", ");
+            let f0 = [0.5, 0.99].map(|q| quantile(&mut f0_apart, q));
+            let sigma = [0.5, 0.99].map(|q| quantile(&mut sigma_apart, q));
+            let albedo = [0.5, 0.99].map(|q| quantile(&mut albedo_apart, q));
+            eprintln!(
+                "{model:?}: mean error vs truth {error_lanes:.4} deg (lanes) vs {error_f64:.4} (f64); \
+                 lanes vs f64 (median, p99): normal {} deg (max {:.2}), F0 {}, sigma {} (relative), \
+                 albedo {}",
+                show(&normal[..2]),
+                normal[2],
+                show(&f0),
+                show(&sigma),
+                show(&albedo),
+            );
+            assert!(
+                (error_lanes - error_f64).abs() < 0.01,
+                "{model:?}: mean error {error_lanes} vs {error_f64} deg"
+            );
+            // Measured on AVX2 + FMA: medians near 2e-6 deg, p99 2e-3 deg; F0 and albedo
+            // p99 8e-4, σ p99 0.5 % (the F0/σ valley where no light meets the lobe). A few
+            // pixels (of 3000) end in another minimum on one path than the other.
+            assert!(normal[0] < 1e-4 && normal[1] < 0.01, "{model:?}: normals {normal:?}");
+            assert!(f0[1] < 5e-3 && albedo[1] < 5e-3, "{model:?}: F0 {f0:?} albedo {albedo:?}");
+            assert!(sigma[1] < 0.02, "{model:?}: sigma {sigma:?}");
+        }
+    }
+
+    #[test]
+    fn a_pixel_fitted_in_lanes_does_not_depend_on_its_neighbours_or_the_threads() {
+        let lights = rig_lights();
+        let frame = SurfaceFrame::new(DVec3::Z);
+        let pixels = noisy_pixels(Model::Microfacet, 700, 5);
+        let observations: Vec<Observation<'_>> = pixels
+            .iter()
+            .map(|(responses, view, _)| Observation {
+                responses,
+                lights: &lights,
+                view: *view,
+            })
+            .collect();
+        let options = FitOptions {
+            model: Model::Microfacet,
+            solver: Solver::SimdLevenbergMarquardt,
+            ..FitOptions::default()
+        };
+        let on = |threads: usize, observations: &[Observation<'_>]| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap()
+                .install(|| fit_observations(observations, &frame, &options))
+        };
+        let (one, two) = (on(1, &observations), on(2, &observations));
+        assert!(one == two, "one thread and two differ");
+        // Every third pixel alone: other neighbours in its vector, other lanes, same fit.
+        let some: Vec<Observation<'_>> = observations.iter().copied().step_by(3).collect();
+        let alone = on(2, &some);
+        for (k, fit) in alone.iter().enumerate() {
+            assert_eq!(*fit, one[3 * k], "pixel {}", 3 * k);
+        }
+        assert!(one.iter().all(Option::is_some));
+    }
+
     #[test]
     fn a_cast_shadow_is_dropped_and_the_pixel_refitted() {
         let lights = rig_lights();

@@ -369,7 +369,12 @@ fn minimise(
 }
 
 /// The fit at the optimiser's parameters, F0 and σ within their ranges.
-fn fit_at_params(problem: &Problem<'_>, frame: &SurfaceFrame, x: [f64; 4], evals: usize) -> PixelFit {
+fn fit_at_params(
+    problem: &Problem<'_>,
+    frame: &SurfaceFrame,
+    x: [f64; 4],
+    evals: usize,
+) -> PixelFit {
     problem.fit_at(
         frame.normal(x[0], x[1]),
         x[2].clamp(F0_RANGE.0, F0_RANGE.1),
@@ -492,7 +497,9 @@ fn fit_run_in_lanes(
     let mut refits = kernel::simd::Batch::new(lights);
     let mut refit_pending = Vec::new();
     for (k, (&(i, mask, start), m)) in pending.iter().zip(minima).enumerate() {
-        let obs = observations[i].as_ref().expect("pending pixels are observed");
+        let obs = observations[i]
+            .as_ref()
+            .expect("pending pixels are observed");
         let fit = finish_lanes_fit(obs, frame, options, &setup, mask, start, m, batch.signal(k));
         if options.reject_shadows {
             let shadows = shadowed(obs, &fit, options.model);
@@ -510,9 +517,19 @@ fn fit_run_in_lanes(
     if !refits.is_empty() {
         let minima = kernel::simd::minimize(&setup, frame, &refits, options.lm_stop);
         for (k, (&(i, mask, start, evals), m)) in refit_pending.iter().zip(minima).enumerate() {
-            let obs = observations[i].as_ref().expect("pending pixels are observed");
-            let refit =
-                finish_lanes_fit(obs, frame, options, &setup, mask, start, m, refits.signal(k));
+            let obs = observations[i]
+                .as_ref()
+                .expect("pending pixels are observed");
+            let refit = finish_lanes_fit(
+                obs,
+                frame,
+                options,
+                &setup,
+                mask,
+                start,
+                m,
+                refits.signal(k),
+            );
             fits[i] = Some(PixelFit {
                 evals: evals + refit.evals,
                 ..refit
@@ -1108,10 +1125,18 @@ mod tests {
         };
         (0..count)
             .map(|_| {
-                let normal = DVec3::new(rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5), 1.0)
-                    .normalize();
-                let view = DVec3::new(rng.random_range(-0.15..0.15), rng.random_range(-0.15..0.15), 1.0)
-                    .normalize();
+                let normal = DVec3::new(
+                    rng.random_range(-0.5..0.5),
+                    rng.random_range(-0.5..0.5),
+                    1.0,
+                )
+                .normalize();
+                let view = DVec3::new(
+                    rng.random_range(-0.15..0.15),
+                    rng.random_range(-0.15..0.15),
+                    1.0,
+                )
+                .normalize();
                 let albedo: [f64; 3] = std::array::from_fn(|_| rng.random_range(0.1..0.9));
                 let f0 = rng.random_range(0.02..0.08);
                 let sigma = if rng.random_bool(0.3) {
@@ -1119,7 +1144,9 @@ mod tests {
                 } else {
                     rng.random_range(0.2..0.6)
                 };
-                let shadow = rng.random_bool(0.05).then(|| rng.random_range(0..lights.len()));
+                let shadow = rng
+                    .random_bool(0.05)
+                    .then(|| rng.random_range(0..lights.len()));
                 let mut responses = Vec::with_capacity(lights.len() * 3);
                 for (n, l) in lights.iter().enumerate() {
                     let t = terms(model, normal, *l, view, f0, sigma);
@@ -1164,7 +1191,8 @@ mod tests {
                 fit(Solver::LevenbergMarquardt),
             );
             let mut apart = Vec::new();
-            let (mut f0_apart, mut sigma_apart, mut albedo_apart) = (Vec::new(), Vec::new(), Vec::new());
+            let (mut f0_apart, mut sigma_apart, mut albedo_apart) =
+                (Vec::new(), Vec::new(), Vec::new());
             let (mut error_lanes, mut error_f64) = (0.0, 0.0);
             for ((l, f), (_, _, truth)) in lanes.iter().zip(&f64_path).zip(&pixels) {
                 let (l, f) = (l.unwrap(), f.unwrap());
@@ -1173,7 +1201,11 @@ mod tests {
                 error_f64 += f.normal.angle_between(*truth).to_degrees();
                 f0_apart.push((l.f0 - f.f0).abs());
                 sigma_apart.push((l.sigma / f.sigma - 1.0).abs());
-                albedo_apart.push((0..3).map(|c| (l.albedo[c] - f.albedo[c]).abs()).fold(0.0, f64::max));
+                albedo_apart.push(
+                    (0..3)
+                        .map(|c| (l.albedo[c] - f.albedo[c]).abs())
+                        .fold(0.0, f64::max),
+                );
             }
             let count = pixels.len() as f64;
             let (error_lanes, error_f64) = (error_lanes / count, error_f64 / count);
@@ -1182,7 +1214,12 @@ mod tests {
                 values[((values.len() - 1) as f64 * q) as usize]
             };
             let normal = [0.5, 0.99, 1.0].map(|q| quantile(&mut apart, q));
-            let show = |v: &[f64]| v.iter().map(|v| format!("{v:.2e}")).collect::<Vec<_>>().join(", ");
+            let show = |v: &[f64]| {
+                v.iter()
+                    .map(|v| format!("{v:.2e}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
             let f0 = [0.5, 0.99].map(|q| quantile(&mut f0_apart, q));
             let sigma = [0.5, 0.99].map(|q| quantile(&mut sigma_apart, q));
             let albedo = [0.5, 0.99].map(|q| quantile(&mut albedo_apart, q));
@@ -1203,8 +1240,14 @@ mod tests {
             // Measured on AVX2 + FMA: medians near 2e-6 deg, p99 2e-3 deg; F0 and albedo
             // p99 8e-4, σ p99 0.5 % (the F0/σ valley where no light meets the lobe). A few
             // pixels (of 3000) end in another minimum on one path than the other.
-            assert!(normal[0] < 1e-4 && normal[1] < 0.01, "{model:?}: normals {normal:?}");
-            assert!(f0[1] < 5e-3 && albedo[1] < 5e-3, "{model:?}: F0 {f0:?} albedo {albedo:?}");
+            assert!(
+                normal[0] < 1e-4 && normal[1] < 0.01,
+                "{model:?}: normals {normal:?}"
+            );
+            assert!(
+                f0[1] < 5e-3 && albedo[1] < 5e-3,
+                "{model:?}: F0 {f0:?} albedo {albedo:?}"
+            );
             assert!(sigma[1] < 0.02, "{model:?}: sigma {sigma:?}");
         }
     }

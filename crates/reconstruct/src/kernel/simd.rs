@@ -144,13 +144,15 @@ impl Batch {
                 let h = (l + v).normalize();
                 let p = &obs.responses[n * 3..n * 3 + 3];
                 signal += p.iter().map(|p| (*p as f64).powi(2)).sum::<f64>();
-                self.data.extend([l.x, l.y, l.z, h.x, h.y, h.z].map(|c| c as f32));
+                self.data
+                    .extend([l.x, l.y, l.z, h.x, h.y, h.z].map(|c| c as f32));
                 self.data.push(v.dot(h).max(0.0) as f32);
                 self.data.extend_from_slice(p);
             } else {
                 // Away from the camera, dark: no normal facing the camera sees it.
                 let away = -v;
-                self.data.extend([away.x, away.y, away.z, v.x, v.y, v.z].map(|c| c as f32));
+                self.data
+                    .extend([away.x, away.y, away.z, v.x, v.y, v.z].map(|c| c as f32));
                 self.data.extend([1.0, 0.0, 0.0, 0.0]);
             }
         }
@@ -164,7 +166,11 @@ impl Batch {
 ///
 /// Panics if `setup.model` is not one the lanes cover ([`supports`]).
 pub fn minimize(setup: &Setup, frame: &SurfaceFrame, batch: &Batch, stop: Stop) -> Vec<Minimum> {
-    assert!(supports(setup.model), "{:?} has no lane kernel", setup.model);
+    assert!(
+        supports(setup.model),
+        "{:?} has no lane kernel",
+        setup.model
+    );
     pulp::Arch::new().dispatch(Lockstep {
         setup,
         frame,
@@ -295,7 +301,8 @@ impl<S: Simd> F<S> {
             simd.sub_u32s(bits, simd.splat_u32s(0x4B40_0000)),
             simd.splat_u32s(127),
         );
-        let scale = simd.transmute_f32s_u32s(simd.wrapping_dyn_shl_u32s(biased, simd.splat_u32s(23)));
+        let scale =
+            simd.transmute_f32s_u32s(simd.wrapping_dyn_shl_u32s(biased, simd.splat_u32s(23)));
         y * self.of(scale)
     }
 }
@@ -571,8 +578,9 @@ impl<S: Simd> Frame<S> {
 impl<S: Simd> AtParams<S> {
     #[inline(always)]
     fn new(model: Model, frame: &Frame<S>, view: &V3<S>, x: &[F<S>; 4]) -> Self {
-        let m: V3<S> =
-            std::array::from_fn(|i| x[0].mul_add(frame.t1[i], x[1].mul_add(frame.t2[i], frame.n[i])));
+        let m: V3<S> = std::array::from_fn(|i| {
+            x[0].mul_add(frame.t1[i], x[1].mul_add(frame.t2[i], frame.n[i]))
+        });
         let inv_len = dot(&m, &m).sqrt().recip();
         let n = m.map(|c| c * inv_len);
         let dn = [&frame.t1, &frame.t2].map(|t| {
@@ -665,11 +673,13 @@ impl<S: Simd> AtParams<S> {
                     * self.lobe_scale;
                 let sp = base * fh * gl * gv;
                 s = lobe.or_zero(sp);
-                s_h = lobe.or_zero(sp * (two * inv_cos_h * inv_c2 * inv_m2 - one.c(4.0) * inv_cos_h));
+                s_h =
+                    lobe.or_zero(sp * (two * inv_cos_h * inv_c2 * inv_m2 - one.c(4.0) * inv_cos_h));
                 s_l = lobe.or_zero(base * fh * gv * gl_c);
                 s_v = lobe.or_zero(base * fh * gl * (gv_c - gv * self.inv_cos_v));
                 s_sigma = lobe.or_zero(
-                    sp * inv_sigma * (two * tan2 * inv_m2 - two) + base * fh * (gl_m * gv + gl * gv_m),
+                    sp * inv_sigma * (two * tan2 * inv_m2 - two)
+                        + base * fh * (gl_m * gv + gl * gv_m),
                 );
                 s_f0 = lobe.or_zero(base * gl * gv * fh_e * self.deta);
             }
@@ -681,13 +691,17 @@ impl<S: Simd> AtParams<S> {
                 let alpha = angle(sin, cos_h);
                 let x = alpha * inv_sigma;
                 let x2 = x * x;
-                let lobe = x2.lt(x.c(LOBE_CUTOFF)).or_zero((-x2).exp() * self.lobe_scale);
+                let lobe = x2
+                    .lt(x.c(LOBE_CUTOFF))
+                    .or_zero((-x2).exp() * self.lobe_scale);
                 s = f0 * lobe;
                 s_f0 = lobe;
                 s_sigma = s * inv_sigma * (two * x2 - two);
                 s_v = -s * self.inv_cos_v;
                 s_l = zero;
-                let alpha_over_sin = sin.gt(sin.c(1e-12)).select(alpha / sin.max(sin.c(1e-30)), one);
+                let alpha_over_sin = sin
+                    .gt(sin.c(1e-12))
+                    .select(alpha / sin.max(sin.c(1e-30)), one);
                 s_h = s * two * alpha_over_sin * inv_sigma * inv_sigma;
             }
         }
@@ -874,8 +888,9 @@ fn evaluate<S: Simd>(
 fn damped_step<S: Simd>(e: &Evaluation<S>, lambda: F<S>) -> ([F<S>; 4], M<S>) {
     let one = lambda.c(1.0);
     let zero = lambda.c(0.0);
-    let diag: [F<S>; 4] =
-        std::array::from_fn(|p| lambda.mul_add(e.jtj[sym(p, p)], e.jtj[sym(p, p)]) + lambda.c(1e-18));
+    let diag: [F<S>; 4] = std::array::from_fn(|p| {
+        lambda.mul_add(e.jtj[sym(p, p)], e.jtj[sym(p, p)]) + lambda.c(1e-18)
+    });
     let mut ok = diag[0].gt(zero) & diag[1].gt(zero) & diag[2].gt(zero) & diag[3].gt(zero);
     let scale = diag.map(|d| d.max(d.c(1e-30)).sqrt().recip());
     let a = |p: usize, q: usize| {
@@ -952,11 +967,11 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
     let mut next = 0;
     let max_evals = F::splat(simd, stop.max_evals as f32);
     let load = |j: usize,
-                    soa: &mut [f32],
-                    x: &mut [F<S>; 4],
-                    lambda: &mut F<S>,
-                    nu: &mut F<S>,
-                    next: &mut usize|
+                soa: &mut [f32],
+                x: &mut [F<S>; 4],
+                lambda: &mut F<S>,
+                nu: &mut F<S>,
+                next: &mut usize|
      -> Option<usize> {
         if *next >= batch.len() {
             return None;
@@ -1020,19 +1035,28 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
                 predicted -= d[p] * e.jtj[sym(p, q)] * d[q];
             }
         }
-        let rho = predicted.gt(zero).or_zero(gain / predicted.max(F::splat(simd, 1e-30)));
+        let rho = predicted
+            .gt(zero)
+            .or_zero(gain / predicted.max(F::splat(simd, 1e-30)));
         let shape = F::splat(simd, 2.0) * rho - F::splat(simd, 1.0);
         let factor = (F::splat(simd, 1.0) - shape * shape * shape).max(F::splat(simd, 1.0 / 3.0));
         let lambda_after_gain = (lambda * factor).max(F::splat(simd, 1e-9));
-        let progress = gain.gt(F::splat(simd, stop.gain as f32) * en.cost.max(F::splat(simd, 1e-20)))
+        let progress = gain
+            .gt(F::splat(simd, stop.gain as f32) * en.cost.max(F::splat(simd, 1e-20)))
             & moved.gt(F::splat(simd, stop.step as f32));
         // The state after this step.
-        evals = fresh_m.select(F::splat(simd, 1.0), stepping.select(evals + F::splat(simd, 1.0), evals));
+        evals = fresh_m.select(
+            F::splat(simd, 1.0),
+            stepping.select(evals + F::splat(simd, 1.0), evals),
+        );
         lambda = unsolved.select(
             lambda * F::splat(simd, 10.0),
             improved.select(lambda_after_gain, rejected.select(lambda * nu, lambda)),
         );
-        nu = improved.select(F::splat(simd, 2.0), rejected.select(nu * F::splat(simd, 2.0), nu));
+        nu = improved.select(
+            F::splat(simd, 2.0),
+            rejected.select(nu * F::splat(simd, 2.0), nu),
+        );
         for k in 0..4 {
             x[k] = improved.select(trial[k], x[k]);
         }
@@ -1046,7 +1070,8 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
         // Who stops, and whether as converged (the f64 loop's exits, lane by lane).
         let spent = evals.ge(max_evals);
         let out_of_damping = lambda.gt(F::splat(simd, 1e8));
-        let converged = (unsolved & spent) | (improved & !progress) | (rejected & (out_of_damping | spent));
+        let converged =
+            (unsolved & spent) | (improved & !progress) | (rejected & (out_of_damping | spent));
         let stopped = converged | (improved & progress & spent) | (fresh_m & spent);
         let (stopped, converged) = (stopped.bits() & live, converged.bits());
         fresh = 0;
@@ -1104,7 +1129,14 @@ fn evaluate_batch(
                         }
                     }
                     let x = points[i].map(|v| F::splat(simd, v as f32));
-                    let e = evaluate(setup, &frame, S::as_simd_f32s(&soa).0, batch.lights, &x, &mut scratch);
+                    let e = evaluate(
+                        setup,
+                        &frame,
+                        S::as_simd_f32s(&soa).0,
+                        batch.lights,
+                        &x,
+                        &mut scratch,
+                    );
                     let mut jtj = [[0.0; 4]; 4];
                     for (p, row) in jtj.iter_mut().enumerate() {
                         for (q, v) in row.iter_mut().enumerate() {
@@ -1162,10 +1194,18 @@ mod tests {
                 let mut data = Vec::new();
                 let mut points = Vec::new();
                 for _ in 0..40 {
-                    let normal = DVec3::new(rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3), 1.0)
-                        .normalize();
-                    let view = DVec3::new(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), 1.0)
-                        .normalize();
+                    let normal = DVec3::new(
+                        rng.random_range(-0.3..0.3),
+                        rng.random_range(-0.3..0.3),
+                        1.0,
+                    )
+                    .normalize();
+                    let view = DVec3::new(
+                        rng.random_range(-0.1..0.1),
+                        rng.random_range(-0.1..0.1),
+                        1.0,
+                    )
+                    .normalize();
                     let sigma = rng.random_range(0.05..0.6);
                     let gain = rng.random_range(0.5..2.0);
                     let responses: Vec<f32> = lights
@@ -1251,7 +1291,10 @@ mod tests {
                     worst.0 = worst.0.max((e / truth - 1.0).abs());
                     let alpha = 1.57 * i as f64 / 2000.0;
                     let a = lane(
-                        angle(F::splat(simd, alpha.sin() as f32), F::splat(simd, alpha.cos() as f32)),
+                        angle(
+                            F::splat(simd, alpha.sin() as f32),
+                            F::splat(simd, alpha.cos() as f32),
+                        ),
                         0,
                     ) as f64;
                     worst.1 = worst.1.max((a - alpha).abs());

@@ -565,6 +565,7 @@ struct Frame<S: Simd> {
 }
 
 impl<S: Simd> Frame<S> {
+    #[inline(always)]
     fn new(simd: S, frame: &SurfaceFrame) -> Self {
         let v = |d: glam::DVec3| [d.x, d.y, d.z].map(|c| F::splat(simd, c as f32));
         Frame {

@@ -293,7 +293,7 @@ impl<S: Simd> F<S> {
             .mul_add(r, self.c(8.333_452e-3))
             .mul_add(r, self.c(4.166_579_6e-2))
             .mul_add(r, self.c(1.666_666_5e-1))
-            .mul_add(r, self.c(5.000_000_1e-1));
+            .mul_add(r, self.c(0.5));
         let y = p.mul_add(r * r, r) + self.c(1.0);
         // 2^n: n + 127 in the exponent field.
         let bits = simd.transmute_u32s_f32s(t.v);
@@ -783,11 +783,11 @@ fn evaluate<S: Simd>(
             cross[c] = r.mul_add(t.d, cross[c]);
             raw2[c] = r.mul_add(r, raw2[c]);
         }
-        for p in 0..4 {
-            vs[p] = t.d.mul_add(t.ds[p], vs[p]);
+        for (v, ds) in vs.iter_mut().zip(&t.ds) {
+            *v = t.d.mul_add(*ds, *v);
         }
-        for p in 0..3 {
-            vd[p] = t.d.mul_add(t.dd[p], vd[p]);
+        for (v, dd) in vd.iter_mut().zip(&t.dd) {
+            *v = t.d.mul_add(*dd, *v);
         }
         let out = &mut scratch[k * SCRATCH..(k + 1) * SCRATCH];
         out[0] = t.d.v;
@@ -907,8 +907,8 @@ fn damped_step<S: Simd>(e: &Evaluation<S>, lambda: F<S>) -> ([F<S>; 4], M<S>) {
     for i in 0..4 {
         for j in 0..=i {
             let mut sum = a(i, j);
-            for k in 0..j {
-                sum -= l[i][k] * l[j][k];
+            for (li, lj) in l[i].iter().zip(&l[j]).take(j) {
+                sum -= *li * *lj;
             }
             if i == j {
                 ok = ok & sum.gt(zero) & sum.lt(sum.c(f32::INFINITY));
@@ -1079,11 +1079,11 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
         if stopped == 0 {
             continue;
         }
-        for j in 0..lanes {
+        for (j, slot) in pixel.iter_mut().enumerate().take(lanes) {
             if stopped & (1 << j) == 0 {
                 continue;
             }
-            let i = pixel[j].expect("a stopped lane has a pixel");
+            let i = slot.expect("a stopped lane has a pixel");
             out[i] = Some(Minimum {
                 x: std::array::from_fn(|k| lane(x[k], j) as f64),
                 cost: lane(e.cost, j) as f64,
@@ -1091,8 +1091,8 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
                 evals: lane(evals, j) as usize,
                 converged: converged & (1 << j) != 0,
             });
-            pixel[j] = load(j, &mut soa, &mut x, &mut lambda, &mut nu, &mut next);
-            if pixel[j].is_some() {
+            *slot = load(j, &mut soa, &mut x, &mut lambda, &mut nu, &mut next);
+            if slot.is_some() {
                 fresh |= 1 << j;
             }
         }

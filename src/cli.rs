@@ -139,6 +139,15 @@ pub enum Command {
         /// With --lp: every image's encoding, overriding what the files say.
         #[arg(long, requires = "lp")]
         encoding: Option<crate::import::Encoding>,
+        /// Do part I of N (its band of rows) for a cluster: its next phase, once every
+        /// part has finished the one before (fit; detect and refit where the §5.3
+        /// correction needs them), into DIR/parts/. Then `--merge`.
+        #[arg(long, value_name = "I/N", conflicts_with_all = ["lp", "merge"])]
+        part: Option<reflectd_reconstruct::pipeline::parts::Part>,
+        /// Assemble the maps of a reconstruction made with `--part I/N` once every part
+        /// has finished every phase (the same maps as one run, bit for bit).
+        #[arg(long, conflicts_with = "lp")]
+        merge: bool,
         #[command(flatten)]
         recipe: RecipeArgs,
     },
@@ -765,8 +774,38 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             dir,
             lp,
             encoding,
+            part,
+            merge,
             recipe,
         } => {
+            use reflectd_reconstruct::pipeline::parts::{self, PartStep};
+            if let Some(part) = part {
+                let step = parts::run_part(&dir, &recipe.recipe(), part)
+                    .with_context(|| format!("part {part} of {}", dir.display()))?;
+                match step {
+                    PartStep::Ran {
+                        phase,
+                        next: Some(next),
+                    } => println!(
+                        "part {part}: phase {phase} done; run this again for phase {next} once every part has done {phase}"
+                    ),
+                    PartStep::Ran { phase, next: None } => println!(
+                        "part {part}: phase {phase} done, its last; once every part is done: reflectd reconstruct {} --merge",
+                        dir.display()
+                    ),
+                    PartStep::Finished => println!(
+                        "part {part} had finished every phase; once every part is done: reflectd reconstruct {} --merge",
+                        dir.display()
+                    ),
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
+            if merge {
+                let report = parts::merge(&dir, &recipe.recipe())
+                    .with_context(|| format!("merging the parts of {}", dir.display()))?;
+                print_report(&dir, &report);
+                return Ok(ExitCode::SUCCESS);
+            }
             if let Some(file) = lp {
                 let options = crate::import::ImportOptions {
                     encoding,

@@ -172,6 +172,22 @@ pub fn copy_of_stack(from: &Path) -> tempfile::TempDir {
     to
 }
 
+/// Every map of two reconstructions (`results/` of two stack folders) the same, bit for
+/// bit, and the glossy region's mask where there is one.
+pub fn assert_same_maps(a: &Path, b: &Path) {
+    for map in ["normal", "albedo", "f0", "roughness", "residual", "height"] {
+        let read = |dir: &Path| {
+            let image =
+                reflectd_core::store::exr_io::read_rgb(&dir.join(format!("results/{map}.exr")))
+                    .unwrap();
+            image.data.iter().map(|v| v.to_bits()).collect::<Vec<u32>>()
+        };
+        assert!(read(a) == read(b), "{map}.exr differs");
+    }
+    let mask = |dir: &Path| std::fs::read(dir.join("results/glossy_region.png")).ok();
+    assert_eq!(mask(a), mask(b), "glossy_region.png differs");
+}
+
 /// Poll session `id` of the API at `base` until its state is one of `states` (a minute
 /// at most); the session as it then is.
 pub async fn until_state(

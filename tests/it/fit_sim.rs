@@ -80,7 +80,7 @@ fn the_microfacet_fit_with_correction_meets_the_accuracy_goals() {
         assert!((r - 1.0).abs() < 0.02, "glossy albedo ratio {r}");
     }
     let c = report.fit().unwrap().correction.clone().unwrap();
-    assert_eq!(c.method, "joint");
+    assert_eq!(c.method, reflectd_reconstruct::correct::LobeEstimate::Joint);
     for f in [
         "normal.exr",
         "albedo.exr",
@@ -144,14 +144,84 @@ fn a_stack_read_in_bands_makes_the_same_maps_as_in_memory() {
             .as_ref()
             .map(|d| d.region_pixels)
     );
-    for map in ["normal", "albedo", "f0", "roughness", "residual", "height"] {
-        let read = |dir: &tempfile::TempDir| {
-            reflectd_core::store::exr_io::read_rgb(&dir.path().join(format!("results/{map}.exr")))
-                .unwrap()
-                .data
-        };
-        assert!(read(&whole) == read(&banded), "{map}.exr differs");
+    common::assert_same_maps(whole.path(), banded.path());
+}
+
+/// The fit made in parts as a cluster runs it (`--part I/N` phase by phase, every part's
+/// phase before any part's next, then `--merge`) makes the maps of a single run, bit for
+/// bit; a part early for its phase, or a merge before every phase is done, names the
+/// parts missing; another recipe's parts are refused.
+#[test]
+fn a_fit_made_in_parts_makes_the_maps_of_one_run() {
+    use reflectd_reconstruct::pipeline::parts::{Part, PartStep, Phase, merge, run_part};
+    let (whole, split) = (copy_of_session(), copy_of_session());
+    let single =
+        reflectd_reconstruct::pipeline::reconstruct_dir(whole.path(), &Recipe::default()).unwrap();
+    // 150 rows in three parts of 50, each read in bands of 20.
+    let recipe = Recipe {
+        band_rows: Some(20),
+        ..Default::default()
+    };
+    let part = |index| Part { index, count: 3 };
+    let dir = split.path();
+    assert_eq!(
+        run_part(dir, &recipe, part(2)).unwrap(),
+        PartStep::Ran {
+            phase: Phase::Fit,
+            next: Some(Phase::Detect)
+        }
+    );
+    let early = run_part(dir, &recipe, part(2)).unwrap_err().to_string();
+    assert!(
+        early.contains("phase `fit` is not finished by part(s) 1, 3 of 3"),
+        "{early}"
+    );
+    let early = merge(dir, &recipe).unwrap_err().to_string();
+    assert!(early.contains("part(s) 1, 3 of 3"), "{early}");
+    for (phase, next) in [
+        (Phase::Fit, Some(Phase::Detect)),
+        (Phase::Detect, Some(Phase::Refit)),
+        (Phase::Refit, None),
+    ] {
+        for index in 1..=3 {
+            if (phase, index) == (Phase::Fit, 2) {
+                continue;
+            }
+            assert_eq!(
+                run_part(dir, &recipe, part(index)).unwrap(),
+                PartStep::Ran { phase, next },
+                "part {index}, phase {phase}"
+            );
+        }
+        if phase == Phase::Detect {
+            let early = merge(dir, &recipe).unwrap_err().to_string();
+            assert!(
+                early.contains("phase `refit` is not finished by part(s) 1, 2, 3"),
+                "{early}"
+            );
+        }
     }
+    assert_eq!(run_part(dir, &recipe, part(1)).unwrap(), PartStep::Finished);
+    let other = Recipe {
+        model: ModelChoice::Paper,
+        ..recipe.clone()
+    };
+    let refused = merge(dir, &other).unwrap_err().to_string();
+    assert!(
+        refused.contains("made by another reconstruction"),
+        "{refused}"
+    );
+
+    let merged = merge(dir, &recipe).unwrap();
+    assert_eq!(merged.parts, Some(3));
+    let (one, parts) = (single.fit().unwrap(), merged.fit().unwrap());
+    assert_eq!(parts.model, one.model);
+    assert_eq!(parts.model_selection, one.model_selection);
+    assert!(one.correction.is_some());
+    assert_eq!(parts.correction, one.correction);
+    assert_eq!(parts.glossy_detection, one.glossy_detection);
+    assert_eq!(merged.valid_pixels, single.valid_pixels);
+    common::assert_same_maps(whole.path(), split.path());
 }
 
 #[test]

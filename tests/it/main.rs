@@ -25,6 +25,7 @@ mod resume;
 mod sampling;
 mod scan_sim;
 mod sim_arm;
+mod slurm;
 mod soak;
 mod tls;
 mod ward;

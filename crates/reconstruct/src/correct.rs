@@ -16,7 +16,7 @@
 //!   pixel's normal refitted for every candidate (F̄0, σ̄). Pooling many highlights seen
 //!   under different lights determines both parameters.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::ReconstructError;
 use super::bands::{self, Bands, PixelSet};
@@ -38,10 +38,10 @@ const TOP_EXCLUDED: f64 = 0.005;
 /// At most this many pixels enter the joint estimate (evenly spread over the candidates).
 const JOINT_PIXELS: usize = 1500;
 
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Correction {
-    /// How F̄0 and σ̄ were found: "joint" or "paper-band".
-    pub method: &'static str,
+    /// How F̄0 and σ̄ were found.
+    pub method: LobeEstimate,
     pub region_pixels: usize,
     /// Pixels the estimate used.
     pub selected_pixels: usize,
@@ -52,8 +52,18 @@ pub struct Correction {
     pub paper_band: Option<PaperBand>,
 }
 
+/// How a [`Correction`]'s F̄0 and σ̄ were found.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LobeEstimate {
+    /// [`joint`]: the pooled fit (the one used where the region has the pixels).
+    Joint,
+    /// [`paper_band`]: the paper's band average.
+    PaperBand,
+}
+
 /// The paper's estimate: mean F0 and σ of the pixels in the band.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PaperBand {
     pub f0: f64,
     pub sigma: f64,
@@ -74,8 +84,18 @@ pub fn highlights<B: Bands + ?Sized>(
     bands: &B,
     fit: &StackFit,
 ) -> Result<Vec<Option<Highlight>>, ReconstructError> {
+    highlights_from(bands, fit, 0)
+}
+
+/// [`highlights`] where `fit.fits` starts at frame pixel `first` (a part's rows: see
+/// `pipeline::parts`).
+pub fn highlights_from<B: Bands + ?Sized>(
+    bands: &B,
+    fit: &StackFit,
+    first: usize,
+) -> Result<Vec<Option<Highlight>>, ReconstructError> {
     bands::map_pixels(bands, |pixel, obs| {
-        let f = fit.fits.get(pixel)?.as_ref()?;
+        let f = fit.fits.get(pixel.checked_sub(first)?)?.as_ref()?;
         let (peak, share) = f.specular_peak(fit.model, obs);
         Some(Highlight {
             peak: peak as f32,
@@ -151,7 +171,7 @@ pub fn joint<B: Bands + ?Sized>(
     let candidates = &highlights[skip.min(highlights.len())..];
     if candidates.len() < 20 {
         return Ok(paper.map(|band| Correction {
-            method: "paper-band",
+            method: LobeEstimate::PaperBand,
             region_pixels,
             selected_pixels: band.pixels,
             f0: band.f0,
@@ -175,7 +195,7 @@ pub fn joint<B: Bands + ?Sized>(
     let set = PixelSet::gather(bands, &pooled)?;
     let lobe = pooled_lobe(&set, &bands.surface_frame(), fit, options, start);
     Ok(Some(Correction {
-        method: "joint",
+        method: LobeEstimate::Joint,
         region_pixels,
         selected_pixels: pooled.len(),
         f0: lobe[0],
@@ -368,7 +388,7 @@ pub fn apply<B: Bands + ?Sized>(
 }
 
 /// How the varnished region was found.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Detection {
     /// Pixels with a clear narrow highlight in the free fit (they start the search).
     pub seed_pixels: usize,
@@ -394,41 +414,82 @@ const MAJORITY_WINDOW: f64 = 0.05;
 /// Find the varnished region without a mask: seed it with the clear narrow highlights,
 /// fit their common lobe, then take every pixel whose data that lobe explains about as
 /// well as its own free fit does (a matte pixel's broad lobe cannot be replaced by the
-/// varnish's narrow one), cleaned by a majority filter.
+/// varnish's narrow one), cleaned by a majority filter. The steps are public for a
+/// reconstruction split into parts (`pipeline::parts`): [`glossy_seeds`] and
+/// [`seed_lobe`] need the whole frame's fits, [`glossy_verdicts`] one band's pixels,
+/// [`region_from_verdicts`] every band's verdicts.
 pub fn detect_glossy<B: Bands + ?Sized>(
     bands: &B,
     fit: &StackFit,
     highlights: &[Option<Highlight>],
     options: &FitOptions,
 ) -> Result<Option<(Vec<bool>, Detection)>, ReconstructError> {
+    let seeds = glossy_seeds(fit, highlights);
+    let Some(lobe) = seed_lobe(bands, fit, highlights, &seeds, options)? else {
+        return Ok(None);
+    };
     let cam = &bands.geometry().camera;
-    let (w, h) = (cam.width as usize, cam.height as usize);
-    // Only narrow free lobes can seed.
-    let seeds: Vec<bool> = fit
-        .fits
+    let tested = tested_pixels(
+        cam.width as usize,
+        cam.height as usize,
+        0..cam.pixel_count(),
+    );
+    let verdicts = glossy_verdicts(bands, fit, &lobe, &tested, options)?;
+    Ok(Some(region_from_verdicts(
+        &seeds, &lobe, &tested, &verdicts, cam.width, cam.height,
+    )))
+}
+
+/// The pixels that can seed a varnished region: a narrow free lobe ([`SEED_MAX_SIGMA`])
+/// making up most of the response under its brightest highlight.
+pub fn glossy_seeds(fit: &StackFit, highlights: &[Option<Highlight>]) -> Vec<bool> {
+    fit.fits
         .iter()
         .zip(highlights)
         .map(|(f, h)| {
             f.is_some_and(|f| f.sigma < SEED_MAX_SIGMA)
                 && h.is_some_and(|h| h.share as f64 >= HIGHLIGHT_SHARE && h.peak > 0.0)
         })
-        .collect();
-    let seed_pixels = seeds.iter().filter(|s| **s).count();
-    if seed_pixels < MIN_SEEDS {
+        .collect()
+}
+
+/// The seeds' common lobe (the provisional varnish), None where there are too few seeds
+/// ([`MIN_SEEDS`]) or too few highlights among them.
+pub fn seed_lobe<B: Bands + ?Sized>(
+    bands: &B,
+    fit: &StackFit,
+    highlights: &[Option<Highlight>],
+    seeds: &[bool],
+    options: &FitOptions,
+) -> Result<Option<Correction>, ReconstructError> {
+    if seeds.iter().filter(|s| **s).count() < MIN_SEEDS {
         return Ok(None);
     }
-    let Some(lobe) = joint(bands, fit, highlights, &seeds, options, None)? else {
-        return Ok(None);
-    };
-    let frame = bands.surface_frame();
-    // Tested on one pixel of each 2 x 2 block and given to the block: the majority filter
-    // that follows votes over windows of thousands of pixels, so a quarter of the
-    // refits decide the same region.
-    let tested: Vec<usize> = (0..h)
+    joint(bands, fit, highlights, seeds, options, None)
+}
+
+/// The pixels of `range` (frame indices) whose verdict is tested: one of each 2 x 2 block,
+/// its verdict given to the block (the majority filter that follows votes over windows
+/// of thousands of pixels, so a quarter of the refits decide the same region).
+pub fn tested_pixels(w: usize, h: usize, range: std::ops::Range<usize>) -> Vec<usize> {
+    (0..h)
         .step_by(2)
         .flat_map(|j| (0..w).step_by(2).map(move |i| j * w + i))
-        .collect();
-    let verdicts = bands::map_some_pixels(bands, &tested, |pixel, obs| {
+        .filter(|p| range.contains(p))
+        .collect()
+}
+
+/// Whether the varnish `lobe` explains each `tested` pixel (ascending frame indices)
+/// about as well as its free fit does; None where the pixel was not fitted.
+pub fn glossy_verdicts<B: Bands + ?Sized>(
+    bands: &B,
+    fit: &StackFit,
+    lobe: &Correction,
+    tested: &[usize],
+    options: &FitOptions,
+) -> Result<Vec<Option<bool>>, ReconstructError> {
+    let frame = bands.surface_frame();
+    bands::map_some_pixels(bands, tested, |pixel, obs| {
         let free = fit.fits[pixel].as_ref()?;
         let floor = COST_FLOOR * 3.0 * free.lights_used() as f64;
         let threshold = COST_RATIO * free.cost + floor;
@@ -445,7 +506,21 @@ pub fn detect_glossy<B: Bands + ?Sized>(
         }
         let held = refit_normal(obs, &frame, options, free, lobe.f0, lobe.sigma);
         Some(held.cost <= threshold)
-    })?;
+    })
+}
+
+/// The region from every tested pixel's verdict: each given to its 2 x 2 block, cleaned
+/// by the majority filter, and kept where a patch holds enough seeds.
+pub fn region_from_verdicts(
+    seeds: &[bool],
+    lobe: &Correction,
+    tested: &[usize],
+    verdicts: &[Option<bool>],
+    width: u32,
+    height: u32,
+) -> (Vec<bool>, Detection) {
+    let (w, h) = (width as usize, height as usize);
+    let seed_pixels = seeds.iter().filter(|s| **s).count();
     let mut compatible = vec![false; w * h];
     for (&pixel, verdict) in tested.iter().zip(verdicts) {
         let (i, j) = (pixel % w, pixel / w);
@@ -463,9 +538,9 @@ pub fn detect_glossy<B: Bands + ?Sized>(
     );
     // Matte paint with a faint lobe is as well explained by the varnish's; only patches
     // where the varnish shows itself (seeded with highlights) count.
-    let region = seeded_components(&cleaned, &seeds, w, h, (seed_pixels / 200).max(5));
+    let region = seeded_components(&cleaned, seeds, w, h, (seed_pixels / 200).max(5));
     let region_pixels = region.iter().filter(|r| **r).count();
-    Ok(Some((
+    (
         region,
         Detection {
             seed_pixels,
@@ -473,7 +548,7 @@ pub fn detect_glossy<B: Bands + ?Sized>(
             sigma: lobe.sigma,
             region_pixels,
         },
-    )))
+    )
 }
 
 /// The 4-connected components of `mask` holding at least `min_seeds` seeds.

@@ -829,7 +829,7 @@ impl Accumulator {
 
 /// Mean fit cost of each model on an evenly spread sample of pixels, and the one that fits
 /// best ("chosen automatically by residual").
-#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ModelSelection {
     pub chosen: Model,
     pub sample_pixels: usize,

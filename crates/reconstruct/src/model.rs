@@ -20,7 +20,7 @@
 use glam::DVec3;
 use serde::Serialize;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Model {
     /// The paintings paper's simplified Torrance–Sparrow model (Eq. 7).

@@ -26,6 +26,7 @@ use reflectd_core::store::manifest::{Stack, StackError};
 use reflectd_core::store::metadata::Metadata;
 use reflectd_core::store::{StoreError, exr_io, png_io};
 
+pub mod parts;
 mod relit;
 mod tiles;
 pub use relit::{
@@ -45,6 +46,8 @@ pub enum PipelineError {
     Panicked(String),
     #[error("--light: {0}")]
     BadLight(String),
+    #[error(transparent)]
+    Parts(parts::PartsError),
 }
 
 /// The leave-one-out evaluation of a stack on every `stride`-th pixel (both directions);
@@ -104,6 +107,10 @@ pub struct Report {
     /// Where the stack was reconstructed from disk a band of rows at a time.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tiling: Option<Tiling>,
+    /// Where it was reconstructed in parts (`--part I/N`, then `--merge`): how many
+    /// (the timings are then the parts' summed).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub parts: Option<u32>,
     pub timings: Timings,
     pub files: Vec<String>,
     /// Present for simulated scenes (the manifest lists ground truth).
@@ -352,6 +359,16 @@ fn reconstruct(
         timings.read_s += t.read_s;
         timings.normalise_s += t.normalise_s;
     }
+    Ok(assemble(out, bands, tiling, timings))
+}
+
+/// A method's output as a reconstruction with its report.
+fn assemble(
+    out: methods::Output,
+    bands: &dyn Bands,
+    tiling: Option<Tiling>,
+    timings: Timings,
+) -> Reconstruction {
     let maps = out.maps;
     let valid = maps.valid.iter().filter(|v| **v).count();
     let used: usize = maps.lights_used.iter().map(|n| *n as usize).sum();
@@ -367,17 +384,18 @@ fn reconstruct(
         mean_lights_used: used as f64 / valid.max(1) as f64,
         threads: rayon::current_num_threads(),
         tiling,
+        parts: None,
         timings,
         files: Vec::new(),
         ground_truth: None,
     };
-    Ok(Reconstruction {
+    Reconstruction {
         maps,
         masks: out.masks,
         images: out.images,
         pixel_pitch: bands.geometry().pixel_pitch(),
         report,
-    })
+    }
 }
 
 /// Integrate the height map, compare with ground truth where the stack has it, and write

@@ -52,7 +52,7 @@ pub struct FitSummary {
 }
 
 impl FitSummary {
-    fn of(stack_fit: &fit::StackFit) -> FitSummary {
+    pub(crate) fn of(stack_fit: &fit::StackFit) -> FitSummary {
         let fits: Vec<&fit::PixelFit> = stack_fit.fits.iter().flatten().collect();
         let n = fits.len().max(1) as f64;
         let mut f0: Vec<f64> = fits.iter().map(|f| f.f0).collect();
@@ -154,25 +154,50 @@ impl Method for PaintingsFit {
         }
         timings.correction_s = t.elapsed().as_secs_f64();
 
-        Ok(Output {
-            maps: stack_fit.maps(bands.geometry()),
-            // The region the correction used, for the operator to check.
-            masks: region
-                .map(|(region, _)| vec![("glossy_region", region)])
-                .unwrap_or_default(),
-            images: Vec::new(),
-            report: MethodReport::Fit(Box::new(FitReport {
-                model: options.model,
-                model_selection,
-                fit: summary,
-                correction,
-                glossy_detection,
-            })),
-            detail: match options.solver {
-                Solver::LevenbergMarquardt | Solver::SimdLevenbergMarquardt => DETAIL_LM,
-                Solver::NelderMead => DETAIL_NM,
-            },
-        })
+        Ok(output(
+            bands.geometry(),
+            &stack_fit,
+            &options,
+            model_selection,
+            summary,
+            region.map(|(region, _)| region),
+            correction,
+            glossy_detection,
+        ))
+    }
+}
+
+/// The fit's output from its fits (corrected where there was a correction) and what was
+/// found on the way; shared with a reconstruction made in parts (`pipeline::parts`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn output(
+    geometry: &StackGeometry,
+    stack_fit: &fit::StackFit,
+    options: &FitOptions,
+    model_selection: Option<fit::ModelSelection>,
+    summary: FitSummary,
+    region: Option<Vec<bool>>,
+    correction: Option<correct::Correction>,
+    glossy_detection: Option<correct::Detection>,
+) -> Output {
+    Output {
+        maps: stack_fit.maps(geometry),
+        // The region the correction used, for the operator to check.
+        masks: region
+            .map(|region| vec![("glossy_region", region)])
+            .unwrap_or_default(),
+        images: Vec::new(),
+        report: MethodReport::Fit(Box::new(FitReport {
+            model: options.model,
+            model_selection,
+            fit: summary,
+            correction,
+            glossy_detection,
+        })),
+        detail: match options.solver {
+            Solver::LevenbergMarquardt | Solver::SimdLevenbergMarquardt => DETAIL_LM,
+            Solver::NelderMead => DETAIL_NM,
+        },
     }
 }
 
@@ -181,12 +206,7 @@ pub(crate) fn fit_options(
     bands: &(impl Bands + ?Sized),
     recipe: &Recipe,
 ) -> Result<(FitOptions, Option<fit::ModelSelection>), ReconstructError> {
-    let mut options = FitOptions {
-        // Albedo on a relative scale can exceed 1 without being wrong.
-        albedo_penalty: bands.irradiance() == Irradiance::Absolute,
-        solver: recipe.solver,
-        ..FitOptions::default()
-    };
+    let mut options = options_for(bands, recipe, Model::Paper);
     let mut selection = None;
     options.model = match recipe.model {
         ModelChoice::Paper => Model::Paper,
@@ -204,6 +224,21 @@ pub(crate) fn fit_options(
         }
     };
     Ok((options, selection))
+}
+
+/// Fit options for a stack with `model`.
+pub(crate) fn options_for(
+    bands: &(impl Bands + ?Sized),
+    recipe: &Recipe,
+    model: Model,
+) -> FitOptions {
+    FitOptions {
+        // Albedo on a relative scale can exceed 1 without being wrong.
+        albedo_penalty: bands.irradiance() == Irradiance::Absolute,
+        solver: recipe.solver,
+        model,
+        ..FitOptions::default()
+    }
 }
 
 /// The region as a per-pixel mask, or None when there is to be no correction.

@@ -4,6 +4,7 @@
 //! stays in memory for the whole frame is per-pixel state the size of the output maps (the
 //! fits, each pixel's highlight, the glossy region), not the stack.
 
+use std::ops::Range;
 use std::sync::Mutex;
 use std::time::Instant;
 
@@ -20,6 +21,8 @@ pub const KEPT_BYTES_PER_PIXEL: usize = 180;
 pub struct TiledStack {
     stack: Stack,
     geometry: StackGeometry,
+    /// The rows visited: the whole frame, or a part's (`pipeline::parts`).
+    rows: Range<u32>,
     irradiance: Irradiance,
     /// Visits so far and their time.
     tiling: Mutex<Tiling>,
@@ -28,6 +31,15 @@ pub struct TiledStack {
 impl TiledStack {
     /// Bands of `band_rows` rows (the last may be shorter).
     pub fn new(stack: Stack, band_rows: u32) -> TiledStack {
+        let height = stack.manifest.camera.height;
+        TiledStack::rows(stack, band_rows, 0..height)
+    }
+
+    /// Only the frame's `rows`, in bands of `band_rows` rows from its first: every visit
+    /// sees those pixels alone (frame indices, as in the whole frame).
+    pub fn rows(stack: Stack, band_rows: u32, rows: Range<u32>) -> TiledStack {
+        let rows = rows.start.min(stack.manifest.camera.height)
+            ..rows.end.min(stack.manifest.camera.height);
         let geometry = StackGeometry::from_manifest(&stack.manifest);
         // As `Accumulator::add_frame` decides it, but known before any frame is read.
         let relative = stack.manifest.frames.iter().any(|f| {
@@ -41,10 +53,11 @@ impl TiledStack {
             },
             tiling: Mutex::new(Tiling {
                 band_rows: band_rows.max(1),
-                bands: stack.manifest.camera.height.div_ceil(band_rows.max(1)) as usize,
+                bands: rows.len().div_ceil(band_rows.max(1) as usize),
                 ..Tiling::default()
             }),
             geometry,
+            rows,
             stack,
         }
     }
@@ -75,8 +88,8 @@ impl Bands for TiledStack {
         self.record(|t| t.visits += 1);
         let cam = self.geometry.camera;
         let band_rows = self.tiling().map_or(cam.height, |t| t.band_rows);
-        for top in (0..cam.height).step_by(band_rows as usize) {
-            let rows = top..(top + band_rows).min(cam.height);
+        for top in self.rows.clone().step_by(band_rows as usize) {
+            let rows = top..(top + band_rows).min(self.rows.end);
             let mut band = Accumulator::new(StackGeometry {
                 camera: cam.rows(rows.clone()),
                 ..self.geometry.clone()

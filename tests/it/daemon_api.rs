@@ -899,9 +899,14 @@ async fn the_rig_stream_shows_every_light_and_the_reconstructions_stages() {
             "writing"
         ]
     );
-    // Counted up, every hundredth of 64 x 48, to all of them.
-    assert!(fitted.len() > 20, "{fitted:?}");
+    // Counted up to all of them, at least once a run of pixels (a pool task's 256, fitted
+    // together in SIMD lanes; on larger frames, every hundredth of them).
+    assert!(fitted.len() >= 3072 / 256, "{fitted:?}");
     assert!(fitted.windows(2).all(|w| w[0].0 <= w[1].0), "{fitted:?}");
+    assert!(
+        fitted.windows(2).all(|w| w[1].0 - w[0].0 <= 256),
+        "{fitted:?}"
+    );
     assert_eq!(fitted.last(), Some(&(3072, 3072)));
     assert!(
         rig_snapshots >= 2,

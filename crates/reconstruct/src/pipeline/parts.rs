@@ -433,10 +433,7 @@ impl Job {
     }
 
     /// The whole frame's fits and highlights from every part's `fit` file.
-    fn load_fits(
-        &self,
-        count: u32,
-    ) -> Result<(StackFit, Vec<Option<Highlight>>, Vec<Header>), PipelineError> {
+    fn load_fits(&self, count: u32) -> Result<FrameFits, PipelineError> {
         let files = self.read_all(Phase::Fit, count, false)?;
         let total = self.geometry.camera.pixel_count();
         let with_highlights = self.recipe.glossy != GlossyRegion::None;
@@ -461,7 +458,11 @@ impl Job {
         }
         agree(&headers, "models", |h| h.model)?;
         let model = headers[0].model;
-        Ok((StackFit { fits, model }, highlights, headers))
+        Ok(FrameFits {
+            fit: StackFit { fits, model },
+            highlights,
+            headers,
+        })
     }
 
     /// The varnished region and how it was found: read from the recipe's mask, or from
@@ -539,7 +540,9 @@ impl Job {
                 header
             }
             Phase::Detect => {
-                let (fit, highlights, _) = self.load_fits(part.count)?;
+                let FrameFits {
+                    fit, highlights, ..
+                } = self.load_fits(part.count)?;
                 let options = paintings_fit::options_for(&own, &self.recipe, fit.model);
                 let seeds = correct::glossy_seeds(&fit, &highlights);
                 let lobe = correct::seed_lobe(&self.whole(), &fit, &highlights, &seeds, &options)?;
@@ -558,7 +561,11 @@ impl Job {
                 header
             }
             Phase::Refit => {
-                let (mut fit, highlights, _) = self.load_fits(part.count)?;
+                let FrameFits {
+                    mut fit,
+                    highlights,
+                    ..
+                } = self.load_fits(part.count)?;
                 let options = paintings_fit::options_for(&own, &self.recipe, fit.model);
                 let (region, detection) = self.region(part.count, &fit, &highlights)?;
                 let mut header = self.header(phase, part, fit.model);
@@ -585,6 +592,14 @@ impl Job {
         }
         self.write(&header, &records)
     }
+}
+
+/// The whole frame's free fits (the `fit` phase's), from every part.
+struct FrameFits {
+    fit: StackFit,
+    highlights: Vec<Option<Highlight>>,
+    /// The parts' `fit` headers, in part order.
+    headers: Vec<Header>,
 }
 
 /// Every header's `what` the same (each part computes the whole frame's steps alike).
@@ -665,7 +680,11 @@ pub fn merge(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
         let files = job.read_all(phase, count, true)?;
         headers.push(files.into_iter().map(|(h, _)| h).collect::<Vec<_>>());
     }
-    let (mut stack_fit, highlights, fit_headers) = job.load_fits(count)?;
+    let FrameFits {
+        fit: mut stack_fit,
+        highlights,
+        headers: fit_headers,
+    } = job.load_fits(count)?;
     let summary = FitSummary::of(&stack_fit);
     let options = paintings_fit::options_for(&job.whole(), recipe, stack_fit.model);
     let (region, detection, correction) = if phases.contains(&Phase::Refit) {

@@ -81,6 +81,8 @@ impl Bands for TiledStack {
         Some(*self.tiling.lock().unwrap_or_else(|e| e.into_inner()))
     }
 
+    /// Each band is read and normalised on a thread of its own while the band before it
+    /// is worked on, so reading overlaps the fit: at most two bands are in memory.
     fn visit(
         &self,
         f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
@@ -88,30 +90,52 @@ impl Bands for TiledStack {
         self.record(|t| t.visits += 1);
         let cam = self.geometry.camera;
         let band_rows = self.tiling().map_or(cam.height, |t| t.band_rows);
-        for top in self.rows.clone().step_by(band_rows as usize) {
-            let rows = top..(top + band_rows).min(self.rows.end);
-            let mut band = Accumulator::new(StackGeometry {
-                camera: cam.rows(rows.clone()),
-                ..self.geometry.clone()
-            })?;
-            for (index, entry) in self.stack.manifest.frames.iter().enumerate() {
-                let t = Instant::now();
-                let frame = read_frame(&self.stack, &entry.image, &cam, rows.clone())?;
-                let flat = match &entry.flat_field {
-                    Some(name) => Some(read_frame(&self.stack, name, &cam, rows.clone())?),
-                    None => None,
-                };
-                let read = t.elapsed().as_secs_f64();
-                let t = Instant::now();
-                band.add_frame(index, &frame, flat.as_ref())?;
-                let normalise = t.elapsed().as_secs_f64();
-                self.record(|t| {
-                    t.read_s += read;
-                    t.normalise_s += normalise;
-                });
+        let tops: Vec<u32> = self.rows.clone().step_by(band_rows as usize).collect();
+        std::thread::scope(|scope| {
+            // A rendezvous: the reader holds its next band until the last is done with.
+            let (bands, next) = std::sync::mpsc::sync_channel(0);
+            scope.spawn(move || {
+                for top in tops {
+                    let band = self.read_band(top..(top + band_rows).min(self.rows.end));
+                    let failed = band.is_err();
+                    // Gone: the visit stopped at an error.
+                    if bands.send((top, band)).is_err() || failed {
+                        break;
+                    }
+                }
+            });
+            for (top, band) in next {
+                f(&band?, top as usize * cam.width as usize)?;
             }
-            f(&band, top as usize * cam.width as usize)?;
+            Ok(())
+        })
+    }
+}
+
+impl TiledStack {
+    /// Rows `rows` of every frame, normalised into a band's accumulator.
+    fn read_band(&self, rows: Range<u32>) -> Result<Accumulator, ReconstructError> {
+        let cam = self.geometry.camera;
+        let mut band = Accumulator::new(StackGeometry {
+            camera: cam.rows(rows.clone()),
+            ..self.geometry.clone()
+        })?;
+        for (index, entry) in self.stack.manifest.frames.iter().enumerate() {
+            let t = Instant::now();
+            let frame = read_frame(&self.stack, &entry.image, &cam, rows.clone())?;
+            let flat = match &entry.flat_field {
+                Some(name) => Some(read_frame(&self.stack, name, &cam, rows.clone())?),
+                None => None,
+            };
+            let read = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            band.add_frame(index, &frame, flat.as_ref())?;
+            let normalise = t.elapsed().as_secs_f64();
+            self.record(|t| {
+                t.read_s += read;
+                t.normalise_s += normalise;
+            });
         }
-        Ok(())
+        Ok(band)
     }
 }

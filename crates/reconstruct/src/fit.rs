@@ -985,14 +985,7 @@ mod tests {
     use super::*;
 
     /// Directions of the default rig's 16 LEDs from the patch centre.
-    fn rig_lights() -> Vec<DVec3> {
-        let p = reflectd_core::profile::Profile::embedded_default();
-        p.lights
-            .leds
-            .iter()
-            .map(|l| l.position.normalize())
-            .collect()
-    }
+    use crate::kernel::tests::lights as rig_lights;
 
     fn render(
         model: Model,
@@ -1110,6 +1103,21 @@ mod tests {
         }
     }
 
+    /// The observations of `noisy_pixels` under `lights`.
+    fn observations_of<'a>(
+        pixels: &'a [(Vec<f32>, DVec3, DVec3)],
+        lights: &'a [DVec3],
+    ) -> Vec<Observation<'a>> {
+        pixels
+            .iter()
+            .map(|(responses, view, _)| Observation {
+                responses,
+                lights,
+                view: *view,
+            })
+            .collect()
+    }
+
     /// `count` seeded pixels of `model` seen from near above: normals up to about 30°
     /// from the plane's, random albedo, F0 in [0.02, 0.08], broad and narrow lobes, 1 %
     /// Gaussian noise, and one pixel in twenty with a cast shadow. Each with its true
@@ -1167,14 +1175,7 @@ mod tests {
         let frame = SurfaceFrame::new(DVec3::Z);
         for (model, seed) in [(Model::Paper, 3), (Model::Microfacet, 4)] {
             let pixels = noisy_pixels(model, 3000, seed);
-            let observations: Vec<Observation<'_>> = pixels
-                .iter()
-                .map(|(responses, view, _)| Observation {
-                    responses,
-                    lights: &lights,
-                    view: *view,
-                })
-                .collect();
+            let observations = observations_of(&pixels, &lights);
             let fit = |solver| {
                 fit_observations(
                     &observations,
@@ -1257,14 +1258,7 @@ mod tests {
         let lights = rig_lights();
         let frame = SurfaceFrame::new(DVec3::Z);
         let pixels = noisy_pixels(Model::Microfacet, 700, 5);
-        let observations: Vec<Observation<'_>> = pixels
-            .iter()
-            .map(|(responses, view, _)| Observation {
-                responses,
-                lights: &lights,
-                view: *view,
-            })
-            .collect();
+        let observations = observations_of(&pixels, &lights);
         let options = FitOptions {
             model: Model::Microfacet,
             solver: Solver::SimdLevenbergMarquardt,

@@ -645,12 +645,14 @@ fn cholesky_solve<const K: usize>(a: [[f64; K]; K], b: [f64; K]) -> Option<[f64;
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::fit::Problem;
     use crate::model::terms;
 
-    fn lights() -> Vec<DVec3> {
+    /// Directions of the default rig's 16 LEDs from the patch centre (the kernels' tests
+    /// share them).
+    pub(crate) fn lights() -> Vec<DVec3> {
         reflectd_core::profile::Profile::embedded_default()
             .lights
             .leds

@@ -1160,19 +1160,11 @@ fn evaluate_batch(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernel::tests::lights;
     use crate::kernel::{self, Pixel, Prior};
     use crate::model::terms;
     use glam::DVec3;
     use rand::{Rng, SeedableRng};
-
-    fn lights() -> Vec<DVec3> {
-        reflectd_core::profile::Profile::embedded_default()
-            .lights
-            .leds
-            .iter()
-            .map(|l| l.position.normalize())
-            .collect()
-    }
 
     #[test]
     fn the_lanes_evaluate_what_the_f64_kernel_does() {

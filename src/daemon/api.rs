@@ -339,7 +339,9 @@ async fn rig_events(
             }
             let item = loop {
                 match rx.recv().await {
-                    Ok(RigItem::Session(e)) => break sse(e.event.name(), &e),
+                    Ok(RigItem::Session(e)) => {
+                        break SseEvent::default().event(e.name).data(&e.json);
+                    }
                     Ok(RigItem::Rig(now)) => {
                         if shown.as_ref() != Some(&*now) {
                             let item = sse("rig", &*now);

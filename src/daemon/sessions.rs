@@ -137,8 +137,18 @@ pub struct RigEvent {
 /// took it or gave it back.
 #[derive(Clone, Debug)]
 pub enum RigItem {
-    Session(RigEvent),
+    Session(Arc<EncodedEvent>),
     Rig(Box<super::rig::RigView>),
+}
+
+/// A session's event on the rig-wide stream, encoded once for every subscriber (a
+/// hundred clients on the stream would otherwise each encode each event).
+#[derive(Debug)]
+pub struct EncodedEvent {
+    /// The event's name (`Event::name`).
+    pub name: &'static str,
+    /// The [`RigEvent`] as JSON.
+    pub json: String,
 }
 
 struct Session {
@@ -590,10 +600,24 @@ impl Sessions {
 
     /// Tell a session's listeners, and the rig's.
     fn publish(&self, session: &broadcast::Sender<Event>, id: &str, event: Event) {
-        let _ = self.rig_events.send(RigItem::Session(RigEvent {
-            session_id: id.to_string(),
-            event: event.clone(),
-        }));
+        if self.rig_events.receiver_count() > 0 {
+            let rig_event = RigEvent {
+                session_id: id.to_string(),
+                event: event.clone(),
+            };
+            let encoded = match serde_json::to_string(&rig_event) {
+                Ok(json) => EncodedEvent {
+                    name: event.name(),
+                    json,
+                },
+                // As `api::sse` says it of an event it cannot encode.
+                Err(_) => EncodedEvent {
+                    name: "warning",
+                    json: "unencodable event".into(),
+                },
+            };
+            let _ = self.rig_events.send(RigItem::Session(Arc::new(encoded)));
+        }
         let _ = session.send(event);
     }
 

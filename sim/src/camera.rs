@@ -140,6 +140,19 @@ impl Pinhole {
         }
     }
 
+    /// The same camera cropped to image rows `rows` (the principal point moved up by
+    /// `rows.start`): its pixel `(i, j)` sees what this camera's `(i, rows.start + j)`
+    /// sees, bit for bit, so a frame too large for memory renders a band of rows at a
+    /// time (a [`SceneView`] of each band holds only that band's surface hits).
+    pub fn rows(&self, rows: std::ops::Range<u32>) -> Pinhole {
+        let rows = rows.start.min(self.height)..rows.end.min(self.height);
+        Pinhole {
+            height: rows.end.saturating_sub(rows.start),
+            cy: self.cy - rows.start as f64,
+            ..self.clone()
+        }
+    }
+
     /// Unit vectors (forward, right, image-down) of the camera.
     pub fn basis(&self) -> (DVec3, DVec3, DVec3) {
         let forward = (self.look_at - self.position).normalize();
@@ -501,6 +514,38 @@ mod tests {
         assert!(gt.on_painting.iter().filter(|&&b| b).count() > 600);
         assert!(gt.glossy.iter().any(|&b| b));
         assert!(gt.on_painting.iter().any(|&b| !b));
+    }
+
+    #[test]
+    fn a_band_of_rows_renders_as_the_same_rows_of_the_whole_frame() {
+        let cam = wide_camera();
+        let surface: Arc<dyn Surface> =
+            Arc::new(Painting::generate(&PaintingSpec::new(5, 0.04, 0.03)));
+        let lights = [PointLight {
+            position: DVec3::new(0.05, 0.03, 0.1),
+            intensity: 3.0,
+        }];
+        for lighting in [Lighting::NEUTRAL, Lighting::DIFFUSE, Lighting::HALOGEN] {
+            let whole = SceneView::with_shared(cam.clone(), surface.clone())
+                .with_lighting(lighting)
+                .render(&lights);
+            // Bands that start and end anywhere, and one past the frame's last row.
+            for rows in [0..1, 0..7, 7..30, 29..48, 40..60] {
+                let band = SceneView::with_shared(cam.rows(rows.clone()), surface.clone())
+                    .with_lighting(lighting)
+                    .render(&lights);
+                let end = rows.end.min(48) as usize;
+                assert_eq!(
+                    (band.width, band.height),
+                    (64, (end - rows.start as usize) as u32)
+                );
+                let row = 64 * 3;
+                assert!(
+                    band.data == whole.data[rows.start as usize * row..end * row],
+                    "rows {rows:?} differ"
+                );
+            }
+        }
     }
 
     #[test]

@@ -48,6 +48,12 @@ impl SimLedPanel {
         }
     }
 
+    /// Each LED's true radiant intensity at the reference current (W/sr): what a rig
+    /// whose LEDs were each measured would know, and the simulated firmware does not.
+    pub fn true_intensities(&self) -> &[f64] {
+        &self.true_intensity
+    }
+
     pub fn handle(&mut self, command: Command, now_ms: u64) -> Response {
         self.panel.handle(command, now_ms)
     }

@@ -128,18 +128,46 @@ impl Sensor {
         cx: f64,
         cy: f64,
     ) -> RawFrame {
+        self.expose_rows(
+            radiance,
+            exposure_s,
+            frame_index,
+            0,
+            radiance.height,
+            cx,
+            cy,
+        )
+    }
+
+    /// [`Sensor::expose`] of a band of a frame `frame_height` rows high: `radiance` holds
+    /// its rows from `first_row` on, and the band's raw frame is those rows of the whole
+    /// frame's, bit for bit (each row's noise is seeded by its row in the frame, and
+    /// vignetting is the frame's), so a frame larger than memory is sensed a band at a time.
+    #[allow(clippy::too_many_arguments)]
+    pub fn expose_rows(
+        &self,
+        radiance: &RadianceImage,
+        exposure_s: f64,
+        frame_index: u64,
+        first_row: u32,
+        frame_height: u32,
+        cx: f64,
+        cy: f64,
+    ) -> RawFrame {
         let (w, h) = (radiance.width as usize, radiance.height as usize);
         assert_eq!(radiance.data.len(), w * h * 3, "radiance image size");
         let mut data = vec![0u16; w * h * 3];
         let white = self.white_level_dn() as f64;
         let black = self.black_level_dn as f64;
         let e_per_unit = self.radiometric_scale * self.gain_e_per_dn * exposure_s.max(0.0);
-        let half_diag2 = 0.25 * ((w * w + h * h) as f64);
+        let frame_h = frame_height as usize;
+        let half_diag2 = 0.25 * ((w * w + frame_h * frame_h) as f64);
         if w > 0 {
             data.par_chunks_mut(w * 3)
                 .zip(radiance.data.par_chunks(w * 3))
                 .enumerate()
                 .for_each(|(j, (out, rad))| {
+                    let j = j + first_row as usize;
                     let mut rng = self.row_rng(frame_index, j as u64);
                     let y = j as f64 + 0.5 - cy;
                     for i in 0..w {
@@ -197,6 +225,35 @@ mod tests {
             adc_bits: 12,
             vignetting: 0.0,
             seed: 11,
+        }
+    }
+
+    #[test]
+    fn a_band_of_rows_senses_as_the_same_rows_of_the_whole_frame() {
+        let sensor = Sensor {
+            vignetting: 0.3,
+            ..sensor()
+        };
+        let (w, h) = (9u32, 20u32);
+        let mut radiance = RadianceImage::zeros(w, h);
+        for (k, v) in radiance.data.iter_mut().enumerate() {
+            *v = 0.5 + (k as f32 * 0.37).sin();
+        }
+        let (cx, cy) = (4.5, 10.0);
+        let whole = sensor.expose(&radiance, 0.02, 3, cx, cy);
+        let row = w as usize * 3;
+        for rows in [0..1, 0..20, 3..11, 19..20] {
+            let band = RadianceImage {
+                width: w,
+                height: rows.end - rows.start,
+                data: radiance.data[rows.start as usize * row..rows.end as usize * row].to_vec(),
+            };
+            let raw = sensor.expose_rows(&band, 0.02, 3, rows.start, h, cx, cy);
+            assert_eq!(raw.height, rows.end - rows.start);
+            assert!(
+                raw.data == whole.data[rows.start as usize * row..rows.end as usize * row],
+                "rows {rows:?} differ"
+            );
         }
     }
 

@@ -224,6 +224,217 @@ pub fn read_rows(
     Ok((out, (w, h)))
 }
 
+/// An RGB f32 EXR written a band of rows at a time, encoded as [`write`] encodes a whole
+/// image (RLE in 64 x 64 tiles, so [`read_rows`] reads a band back from its blocks alone),
+/// for frames larger than memory: only the band in hand and the tile row being encoded
+/// are held. Like [`write`], durable: a temporary file beside `path`, fsynced and renamed
+/// into place by [`RowWriter::finish`]; dropped unfinished, it leaves nothing behind.
+///
+/// The encoding runs on a thread of its own (exr's chunk writer is scoped to a closure),
+/// fed over a channel that holds one band: a writer of many frames at once, one
+/// `RowWriter` each, compresses them side by side while the next band renders.
+pub struct RowWriter {
+    path: std::path::PathBuf,
+    tmp: std::path::PathBuf,
+    width: u32,
+    height: u32,
+    rows_given: u32,
+    finished: bool,
+    tx: Option<std::sync::mpsc::SyncSender<Image>>,
+    encoder: Option<std::thread::JoinHandle<std::result::Result<(), StoreError>>>,
+}
+
+impl RowWriter {
+    /// Start `path`, an image `width` x `height`.
+    pub fn create(
+        path: &Path,
+        width: u32,
+        height: u32,
+    ) -> std::result::Result<RowWriter, StoreError> {
+        let tmp = path.with_extension(format!(
+            "{}.tmp",
+            path.extension().and_then(|e| e.to_str()).unwrap_or("")
+        ));
+        let file = std::fs::File::create(&tmp).map_err(|error| StoreError::Write {
+            path: path.to_owned(),
+            error,
+        })?;
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Image>(1);
+        let target = path.to_owned();
+        let encoder = std::thread::Builder::new()
+            .name("exr-rows".into())
+            .spawn(move || encode_rows(&target, file, width, height, rx))
+            .map_err(|error| StoreError::Write {
+                path: path.to_owned(),
+                error,
+            })?;
+        Ok(RowWriter {
+            path: path.to_owned(),
+            tmp,
+            width,
+            height,
+            rows_given: 0,
+            finished: false,
+            tx: Some(tx),
+            encoder: Some(encoder),
+        })
+    }
+
+    /// The image's next `band.height` rows (3 channels, the image's width).
+    pub fn write_rows(&mut self, band: Image) -> std::result::Result<(), StoreError> {
+        let encode = |message: String| StoreError::Encode {
+            path: self.path.clone(),
+            message,
+        };
+        if band.width != self.width || band.channels != 3 {
+            return Err(encode(format!(
+                "a band {} px wide with {} channels given to an RGB image {} px wide",
+                band.width, band.channels, self.width
+            )));
+        }
+        if self.rows_given + band.height > self.height {
+            return Err(encode(format!(
+                "rows {}..{} given to an image {} rows high",
+                self.rows_given,
+                self.rows_given + band.height,
+                self.height
+            )));
+        }
+        self.rows_given += band.height;
+        let sent = self.tx.as_ref().map(|tx| tx.send(band));
+        if !matches!(sent, Some(Ok(()))) {
+            // The encoder stopped: its error says why.
+            self.tx = None;
+            let stopped = encode("the encoder stopped before the last row".into());
+            return Err(self.join().err().unwrap_or(stopped));
+        }
+        Ok(())
+    }
+
+    /// Every row given: complete the file, fsync it, and rename it into place.
+    pub fn finish(mut self) -> std::result::Result<(), StoreError> {
+        self.tx = None;
+        self.join()?;
+        let err = |error| StoreError::Write {
+            path: self.path.clone(),
+            error,
+        };
+        std::fs::rename(&self.tmp, &self.path).map_err(err)?;
+        self.finished = true;
+        super::sync_parent(&self.path).map_err(err)
+    }
+
+    fn join(&mut self) -> std::result::Result<(), StoreError> {
+        match self.encoder.take().map(|t| t.join()) {
+            Some(Ok(result)) => result,
+            Some(Err(_)) => Err(StoreError::Encode {
+                path: self.path.clone(),
+                message: "the encoder thread panicked".into(),
+            }),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for RowWriter {
+    fn drop(&mut self) {
+        if !self.finished {
+            self.tx = None;
+            let _ = self.join();
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+/// [`RowWriter`]'s thread: receive bands, encode each tile once its rows are all in.
+fn encode_rows(
+    path: &Path,
+    file: std::fs::File,
+    width: u32,
+    height: u32,
+    rows: std::sync::mpsc::Receiver<Image>,
+) -> std::result::Result<(), StoreError> {
+    use exr::block::UncompressedBlock;
+    use exr::block::writer::ChunksWriter;
+    use exr::math::RoundingMode;
+    use exr::meta::attribute::{ChannelDescription, LevelMode, TileDescription};
+    use exr::meta::header::Header;
+    let encode = |message: String| StoreError::Encode {
+        path: path.to_owned(),
+        message,
+    };
+    let (w, h) = (width as usize, height as usize);
+    let channels: SmallVec<[ChannelDescription; 5]> = smallvec::smallvec![
+        ChannelDescription::named("B", SampleType::F32),
+        ChannelDescription::named("G", SampleType::F32),
+        ChannelDescription::named("R", SampleType::F32),
+    ];
+    let header = Header::new(Text::from("main"), (w, h), channels).with_encoding(
+        Compression::RLE,
+        exr::meta::BlockDescription::Tiles(TileDescription {
+            tile_size: Vec2(64, 64),
+            level_mode: LevelMode::Singular,
+            rounding_mode: RoundingMode::Down,
+        }),
+        LineOrder::Increasing,
+    );
+    // The rows received and not yet encoded in every tile that holds them: from `first`.
+    let mut held: Vec<f32> = Vec::new();
+    let mut first = 0usize;
+    let mut io_error = None;
+    let mut buffered = std::io::BufWriter::with_capacity(1 << 20, &file);
+    let written = exr::block::write(
+        &mut buffered,
+        smallvec::smallvec![header],
+        true,
+        |meta, chunks| {
+            let header = &meta.headers[0];
+            let blocks: Vec<(usize, exr::block::BlockIndex)> =
+                exr::block::enumerate_ordered_header_block_indices(&meta.headers).collect();
+            for (index, block) in blocks {
+                let (top, bottom) = (
+                    block.pixel_position.y(),
+                    block.pixel_position.y() + block.pixel_size.height(),
+                );
+                if top > first {
+                    held.drain(..(top - first) * w * 3);
+                    first = top;
+                }
+                while first + held.len() / (w * 3) < bottom {
+                    let Ok(band) = rows.recv() else {
+                        io_error = Some(format!(
+                            "only {} of its {h} rows were given",
+                            first + held.len() / (w * 3)
+                        ));
+                        return Err(exr::error::Error::Aborted);
+                    };
+                    held.extend_from_slice(&band.data);
+                }
+                let block = UncompressedBlock::from_lines(&header.channels, block, |line| {
+                    let at = line.location;
+                    // Channels are sorted by name: B, G, R.
+                    let c = 2 - at.channel;
+                    let start = ((at.position.y() - first) * w + at.position.x()) * 3 + c;
+                    let row = &held[start..];
+                    line.write_samples(|i| row[i * 3])
+                        .expect("a line's own sample count");
+                });
+                chunks.write_chunk(index, block.compress_to_chunk(&meta.headers)?)?;
+            }
+            Ok(())
+        },
+    );
+    if let Some(message) = io_error {
+        return Err(encode(message));
+    }
+    written.map_err(|e| encode(e.to_string()))?;
+    drop(buffered);
+    file.sync_all().map_err(|error| StoreError::Write {
+        path: path.to_owned(),
+        error,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -286,6 +497,56 @@ mod tests {
             read_rows(&p, 30..41),
             Err(StoreError::Decode { .. })
         ));
+    }
+
+    #[test]
+    fn an_image_written_a_band_at_a_time_reads_as_the_whole_image() {
+        let dir = tempfile::tempdir().unwrap();
+        // Several tiles each way, the last ones partial, and bands that cut tiles.
+        for ((w, h), bands) in [
+            ((150, 140), vec![1, 63, 7, 64, 5]),
+            ((3, 2), vec![2]),
+            ((70, 64), vec![64]),
+        ] {
+            let mut rgb = Image::new(w, h, 3);
+            for (i, v) in rgb.data.iter_mut().enumerate() {
+                *v = (i as f32 * 0.1).sin();
+            }
+            let p = dir.path().join(format!("rows_{w}x{h}.exr"));
+            let mut writer = RowWriter::create(&p, w, h).unwrap();
+            let row = w as usize * 3;
+            let mut top = 0u32;
+            for rows in bands.into_iter().chain(std::iter::once(u32::MAX)) {
+                let end = top.saturating_add(rows).min(h);
+                if end == top {
+                    break;
+                }
+                let mut band = Image::new(w, end - top, 3);
+                band.data
+                    .copy_from_slice(&rgb.data[top as usize * row..end as usize * row]);
+                writer.write_rows(band).unwrap();
+                top = end;
+            }
+            writer.finish().unwrap();
+            assert_eq!(read_rgb(&p).unwrap(), rgb, "{w}x{h}");
+            if h >= 70 {
+                let (band, _) = read_rows(&p, 60..70).unwrap();
+                assert!(band.data[..] == rgb.data[60 * row..70 * row]);
+            }
+            assert!(!p.with_extension("exr.tmp").exists());
+        }
+        // Too few rows: an error, and no file.
+        let p = dir.path().join("short.exr");
+        let mut writer = RowWriter::create(&p, 4, 10).unwrap();
+        writer.write_rows(Image::new(4, 3, 3)).unwrap();
+        assert!(matches!(writer.finish(), Err(StoreError::Encode { .. })));
+        assert!(!p.exists() && !p.with_extension("exr.tmp").exists());
+        // Too many, or the wrong width: refused.
+        let mut writer = RowWriter::create(&p, 4, 2).unwrap();
+        assert!(writer.write_rows(Image::new(4, 3, 3)).is_err());
+        assert!(writer.write_rows(Image::new(5, 1, 3)).is_err());
+        drop(writer);
+        assert!(!p.with_extension("exr.tmp").exists());
     }
 
     #[test]

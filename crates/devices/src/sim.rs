@@ -9,7 +9,9 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use async_trait::async_trait;
 use reflectd_firmware::{Command, PanelLimits, Response};
 use reflectd_sim::board::render_white_board;
-use reflectd_sim::camera::{GroundTruth, Lighting, PointLight, RadianceImage, SceneView, Surface};
+use reflectd_sim::camera::{
+    GroundTruth, Lighting, Pinhole, PointLight, RadianceImage, SceneView, Surface,
+};
 use reflectd_sim::objects::{Material, ObjectScene, ObjectSpec, Shape};
 use reflectd_sim::panel::SimLedPanel;
 use reflectd_sim::scene::{Painting, PaintingSpec};
@@ -54,6 +56,27 @@ type RenderKey = (Vec<LightKey>, Option<f64>);
 /// exposure time, never from how many frames came before. A session resumed after a crash
 /// so takes the same frames, bit for bit, as one never interrupted.
 fn noise_index(key: &RenderKey, exposure_s: f64) -> u64 {
+    let lights: Vec<PointLight> = key
+        .0
+        .iter()
+        .map(|&(position, intensity)| PointLight {
+            position,
+            intensity,
+        })
+        .collect();
+    exposure_noise_index(&lights, key.1, exposure_s)
+}
+
+/// The sensor's noise stream (with the sensor's seed) for an exposure of `exposure_s`
+/// under `lights` (as the panel emits them: position and true intensity), with a white
+/// board of that reflectance over the painting or none: what the simulated camera draws
+/// its noise from, so a stack written outside a capture (`reflectd sim-stack`) takes the
+/// same frames as a simulated scan.
+pub fn exposure_noise_index(
+    lights: &[PointLight],
+    white_board: Option<f64>,
+    exposure_s: f64,
+) -> u64 {
     // FNV-1a over the values' bits: stable across runs and platforms.
     let mut hash = 0xcbf2_9ce4_8422_2325u64;
     let mut add = |bits: u64| {
@@ -61,12 +84,13 @@ fn noise_index(key: &RenderKey, exposure_s: f64) -> u64 {
             hash = (hash ^ byte as u64).wrapping_mul(0x0100_0000_01b3);
         }
     };
-    for (position, intensity) in &key.0 {
-        for v in [position.x, position.y, position.z, *intensity] {
+    for light in lights {
+        let (position, intensity) = (light.position, light.intensity);
+        for v in [position.x, position.y, position.z, intensity] {
             add(v.to_bits());
         }
     }
-    add(key.1.map_or(u64::MAX, f64::to_bits));
+    add(white_board.map_or(u64::MAX, f64::to_bits));
     add(exposure_s.to_bits());
     hash
 }
@@ -175,8 +199,15 @@ impl SimRig {
     }
 }
 
-/// What the simulated camera sees: the profile's painting or object, under its lighting.
-fn scene_view(pinhole: reflectd_sim::camera::Pinhole, scene: &SimScene) -> SceneView {
+/// What the simulated camera sees through `pinhole`: the profile's painting or object
+/// (one surface, shared between the views of it), under its lighting.
+pub fn scene_view(pinhole: Pinhole, scene: &SimScene) -> SceneView {
+    SceneView::with_shared(pinhole, scene_surface(scene)).with_lighting(scene_lighting(scene))
+}
+
+/// The profile's painting or object, generated from its seed (about a second for the
+/// default painting, whose height field is rasterised once, whatever the camera).
+pub fn scene_surface(scene: &SimScene) -> Arc<dyn Surface> {
     let surface: Arc<dyn Surface> = match scene.object {
         SceneObject::Painting => Arc::new(Painting::generate(&PaintingSpec {
             seed: scene.seed,
@@ -203,12 +234,87 @@ fn scene_view(pinhole: reflectd_sim::camera::Pinhole, scene: &SimScene) -> Scene
             seed: scene.seed,
         })),
     };
-    let lighting = match scene.lighting {
+    surface
+}
+
+/// The character of the scene's lamps and room.
+pub fn scene_lighting(scene: &SimScene) -> Lighting {
+    match scene.lighting {
         SceneLighting::Neutral => Lighting::NEUTRAL,
         SceneLighting::Halogen => Lighting::HALOGEN,
         SceneLighting::Diffuse => Lighting::DIFFUSE,
+    }
+}
+
+/// The simulator's camera for the profile's camera (its size, intrinsics and pose).
+pub fn pinhole(profile: &Profile) -> Pinhole {
+    let cam = &profile.camera;
+    Pinhole {
+        width: cam.width,
+        height: cam.height,
+        fx: cam.intrinsics.fx,
+        fy: cam.intrinsics.fy,
+        cx: cam.intrinsics.cx,
+        cy: cam.intrinsics.cy,
+        position: cam.pose.position,
+        look_at: cam.pose.look_at,
+        up: cam.pose.up,
+    }
+}
+
+/// The simulated sensor of a profile whose camera is simulated, and the scene it sees.
+pub fn sensor(profile: &Profile) -> Option<(Sensor, &SimScene)> {
+    let CameraDevice::Sim {
+        full_well,
+        vignetting,
+        seed,
+        scene,
+    } = &profile.camera.device
+    else {
+        return None;
     };
-    SceneView::with_shared(pinhole, surface).with_lighting(lighting)
+    let s = &profile.camera.sensor;
+    Some((
+        Sensor {
+            radiometric_scale: s.radiometric_scale,
+            gain_e_per_dn: s.gain,
+            read_noise_e: s.read_noise,
+            full_well_e: *full_well,
+            black_level_dn: s.black_level,
+            adc_bits: s.bits,
+            vignetting: *vignetting,
+            seed: *seed,
+        },
+        scene,
+    ))
+}
+
+/// The simulated LED panel of a profile whose lights are one (None for other lights):
+/// the firmware with the profile's limits, and each LED's true intensity.
+pub fn led_panel(profile: &Profile) -> Option<SimLedPanel> {
+    match &profile.lights.device {
+        LightDevice::Sim {
+            intensity_spread,
+            seed: led_seed,
+            max_current_ma,
+            max_on_time_ms,
+            watchdog_ms,
+            ..
+        } => Some(SimLedPanel::new(
+            PanelLimits {
+                led_count: profile.lights.leds.len() as u8,
+                max_current_ma: *max_current_ma,
+                max_on_time_ms: *max_on_time_ms,
+                watchdog_ms: *watchdog_ms,
+            },
+            profile.lights.leds.iter().map(|l| l.position).collect(),
+            profile.lights.nominal_intensity,
+            profile.lights.drive_current_ma,
+            *intensity_spread,
+            *led_seed,
+        )),
+        _ => None,
+    }
 }
 
 /// The whole simulated rig; hand out its devices with [`SimRig::lights`] and [`SimRig::camera`].
@@ -225,16 +331,7 @@ impl SimRig {
     /// the default scene (the painting's height field is rasterised once). Fails where
     /// the profile's devices are not all simulated.
     pub fn from_profile(profile: &Profile) -> Result<SimRig, DeviceError> {
-        let (
-            CameraDevice::Sim {
-                full_well,
-                vignetting,
-                seed: noise_seed,
-                scene,
-            },
-            true,
-        ) = (&profile.camera.device, profile.is_simulated())
-        else {
+        let (Some((sensor, scene)), true) = (sensor(profile), profile.is_simulated()) else {
             return Err(DeviceError::Refused {
                 device: "simulated rig".into(),
                 message: format!(
@@ -243,57 +340,13 @@ impl SimRig {
                 ),
             });
         };
-        let panel = match &profile.lights.device {
-            LightDevice::Sim {
-                intensity_spread,
-                seed: led_seed,
-                max_current_ma,
-                max_on_time_ms,
-                watchdog_ms,
-                ..
-            } => Some(SimLedPanel::new(
-                PanelLimits {
-                    led_count: profile.lights.leds.len() as u8,
-                    max_current_ma: *max_current_ma,
-                    max_on_time_ms: *max_on_time_ms,
-                    watchdog_ms: *watchdog_ms,
-                },
-                profile.lights.leds.iter().map(|l| l.position).collect(),
-                profile.lights.nominal_intensity,
-                profile.lights.drive_current_ma,
-                *intensity_spread,
-                *led_seed,
-            )),
-            _ => None,
-        };
+        let panel = led_panel(profile);
         let max_current_ma = match &profile.lights.device {
             LightDevice::Sim { max_current_ma, .. } => *max_current_ma,
             _ => 0,
         };
         let cam = &profile.camera;
-        let pinhole = reflectd_sim::camera::Pinhole {
-            width: cam.width,
-            height: cam.height,
-            fx: cam.intrinsics.fx,
-            fy: cam.intrinsics.fy,
-            cx: cam.intrinsics.cx,
-            cy: cam.intrinsics.cy,
-            position: cam.pose.position,
-            look_at: cam.pose.look_at,
-            up: cam.pose.up,
-        };
-        let view = Arc::new(scene_view(pinhole, scene));
-        let s = &cam.sensor;
-        let sensor = Sensor {
-            radiometric_scale: s.radiometric_scale,
-            gain_e_per_dn: s.gain,
-            read_noise_e: s.read_noise,
-            full_well_e: *full_well,
-            black_level_dn: s.black_level,
-            adc_bits: s.bits,
-            vignetting: *vignetting,
-            seed: *noise_seed,
-        };
+        let view = Arc::new(scene_view(pinhole(profile), scene));
         let arm = SimArm::from_profile(profile).map(ArmState::parked);
         Ok(SimRig {
             world: Arc::new(Mutex::new(World {

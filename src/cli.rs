@@ -1,4 +1,4 @@
-//! Command line: `scan`, `reconstruct`, `check-profile`.
+//! Command line: `scan`, `reconstruct`, `sim-stack`, `check-profile`, and the rest below.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -385,6 +385,34 @@ pub enum Command {
         #[arg(long, value_parser = ["operator", "viewer"])]
         role: String,
     },
+    /// Write a simulated LED rig's stack folder (stack.json and a frame per LED) at any
+    /// camera size, a band of rows at a time, without a capture: the frames a simulated
+    /// scan takes of the artwork (no flat fields; each LED's true intensity in the
+    /// manifest), for reconstructions of frames larger than memory.
+    SimStack {
+        /// Rig profile (TOML) with a simulated camera and LED panel. Default: the embedded
+        /// simulated 16-LED rig.
+        #[arg(long)]
+        profile: Option<PathBuf>,
+        /// The camera's width in pixels, over the profile's field of view (default: the
+        /// profile's own).
+        #[arg(long, value_parser = clap::value_parser!(u32).range(16..=20000))]
+        width: Option<u32>,
+        /// Its height, at the same pixel pitch about the same centre (default: the
+        /// profile's aspect).
+        #[arg(long, value_parser = clap::value_parser!(u32).range(16..=20000))]
+        height: Option<u32>,
+        /// Stack folder to create (new or empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// Rows rendered and written at a time.
+        #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..))]
+        band_rows: u32,
+        /// Noise-free radiance frames, instead of the sensor's noise through the bracket
+        /// and the HDR merge.
+        #[arg(long)]
+        no_noise: bool,
+    },
     /// Validate rig profiles and print every problem found.
     CheckProfile {
         #[arg(required = true)]
@@ -449,6 +477,35 @@ fn load_profile(path: Option<&std::path::Path>) -> anyhow::Result<Profile> {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
+        Command::SimStack {
+            profile,
+            width,
+            height,
+            out,
+            band_rows,
+            no_noise,
+        } => {
+            let mut profile = load_profile(profile.as_deref())?;
+            if width.is_some() || height.is_some() {
+                let width = width.unwrap_or(profile.camera.width);
+                profile = crate::sim_stack::scaled_profile(&profile, width, height)?;
+            }
+            let options = crate::sim_stack::Options {
+                band_rows,
+                noise: !no_noise,
+            };
+            let written = crate::sim_stack::write(&profile, &out, &options)?;
+            println!(
+                "wrote {} frames of {} x {} to {} ({:.1} MB) in {:.1} s",
+                written.frames,
+                profile.camera.width,
+                profile.camera.height,
+                out.display(),
+                written.bytes as f64 / 1e6,
+                written.seconds
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         #[cfg(unix)]
         Command::Sim {
             profile,

@@ -14,4 +14,5 @@ pub mod dose;
 pub mod import;
 pub mod pool;
 pub mod scan;
+pub mod sim_stack;
 pub mod store;

@@ -24,6 +24,7 @@ mod reconstruct_stack;
 mod resume;
 mod sampling;
 mod scan_sim;
+mod sim_stack;
 mod sim_arm;
 mod slurm;
 mod soak;

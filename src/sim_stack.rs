@@ -129,7 +129,9 @@ pub fn write(profile: &Profile, dir: &Path, options: &Options) -> Result<Written
     let surface = twin::scene_surface(scene);
     let lighting = twin::scene_lighting(scene);
     let current_ma = profile.lights.drive_current_ma;
-    // As the simulated panel emits each LED at the drive current.
+    // As the simulated panel emits each LED at the drive current (the same product, so
+    // the same bits: the noise is drawn from them).
+    let scale = current_ma as f64 / current_ma.max(1) as f64;
     let lights: Vec<PointLight> = profile
         .lights
         .leds
@@ -137,7 +139,7 @@ pub fn write(profile: &Profile, dir: &Path, options: &Options) -> Result<Written
         .zip(panel.true_intensities())
         .map(|(led, intensity)| PointLight {
             position: led.position,
-            intensity: intensity * current_ma as f64 / current_ma.max(1) as f64,
+            intensity: intensity * scale,
         })
         .collect();
     let exposures = &profile.bracket.exposures;

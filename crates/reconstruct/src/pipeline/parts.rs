@@ -245,6 +245,10 @@ struct Job {
     band_rows: u32,
 }
 
+/// What [`Job::load_fits`] reads back: the fits, each pixel's highlight, and
+/// the parts' headers.
+type LoadedFits = (StackFit, Vec<Option<Highlight>>, Vec<Header>);
+
 impl Job {
     fn open(dir: &Path, recipe: &Recipe) -> Result<Job, PipelineError> {
         if recipe.method.name() != PaintingsFit.name() {
@@ -433,10 +437,7 @@ impl Job {
     }
 
     /// The whole frame's fits and highlights from every part's `fit` file.
-    fn load_fits(
-        &self,
-        count: u32,
-    ) -> Result<(StackFit, Vec<Option<Highlight>>, Vec<Header>), PipelineError> {
+    fn load_fits(&self, count: u32) -> Result<LoadedFits, PipelineError> {
         let files = self.read_all(Phase::Fit, count, false)?;
         let total = self.geometry.camera.pixel_count();
         let with_highlights = self.recipe.glossy != GlossyRegion::None;

@@ -152,4 +152,3 @@ fn the_cli_writes_a_stack_that_reconstructs() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("not empty"));
 }
-

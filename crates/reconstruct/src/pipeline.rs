@@ -47,7 +47,7 @@ pub enum PipelineError {
     #[error("--light: {0}")]
     BadLight(String),
     #[error(transparent)]
-    Parts(parts::PartsError),
+    Parts(#[from] parts::PartsError),
 }
 
 /// The leave-one-out evaluation of a stack on every `stride`-th pixel (both directions);

@@ -671,10 +671,7 @@ pub fn merge(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
     let job = Job::open(dir, recipe)?;
     let count = part_count(dir)?;
     let phases = Phase::of(recipe);
-    // Every phase checked first, so the error names the first phase left.
-    for &phase in phases {
-        job.require(phase, count)?;
-    }
+    // In phase order, so a missing part's error names the first phase left.
     let mut headers = Vec::new();
     for &phase in phases {
         let files = job.read_all(phase, count, true)?;
@@ -876,12 +873,6 @@ impl<'a> Reader<'a> {
             )));
         }
         Ok(())
-    }
-}
-
-impl From<PartsError> for PipelineError {
-    fn from(e: PartsError) -> PipelineError {
-        PipelineError::Parts(e)
     }
 }
 

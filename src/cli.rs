@@ -624,7 +624,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 tls,
                 dose: file.dose,
             };
-            let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+            let runtime = crate::daemon::runtime().context("starting the async runtime")?;
             runtime.block_on(async {
                 let daemon = crate::daemon::Daemon::bind(config).await?;
                 let scheme = if daemon.is_tls() { "https" } else { "http" };

@@ -13,6 +13,7 @@ pub mod daemon;
 pub mod dose;
 pub mod import;
 pub mod pool;
+pub mod priority;
 pub mod scan;
 pub mod sim_stack;
 pub mod store;

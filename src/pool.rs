@@ -16,6 +16,7 @@ use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
 use crate::capture::FrameReady;
+use crate::priority::Work;
 use reflectd_reconstruct::StackGeometry;
 use reflectd_reconstruct::methods::Listener;
 use reflectd_reconstruct::pipeline::{Intake, PipelineError, Recipe, Report, Stage};
@@ -100,7 +101,8 @@ impl Threads {
     }
 }
 
-/// The daemon's reconstructions: one thread and one rayon pool, jobs in order.
+/// The daemon's reconstructions: one thread and one rayon pool, jobs in order, at the
+/// priority of [`Work::Reconstruction`]: below a capture's and the API's.
 #[derive(Clone)]
 pub struct ReconstructionPool {
     jobs: mpsc::Sender<Job>,
@@ -137,6 +139,7 @@ impl ReconstructionPool {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads.here())
             .thread_name(|i| format!("reconstruct-{i}"))
+            .start_handler(|_| crate::priority::set_current_thread(Work::Reconstruction))
             .build()
             .map_err(|e| {
                 PipelineError::Panicked(format!("starting the reconstruction pool: {e}"))
@@ -145,6 +148,7 @@ impl ReconstructionPool {
         std::thread::Builder::new()
             .name("reconstruct".into())
             .spawn(move || {
+                crate::priority::set_current_thread(Work::Reconstruction);
                 while let Some(job) = rx.blocking_recv() {
                     let Job {
                         intake,

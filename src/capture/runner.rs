@@ -519,13 +519,15 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                 done
             }
             Step::Merge { light } => {
-                let merged = hdr::merge(&bracket, &profile.camera.sensor)
+                let merged = off_the_runtime(|| hdr::merge(&bracket, &profile.camera.sensor))
                     .map_err(|error| CaptureError::Hdr { light, error })?;
                 summary.frames += 1;
                 let frame = summary.frames - 1;
                 let saturated_fraction = merged.saturated_fraction;
                 if let Target::WhiteBoard(reflectance) = *target {
-                    if let Err(e) = session.add_flat_field(light, &merged.radiance, reflectance) {
+                    if let Err(e) = off_the_runtime(|| {
+                        session.add_flat_field(light, &merged.radiance, reflectance)
+                    }) {
                         summary.frames -= 1;
                         walker.record(Outcome::NotStored(e))?;
                         continue;
@@ -560,7 +562,8 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
                         dose_lux_s: this_dose.map(|d| d.lux_s),
                         saturated_fraction: Some(saturated_fraction),
                     };
-                    let path = match session.add_frame(&merged.radiance, entry) {
+                    let path = match off_the_runtime(|| session.add_frame(&merged.radiance, entry))
+                    {
                         Ok(path) => path,
                         Err(e) => {
                             summary.frames -= 1;
@@ -588,6 +591,20 @@ async fn walk(c: &mut Capture<'_>) -> Result<CaptureSummary, CaptureError> {
             }
         };
         walker.record(done)?;
+    }
+}
+
+/// Run CPU or disk work (an HDR merge, a frame made durable) without holding up the
+/// runtime's other tasks (a serial link's reader, the rig watcher): in place on a
+/// multi-threaded runtime, which hands this thread's other tasks to another; simply
+/// inline on a single-threaded one, which has no other thread to give them.
+fn off_the_runtime<T>(work: impl FnOnce() -> T) -> T {
+    use tokio::runtime::{Handle, RuntimeFlavor};
+    match Handle::try_current() {
+        Ok(h) if h.runtime_flavor() == RuntimeFlavor::MultiThread => {
+            tokio::task::block_in_place(work)
+        }
+        _ => work(),
     }
 }
 

@@ -22,9 +22,44 @@ pub mod web;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use reflectd_core::profile::Profile;
+
+/// The runtime `reflectd serve` runs on. Its threads answer the API at
+/// [`Work::Api`](crate::priority::Work)'s priority, below the captures', which run on a
+/// runtime of their own ([`capture_runtime`]): built here first, from this thread, so
+/// that its threads keep the process's priority.
+pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    capture_runtime()?;
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("api")
+        .on_thread_start(|| crate::priority::set_current_thread(crate::priority::Work::Api))
+        .build()
+}
+
+/// Where every session's capture runs, whichever runtime serves the API: two threads
+/// of its own at the priority of the thread that first asks for it (see
+/// [`crate::priority`]), so that a busy API never slows the rig. It is built once, on
+/// first use, and lives as long as the process.
+pub fn capture_runtime() -> std::io::Result<tokio::runtime::Handle> {
+    static CAPTURE: OnceLock<Result<tokio::runtime::Runtime, String>> = OnceLock::new();
+    let built = CAPTURE.get_or_init(|| {
+        tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .thread_name("capture")
+            .build()
+            .map_err(|e| e.to_string())
+    });
+    match built {
+        Ok(runtime) => Ok(runtime.handle().clone()),
+        Err(e) => Err(std::io::Error::other(format!(
+            "starting the capture's threads: {e}"
+        ))),
+    }
+}
 
 /// How the daemon is set up.
 #[derive(Clone, Debug)]
@@ -177,6 +212,7 @@ impl Daemon {
         let addr = listener.local_addr().map_err(ServeError::Io)?;
         // Sessions fit while the queue's next one captures: the pool leaves it a core.
         let pool = crate::pool::ReconstructionPool::start(crate::pool::Threads::LeaveOneCore)?;
+        let capture = capture_runtime().map_err(ServeError::Io)?;
         Ok(Daemon {
             addr,
             sessions: sessions::Sessions::open(
@@ -184,6 +220,7 @@ impl Daemon {
                 rig,
                 config.data_dir,
                 pool,
+                capture,
                 config.dose,
             )?,
             access,

@@ -179,6 +179,8 @@ pub struct Sessions {
     pub metrics: super::metrics::Metrics,
     /// Where every session's reconstruction runs, one after another.
     pool: ReconstructionPool,
+    /// Where the sessions' tasks run (see [`super::capture_runtime`]).
+    capture: tokio::runtime::Handle,
     /// Every session's task, for shutdown to wait on.
     tasks: TaskTracker,
     /// The parent of every session's token.
@@ -225,16 +227,28 @@ pub enum SessionError {
 
 impl Sessions {
     /// The sessions recorded in `data_dir`, the queue among them. A session that was
-    /// live when the daemon stopped is failed (the panel's watchdog has switched its
-    /// lights off); it cannot resume without the capture that ran it.
+    /// live when the daemon stopped is interrupted (the panel's watchdog has switched its
+    /// lights off); resuming goes on from its first frame not on disk. Sessions capture
+    /// on `capture`.
     pub fn open(
         profile: Profile,
         rig: Option<SimRig>,
         data_dir: PathBuf,
         pool: ReconstructionPool,
+        capture: tokio::runtime::Handle,
         dose_config: DoseConfig,
     ) -> Result<Arc<Sessions>, super::ServeError> {
         let shutdown = CancellationToken::new();
+        // The captures run on their own runtime, but the sessions last only as long as
+        // the one that opened them (the daemon's, or a test's): when it ends, every
+        // session still running is stopped, its lights off.
+        if let Ok(opener) = tokio::runtime::Handle::try_current() {
+            let stop = shutdown.clone().drop_guard();
+            opener.spawn(async move {
+                let _stop = stop;
+                std::future::pending::<()>().await
+            });
+        }
         let records = data_dir.join(RECORDS);
         std::fs::create_dir_all(&records).map_err(|error| crate::store::StoreError::Write {
             path: records.clone(),
@@ -299,6 +313,7 @@ impl Sessions {
             rig_events: broadcast::channel(1024).0,
             metrics: Default::default(),
             pool,
+            capture,
             tasks: TaskTracker::new(),
             shutdown,
             dose_config,
@@ -749,8 +764,10 @@ impl Sessions {
         };
         let sessions = self.clone();
         let id = id.to_string();
-        self.tasks
-            .spawn(async move { sessions.run(id, plan, dir, cancel, resume).await });
+        self.capture.spawn(
+            self.tasks
+                .track_future(async move { sessions.run(id, plan, dir, cancel, resume).await }),
+        );
         Ok(to)
     }
 

@@ -5,9 +5,14 @@
 //! loopback (a minute or more of load), then as many alone again. Every request must be
 //! answered, every stream must stay open and keep receiving the scans' events, and the
 //! loaded captures must take within 5 % of the mean of the unloaded runs (before and
-//! after, so the machine's own drift is bracketed). The simulated rig's camera renders
-//! on the same cores as the load, so in simulation the capture is as CPU-bound as the
-//! load: a real camera is not.
+//! after, so the machine's own drift is bracketed).
+//!
+//! The daemon runs as `reflectd serve` runs it ([`reflectd::daemon::runtime`]: the API's
+//! threads below the capture's). The simulated rig's camera renders on the same cores
+//! as the load, so in simulation the capture is as CPU-bound as the load: a real camera
+//! is not. The load's clients stand in for browsers on other machines: they run on
+//! threads of their own at the lowest priority, so what they themselves cost is not
+//! taken from the daemon, which still does all of its own work of answering them.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -62,9 +67,9 @@ async fn captures(http: &reqwest::Client, base: &str, run: &str, count: usize) -
     total
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[test]
 #[ignore = "a few minutes of load; run by hand"]
-async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
+fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
     let data = tempfile::tempdir().unwrap();
     let config = Config {
         // The load is one client: its limit is raised for the run.
@@ -75,12 +80,38 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
             data.path().to_owned(),
         )
     };
-    let daemon = Daemon::bind(config).await.unwrap();
+    let served = reflectd::daemon::runtime().unwrap();
+    let daemon = served.block_on(Daemon::bind(config)).unwrap();
     let base = format!("http://{}/api/v1", daemon.addr);
-    tokio::spawn(daemon.serve(std::future::pending()));
+    served.spawn(daemon.serve(std::future::pending()));
+    let clients = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .thread_name("load")
+        .on_thread_start(|| reflectd::priority::lower_current_thread(19))
+        .build()
+        .unwrap();
+    // The scans are queued and timed from this thread, at the test's own priority.
+    let operator = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    operator.block_on(run(base, clients.handle().clone()));
+}
+
+async fn run(base: String, clients: tokio::runtime::Handle) {
     let http = reqwest::Client::builder()
         .pool_max_idle_per_host(256)
         .build()
+        .unwrap();
+    // The load's own connections, driven on the load's threads.
+    let load_http = reqwest::Client::builder()
+        .pool_max_idle_per_host(256)
+        .build()
+        .unwrap();
+    let load_nice = clients
+        .spawn(async { reflectd::priority::current_thread_niceness() })
+        .await
         .unwrap();
 
     // Scans alone until a minute has passed: the run every other one repeats.
@@ -99,12 +130,15 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
 
     // 200 clients on the rig's event stream, each counting the events it receives.
     let events = Arc::new(AtomicU64::new(0));
+    let connected = Arc::new(AtomicU64::new(0));
     let mut streams = Vec::new();
     for _ in 0..STREAMS {
-        let r = http.get(format!("{base}/rig/events")).send().await.unwrap();
-        assert_eq!(r.status(), 200);
-        let events = events.clone();
-        streams.push(tokio::spawn(async move {
+        let (http, url) = (load_http.clone(), format!("{base}/rig/events"));
+        let (events, connected) = (events.clone(), connected.clone());
+        streams.push(clients.spawn(async move {
+            let r = http.get(url).send().await.unwrap();
+            assert_eq!(r.status(), 200);
+            connected.fetch_add(1, Ordering::Relaxed);
             let mut body = r.bytes_stream();
             let mut mine = 0u64;
             while let Some(chunk) = body.next().await {
@@ -116,14 +150,21 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
             mine
         }));
     }
+    while connected.load(Ordering::Relaxed) < STREAMS as u64 {
+        assert!(
+            streams.iter().all(|s| !s.is_finished()),
+            "an event stream was refused"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     // Status requests at 1,000 a second, each on its own task, each timed.
     let (sent, answered) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
     let latencies = Arc::new(std::sync::Mutex::new(Vec::<Duration>::new()));
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let load = {
-        let (http, base, stop) = (http.clone(), base.clone(), stop.clone());
+        let (http, base, stop) = (load_http.clone(), base.clone(), stop.clone());
         let (sent, answered, latencies) = (sent.clone(), answered.clone(), latencies.clone());
-        tokio::spawn(async move {
+        clients.spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_micros(1_000_000 / STATUS_PER_S));
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
             let mut inflight = tokio::task::JoinSet::new();
@@ -164,7 +205,7 @@ async fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
     let open = streams.iter().filter(|s| !s.is_finished()).count();
     let received = events.load(Ordering::Relaxed) - events_before;
     eprintln!(
-        "loaded: {count} captures in {loaded:.2?} ({:+.1} %); {sent} status requests in {load_s:.1} s ({:.0}/s), {answered} answered, latency p50 {:.2?} p99 {:.2?} max {:.2?}; {open} of {STREAMS} streams open, {received} events delivered ({:.0} per stream)",
+        "loaded: {count} captures in {loaded:.2?} ({:+.1} %); {sent} status requests in {load_s:.1} s ({:.0}/s), {answered} answered, latency p50 {:.2?} p99 {:.2?} max {:.2?}; {open} of {STREAMS} streams open, {received} events delivered ({:.0} per stream); the load's threads at nice {load_nice}",
         100.0 * (loaded.as_secs_f64() / alone.as_secs_f64() - 1.0),
         sent as f64 / load_s,
         q(0.5),

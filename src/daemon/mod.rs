@@ -32,6 +32,12 @@ use reflectd_core::profile::Profile;
 /// that its threads keep the process's priority.
 pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
     capture_runtime()?;
+    // The simulated rig renders and every capture merges its brackets on rayon's global
+    // pool: built here too, so its threads keep this one's priority. (Already built: a
+    // pool someone made first stays as it is.)
+    let _ = rayon::ThreadPoolBuilder::new()
+        .thread_name(|i| format!("capture-rayon-{i}"))
+        .build_global();
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("api")

@@ -11,8 +11,11 @@
 //! threads below the capture's). The simulated rig's camera renders on the same cores
 //! as the load, so in simulation the capture is as CPU-bound as the load: a real camera
 //! is not. The load's clients stand in for browsers on other machines: they run on
-//! threads of their own at the lowest priority, so what they themselves cost is not
-//! taken from the daemon, which still does all of its own work of answering them.
+//! threads of their own at the lowest priority (`SCHED_IDLE` through `chrt`, where it
+//! runs; else nice 19), so what they themselves cost is not taken from the daemon,
+//! which still does all of its own work of answering them. What each kind of thread
+//! spent of the CPU in each run is printed beside the figures. The latencies printed are
+//! the idle client's: they include its own wait for a core, so they bound the daemon's.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -22,6 +25,72 @@ use futures::StreamExt;
 use reflectd::daemon::{Config, Daemon};
 use reflectd_core::profile::Profile;
 use serde_json::{Value, json};
+
+/// The load's threads: idle priority, only what the rest leaves (the stand-in for
+/// clients on other machines).
+fn idle_this_thread() {
+    reflectd::priority::lower_current_thread(19);
+    let tid = rustix::thread::gettid().as_raw_nonzero().to_string();
+    let idle = std::process::Command::new("chrt")
+        .args(["--idle", "-p", "0", &tid])
+        .status()
+        .is_ok_and(|s| s.success());
+    IDLE.fetch_and(idle, Ordering::Relaxed);
+}
+
+/// Whether every load thread got `SCHED_IDLE`.
+static IDLE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// CPU seconds this process's threads have spent, by kind (their names less any
+/// number); `exited` for threads no longer running.
+fn cpu_by_thread() -> std::collections::BTreeMap<String, f64> {
+    let ticks = |stat: &str| -> Option<f64> {
+        // After the name's closing parenthesis: state is field 3, utime 14, stime 15.
+        let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+        let t: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+        Some(t / 100.0)
+    };
+    let mut by = std::collections::BTreeMap::new();
+    let mut live = 0.0;
+    for task in std::fs::read_dir("/proc/self/task")
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        let path = task.path();
+        let (Ok(comm), Ok(stat)) = (
+            std::fs::read_to_string(path.join("comm")),
+            std::fs::read_to_string(path.join("stat")),
+        ) else {
+            continue;
+        };
+        let Some(t) = ticks(&stat) else { continue };
+        let kind = comm
+            .trim()
+            .trim_end_matches(|c: char| c.is_ascii_digit() || c == '-');
+        *by.entry(kind.to_string()).or_insert(0.0) += t;
+        live += t;
+    }
+    let total = std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|s| ticks(&s))
+        .unwrap_or(live);
+    by.insert("exited".into(), (total - live).max(0.0));
+    by
+}
+
+/// What each kind of thread spent between two [`cpu_by_thread`]s, as a line.
+fn cpu_line(
+    from: &std::collections::BTreeMap<String, f64>,
+    to: &std::collections::BTreeMap<String, f64>,
+) -> String {
+    to.iter()
+        .map(|(k, t)| (k, t - from.get(k).copied().unwrap_or(0.0)))
+        .filter(|(_, t)| *t >= 0.05)
+        .map(|(k, t)| format!("{k} {t:.1} s"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
 
 const STREAMS: usize = 200;
 const STATUS_PER_S: u64 = 1000;
@@ -88,7 +157,7 @@ fn under_load_the_scan_keeps_its_pace_and_every_request_is_answered() {
         .worker_threads(2)
         .enable_all()
         .thread_name("load")
-        .on_thread_start(|| reflectd::priority::lower_current_thread(19))
+        .on_thread_start(idle_this_thread)
         .build()
         .unwrap();
     // The scans are queued and timed from this thread, at the test's own priority.
@@ -117,6 +186,7 @@ async fn run(base: String, clients: tokio::runtime::Handle) {
     // Scans alone until a minute has passed: the run every other one repeats.
     let mut count = 0;
     let mut alone = Duration::ZERO;
+    let cpu = cpu_by_thread();
     let before = Instant::now();
     while before.elapsed() < RUN {
         alone += capture(&http, &base, &format!("LOAD-alone-{count}"))
@@ -124,7 +194,10 @@ async fn run(base: String, clients: tokio::runtime::Handle) {
             .1;
         count += 1;
     }
-    eprintln!("unloaded: {count} captures in {alone:.2?}");
+    eprintln!(
+        "unloaded: {count} captures in {alone:.2?}; CPU: {}",
+        cpu_line(&cpu, &cpu_by_thread())
+    );
     // Let the last reconstruction finish, so every run starts on an idle machine.
     tokio::time::sleep(Duration::from_secs(5)).await;
 
@@ -190,9 +263,11 @@ async fn run(base: String, clients: tokio::runtime::Handle) {
         })
     };
     let events_before = events.load(Ordering::Relaxed);
+    let cpu = cpu_by_thread();
     let load_started = Instant::now();
     let loaded = captures(&http, &base, "loaded", count).await;
     let load_s = load_started.elapsed().as_secs_f64();
+    let cpu_loaded = cpu_line(&cpu, &cpu_by_thread());
     stop.store(true, Ordering::Relaxed);
     load.await.unwrap();
     let (sent, answered) = (
@@ -205,13 +280,14 @@ async fn run(base: String, clients: tokio::runtime::Handle) {
     let open = streams.iter().filter(|s| !s.is_finished()).count();
     let received = events.load(Ordering::Relaxed) - events_before;
     eprintln!(
-        "loaded: {count} captures in {loaded:.2?} ({:+.1} %); {sent} status requests in {load_s:.1} s ({:.0}/s), {answered} answered, latency p50 {:.2?} p99 {:.2?} max {:.2?}; {open} of {STREAMS} streams open, {received} events delivered ({:.0} per stream); the load's threads at nice {load_nice}",
+        "loaded: {count} captures in {loaded:.2?} ({:+.1} %); {sent} status requests in {load_s:.1} s ({:.0}/s), {answered} answered, latency p50 {:.2?} p99 {:.2?} max {:.2?}; {open} of {STREAMS} streams open, {received} events delivered ({:.0} per stream); the load's threads at nice {load_nice}, idle policy {}; CPU: {cpu_loaded}",
         100.0 * (loaded.as_secs_f64() / alone.as_secs_f64() - 1.0),
         sent as f64 / load_s,
         q(0.5),
         q(0.99),
         lat[lat.len() - 1],
         received as f64 / STREAMS as f64,
+        IDLE.load(Ordering::Relaxed),
     );
     assert_eq!(answered, sent, "requests went unanswered");
     assert_eq!(open, STREAMS, "event streams closed under load");
@@ -223,16 +299,24 @@ async fn run(base: String, clients: tokio::runtime::Handle) {
         load_s >= RUN.as_secs_f64() * 0.9,
         "the load lasted {load_s:.1} s"
     );
+    // The requests are sent on time, not as answers come back; an idle-priority client
+    // on a machine the capture keeps busy falls a little behind (972 a second measured).
+    assert!(
+        sent as f64 >= 0.95 * STATUS_PER_S as f64 * load_s,
+        "{sent} status requests in {load_s:.1} s"
+    );
     // The machine's own drift is bracketed: one more capture alone, after the load.
     for s in streams {
         s.abort();
     }
     tokio::time::sleep(Duration::from_secs(5)).await;
+    let cpu = cpu_by_thread();
     let after = captures(&http, &base, "after", count).await;
     let unloaded = (alone + after) / 2;
     eprintln!(
-        "unloaded again: {after:.2?}; loaded against their mean: {:+.1} %",
-        100.0 * (loaded.as_secs_f64() / unloaded.as_secs_f64() - 1.0)
+        "unloaded again: {after:.2?}; loaded against their mean: {:+.1} %; CPU: {}",
+        100.0 * (loaded.as_secs_f64() / unloaded.as_secs_f64() - 1.0),
+        cpu_line(&cpu, &cpu_by_thread())
     );
     assert!(
         loaded.as_secs_f64() <= 1.05 * unloaded.as_secs_f64(),

@@ -122,6 +122,61 @@ pub fn map_some_pixels<B: Bands + ?Sized, T: Send>(
     Ok(out)
 }
 
+/// Run `f` on the listed pixels (frame indices, ascending) of every band in runs (see
+/// [`Accumulator::map_runs`]: `f` gets a run's frame indices and observations, and gives
+/// one value per pixel); results in the list's order.
+pub fn map_some_runs<B: Bands + ?Sized, T: Send>(
+    bands: &B,
+    pixels: &[usize],
+    f: impl Fn(&[usize], &[Option<Observation<'_>>]) -> Vec<Option<T>> + Sync + Send,
+) -> Result<Vec<Option<T>>, ReconstructError> {
+    debug_assert!(pixels.is_sorted());
+    let mut out = Vec::new();
+    bands.visit(&mut |band, first| {
+        let local = in_band(pixels, first, band);
+        append(
+            &mut out,
+            band.map_runs(&local, |run, observations| {
+                let frame: Vec<usize> = run.iter().map(|p| first + p).collect();
+                f(&frame, observations)
+            }),
+        );
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// Replace the listed pixels' slots of `values` (one per pixel of the frame) by what `f`
+/// makes of each run of them (as [`map_some_runs`]; None leaves a slot as it is), a few
+/// runs at a time, so that no second frame of values is held.
+pub fn update_some_runs<B: Bands + ?Sized, T: Send + Sync>(
+    bands: &B,
+    values: &mut [T],
+    pixels: &[usize],
+    f: impl Fn(&[usize], &[Option<Observation<'_>>], &[T]) -> Vec<Option<T>> + Sync + Send,
+) -> Result<(), ReconstructError> {
+    debug_assert!(pixels.is_sorted());
+    bands.visit(&mut |band, first| {
+        let local = in_band(pixels, first, band);
+        for chunk in local.chunks(UPDATE_CHUNK) {
+            let values_now = &*values;
+            let made = band.map_runs(chunk, |run, observations| {
+                let frame: Vec<usize> = run.iter().map(|p| first + p).collect();
+                f(&frame, observations, values_now)
+            });
+            for (p, value) in chunk.iter().zip(made) {
+                if let Some(value) = value {
+                    values[first + p] = value;
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Pixels [`update_some_runs`] makes new values for before it writes them back.
+const UPDATE_CHUNK: usize = 1 << 16;
+
 /// Run `f` on each pixel's observation and its slot of `values` (one per pixel of the
 /// frame), in place.
 pub fn update_pixels<B: Bands + ?Sized, T: Send>(
@@ -195,6 +250,42 @@ impl PixelSet {
     /// The gathered pixels (frame indices, ascending).
     pub fn pixels(&self) -> &[usize] {
         &self.pixels
+    }
+
+    /// Run `f` on the gathered pixels in parallel runs, each run's observations held
+    /// together (for the lanes): `f` gets a run's positions in [`PixelSet::pixels`] and
+    /// their observations, and gives one value per pixel; results in that order.
+    pub fn map_runs<T: Send>(
+        &self,
+        f: impl Fn(std::ops::Range<usize>, &[Option<Observation<'_>>]) -> Vec<Option<T>> + Sync + Send,
+    ) -> Vec<Option<T>> {
+        let n = self.lights.len();
+        let runs: Vec<std::ops::Range<usize>> = (0..self.pixels.len())
+            .step_by(crate::fit::PIXELS_PER_TASK)
+            .map(|k| k..(k + crate::fit::PIXELS_PER_TASK).min(self.pixels.len()))
+            .collect();
+        runs.into_par_iter()
+            .map(|run| {
+                let dirs: Vec<DVec3> = run
+                    .clone()
+                    .flat_map(|k| self.lights.iter().map(move |l| (k, l)))
+                    .map(|(k, l)| l.direction_from(self.points[k]))
+                    .collect();
+                let observations: Vec<Option<Observation<'_>>> = run
+                    .clone()
+                    .enumerate()
+                    .map(|(i, k)| {
+                        Some(Observation {
+                            responses: &self.responses[k * n * 3..(k + 1) * n * 3],
+                            lights: &dirs[i * n..(i + 1) * n],
+                            view: (self.camera - self.points[k]).normalize(),
+                        })
+                    })
+                    .collect();
+                f(run, &observations)
+            })
+            .flatten_iter()
+            .collect()
     }
 
     /// Run `f` on every gathered pixel, in parallel; results in [`PixelSet::pixels`]'s

@@ -22,7 +22,8 @@ use super::ReconstructError;
 use super::bands::{self, Bands, PixelSet};
 use super::evaluate::quantile;
 use super::fit::{
-    F0_RANGE, FitOptions, PixelFit, Problem, SIGMA_RANGE, StackFit, refit_normal, start_normal,
+    F0_RANGE, FitOptions, PixelFit, Problem, SIGMA_RANGE, StackFit, refit_normal, refit_normals,
+    start_normal,
 };
 use super::kernel;
 
@@ -218,6 +219,9 @@ fn pooled_lobe(
     start: [f64; 2],
 ) -> [f64; 2] {
     let frame = *frame;
+    // The lanes refit to the fit's own stop (f32 cannot go further); each pixel is then
+    // polished in f64 to the tight one, from there, in a few evaluations.
+    let lanes = options;
     let options = &FitOptions {
         lm_stop: kernel::Stop::TIGHT,
         ..*options
@@ -235,32 +239,44 @@ fn pooled_lobe(
     // alone, within 0.3 % from both.)
     let starts = pooled.map(|_, obs| start_normal(obs, options.start));
     let pass = |lobe: [f64; 2]| -> Pooled {
-        let per_pixel = pooled.map(|pixel, obs| {
-            let previous = fit.fits[pixel].as_ref()?;
-            let mut best = refit_normal(obs, &frame, options, previous, lobe[0], lobe[1]);
-            let other = pooled
-                .pixels()
-                .binary_search(&pixel)
-                .ok()
-                .and_then(|k| starts[k]);
-            if let Some(normal) = other {
-                let from = PixelFit {
-                    normal,
-                    ..*previous
-                };
-                let refit = refit_normal(obs, &frame, options, &from, lobe[0], lobe[1]);
-                if refit.cost < best.cost {
-                    best = refit;
-                }
-            }
-            let (a, b) = frame.slopes(best.normal);
-            let e = kernel::evaluate::<4>(
-                &setup,
-                &frame,
-                &kernel::Pixel::new(obs, best.mask),
-                &[a, b, lobe[0], lobe[1]],
-            );
-            Some(Pooled::of_pixel(&e))
+        let per_pixel = pooled.map_runs(|run, observations| {
+            let pixels = &pooled.pixels()[run.clone()];
+            let previous: Vec<Option<&PixelFit>> =
+                pixels.iter().map(|p| fit.fits[*p].as_ref()).collect();
+            let from_fit = refit_normals(observations, &previous, &frame, lanes, lobe[0], lobe[1]);
+            let others: Vec<Option<PixelFit>> = previous
+                .iter()
+                .zip(&starts[run])
+                .map(|(previous, normal)| {
+                    Some(PixelFit {
+                        normal: (*normal)?,
+                        ..*(*previous)?
+                    })
+                })
+                .collect();
+            let others: Vec<Option<&PixelFit>> = others.iter().map(Option::as_ref).collect();
+            let from_start = refit_normals(observations, &others, &frame, lanes, lobe[0], lobe[1]);
+            observations
+                .iter()
+                .zip(from_fit.into_iter().zip(from_start))
+                .map(|(obs, (a, b))| {
+                    let best = match (a, b) {
+                        (Some(a), Some(b)) if b.cost < a.cost => b,
+                        (Some(a), _) => a,
+                        (None, b) => b?,
+                    };
+                    let obs = obs.as_ref()?;
+                    let best = refit_normal(obs, &frame, options, &best, lobe[0], lobe[1]);
+                    let (sa, sb) = frame.slopes(best.normal);
+                    let e = kernel::evaluate::<4>(
+                        &setup,
+                        &frame,
+                        &kernel::Pixel::new(obs, best.mask),
+                        &[sa, sb, lobe[0], lobe[1]],
+                    );
+                    Some(Pooled::of_pixel(&e))
+                })
+                .collect()
         });
         per_pixel
             .into_iter()
@@ -372,18 +388,23 @@ pub fn apply<B: Bands + ?Sized>(
     options: &FitOptions,
 ) -> Result<(), ReconstructError> {
     let frame = bands.surface_frame();
-    // In place: a second frame of fits would be a third of the stack's size again.
-    bands::update_pixels(bands, &mut fit.fits, |pixel, obs, slot| {
-        if let Some(previous) = slot.as_mut().filter(|_| region[pixel]) {
-            *previous = refit_normal(
-                obs,
-                &frame,
-                options,
-                previous,
-                correction.f0,
-                correction.sigma,
-            );
-        }
+    let pixels: Vec<usize> = (0..region.len())
+        .filter(|p| region[*p] && fit.fits[*p].is_some())
+        .collect();
+    // A run at a time: a second frame of fits would be a third of the stack's size again.
+    bands::update_some_runs(bands, &mut fit.fits, &pixels, |run, observations, fits| {
+        let previous: Vec<Option<&PixelFit>> = run.iter().map(|p| fits[*p].as_ref()).collect();
+        refit_normals(
+            observations,
+            &previous,
+            &frame,
+            options,
+            correction.f0,
+            correction.sigma,
+        )
+        .into_iter()
+        .map(|refit| refit.map(Some))
+        .collect()
     })
 }
 
@@ -489,23 +510,37 @@ pub fn glossy_verdicts<B: Bands + ?Sized>(
     options: &FitOptions,
 ) -> Result<Vec<Option<bool>>, ReconstructError> {
     let frame = bands.surface_frame();
-    bands::map_some_pixels(bands, tested, |pixel, obs| {
-        let free = fit.fits[pixel].as_ref()?;
-        let floor = COST_FLOOR * 3.0 * free.lights_used() as f64;
-        let threshold = COST_RATIO * free.cost + floor;
-        // Where the varnish lobe already explains the data at the free normal, the
-        // refit could only lower the cost: no need for it.
-        let problem = Problem {
-            model: fit.model,
-            obs,
-            mask: free.mask,
-            albedo_penalty: options.albedo_penalty,
-        };
-        if problem.cost(free.normal, lobe.f0, lobe.sigma).0 <= threshold {
-            return Some(true);
+    bands::map_some_runs(bands, tested, |pixels, observations| {
+        // Each pixel's bar; where the varnish lobe already explains the data at the free
+        // normal, the refit could only lower the cost: no need for it.
+        let mut verdicts = vec![None; pixels.len()];
+        let mut held = vec![None; pixels.len()];
+        let mut thresholds = vec![0.0; pixels.len()];
+        for (k, (&pixel, obs)) in pixels.iter().zip(observations).enumerate() {
+            let (Some(free), Some(obs)) = (fit.fits[pixel].as_ref(), obs) else {
+                continue;
+            };
+            let floor = COST_FLOOR * 3.0 * free.lights_used() as f64;
+            thresholds[k] = COST_RATIO * free.cost + floor;
+            let problem = Problem {
+                model: fit.model,
+                obs,
+                mask: free.mask,
+                albedo_penalty: options.albedo_penalty,
+            };
+            if problem.cost(free.normal, lobe.f0, lobe.sigma).0 <= thresholds[k] {
+                verdicts[k] = Some(true);
+            } else {
+                held[k] = Some(free);
+            }
         }
-        let held = refit_normal(obs, &frame, options, free, lobe.f0, lobe.sigma);
-        Some(held.cost <= threshold)
+        let refits = refit_normals(observations, &held, &frame, options, lobe.f0, lobe.sigma);
+        for (k, refit) in refits.into_iter().enumerate() {
+            if let Some(refit) = refit {
+                verdicts[k] = Some(refit.cost <= thresholds[k]);
+            }
+        }
+        verdicts
     })
 }
 

@@ -648,49 +648,143 @@ pub fn refit_normal(
     let mask = previous.mask;
     let problem = Problem::new(obs, options, mask);
     let (a, b) = frame.slopes(previous.normal);
-    let simplex = |from: [f64; 2]| {
-        nelder_mead::minimize::<2, 3>(
-            |x| problem.cost(frame.normal(x[0], x[1]), f0, sigma).0,
-            from,
-            [0.03, 0.03],
-            options.tolerances,
-        )
-    };
-    let (x, evals) = match options.solver {
+    match options.solver {
         Solver::NelderMead => {
-            let m = simplex([a, b]);
-            (m.x, m.evals)
+            let m = refit_simplex(&problem, frame, options, [a, b], f0, sigma);
+            problem.fit_at(frame.normal(m.x[0], m.x[1]), f0, sigma, m.evals)
         }
         Solver::LevenbergMarquardt | Solver::SimdLevenbergMarquardt => {
-            let setup = kernel::Setup {
-                model: options.model,
-                albedo_penalty: options.albedo_penalty,
-                prior: None,
-            };
             let pixel = kernel::Pixel::new(obs, mask);
-            let m =
-                kernel::minimize::<2>(&setup, frame, &pixel, [a, b, f0, sigma], options.lm_stop);
-            if m.converged {
-                ([m.x[0], m.x[1]], m.evals)
-            } else {
-                // Still going along a curved valley: the simplex finishes from there.
-                let n = simplex([m.x[0], m.x[1]]);
-                if n.f < m.cost {
-                    (n.x, m.evals + n.evals)
-                } else {
-                    ([m.x[0], m.x[1]], m.evals + n.evals)
-                }
-            }
+            let m = kernel::minimize::<2>(
+                &refit_setup(options),
+                frame,
+                &pixel,
+                [a, b, f0, sigma],
+                options.lm_stop,
+            );
+            finish_refit(&problem, frame, options, &m, m.cost, f0, sigma)
+        }
+    }
+}
+
+/// The refit's Levenberg–Marquardt setup: no prior (F0 and σ do not move).
+fn refit_setup(options: &FitOptions) -> kernel::Setup {
+    kernel::Setup {
+        model: options.model,
+        albedo_penalty: options.albedo_penalty,
+        prior: None,
+    }
+}
+
+/// The simplex over the normal's slopes alone, F0 and σ held.
+fn refit_simplex(
+    problem: &Problem<'_>,
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+    from: [f64; 2],
+    f0: f64,
+    sigma: f64,
+) -> nelder_mead::Minimum<2> {
+    nelder_mead::minimize::<2, 3>(
+        |x| problem.cost(frame.normal(x[0], x[1]), f0, sigma).0,
+        from,
+        [0.03, 0.03],
+        options.tolerances,
+    )
+}
+
+/// A refit from its Levenberg–Marquardt minimum `m` (whose cost, comparable with the
+/// simplex's, is `cost`): as it is where LM converged; else still going along a curved
+/// valley, and the simplex finishes from there.
+fn finish_refit(
+    problem: &Problem<'_>,
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+    m: &kernel::Minimum,
+    cost: f64,
+    f0: f64,
+    sigma: f64,
+) -> PixelFit {
+    let lm = [m.x[0], m.x[1]];
+    let (x, evals) = if m.converged {
+        (lm, m.evals)
+    } else {
+        let n = refit_simplex(problem, frame, options, lm, f0, sigma);
+        if n.f < cost {
+            (n.x, m.evals + n.evals)
+        } else {
+            (lm, m.evals + n.evals)
         }
     };
     problem.fit_at(frame.normal(x[0], x[1]), f0, sigma, evals)
+}
+
+/// Refit a run of pixels' normals with F0 and σ held, each from its `previous` fit (as
+/// [`refit_normal`]; None where either is missing): the Levenberg–Marquardt iterations
+/// in SIMD lanes where `options` use them, what LM leaves to the simplex in f64.
+pub fn refit_normals(
+    observations: &[Option<Observation<'_>>],
+    previous: &[Option<&PixelFit>],
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+    f0: f64,
+    sigma: f64,
+) -> Vec<Option<PixelFit>> {
+    let pairs = observations.iter().zip(previous);
+    if !uses_lanes(options) {
+        return pairs
+            .map(|(obs, previous)| {
+                Some(refit_normal(
+                    obs.as_ref()?,
+                    frame,
+                    options,
+                    previous.as_ref()?,
+                    f0,
+                    sigma,
+                ))
+            })
+            .collect();
+    }
+    let lights = observations
+        .iter()
+        .flatten()
+        .map(|o| o.lights.len().min(MAX_LIGHTS))
+        .max()
+        .unwrap_or(0);
+    let mut batch = kernel::simd::Batch::new(lights);
+    let mut pending = Vec::new();
+    for (i, (obs, previous)) in pairs.enumerate() {
+        let (Some(obs), Some(previous)) = (obs, previous) else {
+            continue;
+        };
+        let (a, b) = frame.slopes(previous.normal);
+        batch.push(obs, previous.mask, [a, b, f0, sigma]);
+        pending.push(i);
+    }
+    let minima =
+        kernel::simd::minimize_normal(&refit_setup(options), frame, &batch, options.lm_stop);
+    let mut out = vec![None; observations.len()];
+    for (i, m) in pending.into_iter().zip(minima) {
+        let (Some(obs), Some(previous)) = (&observations[i], previous[i]) else {
+            continue;
+        };
+        let problem = Problem::new(obs, options, previous.mask);
+        // The lanes' minimum at f64's cost, comparable with the simplex's.
+        let cost = if m.converged {
+            m.cost
+        } else {
+            problem.cost(frame.normal(m.x[0], m.x[1]), f0, sigma).0
+        };
+        out[i] = Some(finish_refit(&problem, frame, options, &m, cost, f0, sigma));
+    }
+    out
 }
 
 /// The run of pixels one pool task takes. Fixed, not left to rayon's adaptive split: a
 /// pixel's cost varies several-fold with its lobe, and the split's few large ranges left
 /// one of two threads idle for a fifth of the fit once the other's range held the glossy
 /// region (measured: 86k px/s against 103k with fixed runs).
-const PIXELS_PER_TASK: usize = 256;
+pub(crate) const PIXELS_PER_TASK: usize = 256;
 
 /// Per-pixel fits over a whole stack, and the maps they make.
 pub struct StackFit {
@@ -722,14 +816,27 @@ impl Accumulator {
         options: &FitOptions,
         before_run: &(dyn Fn(usize) -> bool + Sync),
     ) -> Vec<Option<PixelFit>> {
+        self.map_runs(pixels, |run, observations| {
+            if !before_run(run.len()) {
+                return vec![None; run.len()];
+            }
+            fit_run(observations, frame, options)
+        })
+    }
+
+    /// Run `f` on the listed pixels in parallel runs of [`PIXELS_PER_TASK`], each run's
+    /// observations held together (for the lanes); None where the ray misses. `f` gives
+    /// one value per pixel of its run; results in the list's order.
+    pub fn map_runs<T: Send>(
+        &self,
+        pixels: &[usize],
+        f: impl Fn(&[usize], &[Option<Observation<'_>>]) -> Vec<Option<T>> + Sync + Send,
+    ) -> Vec<Option<T>> {
         let n = self.geometry.lights.len();
         let camera = self.geometry.camera.pose.position;
         pixels
             .par_chunks(PIXELS_PER_TASK)
             .map(|run| {
-                if !before_run(run.len()) {
-                    return vec![None; run.len()];
-                }
                 // The run's light directions side by side, so that its observations can
                 // be held together for the lanes.
                 let mut dirs = vec![DVec3::ZERO; run.len() * n];
@@ -754,7 +861,7 @@ impl Accumulator {
                         })
                     })
                     .collect();
-                fit_run(&observations, frame, options)
+                f(run, &observations)
             })
             .flatten_iter()
             .collect()

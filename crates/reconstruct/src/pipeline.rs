@@ -200,24 +200,44 @@ pub fn band_rows_within(geometry: &StackGeometry, budget: u64) -> Option<u32> {
 /// Bands are at least this tall: each costs a read of every frame's header and blocks.
 const MIN_BAND_ROWS: u32 = 16;
 
-/// Open a stack folder and normalise every frame into an accumulator, ready to fit.
+/// Open a stack folder and normalise every frame into an accumulator, ready to fit. The
+/// next frame is read on a thread of its own while the last is normalised (at most one
+/// frame waits), so `read_s` and `normalise_s` overlap.
 pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineError> {
     let stack = Stack::open(dir)?;
     let mut acc = Accumulator::new(StackGeometry::from_manifest(&stack.manifest))?;
     let mut timings = Timings::default();
-    for (index, entry) in stack.manifest.frames.iter().enumerate() {
-        let t = Instant::now();
-        let cam = acc.geometry().camera;
-        let frame = read_frame(&stack, &entry.image, &cam, 0..cam.height)?;
-        let flat = match &entry.flat_field {
-            Some(name) => Some(read_frame(&stack, name, &cam, 0..cam.height)?),
-            None => None,
-        };
-        timings.read_s += t.elapsed().as_secs_f64();
-        let t = Instant::now();
-        acc.add_frame(index, &frame, flat.as_ref())?;
-        timings.normalise_s += t.elapsed().as_secs_f64();
-    }
+    let cam = acc.geometry().camera;
+    let read = |name: &str| read_frame(&stack, name, &cam, 0..cam.height);
+    std::thread::scope(|scope| {
+        let (frames, next) = std::sync::mpsc::sync_channel(1);
+        let (stack, read) = (&stack, &read);
+        let reader = scope.spawn(move || {
+            let mut read_s = 0.0;
+            for entry in &stack.manifest.frames {
+                let t = Instant::now();
+                let frame = read(&entry.image).and_then(|frame| {
+                    let flat = entry.flat_field.as_deref().map(read).transpose()?;
+                    Ok((frame, flat))
+                });
+                read_s += t.elapsed().as_secs_f64();
+                let failed = frame.is_err();
+                // Gone: normalising stopped at an error.
+                if frames.send(frame).is_err() || failed {
+                    break;
+                }
+            }
+            read_s
+        });
+        for (index, frame) in next.into_iter().enumerate() {
+            let (frame, flat) = frame?;
+            let t = Instant::now();
+            acc.add_frame(index, &frame, flat.as_ref())?;
+            timings.normalise_s += t.elapsed().as_secs_f64();
+        }
+        timings.read_s = reader.join().unwrap_or(0.0);
+        Ok::<(), PipelineError>(())
+    })?;
     Ok((stack, acc, timings))
 }
 

@@ -166,6 +166,27 @@ impl Batch {
 ///
 /// Panics if `setup.model` is not one the lanes cover ([`supports`]).
 pub fn minimize(setup: &Setup, frame: &SurfaceFrame, batch: &Batch, stop: Stop) -> Vec<Minimum> {
+    lockstep(setup, frame, batch, stop, 4)
+}
+
+/// As [`minimize`] over the normal's two slopes only, F0 and σ held at each start's (the
+/// counterpart of [`super::minimize`]`::<2>`: the §5.3 refits).
+pub fn minimize_normal(
+    setup: &Setup,
+    frame: &SurfaceFrame,
+    batch: &Batch,
+    stop: Stop,
+) -> Vec<Minimum> {
+    lockstep(setup, frame, batch, stop, 2)
+}
+
+fn lockstep(
+    setup: &Setup,
+    frame: &SurfaceFrame,
+    batch: &Batch,
+    stop: Stop,
+    free: usize,
+) -> Vec<Minimum> {
     assert!(
         supports(setup.model),
         "{:?} has no lane kernel",
@@ -176,6 +197,7 @@ pub fn minimize(setup: &Setup, frame: &SurfaceFrame, batch: &Batch, stop: Stop) 
         frame,
         batch,
         stop,
+        free,
     })
 }
 
@@ -184,6 +206,8 @@ struct Lockstep<'a> {
     frame: &'a SurfaceFrame,
     batch: &'a Batch,
     stop: Stop,
+    /// The parameters that move: the first `free` of (slope a, slope b, F0, σ).
+    free: usize,
 }
 
 impl WithSimd for Lockstep<'_> {
@@ -884,24 +908,30 @@ fn evaluate<S: Simd>(
 }
 
 /// Solve (JᵀJ + λ diag(JᵀJ)) d = -Jᵀr per lane by Cholesky after scaling to a unit
-/// diagonal; the mask is false where the matrix is not positive definite.
+/// diagonal; the mask is false where the matrix is not positive definite. Parameters from
+/// `free` on are held: their rows and columns are the identity's, their step zero.
 #[inline(always)]
-fn damped_step<S: Simd>(e: &Evaluation<S>, lambda: F<S>) -> ([F<S>; 4], M<S>) {
+fn damped_step<S: Simd>(e: &Evaluation<S>, lambda: F<S>, free: usize) -> ([F<S>; 4], M<S>) {
     let one = lambda.c(1.0);
     let zero = lambda.c(0.0);
     let diag: [F<S>; 4] = std::array::from_fn(|p| {
         lambda.mul_add(e.jtj[sym(p, p)], e.jtj[sym(p, p)]) + lambda.c(1e-18)
     });
-    let mut ok = diag[0].gt(zero) & diag[1].gt(zero) & diag[2].gt(zero) & diag[3].gt(zero);
+    let mut ok = diag[0].gt(zero) & diag[1].gt(zero);
+    for d in &diag[2..free.max(2)] {
+        ok = ok & d.gt(zero);
+    }
     let scale = diag.map(|d| d.max(d.c(1e-30)).sqrt().recip());
     let a = |p: usize, q: usize| {
         if p == q {
             one
+        } else if p >= free || q >= free {
+            zero
         } else {
             e.jtj[sym(p, q)] * scale[p] * scale[q]
         }
     };
-    let g: [F<S>; 4] = std::array::from_fn(|p| -e.jtr[p] * scale[p]);
+    let g: [F<S>; 4] = std::array::from_fn(|p| if p < free { -e.jtr[p] * scale[p] } else { zero });
     let mut l = [[zero; 4]; 4];
     let mut inv = [zero; 4];
     for i in 0..4 {
@@ -1011,7 +1041,7 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
         let fresh_m = M::from_bits(simd, fresh);
         let stepping = M::from_bits(simd, live & !fresh);
         // The damped Gauss–Newton step, no longer than MAX_STEP in any parameter.
-        let (step, solved) = damped_step(&e, lambda);
+        let (step, solved) = damped_step(&e, lambda, job.free);
         let shrink = (0..4).fold(F::splat(simd, 1.0), |s, k| {
             s.min(max_step[k] / step[k].abs().max(F::splat(simd, 1e-30)))
         });
@@ -1267,6 +1297,85 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The §5.3 refit in lanes: F0 and σ stay exactly where they were held, and each
+    /// normal lands where the f64 kernel's two-parameter fit puts it.
+    #[test]
+    fn the_lanes_refit_the_normal_where_the_f64_kernel_does() {
+        let lights = lights();
+        let frame = SurfaceFrame::new(DVec3::Z);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(29);
+        for model in [Model::Paper, Model::Microfacet] {
+            let setup = Setup {
+                model,
+                albedo_penalty: true,
+                prior: None,
+            };
+            let (f0, sigma) = (0.05, 0.12);
+            let mut batch = Batch::new(lights.len());
+            let mut pixels = Vec::new();
+            for _ in 0..64 {
+                let normal = DVec3::new(
+                    rng.random_range(-0.3..0.3),
+                    rng.random_range(-0.3..0.3),
+                    1.0,
+                )
+                .normalize();
+                let responses: Vec<f32> = lights
+                    .iter()
+                    .flat_map(|l| {
+                        let t = terms(model, normal, *l, DVec3::Z, f0, sigma);
+                        [0.6, 0.4, 0.2].map(|a| {
+                            ((a * t.diffuse + t.specular) * (1.0 + rng.random_range(-0.01..0.01)))
+                                as f32
+                        })
+                    })
+                    .collect();
+                let (a, b) = frame.slopes(normal);
+                let start = [
+                    a + rng.random_range(-0.05..0.05),
+                    b + rng.random_range(-0.05..0.05),
+                    f0,
+                    sigma,
+                ];
+                pixels.push((responses, normal, start));
+            }
+            let observations: Vec<Observation<'_>> = pixels
+                .iter()
+                .map(|(responses, _, _)| Observation {
+                    responses,
+                    lights: &lights,
+                    view: DVec3::Z,
+                })
+                .collect();
+            for (obs, (_, _, start)) in observations.iter().zip(&pixels) {
+                batch.push(obs, 0xffff, *start);
+            }
+            let lanes = minimize_normal(&setup, &frame, &batch, Stop::PIXEL);
+            let (mut lane_error, mut f64_error) = (0.0, 0.0);
+            for ((obs, (_, truth, start)), m) in observations.iter().zip(&pixels).zip(&lanes) {
+                // Held as the lanes hold them, in f32.
+                let held = [f0, sigma].map(|v| v as f32 as f64);
+                assert_eq!([m.x[2], m.x[3]], held, "{model:?}: F0 and σ held");
+                let f = kernel::minimize::<2>(
+                    &setup,
+                    &frame,
+                    &Pixel::new(obs, 0xffff),
+                    *start,
+                    Stop::PIXEL,
+                );
+                let (n_lane, n_f64) = (frame.normal(m.x[0], m.x[1]), frame.normal(f.x[0], f.x[1]));
+                let apart = n_lane.angle_between(n_f64).to_degrees();
+                assert!(apart < 0.01, "{model:?}: {apart}° from the f64 refit");
+                lane_error += n_lane.angle_between(*truth).to_degrees() / pixels.len() as f64;
+                f64_error += n_f64.angle_between(*truth).to_degrees() / pixels.len() as f64;
+            }
+            assert!(
+                (lane_error - f64_error).abs() < 0.01,
+                "{model:?}: mean error {lane_error}° in lanes, {f64_error}° in f64"
+            );
         }
     }
 

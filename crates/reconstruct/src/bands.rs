@@ -177,20 +177,6 @@ pub fn update_some_runs<B: Bands + ?Sized, T: Send + Sync>(
 /// Pixels [`update_some_runs`] makes new values for before it writes them back.
 const UPDATE_CHUNK: usize = 1 << 16;
 
-/// Run `f` on each pixel's observation and its slot of `values` (one per pixel of the
-/// frame), in place.
-pub fn update_pixels<B: Bands + ?Sized, T: Send>(
-    bands: &B,
-    values: &mut [T],
-    f: impl Fn(usize, &Observation<'_>, &mut T) + Sync + Send,
-) -> Result<(), ReconstructError> {
-    bands.visit(&mut |band, first| {
-        let slots = &mut values[first..first + band.geometry().camera.pixel_count()];
-        band.update_pixels(slots, |pixel, obs, slot| f(first + pixel, obs, slot));
-        Ok(())
-    })
-}
-
 /// The listed frame pixels that fall in `band` (starting at frame pixel `first`), as the
 /// band's own indices.
 fn in_band(pixels: &[usize], first: usize, band: &Accumulator) -> Vec<usize> {

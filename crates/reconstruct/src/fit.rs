@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use super::bands::{Bands, PixelSet};
 use super::kernel;
-use super::model::{Model, terms};
+use super::model::{self, Model, terms};
 use super::nelder_mead::{self, Tolerances};
 use super::{Accumulator, Channel, F0, Maps, ROUGHNESS, ReconstructError, StackGeometry, ps};
 // The pixel's observation types are a leaf of their own, which the fit, its fast path
@@ -204,16 +204,27 @@ impl PixelFit {
     /// modelled response under that light (brightest channel).
     pub fn specular_peak(&self, model: Model, obs: &Observation<'_>) -> (f64, f64) {
         let channel = brightest_channel(obs.responses, obs.lights.len());
-        obs.lights
+        // The brightest specular light first; only its diffuse part is needed.
+        let Some((peak, l)) = obs
+            .lights
             .iter()
             .enumerate()
             .filter(|(n, _)| self.mask & (1 << n) != 0)
             .map(|(_, l)| {
-                let t = terms(model, self.normal, *l, obs.view, self.f0, self.sigma);
-                let total = t.specular + t.diffuse * self.albedo[channel].max(0.0);
-                (t.specular, t.specular / total.max(1e-12))
+                let s = model::specular(model, self.normal, *l, obs.view, self.f0, self.sigma);
+                (s, *l)
             })
-            .fold((0.0, 0.0), |best, x| if x.0 > best.0 { x } else { best })
+            .fold(None, |best: Option<(f64, DVec3)>, x| match best {
+                Some(b) if x.0 <= b.0 => Some(b),
+                _ if x.0 > 0.0 => Some(x),
+                _ => best,
+            })
+        else {
+            return (0.0, 0.0);
+        };
+        let diffuse = model::diffuse(model, self.normal, l, obs.view, self.f0);
+        let total = peak + diffuse * self.albedo[channel].max(0.0);
+        (peak, peak / total.max(1e-12))
     }
 }
 
@@ -899,34 +910,6 @@ impl Accumulator {
                 f(pixel, &obs)
             })
             .collect()
-    }
-
-    /// Run `f` on every pixel's observation and its slot of `values` (one per pixel), in
-    /// parallel and in place; pixels whose ray misses the surface are skipped.
-    pub fn update_pixels<T: Send>(
-        &self,
-        values: &mut [T],
-        f: impl Fn(usize, &Observation<'_>, &mut T) + Sync + Send,
-    ) {
-        let n = self.geometry.lights.len();
-        let camera = self.geometry.camera.pose.position;
-        values
-            .par_iter_mut()
-            .enumerate()
-            .with_min_len(PIXELS_PER_TASK)
-            .with_max_len(PIXELS_PER_TASK)
-            .for_each_init(Vec::new, |dirs, (pixel, value)| {
-                let Some(x) = self.points.get(pixel) else {
-                    return;
-                };
-                self.light_directions(x, dirs);
-                let obs = Observation {
-                    responses: &self.responses[pixel * n * 3..(pixel + 1) * n * 3],
-                    lights: dirs,
-                    view: (camera - x).normalize(),
-                };
-                f(pixel, &obs, value)
-            });
     }
 
     pub fn surface_frame(&self) -> SurfaceFrame {

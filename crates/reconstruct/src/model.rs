@@ -58,54 +58,105 @@ pub struct Terms {
 /// Lights behind the surface, or a surface facing away from the camera, give zero.
 #[inline]
 pub fn terms(model: Model, n: DVec3, l: DVec3, v: DVec3, f0: f64, sigma: f64) -> Terms {
-    let cos_l = n.dot(l);
-    let cos_v = n.dot(v);
-    if cos_l <= 0.0 || cos_v <= 0.0 {
-        return Terms {
+    match Facing::of(n, l, v) {
+        None => Terms {
             diffuse: 0.0,
             specular: 0.0,
-        };
+        },
+        Some(at) => Terms {
+            diffuse: at.diffuse(model, f0),
+            specular: at.specular(model, v, f0, sigma),
+        },
     }
-    let h = (l + v).normalize();
-    let cos_h = n.dot(h).clamp(-1.0, 1.0);
-    match model {
-        Model::Paper => {
-            let alpha = cos_h.acos();
-            let x = alpha / sigma;
-            Terms {
-                diffuse: (1.0 - f0) * cos_l,
-                specular: f0 * (-x * x).exp() / (4.0 * sigma * sigma * cos_v),
-            }
+}
+
+/// [`terms`]' specular response alone (what ranks lights by their highlight, without the
+/// diffuse factor's Fresnel terms).
+#[inline]
+pub fn specular(model: Model, n: DVec3, l: DVec3, v: DVec3, f0: f64, sigma: f64) -> f64 {
+    Facing::of(n, l, v).map_or(0.0, |at| at.specular(model, v, f0, sigma))
+}
+
+/// [`terms`]' diffuse factor alone.
+#[inline]
+pub fn diffuse(model: Model, n: DVec3, l: DVec3, v: DVec3, f0: f64) -> f64 {
+    Facing::of(n, l, v).map_or(0.0, |at| at.diffuse(model, f0))
+}
+
+/// A light and a view both in front of the surface: their cosines and half vector.
+struct Facing {
+    cos_l: f64,
+    cos_v: f64,
+    h: DVec3,
+    cos_h: f64,
+}
+
+impl Facing {
+    #[inline]
+    fn of(n: DVec3, l: DVec3, v: DVec3) -> Option<Facing> {
+        let cos_l = n.dot(l);
+        let cos_v = n.dot(v);
+        if cos_l <= 0.0 || cos_v <= 0.0 {
+            return None;
         }
-        Model::Microfacet => {
-            let fl = dielectric(cos_l, f0);
-            let fv = dielectric(cos_v, f0);
-            let f = dielectric(v.dot(h).max(0.0), f0);
-            let g = smith_g1(cos_l, sigma) * smith_g1(cos_v, sigma);
-            // pi * F D G / (4 (n.l)(n.v)) * (n.l)
-            let specular = if cos_h > 0.0 {
-                std::f64::consts::PI * f * beckmann(cos_h, sigma) * g / (4.0 * cos_v)
-            } else {
-                0.0
-            };
-            Terms {
-                diffuse: (1.0 - fl) * (1.0 - fv) / (1.0 - f0) * cos_l,
-                specular,
+        let h = (l + v).normalize();
+        let cos_h = n.dot(h).clamp(-1.0, 1.0);
+        Some(Facing {
+            cos_l,
+            cos_v,
+            h,
+            cos_h,
+        })
+    }
+
+    #[inline]
+    fn diffuse(&self, model: Model, f0: f64) -> f64 {
+        let Facing { cos_l, cos_v, .. } = *self;
+        match model {
+            Model::Paper => (1.0 - f0) * cos_l,
+            Model::Microfacet => {
+                let fl = dielectric(cos_l, f0);
+                let fv = dielectric(cos_v, f0);
+                (1.0 - fl) * (1.0 - fv) / (1.0 - f0) * cos_l
             }
+            Model::Ward => cos_l,
         }
-        Model::Ward => {
-            // π f_s cos θi with f_s of Eq. 5: ρs e^(-tan²δ/α²) / (4α²) √(cos θi / cos θr).
-            let specular = if cos_h > 0.0 {
-                let c2 = cos_h * cos_h;
-                let tan2 = (1.0 - c2) / c2;
-                f0 * (-tan2 / (sigma * sigma)).exp() / (4.0 * sigma * sigma)
-                    * (cos_l / cos_v).sqrt()
-            } else {
-                0.0
-            };
-            Terms {
-                diffuse: cos_l,
-                specular,
+    }
+
+    #[inline]
+    fn specular(&self, model: Model, v: DVec3, f0: f64, sigma: f64) -> f64 {
+        let Facing {
+            cos_l,
+            cos_v,
+            h,
+            cos_h,
+        } = *self;
+        match model {
+            Model::Paper => {
+                let alpha = cos_h.acos();
+                let x = alpha / sigma;
+                f0 * (-x * x).exp() / (4.0 * sigma * sigma * cos_v)
+            }
+            Model::Microfacet => {
+                if cos_h > 0.0 {
+                    let f = dielectric(v.dot(h).max(0.0), f0);
+                    let g = smith_g1(cos_l, sigma) * smith_g1(cos_v, sigma);
+                    // pi * F D G / (4 (n.l)(n.v)) * (n.l)
+                    std::f64::consts::PI * f * beckmann(cos_h, sigma) * g / (4.0 * cos_v)
+                } else {
+                    0.0
+                }
+            }
+            Model::Ward => {
+                // π f_s cos θi with f_s of Eq. 5: ρs e^(-tan²δ/α²) / (4α²) √(cos θi / cos θr).
+                if cos_h > 0.0 {
+                    let c2 = cos_h * cos_h;
+                    let tan2 = (1.0 - c2) / c2;
+                    f0 * (-tan2 / (sigma * sigma)).exp() / (4.0 * sigma * sigma)
+                        * (cos_l / cos_v).sqrt()
+                } else {
+                    0.0
+                }
             }
         }
     }

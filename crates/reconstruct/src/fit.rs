@@ -926,15 +926,29 @@ pub struct ModelSelection {
     pub mean_cost: Vec<(Model, f64)>,
 }
 
+/// About `count` pixels on an even grid over a `width` x `height` frame (every pixel of a
+/// frame with fewer), row by row. A grid, not every n-th pixel: on a frame as wide as
+/// the stride that would be one column.
+pub fn grid_sample(width: usize, height: usize, count: usize) -> Vec<usize> {
+    let step = ((width * height) as f64 / count.max(1) as f64)
+        .sqrt()
+        .max(1.0);
+    let cols = ((width as f64 / step).ceil() as usize).clamp(1, width.max(1));
+    let rows = ((height as f64 / step).ceil() as usize).clamp(1, height.max(1));
+    let at = |k: usize, n: usize, size: usize| ((k * size + size / 2) / n).min(size - 1);
+    (0..rows)
+        .flat_map(|j| (0..cols).map(move |i| at(j, rows, height) * width + at(i, cols, width)))
+        .collect()
+}
+
 pub fn choose_model<B: Bands + ?Sized>(
     bands: &B,
     options: &FitOptions,
     candidates: &[Model],
     sample_pixels: usize,
 ) -> Result<ModelSelection, ReconstructError> {
-    let total = bands.pixel_count();
-    let stride = total.div_ceil(sample_pixels.max(1)).max(1);
-    let sample: Vec<usize> = (0..total).step_by(stride).collect();
+    let cam = &bands.geometry().camera;
+    let sample = grid_sample(cam.width as usize, cam.height as usize, sample_pixels);
     let set = PixelSet::gather(bands, &sample)?;
     let frame = bands.surface_frame();
     let mean_cost: Vec<(Model, f64)> = candidates
@@ -1072,6 +1086,27 @@ impl StackFit {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_model_choice_sample_spreads_over_rows_and_columns() {
+        // A 6000 x 4000 frame: every 6000th pixel would be one column.
+        let sample = super::grid_sample(6000, 4000, 4000);
+        assert!((3900..=4100).contains(&sample.len()), "{}", sample.len());
+        let columns: std::collections::BTreeSet<usize> = sample.iter().map(|p| p % 6000).collect();
+        let rows: std::collections::BTreeSet<usize> = sample.iter().map(|p| p / 6000).collect();
+        assert!(
+            columns.len() > 70 && rows.len() > 50,
+            "{} x {}",
+            columns.len(),
+            rows.len()
+        );
+        assert!(sample.is_sorted() && sample.iter().all(|p| *p < 6000 * 4000));
+        // A frame smaller than the sample is taken whole.
+        assert_eq!(
+            super::grid_sample(64, 48, 4000),
+            (0..64 * 48).collect::<Vec<_>>()
+        );
+    }
+
     use super::*;
 
     /// Directions of the default rig's 16 LEDs from the patch centre.

@@ -109,17 +109,9 @@ pub fn map_some_pixels<B: Bands + ?Sized, T: Send>(
     pixels: &[usize],
     f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
 ) -> Result<Vec<Option<T>>, ReconstructError> {
-    debug_assert!(pixels.is_sorted());
-    let mut out = Vec::new();
-    bands.visit(&mut |band, first| {
-        let local = in_band(pixels, first, band);
-        append(
-            &mut out,
-            band.map_some_pixels(&local, |pixel, obs| f(first + pixel, obs)),
-        );
-        Ok(())
-    })?;
-    Ok(out)
+    map_listed(bands, pixels, |band, first, local| {
+        band.map_some_pixels(local, |pixel, obs| f(first + pixel, obs))
+    })
 }
 
 /// Run `f` on the listed pixels (frame indices, ascending) of every band in runs (see
@@ -130,20 +122,41 @@ pub fn map_some_runs<B: Bands + ?Sized, T: Send>(
     pixels: &[usize],
     f: impl Fn(&[usize], &[Option<Observation<'_>>]) -> Vec<Option<T>> + Sync + Send,
 ) -> Result<Vec<Option<T>>, ReconstructError> {
+    map_listed(bands, pixels, |band, first, local| {
+        band_runs(band, first, local, &f)
+    })
+}
+
+/// Each band's values for the listed frame pixels (ascending) that fall in it, as
+/// `per_band` makes them from the band, its first frame pixel and the band's own indices
+/// of those pixels; all in the list's order.
+fn map_listed<B: Bands + ?Sized, T>(
+    bands: &B,
+    pixels: &[usize],
+    mut per_band: impl FnMut(&Accumulator, usize, &[usize]) -> Vec<Option<T>>,
+) -> Result<Vec<Option<T>>, ReconstructError> {
     debug_assert!(pixels.is_sorted());
     let mut out = Vec::new();
     bands.visit(&mut |band, first| {
         let local = in_band(pixels, first, band);
-        append(
-            &mut out,
-            band.map_runs(&local, |run, observations| {
-                let frame: Vec<usize> = run.iter().map(|p| first + p).collect();
-                f(&frame, observations)
-            }),
-        );
+        append(&mut out, per_band(band, first, &local));
         Ok(())
     })?;
     Ok(out)
+}
+
+/// [`Accumulator::map_runs`] over a band's `local` pixels, `f` told each run's frame
+/// indices (the band starts at frame pixel `first`).
+fn band_runs<T: Send>(
+    band: &Accumulator,
+    first: usize,
+    local: &[usize],
+    f: &(impl Fn(&[usize], &[Option<Observation<'_>>]) -> Vec<Option<T>> + Sync + Send),
+) -> Vec<Option<T>> {
+    band.map_runs(local, |run, observations| {
+        let frame: Vec<usize> = run.iter().map(|p| first + p).collect();
+        f(&frame, observations)
+    })
 }
 
 /// Replace the listed pixels' slots of `values` (one per pixel of the frame) by what `f`
@@ -160,9 +173,8 @@ pub fn update_some_runs<B: Bands + ?Sized, T: Send + Sync>(
         let local = in_band(pixels, first, band);
         for chunk in local.chunks(UPDATE_CHUNK) {
             let values_now = &*values;
-            let made = band.map_runs(chunk, |run, observations| {
-                let frame: Vec<usize> = run.iter().map(|p| first + p).collect();
-                f(&frame, observations, values_now)
+            let made = band_runs(band, first, chunk, &|run: &[usize], observations: &[_]| {
+                f(run, observations, values_now)
             });
             for (p, value) in chunk.iter().zip(made) {
                 if let Some(value) = value {

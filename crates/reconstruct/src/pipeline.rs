@@ -22,7 +22,7 @@ use crate::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry};
 use crate::{correct, height};
 use reflectd_core::geometry::CameraModel;
 use reflectd_core::image::Image;
-use reflectd_core::store::manifest::{Stack, StackError};
+use reflectd_core::store::manifest::{FrameEntry, Stack, StackError};
 use reflectd_core::store::metadata::Metadata;
 use reflectd_core::store::{StoreError, exr_io, png_io};
 
@@ -208,18 +208,14 @@ pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineE
     let mut acc = Accumulator::new(StackGeometry::from_manifest(&stack.manifest))?;
     let mut timings = Timings::default();
     let cam = acc.geometry().camera;
-    let read = |name: &str| read_frame(&stack, name, &cam, 0..cam.height);
     std::thread::scope(|scope| {
         let (frames, next) = std::sync::mpsc::sync_channel(1);
-        let (stack, read) = (&stack, &read);
+        let stack = &stack;
         let reader = scope.spawn(move || {
             let mut read_s = 0.0;
             for entry in &stack.manifest.frames {
                 let t = Instant::now();
-                let frame = read(&entry.image).and_then(|frame| {
-                    let flat = entry.flat_field.as_deref().map(read).transpose()?;
-                    Ok((frame, flat))
-                });
+                let frame = read_entry(stack, entry, &cam, 0..cam.height);
                 read_s += t.elapsed().as_secs_f64();
                 let failed = frame.is_err();
                 // Gone: normalising stopped at an error.
@@ -304,6 +300,21 @@ impl Intake {
             }
         }
     }
+}
+
+/// Rows `rows` of a manifest entry's frame, and of its white-board frame where it has one.
+pub(crate) fn read_entry(
+    stack: &Stack,
+    entry: &FrameEntry,
+    cam: &CameraModel,
+    rows: Range<u32>,
+) -> Result<(Image, Option<Image>), StackError> {
+    let frame = read_frame(stack, &entry.image, cam, rows.clone())?;
+    let flat = match &entry.flat_field {
+        Some(name) => Some(read_frame(stack, name, cam, rows)?),
+        None => None,
+    };
+    Ok((frame, flat))
 }
 
 /// Read rows `rows` of a frame (all of them: the whole frame), checked against the

@@ -8,7 +8,7 @@ use std::ops::Range;
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::read_frame;
+use super::read_entry;
 use crate::bands::{Bands, Tiling};
 use crate::{Accumulator, Irradiance, ReconstructError, StackGeometry};
 use reflectd_core::store::manifest::Stack;
@@ -122,11 +122,7 @@ impl TiledStack {
         })?;
         for (index, entry) in self.stack.manifest.frames.iter().enumerate() {
             let t = Instant::now();
-            let frame = read_frame(&self.stack, &entry.image, &cam, rows.clone())?;
-            let flat = match &entry.flat_field {
-                Some(name) => Some(read_frame(&self.stack, name, &cam, rows.clone())?),
-                None => None,
-            };
+            let (frame, flat) = read_entry(&self.stack, entry, &cam, rows.clone())?;
             let read = t.elapsed().as_secs_f64();
             let t = Instant::now();
             band.add_frame(index, &frame, flat.as_ref())?;

@@ -188,15 +188,17 @@ pub fn assert_same_maps(a: &Path, b: &Path) {
     assert_eq!(mask(a), mask(b), "glossy_region.png differs");
 }
 
-/// Poll session `id` of the API at `base` until its state is one of `states` (a minute
-/// at most); the session as it then is.
+/// Poll session `id` of the API at `base` until its state is one of `states`; the
+/// session as it then is. Five minutes at most: the whole suite shares this machine's
+/// cores (and rayon's global pool, where the simulated camera renders), so a capture
+/// can wait a long while behind another test's fit.
 pub async fn until_state(
     http: &reqwest::Client,
     base: &str,
     id: &str,
     states: &[&str],
 ) -> serde_json::Value {
-    for _ in 0..1200 {
+    for _ in 0..6000 {
         let s: serde_json::Value = http
             .get(format!("{base}/sessions/{id}"))
             .send()

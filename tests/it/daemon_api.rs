@@ -121,9 +121,10 @@ impl Events {
                 }
                 return (name, serde_json::from_str(&data).unwrap());
             }
-            let chunk = tokio::time::timeout(Duration::from_secs(60), self.stream.next())
+            // Long: the suite's other tests share the cores (see common::until_state).
+            let chunk = tokio::time::timeout(Duration::from_secs(300), self.stream.next())
                 .await
-                .expect("an event within a minute")
+                .expect("an event within five minutes")
                 .expect("the stream ended")
                 .unwrap();
             self.buffer.push_str(&String::from_utf8_lossy(&chunk));
@@ -503,11 +504,18 @@ async fn the_queue_runs_unattended_and_survives_a_restart() {
     assert_eq!(first["state"], "completed");
     assert_eq!(api.get("/queue").await.1, json!([]));
 
-    // A crash mid-session, as the records and folders on disk would show it.
+    // A crash mid-session, as the records and folders on disk would show it. The session
+    // is paused after its first frame so that the copy below is taken mid-session: the
+    // capture runs on threads of its own and could otherwise finish, reconstruction
+    // and all, while a busy machine keeps this test from copying. (A restart finds a
+    // paused session interrupted, as it does a capturing one.)
     let running = api.create("R1").await;
     api.act(&running, "start").await;
     let mut events = api.events(&running).await;
     while events.next().await.0 != "frame" {}
+    let (status, paused) = api.act(&running, "pause").await;
+    assert_eq!(status, 202, "{paused}");
+    events.until_state("paused").await;
     let (_, waiting) = api.post("/queue", plan("Q3")).await;
     let snapshot = tempfile::tempdir().unwrap();
     let records = snapshot.path().join(".reflectd-daemon/sessions");
@@ -542,23 +550,16 @@ async fn the_queue_runs_unattended_and_survives_a_restart() {
         }
     };
     let crashed = get(format!("{base}/sessions/{running}")).await;
-    assert_eq!(crashed["state"], "interrupted");
-    assert_eq!(crashed["allowed"], json!(["resume", "abort"]));
+    assert_eq!(crashed["state"], "interrupted", "{crashed}");
+    assert_eq!(crashed["allowed"], json!(["resume", "abort"]), "{crashed}");
     let message = crashed["message"].as_str().unwrap();
     assert!(message.contains("the daemon stopped"), "{message}");
     let waiting = waiting["id"].as_str().unwrap();
-    for _ in 0..600 {
-        if get(format!("{base}/sessions/{waiting}")).await["state"] == "completed" {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    assert_eq!(
-        get(format!("{base}/sessions/{waiting}")).await["state"],
-        "completed"
-    );
+    let ended = &["completed", "failed", "aborted"];
+    let queued = common::until_state(&http, &base, waiting, ended).await;
+    assert_eq!(queued["state"], "completed", "{queued}");
     let all = get(format!("{base}/sessions")).await;
-    assert_eq!(all.as_array().unwrap().len(), 4);
+    assert_eq!(all.as_array().unwrap().len(), 4, "{all}");
 
     // Resumed once the rig is free: the frames of an uninterrupted run of the same plan
     // (the first session's).
@@ -569,13 +570,7 @@ async fn the_queue_runs_unattended_and_survives_a_restart() {
         .await
         .unwrap();
     assert_eq!(r.status().as_u16(), 202, "{}", r.text().await.unwrap());
-    for _ in 0..1200 {
-        if get(format!("{base}/sessions/{running}")).await["state"] == "completed" {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    let resumed = get(format!("{base}/sessions/{running}")).await;
+    let resumed = common::until_state(&http, &base, &running, ended).await;
     assert_eq!(resumed["state"], "completed", "{resumed}");
     let q1 = api._dir.path().join(first["id"].as_str().unwrap());
     assert_eq!(common::assert_same_frames(&q1, &folder), 32);

@@ -23,7 +23,7 @@ use super::bands::{self, Bands, PixelSet};
 use super::evaluate::quantile;
 use super::fit::{
     F0_RANGE, FitOptions, PixelFit, Problem, SIGMA_RANGE, StackFit, refit_normal, refit_normals,
-    start_normal,
+    specular_peaks, start_normal,
 };
 use super::kernel;
 
@@ -89,20 +89,38 @@ pub fn highlights<B: Bands + ?Sized>(
 }
 
 /// [`highlights`] where `fit.fits` starts at frame pixel `first` (a part's rows: see
-/// `pipeline::parts`).
+/// `pipeline::parts`): one per fit, computed a run of pixels at a time in SIMD lanes
+/// ([`specular_peaks`]).
 pub fn highlights_from<B: Bands + ?Sized>(
     bands: &B,
     fit: &StackFit,
     first: usize,
 ) -> Result<Vec<Option<Highlight>>, ReconstructError> {
-    bands::map_pixels(bands, |pixel, obs| {
-        let f = fit.fits.get(pixel.checked_sub(first)?)?.as_ref()?;
-        let (peak, share) = f.specular_peak(fit.model, obs);
-        Some(Highlight {
-            peak: peak as f32,
-            share: share as f32,
-        })
-    })
+    let frame = bands.surface_frame();
+    let fitted: Vec<usize> = (0..fit.fits.len())
+        .filter(|k| fit.fits[*k].is_some())
+        .map(|k| first + k)
+        .collect();
+    let found = bands::map_some_runs(bands, &fitted, |pixels, observations| {
+        let fits: Vec<Option<&PixelFit>> = pixels
+            .iter()
+            .map(|p| fit.fits[p - first].as_ref())
+            .collect();
+        specular_peaks(observations, &fits, &frame, fit.model)
+            .into_iter()
+            .map(|peak| {
+                peak.map(|(peak, share)| Highlight {
+                    peak: peak as f32,
+                    share: share as f32,
+                })
+            })
+            .collect()
+    })?;
+    let mut highlights = vec![None; fit.fits.len()];
+    for (pixel, highlight) in fitted.into_iter().zip(found) {
+        highlights[pixel - first] = highlight;
+    }
+    Ok(highlights)
 }
 
 /// The (peak, share, pixel) of each pixel of `region` with a highlight.

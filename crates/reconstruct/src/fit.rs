@@ -228,6 +228,45 @@ impl PixelFit {
     }
 }
 
+/// [`PixelFit::specular_peak`] for a run of pixels (None where either is missing): in
+/// SIMD lanes where they cover `model`, to f32's precision, else the f64 reference.
+pub fn specular_peaks(
+    observations: &[Option<Observation<'_>>],
+    fits: &[Option<&PixelFit>],
+    frame: &SurfaceFrame,
+    model: Model,
+) -> Vec<Option<(f64, f64)>> {
+    let pairs = observations.iter().zip(fits);
+    if !kernel::simd::supports(model) {
+        return pairs
+            .map(|(obs, fit)| Some(fit.as_ref()?.specular_peak(model, obs.as_ref()?)))
+            .collect();
+    }
+    let lights = observations
+        .iter()
+        .flatten()
+        .map(|o| o.lights.len().min(MAX_LIGHTS))
+        .max()
+        .unwrap_or(0);
+    let mut batch = kernel::simd::Batch::new(lights);
+    let (mut albedo, mut pending) = (Vec::new(), Vec::new());
+    for (i, (obs, fit)) in pairs.enumerate() {
+        let (Some(obs), Some(fit)) = (obs, fit) else {
+            continue;
+        };
+        let (a, b) = frame.slopes(fit.normal);
+        batch.push(obs, fit.mask, [a, b, fit.f0, fit.sigma]);
+        albedo.push(fit.albedo[brightest_channel(obs.responses, obs.lights.len())] as f32);
+        pending.push(i);
+    }
+    let mut out = vec![None; observations.len()];
+    let peaks = kernel::simd::specular_peaks(model, frame, &batch, &albedo);
+    for (i, (peak, share)) in pending.into_iter().zip(peaks) {
+        out[i] = Some((peak as f64, share as f64));
+    }
+    out
+}
+
 fn all_lights(n: usize) -> LightMask {
     if n >= MAX_LIGHTS {
         LightMask::MAX
@@ -705,8 +744,10 @@ fn refit_simplex(
 }
 
 /// A refit from its Levenberg–Marquardt minimum `m` (whose cost, comparable with the
-/// simplex's, is `cost`): as it is where LM converged; else still going along a curved
-/// valley, and the simplex finishes from there.
+/// simplex's, is `cost`): as it is where LM converged, with the cost and albedo of its
+/// last evaluation (no second one: a refit is a handful of evaluations, and one more in
+/// f64 was a fifth of its time); else still going along a curved valley, and the
+/// simplex finishes from there.
 fn finish_refit(
     problem: &Problem<'_>,
     frame: &SurfaceFrame,
@@ -717,17 +758,20 @@ fn finish_refit(
     sigma: f64,
 ) -> PixelFit {
     let lm = [m.x[0], m.x[1]];
-    let (x, evals) = if m.converged {
-        (lm, m.evals)
-    } else {
-        let n = refit_simplex(problem, frame, options, lm, f0, sigma);
-        if n.f < cost {
-            (n.x, m.evals + n.evals)
-        } else {
-            (lm, m.evals + n.evals)
-        }
-    };
-    problem.fit_at(frame.normal(x[0], x[1]), f0, sigma, evals)
+    if m.converged {
+        return PixelFit {
+            normal: frame.normal(lm[0], lm[1]),
+            albedo: m.albedo,
+            f0,
+            sigma,
+            cost,
+            mask: problem.mask,
+            evals: m.evals,
+        };
+    }
+    let n = refit_simplex(problem, frame, options, lm, f0, sigma);
+    let x = if n.f < cost { n.x } else { lm };
+    problem.fit_at(frame.normal(x[0], x[1]), f0, sigma, m.evals + n.evals)
 }
 
 /// Refit a run of pixels' normals with F0 and σ held, each from its `previous` fit (as
@@ -1135,6 +1179,66 @@ mod tests {
             responses,
             lights,
             view: DVec3::Z,
+        }
+    }
+
+    /// The highlights in lanes are the f64 reference's to f32's precision, for both
+    /// models, narrow lobes and broad, with lights dropped from the masks.
+    #[test]
+    fn the_lanes_find_the_highlight_the_f64_reference_does() {
+        use rand::{Rng, SeedableRng};
+        let lights = rig_lights();
+        let frame = SurfaceFrame::new(DVec3::Z);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(41);
+        for model in [Model::Paper, Model::Microfacet] {
+            let mut pixels = Vec::new();
+            for _ in 0..300 {
+                let normal = DVec3::new(
+                    rng.random_range(-0.4..0.4),
+                    rng.random_range(-0.4..0.4),
+                    1.0,
+                )
+                .normalize();
+                let albedo = [(); 3].map(|_| rng.random_range(0.05..0.9));
+                let (f0, sigma) = (rng.random_range(0.02..0.1), rng.random_range(0.04..0.5));
+                let responses = render(model, normal, albedo, f0, sigma, &lights);
+                // About one light in eight dropped, as cast shadows are.
+                let mask = (0..lights.len())
+                    .filter(|_| rng.random_range(0..8) != 0)
+                    .fold(0, |m: LightMask, n| m | 1 << n);
+                let fit = PixelFit {
+                    normal,
+                    albedo,
+                    f0,
+                    sigma,
+                    cost: 0.0,
+                    mask,
+                    evals: 0,
+                };
+                pixels.push((responses, fit));
+            }
+            let observations: Vec<Option<Observation<'_>>> = pixels
+                .iter()
+                .map(|(responses, _)| Some(seen_from_above(responses, &lights)))
+                .collect();
+            let fits: Vec<Option<&PixelFit>> = pixels.iter().map(|(_, f)| Some(f)).collect();
+            let lanes = specular_peaks(&observations, &fits, &frame, model);
+            let mut highlights = 0;
+            for ((obs, fit), lane) in observations.iter().zip(&fits).zip(lanes) {
+                let (peak, share) = fit.unwrap().specular_peak(model, obs.as_ref().unwrap());
+                let (lane_peak, lane_share) = lane.unwrap();
+                assert!(
+                    (lane_peak - peak).abs() <= 1e-3 * peak + 1e-6,
+                    "{model:?}: peak {lane_peak} in lanes, {peak} in f64"
+                );
+                assert!(
+                    (lane_share - share).abs() <= 1e-3,
+                    "{model:?}: share {lane_share} in lanes, {share} in f64"
+                );
+                highlights += (share > 0.5) as usize;
+            }
+            // Both kinds of pixel were there: specular-dominated and diffuse.
+            assert!((30..270).contains(&highlights), "{model:?}: {highlights}");
         }
     }
 

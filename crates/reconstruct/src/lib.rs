@@ -139,6 +139,15 @@ pub struct Accumulator {
     irradiance: Irradiance,
 }
 
+/// One light's frame for [`Accumulator::add_frames`]: its index among the stack's
+/// lights, its radiance, and its white-board frame where it has one.
+#[derive(Clone, Copy)]
+pub struct LightFrame<'a> {
+    pub index: usize,
+    pub frame: &'a Image,
+    pub flat_field: Option<&'a Image>,
+}
+
 impl Accumulator {
     pub fn new(geometry: StackGeometry) -> Result<Accumulator, ReconstructError> {
         let points = SurfacePoints::new(&geometry.camera, &geometry.surface)
@@ -177,64 +186,92 @@ impl Accumulator {
         frame: &Image,
         flat_field: Option<&Image>,
     ) -> Result<(), ReconstructError> {
+        self.add_frames(&[LightFrame {
+            index,
+            frame,
+            flat_field,
+        }])
+    }
+
+    /// Normalise several lights' frames in one pass over the responses, each as
+    /// [`Accumulator::add_frame`] would. The responses are pixel-major, so a frame at a
+    /// time reads and writes every pixel's responses once per frame; a pass for several
+    /// does it once for them all. Nothing is added if any frame is refused.
+    pub fn add_frames(&mut self, frames: &[LightFrame<'_>]) -> Result<(), ReconstructError> {
         let count = self.geometry.lights.len();
-        if index >= count {
-            return Err(ReconstructError::NoSuchLight { index, count });
-        }
-        if self.received[index] {
-            return Err(ReconstructError::Duplicate { index });
-        }
         let expected = (self.geometry.camera.width, self.geometry.camera.height);
-        for image in std::iter::once(frame).chain(flat_field) {
-            if (image.width, image.height) != expected || image.channels != 3 {
-                return Err(ReconstructError::FrameSize {
-                    index,
-                    expected,
-                    found: (image.width, image.height),
-                });
+        for (k, f) in frames.iter().enumerate() {
+            let index = f.index;
+            if index >= count {
+                return Err(ReconstructError::NoSuchLight { index, count });
+            }
+            if self.received[index] || frames[..k].iter().any(|e| e.index == index) {
+                return Err(ReconstructError::Duplicate { index });
+            }
+            for image in std::iter::once(f.frame).chain(f.flat_field) {
+                if (image.width, image.height) != expected || image.channels != 3 {
+                    return Err(ReconstructError::FrameSize {
+                        index,
+                        expected,
+                        found: (image.width, image.height),
+                    });
+                }
             }
         }
-        let light = self.geometry.lights[index];
         let plane_normal = self.geometry.surface.normal.normalize();
         let white = self.geometry.white_reflectance.unwrap_or(1.0);
-        let intensity = light.intensity();
-        if Irradiance::of_frame(&light, flat_field.is_some()) == Irradiance::Relative {
-            self.irradiance = Irradiance::Relative;
+        let lights: Vec<(LightSpec, f64)> = frames
+            .iter()
+            .map(|f| {
+                let light = self.geometry.lights[f.index];
+                (light, light.intensity().unwrap_or(1.0))
+            })
+            .collect();
+        for (f, (light, _)) in frames.iter().zip(&lights) {
+            if Irradiance::of_frame(light, f.flat_field.is_some()) == Irradiance::Relative {
+                self.irradiance = Irradiance::Relative;
+            }
         }
-        let intensity = intensity.unwrap_or(1.0);
         let points = &self.points;
         self.responses
             .par_chunks_mut(count * 3)
             .enumerate()
-            .for_each(|(pixel, out)| {
-                let out = &mut out[index * 3..index * 3 + 3];
-                let Some(x) = points.get(pixel) else {
-                    out.fill(0.0);
-                    return;
-                };
-                let radiance = frame.pixel(pixel);
-                // Irradiance on a surface facing the light, per channel.
-                let facing: [f64; 3] = match (flat_field, light) {
-                    (Some(flat), _) => {
-                        // The board's radiance is white/pi * E_facing * (plane normal . l).
-                        let cos = light.direction_from(x).dot(plane_normal).max(1e-3);
-                        let w = flat.pixel(pixel);
-                        std::array::from_fn(|c| std::f64::consts::PI * w[c] as f64 / (white * cos))
-                    }
-                    (None, LightSpec::Point { position, .. }) => {
-                        [intensity / (position - x).length_squared(); 3]
-                    }
-                    (None, LightSpec::Directional { .. }) => [intensity; 3],
-                };
-                for c in 0..3 {
-                    out[c] = if facing[c] > 0.0 {
-                        (std::f64::consts::PI * radiance[c] as f64 / facing[c]) as f32
-                    } else {
-                        0.0
+            .for_each(|(pixel, responses)| {
+                let x = points.get(pixel);
+                for (f, &(light, intensity)) in frames.iter().zip(&lights) {
+                    let out = &mut responses[f.index * 3..f.index * 3 + 3];
+                    let Some(x) = x else {
+                        out.fill(0.0);
+                        continue;
                     };
+                    let radiance = f.frame.pixel(pixel);
+                    // Irradiance on a surface facing the light, per channel.
+                    let facing: [f64; 3] = match (f.flat_field, light) {
+                        (Some(flat), _) => {
+                            // The board's radiance is white/pi * E_facing * (plane normal . l).
+                            let cos = light.direction_from(x).dot(plane_normal).max(1e-3);
+                            let w = flat.pixel(pixel);
+                            std::array::from_fn(|c| {
+                                std::f64::consts::PI * w[c] as f64 / (white * cos)
+                            })
+                        }
+                        (None, LightSpec::Point { position, .. }) => {
+                            [intensity / (position - x).length_squared(); 3]
+                        }
+                        (None, LightSpec::Directional { .. }) => [intensity; 3],
+                    };
+                    for c in 0..3 {
+                        out[c] = if facing[c] > 0.0 {
+                            (std::f64::consts::PI * radiance[c] as f64 / facing[c]) as f32
+                        } else {
+                            0.0
+                        };
+                    }
                 }
             });
-        self.received[index] = true;
+        for f in frames {
+            self.received[f.index] = true;
+        }
         Ok(())
     }
 

@@ -18,7 +18,7 @@ use crate::methods::{self, Input, Listener, MethodReport, Unwatched};
 pub use crate::methods::{GlossyRegion, ModelChoice, Recipe, Stage, Timings};
 use crate::model::Model;
 use crate::results::{RESULTS_DIR, write_maps, write_report};
-use crate::{Accumulator, Irradiance, Maps, ReconstructError, StackGeometry};
+use crate::{Accumulator, Irradiance, LightFrame, Maps, ReconstructError, StackGeometry};
 use crate::{correct, height};
 use reflectd_core::geometry::CameraModel;
 use reflectd_core::image::Image;
@@ -200,9 +200,13 @@ pub fn band_rows_within(geometry: &StackGeometry, budget: u64) -> Option<u32> {
 /// Bands are at least this tall: each costs a read of every frame's header and blocks.
 const MIN_BAND_ROWS: u32 = 16;
 
+/// Frames [`load_stack`] normalises in one pass over the responses (see
+/// [`Accumulator::add_frames`]): with 16 lights, a quarter of the stack waits in images.
+const FRAMES_PER_PASS: usize = 4;
+
 /// Open a stack folder and normalise every frame into an accumulator, ready to fit. The
-/// next frame is read on a thread of its own while the last is normalised (at most one
-/// frame waits), so `read_s` and `normalise_s` overlap.
+/// next frame is read on a thread of its own while the last are normalised, a few frames
+/// a pass ([`FRAMES_PER_PASS`]), so `read_s` and `normalise_s` overlap.
 pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineError> {
     let stack = Stack::open(dir)?;
     let mut acc = Accumulator::new(StackGeometry::from_manifest(&stack.manifest))?;
@@ -225,12 +229,30 @@ pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineE
             }
             read_s
         });
+        let mut waiting = Vec::with_capacity(FRAMES_PER_PASS);
+        let mut normalise = |waiting: &mut Vec<(usize, Image, Option<Image>)>| {
+            let t = Instant::now();
+            let frames: Vec<LightFrame<'_>> = waiting
+                .iter()
+                .map(|(index, frame, flat_field)| LightFrame {
+                    index: *index,
+                    frame,
+                    flat_field: flat_field.as_ref(),
+                })
+                .collect();
+            acc.add_frames(&frames)?;
+            waiting.clear();
+            timings.normalise_s += t.elapsed().as_secs_f64();
+            Ok::<(), PipelineError>(())
+        };
         for (index, frame) in next.into_iter().enumerate() {
             let (frame, flat) = frame?;
-            let t = Instant::now();
-            acc.add_frame(index, &frame, flat.as_ref())?;
-            timings.normalise_s += t.elapsed().as_secs_f64();
+            waiting.push((index, frame, flat));
+            if waiting.len() == FRAMES_PER_PASS {
+                normalise(&mut waiting)?;
+            }
         }
+        normalise(&mut waiting)?;
         timings.read_s = reader.join().unwrap_or(0.0);
         Ok::<(), PipelineError>(())
     })?;

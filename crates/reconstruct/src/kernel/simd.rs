@@ -180,6 +180,91 @@ pub fn minimize_normal(
     lockstep(setup, frame, batch, stop, 2)
 }
 
+/// Each pixel's brightest modelled specular response over its lights at its start (the
+/// fitted parameters), and that response's share of the modelled response under that
+/// light with albedo `albedo[i]`: the lanes' counterpart of `fit::PixelFit::specular_peak`
+/// (whose caller gives the albedo of the pixel's brightest channel). Ties go to the
+/// earlier light, as there.
+///
+/// Panics if `model` is not one the lanes cover ([`supports`]), or if `albedo` is not one
+/// value per pixel of `batch`.
+pub fn specular_peaks(
+    model: Model,
+    frame: &SurfaceFrame,
+    batch: &Batch,
+    albedo: &[f32],
+) -> Vec<(f32, f32)> {
+    assert!(supports(model), "{model:?} has no lane kernel");
+    assert_eq!(albedo.len(), batch.len(), "one albedo per pixel");
+    pulp::Arch::new().dispatch(Peaks {
+        model,
+        frame,
+        batch,
+        albedo,
+    })
+}
+
+struct Peaks<'a> {
+    model: Model,
+    frame: &'a SurfaceFrame,
+    batch: &'a Batch,
+    albedo: &'a [f32],
+}
+
+impl WithSimd for Peaks<'_> {
+    type Output = Vec<(f32, f32)>;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) -> Vec<(f32, f32)> {
+        peaks(simd, &self)
+    }
+}
+
+/// [`specular_peaks`], a vector of pixels at a time (one evaluation each: no lockstep).
+/// Inlined into pulp's dispatch, as [`run`] is, to be compiled for its instruction set.
+#[inline(always)]
+fn peaks<S: Simd>(simd: S, job: &Peaks<'_>) -> Vec<(f32, f32)> {
+    let batch = job.batch;
+    let lanes = S::F32_LANES;
+    let stride = batch.stride();
+    let frame = Frame::new(simd, job.frame);
+    let zero = F::splat(simd, 0.0);
+    let mut out = Vec::with_capacity(batch.len());
+    let mut soa = vec![0.0f32; stride * lanes];
+    for first in (0..batch.len()).step_by(lanes) {
+        let count = lanes.min(batch.len() - first);
+        let (mut x, mut albedo) = ([zero; 4], zero);
+        for j in 0..lanes {
+            // Lanes past the batch's end repeat its last pixel, which nobody reads.
+            let i = first + j.min(count - 1);
+            for (q, value) in batch.data[i * stride..(i + 1) * stride].iter().enumerate() {
+                soa[q * lanes + j] = *value;
+            }
+            for (k, x) in x.iter_mut().enumerate() {
+                set_lane(x, j, batch.starts[i][k] as f32);
+            }
+            set_lane(&mut albedo, j, job.albedo[i].max(0.0));
+        }
+        let soa = S::as_simd_f32s(&soa).0;
+        let at_ = |q: usize| F { simd, v: soa[q] };
+        let at = AtParams::new(job.model, &frame, &[at_(0), at_(1), at_(2)], &x);
+        let (mut peak, mut diffuse) = (zero, zero);
+        for k in 0..batch.lights {
+            let q = VIEW + k * PER_LIGHT;
+            let l = [at_(q), at_(q + 1), at_(q + 2)];
+            let h = [at_(q + 3), at_(q + 4), at_(q + 5)];
+            // Only the values are read: the gradients compile away.
+            let t = at.light(job.model, &l, &h, at_(q + 6));
+            let brighter = t.s.gt(peak);
+            peak = brighter.select(t.s, peak);
+            diffuse = brighter.select(t.d, diffuse);
+        }
+        let share = peak / diffuse.mul_add(albedo, peak).max(zero.c(1e-12));
+        out.extend((0..count).map(|j| (lane(peak, j), lane(share, j))));
+    }
+    out
+}
+
 fn lockstep(
     setup: &Setup,
     frame: &SurfaceFrame,

@@ -222,6 +222,31 @@ fn a_fit_made_in_parts_makes_the_maps_of_one_run() {
     assert_eq!(parts.glossy_detection, one.glossy_detection);
     assert_eq!(merged.valid_pixels, single.valid_pixels);
     common::assert_same_maps(whole.path(), split.path());
+    assert!(
+        merged.instruction_sets.is_empty(),
+        "{:?}",
+        merged.instruction_sets
+    );
+
+    // A part fitted on another kind of vector unit: the merge says so in its report.
+    let here = reflectd_reconstruct::kernel::simd::instruction_set().name;
+    let other = if here == "portable" {
+        "avx2+fma"
+    } else {
+        "portable"
+    };
+    let file = dir.join("parts/fit-2-of-3.part");
+    let bytes = std::fs::read(&file).unwrap();
+    let end = bytes.iter().position(|b| *b == b'\n').unwrap();
+    let header = String::from_utf8(bytes[..end].to_vec()).unwrap().replace(
+        &format!("\"instruction_set\":\"{here}\""),
+        &format!("\"instruction_set\":\"{other}\""),
+    );
+    assert!(header.contains(other), "{header}");
+    std::fs::write(&file, [header.as_bytes(), &bytes[end..]].concat()).unwrap();
+    let mut both = vec![here.to_string(), other.to_string()];
+    both.sort();
+    assert_eq!(merge(dir, &recipe).unwrap().instruction_sets, both);
 }
 
 #[test]

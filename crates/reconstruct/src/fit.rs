@@ -744,10 +744,8 @@ fn refit_simplex(
 }
 
 /// A refit from its Levenberg–Marquardt minimum `m` (whose cost, comparable with the
-/// simplex's, is `cost`): as it is where LM converged, with the cost and albedo of its
-/// last evaluation (no second one: a refit is a handful of evaluations, and one more in
-/// f64 was a fifth of its time); else still going along a curved valley, and the
-/// simplex finishes from there.
+/// simplex's, is `cost`): as it is where LM converged; else still going along a curved
+/// valley, and the simplex finishes from there.
 fn finish_refit(
     problem: &Problem<'_>,
     frame: &SurfaceFrame,
@@ -758,20 +756,17 @@ fn finish_refit(
     sigma: f64,
 ) -> PixelFit {
     let lm = [m.x[0], m.x[1]];
-    if m.converged {
-        return PixelFit {
-            normal: frame.normal(lm[0], lm[1]),
-            albedo: m.albedo,
-            f0,
-            sigma,
-            cost,
-            mask: problem.mask,
-            evals: m.evals,
-        };
-    }
-    let n = refit_simplex(problem, frame, options, lm, f0, sigma);
-    let x = if n.f < cost { n.x } else { lm };
-    problem.fit_at(frame.normal(x[0], x[1]), f0, sigma, m.evals + n.evals)
+    let (x, evals) = if m.converged {
+        (lm, m.evals)
+    } else {
+        let n = refit_simplex(problem, frame, options, lm, f0, sigma);
+        if n.f < cost {
+            (n.x, m.evals + n.evals)
+        } else {
+            (lm, m.evals + n.evals)
+        }
+    };
+    problem.fit_at(frame.normal(x[0], x[1]), f0, sigma, evals)
 }
 
 /// Refit a run of pixels' normals with F0 and σ held, each from its `previous` fit (as

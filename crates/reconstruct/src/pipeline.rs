@@ -111,6 +111,11 @@ pub struct Report {
     /// (the timings are then the parts' summed).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub parts: Option<u32>,
+    /// Where parts' fits ran on more than one vector instruction set, which ones (each
+    /// part's file names its own). Lanes of one kind give one machine's bits; of several,
+    /// the maps are not promised bit-identical to one machine's run.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub instruction_sets: Vec<String>,
     pub timings: Timings,
     pub files: Vec<String>,
     /// Present for simulated scenes (the manifest lists ground truth).
@@ -439,6 +444,7 @@ fn assemble(
         threads: rayon::current_num_threads(),
         tiling,
         parts: None,
+        instruction_sets: Vec::new(),
         timings,
         files: Vec::new(),
         ground_truth: None,

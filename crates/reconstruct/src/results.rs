@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::Maps;
@@ -18,7 +19,8 @@ pub const REPORT_FILE: &str = "report.json";
 
 /// Write every map and its preview, each carrying `metadata`; returns the file names
 /// written. `pitch` is one pixel's size on the surface (metres), for the shaded height
-/// preview.
+/// preview. The files are made and written in parallel (a preview's encoding is most of
+/// its cost); the list is in the same order whatever the threads.
 pub fn write_maps(
     dir: &Path,
     maps: &Maps,
@@ -30,64 +32,112 @@ pub fn write_maps(
         error,
     })?;
     let (w, h) = (maps.width, maps.height);
-    let mut written = Vec::new();
-    // Each file carries the metadata, and goes on the list once written.
-    let mut put_exr = |name: &str, image: &Image| -> Result<(), StoreError> {
-        exr_io::write_described(&dir.join(name), image, Some(metadata))?;
-        written.push(name.to_string());
-        Ok(())
-    };
-    put_exr("normal.exr", &Image::from_rgb(w, h, &maps.normal))?;
-    put_exr("albedo.exr", &Image::from_rgb(w, h, &maps.albedo))?;
-    put_exr("residual.exr", &scalar(w, h, &maps.residual))?;
+    let mut files = vec![
+        MapFile::Rgb("normal".into(), &maps.normal),
+        MapFile::Rgb("albedo".into(), &maps.albedo),
+        MapFile::Scalar("residual".into(), &maps.residual),
+    ];
     for channel in &maps.channels {
-        put_exr(
-            &format!("{}.exr", channel.name),
-            &scalar(w, h, &channel.values),
-        )?;
+        files.push(MapFile::Scalar(channel.name.clone(), &channel.values));
     }
     if let Some(height) = &maps.height_map {
-        put_exr("height.exr", &scalar(w, h, height))?;
+        files.push(MapFile::Scalar("height".into(), height));
     }
-
-    let normal_png: Vec<u8> = maps
-        .normal
-        .iter()
-        .flat_map(|n| n.map(|x| unorm8(0.5 * (x + 1.0))))
-        .collect();
-    let albedo_png: Vec<u8> = maps.albedo.iter().flat_map(|a| a.map(srgb8)).collect();
-    // Residuals are small; stretch so the 99th percentile is white.
-    let mut finite: Vec<f64> = maps
-        .residual
-        .iter()
-        .filter(|r| r.is_finite())
-        .map(|r| *r as f64)
-        .collect();
-    let top = crate::evaluate::quantile(&mut finite, 0.99).max(1e-12) as f32;
-    let residual_png: Vec<u8> = maps
-        .residual
-        .iter()
-        .map(|r| if r.is_finite() { unorm8(r / top) } else { 255 })
-        .collect();
-    let mut previews: Vec<(String, usize, Vec<u8>)> = vec![
-        ("normal.png".into(), 3, normal_png),
-        ("albedo.png".into(), 3, albedo_png),
-        ("residual.png".into(), 1, residual_png),
-    ];
+    files.push(MapFile::Png(
+        "normal".into(),
+        3,
+        Box::new(|| {
+            maps.normal
+                .iter()
+                .flat_map(|n| n.map(|x| unorm8(0.5 * (x + 1.0))))
+                .collect()
+        }),
+    ));
+    files.push(MapFile::Png(
+        "albedo".into(),
+        3,
+        Box::new(|| maps.albedo.iter().flat_map(|a| a.map(srgb8)).collect()),
+    ));
+    files.push(MapFile::Png(
+        "residual".into(),
+        1,
+        Box::new(|| {
+            // Residuals are small; stretch so the 99th percentile is white.
+            let mut finite: Vec<f64> = maps
+                .residual
+                .iter()
+                .filter(|r| r.is_finite())
+                .map(|r| *r as f64)
+                .collect();
+            let top = crate::evaluate::quantile(&mut finite, 0.99).max(1e-12) as f32;
+            maps.residual
+                .iter()
+                .map(|r| if r.is_finite() { unorm8(r / top) } else { 255 })
+                .collect()
+        }),
+    ));
     // Scalar parameter maps: [0, 1] to grey as the paper's Fig. 4(c), (d).
     for channel in &maps.channels {
-        let grey: Vec<u8> = channel.values.iter().map(|v| unorm8(*v)).collect();
-        previews.push((format!("{}.png", channel.name), 1, grey));
+        files.push(MapFile::Png(
+            channel.name.clone(),
+            1,
+            Box::new(|| channel.values.iter().map(|v| unorm8(*v)).collect()),
+        ));
     }
     if let Some(height) = &maps.height_map {
-        let shaded = crate::height::shaded_preview(height, w as usize, h as usize, pitch);
-        previews.push(("height.png".into(), 1, shaded));
+        files.push(MapFile::Png(
+            "height".into(),
+            1,
+            Box::new(move || crate::height::shaded_preview(height, w as usize, h as usize, pitch)),
+        ));
     }
-    for (name, channels, pixels) in previews {
-        png_io::write_described(&dir.join(&name), w, h, channels, &pixels, Some(metadata))?;
-        written.push(name);
+    files
+        .par_iter()
+        .map(|file| file.write(dir, (w, h), metadata))
+        .collect()
+}
+
+/// One file of [`write_maps`], made when it is written.
+enum MapFile<'a> {
+    /// `<name>.exr` of an RGB map.
+    Rgb(String, &'a [[f32; 3]]),
+    /// `<name>.exr` of a scalar map.
+    Scalar(String, &'a [f32]),
+    /// `<name>.png`, a preview with this many channels, its pixels as the closure makes
+    /// them.
+    Png(String, usize, Box<dyn Fn() -> Vec<u8> + Send + Sync + 'a>),
+}
+
+impl MapFile<'_> {
+    /// Write the file into `dir`; its name.
+    fn write(
+        &self,
+        dir: &Path,
+        (w, h): (u32, u32),
+        metadata: &Metadata,
+    ) -> Result<String, StoreError> {
+        let exr = |name: &str, image: &Image| -> Result<String, StoreError> {
+            let file = format!("{name}.exr");
+            exr_io::write_described(&dir.join(&file), image, Some(metadata))?;
+            Ok(file)
+        };
+        match self {
+            MapFile::Rgb(name, pixels) => exr(name, &Image::from_rgb(w, h, pixels)),
+            MapFile::Scalar(name, values) => exr(name, &scalar(w, h, values)),
+            MapFile::Png(name, channels, pixels) => {
+                let file = format!("{name}.png");
+                png_io::write_described(
+                    &dir.join(&file),
+                    w,
+                    h,
+                    *channels,
+                    &pixels(),
+                    Some(metadata),
+                )?;
+                Ok(file)
+            }
+        }
     }
-    Ok(written)
 }
 
 /// A colour map beyond the albedo as `<name>.exr` (linear) and an sRGB `<name>.png`;

@@ -740,6 +740,17 @@ pub fn merge(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
     let whole = job.whole();
     let mut done: Reconstruction = assemble(out, &whole, None, timings);
     done.report.parts = Some(count);
+    // Said, not refused: a cluster's nodes are often of several kinds.
+    let mut sets: Vec<String> = headers
+        .iter()
+        .flatten()
+        .map(|h| h.instruction_set.clone())
+        .collect();
+    sets.sort();
+    sets.dedup();
+    if sets.len() > 1 {
+        done.report.instruction_sets = sets;
+    }
     write_results(&job.stack, done, &Unwatched)
 }
 

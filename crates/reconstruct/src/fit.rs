@@ -228,6 +228,18 @@ impl PixelFit {
     }
 }
 
+/// An empty lane batch for a run of pixels: as many lights as the run's most (at most
+/// [`MAX_LIGHTS`]).
+fn batch_for(observations: &[Option<Observation<'_>>]) -> kernel::simd::Batch {
+    let lights = observations
+        .iter()
+        .flatten()
+        .map(|o| o.lights.len().min(MAX_LIGHTS))
+        .max()
+        .unwrap_or(0);
+    kernel::simd::Batch::new(lights)
+}
+
 /// [`PixelFit::specular_peak`] for a run of pixels (None where either is missing): in
 /// SIMD lanes where they cover `model`, to f32's precision, else the f64 reference.
 pub fn specular_peaks(
@@ -242,13 +254,7 @@ pub fn specular_peaks(
             .map(|(obs, fit)| Some(fit.as_ref()?.specular_peak(model, obs.as_ref()?)))
             .collect();
     }
-    let lights = observations
-        .iter()
-        .flatten()
-        .map(|o| o.lights.len().min(MAX_LIGHTS))
-        .max()
-        .unwrap_or(0);
-    let mut batch = kernel::simd::Batch::new(lights);
+    let mut batch = batch_for(observations);
     let (mut albedo, mut pending) = (Vec::new(), Vec::new());
     for (i, (obs, fit)) in pairs.enumerate() {
         let (Some(obs), Some(fit)) = (obs, fit) else {
@@ -521,16 +527,10 @@ fn fit_run_in_lanes(
     frame: &SurfaceFrame,
     options: &FitOptions,
 ) -> Vec<Option<PixelFit>> {
-    let lights = observations
-        .iter()
-        .flatten()
-        .map(|o| o.lights.len().min(MAX_LIGHTS))
-        .max()
-        .unwrap_or(0);
     let setup = lm_setup(options);
     let mut fits = vec![None; observations.len()];
     // The first fit: every light, from the photometric-stereo start.
-    let mut batch = kernel::simd::Batch::new(lights);
+    let mut batch = batch_for(observations);
     let mut pending = Vec::new();
     for (i, obs) in observations.iter().enumerate() {
         let Some(obs) = obs else { continue };
@@ -544,7 +544,7 @@ fn fit_run_in_lanes(
         pending.push((i, mask, start));
     }
     let minima = kernel::simd::minimize(&setup, frame, &batch, options.lm_stop);
-    let mut refits = kernel::simd::Batch::new(lights);
+    let mut refits = batch_for(observations);
     let mut refit_pending = Vec::new();
     for (k, (&(i, mask, start), m)) in pending.iter().zip(minima).enumerate() {
         let obs = observations[i]
@@ -795,13 +795,7 @@ pub fn refit_normals(
             })
             .collect();
     }
-    let lights = observations
-        .iter()
-        .flatten()
-        .map(|o| o.lights.len().min(MAX_LIGHTS))
-        .max()
-        .unwrap_or(0);
-    let mut batch = kernel::simd::Batch::new(lights);
+    let mut batch = batch_for(observations);
     let mut pending = Vec::new();
     for (i, (obs, previous)) in pairs.enumerate() {
         let (Some(obs), Some(previous)) = (obs, previous) else {

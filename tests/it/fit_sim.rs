@@ -118,9 +118,9 @@ fn a_stack_read_in_bands_makes_the_same_maps_as_in_memory() {
     let in_bands = reflectd_reconstruct::pipeline::reconstruct_dir(banded.path(), &recipe).unwrap();
     let tiling = in_bands.tiling.unwrap();
     assert_eq!((tiling.band_rows, tiling.bands), (37, 5));
-    // Model choice, fit, highlights, detection (seeds' pool, compatibility), the region's
-    // pool, the refit: seven reads of the frames.
-    assert_eq!(tiling.visits, 7);
+    // Model choice, fit (which finds the highlights too), detection (seeds' pool,
+    // compatibility), the region's pool, the refit: six reads of the frames.
+    assert_eq!(tiling.visits, 6);
     assert_eq!(
         in_bands.fit().unwrap().model,
         in_memory.fit().unwrap().model

@@ -21,9 +21,10 @@ use serde::{Deserialize, Serialize};
 use super::ReconstructError;
 use super::bands::{self, Bands, PixelSet};
 use super::evaluate::quantile;
+pub use super::fit::Highlight;
 use super::fit::{
-    F0_RANGE, FitOptions, PixelFit, Problem, SIGMA_RANGE, StackFit, refit_normal, refit_normals,
-    specular_peaks, start_normal,
+    F0_RANGE, FitOptions, PixelFit, SIGMA_RANGE, StackFit, refit_normal, refit_normals,
+    refit_normals_until, start_normal,
 };
 use super::kernel;
 
@@ -71,56 +72,10 @@ pub struct PaperBand {
     pub pixels: usize,
 }
 
-/// A fitted pixel's brightest modelled highlight: its specular response and that
-/// response's share of the modelled response there (see [`PixelFit::specular_peak`]).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Highlight {
-    pub peak: f32,
-    pub share: f32,
-}
-
-/// Every fitted pixel's highlight (one visit of the stack; detection and the pooled
-/// estimate both rank pixels by it).
-pub fn highlights<B: Bands + ?Sized>(
-    bands: &B,
-    fit: &StackFit,
-) -> Result<Vec<Option<Highlight>>, ReconstructError> {
-    highlights_from(bands, fit, 0)
-}
-
-/// [`highlights`] where `fit.fits` starts at frame pixel `first` (a part's rows: see
-/// `pipeline::parts`): one per fit, computed a run of pixels at a time in SIMD lanes
-/// ([`specular_peaks`]).
-pub fn highlights_from<B: Bands + ?Sized>(
-    bands: &B,
-    fit: &StackFit,
-    first: usize,
-) -> Result<Vec<Option<Highlight>>, ReconstructError> {
-    let frame = bands.surface_frame();
-    let fitted: Vec<usize> = (0..fit.fits.len())
-        .filter(|k| fit.fits[*k].is_some())
-        .map(|k| first + k)
-        .collect();
-    let found = bands::map_some_runs(bands, &fitted, |pixels, observations| {
-        let fits: Vec<Option<&PixelFit>> = pixels
-            .iter()
-            .map(|p| fit.fits[p - first].as_ref())
-            .collect();
-        specular_peaks(observations, &fits, &frame, fit.model)
-            .into_iter()
-            .map(|peak| {
-                peak.map(|(peak, share)| Highlight {
-                    peak: peak as f32,
-                    share: share as f32,
-                })
-            })
-            .collect()
-    })?;
-    let mut highlights = vec![None; fit.fits.len()];
-    for (pixel, highlight) in fitted.into_iter().zip(found) {
-        highlights[pixel - first] = highlight;
-    }
-    Ok(highlights)
+/// Every fitted pixel's highlight, as its fit found it (detection and the pooled estimate
+/// both rank pixels by it).
+pub fn highlights(fit: &StackFit) -> Vec<Option<Highlight>> {
+    fit.fits.iter().map(|f| f.map(|f| f.highlight)).collect()
 }
 
 /// The (peak, share, pixel) of each pixel of `region` with a highlight.
@@ -529,36 +484,30 @@ pub fn glossy_verdicts<B: Bands + ?Sized>(
 ) -> Result<Vec<Option<bool>>, ReconstructError> {
     let frame = bands.surface_frame();
     bands::map_some_runs(bands, tested, |pixels, observations| {
-        // Each pixel's bar; where the varnish lobe already explains the data at the free
-        // normal, the refit could only lower the cost: no need for it.
-        let mut verdicts = vec![None; pixels.len()];
-        let mut held = vec![None; pixels.len()];
-        let mut thresholds = vec![0.0; pixels.len()];
-        for (k, (&pixel, obs)) in pixels.iter().zip(observations).enumerate() {
-            let (Some(free), Some(obs)) = (fit.fits[pixel].as_ref(), obs) else {
-                continue;
-            };
-            let floor = COST_FLOOR * 3.0 * free.lights_used() as f64;
-            thresholds[k] = COST_RATIO * free.cost + floor;
-            let problem = Problem {
-                model: fit.model,
-                obs,
-                mask: free.mask,
-                albedo_penalty: options.albedo_penalty,
-            };
-            if problem.cost(free.normal, lobe.f0, lobe.sigma).0 <= thresholds[k] {
-                verdicts[k] = Some(true);
-            } else {
-                held[k] = Some(free);
-            }
-        }
-        let refits = refit_normals(observations, &held, &frame, options, lobe.f0, lobe.sigma);
-        for (k, refit) in refits.into_iter().enumerate() {
-            if let Some(refit) = refit {
-                verdicts[k] = Some(refit.cost <= thresholds[k]);
-            }
-        }
-        verdicts
+        // Each pixel's bar; a refit stops as soon as it is under it (at its free normal,
+        // often: the varnish lobe already explains the data there).
+        let free: Vec<Option<&PixelFit>> = pixels.iter().map(|p| fit.fits[*p].as_ref()).collect();
+        let bars: Vec<f64> = free
+            .iter()
+            .map(|f| {
+                f.map_or(0.0, |f| {
+                    COST_RATIO * f.cost + COST_FLOOR * 3.0 * f.lights_used() as f64
+                })
+            })
+            .collect();
+        refit_normals_until(
+            observations,
+            &free,
+            &frame,
+            options,
+            lobe.f0,
+            lobe.sigma,
+            &bars,
+        )
+        .into_iter()
+        .zip(&bars)
+        .map(|(refit, bar)| Some(refit?.cost <= *bar))
+        .collect()
     })
 }
 

@@ -129,10 +129,42 @@ impl Problem<'_> {
         }
     }
 
-    /// The fit at these parameters: Eq. 16's cost (no prior) and Eq. 15's albedo.
+    /// The fit at these parameters: Eq. 16's cost (no prior), Eq. 15's albedo, and the
+    /// highlight (as [`PixelFit::specular_peak`], from the same evaluation of the lights).
     fn fit_at(&self, normal: DVec3, f0: f64, sigma: f64, evals: usize) -> PixelFit {
-        let (cost, albedo) = self.cost(normal, f0, sigma);
-        PixelFit {
+        self.fit_seen(normal, f0, sigma, evals).0
+    }
+
+    /// [`Problem::fit_at`], and the lights of the mask it predicts lit that the pixel
+    /// shows dark: cast shadows (§4.3's outliers, in the brightest channel: predicted
+    /// above 0.02, observed under 0.6 of that). One evaluation of the lights gives all.
+    fn fit_seen(&self, normal: DVec3, f0: f64, sigma: f64, evals: usize) -> (PixelFit, LightMask) {
+        // Each used light's (diffuse, specular) terms.
+        let mut seen = [(0.0, 0.0); MAX_LIGHTS];
+        let (cost, albedo) = self.cost_watching(normal, f0, sigma, |n, t| {
+            if let Some(at) = seen.get_mut(n) {
+                *at = (t.diffuse, t.specular);
+            }
+        });
+        let obs = self.obs;
+        let channel = brightest_channel(obs.responses, obs.lights.len());
+        // The brightest specular light's terms; ties to the earlier.
+        let (mut peak, mut peak_diffuse) = (0.0, 0.0);
+        let mut shadows = 0;
+        for (n, &(diffuse, specular)) in seen.iter().enumerate().take(obs.lights.len()) {
+            if self.mask & (1 << n) == 0 {
+                continue;
+            }
+            if specular > peak {
+                (peak, peak_diffuse) = (specular, diffuse);
+            }
+            let predicted = diffuse * albedo[channel] + specular;
+            if predicted > 0.02 && (obs.responses[n * 3 + channel] as f64) < 0.6 * predicted {
+                shadows |= 1 << n;
+            }
+        }
+        let total = peak + peak_diffuse * albedo[channel].max(0.0);
+        let fit = PixelFit {
             normal,
             albedo,
             f0,
@@ -140,11 +172,28 @@ impl Problem<'_> {
             cost,
             mask: self.mask,
             evals,
-        }
+            highlight: Highlight {
+                peak: peak as f32,
+                share: (peak / total.max(1e-12)) as f32,
+            },
+        };
+        (fit, shadows)
     }
 
     /// The cost of Eq. 16 for a normal, F0 and σ, and the albedo of Eq. 15.
     pub fn cost(&self, normal: DVec3, f0: f64, sigma: f64) -> (f64, [f64; 3]) {
+        self.cost_watching(normal, f0, sigma, |_, _| {})
+    }
+
+    /// [`Problem::cost`], showing `watch` each used light's index and terms in turn.
+    #[inline(always)]
+    fn cost_watching(
+        &self,
+        normal: DVec3,
+        f0: f64,
+        sigma: f64,
+        mut watch: impl FnMut(usize, &model::Terms),
+    ) -> (f64, [f64; 3]) {
         let (model, obs, mask) = (self.model, self.obs, self.mask);
         let mut residual2 = [0.0f64; 3];
         let mut cross = [0.0f64; 3];
@@ -154,6 +203,7 @@ impl Problem<'_> {
                 continue;
             }
             let t = terms(model, normal, *l, obs.view, f0, sigma);
+            watch(n, &t);
             for c in 0..3 {
                 // Step 3: the observed response less the modelled specular.
                 let r = obs.responses[n * 3 + c] as f64 - t.specular;
@@ -193,6 +243,18 @@ pub struct PixelFit {
     pub cost: f64,
     pub mask: LightMask,
     pub evals: usize,
+    /// The brightest modelled highlight at the free fit's parameters (a §5.3 refit keeps
+    /// its fit's: detection and the pooled estimate rank the free fits).
+    pub highlight: Highlight,
+}
+
+/// A fitted pixel's brightest modelled highlight: its specular response and that
+/// response's share of the modelled response there (see [`PixelFit::specular_peak`]).
+/// Glossy detection and the pooled estimate rank pixels by it.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Highlight {
+    pub peak: f32,
+    pub share: f32,
 }
 
 impl PixelFit {
@@ -238,39 +300,6 @@ fn batch_for(observations: &[Option<Observation<'_>>]) -> kernel::simd::Batch {
         .max()
         .unwrap_or(0);
     kernel::simd::Batch::new(lights)
-}
-
-/// [`PixelFit::specular_peak`] for a run of pixels (None where either is missing): in
-/// SIMD lanes where they cover `model`, to f32's precision, else the f64 reference.
-pub fn specular_peaks(
-    observations: &[Option<Observation<'_>>],
-    fits: &[Option<&PixelFit>],
-    frame: &SurfaceFrame,
-    model: Model,
-) -> Vec<Option<(f64, f64)>> {
-    let pairs = observations.iter().zip(fits);
-    if !kernel::simd::supports(model) {
-        return pairs
-            .map(|(obs, fit)| Some(fit.as_ref()?.specular_peak(model, obs.as_ref()?)))
-            .collect();
-    }
-    let mut batch = batch_for(observations);
-    let (mut albedo, mut pending) = (Vec::new(), Vec::new());
-    for (i, (obs, fit)) in pairs.enumerate() {
-        let (Some(obs), Some(fit)) = (obs, fit) else {
-            continue;
-        };
-        let (a, b) = frame.slopes(fit.normal);
-        batch.push(obs, fit.mask, [a, b, fit.f0, fit.sigma]);
-        albedo.push(fit.albedo[brightest_channel(obs.responses, obs.lights.len())] as f32);
-        pending.push(i);
-    }
-    let mut out = vec![None; observations.len()];
-    let peaks = kernel::simd::specular_peaks(model, frame, &batch, &albedo);
-    for (i, (peak, share)) in pending.into_iter().zip(peaks) {
-        out[i] = Some((peak as f64, share as f64));
-    }
-    out
 }
 
 fn all_lights(n: usize) -> LightMask {
@@ -360,7 +389,7 @@ pub fn fit_from(
     sigma: f64,
 ) -> PixelFit {
     let n = obs.lights.len().min(MAX_LIGHTS);
-    let mut fit = minimise(
+    let (mut fit, shadows) = minimise(
         obs,
         frame,
         options,
@@ -369,25 +398,22 @@ pub fn fit_from(
         f0,
         sigma,
     );
-    if options.reject_shadows {
-        let shadows = shadowed(obs, &fit, options.model);
-        if shadows != 0 && (fit.mask & !shadows).count_ones() >= 4 {
-            // From the first fit's normal but fresh specular values: the shadow may have
-            // dragged F0 and σ anywhere.
-            let refit = minimise(
-                obs,
-                frame,
-                options,
-                fit.mask & !shadows,
-                fit.normal,
-                options.f0_start,
-                options.sigma_start,
-            );
-            fit = PixelFit {
-                evals: fit.evals + refit.evals,
-                ..refit
-            };
-        }
+    if options.reject_shadows && shadows != 0 && (fit.mask & !shadows).count_ones() >= 4 {
+        // From the first fit's normal but fresh specular values: the shadow may have
+        // dragged F0 and σ anywhere.
+        let (refit, _) = minimise(
+            obs,
+            frame,
+            options,
+            fit.mask & !shadows,
+            fit.normal,
+            options.f0_start,
+            options.sigma_start,
+        );
+        fit = PixelFit {
+            evals: fit.evals + refit.evals,
+            ..refit
+        };
     }
     fit
 }
@@ -400,7 +426,7 @@ fn minimise(
     normal: DVec3,
     f0: f64,
     sigma: f64,
-) -> PixelFit {
+) -> (PixelFit, LightMask) {
     let problem = Problem::new(obs, options, mask);
     let (a, b) = frame.slopes(normal);
     let start = [a, b, f0, sigma];
@@ -424,14 +450,15 @@ fn minimise(
     fit_at_params(&problem, frame, x, evals)
 }
 
-/// The fit at the optimiser's parameters, F0 and σ within their ranges.
+/// The fit at the optimiser's parameters, F0 and σ within their ranges, and its cast
+/// shadows ([`Problem::fit_seen`]).
 fn fit_at_params(
     problem: &Problem<'_>,
     frame: &SurfaceFrame,
     x: [f64; 4],
     evals: usize,
-) -> PixelFit {
-    problem.fit_at(
+) -> (PixelFit, LightMask) {
+    problem.fit_seen(
         frame.normal(x[0], x[1]),
         x[2].clamp(F0_RANGE.0, F0_RANGE.1),
         x[3].clamp(SIGMA_RANGE.0, SIGMA_RANGE.1),
@@ -550,17 +577,15 @@ fn fit_run_in_lanes(
         let obs = observations[i]
             .as_ref()
             .expect("pending pixels are observed");
-        let fit = finish_lanes_fit(obs, frame, options, &setup, mask, start, m, batch.signal(k));
-        if options.reject_shadows {
-            let shadows = shadowed(obs, &fit, options.model);
-            if shadows != 0 && (fit.mask & !shadows).count_ones() >= 4 {
-                // From the first fit's normal but fresh specular values (as `fit_from`).
-                let mask = fit.mask & !shadows;
-                let (a, b) = frame.slopes(fit.normal);
-                let start = [a, b, options.f0_start, options.sigma_start];
-                refits.push(obs, mask, start);
-                refit_pending.push((i, mask, start, fit.evals));
-            }
+        let (fit, shadows) =
+            finish_lanes_fit(obs, frame, options, &setup, mask, start, m, batch.signal(k));
+        if options.reject_shadows && shadows != 0 && (fit.mask & !shadows).count_ones() >= 4 {
+            // From the first fit's normal but fresh specular values (as `fit_from`).
+            let mask = fit.mask & !shadows;
+            let (a, b) = frame.slopes(fit.normal);
+            let start = [a, b, options.f0_start, options.sigma_start];
+            refits.push(obs, mask, start);
+            refit_pending.push((i, mask, start, fit.evals));
         }
         fits[i] = Some(fit);
     }
@@ -570,7 +595,7 @@ fn fit_run_in_lanes(
             let obs = observations[i]
                 .as_ref()
                 .expect("pending pixels are observed");
-            let refit = finish_lanes_fit(
+            let (refit, _) = finish_lanes_fit(
                 obs,
                 frame,
                 options,
@@ -601,7 +626,7 @@ fn finish_lanes_fit(
     start: [f64; 4],
     m: kernel::Minimum,
     signal: f64,
-) -> PixelFit {
+) -> (PixelFit, LightMask) {
     let problem = Problem::new(obs, options, mask);
     let (x, evals) = if needs_simplex(&m, signal) {
         let pixel = kernel::Pixel::new(obs, mask);
@@ -668,24 +693,6 @@ const LM_POOR_FIT: f64 = 2e-3;
 /// [`kernel::Setup::prior`]).
 const LM_PRIOR_WEIGHTS: (f64, f64) = (1e-3, 1e-4);
 
-/// Lights whose response is far below the fitted model: the model has no cast shadows.
-fn shadowed(obs: &Observation<'_>, fit: &PixelFit, model: Model) -> LightMask {
-    let channel = brightest_channel(obs.responses, obs.lights.len());
-    let mut mask = 0;
-    for (n, l) in obs.lights.iter().enumerate() {
-        if fit.mask & (1 << n) == 0 {
-            continue;
-        }
-        let t = terms(model, fit.normal, *l, obs.view, fit.f0, fit.sigma);
-        let predicted = t.diffuse * fit.albedo[channel] + t.specular;
-        let observed = obs.responses[n * 3 + channel] as f64;
-        if predicted > 0.02 && observed < 0.6 * predicted {
-            mask |= 1 << n;
-        }
-    }
-    mask
-}
-
 /// Refit the normal with F0 and σ held (the paper's §5.3 second pass).
 pub fn refit_normal(
     obs: &Observation<'_>,
@@ -701,7 +708,10 @@ pub fn refit_normal(
     match options.solver {
         Solver::NelderMead => {
             let m = refit_simplex(&problem, frame, options, [a, b], f0, sigma);
-            problem.fit_at(frame.normal(m.x[0], m.x[1]), f0, sigma, m.evals)
+            PixelFit {
+                highlight: previous.highlight,
+                ..problem.fit_at(frame.normal(m.x[0], m.x[1]), f0, sigma, m.evals)
+            }
         }
         Solver::LevenbergMarquardt | Solver::SimdLevenbergMarquardt => {
             let pixel = kernel::Pixel::new(obs, mask);
@@ -712,7 +722,7 @@ pub fn refit_normal(
                 [a, b, f0, sigma],
                 options.lm_stop,
             );
-            finish_refit(&problem, frame, options, &m, m.cost, f0, sigma)
+            finish_refit(&problem, frame, options, previous, &m, m.cost, f0, sigma)
         }
     }
 }
@@ -744,29 +754,44 @@ fn refit_simplex(
 }
 
 /// A refit from its Levenberg–Marquardt minimum `m` (whose cost, comparable with the
-/// simplex's, is `cost`): as it is where LM converged; else still going along a curved
-/// valley, and the simplex finishes from there.
+/// simplex's, is `cost`): as it is where LM converged, at the cost and albedo LM found
+/// there; else still going along a curved valley, and the simplex finishes from there.
+/// It keeps the `previous` fit's mask and highlight (pixels are ranked by the free fit's).
+#[allow(clippy::too_many_arguments)]
 fn finish_refit(
     problem: &Problem<'_>,
     frame: &SurfaceFrame,
     options: &FitOptions,
+    previous: &PixelFit,
     m: &kernel::Minimum,
     cost: f64,
     f0: f64,
     sigma: f64,
 ) -> PixelFit {
-    let lm = [m.x[0], m.x[1]];
-    let (x, evals) = if m.converged {
-        (lm, m.evals)
+    let refit = if m.converged {
+        PixelFit {
+            normal: frame.normal(m.x[0], m.x[1]),
+            albedo: m.albedo,
+            f0,
+            sigma,
+            cost: m.cost,
+            evals: m.evals,
+            ..*previous
+        }
     } else {
+        let lm = [m.x[0], m.x[1]];
         let n = refit_simplex(problem, frame, options, lm, f0, sigma);
-        if n.f < cost {
+        let (x, evals) = if n.f < cost {
             (n.x, m.evals + n.evals)
         } else {
             (lm, m.evals + n.evals)
-        }
+        };
+        problem.fit_at(frame.normal(x[0], x[1]), f0, sigma, evals)
     };
-    problem.fit_at(frame.normal(x[0], x[1]), f0, sigma, evals)
+    PixelFit {
+        highlight: previous.highlight,
+        ..refit
+    }
 }
 
 /// Refit a run of pixels' normals with F0 and σ held, each from its `previous` fit (as
@@ -780,23 +805,68 @@ pub fn refit_normals(
     f0: f64,
     sigma: f64,
 ) -> Vec<Option<PixelFit>> {
+    refit_run(observations, previous, frame, options, [f0, sigma], None)
+}
+
+/// [`refit_normals`], each pixel's refit stopping once its cost is at most `enough[i]`
+/// (one per observation), its start included: where the held lobe already explains the
+/// pixel that well at its previous normal, it is not refitted at all. What glossy
+/// detection asks ("does the varnish explain this pixel about as well as its own lobe?")
+/// needs no more.
+pub fn refit_normals_until(
+    observations: &[Option<Observation<'_>>],
+    previous: &[Option<&PixelFit>],
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+    f0: f64,
+    sigma: f64,
+    enough: &[f64],
+) -> Vec<Option<PixelFit>> {
+    assert_eq!(enough.len(), observations.len(), "one cost per observation");
+    refit_run(
+        observations,
+        previous,
+        frame,
+        options,
+        [f0, sigma],
+        Some(enough),
+    )
+}
+
+fn refit_run(
+    observations: &[Option<Observation<'_>>],
+    previous: &[Option<&PixelFit>],
+    frame: &SurfaceFrame,
+    options: &FitOptions,
+    [f0, sigma]: [f64; 2],
+    enough: Option<&[f64]>,
+) -> Vec<Option<PixelFit>> {
     let pairs = observations.iter().zip(previous);
     if !uses_lanes(options) {
         return pairs
-            .map(|(obs, previous)| {
-                Some(refit_normal(
-                    obs.as_ref()?,
-                    frame,
-                    options,
-                    previous.as_ref()?,
-                    f0,
-                    sigma,
-                ))
+            .enumerate()
+            .map(|(i, (obs, previous))| {
+                let (obs, previous) = (obs.as_ref()?, previous.as_ref()?);
+                if let Some(enough) = enough {
+                    let at_start = PixelFit {
+                        highlight: previous.highlight,
+                        ..Problem::new(obs, options, previous.mask).fit_at(
+                            previous.normal,
+                            f0,
+                            sigma,
+                            1,
+                        )
+                    };
+                    if at_start.cost <= enough[i] {
+                        return Some(at_start);
+                    }
+                }
+                Some(refit_normal(obs, frame, options, previous, f0, sigma))
             })
             .collect();
     }
     let mut batch = batch_for(observations);
-    let mut pending = Vec::new();
+    let (mut pending, mut targets) = (Vec::new(), Vec::new());
     for (i, (obs, previous)) in pairs.enumerate() {
         let (Some(obs), Some(previous)) = (obs, previous) else {
             continue;
@@ -804,9 +874,17 @@ pub fn refit_normals(
         let (a, b) = frame.slopes(previous.normal);
         batch.push(obs, previous.mask, [a, b, f0, sigma]);
         pending.push(i);
+        if let Some(enough) = enough {
+            targets.push(enough[i]);
+        }
     }
-    let minima =
-        kernel::simd::minimize_normal(&refit_setup(options), frame, &batch, options.lm_stop);
+    let setup = refit_setup(options);
+    let minima = match enough {
+        Some(_) => {
+            kernel::simd::minimize_normal_until(&setup, frame, &batch, options.lm_stop, &targets)
+        }
+        None => kernel::simd::minimize_normal(&setup, frame, &batch, options.lm_stop),
+    };
     let mut out = vec![None; observations.len()];
     for (i, m) in pending.into_iter().zip(minima) {
         let (Some(obs), Some(previous)) = (&observations[i], previous[i]) else {
@@ -819,7 +897,9 @@ pub fn refit_normals(
         } else {
             problem.cost(frame.normal(m.x[0], m.x[1]), f0, sigma).0
         };
-        out[i] = Some(finish_refit(&problem, frame, options, &m, cost, f0, sigma));
+        out[i] = Some(finish_refit(
+            &problem, frame, options, previous, &m, cost, f0, sigma,
+        ));
     }
     out
 }
@@ -878,9 +958,13 @@ impl Accumulator {
     ) -> Vec<Option<T>> {
         let n = self.geometry.lights.len();
         let camera = self.geometry.camera.pose.position;
-        pixels
-            .par_chunks(PIXELS_PER_TASK)
-            .map(|run| {
+        // Each run's results written in their place: collected, a frame of results
+        // would be copied once more from the runs' own.
+        let mut out: Vec<Option<T>> = Vec::with_capacity(pixels.len());
+        out.resize_with(pixels.len(), || None);
+        out.par_chunks_mut(PIXELS_PER_TASK)
+            .zip(pixels.par_chunks(PIXELS_PER_TASK))
+            .for_each(|(out, run)| {
                 // The run's light directions side by side, so that its observations can
                 // be held together for the lanes.
                 let mut dirs = vec![DVec3::ZERO; run.len() * n];
@@ -905,10 +989,13 @@ impl Accumulator {
                         })
                     })
                     .collect();
-                f(run, &observations)
-            })
-            .flatten_iter()
-            .collect()
+                let results = f(run, &observations);
+                assert_eq!(results.len(), run.len(), "one result per pixel of the run");
+                for (at, result) in out.iter_mut().zip(results) {
+                    *at = result;
+                }
+            });
+        out
     }
 
     /// Run `f` for every pixel's observation, in parallel; None where the ray misses.
@@ -1171,16 +1258,20 @@ mod tests {
         }
     }
 
-    /// The highlights in lanes are the f64 reference's to f32's precision, for both
+    /// The highlight a fit carries, found in the same pass over the lights as its cost,
+    /// is the separate f64 reference's ([`PixelFit::specular_peak`]) to the bit, for both
     /// models, narrow lobes and broad, with lights dropped from the masks.
     #[test]
-    fn the_lanes_find_the_highlight_the_f64_reference_does() {
+    fn a_fit_carries_the_highlight_the_reference_finds() {
         use rand::{Rng, SeedableRng};
         let lights = rig_lights();
-        let frame = SurfaceFrame::new(DVec3::Z);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(41);
         for model in [Model::Paper, Model::Microfacet] {
-            let mut pixels = Vec::new();
+            let options = FitOptions {
+                model,
+                ..FitOptions::default()
+            };
+            let mut highlights = 0;
             for _ in 0..300 {
                 let normal = DVec3::new(
                     rng.random_range(-0.4..0.4),
@@ -1195,34 +1286,16 @@ mod tests {
                 let mask = (0..lights.len())
                     .filter(|_| rng.random_range(0..8) != 0)
                     .fold(0, |m: LightMask, n| m | 1 << n);
-                let fit = PixelFit {
-                    normal,
-                    albedo,
-                    f0,
-                    sigma,
-                    cost: 0.0,
-                    mask,
-                    evals: 0,
-                };
-                pixels.push((responses, fit));
-            }
-            let observations: Vec<Option<Observation<'_>>> = pixels
-                .iter()
-                .map(|(responses, _)| Some(seen_from_above(responses, &lights)))
-                .collect();
-            let fits: Vec<Option<&PixelFit>> = pixels.iter().map(|(_, f)| Some(f)).collect();
-            let lanes = specular_peaks(&observations, &fits, &frame, model);
-            let mut highlights = 0;
-            for ((obs, fit), lane) in observations.iter().zip(&fits).zip(lanes) {
-                let (peak, share) = fit.unwrap().specular_peak(model, obs.as_ref().unwrap());
-                let (lane_peak, lane_share) = lane.unwrap();
-                assert!(
-                    (lane_peak - peak).abs() <= 1e-3 * peak + 1e-6,
-                    "{model:?}: peak {lane_peak} in lanes, {peak} in f64"
-                );
-                assert!(
-                    (lane_share - share).abs() <= 1e-3,
-                    "{model:?}: share {lane_share} in lanes, {share} in f64"
+                let obs = seen_from_above(&responses, &lights);
+                let fit = Problem::new(&obs, &options, mask).fit_at(normal, f0, sigma, 0);
+                let (peak, share) = fit.specular_peak(model, &obs);
+                assert_eq!(
+                    fit.highlight,
+                    Highlight {
+                        peak: peak as f32,
+                        share: share as f32
+                    },
+                    "{model:?}"
                 );
                 highlights += (share > 0.5) as usize;
             }
@@ -1575,6 +1648,7 @@ mod tests {
             cost: 1.0,
             mask: all_lights(16),
             evals: 0,
+            highlight: Highlight::default(),
         };
         let opts = FitOptions {
             model: Model::Microfacet,

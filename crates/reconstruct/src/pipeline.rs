@@ -5,6 +5,8 @@
 
 use std::ops::Range;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::atomic::{AtomicBool, AtomicUsize};
 use std::time::Instant;
 
 use serde::Serialize;
@@ -64,7 +66,7 @@ pub fn evaluate_dir(
             // The region `reconstruct` would correct: found from a fit with every light.
             GlossyRegion::Detect => {
                 let stack_fit = fit::fit_stack(&acc, &options)?;
-                let highlights = correct::highlights(&acc, &stack_fit)?;
+                let highlights = correct::highlights(&stack_fit);
                 correct::detect_glossy(&acc, &stack_fit, &highlights, &options)?
                     .map(|(region, _)| region)
             }
@@ -209,56 +211,101 @@ const MIN_BAND_ROWS: u32 = 16;
 /// [`Accumulator::add_frames`]): with 16 lights, a quarter of the stack waits in images.
 const FRAMES_PER_PASS: usize = 4;
 
-/// Open a stack folder and normalise every frame into an accumulator, ready to fit. The
-/// next frame is read on a thread of its own while the last are normalised, a few frames
-/// a pass ([`FRAMES_PER_PASS`]), so `read_s` and `normalise_s` overlap.
+/// A frame read for normalising: its light's index, its radiance (rows of it, in bands)
+/// and its white-board frame where it has one.
+type ReadFrame = (usize, Image, Option<Image>);
+
+/// Normalise frames read from disk into `acc`, in one pass ([`Accumulator::add_frames`]).
+fn add_read_frames(acc: &mut Accumulator, read: &[ReadFrame]) -> Result<(), ReconstructError> {
+    let frames: Vec<LightFrame<'_>> = read
+        .iter()
+        .map(|(index, frame, flat_field)| LightFrame {
+            index: *index,
+            frame,
+            flat_field: flat_field.as_ref(),
+        })
+        .collect();
+    acc.add_frames(&frames)
+}
+
+/// Frames [`load_stack`] reads at once, each on a thread of its own: decoding an EXR
+/// keeps one core busy, and normalising is quicker than reading.
+const READERS: usize = 2;
+
+/// Open a stack folder and normalise every frame into an accumulator, ready to fit.
+/// Frames are read [`READERS`] at a time on threads of their own while the last read are
+/// normalised, a few frames a pass ([`FRAMES_PER_PASS`]), so `read_s` (the readers' time,
+/// summed) and `normalise_s` overlap. The order frames arrive in changes nothing: each
+/// is normalised into its own light's place.
 pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineError> {
     let stack = Stack::open(dir)?;
     let mut acc = Accumulator::new(StackGeometry::from_manifest(&stack.manifest))?;
     let mut timings = Timings::default();
     let cam = acc.geometry().camera;
+    let entries = &stack.manifest.frames;
+    // The next frame to read, and whether a read failed (the readers then stop).
+    let next = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
     std::thread::scope(|scope| {
-        let (frames, next) = std::sync::mpsc::sync_channel(1);
-        let stack = &stack;
-        let reader = scope.spawn(move || {
-            let mut read_s = 0.0;
-            for entry in &stack.manifest.frames {
-                let t = Instant::now();
-                let frame = read_entry(stack, entry, &cam, 0..cam.height);
-                read_s += t.elapsed().as_secs_f64();
-                let failed = frame.is_err();
-                // Gone: normalising stopped at an error.
-                if frames.send(frame).is_err() || failed {
-                    break;
-                }
-            }
-            read_s
-        });
-        let mut waiting = Vec::with_capacity(FRAMES_PER_PASS);
-        let mut normalise = |waiting: &mut Vec<(usize, Image, Option<Image>)>| {
-            let t = Instant::now();
-            let frames: Vec<LightFrame<'_>> = waiting
-                .iter()
-                .map(|(index, frame, flat_field)| LightFrame {
-                    index: *index,
-                    frame,
-                    flat_field: flat_field.as_ref(),
+        let (frames, arrived) = std::sync::mpsc::sync_channel(READERS);
+        let readers: Vec<_> = (0..READERS)
+            .map(|_| {
+                let (frames, next, failed, stack) = (frames.clone(), &next, &failed, &stack);
+                scope.spawn(move || {
+                    let mut read_s = 0.0;
+                    loop {
+                        let index = next.fetch_add(1, Relaxed);
+                        if index >= entries.len() || failed.load(Relaxed) {
+                            break;
+                        }
+                        let t = Instant::now();
+                        let frame = read_entry(stack, &entries[index], &cam, 0..cam.height);
+                        read_s += t.elapsed().as_secs_f64();
+                        if frame.is_err() {
+                            failed.store(true, Relaxed);
+                        }
+                        // Gone: normalising stopped at an error.
+                        if frames.send((index, frame)).is_err() {
+                            break;
+                        }
+                    }
+                    read_s
                 })
-                .collect();
-            acc.add_frames(&frames)?;
+            })
+            .collect();
+        drop(frames);
+        let mut waiting = Vec::with_capacity(FRAMES_PER_PASS);
+        let mut normalise = |waiting: &mut Vec<ReadFrame>| {
+            let t = Instant::now();
+            add_read_frames(&mut acc, waiting)?;
             waiting.clear();
             timings.normalise_s += t.elapsed().as_secs_f64();
             Ok::<(), PipelineError>(())
         };
-        for (index, frame) in next.into_iter().enumerate() {
-            let (frame, flat) = frame?;
-            waiting.push((index, frame, flat));
-            if waiting.len() == FRAMES_PER_PASS {
-                normalise(&mut waiting)?;
+        let mut first_error = None;
+        for (index, frame) in arrived {
+            match frame {
+                // The first in the manifest's order of those that failed, as one reader
+                // would have reported.
+                Err(e) => {
+                    if first_error.as_ref().is_none_or(|(i, _)| index < *i) {
+                        first_error = Some((index, e));
+                    }
+                }
+                Ok((frame, flat)) if first_error.is_none() => {
+                    waiting.push((index, frame, flat));
+                    if waiting.len() == FRAMES_PER_PASS {
+                        normalise(&mut waiting)?;
+                    }
+                }
+                Ok(_) => {}
             }
         }
+        if let Some((_, e)) = first_error {
+            return Err(e.into());
+        }
         normalise(&mut waiting)?;
-        timings.read_s = reader.join().unwrap_or(0.0);
+        timings.read_s = readers.into_iter().map(|r| r.join().unwrap_or(0.0)).sum();
         Ok::<(), PipelineError>(())
     })?;
     Ok((stack, acc, timings))

@@ -166,7 +166,7 @@ impl Batch {
 ///
 /// Panics if `setup.model` is not one the lanes cover ([`supports`]).
 pub fn minimize(setup: &Setup, frame: &SurfaceFrame, batch: &Batch, stop: Stop) -> Vec<Minimum> {
-    lockstep(setup, frame, batch, stop, 4)
+    lockstep(setup, frame, batch, stop, 4, None)
 }
 
 /// As [`minimize`] over the normal's two slopes only, F0 and σ held at each start's (the
@@ -177,92 +177,23 @@ pub fn minimize_normal(
     batch: &Batch,
     stop: Stop,
 ) -> Vec<Minimum> {
-    lockstep(setup, frame, batch, stop, 2)
+    lockstep(setup, frame, batch, stop, 2, None)
 }
 
-/// Each pixel's brightest modelled specular response over its lights at its start (the
-/// fitted parameters), and that response's share of the modelled response under that
-/// light with albedo `albedo[i]`: the lanes' counterpart of `fit::PixelFit::specular_peak`
-/// (whose caller gives the albedo of the pixel's brightest channel). Ties go to the
-/// earlier light, as there.
+/// As [`minimize_normal`], each pixel stopping (as converged) once its cost is at most
+/// `enough[i]`, from its start on: what a question of "can the held lobe explain this
+/// pixel this well?" needs, and no more.
 ///
-/// Panics if `model` is not one the lanes cover ([`supports`]), or if `albedo` is not one
-/// value per pixel of `batch`.
-pub fn specular_peaks(
-    model: Model,
+/// Panics as [`minimize`], or if `enough` is not one value per pixel of `batch`.
+pub fn minimize_normal_until(
+    setup: &Setup,
     frame: &SurfaceFrame,
     batch: &Batch,
-    albedo: &[f32],
-) -> Vec<(f32, f32)> {
-    assert!(supports(model), "{model:?} has no lane kernel");
-    assert_eq!(albedo.len(), batch.len(), "one albedo per pixel");
-    pulp::Arch::new().dispatch(Peaks {
-        model,
-        frame,
-        batch,
-        albedo,
-    })
-}
-
-struct Peaks<'a> {
-    model: Model,
-    frame: &'a SurfaceFrame,
-    batch: &'a Batch,
-    albedo: &'a [f32],
-}
-
-impl WithSimd for Peaks<'_> {
-    type Output = Vec<(f32, f32)>;
-
-    #[inline(always)]
-    fn with_simd<S: Simd>(self, simd: S) -> Vec<(f32, f32)> {
-        peaks(simd, &self)
-    }
-}
-
-/// [`specular_peaks`], a vector of pixels at a time (one evaluation each: no lockstep).
-/// Inlined into pulp's dispatch, as [`run`] is, to be compiled for its instruction set.
-#[inline(always)]
-fn peaks<S: Simd>(simd: S, job: &Peaks<'_>) -> Vec<(f32, f32)> {
-    let batch = job.batch;
-    let lanes = S::F32_LANES;
-    let stride = batch.stride();
-    let frame = Frame::new(simd, job.frame);
-    let zero = F::splat(simd, 0.0);
-    let mut out = Vec::with_capacity(batch.len());
-    let mut soa = vec![0.0f32; stride * lanes];
-    for first in (0..batch.len()).step_by(lanes) {
-        let count = lanes.min(batch.len() - first);
-        let (mut x, mut albedo) = ([zero; 4], zero);
-        for j in 0..lanes {
-            // Lanes past the batch's end repeat its last pixel, which nobody reads.
-            let i = first + j.min(count - 1);
-            for (q, value) in batch.data[i * stride..(i + 1) * stride].iter().enumerate() {
-                soa[q * lanes + j] = *value;
-            }
-            for (k, x) in x.iter_mut().enumerate() {
-                set_lane(x, j, batch.starts[i][k] as f32);
-            }
-            set_lane(&mut albedo, j, job.albedo[i].max(0.0));
-        }
-        let soa = S::as_simd_f32s(&soa).0;
-        let at_ = |q: usize| F { simd, v: soa[q] };
-        let at = AtParams::new(job.model, &frame, &[at_(0), at_(1), at_(2)], &x);
-        let (mut peak, mut diffuse) = (zero, zero);
-        for k in 0..batch.lights {
-            let q = VIEW + k * PER_LIGHT;
-            let l = [at_(q), at_(q + 1), at_(q + 2)];
-            let h = [at_(q + 3), at_(q + 4), at_(q + 5)];
-            // Only the values are read: the gradients compile away.
-            let t = at.light(job.model, &l, &h, at_(q + 6));
-            let brighter = t.s.gt(peak);
-            peak = brighter.select(t.s, peak);
-            diffuse = brighter.select(t.d, diffuse);
-        }
-        let share = peak / diffuse.mul_add(albedo, peak).max(zero.c(1e-12));
-        out.extend((0..count).map(|j| (lane(peak, j), lane(share, j))));
-    }
-    out
+    stop: Stop,
+    enough: &[f64],
+) -> Vec<Minimum> {
+    assert_eq!(enough.len(), batch.len(), "one cost per pixel");
+    lockstep(setup, frame, batch, stop, 2, Some(enough))
 }
 
 fn lockstep(
@@ -271,6 +202,7 @@ fn lockstep(
     batch: &Batch,
     stop: Stop,
     free: usize,
+    enough: Option<&[f64]>,
 ) -> Vec<Minimum> {
     assert!(
         supports(setup.model),
@@ -283,6 +215,7 @@ fn lockstep(
         batch,
         stop,
         free,
+        enough,
     })
 }
 
@@ -293,6 +226,8 @@ struct Lockstep<'a> {
     stop: Stop,
     /// The parameters that move: the first `free` of (slope a, slope b, F0, σ).
     free: usize,
+    /// Per pixel, a cost low enough to stop at (None: none is).
+    enough: Option<&'a [f64]>,
 }
 
 impl WithSimd for Lockstep<'_> {
@@ -1078,6 +1013,7 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
     };
     let mut lambda = zero;
     let mut nu = zero;
+    let mut enough = F::splat(simd, -1.0);
     let mut evals = zero;
     let mut fresh = 0u32;
     let mut next = 0;
@@ -1087,6 +1023,7 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
                 x: &mut [F<S>; 4],
                 lambda: &mut F<S>,
                 nu: &mut F<S>,
+                enough: &mut F<S>,
                 next: &mut usize|
      -> Option<usize> {
         if *next >= batch.len() {
@@ -1104,10 +1041,20 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
         }
         set_lane(lambda, j, 1e-3);
         set_lane(nu, j, 2.0);
+        // A cost is never negative: -1 is never reached.
+        set_lane(enough, j, job.enough.map_or(-1.0, |e| e[i] as f32));
         Some(i)
     };
     for (j, slot) in pixel.iter_mut().enumerate().take(lanes) {
-        *slot = load(j, &mut soa, &mut x, &mut lambda, &mut nu, &mut next);
+        *slot = load(
+            j,
+            &mut soa,
+            &mut x,
+            &mut lambda,
+            &mut nu,
+            &mut enough,
+            &mut next,
+        );
         if slot.is_some() {
             fresh |= 1 << j;
         }
@@ -1186,8 +1133,11 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
         // Who stops, and whether as converged (the f64 loop's exits, lane by lane).
         let spent = evals.ge(max_evals);
         let out_of_damping = lambda.gt(F::splat(simd, 1e8));
-        let converged =
-            (unsolved & spent) | (improved & !progress) | (rejected & (out_of_damping | spent));
+        let reached = take & e.cost.le(enough);
+        let converged = (unsolved & spent)
+            | (improved & !progress)
+            | (rejected & (out_of_damping | spent))
+            | reached;
         let stopped = converged | (improved & progress & spent) | (fresh_m & spent);
         let (stopped, converged) = (stopped.bits() & live, converged.bits());
         fresh = 0;
@@ -1206,7 +1156,15 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
                 evals: lane(evals, j) as usize,
                 converged: converged & (1 << j) != 0,
             });
-            *slot = load(j, &mut soa, &mut x, &mut lambda, &mut nu, &mut next);
+            *slot = load(
+                j,
+                &mut soa,
+                &mut x,
+                &mut lambda,
+                &mut nu,
+                &mut enough,
+                &mut next,
+            );
             if slot.is_some() {
                 fresh |= 1 << j;
             }
@@ -1439,6 +1397,41 @@ mod tests {
                 batch.push(obs, 0xffff, *start);
             }
             let lanes = minimize_normal(&setup, &frame, &batch, Stop::PIXEL);
+            // Every third pixel alone: other neighbours, other lanes, the same minimum,
+            // its cost and albedo too (a refit's are kept as its result).
+            let mut some = Batch::new(lights.len());
+            for (obs, (_, _, start)) in observations.iter().zip(&pixels).step_by(3) {
+                some.push(obs, 0xffff, *start);
+            }
+            let alone = minimize_normal(&setup, &frame, &some, Stop::PIXEL);
+            for (k, m) in alone.iter().enumerate() {
+                let full = &lanes[3 * k];
+                assert_eq!(
+                    (m.x, m.cost, m.albedo, m.evals, m.converged),
+                    (full.x, full.cost, full.albedo, full.evals, full.converged),
+                    "{model:?}: pixel {}",
+                    3 * k
+                );
+            }
+            // Stopping at a cost: every other pixel asked for one its start already has
+            // stops there, as converged after one evaluation; the rest (asked for none
+            // reachable) refit exactly as without.
+            let enough: Vec<f64> = (0..batch.len())
+                .map(|i| if i % 2 == 0 { f64::MAX } else { 0.0 })
+                .collect();
+            let until = minimize_normal_until(&setup, &frame, &batch, Stop::PIXEL, &enough);
+            for (i, (m, full)) in until.iter().zip(&lanes).enumerate() {
+                if i % 2 == 0 {
+                    let start = pixels[i].2.map(|v| v as f32 as f64);
+                    assert_eq!((m.x, m.evals, m.converged), (start, 1, true), "{model:?}");
+                } else {
+                    assert_eq!(
+                        (m.x, m.cost, m.evals),
+                        (full.x, full.cost, full.evals),
+                        "{model:?}"
+                    );
+                }
+            }
             let (mut lane_error, mut f64_error) = (0.0, 0.0);
             for ((obs, (_, truth, start)), m) in observations.iter().zip(&pixels).zip(&lanes) {
                 // Held as the lanes hold them, in f32.

@@ -126,7 +126,7 @@ impl Method for PaintingsFit {
             None
         } else {
             listener.stage(Stage::GlossyDetection);
-            let highlights = correct::highlights(bands, &stack_fit)?;
+            let highlights = correct::highlights(&stack_fit);
             let region = match mask {
                 Some(mask) => Some(mask),
                 None => correct::detect_glossy(bands, &stack_fit, &highlights, &options)?.map(

@@ -46,7 +46,7 @@ use reflectd_core::store::{StoreError, write_atomic};
 
 /// The folder of a stack that holds its parts' files.
 pub const PARTS_DIR: &str = "parts";
-const FORMAT: &str = "reflectd-part/1";
+const FORMAT: &str = "reflectd-part/2";
 
 /// Part `index` (from 1) of `count`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -438,7 +438,6 @@ impl Job {
         let total = self.geometry.camera.pixel_count();
         let with_highlights = self.recipe.glossy != GlossyRegion::None;
         let mut fits = Vec::with_capacity(total);
-        let mut highlights = Vec::with_capacity(if with_highlights { total } else { 0 });
         let mut headers = Vec::new();
         for (k, (header, records)) in files.into_iter().enumerate() {
             let part = Part {
@@ -449,17 +448,22 @@ impl Job {
             let mut r = Reader::new(&records, &file);
             for _ in 0..self.pixels(part).len() {
                 fits.push(r.fit()?);
-                if with_highlights {
-                    highlights.push(r.highlight()?);
-                }
             }
             r.end()?;
             headers.push(header);
         }
         agree(&headers, "models", |h| h.model)?;
-        let model = headers[0].model;
+        let fit = StackFit {
+            fits,
+            model: headers[0].model,
+        };
+        let highlights = if with_highlights {
+            correct::highlights(&fit)
+        } else {
+            Vec::new()
+        };
         Ok(FrameFits {
-            fit: StackFit { fits, model },
+            fit,
             highlights,
             headers,
         })
@@ -523,16 +527,8 @@ impl Job {
                 paintings_fit::glossy_region(&self.stack, &self.geometry, &self.recipe.glossy)?;
                 let (options, selection) = paintings_fit::fit_options(&self.whole(), &self.recipe)?;
                 let stack_fit = fit::fit_stack(&own, &options)?;
-                let highlights = if self.recipe.glossy == GlossyRegion::None {
-                    Vec::new()
-                } else {
-                    correct::highlights_from(&own, &stack_fit, pixels.start)?
-                };
-                for (k, f) in stack_fit.fits.iter().enumerate() {
+                for f in &stack_fit.fits {
                     write_fit(&mut records, f.as_ref());
-                    if let Some(h) = highlights.get(k) {
-                        write_highlight(&mut records, h.as_ref());
-                    }
                 }
                 let mut header = self.header(phase, part, options.model);
                 header.model_selection = selection;
@@ -757,7 +753,8 @@ pub fn merge(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
 // Records: little-endian, in frame order.
 
 /// A pixel's fit: a byte (0 none, 1 fitted), then its normal, albedo, F0, σ and cost as
-/// f64, the lights used as a u128 mask and the evaluations as a u64.
+/// f64, the lights used as a u128 mask, the evaluations as a u64, and its highlight's
+/// peak and share as f32.
 fn write_fit(out: &mut Vec<u8>, fit: Option<&PixelFit>) {
     let Some(f) = fit else {
         out.push(0);
@@ -773,17 +770,8 @@ fn write_fit(out: &mut Vec<u8>, fit: Option<&PixelFit>) {
     }
     out.extend_from_slice(&f.mask.to_le_bytes());
     out.extend_from_slice(&(f.evals as u64).to_le_bytes());
-}
-
-/// A pixel's highlight: a byte (0 none, 1 some), then its peak and share as f32.
-fn write_highlight(out: &mut Vec<u8>, highlight: Option<&Highlight>) {
-    let Some(h) = highlight else {
-        out.push(0);
-        return;
-    };
-    out.push(1);
-    out.extend_from_slice(&h.peak.to_le_bytes());
-    out.extend_from_slice(&h.share.to_le_bytes());
+    out.extend_from_slice(&f.highlight.peak.to_le_bytes());
+    out.extend_from_slice(&f.highlight.share.to_le_bytes());
 }
 
 /// A tested pixel's verdict: 0 not fitted, 1 not varnish, 2 varnish.
@@ -848,6 +836,10 @@ impl<'a> Reader<'a> {
         let (f0, sigma, cost) = (self.f64()?, self.f64()?, self.f64()?);
         let mask = u128::from_le_bytes(self.take()?);
         let evals = u64::from_le_bytes(self.take()?) as usize;
+        let highlight = Highlight {
+            peak: self.f32()?,
+            share: self.f32()?,
+        };
         Ok(Some(PixelFit {
             normal,
             albedo,
@@ -856,16 +848,7 @@ impl<'a> Reader<'a> {
             cost,
             mask,
             evals,
-        }))
-    }
-
-    fn highlight(&mut self) -> Result<Option<Highlight>, PartsError> {
-        if self.tag(1)? == 0 {
-            return Ok(None);
-        }
-        Ok(Some(Highlight {
-            peak: self.f32()?,
-            share: self.f32()?,
+            highlight,
         }))
     }
 
@@ -914,6 +897,20 @@ mod tests {
         }
     }
 
+    /// Headers carry the lobes and starts every part must agree on: their f64s read back
+    /// to the bit (serde_json's default parser can miss by an ulp; seen on a σ̄).
+    #[test]
+    fn a_header_s_numbers_read_back_to_the_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut values: Vec<f64> = (0..20_000).map(|_| rng.random_range(0.0..1.0)).collect();
+        values.push(0.044770767628271764);
+        for x in values {
+            let back: f64 = serde_json::from_str(&serde_json::to_string(&x).unwrap()).unwrap();
+            assert_eq!(back.to_bits(), x.to_bits(), "{x:?} read back as {back:?}");
+        }
+    }
+
     #[test]
     fn records_read_back_as_written_and_short_ones_are_refused() {
         let fit = PixelFit {
@@ -924,16 +921,14 @@ mod tests {
             cost: 1e-5,
             mask: (1 << 100) | 7,
             evals: 42,
-        };
-        let highlight = Highlight {
-            peak: 0.7,
-            share: 0.9,
+            highlight: Highlight {
+                peak: 0.7,
+                share: 0.9,
+            },
         };
         let mut bytes = Vec::new();
         write_fit(&mut bytes, Some(&fit));
         write_fit(&mut bytes, None);
-        write_highlight(&mut bytes, Some(&highlight));
-        write_highlight(&mut bytes, None);
         for v in [None, Some(false), Some(true)] {
             write_verdict(&mut bytes, v);
         }
@@ -941,8 +936,6 @@ mod tests {
         let mut r = Reader::new(&bytes, file);
         assert_eq!(r.fit().unwrap(), Some(fit));
         assert_eq!(r.fit().unwrap(), None);
-        assert_eq!(r.highlight().unwrap(), Some(highlight));
-        assert_eq!(r.highlight().unwrap(), None);
         for v in [None, Some(false), Some(true)] {
             assert_eq!(r.verdict().unwrap(), v);
         }

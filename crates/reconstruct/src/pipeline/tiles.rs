@@ -8,15 +8,15 @@ use std::ops::Range;
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::read_entry;
+use super::{FRAMES_PER_PASS, add_read_frames, read_entry};
 use crate::bands::{Bands, Tiling};
 use crate::{Accumulator, Irradiance, ReconstructError, StackGeometry};
-use reflectd_core::store::manifest::Stack;
+use reflectd_core::store::manifest::{Stack, StackError};
 
 /// Bytes of memory per pixel that a reconstruction keeps for the whole frame besides the
 /// responses (the per-pixel fits, highlights, region masks and the output maps), measured
-/// from the types: used to choose a band height.
-pub const KEPT_BYTES_PER_PIXEL: usize = 180;
+/// from the types (checked below): used to choose a band height.
+pub const KEPT_BYTES_PER_PIXEL: usize = 200;
 
 pub struct TiledStack {
     stack: Stack,
@@ -120,18 +120,47 @@ impl TiledStack {
             camera: cam.rows(rows.clone()),
             ..self.geometry.clone()
         })?;
-        for (index, entry) in self.stack.manifest.frames.iter().enumerate() {
+        // A few frames' rows normalised a pass, as `load_stack` does the whole frames.
+        let frames = &self.stack.manifest.frames;
+        for first in (0..frames.len()).step_by(FRAMES_PER_PASS) {
             let t = Instant::now();
-            let (frame, flat) = read_entry(&self.stack, entry, &cam, rows.clone())?;
-            let read = t.elapsed().as_secs_f64();
+            let read = (first..(first + FRAMES_PER_PASS).min(frames.len()))
+                .map(|index| {
+                    let (frame, flat) =
+                        read_entry(&self.stack, &frames[index], &cam, rows.clone())?;
+                    Ok((index, frame, flat))
+                })
+                .collect::<Result<Vec<_>, StackError>>()?;
+            let read_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
-            band.add_frame(index, &frame, flat.as_ref())?;
-            let normalise = t.elapsed().as_secs_f64();
+            add_read_frames(&mut band, &read)?;
+            let normalise_s = t.elapsed().as_secs_f64();
             self.record(|t| {
-                t.read_s += read;
-                t.normalise_s += normalise;
+                t.read_s += read_s;
+                t.normalise_s += normalise_s;
             });
         }
         Ok(band)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::{Highlight, PixelFit};
+    use std::mem::size_of;
+
+    /// What stays for the whole frame fits in the bytes a band height is chosen by: the
+    /// fits and their highlights ranked, the maps (normal, albedo, residual, lights used,
+    /// valid, F0, roughness, height) and the glossy region.
+    #[test]
+    fn the_kept_state_fits_in_its_estimate() {
+        let kept = size_of::<Option<PixelFit>>()
+            + size_of::<Option<Highlight>>()
+            + 2 * size_of::<[f32; 3]>()
+            + 4 * size_of::<f32>()
+            + size_of::<u8>()
+            + 2 * size_of::<bool>();
+        assert!(kept <= KEPT_BYTES_PER_PIXEL, "{kept} bytes a pixel");
     }
 }

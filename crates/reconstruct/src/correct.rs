@@ -91,7 +91,14 @@ fn ranked(highlights: &[Option<Highlight>], region: &[bool]) -> Vec<(f64, f64, u
         .collect()
 }
 
+/// Brightest peak first; ties in pixel order (a total order, so a partial sort and a
+/// full one rank alike).
+fn brightest_first(a: &(f64, f64, usize), b: &(f64, f64, usize)) -> std::cmp::Ordering {
+    b.0.total_cmp(&a.0).then(a.2.cmp(&b.2))
+}
+
 /// The paper's estimate: mean F0 and σ of the pixels ranked in `band` by specular peak.
+/// `ranked` is reordered (only the band is put in rank order: the rest need not be).
 pub fn paper_band(
     fit: &StackFit,
     ranked: &mut [(f64, f64, usize)],
@@ -105,8 +112,17 @@ pub fn paper_band(
     if to <= from + 2 {
         return None;
     }
-    ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let params: Vec<&PixelFit> = ranked[from..to]
+    // The band alone in rank order, as a full sort would leave it.
+    if to < n {
+        ranked.select_nth_unstable_by(to, brightest_first);
+    }
+    let top = &mut ranked[..to];
+    if from > 0 {
+        top.select_nth_unstable_by(from, brightest_first);
+    }
+    let band = &mut top[from..];
+    band.sort_unstable_by(brightest_first);
+    let params: Vec<&PixelFit> = band
         .iter()
         .filter_map(|(_, _, p)| fit.fits[*p].as_ref())
         .collect();
@@ -133,14 +149,14 @@ pub fn joint<B: Bands + ?Sized>(
     let mut all = ranked(highlights, region);
     let region_pixels = all.len();
     let paper = paper_band(fit, &mut all, PAPER_BAND);
-    // `all` is now sorted by peak, brightest first.
-    let highlights: Vec<usize> = all
-        .iter()
+    let mut highlights: Vec<(f64, f64, usize)> = all
+        .into_iter()
         .filter(|(_, share, p)| {
             *share >= HIGHLIGHT_SHARE && fit.fits[*p].is_some_and(|f| f.sigma < SEED_MAX_SIGMA)
         })
-        .map(|(_, _, p)| *p)
         .collect();
+    highlights.sort_unstable_by(brightest_first);
+    let highlights: Vec<usize> = highlights.into_iter().map(|(_, _, p)| p).collect();
     let skip = (TOP_EXCLUDED * highlights.len() as f64).ceil() as usize;
     let candidates = &highlights[skip.min(highlights.len())..];
     if candidates.len() < 20 {
@@ -211,54 +227,76 @@ fn pooled_lobe(
     // written, on the paper-size simulated varnish: F̄0 16 % high from the free normal
     // alone, within 0.3 % from both.)
     let starts = pooled.map(|_, obs| start_normal(obs, options.start));
-    let pass = |lobe: [f64; 2]| -> Pooled {
-        let per_pixel = pooled.map_runs(|run, observations| {
-            let pixels = &pooled.pixels()[run.clone()];
-            let previous: Vec<Option<&PixelFit>> =
-                pixels.iter().map(|p| fit.fits[*p].as_ref()).collect();
-            let from_fit = refit_normals(observations, &previous, &frame, lanes, lobe[0], lobe[1]);
-            let others: Vec<Option<PixelFit>> = previous
-                .iter()
-                .zip(&starts[run])
-                .map(|(previous, normal)| {
-                    Some(PixelFit {
-                        normal: (*normal)?,
-                        ..*(*previous)?
+    // A pass at `lobe`: each pixel's refit (from `warm`, the minima of a nearby lobe,
+    // where given), polished, with its share of the pooled cost.
+    let pass =
+        |lobe: [f64; 2], warm: Option<&[Option<PixelFit>]>| -> (Pooled, Vec<Option<PixelFit>>) {
+            let per_pixel = pooled.map_runs(|run, observations| {
+                let refits: Vec<Option<PixelFit>> = match warm {
+                    Some(warm) => warm[run].to_vec(),
+                    None => {
+                        let pixels = &pooled.pixels()[run.clone()];
+                        let previous: Vec<Option<&PixelFit>> =
+                            pixels.iter().map(|p| fit.fits[*p].as_ref()).collect();
+                        let from_fit =
+                            refit_normals(observations, &previous, &frame, lanes, lobe[0], lobe[1]);
+                        let others: Vec<Option<PixelFit>> = previous
+                            .iter()
+                            .zip(&starts[run])
+                            .map(|(previous, normal)| {
+                                Some(PixelFit {
+                                    normal: (*normal)?,
+                                    ..*(*previous)?
+                                })
+                            })
+                            .collect();
+                        let others: Vec<Option<&PixelFit>> =
+                            others.iter().map(Option::as_ref).collect();
+                        let from_start =
+                            refit_normals(observations, &others, &frame, lanes, lobe[0], lobe[1]);
+                        from_fit
+                            .into_iter()
+                            .zip(from_start)
+                            .map(|(a, b)| match (a, b) {
+                                (Some(a), Some(b)) if b.cost < a.cost => Some(b),
+                                (Some(a), _) => Some(a),
+                                (None, b) => b,
+                            })
+                            .collect()
+                    }
+                };
+                observations
+                    .iter()
+                    .zip(refits)
+                    .map(|(obs, best)| {
+                        let (obs, best) = (obs.as_ref()?, best?);
+                        let best = refit_normal(obs, &frame, options, &best, lobe[0], lobe[1]);
+                        let (sa, sb) = frame.slopes(best.normal);
+                        let e = kernel::evaluate::<4>(
+                            &setup,
+                            &frame,
+                            &kernel::Pixel::new(obs, best.mask),
+                            &[sa, sb, lobe[0], lobe[1]],
+                        );
+                        Some((Pooled::of_pixel(&e), best))
                     })
-                })
-                .collect();
-            let others: Vec<Option<&PixelFit>> = others.iter().map(Option::as_ref).collect();
-            let from_start = refit_normals(observations, &others, &frame, lanes, lobe[0], lobe[1]);
-            observations
+                    .collect()
+            });
+            let sum = per_pixel
                 .iter()
-                .zip(from_fit.into_iter().zip(from_start))
-                .map(|(obs, (a, b))| {
-                    let best = match (a, b) {
-                        (Some(a), Some(b)) if b.cost < a.cost => b,
-                        (Some(a), _) => a,
-                        (None, b) => b?,
-                    };
-                    let obs = obs.as_ref()?;
-                    let best = refit_normal(obs, &frame, options, &best, lobe[0], lobe[1]);
-                    let (sa, sb) = frame.slopes(best.normal);
-                    let e = kernel::evaluate::<4>(
-                        &setup,
-                        &frame,
-                        &kernel::Pixel::new(obs, best.mask),
-                        &[sa, sb, lobe[0], lobe[1]],
-                    );
-                    Some(Pooled::of_pixel(&e))
-                })
-                .collect()
-        });
-        per_pixel
-            .into_iter()
-            .flatten()
-            .fold(Pooled::default(), |sum, p| sum.add(&p))
-    };
+                .flatten()
+                .fold(Pooled::default(), |sum, (p, _)| sum.add(p));
+            (
+                sum,
+                per_pixel
+                    .into_iter()
+                    .map(|p| p.map(|(_, fit)| fit))
+                    .collect(),
+            )
+        };
     let (lower, upper) = ([F0_RANGE.0, SIGMA_RANGE.0], [F0_RANGE.1, SIGMA_RANGE.1]);
     let mut x = start;
-    let mut at = pass(x);
+    let (mut at, mut minima) = pass(x, None);
     let mut lambda = 1e-3;
     for _ in 1..JOINT_PASSES {
         let mut h = at.hessian;
@@ -285,10 +323,11 @@ fn pooled_lobe(
         if change < JOINT_STEP {
             break;
         }
-        let next = pass(trial);
+        let (next, next_minima) = pass(trial, Some(&minima));
         if next.cost < at.cost {
             x = trial;
             at = next;
+            minima = next_minima;
             lambda = (lambda / 3.0).max(1e-9);
         } else {
             lambda *= 4.0;

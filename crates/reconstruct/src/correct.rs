@@ -220,15 +220,17 @@ fn pooled_lobe(
         albedo_penalty: options.albedo_penalty,
         prior: None,
     };
-    // Each pixel is refitted from its free fit's normal and from its robust
-    // photometric-stereo start, and the better kept: with a narrow lobe every light's
-    // highlight makes a basin in the normal, and the free fit's normal (bent to suit its
-    // own lobe) can sit in the wrong one for the candidate's. (Seen while this was
-    // written, on the paper-size simulated varnish: F̄0 16 % high from the free normal
-    // alone, within 0.3 % from both.)
+    // At the first candidate each pixel is refitted from its free fit's normal and from
+    // its robust photometric-stereo start, and the better kept: with a narrow lobe every
+    // light's highlight makes a basin in the normal, and the free fit's normal (bent to
+    // suit its own lobe) can sit in the wrong one for the candidate's. (Seen while this
+    // was written, on the paper-size simulated varnish: F̄0 16 % high from the free
+    // normal alone, within 0.3 % from both.) Later candidates are near the last accepted
+    // one, so each pixel goes on from its minimum there (`warm`) in a few f64 steps: on
+    // the same varnish the lobes came out as from both starts every time, to 1e-8, in
+    // 0.6x the time.
     let starts = pooled.map(|_, obs| start_normal(obs, options.start));
-    // A pass at `lobe`: each pixel's refit (from `warm`, the minima of a nearby lobe,
-    // where given), polished, with its share of the pooled cost.
+    // A pass at `lobe`: each pixel's refit, polished, with its share of the pooled cost.
     let pass =
         |lobe: [f64; 2], warm: Option<&[Option<PixelFit>]>| -> (Pooled, Vec<Option<PixelFit>>) {
             let per_pixel = pooled.map_runs(|run, observations| {

@@ -1061,6 +1061,9 @@ pub fn grid_sample(width: usize, height: usize, count: usize) -> Vec<usize> {
         .collect()
 }
 
+/// Fit each of `candidates` on a grid sample of about `sample_pixels` pixels, by the
+/// solver the stack's fit will use (the lanes, where it uses them), and choose the one
+/// whose mean cost is lowest.
 pub fn choose_model<B: Bands + ?Sized>(
     bands: &B,
     options: &FitOptions,
@@ -1076,9 +1079,10 @@ pub fn choose_model<B: Bands + ?Sized>(
         .map(|&model| {
             let options = FitOptions { model, ..*options };
             let costs: Vec<f64> = set
-                .map(|_, obs| fit_pixel(obs, &frame, &options).map(|f| f.cost))
+                .map_runs(|_, observations| fit_run(observations, &frame, &options))
                 .into_iter()
                 .flatten()
+                .map(|f| f.cost)
                 .collect();
             (model, costs.iter().sum::<f64>() / costs.len().max(1) as f64)
         })

@@ -91,6 +91,10 @@ pub fn read_rgb(path: &Path) -> std::result::Result<Image, StoreError> {
         .all_channels()
         .first_valid_layer()
         .all_attributes()
+        // In this thread: exr's parallel decoding builds a thread pool per file, and the
+        // stack's readers already read frames side by side (measured at paper size: the
+        // readers' time 0.88 -> 0.75 s).
+        .non_parallel()
         .from_buffered(Cursor::new(bytes))
         .map_err(|e| decode(e.to_string()))?;
     let layer = &image.layer_data;

@@ -491,6 +491,17 @@ fn dot<S: Simd>(a: &V3<S>, b: &V3<S>) -> F<S> {
     a[0].mul_add(b[0], a[1].mul_add(b[1], a[2] * b[2]))
 }
 
+/// The unit normal n = m / |m|'s derivative along a tangent t of m: (t - n (n . t)) / |m|.
+#[inline(always)]
+fn normal_derivative<S: Simd>(n: &V3<S>, t: &V3<S>, inv_len: F<S>) -> V3<S> {
+    let along = dot(n, t);
+    [
+        (t[0] - n[0] * along) * inv_len,
+        (t[1] - n[1] * along) * inv_len,
+        (t[2] - n[2] * along) * inv_len,
+    ]
+}
+
 #[inline(always)]
 fn cross<S: Simd>(a: &V3<S>, b: &V3<S>) -> V3<S> {
     [
@@ -623,15 +634,17 @@ impl<S: Simd> Frame<S> {
 impl<S: Simd> AtParams<S> {
     #[inline(always)]
     fn new(model: Model, frame: &Frame<S>, view: &V3<S>, x: &[F<S>; 4]) -> Self {
-        let m: V3<S> = std::array::from_fn(|i| {
-            x[0].mul_add(frame.t1[i], x[1].mul_add(frame.t2[i], frame.n[i]))
-        });
+        // No `from_fn` or `map` here: the compiler left their closures out of line, where
+        // they lose the vector instructions (every lane operation a call: measured at 7 %
+        // of a paper-size reconstruction's time).
+        let m = |i: usize| x[0].mul_add(frame.t1[i], x[1].mul_add(frame.t2[i], frame.n[i]));
+        let m: V3<S> = [m(0), m(1), m(2)];
         let inv_len = dot(&m, &m).sqrt().recip();
-        let n = m.map(|c| c * inv_len);
-        let dn = [&frame.t1, &frame.t2].map(|t| {
-            let along = dot(&n, t);
-            std::array::from_fn(|i| (t[i] - n[i] * along) * inv_len)
-        });
+        let n = [m[0] * inv_len, m[1] * inv_len, m[2] * inv_len];
+        let dn = [
+            normal_derivative(&n, &frame.t1, inv_len),
+            normal_derivative(&n, &frame.t2, inv_len),
+        ];
         let cos_v = dot(&n, view);
         let inv_cos_v = cos_v.recip();
         let dcos_v = [dot(view, &dn[0]), dot(view, &dn[1])];

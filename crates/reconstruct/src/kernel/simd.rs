@@ -637,8 +637,12 @@ impl<S: Simd> AtParams<S> {
         // No `from_fn` or `map` here: the compiler left their closures out of line, where
         // they lose the vector instructions (every lane operation a call: measured at 7 %
         // of a paper-size reconstruction's time).
-        let m = |i: usize| x[0].mul_add(frame.t1[i], x[1].mul_add(frame.t2[i], frame.n[i]));
-        let m: V3<S> = [m(0), m(1), m(2)];
+        let (t1, t2) = (&frame.t1, &frame.t2);
+        let m: V3<S> = [
+            x[0].mul_add(t1[0], x[1].mul_add(t2[0], frame.n[0])),
+            x[0].mul_add(t1[1], x[1].mul_add(t2[1], frame.n[1])),
+            x[0].mul_add(t1[2], x[1].mul_add(t2[2], frame.n[2])),
+        ];
         let inv_len = dot(&m, &m).sqrt().recip();
         let n = [m[0] * inv_len, m[1] * inv_len, m[2] * inv_len];
         let dn = [

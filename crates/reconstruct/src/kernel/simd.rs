@@ -209,33 +209,42 @@ fn lockstep(
         "{:?} has no lane kernel",
         setup.model
     );
-    pulp::Arch::new().dispatch(Lockstep {
-        setup,
-        frame,
-        batch,
-        stop,
-        free,
-        enough,
-    })
+    // A loop of its own for each count of free parameters (a dispatch each): a refit's
+    // two build only their corner of the normal equations.
+    match free {
+        2 => pulp::Arch::new().dispatch(Lockstep::<2> {
+            setup,
+            frame,
+            batch,
+            stop,
+            enough,
+        }),
+        _ => pulp::Arch::new().dispatch(Lockstep::<4> {
+            setup,
+            frame,
+            batch,
+            stop,
+            enough,
+        }),
+    }
 }
 
-struct Lockstep<'a> {
+/// The parameters that move: the first `FREE` of (slope a, slope b, F0, σ).
+struct Lockstep<'a, const FREE: usize> {
     setup: &'a Setup,
     frame: &'a SurfaceFrame,
     batch: &'a Batch,
     stop: Stop,
-    /// The parameters that move: the first `free` of (slope a, slope b, F0, σ).
-    free: usize,
     /// Per pixel, a cost low enough to stop at (None: none is).
     enough: Option<&'a [f64]>,
 }
 
-impl WithSimd for Lockstep<'_> {
+impl<const FREE: usize> WithSimd for Lockstep<'_, FREE> {
     type Output = Vec<Minimum>;
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) -> Vec<Minimum> {
-        run(simd, &self)
+        run::<S, FREE>(simd, &self)
     }
 }
 
@@ -812,9 +821,11 @@ struct Evaluation<S: Simd> {
 const SCRATCH: usize = 9;
 
 /// Eq. 16's cost (with the prior) and its Gauss–Newton normal equations at `x`, lane by
-/// lane, as [`super::evaluate`] over all four parameters.
+/// lane, as [`super::evaluate`] over all four parameters: the equations' rows and columns
+/// of the first `FREE` (the rest left zero; each entry is summed alone, so those it has
+/// are the same whatever `FREE`).
 #[inline(always)]
-fn evaluate<S: Simd>(
+fn evaluate<S: Simd, const FREE: usize>(
     setup: &Setup,
     frame: &Frame<S>,
     soa: &[S::f32s],
@@ -844,27 +855,36 @@ fn evaluate<S: Simd>(
             cross[c] = r.mul_add(t.d, cross[c]);
             raw2[c] = r.mul_add(r, raw2[c]);
         }
-        for (v, ds) in vs.iter_mut().zip(&t.ds) {
+        for (v, ds) in vs.iter_mut().zip(&t.ds).take(FREE) {
             *v = t.d.mul_add(*ds, *v);
         }
-        for (v, dd) in vd.iter_mut().zip(&t.dd) {
+        for (v, dd) in vd.iter_mut().zip(&t.dd).take(FREE) {
             *v = t.d.mul_add(*dd, *v);
         }
         let out = &mut scratch[k * SCRATCH..(k + 1) * SCRATCH];
         out[0] = t.d.v;
         out[1] = t.s.v;
-        for p in 0..3 {
+        for p in 0..FREE.min(3) {
             out[2 + p] = t.dd[p].v;
         }
-        for p in 0..4 {
+        for p in 0..FREE {
             out[5 + p] = t.ds[p].v;
         }
     }
     let degenerate = dsum.le(F::splat(simd, 1e-12));
     let inv_dsum = dsum.max(F::splat(simd, 1e-30)).recip();
-    let albedo = cross.map(|c| c * inv_dsum);
-    let proj_s = vs.map(|v| v * inv_dsum);
-    let proj_d = vd.map(|v| v * inv_dsum);
+    let albedo = [
+        cross[0] * inv_dsum,
+        cross[1] * inv_dsum,
+        cross[2] * inv_dsum,
+    ];
+    let proj_s = [
+        vs[0] * inv_dsum,
+        vs[1] * inv_dsum,
+        vs[2] * inv_dsum,
+        vs[3] * inv_dsum,
+    ];
+    let proj_d = [vd[0] * inv_dsum, vd[1] * inv_dsum, vd[2] * inv_dsum];
     // Pass 2: the residuals with the albedo held, and the Jacobian's columns projected off
     // the diffuse direction (Kaufman's), w = (ds + t dd) - d (vs + t vd) / Σd².
     let mut cost = zero;
@@ -878,8 +898,17 @@ fn evaluate<S: Simd>(
         let (d, s) = (f(0), f(1));
         let dd = [f(2), f(3), f(4)];
         let ds = [f(5), f(6), f(7), f(8)];
-        let a: [F<S>; 4] = std::array::from_fn(|p| ds[p] - d * proj_s[p]);
-        let b: [F<S>; 3] = std::array::from_fn(|p| dd[p] - d * proj_d[p]);
+        let a = [
+            ds[0] - d * proj_s[0],
+            ds[1] - d * proj_s[1],
+            ds[2] - d * proj_s[2],
+            ds[3] - d * proj_s[3],
+        ];
+        let b = [
+            dd[0] - d * proj_d[0],
+            dd[1] - d * proj_d[1],
+            dd[2] - d * proj_d[2],
+        ];
         for c in 0..3 {
             let t = albedo[c];
             let r = at_(q + 7 + c) - s - d * t;
@@ -890,14 +919,14 @@ fn evaluate<S: Simd>(
                 t.mul_add(b[2], a[2]),
                 a[3],
             ];
-            for p in 0..4 {
+            for p in 0..FREE {
                 jtr[p] -= w[p] * r;
-                for q in p..4 {
+                for q in p..FREE {
                     jtj[sym(p, q)] = w[p].mul_add(w[q], jtj[sym(p, q)]);
                 }
             }
             if setup.albedo_penalty {
-                for p in 0..3 {
+                for p in 0..FREE.min(3) {
                     rdd[c][p] = r.mul_add(dd[p], rdd[c][p]);
                 }
             }
@@ -911,13 +940,14 @@ fn evaluate<S: Simd>(
             cost = excess.mul_add(excess, cost);
             let sign = t.ge(t.c(0.5)).select(t.c(1.0), t.c(-1.0));
             // dt = (Σ r dd - vs - t vd) / Σd², the albedo's own gradient.
-            let dt: [F<S>; 4] = std::array::from_fn(|p| {
+            let mut dt = [zero; 4];
+            for (p, dt) in dt.iter_mut().enumerate() {
                 let along = if p < 3 { rdd[c][p] - t * vd[p] } else { zero };
-                penalised.or_zero(sign * (along - vs[p]) * inv_dsum)
-            });
-            for p in 0..4 {
+                *dt = penalised.or_zero(sign * (along - vs[p]) * inv_dsum);
+            }
+            for p in 0..FREE {
                 jtr[p] = excess.mul_add(dt[p], jtr[p]);
-                for q in p..4 {
+                for q in p..FREE {
                     jtj[sym(p, q)] = dt[p].mul_add(dt[q], jtj[sym(p, q)]);
                 }
             }
@@ -936,11 +966,15 @@ fn evaluate<S: Simd>(
     // No light reaches the normal (as the reference: nothing explains the data).
     let nothing = raw2[0] + raw2[1] + raw2[2] + F::splat(simd, 1.0);
     let keep = !degenerate;
+    let mut albedo = albedo;
+    for v in albedo.iter_mut().chain(&mut jtj).chain(&mut jtr) {
+        *v = keep.or_zero(*v);
+    }
     Evaluation {
         cost: degenerate.select(nothing, cost),
-        albedo: albedo.map(|t| keep.or_zero(t)),
-        jtj: jtj.map(|v| keep.or_zero(v)),
-        jtr: jtr.map(|v| keep.or_zero(v)),
+        albedo,
+        jtj,
+        jtr,
     }
 }
 
@@ -951,29 +985,33 @@ fn evaluate<S: Simd>(
 fn damped_step<S: Simd>(e: &Evaluation<S>, lambda: F<S>, free: usize) -> ([F<S>; 4], M<S>) {
     let one = lambda.c(1.0);
     let zero = lambda.c(0.0);
-    let diag: [F<S>; 4] = std::array::from_fn(|p| {
-        lambda.mul_add(e.jtj[sym(p, p)], e.jtj[sym(p, p)]) + lambda.c(1e-18)
-    });
+    let mut diag = [zero; 4];
+    for (p, d) in diag.iter_mut().enumerate() {
+        *d = lambda.mul_add(e.jtj[sym(p, p)], e.jtj[sym(p, p)]) + lambda.c(1e-18);
+    }
     let mut ok = diag[0].gt(zero) & diag[1].gt(zero);
     for d in &diag[2..free.max(2)] {
         ok = ok & d.gt(zero);
     }
-    let scale = diag.map(|d| d.max(d.c(1e-30)).sqrt().recip());
-    let a = |p: usize, q: usize| {
-        if p == q {
-            one
-        } else if p >= free || q >= free {
-            zero
-        } else {
-            e.jtj[sym(p, q)] * scale[p] * scale[q]
-        }
-    };
-    let g: [F<S>; 4] = std::array::from_fn(|p| if p < free { -e.jtr[p] * scale[p] } else { zero });
+    let mut scale = diag;
+    for s in &mut scale {
+        *s = s.max(s.c(1e-30)).sqrt().recip();
+    }
+    let mut g = [zero; 4];
+    for p in 0..free {
+        g[p] = -e.jtr[p] * scale[p];
+    }
     let mut l = [[zero; 4]; 4];
     let mut inv = [zero; 4];
     for i in 0..4 {
         for j in 0..=i {
-            let mut sum = a(i, j);
+            let mut sum = if i == j {
+                one
+            } else if i >= free || j >= free {
+                zero
+            } else {
+                e.jtj[sym(i, j)] * scale[i] * scale[j]
+            };
             for (li, lj) in l[i].iter().zip(&l[j]).take(j) {
                 sum -= *li * *lj;
             }
@@ -1003,12 +1041,15 @@ fn damped_step<S: Simd>(e: &Evaluation<S>, lambda: F<S>, free: usize) -> ([F<S>;
         }
         x[i] = sum * inv[i];
     }
-    (std::array::from_fn(|p| x[p] * scale[p]), ok)
+    for (x, scale) in x.iter_mut().zip(&scale) {
+        *x = *x * *scale;
+    }
+    (x, ok)
 }
 
 /// The lockstep Levenberg–Marquardt loop over the whole batch (see the module doc).
 #[inline(always)]
-fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
+fn run<S: Simd, const FREE: usize>(simd: S, job: &Lockstep<'_, FREE>) -> Vec<Minimum> {
     let (setup, batch, stop) = (job.setup, job.batch, job.stop);
     let lanes = S::F32_LANES;
     assert!(lanes <= MAX_LANES);
@@ -1090,24 +1131,34 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
         let fresh_m = M::from_bits(simd, fresh);
         let stepping = M::from_bits(simd, live & !fresh);
         // The damped Gauss–Newton step, no longer than MAX_STEP in any parameter.
-        let (step, solved) = damped_step(&e, lambda, job.free);
-        let shrink = (0..4).fold(F::splat(simd, 1.0), |s, k| {
-            s.min(max_step[k] / step[k].abs().max(F::splat(simd, 1e-30)))
-        });
+        let (step, solved) = damped_step(&e, lambda, FREE);
+        let mut shrink = F::splat(simd, 1.0);
+        for (max, step) in max_step.iter().zip(&step) {
+            shrink = shrink.min(*max / step.abs().max(F::splat(simd, 1e-30)));
+        }
         let tried = stepping & solved;
-        let trial: [F<S>; 4] = std::array::from_fn(|k| {
+        let mut trial = x;
+        for k in 0..4 {
             let moved = shrink.mul_add(step[k], x[k]).max(lower[k]).min(upper[k]);
-            tried.select(moved, x[k])
-        });
+            trial[k] = tried.select(moved, x[k]);
+        }
         let soa_v = S::as_simd_f32s(&soa).0;
-        let en = evaluate(setup, &frame, soa_v, lights, &trial, &mut scratch);
+        let en = evaluate::<S, FREE>(setup, &frame, soa_v, lights, &trial, &mut scratch);
         // What happened in each lane.
         let unsolved = stepping & !solved;
         let improved = tried & en.cost.lt(e.cost);
         let rejected = tried & !improved;
         let gain = e.cost - en.cost;
-        let d: [F<S>; 4] = std::array::from_fn(|k| trial[k] - x[k]);
-        let moved = d.iter().fold(zero, |m, v| m.max(v.abs()));
+        let d = [
+            trial[0] - x[0],
+            trial[1] - x[1],
+            trial[2] - x[2],
+            trial[3] - x[3],
+        ];
+        let mut moved = zero;
+        for v in &d {
+            moved = moved.max(v.abs());
+        }
         let mut predicted = zero;
         for p in 0..4 {
             predicted -= F::splat(simd, 2.0) * e.jtr[p] * d[p];
@@ -1141,12 +1192,12 @@ fn run<S: Simd>(simd: S, job: &Lockstep<'_>) -> Vec<Minimum> {
             x[k] = improved.select(trial[k], x[k]);
         }
         let take = improved | fresh_m;
-        e = Evaluation {
-            cost: take.select(en.cost, e.cost),
-            albedo: std::array::from_fn(|c| take.select(en.albedo[c], e.albedo[c])),
-            jtj: std::array::from_fn(|i| take.select(en.jtj[i], e.jtj[i])),
-            jtr: std::array::from_fn(|i| take.select(en.jtr[i], e.jtr[i])),
-        };
+        e.cost = take.select(en.cost, e.cost);
+        for (kept, new) in (e.albedo.iter_mut().chain(&mut e.jtj).chain(&mut e.jtr))
+            .zip(en.albedo.iter().chain(&en.jtj).chain(&en.jtr))
+        {
+            *kept = take.select(*new, *kept);
+        }
         // Who stops, and whether as converged (the f64 loop's exits, lane by lane).
         let spent = evals.ge(max_evals);
         let out_of_damping = lambda.gt(F::splat(simd, 1e8));
@@ -1220,7 +1271,7 @@ fn evaluate_batch(
                         }
                     }
                     let x = points[i].map(|v| F::splat(simd, v as f32));
-                    let e = evaluate(
+                    let e = evaluate::<S, 4>(
                         setup,
                         &frame,
                         S::as_simd_f32s(&soa).0,

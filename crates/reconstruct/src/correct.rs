@@ -72,20 +72,15 @@ pub struct PaperBand {
     pub pixels: usize,
 }
 
-/// Every fitted pixel's highlight, as its fit found it (detection and the pooled estimate
-/// both rank pixels by it).
-pub fn highlights(fit: &StackFit) -> Vec<Option<Highlight>> {
-    fit.fits.iter().map(|f| f.map(|f| f.highlight)).collect()
-}
-
-/// The (peak, share, pixel) of each pixel of `region` with a highlight.
-fn ranked(highlights: &[Option<Highlight>], region: &[bool]) -> Vec<(f64, f64, usize)> {
-    highlights
+/// The (peak, share, pixel) of each fitted pixel of `region`, by the highlight its fit
+/// found (`PixelFit::highlight`: a refit keeps its free fit's).
+fn ranked(fit: &StackFit, region: &[bool]) -> Vec<(f64, f64, usize)> {
+    fit.fits
         .iter()
         .zip(region)
         .enumerate()
-        .filter_map(|(pixel, (h, inside))| {
-            let h = h.filter(|_| *inside)?;
+        .filter_map(|(pixel, (f, inside))| {
+            let h = f.filter(|_| *inside)?.highlight;
             Some((h.peak as f64, h.share as f64, pixel))
         })
         .collect()
@@ -135,18 +130,17 @@ pub fn paper_band(
 }
 
 /// The joint estimate over the region's highlight pixels (see the module doc), ranked by
-/// `highlights` (of the free fit). The search starts at `start` where given (a
+/// the highlight each pixel's free fit found. The search starts at `start` where given (a
 /// provisional lobe), else at the median free fit of the pooled pixels. None where the
 /// region has too few pixels for either estimate.
 pub fn joint<B: Bands + ?Sized>(
     bands: &B,
     fit: &StackFit,
-    highlights: &[Option<Highlight>],
     region: &[bool],
     options: &FitOptions,
     start: Option<[f64; 2]>,
 ) -> Result<Option<Correction>, ReconstructError> {
-    let mut all = ranked(highlights, region);
+    let mut all = ranked(fit, region);
     let region_pixels = all.len();
     let paper = paper_band(fit, &mut all, PAPER_BAND);
     let mut highlights: Vec<(f64, f64, usize)> = all
@@ -456,11 +450,10 @@ const MAJORITY_WINDOW: f64 = 0.05;
 pub fn detect_glossy<B: Bands + ?Sized>(
     bands: &B,
     fit: &StackFit,
-    highlights: &[Option<Highlight>],
     options: &FitOptions,
 ) -> Result<Option<(Vec<bool>, Detection)>, ReconstructError> {
-    let seeds = glossy_seeds(fit, highlights);
-    let Some(lobe) = seed_lobe(bands, fit, highlights, &seeds, options)? else {
+    let seeds = glossy_seeds(fit);
+    let Some(lobe) = seed_lobe(bands, fit, &seeds, options)? else {
         return Ok(None);
     };
     let cam = &bands.geometry().camera;
@@ -477,13 +470,14 @@ pub fn detect_glossy<B: Bands + ?Sized>(
 
 /// The pixels that can seed a varnished region: a narrow free lobe ([`SEED_MAX_SIGMA`])
 /// making up most of the response under its brightest highlight.
-pub fn glossy_seeds(fit: &StackFit, highlights: &[Option<Highlight>]) -> Vec<bool> {
+pub fn glossy_seeds(fit: &StackFit) -> Vec<bool> {
     fit.fits
         .iter()
-        .zip(highlights)
-        .map(|(f, h)| {
-            f.is_some_and(|f| f.sigma < SEED_MAX_SIGMA)
-                && h.is_some_and(|h| h.share as f64 >= HIGHLIGHT_SHARE && h.peak > 0.0)
+        .map(|f| {
+            f.is_some_and(|f| {
+                let h = f.highlight;
+                f.sigma < SEED_MAX_SIGMA && h.share as f64 >= HIGHLIGHT_SHARE && h.peak > 0.0
+            })
         })
         .collect()
 }
@@ -493,14 +487,13 @@ pub fn glossy_seeds(fit: &StackFit, highlights: &[Option<Highlight>]) -> Vec<boo
 pub fn seed_lobe<B: Bands + ?Sized>(
     bands: &B,
     fit: &StackFit,
-    highlights: &[Option<Highlight>],
     seeds: &[bool],
     options: &FitOptions,
 ) -> Result<Option<Correction>, ReconstructError> {
     if seeds.iter().filter(|s| **s).count() < MIN_SEEDS {
         return Ok(None);
     }
-    joint(bands, fit, highlights, seeds, options, None)
+    joint(bands, fit, seeds, options, None)
 }
 
 /// The pixels of `range` (frame indices) whose verdict is tested: one of each 2 x 2 block,

@@ -126,28 +126,26 @@ impl Method for PaintingsFit {
             None
         } else {
             listener.stage(Stage::GlossyDetection);
-            let highlights = correct::highlights(&stack_fit);
-            let region = match mask {
+            match mask {
                 Some(mask) => Some(mask),
-                None => correct::detect_glossy(bands, &stack_fit, &highlights, &options)?.map(
-                    |(region, found)| {
+                None => {
+                    correct::detect_glossy(bands, &stack_fit, &options)?.map(|(region, found)| {
                         glossy_detection = Some(found);
                         region
-                    },
-                ),
-            };
-            region.map(|region| (region, highlights))
+                    })
+                }
+            }
         };
         timings.detection_s = t.elapsed().as_secs_f64();
         check_cancelled(listener)?;
 
         let t = Instant::now();
         let mut correction = None;
-        if let Some((region, highlights)) = &region {
+        if let Some(region) = &region {
             listener.stage(Stage::Correction);
             // Detection's provisional lobe is a close start.
             let start = glossy_detection.as_ref().map(|d| [d.f0, d.sigma]);
-            correction = correct::joint(bands, &stack_fit, highlights, region, &options, start)?;
+            correction = correct::joint(bands, &stack_fit, region, &options, start)?;
             if let Some(c) = &correction {
                 correct::apply(bands, &mut stack_fit, region, c, &options)?;
             }
@@ -160,7 +158,7 @@ impl Method for PaintingsFit {
             &options,
             model_selection,
             summary,
-            region.map(|(region, _)| region),
+            region,
             correction,
             glossy_detection,
         ))

@@ -432,11 +432,10 @@ impl Job {
         Ok(())
     }
 
-    /// The whole frame's fits and highlights from every part's `fit` file.
+    /// The whole frame's fits from every part's `fit` file.
     fn load_fits(&self, count: u32) -> Result<FrameFits, PipelineError> {
         let files = self.read_all(Phase::Fit, count, false)?;
         let total = self.geometry.camera.pixel_count();
-        let with_highlights = self.recipe.glossy != GlossyRegion::None;
         let mut fits = Vec::with_capacity(total);
         let mut headers = Vec::new();
         for (k, (header, records)) in files.into_iter().enumerate() {
@@ -457,16 +456,7 @@ impl Job {
             fits,
             model: headers[0].model,
         };
-        let highlights = if with_highlights {
-            correct::highlights(&fit)
-        } else {
-            Vec::new()
-        };
-        Ok(FrameFits {
-            fit,
-            highlights,
-            headers,
-        })
+        Ok(FrameFits { fit, headers })
     }
 
     /// The varnished region and how it was found: read from the recipe's mask, or from
@@ -475,7 +465,6 @@ impl Job {
         &self,
         count: u32,
         fit: &StackFit,
-        highlights: &[Option<Highlight>],
     ) -> Result<(Option<Vec<bool>>, Option<Detection>), PipelineError> {
         if let GlossyRegion::Mask(_) = &self.recipe.glossy {
             let region =
@@ -509,7 +498,7 @@ impl Job {
             }
             r.end()?;
         }
-        let seeds = correct::glossy_seeds(fit, highlights);
+        let seeds = correct::glossy_seeds(fit);
         let (region, detection) =
             correct::region_from_verdicts(&seeds, &lobe, &tested, &verdicts, cam.width, cam.height);
         Ok((Some(region), Some(detection)))
@@ -536,12 +525,10 @@ impl Job {
                 header
             }
             Phase::Detect => {
-                let FrameFits {
-                    fit, highlights, ..
-                } = self.load_fits(part.count)?;
+                let FrameFits { fit, .. } = self.load_fits(part.count)?;
                 let options = paintings_fit::options_for(&own, &self.recipe, fit.model);
-                let seeds = correct::glossy_seeds(&fit, &highlights);
-                let lobe = correct::seed_lobe(&self.whole(), &fit, &highlights, &seeds, &options)?;
+                let seeds = correct::glossy_seeds(&fit);
+                let lobe = correct::seed_lobe(&self.whole(), &fit, &seeds, &options)?;
                 let mut header = self.header(phase, part, fit.model);
                 if let Some(lobe) = &lobe {
                     let cam = &self.geometry.camera;
@@ -557,18 +544,13 @@ impl Job {
                 header
             }
             Phase::Refit => {
-                let FrameFits {
-                    mut fit,
-                    highlights,
-                    ..
-                } = self.load_fits(part.count)?;
+                let FrameFits { mut fit, .. } = self.load_fits(part.count)?;
                 let options = paintings_fit::options_for(&own, &self.recipe, fit.model);
-                let (region, detection) = self.region(part.count, &fit, &highlights)?;
+                let (region, detection) = self.region(part.count, &fit)?;
                 let mut header = self.header(phase, part, fit.model);
                 if let Some(region) = &region {
                     let start = detection.as_ref().map(|d| [d.f0, d.sigma]);
-                    let correction =
-                        correct::joint(&self.whole(), &fit, &highlights, region, &options, start)?;
+                    let correction = correct::joint(&self.whole(), &fit, region, &options, start)?;
                     if let Some(c) = &correction {
                         correct::apply(&own, &mut fit, region, c, &options)?;
                         for f in &fit.fits[pixels.clone()] {
@@ -593,7 +575,6 @@ impl Job {
 /// The whole frame's free fits (the `fit` phase's), from every part.
 struct FrameFits {
     fit: StackFit,
-    highlights: Vec<Option<Highlight>>,
     /// The parts' `fit` headers, in part order.
     headers: Vec<Header>,
 }
@@ -675,13 +656,12 @@ pub fn merge(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
     }
     let FrameFits {
         fit: mut stack_fit,
-        highlights,
         headers: fit_headers,
     } = job.load_fits(count)?;
     let summary = FitSummary::of(&stack_fit);
     let options = paintings_fit::options_for(&job.whole(), recipe, stack_fit.model);
     let (region, detection, correction) = if phases.contains(&Phase::Refit) {
-        let (region, detection) = job.region(count, &stack_fit, &highlights)?;
+        let (region, detection) = job.region(count, &stack_fit)?;
         let files = job.read_all(Phase::Refit, count, false)?;
         let refit_headers: Vec<Header> = files.iter().map(|(h, _)| h.clone()).collect();
         agree(&refit_headers, "pooled lobes", |h| h.correction.clone())?;
@@ -717,7 +697,6 @@ pub fn merge(dir: &Path, recipe: &Recipe) -> Result<Report, PipelineError> {
         detection,
     );
     drop(stack_fit);
-    drop(highlights);
     // The parts' times, summed: the work the cluster did.
     let sum = |phase: Phase, value: fn(&Header) -> f64| -> f64 {
         phases

@@ -14,7 +14,7 @@ use crate::{Accumulator, Irradiance, ReconstructError, StackGeometry};
 use reflectd_core::store::manifest::{Stack, StackError};
 
 /// Bytes of memory per pixel that a reconstruction keeps for the whole frame besides the
-/// responses (the per-pixel fits, highlights, region masks and the output maps), measured
+/// responses (the per-pixel fits, region masks and the output maps), measured
 /// from the types (checked below): used to choose a band height.
 pub const KEPT_BYTES_PER_PIXEL: usize = 200;
 
@@ -147,16 +147,15 @@ impl TiledStack {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fit::{Highlight, PixelFit};
+    use crate::fit::PixelFit;
     use std::mem::size_of;
 
     /// What stays for the whole frame fits in the bytes a band height is chosen by: the
-    /// fits and their highlights ranked, the maps (normal, albedo, residual, lights used,
+    /// fits (each with its highlight), the maps (normal, albedo, residual, lights used,
     /// valid, F0, roughness, height) and the glossy region.
     #[test]
     fn the_kept_state_fits_in_its_estimate() {
         let kept = size_of::<Option<PixelFit>>()
-            + size_of::<Option<Highlight>>()
             + 2 * size_of::<[f32; 3]>()
             + 4 * size_of::<f32>()
             + size_of::<u8>()

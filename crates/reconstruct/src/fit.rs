@@ -146,15 +146,33 @@ impl Problem<'_> {
                 *at = (t.diffuse, t.specular);
             }
         });
+        let fit = PixelFit {
+            normal,
+            albedo,
+            f0,
+            sigma,
+            cost,
+            mask: self.mask,
+            evals,
+            highlight: Highlight::default(),
+        };
+        self.seen(fit, |n| seen[n])
+    }
+
+    /// `fit` with its highlight, and its cast shadows (as [`Problem::fit_seen`]), from
+    /// `terms`: each light's (diffuse factor, specular response) at the fit.
+    fn seen(&self, fit: PixelFit, terms: impl Fn(usize) -> (f64, f64)) -> (PixelFit, LightMask) {
         let obs = self.obs;
+        let albedo = fit.albedo;
         let channel = brightest_channel(obs.responses, obs.lights.len());
         // The brightest specular light's terms; ties to the earlier.
         let (mut peak, mut peak_diffuse) = (0.0, 0.0);
         let mut shadows = 0;
-        for (n, &(diffuse, specular)) in seen.iter().enumerate().take(obs.lights.len()) {
+        for n in 0..obs.lights.len().min(MAX_LIGHTS) {
             if self.mask & (1 << n) == 0 {
                 continue;
             }
+            let (diffuse, specular) = terms(n);
             if specular > peak {
                 (peak, peak_diffuse) = (specular, diffuse);
             }
@@ -164,20 +182,11 @@ impl Problem<'_> {
             }
         }
         let total = peak + peak_diffuse * albedo[channel].max(0.0);
-        let fit = PixelFit {
-            normal,
-            albedo,
-            f0,
-            sigma,
-            cost,
-            mask: self.mask,
-            evals,
-            highlight: Highlight {
-                peak: peak as f32,
-                share: (peak / total.max(1e-12)) as f32,
-            },
+        let highlight = Highlight {
+            peak: peak as f32,
+            share: (peak / total.max(1e-12)) as f32,
         };
-        (fit, shadows)
+        (PixelFit { highlight, ..fit }, shadows)
     }
 
     /// The cost of Eq. 16 for a normal, F0 and σ, and the albedo of Eq. 15.
@@ -571,14 +580,24 @@ fn fit_run_in_lanes(
         pending.push((i, mask, start));
     }
     let minima = kernel::simd::minimize(&setup, frame, &batch, options.lm_stop);
+    let at = evaluate_minima(options, frame, &batch, &minima);
     let mut refits = batch_for(observations);
     let mut refit_pending = Vec::new();
     for (k, (&(i, mask, start), m)) in pending.iter().zip(minima).enumerate() {
         let obs = observations[i]
             .as_ref()
             .expect("pending pixels are observed");
-        let (fit, shadows) =
-            finish_lanes_fit(obs, frame, options, &setup, mask, start, m, batch.signal(k));
+        let (fit, shadows) = finish_lanes_fit(
+            obs,
+            frame,
+            options,
+            &setup,
+            mask,
+            start,
+            m,
+            batch.signal(k),
+            at.get(k),
+        );
         if options.reject_shadows && shadows != 0 && (fit.mask & !shadows).count_ones() >= 4 {
             // From the first fit's normal but fresh specular values (as `fit_from`).
             let mask = fit.mask & !shadows;
@@ -591,6 +610,7 @@ fn fit_run_in_lanes(
     }
     if !refits.is_empty() {
         let minima = kernel::simd::minimize(&setup, frame, &refits, options.lm_stop);
+        let at = evaluate_minima(options, frame, &refits, &minima);
         for (k, (&(i, mask, start, evals), m)) in refit_pending.iter().zip(minima).enumerate() {
             let obs = observations[i]
                 .as_ref()
@@ -604,6 +624,7 @@ fn fit_run_in_lanes(
                 start,
                 m,
                 refits.signal(k),
+                at.get(k),
             );
             fits[i] = Some(PixelFit {
                 evals: evals + refit.evals,
@@ -614,8 +635,21 @@ fn fit_run_in_lanes(
     fits
 }
 
-/// A pixel's fit from its lanes minimum: checked as the f64 path checks its own, and
-/// handed to the simplex (in f64) where that asks for it.
+/// Eq. 16's cost (no prior), the albedo and the lights' terms at each of `batch`'s
+/// `minima`, in the lanes.
+fn evaluate_minima(
+    options: &FitOptions,
+    frame: &SurfaceFrame,
+    batch: &kernel::simd::Batch,
+    minima: &[kernel::Minimum],
+) -> kernel::simd::Evaluated {
+    let points: Vec<[f64; 4]> = minima.iter().map(|m| m.x).collect();
+    kernel::simd::evaluate_at(&refit_setup(options), frame, batch, &points)
+}
+
+/// A pixel's fit from its lanes minimum and the lanes' evaluation there (`at`): checked
+/// as the f64 path checks its own, and handed to the simplex (in f64) where that asks
+/// for it.
 #[allow(clippy::too_many_arguments)]
 fn finish_lanes_fit(
     obs: &Observation<'_>,
@@ -626,20 +660,35 @@ fn finish_lanes_fit(
     start: [f64; 4],
     m: kernel::Minimum,
     signal: f64,
+    at: kernel::simd::EvaluatedAt<'_>,
 ) -> (PixelFit, LightMask) {
     let problem = Problem::new(obs, options, mask);
-    let (x, evals) = if needs_simplex(&m, signal) {
+    if needs_simplex(&m, signal) {
         let pixel = kernel::Pixel::new(obs, mask);
         // The lanes' minimum at f64's cost, comparable with the polished simplex's.
         let m = kernel::Minimum {
             cost: kernel::evaluate::<4>(setup, frame, &pixel, &m.x).cost,
             ..m
         };
-        simplex_fallback(&problem, frame, options, setup, &pixel, start, &m)
-    } else {
-        (m.x, m.evals)
+        let (x, evals) = simplex_fallback(&problem, frame, options, setup, &pixel, start, &m);
+        return fit_at_params(&problem, frame, x, evals);
+    }
+    // The lanes' evaluation at their minimum, as `fit_at_params` makes it in f64.
+    let fit = PixelFit {
+        normal: frame.normal(m.x[0], m.x[1]),
+        albedo: at.albedo,
+        f0: m.x[2].clamp(F0_RANGE.0, F0_RANGE.1),
+        sigma: m.x[3].clamp(SIGMA_RANGE.0, SIGMA_RANGE.1),
+        cost: at.cost,
+        mask,
+        evals: m.evals,
+        highlight: Highlight::default(),
     };
-    fit_at_params(&problem, frame, x, evals)
+    problem.seen(fit, |n| {
+        at.terms
+            .get(n)
+            .map_or((0.0, 0.0), |t| (t[0] as f64, t[1] as f64))
+    })
 }
 
 /// Fit a run of observations with `options`' solver: in lanes where it uses them, else

@@ -196,6 +196,133 @@ pub fn minimize_normal_until(
     lockstep(setup, frame, batch, stop, 2, Some(enough))
 }
 
+/// Eq. 16's cost (with `setup`'s penalty and prior), the albedo and every light's diffuse
+/// factor and specular response at one point per pixel of `batch` (where its fit stopped):
+/// what a fit reports besides its parameters, from one more evaluation in the lanes
+/// instead of one in f64 per pixel.
+///
+/// Panics as [`minimize`], or if `points` is not one point per pixel of `batch`.
+pub fn evaluate_at(
+    setup: &Setup,
+    frame: &SurfaceFrame,
+    batch: &Batch,
+    points: &[Params],
+) -> Evaluated {
+    assert!(
+        supports(setup.model),
+        "{:?} has no lane kernel",
+        setup.model
+    );
+    assert_eq!(points.len(), batch.len(), "one point per pixel");
+    pulp::Arch::new().dispatch(EvaluateAt {
+        setup,
+        frame,
+        batch,
+        points,
+    })
+}
+
+/// [`evaluate_at`]'s values, in the batch's order.
+#[derive(Clone, Debug)]
+pub struct Evaluated {
+    lights: usize,
+    costs: Vec<f64>,
+    albedos: Vec<[f64; 3]>,
+    /// Each pixel's lights' (diffuse factor, specular response), pixel-major.
+    terms: Vec<[f32; 2]>,
+}
+
+impl Evaluated {
+    /// Pixel `i`'s values.
+    pub fn get(&self, i: usize) -> EvaluatedAt<'_> {
+        EvaluatedAt {
+            cost: self.costs[i],
+            albedo: self.albedos[i],
+            terms: &self.terms[i * self.lights..(i + 1) * self.lights],
+        }
+    }
+}
+
+/// One pixel's [`Evaluated`] values.
+#[derive(Clone, Copy, Debug)]
+pub struct EvaluatedAt<'a> {
+    pub cost: f64,
+    pub albedo: [f64; 3],
+    /// (diffuse factor, specular response) per light of the batch: zero for a light
+    /// outside the pixel's mask or behind its normal.
+    pub terms: &'a [[f32; 2]],
+}
+
+struct EvaluateAt<'a> {
+    setup: &'a Setup,
+    frame: &'a SurfaceFrame,
+    batch: &'a Batch,
+    points: &'a [Params],
+}
+
+impl WithSimd for EvaluateAt<'_> {
+    type Output = Evaluated;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) -> Evaluated {
+        let EvaluateAt {
+            setup,
+            frame,
+            batch,
+            points,
+        } = self;
+        let lanes = S::F32_LANES;
+        let (lights, stride, count) = (batch.lights, batch.stride(), batch.len());
+        let frame = Frame::new(simd, frame);
+        let mut soa = vec![0.0f32; stride * lanes];
+        let mut scratch = vec![simd.splat_f32s(0.0); lights * SCRATCH];
+        let mut out = Evaluated {
+            lights,
+            costs: Vec::with_capacity(count),
+            albedos: Vec::with_capacity(count),
+            terms: Vec::with_capacity(count * lights),
+        };
+        for first in (0..count).step_by(lanes) {
+            let filled = lanes.min(count - first);
+            let mut x = [F::splat(simd, 0.0); 4];
+            for j in 0..lanes {
+                // Lanes past the batch's end repeat its last pixel; nobody reads them.
+                let i = first + j.min(filled - 1);
+                for (q, value) in batch.data[i * stride..(i + 1) * stride].iter().enumerate() {
+                    soa[q * lanes + j] = *value;
+                }
+                for (k, x) in x.iter_mut().enumerate() {
+                    set_lane(x, j, points[i][k].clamp(LOWER[k], UPPER[k]) as f32);
+                }
+            }
+            let soa_v = S::as_simd_f32s(&soa).0;
+            // No free parameter: the terms alone, no derivatives.
+            let e = evaluate::<S, 0>(setup, &frame, soa_v, lights, &x, &mut scratch);
+            for j in 0..filled {
+                out.costs.push(lane(e.cost, j) as f64);
+                out.albedos.push([
+                    lane(e.albedo[0], j) as f64,
+                    lane(e.albedo[1], j) as f64,
+                    lane(e.albedo[2], j) as f64,
+                ]);
+                for k in 0..lights {
+                    let at = |q: usize| {
+                        lane(
+                            F {
+                                simd,
+                                v: scratch[k * SCRATCH + q],
+                            },
+                            j,
+                        )
+                    };
+                    out.terms.push([at(0), at(1)]);
+                }
+            }
+        }
+        out
+    }
+}
+
 fn lockstep(
     setup: &Setup,
     frame: &SurfaceFrame,
@@ -1327,7 +1454,8 @@ mod tests {
                 let mut batch = Batch::new(lights.len());
                 let mut data = Vec::new();
                 let mut points = Vec::new();
-                for _ in 0..40 {
+                // Not a multiple of any lane count: a last vector part full.
+                for _ in 0..43 {
                     let normal = DVec3::new(
                         rng.random_range(-0.3..0.3),
                         rng.random_range(-0.3..0.3),
@@ -1369,6 +1497,8 @@ mod tests {
                     batch.push(&obs, *mask, [0.0; 4]);
                 }
                 let lanes = evaluate_batch(&setup, &frame, &batch, &points);
+                // Many pixels a vector, no derivatives: the same numbers, and the terms.
+                let at = evaluate_at(&setup, &frame, &batch, &points);
                 for (i, ((responses, view, mask), x)) in data.iter().zip(&points).enumerate() {
                     let obs = Observation {
                         responses,
@@ -1387,6 +1517,21 @@ mod tests {
                     );
                     for c in 0..3 {
                         assert!((e.albedo[c] - f.albedo[c]).abs() < 1e-5, "{model:?} albedo");
+                    }
+                    let a = at.get(i);
+                    assert_eq!((a.cost, a.albedo), (e.cost, e.albedo), "{model:?} {i}");
+                    let normal = frame.normal(x[0], x[1]);
+                    for (k, l) in lights.iter().enumerate() {
+                        let t = terms(model, normal, *l, *view, x[2], x[3]);
+                        let (d, s) = match mask & (1 << k) {
+                            0 => (0.0, 0.0),
+                            _ => (t.diffuse, t.specular),
+                        };
+                        let [ld, ls] = a.terms[k].map(f64::from);
+                        assert!(
+                            (ld - d).abs() < 1e-5 && (ls - s).abs() <= 1e-4 * s + 1e-6,
+                            "{model:?} {i} light {k}: ({ld}, {ls}) vs ({d}, {s})"
+                        );
                     }
                     let g = f.jtr.iter().map(|v| v.abs()).fold(0.0, f64::max);
                     for p in 0..4 {

@@ -450,7 +450,8 @@ fn minimise(
             let setup = lm_setup(options);
             let m = kernel::minimize::<4>(&setup, frame, &pixel, start, options.lm_stop);
             if needs_simplex(&m, pixel.signal()) {
-                simplex_fallback(&problem, frame, options, &setup, &pixel, start, &m)
+                let cost = |x: &[f64; 4]| problem.cost(frame.normal(x[0], x[1]), x[2], x[3]).0;
+                simplex_fallback(cost, frame, options, &setup, &pixel, start, &m)
             } else {
                 (m.x, m.evals)
             }
@@ -482,11 +483,24 @@ fn simplex(
     from: [f64; 4],
     tolerances: Tolerances,
 ) -> nelder_mead::Minimum<4> {
+    simplex_on(
+        |x| problem.cost(frame.normal(x[0], x[1]), x[2], x[3]).0,
+        from,
+        tolerances,
+    )
+}
+
+/// [`simplex`] on a `cost` of (a, b, F0, σ), F0 and σ within their ranges.
+fn simplex_on(
+    mut cost: impl FnMut(&[f64; 4]) -> f64,
+    from: [f64; 4],
+    tolerances: Tolerances,
+) -> nelder_mead::Minimum<4> {
     nelder_mead::minimize::<4, 5>(
         |x| {
             let (f0, wall_f0) = bounded(x[2], F0_RANGE);
             let (sigma, wall_sigma) = bounded(x[3], SIGMA_RANGE);
-            problem.cost(frame.normal(x[0], x[1]), f0, sigma).0 + wall_f0 + wall_sigma
+            cost(&[x[0], x[1], f0, sigma]) + wall_f0 + wall_sigma
         },
         from,
         [0.05, 0.05, 0.02, 0.1],
@@ -521,10 +535,11 @@ fn needs_simplex(m: &kernel::Minimum, signal: f64) -> bool {
     at_bound || poor || !m.converged
 }
 
-/// The simplex from the start, or from where LM stopped if it was still going, polished
-/// by LM so that both ends are compared on the same cost; the better of that and `m`.
+/// The simplex (on `cost`, Eq. 16 at (a, b, F0, σ)) from the start, or from where LM
+/// stopped if it was still going, polished by LM so that both ends are compared on the
+/// same cost; the better of that and `m`.
 fn simplex_fallback(
-    problem: &Problem<'_>,
+    cost: impl FnMut(&[f64; 4]) -> f64,
     frame: &SurfaceFrame,
     options: &FitOptions,
     setup: &kernel::Setup,
@@ -537,7 +552,7 @@ fn simplex_fallback(
         f_tol: FALLBACK_F_TOL * m.cost,
         ..options.tolerances
     };
-    let n = simplex(problem, frame, if m.converged { start } else { m.x }, loose);
+    let n = simplex_on(cost, if m.converged { start } else { m.x }, loose);
     let p = kernel::minimize::<4>(setup, frame, pixel, n.x, options.lm_stop);
     let evals = m.evals + n.evals + p.evals;
     if p.cost < m.cost {
@@ -670,7 +685,10 @@ fn finish_lanes_fit(
             cost: kernel::evaluate::<4>(setup, frame, &pixel, &m.x).cost,
             ..m
         };
-        let (x, evals) = simplex_fallback(&problem, frame, options, setup, &pixel, start, &m);
+        // The simplex's hundreds of evaluations of this pixel, its lights in the lanes.
+        let mut lanes = kernel::simd::PixelCost::new(&refit_setup(options), frame, obs, mask);
+        let cost = |x: &[f64; 4]| lanes.cost(x);
+        let (x, evals) = simplex_fallback(cost, frame, options, setup, &pixel, start, &m);
         return fit_at_params(&problem, frame, x, evals);
     }
     // The lanes' evaluation at their minimum, as `fit_at_params` makes it in f64.

@@ -323,6 +323,158 @@ impl WithSimd for EvaluateAt<'_> {
     }
 }
 
+/// One pixel's Eq. 16 cost (with `setup`'s penalty and prior) at any parameters, its
+/// lights in the lanes: for the simplex, which evaluates one pixel hundreds of times.
+#[derive(Clone, Debug)]
+pub struct PixelCost {
+    arch: pulp::Arch,
+    setup: Setup,
+    frame: SurfaceFrame,
+    view: [f32; 3],
+    /// The pixel's lights, padded with dark ones (as a [`Batch`] stores a light outside
+    /// the mask) to a multiple of any vector's lanes.
+    lights: usize,
+    /// Quantity-major: `data[q * lights + k]` is value `q` of light `k`, in a [`Batch`]'s
+    /// per-light order.
+    data: Vec<f32>,
+    /// Each light's (d, s) between the two passes.
+    scratch: Vec<f32>,
+}
+
+impl PixelCost {
+    /// Panics as [`minimize`].
+    pub fn new(
+        setup: &Setup,
+        frame: &SurfaceFrame,
+        obs: &Observation<'_>,
+        mask: LightMask,
+    ) -> PixelCost {
+        assert!(
+            supports(setup.model),
+            "{:?} has no lane kernel",
+            setup.model
+        );
+        let mut batch = Batch::new(obs.lights.len());
+        batch.push(obs, mask, [0.0; 4]);
+        let lights = obs.lights.len().div_ceil(MAX_LANES).max(1) * MAX_LANES;
+        let away = [-obs.view, obs.view].map(|v| [v.x, v.y, v.z].map(|c| c as f32));
+        let dark = [
+            away[0][0], away[0][1], away[0][2], away[1][0], away[1][1], away[1][2], 1.0, 0.0, 0.0,
+            0.0,
+        ];
+        let mut data = vec![0.0f32; PER_LIGHT * lights];
+        for k in 0..lights {
+            let values = match k < obs.lights.len() {
+                true => &batch.data[VIEW + k * PER_LIGHT..VIEW + (k + 1) * PER_LIGHT],
+                false => &dark[..],
+            };
+            for (q, value) in values.iter().enumerate() {
+                data[q * lights + k] = *value;
+            }
+        }
+        PixelCost {
+            arch: pulp::Arch::new(),
+            setup: *setup,
+            frame: *frame,
+            view: [batch.data[0], batch.data[1], batch.data[2]],
+            lights,
+            data,
+            scratch: vec![0.0; 2 * lights],
+        }
+    }
+
+    /// The cost at `x` (slopes, F0, σ; within the parameters' bounds).
+    pub fn cost(&mut self, x: &[f64; 4]) -> f64 {
+        self.arch.dispatch(CostAt { pixel: self, x })
+    }
+}
+
+struct CostAt<'a> {
+    pixel: &'a mut PixelCost,
+    x: &'a [f64; 4],
+}
+
+impl WithSimd for CostAt<'_> {
+    type Output = f64;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) -> f64 {
+        let CostAt { pixel, x: params } = self;
+        let (setup, lights) = (pixel.setup, pixel.lights);
+        let splat = |v: f32| F::splat(simd, v);
+        let frame = Frame::new(simd, &pixel.frame);
+        let view = pixel.view.map(splat);
+        let x = [
+            splat(params[0] as f32),
+            splat(params[1] as f32),
+            splat(params[2] as f32),
+            splat(params[3] as f32),
+        ];
+        let at = AtParams::new(setup.model, &frame, &view, &x);
+        let data = S::as_simd_f32s(&pixel.data).0;
+        let scratch = S::as_mut_simd_f32s(&mut pixel.scratch).0;
+        let vectors = lights / S::F32_LANES;
+        let v = |q: usize, g: usize| F {
+            simd,
+            v: data[q * vectors + g],
+        };
+        let zero = splat(0.0);
+        // Pass 1, as `evaluate`'s: the terms, Σd² and Σ(p - s)d, over the lanes' lights.
+        let (mut dsum, mut cross, mut raw2) = (zero, [zero; 3], [zero; 3]);
+        for g in 0..vectors {
+            let l = [v(0, g), v(1, g), v(2, g)];
+            let h = [v(3, g), v(4, g), v(5, g)];
+            let t = at.light(setup.model, &l, &h, v(6, g));
+            dsum = t.d.mul_add(t.d, dsum);
+            for c in 0..3 {
+                let r = v(7 + c, g) - t.s;
+                cross[c] = r.mul_add(t.d, cross[c]);
+                raw2[c] = r.mul_add(r, raw2[c]);
+            }
+            scratch[2 * g] = t.d.v;
+            scratch[2 * g + 1] = t.s.v;
+        }
+        let sum = |v: F<S>| simd.reduce_sum_f32s(v.v);
+        let dsum = sum(dsum);
+        if dsum <= 1e-12 {
+            // No light reaches the normal (as `evaluate`: nothing explains the data).
+            return (sum(raw2[0]) + sum(raw2[1]) + sum(raw2[2])) as f64 + 1.0;
+        }
+        let albedo = cross.map(|c| sum(c) / dsum);
+        // Pass 2: the residuals with the albedo held.
+        let mut cost = zero;
+        for g in 0..vectors {
+            let (d, s) = (
+                F {
+                    simd,
+                    v: scratch[2 * g],
+                },
+                F {
+                    simd,
+                    v: scratch[2 * g + 1],
+                },
+            );
+            for (c, t) in albedo.iter().enumerate() {
+                let r = v(7 + c, g) - s - d * splat(*t);
+                cost = r.mul_add(r, cost);
+            }
+        }
+        let mut cost = sum(cost) as f64;
+        if setup.albedo_penalty {
+            for t in albedo {
+                let excess = ((t - 0.5).abs() - 0.5).max(0.0) as f64;
+                cost += excess * excess;
+            }
+        }
+        if let Some(prior) = setup.prior {
+            let rf = prior.f0_weight * (params[2] - prior.f0);
+            let rs = prior.sigma_weight * (params[3] - prior.sigma);
+            cost += rf * rf + rs * rs;
+        }
+        cost
+    }
+}
+
 fn lockstep(
     setup: &Setup,
     frame: &SurfaceFrame,
@@ -1520,6 +1672,13 @@ mod tests {
                     }
                     let a = at.get(i);
                     assert_eq!((a.cost, a.albedo), (e.cost, e.albedo), "{model:?} {i}");
+                    // One pixel, its lights in the lanes.
+                    let one = PixelCost::new(&setup, &frame, &obs, *mask).cost(x);
+                    assert!(
+                        (one - f.cost).abs() <= 1e-4 * f.cost + 1e-7 * scale,
+                        "{model:?} {i}: one pixel's cost {one} vs {}",
+                        f.cost
+                    );
                     let normal = frame.normal(x[0], x[1]);
                     for (k, l) in lights.iter().enumerate() {
                         let t = terms(model, normal, *l, *view, x[2], x[3]);

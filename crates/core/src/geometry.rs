@@ -117,40 +117,62 @@ pub fn surface_points(camera: &CameraModel, surface: &Plane) -> Option<Vec<Optio
 }
 
 /// Each pixel's point on the surface plane, computed when asked (a stored frame of them
-/// would cost 32 bytes a pixel).
-#[derive(Clone, Copy, Debug)]
+/// would cost 32 bytes a pixel). What is the same for a whole row, column or frame is
+/// computed once, by the same operations as [`CameraModel::ray_direction`] and
+/// [`Plane::intersect`], so the points are theirs to the bit.
+#[derive(Clone, Debug)]
 pub struct SurfacePoints {
-    camera: CameraModel,
+    origin: DVec3,
     basis: CameraBasis,
-    surface: Plane,
+    /// (u - cx) / fx at each column's pixel centre, and (v - cy) / fy at each row's.
+    across: Vec<f64>,
+    down: Vec<f64>,
+    /// The plane's unit normal, and the distance along it from the camera to the plane.
+    normal: DVec3,
+    offset: f64,
 }
 
 impl SurfacePoints {
     /// None when the camera pose is degenerate.
     pub fn new(camera: &CameraModel, surface: &Plane) -> Option<SurfacePoints> {
+        let k = &camera.intrinsics;
+        let origin = camera.pose.position;
+        let normal = surface.normal.normalize_or_zero();
         Some(SurfacePoints {
-            camera: *camera,
+            origin,
             basis: camera.basis()?,
-            surface: *surface,
+            across: (0..camera.width)
+                .map(|i| (i as f64 + 0.5 - k.cx) / k.fx)
+                .collect(),
+            down: (0..camera.height)
+                .map(|j| (j as f64 + 0.5 - k.cy) / k.fy)
+                .collect(),
+            normal,
+            offset: (surface.point - origin).dot(normal),
         })
     }
 
     pub fn len(&self) -> usize {
-        self.camera.pixel_count()
+        self.across.len() * self.down.len()
     }
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
 
-    /// Where pixel `pixel`'s centre ray meets the plane (None if it misses).
+    /// Where pixel `pixel`'s centre ray meets the plane (None if it misses, or the pixel
+    /// is outside the frame).
     pub fn get(&self, pixel: usize) -> Option<DVec3> {
-        let w = self.camera.width as usize;
-        let (i, j) = (pixel % w, pixel / w);
-        let dir = self
-            .camera
-            .ray_direction(&self.basis, i as f64 + 0.5, j as f64 + 0.5);
-        self.surface.intersect(self.camera.pose.position, dir)
+        let w = self.across.len().max(1);
+        let (across, down) = (self.across.get(pixel % w)?, self.down.get(pixel / w)?);
+        let b = &self.basis;
+        let dir = (b.forward + *across * b.right + *down * b.down).normalize();
+        let denom = dir.dot(self.normal);
+        if denom.abs() < 1e-12 {
+            return None;
+        }
+        let t = self.offset / denom;
+        (t > 0.0).then(|| self.origin + t * dir)
     }
 }
 
@@ -263,6 +285,35 @@ mod tests {
                 up: DVec3::Y,
             },
         }
+    }
+
+    /// The points a frame's rows, columns and plane are computed once for are each
+    /// pixel's ray meeting the plane, to the bit; outside the frame, none.
+    #[test]
+    fn surface_points_are_the_rays_meeting_the_plane() {
+        let cam = CameraModel {
+            pose: Pose {
+                position: DVec3::new(0.3, -0.2, 1.1),
+                look_at: DVec3::new(0.02, 0.01, 0.0),
+                up: DVec3::Y,
+            },
+            ..overhead()
+        };
+        let plane = Plane {
+            point: DVec3::new(0.0, 0.0, 0.01),
+            normal: DVec3::new(0.05, -0.02, 2.0),
+        };
+        let points = SurfacePoints::new(&cam, &plane).unwrap();
+        let basis = cam.basis().unwrap();
+        assert_eq!(points.len(), 200 * 100);
+        for pixel in 0..points.len() {
+            let (i, j) = (pixel % 200, pixel / 200);
+            let ray = cam.ray_direction(&basis, i as f64 + 0.5, j as f64 + 0.5);
+            let expected = plane.intersect(cam.pose.position, ray);
+            assert!(expected.is_some());
+            assert_eq!(points.get(pixel), expected, "pixel {pixel}");
+        }
+        assert_eq!(points.get(points.len()), None);
     }
 
     #[test]

@@ -14,7 +14,6 @@ use rayon::prelude::*;
 
 use super::observation::{Observation, SurfaceFrame};
 use super::{Accumulator, Irradiance, ReconstructError, StackGeometry};
-use reflectd_core::store::manifest::LightSpec;
 
 /// A stack's pixels, visited a band of rows at a time.
 pub trait Bands: Sync {
@@ -202,11 +201,12 @@ fn in_band(pixels: &[usize], first: usize, band: &Accumulator) -> Vec<usize> {
 /// them many times (§5.3's pooled search, the model choice) without reading the frames
 /// again.
 pub struct PixelSet {
-    lights: Vec<LightSpec>,
-    camera: DVec3,
-    /// Frame indices, ascending; each has its surface point and its responses.
+    lights: usize,
+    /// Frame indices, ascending; each has its view, its light directions and its
+    /// responses (computed once: a pooled search visits them a dozen times).
     pixels: Vec<usize>,
-    points: Vec<DVec3>,
+    views: Vec<DVec3>,
+    directions: Vec<DVec3>,
     responses: Vec<f32>,
 }
 
@@ -222,11 +222,12 @@ impl PixelSet {
         sorted.dedup();
         let geometry = bands.geometry();
         let n = geometry.lights.len();
+        let camera = geometry.camera.pose.position;
         let mut set = PixelSet {
-            lights: geometry.lights.clone(),
-            camera: geometry.camera.pose.position,
+            lights: n,
             pixels: Vec::with_capacity(sorted.len()),
-            points: Vec::with_capacity(sorted.len()),
+            views: Vec::with_capacity(sorted.len()),
+            directions: Vec::with_capacity(sorted.len() * n),
             responses: Vec::with_capacity(sorted.len() * n * 3),
         };
         bands.visit(&mut |band, first| {
@@ -236,7 +237,9 @@ impl PixelSet {
                     continue;
                 };
                 set.pixels.push(first + local);
-                set.points.push(point);
+                set.views.push((camera - point).normalize());
+                set.directions
+                    .extend(geometry.lights.iter().map(|l| l.direction_from(point)));
                 set.responses
                     .extend_from_slice(&band.responses[local * n * 3..(local + 1) * n * 3]);
             }
@@ -257,29 +260,14 @@ impl PixelSet {
         &self,
         f: impl Fn(std::ops::Range<usize>, &[Option<Observation<'_>>]) -> Vec<Option<T>> + Sync + Send,
     ) -> Vec<Option<T>> {
-        let n = self.lights.len();
         let runs: Vec<std::ops::Range<usize>> = (0..self.pixels.len())
             .step_by(crate::fit::PIXELS_PER_TASK)
             .map(|k| k..(k + crate::fit::PIXELS_PER_TASK).min(self.pixels.len()))
             .collect();
         runs.into_par_iter()
             .map(|run| {
-                let dirs: Vec<DVec3> = run
-                    .clone()
-                    .flat_map(|k| self.lights.iter().map(move |l| (k, l)))
-                    .map(|(k, l)| l.direction_from(self.points[k]))
-                    .collect();
-                let observations: Vec<Option<Observation<'_>>> = run
-                    .clone()
-                    .enumerate()
-                    .map(|(i, k)| {
-                        Some(Observation {
-                            responses: &self.responses[k * n * 3..(k + 1) * n * 3],
-                            lights: &dirs[i * n..(i + 1) * n],
-                            view: (self.camera - self.points[k]).normalize(),
-                        })
-                    })
-                    .collect();
+                let observations: Vec<Option<Observation<'_>>> =
+                    run.clone().map(|k| Some(self.observation(k))).collect();
                 f(run, &observations)
             })
             .flatten_iter()
@@ -292,20 +280,19 @@ impl PixelSet {
         &self,
         f: impl Fn(usize, &Observation<'_>) -> Option<T> + Sync + Send,
     ) -> Vec<Option<T>> {
-        let n = self.lights.len();
         (0..self.pixels.len())
             .into_par_iter()
-            .map_init(Vec::new, |dirs: &mut Vec<DVec3>, k| {
-                let x = self.points[k];
-                dirs.clear();
-                dirs.extend(self.lights.iter().map(|l| l.direction_from(x)));
-                let obs = Observation {
-                    responses: &self.responses[k * n * 3..(k + 1) * n * 3],
-                    lights: dirs,
-                    view: (self.camera - x).normalize(),
-                };
-                f(self.pixels[k], &obs)
-            })
+            .map(|k| f(self.pixels[k], &self.observation(k)))
             .collect()
+    }
+
+    /// The `k`th gathered pixel's observation.
+    fn observation(&self, k: usize) -> Observation<'_> {
+        let n = self.lights;
+        Observation {
+            responses: &self.responses[k * n * 3..(k + 1) * n * 3],
+            lights: &self.directions[k * n..(k + 1) * n],
+            view: self.views[k],
+        }
     }
 }

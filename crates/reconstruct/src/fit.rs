@@ -308,7 +308,7 @@ fn batch_for(observations: &[Option<Observation<'_>>]) -> kernel::simd::Batch {
         .map(|o| o.lights.len().min(MAX_LIGHTS))
         .max()
         .unwrap_or(0);
-    kernel::simd::Batch::new(lights)
+    kernel::simd::Batch::with_capacity(lights, observations.len())
 }
 
 fn all_lights(n: usize) -> LightMask {

@@ -107,11 +107,16 @@ pub struct Batch {
 impl Batch {
     /// An empty batch of pixels with `lights` lights each.
     pub fn new(lights: usize) -> Batch {
+        Batch::with_capacity(lights, 0)
+    }
+
+    /// [`Batch::new`], with room for `pixels` pixels.
+    pub fn with_capacity(lights: usize, pixels: usize) -> Batch {
         Batch {
             lights,
-            data: Vec::new(),
-            starts: Vec::new(),
-            signals: Vec::new(),
+            data: Vec::with_capacity(pixels * (VIEW + lights * PER_LIGHT)),
+            starts: Vec::with_capacity(pixels),
+            signals: Vec::with_capacity(pixels),
         }
     }
 

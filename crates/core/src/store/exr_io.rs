@@ -77,41 +77,7 @@ pub fn write_described(
 /// Read the first layer of an EXR as a 3-channel image (R, G, B; a lone Y channel is
 /// copied to all three).
 pub fn read_rgb(path: &Path) -> std::result::Result<Image, StoreError> {
-    let decode = |message: String| StoreError::Decode {
-        path: path.to_owned(),
-        message,
-    };
-    let bytes = std::fs::read(path).map_err(|error| StoreError::Read {
-        path: path.to_owned(),
-        error,
-    })?;
-    let image = read()
-        .no_deep_data()
-        .largest_resolution_level()
-        .all_channels()
-        .first_valid_layer()
-        .all_attributes()
-        // In this thread: exr's parallel decoding builds a thread pool per file, and the
-        // stack's readers already read frames side by side (measured at paper size: the
-        // readers' time 0.88 -> 0.75 s).
-        .non_parallel()
-        .from_buffered(Cursor::new(bytes))
-        .map_err(|e| decode(e.to_string()))?;
-    let layer = &image.layer_data;
-    let (w, h) = (layer.size.width(), layer.size.height());
-    let channels = &layer.channel_data.list;
-    let sources = rgb_sources(channels.iter().map(|c| &c.name)).map_err(&decode)?;
-    let planes: Vec<Vec<f32>> = sources
-        .iter()
-        .map(|k| channels[*k].sample_data.values_as_f32().collect())
-        .collect();
-    let mut out = Image::new(w as u32, h as u32, 3);
-    for (c, plane) in planes.iter().enumerate() {
-        for (i, v) in plane.iter().enumerate() {
-            out.data[i * 3 + c] = *v;
-        }
-    }
-    Ok(out)
+    read_lines(path, |h| 0..h).map(|(image, _)| image)
 }
 
 /// Which of a layer's channels (by name) feeds each of R, G and B: R, G and B, or a lone
@@ -156,6 +122,15 @@ pub fn read_rows(
     path: &Path,
     rows: std::ops::Range<u32>,
 ) -> std::result::Result<(Image, (u32, u32)), StoreError> {
+    read_lines(path, |_| rows)
+}
+
+/// The rows `rows` picks (given the image's height) of the first layer, decoded block by
+/// block straight into the image, and the file's full size.
+fn read_lines(
+    path: &Path,
+    rows: impl FnOnce(u32) -> std::ops::Range<u32>,
+) -> std::result::Result<(Image, (u32, u32)), StoreError> {
     use exr::block::UncompressedBlock;
     use exr::block::chunk::Chunk;
     let decode = |message: String| StoreError::Decode {
@@ -172,6 +147,7 @@ pub fn read_rows(
         .ok_or_else(|| decode("it has no layers".into()))?;
     let size = header.layer_size;
     let (w, h) = (size.width() as u32, size.height() as u32);
+    let rows = rows(h);
     if rows.end > h || rows.start >= rows.end {
         return Err(decode(format!(
             "rows {}..{} asked of an image {h} rows high",
@@ -201,31 +177,46 @@ pub fn read_rows(
             if !(y0..y1).contains(&y) {
                 continue;
             }
-            let values: exr::error::Result<Vec<f32>> = match channels[at.channel].sample_type {
-                SampleType::F16 => line
-                    .read_samples::<f16>()
-                    .map(|v| v.map(f16::to_f32))
-                    .collect(),
-                SampleType::F32 => line.read_samples::<f32>().collect(),
-                SampleType::U32 => line
-                    .read_samples::<u32>()
-                    .map(|v| v.map(|v| v as f32))
-                    .collect(),
-            };
-            let values = values.map_err(|e| decode(e.to_string()))?;
             let start = (y - y0) * w as usize + at.position.x();
+            let Some(dst) = out.data.get_mut(start * 3..(start + at.sample_count) * 3) else {
+                return Err(decode(format!(
+                    "a block's line at row {y} runs outside the image"
+                )));
+            };
             for (c, _) in sources
                 .iter()
                 .enumerate()
                 .filter(|(_, s)| **s == at.channel)
             {
-                for (i, v) in values.iter().enumerate() {
-                    out.data[(start + i) * 3 + c] = *v;
-                }
+                samples_into(channels[at.channel].sample_type, line.value, dst, c);
             }
         }
     }
     Ok((out, (w, h)))
+}
+
+/// A line's little-endian samples of `kind` into channel `c` of the RGB pixels `dst`,
+/// read straight from their bytes (exr's own sample reader takes a call a sample: reading
+/// a frame took 3x as long).
+fn samples_into(kind: SampleType, bytes: &[u8], dst: &mut [f32], c: usize) {
+    let pixels = dst.chunks_exact_mut(3);
+    match kind {
+        SampleType::F16 => {
+            for (px, b) in pixels.zip(bytes.chunks_exact(2)) {
+                px[c] = f16::from_le_bytes([b[0], b[1]]).to_f32();
+            }
+        }
+        SampleType::F32 => {
+            for (px, b) in pixels.zip(bytes.chunks_exact(4)) {
+                px[c] = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            }
+        }
+        SampleType::U32 => {
+            for (px, b) in pixels.zip(bytes.chunks_exact(4)) {
+                px[c] = u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f32;
+            }
+        }
+    }
 }
 
 /// An RGB f32 EXR written a band of rows at a time, encoded as [`write`] encodes a whole
@@ -464,6 +455,61 @@ mod tests {
         let back = read_rgb(&p).unwrap();
         assert_eq!(back.data[3 * 5 + 1], 5.0);
         assert_eq!(back.width, 4);
+    }
+
+    /// Files from other tools: half floats and unsigned integers, in scanline blocks of
+    /// any compression, read to the same values.
+    #[test]
+    fn half_float_and_integer_files_read_as_their_values() {
+        let dir = tempfile::tempdir().unwrap();
+        let (w, h) = (37, 21);
+        // Eighths up to 12: exact in f16.
+        let value = |x: usize, y: usize, c: usize| ((x * 7 + y * 13 + c * 29) % 97) as f32 / 8.0;
+        for compression in [
+            Compression::Uncompressed,
+            Compression::RLE,
+            Compression::ZIP16,
+        ] {
+            let p = dir.path().join("half.exr");
+            let channels = SpecificChannels::rgb(|at: Vec2<usize>| {
+                let v = |c| f16::from_f32(value(at.x(), at.y(), c));
+                (v(0), v(1), v(2))
+            });
+            let layer = Layer::new(
+                (w, h),
+                LayerAttributes::default(),
+                Encoding {
+                    compression,
+                    ..Encoding::default()
+                },
+                channels,
+            );
+            exr::image::Image::from_layer(layer)
+                .write()
+                .to_file(&p)
+                .unwrap();
+            let back = read_rgb(&p).unwrap();
+            assert_eq!((back.width, back.height), (w as u32, h as u32));
+            for (i, v) in back.data.iter().enumerate() {
+                let (px, c) = (i / 3, i % 3);
+                assert_eq!(*v, value(px % w, px / w, c), "{compression:?} at {i}");
+            }
+        }
+        let p = dir.path().join("u32.exr");
+        let channels = SpecificChannels::rgb(|at: Vec2<usize>| {
+            let v = |c| (value(at.x(), at.y(), c) * 8.0) as u32;
+            (v(0), v(1), v(2))
+        });
+        exr::image::Image::from_channels((w, h), channels)
+            .write()
+            .to_file(&p)
+            .unwrap();
+        let (band, size) = read_rows(&p, 3..9).unwrap();
+        assert_eq!(size, (w as u32, h as u32));
+        for (i, v) in band.data.iter().enumerate() {
+            let (px, c) = (i / 3 + 3 * w, i % 3);
+            assert_eq!(*v, value(px % w, px / w, c) * 8.0, "u32 at {i}");
+        }
     }
 
     #[test]

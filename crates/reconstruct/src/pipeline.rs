@@ -172,8 +172,8 @@ fn finish_in_bands(
 
 /// A band height that lets a stack's reconstruction fit in the memory available now, or
 /// None where the whole stack fits (or the available memory is unknown). The budget is
-/// three quarters of `MemAvailable`: the responses of two bands, plus what every pixel keeps
-/// for the whole frame.
+/// three quarters of `MemAvailable`: three bands' responses (two bands, and the frames of
+/// the next while it is normalised), plus what every pixel keeps for the whole frame.
 pub fn auto_band_rows(geometry: &StackGeometry) -> Option<u32> {
     let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
     let available_kib: u64 = meminfo
@@ -196,9 +196,10 @@ pub fn band_rows_within(geometry: &StackGeometry, budget: u64) -> Option<u32> {
     if kept + row_bytes * cam.height as u64 <= budget {
         return None;
     }
-    // Two bands at once (one worked on, the next being read: `TiledStack::visit`). Too
-    // little even for the kept state: the smallest bands, and let the system decide.
-    let rows = budget.saturating_sub(kept) / (2 * row_bytes).max(1);
+    // Three bands' worth at once: one worked on, and the next being read, its frames' rows
+    // beside its responses (`TiledStack::visit`). Too little even for the kept state: the
+    // smallest bands, and let the system decide.
+    let rows = budget.saturating_sub(kept) / (3 * row_bytes).max(1);
     Some((rows as u32).clamp(MIN_BAND_ROWS, cam.height))
 }
 

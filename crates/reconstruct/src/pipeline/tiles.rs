@@ -8,7 +8,7 @@ use std::ops::Range;
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::{FRAMES_PER_PASS, add_read_frames, read_entry};
+use super::{add_read_frames, read_entry};
 use crate::bands::{Bands, Tiling};
 use crate::{Accumulator, Irradiance, ReconstructError, StackGeometry};
 use reflectd_core::store::manifest::{Stack, StackError};
@@ -82,7 +82,8 @@ impl Bands for TiledStack {
     }
 
     /// Each band is read and normalised on a thread of its own while the band before it
-    /// is worked on, so reading overlaps the fit: at most two bands are in memory.
+    /// is worked on, so reading overlaps the fit: at most two bands are in memory, and the
+    /// next band's frames while it is normalised.
     fn visit(
         &self,
         f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
@@ -120,26 +121,26 @@ impl TiledStack {
             camera: cam.rows(rows.clone()),
             ..self.geometry.clone()
         })?;
-        // A few frames' rows normalised a pass, as `load_stack` does the whole frames.
+        // Every frame's rows, then one pass over the band's responses: a pass for a few
+        // frames at a time (as `load_stack` takes whole frames) read and wrote every
+        // pixel's responses once per pass (measured at paper size in bands of 128 rows:
+        // normalising took twice as long).
         let frames = &self.stack.manifest.frames;
-        for first in (0..frames.len()).step_by(FRAMES_PER_PASS) {
-            let t = Instant::now();
-            let read = (first..(first + FRAMES_PER_PASS).min(frames.len()))
-                .map(|index| {
-                    let (frame, flat) =
-                        read_entry(&self.stack, &frames[index], &cam, rows.clone())?;
-                    Ok((index, frame, flat))
-                })
-                .collect::<Result<Vec<_>, StackError>>()?;
-            let read_s = t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            add_read_frames(&mut band, &read)?;
-            let normalise_s = t.elapsed().as_secs_f64();
-            self.record(|t| {
-                t.read_s += read_s;
-                t.normalise_s += normalise_s;
-            });
-        }
+        let t = Instant::now();
+        let read = (0..frames.len())
+            .map(|index| {
+                let (frame, flat) = read_entry(&self.stack, &frames[index], &cam, rows.clone())?;
+                Ok((index, frame, flat))
+            })
+            .collect::<Result<Vec<_>, StackError>>()?;
+        let read_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        add_read_frames(&mut band, &read)?;
+        let normalise_s = t.elapsed().as_secs_f64();
+        self.record(|t| {
+            t.read_s += read_s;
+            t.normalise_s += normalise_s;
+        });
         Ok(band)
     }
 }

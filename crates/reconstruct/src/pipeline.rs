@@ -193,7 +193,8 @@ pub fn band_rows_within(geometry: &StackGeometry, budget: u64) -> Option<u32> {
     let pixels = cam.pixel_count() as u64;
     let row_bytes = cam.width as u64 * geometry.lights.len() as u64 * 3 * 4;
     let kept = pixels * tiles::KEPT_BYTES_PER_PIXEL as u64;
-    if kept + row_bytes * cam.height as u64 <= budget {
+    // In memory, the frames and their responses, while it loads (`load_stack`).
+    if kept + 2 * row_bytes * cam.height as u64 <= budget {
         return None;
     }
     // Three bands' worth at once: one worked on, and the next being read, its frames' rows
@@ -205,10 +206,6 @@ pub fn band_rows_within(geometry: &StackGeometry, budget: u64) -> Option<u32> {
 
 /// Bands are at least this tall: each costs a read of every frame's header and blocks.
 const MIN_BAND_ROWS: u32 = 16;
-
-/// Frames [`load_stack`] normalises in one pass over the responses (see
-/// [`Accumulator::add_frames`]): with 16 lights, a quarter of the stack waits in images.
-const FRAMES_PER_PASS: usize = 4;
 
 /// A frame read for normalising: its light's index, its radiance (rows of it, in bands)
 /// and its white-board frame where it has one.
@@ -227,15 +224,16 @@ fn add_read_frames(acc: &mut Accumulator, read: &[ReadFrame]) -> Result<(), Reco
     acc.add_frames(&frames)
 }
 
-/// Frames [`load_stack`] reads at once, each on a thread of its own: decoding an EXR
-/// keeps one core busy, and normalising is quicker than reading.
+/// Frames [`load_stack`] reads at once, each on a thread of its own.
 const READERS: usize = 2;
 
 /// Open a stack folder and normalise every frame into an accumulator, ready to fit.
-/// Frames are read [`READERS`] at a time on threads of their own while the last read are
-/// normalised, a few frames a pass ([`FRAMES_PER_PASS`]), so `read_s` (the readers' time,
-/// summed) and `normalise_s` overlap. The order frames arrive in changes nothing: each
-/// is normalised into its own light's place.
+/// Frames are read [`READERS`] at a time on threads of their own, then normalised in one
+/// pass over the responses: a pass for every few frames as they came read and wrote
+/// every pixel's responses once a pass (measured at paper size, four frames a pass: the
+/// load 0.44-0.49 s against 0.33-0.41 in one). So the stack is held twice over while it
+/// loads ([`band_rows_within`] counts it so). `read_s` is the readers' time, summed. The
+/// order frames arrive in changes nothing: each is normalised into its own light's place.
 pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineError> {
     let stack = Stack::open(dir)?;
     let mut acc = Accumulator::new(StackGeometry::from_manifest(&stack.manifest))?;
@@ -263,7 +261,7 @@ pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineE
                         if frame.is_err() {
                             failed.store(true, Relaxed);
                         }
-                        // Gone: normalising stopped at an error.
+                        // Gone: the load stopped.
                         if frames.send((index, frame)).is_err() {
                             break;
                         }
@@ -273,14 +271,7 @@ pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineE
             })
             .collect();
         drop(frames);
-        let mut waiting = Vec::with_capacity(FRAMES_PER_PASS);
-        let mut normalise = |waiting: &mut Vec<ReadFrame>| {
-            let t = Instant::now();
-            add_read_frames(&mut acc, waiting)?;
-            waiting.clear();
-            timings.normalise_s += t.elapsed().as_secs_f64();
-            Ok::<(), PipelineError>(())
-        };
+        let mut waiting = Vec::with_capacity(entries.len());
         let mut first_error = None;
         for (index, frame) in arrived {
             match frame {
@@ -291,19 +282,16 @@ pub fn load_stack(dir: &Path) -> Result<(Stack, Accumulator, Timings), PipelineE
                         first_error = Some((index, e));
                     }
                 }
-                Ok((frame, flat)) if first_error.is_none() => {
-                    waiting.push((index, frame, flat));
-                    if waiting.len() == FRAMES_PER_PASS {
-                        normalise(&mut waiting)?;
-                    }
-                }
+                Ok((frame, flat)) if first_error.is_none() => waiting.push((index, frame, flat)),
                 Ok(_) => {}
             }
         }
         if let Some((_, e)) = first_error {
             return Err(e.into());
         }
-        normalise(&mut waiting)?;
+        let t = Instant::now();
+        add_read_frames(&mut acc, &waiting)?;
+        timings.normalise_s = t.elapsed().as_secs_f64();
         timings.read_s = readers.into_iter().map(|r| r.join().unwrap_or(0.0)).sum();
         Ok::<(), PipelineError>(())
     })?;

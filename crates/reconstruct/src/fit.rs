@@ -189,6 +189,11 @@ impl Problem<'_> {
         (PixelFit { highlight, ..fit }, shadows)
     }
 
+    /// Eq. 16's cost at the optimisers' parameters (the plane's slopes, F0, σ).
+    fn cost_at(&self, frame: &SurfaceFrame, x: &[f64; 4]) -> f64 {
+        self.cost(frame.normal(x[0], x[1]), x[2], x[3]).0
+    }
+
     /// The cost of Eq. 16 for a normal, F0 and σ, and the albedo of Eq. 15.
     pub fn cost(&self, normal: DVec3, f0: f64, sigma: f64) -> (f64, [f64; 3]) {
         self.cost_watching(normal, f0, sigma, |_, _| {})
@@ -450,7 +455,7 @@ fn minimise(
             let setup = lm_setup(options);
             let m = kernel::minimize::<4>(&setup, frame, &pixel, start, options.lm_stop);
             if needs_simplex(&m, pixel.signal()) {
-                let cost = |x: &[f64; 4]| problem.cost(frame.normal(x[0], x[1]), x[2], x[3]).0;
+                let cost = |x: &[f64; 4]| problem.cost_at(frame, x);
                 simplex_fallback(cost, frame, options, &setup, &pixel, start, &m)
             } else {
                 (m.x, m.evals)
@@ -483,11 +488,7 @@ fn simplex(
     from: [f64; 4],
     tolerances: Tolerances,
 ) -> nelder_mead::Minimum<4> {
-    simplex_on(
-        |x| problem.cost(frame.normal(x[0], x[1]), x[2], x[3]).0,
-        from,
-        tolerances,
-    )
+    simplex_on(|x| problem.cost_at(frame, x), from, tolerances)
 }
 
 /// [`simplex`] on a `cost` of (a, b, F0, σ), F0 and σ within their ranges.
@@ -659,7 +660,7 @@ fn evaluate_minima(
     minima: &[kernel::Minimum],
 ) -> kernel::simd::Evaluated {
     let points: Vec<[f64; 4]> = minima.iter().map(|m| m.x).collect();
-    kernel::simd::evaluate_at(&refit_setup(options), frame, batch, &points)
+    kernel::simd::evaluate_at(&plain_setup(options), frame, batch, &points)
 }
 
 /// A pixel's fit from its lanes minimum and the lanes' evaluation there (`at`): checked
@@ -686,7 +687,7 @@ fn finish_lanes_fit(
             ..m
         };
         // The simplex's hundreds of evaluations of this pixel, its lights in the lanes.
-        let mut lanes = kernel::simd::PixelCost::new(&refit_setup(options), frame, obs, mask);
+        let mut lanes = kernel::simd::PixelCost::new(&plain_setup(options), frame, obs, mask);
         let cost = |x: &[f64; 4]| lanes.cost(x);
         let (x, evals) = simplex_fallback(cost, frame, options, setup, &pixel, start, &m);
         return fit_at_params(&problem, frame, x, evals);
@@ -783,7 +784,7 @@ pub fn refit_normal(
         Solver::LevenbergMarquardt | Solver::SimdLevenbergMarquardt => {
             let pixel = kernel::Pixel::new(obs, mask);
             let m = kernel::minimize::<2>(
-                &refit_setup(options),
+                &plain_setup(options),
                 frame,
                 &pixel,
                 [a, b, f0, sigma],
@@ -794,8 +795,9 @@ pub fn refit_normal(
     }
 }
 
-/// The refit's Levenberg–Marquardt setup: no prior (F0 and σ do not move).
-fn refit_setup(options: &FitOptions) -> kernel::Setup {
+/// Eq. 16 as it is, without the fast path's prior: what a refit minimises (F0 and σ do
+/// not move) and what a fit's cost reports.
+fn plain_setup(options: &FitOptions) -> kernel::Setup {
     kernel::Setup {
         model: options.model,
         albedo_penalty: options.albedo_penalty,
@@ -945,7 +947,7 @@ fn refit_run(
             targets.push(enough[i]);
         }
     }
-    let setup = refit_setup(options);
+    let setup = plain_setup(options);
     let minima = match enough {
         Some(_) => {
             kernel::simd::minimize_normal_until(&setup, frame, &batch, options.lm_stop, &targets)

@@ -154,16 +154,20 @@ impl Batch {
                 self.data.push(v.dot(h).max(0.0) as f32);
                 self.data.extend_from_slice(p);
             } else {
-                // Away from the camera, dark: no normal facing the camera sees it.
-                let away = -v;
-                self.data
-                    .extend([away.x, away.y, away.z, v.x, v.y, v.z].map(|c| c as f32));
-                self.data.extend([1.0, 0.0, 0.0, 0.0]);
+                self.data.extend(dark_light(v));
             }
         }
         self.starts.push(start);
         self.signals.push(signal);
     }
+}
+
+/// A light outside a pixel's mask, as a [`Batch`] stores it: away from the camera, dark
+/// (no normal facing the camera sees it).
+fn dark_light(view: glam::DVec3) -> [f32; PER_LIGHT] {
+    let away = -view;
+    let v = [away.x, away.y, away.z, view.x, view.y, view.z].map(|c| c as f32);
+    [v[0], v[1], v[2], v[3], v[4], v[5], 1.0, 0.0, 0.0, 0.0]
 }
 
 /// Minimise every pixel of `batch` from its start (the f32 lanes' counterpart of
@@ -311,15 +315,7 @@ impl WithSimd for EvaluateAt<'_> {
                     lane(e.albedo[2], j) as f64,
                 ]);
                 for k in 0..lights {
-                    let at = |q: usize| {
-                        lane(
-                            F {
-                                simd,
-                                v: scratch[k * SCRATCH + q],
-                            },
-                            j,
-                        )
-                    };
+                    let at = |q: usize| lanes_of::<f32>(&scratch[k * SCRATCH + q])[j];
                     out.terms.push([at(0), at(1)]);
                 }
             }
@@ -362,11 +358,7 @@ impl PixelCost {
         let mut batch = Batch::new(obs.lights.len());
         batch.push(obs, mask, [0.0; 4]);
         let lights = obs.lights.len().div_ceil(MAX_LANES).max(1) * MAX_LANES;
-        let away = [-obs.view, obs.view].map(|v| [v.x, v.y, v.z].map(|c| c as f32));
-        let dark = [
-            away[0][0], away[0][1], away[0][2], away[1][0], away[1][1], away[1][2], 1.0, 0.0, 0.0,
-            0.0,
-        ];
+        let dark = dark_light(obs.view);
         let mut data = vec![0.0f32; PER_LIGHT * lights];
         for k in 0..lights {
             let values = match k < obs.lights.len() {
@@ -419,10 +411,8 @@ impl WithSimd for CostAt<'_> {
         let data = S::as_simd_f32s(&pixel.data).0;
         let scratch = S::as_mut_simd_f32s(&mut pixel.scratch).0;
         let vectors = lights / S::F32_LANES;
-        let v = |q: usize, g: usize| F {
-            simd,
-            v: data[q * vectors + g],
-        };
+        let f = |v: S::f32s| F { simd, v };
+        let v = |q: usize, g: usize| f(data[q * vectors + g]);
         let zero = splat(0.0);
         // Pass 1, as `evaluate`'s: the terms, Σd² and Σ(p - s)d, over the lanes' lights.
         let (mut dsum, mut cross, mut raw2) = (zero, [zero; 3], [zero; 3]);
@@ -449,16 +439,7 @@ impl WithSimd for CostAt<'_> {
         // Pass 2: the residuals with the albedo held.
         let mut cost = zero;
         for g in 0..vectors {
-            let (d, s) = (
-                F {
-                    simd,
-                    v: scratch[2 * g],
-                },
-                F {
-                    simd,
-                    v: scratch[2 * g + 1],
-                },
-            );
+            let (d, s) = (f(scratch[2 * g]), f(scratch[2 * g + 1]));
             for (c, t) in albedo.iter().enumerate() {
                 let r = v(7 + c, g) - s - d * splat(*t);
                 cost = r.mul_add(r, cost);

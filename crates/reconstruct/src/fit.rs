@@ -595,57 +595,51 @@ fn fit_run_in_lanes(
         batch.push(obs, mask, start);
         pending.push((i, mask, start));
     }
-    let minima = kernel::simd::minimize(&setup, frame, &batch, options.lm_stop);
-    let at = evaluate_minima(options, frame, &batch, &minima);
+    // A batch's pixels fitted in the lanes, then each checked and finished.
+    let fit_batch = |batch: &kernel::simd::Batch, pending: &[(usize, LightMask, [f64; 4])]| {
+        let minima = kernel::simd::minimize(&setup, frame, batch, options.lm_stop);
+        let at = evaluate_minima(options, frame, batch, &minima);
+        (pending.iter().zip(minima).enumerate())
+            .map(|(k, (&(i, mask, start), m))| {
+                let obs = observations[i]
+                    .as_ref()
+                    .expect("pending pixels are observed");
+                let signal = batch.signal(k);
+                finish_lanes_fit(
+                    obs,
+                    frame,
+                    options,
+                    &setup,
+                    mask,
+                    start,
+                    m,
+                    signal,
+                    at.get(k),
+                )
+            })
+            .collect::<Vec<(PixelFit, LightMask)>>()
+    };
     let mut refits = batch_for(observations);
     let mut refit_pending = Vec::new();
-    for (k, (&(i, mask, start), m)) in pending.iter().zip(minima).enumerate() {
-        let obs = observations[i]
-            .as_ref()
-            .expect("pending pixels are observed");
-        let (fit, shadows) = finish_lanes_fit(
-            obs,
-            frame,
-            options,
-            &setup,
-            mask,
-            start,
-            m,
-            batch.signal(k),
-            at.get(k),
-        );
+    for (&(i, ..), (fit, shadows)) in pending.iter().zip(fit_batch(&batch, &pending)) {
         if options.reject_shadows && shadows != 0 && (fit.mask & !shadows).count_ones() >= 4 {
             // From the first fit's normal but fresh specular values (as `fit_from`).
             let mask = fit.mask & !shadows;
             let (a, b) = frame.slopes(fit.normal);
             let start = [a, b, options.f0_start, options.sigma_start];
+            let obs = observations[i]
+                .as_ref()
+                .expect("pending pixels are observed");
             refits.push(obs, mask, start);
-            refit_pending.push((i, mask, start, fit.evals));
+            refit_pending.push((i, mask, start));
         }
         fits[i] = Some(fit);
     }
     if !refits.is_empty() {
-        let minima = kernel::simd::minimize(&setup, frame, &refits, options.lm_stop);
-        let at = evaluate_minima(options, frame, &refits, &minima);
-        for (k, (&(i, mask, start, evals), m)) in refit_pending.iter().zip(minima).enumerate() {
-            let obs = observations[i]
-                .as_ref()
-                .expect("pending pixels are observed");
-            let (refit, _) = finish_lanes_fit(
-                obs,
-                frame,
-                options,
-                &setup,
-                mask,
-                start,
-                m,
-                refits.signal(k),
-                at.get(k),
-            );
-            fits[i] = Some(PixelFit {
-                evals: evals + refit.evals,
-                ..refit
-            });
+        for (&(i, ..), (refit, _)) in refit_pending.iter().zip(fit_batch(&refits, &refit_pending)) {
+            // The evaluations of both fits.
+            let evals = fits[i].map_or(0, |first| first.evals) + refit.evals;
+            fits[i] = Some(PixelFit { evals, ..refit });
         }
     }
     fits

@@ -475,9 +475,14 @@ mod tests {
                 let v = |c| f16::from_f32(value(at.x(), at.y(), c));
                 (v(0), v(1), v(2))
             });
+            // A data window away from the origin (as a crop leaves it): pixels count from
+            // its corner.
             let layer = Layer::new(
                 (w, h),
-                LayerAttributes::default(),
+                LayerAttributes {
+                    layer_position: Vec2(5, -3),
+                    ..LayerAttributes::default()
+                },
                 Encoding {
                     compression,
                     ..Encoding::default()

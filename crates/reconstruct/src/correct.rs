@@ -16,6 +16,7 @@
 //!   pixel's normal refitted for every candidate (F̄0, σ̄). Pooling many highlights seen
 //!   under different lights determines both parameters.
 
+use glam::DVec3;
 use serde::{Deserialize, Serialize};
 
 use super::ReconstructError;
@@ -27,6 +28,7 @@ use super::fit::{
     refit_normals_until, start_normal,
 };
 use super::kernel;
+use super::observation::Observation;
 
 /// The paper's band of pixels by specular magnitude: from the top 0.5 % to the top 5 %.
 pub const PAPER_BAND: (f64, f64) = (0.005, 0.05);
@@ -231,34 +233,11 @@ fn pooled_lobe(
                 let refits: Vec<Option<PixelFit>> = match warm {
                     Some(warm) => warm[run].to_vec(),
                     None => {
-                        let pixels = &pooled.pixels()[run.clone()];
-                        let previous: Vec<Option<&PixelFit>> =
-                            pixels.iter().map(|p| fit.fits[*p].as_ref()).collect();
-                        let from_fit =
-                            refit_normals(observations, &previous, &frame, lanes, lobe[0], lobe[1]);
-                        let others: Vec<Option<PixelFit>> = previous
+                        let previous: Vec<Option<&PixelFit>> = (pooled.pixels()[run.clone()])
                             .iter()
-                            .zip(&starts[run])
-                            .map(|(previous, normal)| {
-                                Some(PixelFit {
-                                    normal: (*normal)?,
-                                    ..*(*previous)?
-                                })
-                            })
+                            .map(|p| fit.fits[*p].as_ref())
                             .collect();
-                        let others: Vec<Option<&PixelFit>> =
-                            others.iter().map(Option::as_ref).collect();
-                        let from_start =
-                            refit_normals(observations, &others, &frame, lanes, lobe[0], lobe[1]);
-                        from_fit
-                            .into_iter()
-                            .zip(from_start)
-                            .map(|(a, b)| match (a, b) {
-                                (Some(a), Some(b)) if b.cost < a.cost => Some(b),
-                                (Some(a), _) => Some(a),
-                                (None, b) => b,
-                            })
-                            .collect()
+                        refit_from_both(observations, &previous, &starts[run], &frame, lanes, lobe)
                     }
                 };
                 observations
@@ -330,6 +309,40 @@ fn pooled_lobe(
         }
     }
     x
+}
+
+/// Each pixel's normal refitted at `lobe` from its `previous` fit's normal and from its
+/// `start` normal, the lower cost kept (see [`pooled_lobe`]'s first candidate).
+fn refit_from_both(
+    observations: &[Option<Observation<'_>>],
+    previous: &[Option<&PixelFit>],
+    starts: &[Option<DVec3>],
+    frame: &super::fit::SurfaceFrame,
+    options: &FitOptions,
+    lobe: [f64; 2],
+) -> Vec<Option<PixelFit>> {
+    let from_fit = refit_normals(observations, previous, frame, options, lobe[0], lobe[1]);
+    let others: Vec<Option<PixelFit>> = previous
+        .iter()
+        .zip(starts)
+        .map(|(previous, normal)| {
+            Some(PixelFit {
+                normal: (*normal)?,
+                ..*(*previous)?
+            })
+        })
+        .collect();
+    let others: Vec<Option<&PixelFit>> = others.iter().map(Option::as_ref).collect();
+    let from_start = refit_normals(observations, &others, frame, options, lobe[0], lobe[1]);
+    from_fit
+        .into_iter()
+        .zip(from_start)
+        .map(|(a, b)| match (a, b) {
+            (Some(a), Some(b)) if b.cost < a.cost => Some(b),
+            (Some(a), _) => Some(a),
+            (None, b) => b,
+        })
+        .collect()
 }
 
 /// Passes of the pooled (F̄0, σ̄) search at most (it takes about a dozen).

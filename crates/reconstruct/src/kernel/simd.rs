@@ -281,9 +281,9 @@ impl WithSimd for EvaluateAt<'_> {
             points,
         } = self;
         let lanes = S::F32_LANES;
-        let (lights, stride, count) = (batch.lights, batch.stride(), batch.len());
+        let (lights, count) = (batch.lights, batch.len());
         let frame = Frame::new(simd, frame);
-        let mut soa = vec![0.0f32; stride * lanes];
+        let mut soa = vec![0.0f32; batch.stride() * lanes];
         let mut scratch = vec![simd.splat_f32s(0.0); lights * SCRATCH];
         let mut out = Evaluated {
             lights,
@@ -297,12 +297,7 @@ impl WithSimd for EvaluateAt<'_> {
             for j in 0..lanes {
                 // Lanes past the batch's end repeat its last pixel; nobody reads them.
                 let i = first + j.min(filled - 1);
-                for (q, value) in batch.data[i * stride..(i + 1) * stride].iter().enumerate() {
-                    soa[q * lanes + j] = *value;
-                }
-                for (k, x) in x.iter_mut().enumerate() {
-                    set_lane(x, j, points[i][k].clamp(LOWER[k], UPPER[k]) as f32);
-                }
+                load_lane(batch, i, &points[i], j, &mut soa, &mut x);
             }
             let soa_v = S::as_simd_f32s(&soa).0;
             // No free parameter: the terms alone, no derivatives.
@@ -1312,6 +1307,26 @@ fn damped_step<S: Simd>(e: &Evaluation<S>, lambda: F<S>, free: usize) -> ([F<S>;
     (x, ok)
 }
 
+/// Pixel `i` of `batch` into lane `j` of the lane buffer `soa`, at `point` (within the
+/// parameters' bounds).
+#[inline(always)]
+fn load_lane<S: Simd>(
+    batch: &Batch,
+    i: usize,
+    point: &Params,
+    j: usize,
+    soa: &mut [f32],
+    x: &mut [F<S>; 4],
+) {
+    let (stride, lanes) = (batch.stride(), S::F32_LANES);
+    for (q, value) in batch.data[i * stride..(i + 1) * stride].iter().enumerate() {
+        soa[q * lanes + j] = *value;
+    }
+    for (k, x) in x.iter_mut().enumerate() {
+        set_lane(x, j, point[k].clamp(LOWER[k], UPPER[k]) as f32);
+    }
+}
+
 /// The lockstep Levenberg–Marquardt loop over the whole batch (see the module doc).
 #[inline(always)]
 fn run<S: Simd, const FREE: usize>(simd: S, job: &Lockstep<'_, FREE>) -> Vec<Minimum> {
@@ -1354,14 +1369,7 @@ fn run<S: Simd, const FREE: usize>(simd: S, job: &Lockstep<'_, FREE>) -> Vec<Min
         }
         let i = *next;
         *next += 1;
-        let data = &batch.data[i * stride..(i + 1) * stride];
-        for (q, value) in data.iter().enumerate() {
-            soa[q * lanes + j] = *value;
-        }
-        for k in 0..4 {
-            let clamped = batch.starts[i][k].clamp(LOWER[k], UPPER[k]);
-            set_lane(&mut x[k], j, clamped as f32);
-        }
+        load_lane(batch, i, &batch.starts[i], j, soa, x);
         set_lane(lambda, j, 1e-3);
         set_lane(nu, j, 2.0);
         // A cost is never negative: -1 is never reached.

@@ -124,7 +124,7 @@ impl TiledStack {
         // Every frame's rows, then one pass over the band's responses: a pass for a few
         // frames at a time (as `load_stack` takes whole frames) read and wrote every
         // pixel's responses once per pass (measured at paper size in bands of 128 rows:
-        // normalising took twice as long).
+        // normalising took 4.6 s over the visits, against 3.2 s in one pass).
         let frames = &self.stack.manifest.frames;
         let t = Instant::now();
         let read = (0..frames.len())

@@ -479,8 +479,8 @@ pub const LOWER: Params = [-20.0, -20.0, F0_RANGE.0, SIGMA_RANGE.0];
 pub const UPPER: Params = [20.0, 20.0, F0_RANGE.1, SIGMA_RANGE.1];
 
 /// When a Levenberg–Marquardt fit stops: after an accepted step that lowered the cost by
-/// less than `gain` (relative) or moved no parameter by more than `step`, or after
-/// `max_evals` evaluations.
+/// less than `gain` (relative) or moved no parameter by more than `step`, after a
+/// rejected one that was predicted to do no more, or after `max_evals` evaluations.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Stop {
     pub gain: f64,
@@ -560,23 +560,26 @@ pub fn minimize<const K: usize>(
             for k in 0..K {
                 xn[k] += shrink * step[k];
             }
-            let xn = clamp(xn);
+            let bounded = clamp(xn);
+            let clamped = bounded != xn;
+            let xn = bounded;
             let en = evaluate::<K>(setup, frame, pixel, &xn);
             evals += 1;
+            let moved = (0..K).map(|k| (xn[k] - x[k]).abs()).fold(0.0, f64::max);
+            // The reduction the linearised model predicts (with cost = Σr², g = Jᵀr:
+            // -2 gᵀd - dᵀJᵀJd).
+            let d: [f64; K] = std::array::from_fn(|k| xn[k] - x[k]);
+            let mut predicted = 0.0;
+            for p in 0..K {
+                predicted -= 2.0 * e.jtr[p] * d[p];
+                for q in 0..K {
+                    predicted -= d[p] * e.jtj[p][q] * d[q];
+                }
+            }
             if en.cost < e.cost {
                 let gain = e.cost - en.cost;
-                let moved = (0..K).map(|k| (xn[k] - x[k]).abs()).fold(0.0, f64::max);
-                // Nielsen's update from the gain ratio ρ, the actual reduction over the one
-                // the linearised model predicts (with cost = Σr², g = Jᵀr:
-                // -2 gᵀd - dᵀJᵀJd). It rejected a third fewer steps than dividing by 3.
-                let d: [f64; K] = std::array::from_fn(|k| xn[k] - x[k]);
-                let mut predicted = 0.0;
-                for p in 0..K {
-                    predicted -= 2.0 * e.jtr[p] * d[p];
-                    for q in 0..K {
-                        predicted -= d[p] * e.jtj[p][q] * d[q];
-                    }
-                }
+                // Nielsen's update from the gain ratio ρ, the actual reduction over the
+                // predicted one. It rejected a third fewer steps than dividing by 3.
                 let rho = if predicted > 0.0 {
                     gain / predicted
                 } else {
@@ -587,6 +590,17 @@ pub fn minimize<const K: usize>(
                 lambda = (lambda * (1.0 / 3.0f64).max(1.0 - (2.0 * rho - 1.0).powi(3))).max(1e-9);
                 nu = 2.0;
                 accepted = gain > stop.gain * e.cost.max(1e-20) && moved > stop.step;
+                break;
+            }
+            // A rejected step that would not have been progress had it been taken ends the
+            // fit (MINPACK's test on the predicted reduction): a smaller one, with more
+            // damping, promises less still. (Near a minimum the rounding rejects steps
+            // that gain nothing, and raising the damping until it gave up took several
+            // evaluations more.) Not where a bound cut the step short: more damping
+            // turns the step, and it may get away from the bound.
+            let promising =
+                clamped || (predicted > stop.gain * e.cost.max(1e-20) && moved > stop.step);
+            if !promising {
                 break;
             }
             lambda *= nu;

@@ -1411,8 +1411,11 @@ fn run<S: Simd, const FREE: usize>(simd: S, job: &Lockstep<'_, FREE>) -> Vec<Min
         }
         let tried = stepping & solved;
         let mut trial = x;
+        let mut clamped = M::from_bits(simd, 0);
         for k in 0..4 {
-            let moved = shrink.mul_add(step[k], x[k]).max(lower[k]).min(upper[k]);
+            let free = shrink.mul_add(step[k], x[k]);
+            let moved = free.max(lower[k]).min(upper[k]);
+            clamped = clamped | moved.lt(free) | moved.gt(free);
             trial[k] = tried.select(moved, x[k]);
         }
         let soa_v = S::as_simd_f32s(&soa).0;
@@ -1448,6 +1451,11 @@ fn run<S: Simd, const FREE: usize>(simd: S, job: &Lockstep<'_, FREE>) -> Vec<Min
         let progress = gain
             .gt(F::splat(simd, stop.gain as f32) * en.cost.max(F::splat(simd, 1e-20)))
             & moved.gt(F::splat(simd, stop.step as f32));
+        // A rejected step that would not have been progress had it been taken ends the
+        // fit, as in the f64 loop (unless a bound cut it short).
+        let promising = clamped
+            | (predicted.gt(F::splat(simd, stop.gain as f32) * e.cost.max(F::splat(simd, 1e-20)))
+                & moved.gt(F::splat(simd, stop.step as f32)));
         // The state after this step.
         evals = fresh_m.select(
             F::splat(simd, 1.0),
@@ -1477,7 +1485,7 @@ fn run<S: Simd, const FREE: usize>(simd: S, job: &Lockstep<'_, FREE>) -> Vec<Min
         let reached = take & e.cost.le(enough);
         let converged = (unsolved & spent)
             | (improved & !progress)
-            | (rejected & (out_of_damping | spent))
+            | (rejected & (out_of_damping | spent | !promising))
             | reached;
         let stopped = converged | (improved & progress & spent) | (fresh_m & spent);
         let (stopped, converged) = (stopped.bits() & live, converged.bits());
@@ -1724,33 +1732,7 @@ mod tests {
             };
             let (f0, sigma) = (0.05, 0.12);
             let mut batch = Batch::new(lights.len());
-            let mut pixels = Vec::new();
-            for _ in 0..64 {
-                let normal = DVec3::new(
-                    rng.random_range(-0.3..0.3),
-                    rng.random_range(-0.3..0.3),
-                    1.0,
-                )
-                .normalize();
-                let responses: Vec<f32> = lights
-                    .iter()
-                    .flat_map(|l| {
-                        let t = terms(model, normal, *l, DVec3::Z, f0, sigma);
-                        [0.6, 0.4, 0.2].map(|a| {
-                            ((a * t.diffuse + t.specular) * (1.0 + rng.random_range(-0.01..0.01)))
-                                as f32
-                        })
-                    })
-                    .collect();
-                let (a, b) = frame.slopes(normal);
-                let start = [
-                    a + rng.random_range(-0.05..0.05),
-                    b + rng.random_range(-0.05..0.05),
-                    f0,
-                    sigma,
-                ];
-                pixels.push((responses, normal, start));
-            }
+            let pixels = noisy_pixels(model, &lights, &frame, [f0, sigma], &mut rng);
             let observations: Vec<Observation<'_>> = pixels
                 .iter()
                 .map(|(responses, _, _)| Observation {
@@ -1820,6 +1802,109 @@ mod tests {
                 (lane_error - f64_error).abs() < 0.01,
                 "{model:?}: mean error {lane_error}° in lanes, {f64_error}° in f64"
             );
+        }
+    }
+
+    /// 64 pixels under `lights` with 1 % noise, their normals within 17° of the plane's,
+    /// lobe `[f0, σ]`: each its responses, true normal, and a start 0.05 off in each slope.
+    fn noisy_pixels(
+        model: Model,
+        lights: &[DVec3],
+        frame: &SurfaceFrame,
+        [f0, sigma]: [f64; 2],
+        rng: &mut impl Rng,
+    ) -> Vec<(Vec<f32>, DVec3, Params)> {
+        (0..64)
+            .map(|_| {
+                let normal = DVec3::new(
+                    rng.random_range(-0.3..0.3),
+                    rng.random_range(-0.3..0.3),
+                    1.0,
+                )
+                .normalize();
+                let responses: Vec<f32> = lights
+                    .iter()
+                    .flat_map(|l| {
+                        let t = terms(model, normal, *l, DVec3::Z, f0, sigma);
+                        [0.6, 0.4, 0.2].map(|a| {
+                            ((a * t.diffuse + t.specular) * (1.0 + rng.random_range(-0.01..0.01)))
+                                as f32
+                        })
+                    })
+                    .collect();
+                let (a, b) = frame.slopes(normal);
+                let start = [
+                    a + rng.random_range(-0.05..0.05),
+                    b + rng.random_range(-0.05..0.05),
+                    f0,
+                    sigma,
+                ];
+                (responses, normal, start)
+            })
+            .collect()
+    }
+
+    /// Started at its minimum, a fit stops at once: the step from there is predicted to
+    /// gain nothing, so it ends whether or not the rounding rejects it (raising the
+    /// damping until it gave up took 5 to 7 evaluations a pixel here). In the lanes and
+    /// in f64, for the fit's four free parameters and the refit's two. (One pixel of the
+    /// 256 sits at the albedo penalty's kink, where the quadratic's promise is broken.)
+    #[test]
+    fn a_fit_started_at_its_minimum_stops_at_once() {
+        let lights = lights();
+        let frame = SurfaceFrame::new(DVec3::Z);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(31);
+        for model in [Model::Paper, Model::Microfacet] {
+            let setup = Setup {
+                model,
+                albedo_penalty: true,
+                prior: None,
+            };
+            let pixels = noisy_pixels(model, &lights, &frame, [0.05, 0.12], &mut rng);
+            let observations: Vec<Observation<'_>> = pixels
+                .iter()
+                .map(|(responses, _, _)| Observation {
+                    responses,
+                    lights: &lights,
+                    view: DVec3::Z,
+                })
+                .collect();
+            for free in [4, 2] {
+                let f64_fit = |obs: &Observation<'_>, start: Params, stop: Stop| {
+                    let pixel = Pixel::new(obs, 0xffff);
+                    match free {
+                        4 => kernel::minimize::<4>(&setup, &frame, &pixel, start, stop),
+                        _ => kernel::minimize::<2>(&setup, &frame, &pixel, start, stop),
+                    }
+                };
+                // The minima, to the tight stop.
+                let minima: Vec<Params> = observations
+                    .iter()
+                    .zip(&pixels)
+                    .map(|(obs, p)| f64_fit(obs, p.2, Stop::TIGHT).x)
+                    .collect();
+                let mut batch = Batch::new(lights.len());
+                for (obs, start) in observations.iter().zip(&minima) {
+                    batch.push(obs, 0xffff, *start);
+                }
+                let lanes = match free {
+                    4 => minimize(&setup, &frame, &batch, Stop::PIXEL),
+                    _ => minimize_normal(&setup, &frame, &batch, Stop::PIXEL),
+                };
+                let f64s: Vec<kernel::Minimum> = observations
+                    .iter()
+                    .zip(&minima)
+                    .map(|(obs, x)| f64_fit(obs, *x, Stop::PIXEL))
+                    .collect();
+                for (path, minima) in [("lanes", &lanes), ("f64", &f64s)] {
+                    let evals: Vec<usize> = minima.iter().map(|m| m.evals).collect();
+                    assert!(
+                        minima.iter().all(|m| m.converged)
+                            && evals.iter().sum::<usize>() <= 2 * evals.len() + 6,
+                        "{model:?}, {free} free, {path}: {evals:?}"
+                    );
+                }
+            }
         }
     }
 

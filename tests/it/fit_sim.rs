@@ -118,9 +118,10 @@ fn a_stack_read_in_bands_makes_the_same_maps_as_in_memory() {
     let in_bands = reflectd_reconstruct::pipeline::reconstruct_dir(banded.path(), &recipe).unwrap();
     let tiling = in_bands.tiling.unwrap();
     assert_eq!((tiling.band_rows, tiling.bands), (37, 5));
-    // Model choice, fit (which finds the highlights too), detection (seeds' pool,
-    // compatibility), the region's pool, the refit: six reads of the frames.
-    assert_eq!(tiling.visits, 6);
+    // Model choice, fit (which finds the highlights and keeps their observations for the
+    // seeds' pool and the region's), detection's verdicts, the refit: four reads of the
+    // frames.
+    assert_eq!(tiling.visits, 4);
     assert_eq!(
         in_bands.fit().unwrap().model,
         in_memory.fit().unwrap().model
@@ -145,6 +146,58 @@ fn a_stack_read_in_bands_makes_the_same_maps_as_in_memory() {
             .map(|d| d.region_pixels)
     );
     common::assert_same_maps(whole.path(), banded.path());
+}
+
+/// The observations the fit keeps for the §5.3 pools are every highlight pixel's, as a
+/// gather from the bands would have them: the seeds' lobe and the region's come out
+/// the same either way. Past its budget the fit keeps none (the pools then gather).
+#[test]
+fn the_fits_kept_highlights_make_the_pools_a_gather_makes() {
+    use reflectd_reconstruct::correct;
+    let (_, acc, _) = reflectd_reconstruct::pipeline::load_stack(&session().join("s")).unwrap();
+    let options = FitOptions {
+        model: Model::Microfacet,
+        ..FitOptions::default()
+    };
+    let fit_keeping = |max_bytes| {
+        let keep = fit::Keep {
+            pixels: &correct::is_highlight,
+            max_bytes,
+        };
+        fit::fit_stack_reporting(&acc, &options, &|_, _| {}, &|| false, &keep).unwrap()
+    };
+    let (stack_fit, kept) = fit_keeping(usize::MAX);
+    let kept = kept.unwrap();
+    let highlights: Vec<usize> = (stack_fit.fits.iter().enumerate())
+        .filter(|(_, f)| f.as_ref().is_some_and(correct::is_highlight))
+        .map(|(p, _)| p)
+        .collect();
+    assert!(
+        highlights.len() > 100,
+        "{} highlight pixels",
+        highlights.len()
+    );
+    assert_eq!(kept.pixels(), highlights);
+    let seeds = correct::glossy_seeds(&stack_fit);
+    let (with_kept, gathered) = (
+        correct::seed_lobe(&acc, Some(&kept), &stack_fit, &seeds, &options).unwrap(),
+        correct::seed_lobe(&acc, None, &stack_fit, &seeds, &options).unwrap(),
+    );
+    assert!(with_kept.is_some());
+    assert_eq!(with_kept, gathered);
+    let (region, _) = correct::detect_glossy(&acc, Some(&kept), &stack_fit, &options)
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        correct::joint(&acc, Some(&kept), &stack_fit, &region, &options, None).unwrap(),
+        correct::joint(&acc, None, &stack_fit, &region, &options, None).unwrap()
+    );
+    // One pixel's worth too few bytes.
+    let bytes = highlights.len()
+        * reflectd_reconstruct::bands::PixelSet::bytes_per_pixel(acc.geometry().lights.len());
+    let (short, none) = fit_keeping(bytes - 1);
+    assert!(none.is_none());
+    assert_eq!(short.fits, stack_fit.fits);
 }
 
 /// The fit made in parts as a cluster runs it (`--part I/N` phase by phase, every part's

@@ -211,6 +211,17 @@ pub struct PixelSet {
 }
 
 impl PixelSet {
+    /// No pixels yet, of a stack with `lights` lights.
+    pub fn new(lights: usize) -> PixelSet {
+        PixelSet {
+            lights,
+            pixels: Vec::new(),
+            views: Vec::new(),
+            directions: Vec::new(),
+            responses: Vec::new(),
+        }
+    }
+
     /// Gather the listed pixels (frame indices); those whose ray misses the surface are
     /// left out.
     pub fn gather<B: Bands + ?Sized>(
@@ -220,9 +231,7 @@ impl PixelSet {
         let mut sorted = pixels.to_vec();
         sorted.sort_unstable();
         sorted.dedup();
-        let geometry = bands.geometry();
-        let n = geometry.lights.len();
-        let camera = geometry.camera.pose.position;
+        let n = bands.geometry().lights.len();
         let mut set = PixelSet {
             lights: n,
             pixels: Vec::with_capacity(sorted.len()),
@@ -232,20 +241,56 @@ impl PixelSet {
         };
         bands.visit(&mut |band, first| {
             band.check_complete()?;
-            for local in in_band(&sorted, first, band) {
-                let Some(point) = band.points.get(local) else {
-                    continue;
-                };
-                set.pixels.push(first + local);
-                set.views.push((camera - point).normalize());
-                set.directions
-                    .extend(geometry.lights.iter().map(|l| l.direction_from(point)));
-                set.responses
-                    .extend_from_slice(&band.responses[local * n * 3..(local + 1) * n * 3]);
-            }
+            set.extend_from_band(band, first, &in_band(&sorted, first, band));
             Ok(())
         })?;
         Ok(set)
+    }
+
+    /// Add a band's `local` pixels (its own indices, ascending; the band starts at frame
+    /// pixel `first`, after every pixel already in the set), those whose ray meets the
+    /// surface: what [`PixelSet::gather`] takes of each band.
+    pub fn extend_from_band(&mut self, band: &Accumulator, first: usize, local: &[usize]) {
+        debug_assert!(self.pixels.last().is_none_or(|p| *p < first));
+        let geometry = band.geometry();
+        let camera = geometry.camera.pose.position;
+        let n = self.lights;
+        for &local in local {
+            let Some(point) = band.points.get(local) else {
+                continue;
+            };
+            self.pixels.push(first + local);
+            self.views.push((camera - point).normalize());
+            self.directions
+                .extend(geometry.lights.iter().map(|l| l.direction_from(point)));
+            self.responses
+                .extend_from_slice(&band.responses[local * n * 3..(local + 1) * n * 3]);
+        }
+    }
+
+    /// The listed pixels (frame indices, ascending) of this set, as [`PixelSet::gather`]
+    /// would gather them from the bands; those it does not hold are left out.
+    pub fn subset(&self, pixels: &[usize]) -> PixelSet {
+        debug_assert!(pixels.is_sorted());
+        let n = self.lights;
+        let mut set = PixelSet::new(n);
+        for p in pixels {
+            let Ok(k) = self.pixels.binary_search(p) else {
+                continue;
+            };
+            set.pixels.push(*p);
+            set.views.push(self.views[k]);
+            set.directions
+                .extend_from_slice(&self.directions[k * n..(k + 1) * n]);
+            set.responses
+                .extend_from_slice(&self.responses[k * n * 3..(k + 1) * n * 3]);
+        }
+        set
+    }
+
+    /// The memory a pixel of a set takes, for a stack with `lights` lights.
+    pub fn bytes_per_pixel(lights: usize) -> usize {
+        size_of::<usize>() + size_of::<DVec3>() * (1 + lights) + size_of::<f32>() * 3 * lights
     }
 
     /// The gathered pixels (frame indices, ascending).

@@ -133,10 +133,13 @@ pub fn paper_band(
 
 /// The joint estimate over the region's highlight pixels (see the module doc), ranked by
 /// the highlight each pixel's free fit found. The search starts at `start` where given (a
-/// provisional lobe), else at the median free fit of the pooled pixels. None where the
-/// region has too few pixels for either estimate.
+/// provisional lobe), else at the median free fit of the pooled pixels. The pool's
+/// observations come from `kept` where given (every [`is_highlight`] pixel's, as the
+/// fit kept them), else from the bands. None where the region has too few pixels for
+/// either estimate.
 pub fn joint<B: Bands + ?Sized>(
     bands: &B,
+    kept: Option<&PixelSet>,
     fit: &StackFit,
     region: &[bool],
     options: &FitOptions,
@@ -147,9 +150,7 @@ pub fn joint<B: Bands + ?Sized>(
     let paper = paper_band(fit, &mut all, PAPER_BAND);
     let mut highlights: Vec<(f64, f64, usize)> = all
         .into_iter()
-        .filter(|(_, share, p)| {
-            *share >= HIGHLIGHT_SHARE && fit.fits[*p].is_some_and(|f| f.sigma < SEED_MAX_SIGMA)
-        })
+        .filter(|(_, _, p)| fit.fits[*p].as_ref().is_some_and(is_highlight))
         .collect();
     highlights.sort_unstable_by(brightest_first);
     let highlights: Vec<usize> = highlights.into_iter().map(|(_, _, p)| p).collect();
@@ -178,7 +179,15 @@ pub fn joint<B: Bands + ?Sized>(
         };
         [median(|f| f.f0), median(|f| f.sigma)]
     });
-    let set = PixelSet::gather(bands, &pooled)?;
+    let set = match kept {
+        Some(kept) => kept.subset(&pooled),
+        None => PixelSet::gather(bands, &pooled)?,
+    };
+    debug_assert_eq!(
+        set.pixels(),
+        pooled,
+        "every pooled pixel has its observations"
+    );
     let lobe = pooled_lobe(&set, &bands.surface_frame(), fit, options, start);
     Ok(Some(Correction {
         method: LobeEstimate::Joint,
@@ -459,14 +468,15 @@ const MAJORITY_WINDOW: f64 = 0.05;
 /// varnish's narrow one), cleaned by a majority filter. The steps are public for a
 /// reconstruction split into parts (`pipeline::parts`): [`glossy_seeds`] and
 /// [`seed_lobe`] need the whole frame's fits, [`glossy_verdicts`] one band's pixels,
-/// [`region_from_verdicts`] every band's verdicts.
+/// [`region_from_verdicts`] every band's verdicts. `kept`: as [`joint`]'s.
 pub fn detect_glossy<B: Bands + ?Sized>(
     bands: &B,
+    kept: Option<&PixelSet>,
     fit: &StackFit,
     options: &FitOptions,
 ) -> Result<Option<(Vec<bool>, Detection)>, ReconstructError> {
     let seeds = glossy_seeds(fit);
-    let Some(lobe) = seed_lobe(bands, fit, &seeds, options)? else {
+    let Some(lobe) = seed_lobe(bands, kept, fit, &seeds, options)? else {
         return Ok(None);
     };
     let cam = &bands.geometry().camera;
@@ -481,24 +491,32 @@ pub fn detect_glossy<B: Bands + ?Sized>(
     )))
 }
 
-/// The pixels that can seed a varnished region: a narrow free lobe ([`SEED_MAX_SIGMA`])
-/// making up most of the response under its brightest highlight.
+/// A highlight pixel: its free fit found a narrow lobe ([`SEED_MAX_SIGMA`]) making up
+/// most ([`HIGHLIGHT_SHARE`]) of the response under its brightest highlight. Both pools
+/// (the seeds' and the region's) are drawn from these.
+pub fn is_highlight(fit: &PixelFit) -> bool {
+    fit.sigma < SEED_MAX_SIGMA && fit.highlight.share as f64 >= HIGHLIGHT_SHARE
+}
+
+/// At most this many bytes per pixel of the frame go to the highlight pixels'
+/// observations that the fit keeps for the pools (a few hundred bytes each: at 16 lights,
+/// one pixel in 80 of the frame); more, and the pools gather theirs from the bands.
+pub const KEPT_HIGHLIGHT_BYTES_PER_PIXEL: usize = 8;
+
+/// The pixels that can seed a varnished region: highlight pixels ([`is_highlight`])
+/// with a highlight.
 pub fn glossy_seeds(fit: &StackFit) -> Vec<bool> {
     fit.fits
         .iter()
-        .map(|f| {
-            f.is_some_and(|f| {
-                let h = f.highlight;
-                f.sigma < SEED_MAX_SIGMA && h.share as f64 >= HIGHLIGHT_SHARE && h.peak > 0.0
-            })
-        })
+        .map(|f| f.is_some_and(|f| is_highlight(&f) && f.highlight.peak > 0.0))
         .collect()
 }
 
 /// The seeds' common lobe (the provisional varnish), None where there are too few seeds
-/// ([`MIN_SEEDS`]) or too few highlights among them.
+/// ([`MIN_SEEDS`]) or too few highlights among them. `kept`: as [`joint`]'s.
 pub fn seed_lobe<B: Bands + ?Sized>(
     bands: &B,
+    kept: Option<&PixelSet>,
     fit: &StackFit,
     seeds: &[bool],
     options: &FitOptions,
@@ -506,7 +524,7 @@ pub fn seed_lobe<B: Bands + ?Sized>(
     if seeds.iter().filter(|s| **s).count() < MIN_SEEDS {
         return Ok(None);
     }
-    joint(bands, fit, seeds, options, None)
+    joint(bands, kept, fit, seeds, options, None)
 }
 
 /// The pixels of `range` (frame indices) whose verdict is tested: one of each 2 x 2 block,

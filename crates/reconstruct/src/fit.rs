@@ -1167,21 +1167,37 @@ pub fn fit_stack<B: Bands + ?Sized>(
     bands: &B,
     options: &FitOptions,
 ) -> Result<StackFit, ReconstructError> {
-    fit_stack_reporting(bands, options, &|_, _| {}, &|| false)
+    let keep = Keep {
+        pixels: &|_| false,
+        max_bytes: 0,
+    };
+    fit_stack_reporting(bands, options, &|_, _| {}, &|| false, &keep).map(|(fit, _)| fit)
 }
 
 /// How many progress reports a whole fit makes (one each hundredth of the pixels).
 const PROGRESS_REPORTS: usize = 100;
 
+/// Which fitted pixels' observations [`fit_stack_reporting`] keeps while it has their
+/// band, for steps after the fit that look at them again (the §5.3 pools draw on the
+/// highlight pixels): no visit of the frames to gather them later.
+pub struct Keep<'a> {
+    pub pixels: &'a (dyn Fn(&PixelFit) -> bool + Sync),
+    /// More than this and none are kept.
+    pub max_bytes: usize,
+}
+
 /// [`fit_stack`], telling `progress` (pixels fitted, of how many) every hundredth of the
 /// way; it is called from the fit's threads.
 /// Asked as often, `cancelled` stops the fit early with [`ReconstructError::Cancelled`].
+/// With the fits, the observations of the pixels `keep` asks for (None where they would
+/// take more than its bytes).
 pub fn fit_stack_reporting<B: Bands + ?Sized>(
     bands: &B,
     options: &FitOptions,
     progress: &(dyn Fn(usize, usize) + Sync),
     cancelled: &(dyn Fn() -> bool + Sync),
-) -> Result<StackFit, ReconstructError> {
+    keep: &Keep<'_>,
+) -> Result<(StackFit, Option<PixelSet>), ReconstructError> {
     let count = bands.geometry().lights.len();
     if count > MAX_LIGHTS {
         return Err(ReconstructError::TooManyLights {
@@ -1195,7 +1211,10 @@ pub fn fit_stack_reporting<B: Bands + ?Sized>(
     let fitted = std::sync::atomic::AtomicUsize::new(0);
     let stopped = std::sync::atomic::AtomicBool::new(false);
     let mut fits = Vec::new();
-    bands.visit(&mut |band, _| {
+    let lights = bands.geometry().lights.len();
+    let max_kept = keep.max_bytes / PixelSet::bytes_per_pixel(lights);
+    let mut kept = Some(PixelSet::new(lights));
+    bands.visit(&mut |band, first| {
         band.check_complete()?;
         let pixels: Vec<usize> = (0..band.geometry().camera.pixel_count()).collect();
         let before_run = |run: usize| {
@@ -1209,10 +1228,19 @@ pub fn fit_stack_reporting<B: Bands + ?Sized>(
             // Once cancelled, the rest of the frame's runs cost next to nothing.
             !stopped.load(std::sync::atomic::Ordering::Relaxed)
         };
-        super::bands::append(
-            &mut fits,
-            band.fit_some_pixels_reporting(&pixels, &frame, options, &before_run),
-        );
+        let band_fits = band.fit_some_pixels_reporting(&pixels, &frame, options, &before_run);
+        if let Some(set) = &mut kept {
+            let wanted: Vec<usize> = (band_fits.iter().enumerate())
+                .filter(|(_, f)| f.as_ref().is_some_and(keep.pixels))
+                .map(|(p, _)| p)
+                .collect();
+            if set.pixels().len() + wanted.len() <= max_kept {
+                set.extend_from_band(band, first, &wanted);
+            } else {
+                kept = None;
+            }
+        }
+        super::bands::append(&mut fits, band_fits);
         Ok(())
     })?;
     if stopped.into_inner() {
@@ -1220,10 +1248,11 @@ pub fn fit_stack_reporting<B: Bands + ?Sized>(
     }
     // Pixels whose ray misses the surface are not fitted, and not counted above.
     progress(total, total);
-    Ok(StackFit {
+    let fit = StackFit {
         fits,
         model: options.model,
-    })
+    };
+    Ok((fit, kept))
 }
 
 impl StackFit {

@@ -119,7 +119,7 @@ pub fn leave_one_out(
                 .zip(&in_sample)
                 .map(|(r, s)| *r && *s)
                 .collect();
-            correction = correct::joint(acc, &stack_fit, &region, &opts, None)?;
+            correction = correct::joint(acc, None, &stack_fit, &region, &opts, None)?;
             if let Some(c) = &correction {
                 correct::apply(acc, &mut stack_fit, &region, c, &opts)?;
             }

@@ -66,7 +66,7 @@ pub fn evaluate_dir(
             // The region `reconstruct` would correct: found from a fit with every light.
             GlossyRegion::Detect => {
                 let stack_fit = fit::fit_stack(&acc, &options)?;
-                correct::detect_glossy(&acc, &stack_fit, &options)?.map(|(region, _)| region)
+                correct::detect_glossy(&acc, None, &stack_fit, &options)?.map(|(region, _)| region)
             }
             given => methods::paintings_fit::glossy_region(&stack, acc.geometry(), given)?,
         };

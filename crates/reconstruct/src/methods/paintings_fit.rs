@@ -110,11 +110,18 @@ impl Method for PaintingsFit {
         let t = Instant::now();
         let total = bands.pixel_count();
         listener.stage(Stage::Fit { done: 0, total });
-        let mut stack_fit = fit::fit_stack_reporting(
+        // The highlight pixels' observations, for the pools after the fit: in bands, two
+        // visits of the frames fewer.
+        let keep = fit::Keep {
+            pixels: &correct::is_highlight,
+            max_bytes: total * correct::KEPT_HIGHLIGHT_BYTES_PER_PIXEL,
+        };
+        let (mut stack_fit, highlights) = fit::fit_stack_reporting(
             bands,
             &options,
             &|done, total| listener.stage(Stage::Fit { done, total }),
             &|| listener.cancelled(),
+            &keep,
         )?;
         timings.fit_s = t.elapsed().as_secs_f64();
         check_cancelled(listener)?;
@@ -128,12 +135,11 @@ impl Method for PaintingsFit {
             listener.stage(Stage::GlossyDetection);
             match mask {
                 Some(mask) => Some(mask),
-                None => {
-                    correct::detect_glossy(bands, &stack_fit, &options)?.map(|(region, found)| {
+                None => correct::detect_glossy(bands, highlights.as_ref(), &stack_fit, &options)?
+                    .map(|(region, found)| {
                         glossy_detection = Some(found);
                         region
-                    })
-                }
+                    }),
             }
         };
         timings.detection_s = t.elapsed().as_secs_f64();
@@ -145,7 +151,14 @@ impl Method for PaintingsFit {
             listener.stage(Stage::Correction);
             // Detection's provisional lobe is a close start.
             let start = glossy_detection.as_ref().map(|d| [d.f0, d.sigma]);
-            correction = correct::joint(bands, &stack_fit, region, &options, start)?;
+            correction = correct::joint(
+                bands,
+                highlights.as_ref(),
+                &stack_fit,
+                region,
+                &options,
+                start,
+            )?;
             if let Some(c) = &correction {
                 correct::apply(bands, &mut stack_fit, region, c, &options)?;
             }

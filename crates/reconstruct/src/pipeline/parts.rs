@@ -528,7 +528,7 @@ impl Job {
                 let FrameFits { fit, .. } = self.load_fits(part.count)?;
                 let options = paintings_fit::options_for(&own, &self.recipe, fit.model);
                 let seeds = correct::glossy_seeds(&fit);
-                let lobe = correct::seed_lobe(&self.whole(), &fit, &seeds, &options)?;
+                let lobe = correct::seed_lobe(&self.whole(), None, &fit, &seeds, &options)?;
                 let mut header = self.header(phase, part, fit.model);
                 if let Some(lobe) = &lobe {
                     let cam = &self.geometry.camera;
@@ -550,7 +550,8 @@ impl Job {
                 let mut header = self.header(phase, part, fit.model);
                 if let Some(region) = &region {
                     let start = detection.as_ref().map(|d| [d.f0, d.sigma]);
-                    let correction = correct::joint(&self.whole(), &fit, region, &options, start)?;
+                    let correction =
+                        correct::joint(&self.whole(), None, &fit, region, &options, start)?;
                     if let Some(c) = &correction {
                         correct::apply(&own, &mut fit, region, c, &options)?;
                         for f in &fit.fits[pixels.clone()] {

@@ -14,8 +14,9 @@ use crate::{Accumulator, Irradiance, ReconstructError, StackGeometry};
 use reflectd_core::store::manifest::{Stack, StackError};
 
 /// Bytes of memory per pixel that a reconstruction keeps for the whole frame besides the
-/// responses (the per-pixel fits, region masks and the output maps), measured
-/// from the types (checked below): used to choose a band height.
+/// responses (the per-pixel fits, region masks, the output maps and the highlight
+/// pixels' observations the fit keeps), measured from the types (checked below): used to
+/// choose a band height.
 pub const KEPT_BYTES_PER_PIXEL: usize = 200;
 
 pub struct TiledStack {
@@ -153,14 +154,15 @@ mod tests {
 
     /// What stays for the whole frame fits in the bytes a band height is chosen by: the
     /// fits (each with its highlight), the maps (normal, albedo, residual, lights used,
-    /// valid, F0, roughness, height) and the glossy region.
+    /// valid, F0, roughness, height), the glossy region and the highlight pixels' share.
     #[test]
     fn the_kept_state_fits_in_its_estimate() {
         let kept = size_of::<Option<PixelFit>>()
             + 2 * size_of::<[f32; 3]>()
             + 4 * size_of::<f32>()
             + size_of::<u8>()
-            + 2 * size_of::<bool>();
+            + 2 * size_of::<bool>()
+            + crate::correct::KEPT_HIGHLIGHT_BYTES_PER_PIXEL;
         assert!(kept <= KEPT_BYTES_PER_PIXEL, "{kept} bytes a pixel");
     }
 }

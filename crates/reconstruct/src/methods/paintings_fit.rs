@@ -53,16 +53,28 @@ pub struct FitSummary {
 
 impl FitSummary {
     pub(crate) fn of(stack_fit: &fit::StackFit) -> FitSummary {
-        let fits: Vec<&fit::PixelFit> = stack_fit.fits.iter().flatten().collect();
-        let n = fits.len().max(1) as f64;
-        let mut f0: Vec<f64> = fits.iter().map(|f| f.f0).collect();
-        let mut sigma: Vec<f64> = fits.iter().map(|f| f.sigma).collect();
+        // One pass over the fits (a frame of them is over a hundred megabytes: each pass
+        // read it all again), the sums in the pixels' order; the two medians side by side.
+        let (mut f0, mut sigma) = (Vec::new(), Vec::new());
+        let (mut evals, mut cost) = (0.0, 0.0);
+        for f in stack_fit.fits.iter().flatten() {
+            f0.push(f.f0);
+            sigma.push(f.sigma);
+            evals += f.evals as f64;
+            cost += f.cost;
+        }
+        let n = f0.len().max(1) as f64;
+        let pixels = f0.len();
+        let (median_f0, median_roughness) = rayon::join(
+            || evaluate::quantile(&mut f0, 0.5),
+            || evaluate::quantile(&mut sigma, 0.5),
+        );
         FitSummary {
-            pixels: fits.len(),
-            mean_evaluations: fits.iter().map(|f| f.evals as f64).sum::<f64>() / n,
-            mean_cost: fits.iter().map(|f| f.cost).sum::<f64>() / n,
-            median_f0: evaluate::quantile(&mut f0, 0.5),
-            median_roughness: evaluate::quantile(&mut sigma, 0.5),
+            pixels,
+            mean_evaluations: evals / n,
+            mean_cost: cost / n,
+            median_f0,
+            median_roughness,
         }
     }
 }

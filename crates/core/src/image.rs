@@ -37,6 +37,17 @@ impl Image {
         &self.data[index * self.channels..(index + 1) * self.channels]
     }
 
+    /// Rows `rows` of the image, copied.
+    pub fn rows(&self, rows: std::ops::Range<u32>) -> Image {
+        let row = self.width as usize * self.channels;
+        Image {
+            width: self.width,
+            height: rows.len() as u32,
+            channels: self.channels,
+            data: self.data[rows.start as usize * row..rows.end as usize * row].to_vec(),
+        }
+    }
+
     /// The first pixel index holding a NaN or infinite sample, if any.
     pub fn first_non_finite(&self) -> Option<usize> {
         self.data

@@ -30,6 +30,18 @@ pub trait Bands: Sync {
         f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
     ) -> Result<(), ReconstructError>;
 
+    /// [`Bands::visit`], where only `rows` (frame rows, ascending) are wanted: a band
+    /// may then be only some of its rows, and a band without them is not read (a step
+    /// that gathers a few pixels asks for their rows). By default, every band whole.
+    fn visit_rows(
+        &self,
+        rows: &[u32],
+        f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
+    ) -> Result<(), ReconstructError> {
+        let _ = rows;
+        self.visit(f)
+    }
+
     /// How the stack was banded so far (None: in memory).
     fn tiling(&self) -> Option<Tiling> {
         None
@@ -239,7 +251,10 @@ impl PixelSet {
             directions: Vec::with_capacity(sorted.len() * n),
             responses: Vec::with_capacity(sorted.len() * n * 3),
         };
-        bands.visit(&mut |band, first| {
+        let width = bands.geometry().camera.width as usize;
+        let mut rows: Vec<u32> = sorted.iter().map(|p| (p / width) as u32).collect();
+        rows.dedup();
+        bands.visit_rows(&rows, &mut |band, first| {
             band.check_complete()?;
             set.extend_from_band(band, first, &in_band(&sorted, first, band));
             Ok(())

@@ -8,9 +8,10 @@ use std::ops::Range;
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::{add_read_frames, read_entry};
+use super::{ReadFrame, add_read_frames, read_entry};
 use crate::bands::{Bands, Tiling};
 use crate::{Accumulator, Irradiance, ReconstructError, StackGeometry};
+use reflectd_core::image::Image;
 use reflectd_core::store::manifest::{Stack, StackError};
 
 /// Bytes of memory per pixel that a reconstruction keeps for the whole frame besides the
@@ -89,20 +90,65 @@ impl Bands for TiledStack {
         &self,
         f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
     ) -> Result<(), ReconstructError> {
+        self.visit_some(None, f)
+    }
+
+    /// Only the bands that hold `rows`, each read from the first of them to the last,
+    /// and only those rows normalised (each run of them an accumulator of its own): the
+    /// model choice's sample and the pools' few pixels had every row of every band
+    /// normalised for them.
+    fn visit_rows(
+        &self,
+        rows: &[u32],
+        f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
+    ) -> Result<(), ReconstructError> {
+        self.visit_some(Some(rows), f)
+    }
+}
+
+impl TiledStack {
+    /// A visit of every band whole, or of the runs of `rows` (ascending) in each.
+    fn visit_some(
+        &self,
+        rows: Option<&[u32]>,
+        f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
+    ) -> Result<(), ReconstructError> {
         self.record(|t| t.visits += 1);
         let cam = self.geometry.camera;
         let band_rows = self.tiling().map_or(cam.height, |t| t.band_rows);
-        let tops: Vec<u32> = self.rows.clone().step_by(band_rows as usize).collect();
+        // Each band's runs of rows to normalise.
+        let bands: Vec<Vec<Range<u32>>> = (self.rows.clone().step_by(band_rows as usize))
+            .map(|top| {
+                let band = top..(top + band_rows).min(self.rows.end);
+                match rows {
+                    None => vec![band],
+                    Some(rows) => runs_within(rows, band),
+                }
+            })
+            .filter(|runs| !runs.is_empty())
+            .collect();
         std::thread::scope(|scope| {
-            // A rendezvous: the reader holds its next band until the last is done with.
-            let (bands, next) = std::sync::mpsc::sync_channel(0);
+            // A rendezvous: the reader holds its next accumulator until the last is done
+            // with.
+            let (ready, next) = std::sync::mpsc::sync_channel(0);
             scope.spawn(move || {
-                for top in tops {
-                    let band = self.read_band(top..(top + band_rows).min(self.rows.end));
-                    let failed = band.is_err();
-                    // Gone: the visit stopped at an error.
-                    if bands.send((top, band)).is_err() || failed {
-                        break;
+                for runs in bands {
+                    let span = runs[0].start..runs[runs.len() - 1].end;
+                    let read = match self.read_frames(span.clone()) {
+                        Ok(read) => read,
+                        Err(e) => {
+                            // Gone or not, the visit stops here.
+                            let _ = ready.send((span.start, Err(e)));
+                            return;
+                        }
+                    };
+                    for run in runs {
+                        let band = self.normalise(&read, &span, run.clone());
+                        let failed = band.is_err();
+                        // Gone: the visit stopped at an error.
+                        if ready.send((run.start, band)).is_err() || failed {
+                            return;
+                        }
                     }
                 }
             });
@@ -112,20 +158,10 @@ impl Bands for TiledStack {
             Ok(())
         })
     }
-}
 
-impl TiledStack {
-    /// Rows `rows` of every frame, normalised into a band's accumulator.
-    fn read_band(&self, rows: Range<u32>) -> Result<Accumulator, ReconstructError> {
+    /// Rows `rows` of every frame.
+    fn read_frames(&self, rows: Range<u32>) -> Result<Vec<ReadFrame>, ReconstructError> {
         let cam = self.geometry.camera;
-        let mut band = Accumulator::new(StackGeometry {
-            camera: cam.rows(rows.clone()),
-            ..self.geometry.clone()
-        })?;
-        // Every frame's rows, then one pass over the band's responses: a pass for a few
-        // frames at a time (as `load_stack` takes whole frames) read and wrote every
-        // pixel's responses once per pass (measured at paper size in bands of 128 rows:
-        // normalising took 4.6 s over the visits, against 3.2 s in one pass).
         let frames = &self.stack.manifest.frames;
         let t = Instant::now();
         let read = (0..frames.len())
@@ -135,15 +171,54 @@ impl TiledStack {
             })
             .collect::<Result<Vec<_>, StackError>>()?;
         let read_s = t.elapsed().as_secs_f64();
+        self.record(|t| t.read_s += read_s);
+        Ok(read)
+    }
+
+    /// Rows `run` (within `span`, the rows `read` holds) of every frame, normalised into
+    /// an accumulator of their own: every frame's rows in one pass over the responses (a
+    /// pass for a few frames at a time, as `load_stack` takes whole frames, read and
+    /// wrote every pixel's responses once per pass: measured at paper size in bands of
+    /// 128 rows, normalising took 4.6 s over the visits, against 3.2 s in one pass).
+    fn normalise(
+        &self,
+        read: &[ReadFrame],
+        span: &Range<u32>,
+        run: Range<u32>,
+    ) -> Result<Accumulator, ReconstructError> {
+        let mut band = Accumulator::new(StackGeometry {
+            camera: self.geometry.camera.rows(run.clone()),
+            ..self.geometry.clone()
+        })?;
         let t = Instant::now();
-        add_read_frames(&mut band, &read)?;
+        if run == *span {
+            add_read_frames(&mut band, read)?;
+        } else {
+            let within = run.start - span.start..run.end - span.start;
+            let crop = |image: &Image| image.rows(within.clone());
+            let cropped: Vec<ReadFrame> = (read.iter())
+                .map(|(index, frame, flat)| (*index, crop(frame), flat.as_ref().map(crop)))
+                .collect();
+            add_read_frames(&mut band, &cropped)?;
+        }
         let normalise_s = t.elapsed().as_secs_f64();
-        self.record(|t| {
-            t.read_s += read_s;
-            t.normalise_s += normalise_s;
-        });
+        self.record(|t| t.normalise_s += normalise_s);
         Ok(band)
     }
+}
+
+/// The runs of consecutive rows of `rows` (ascending) that fall in `band`.
+fn runs_within(rows: &[u32], band: Range<u32>) -> Vec<Range<u32>> {
+    let from = rows.partition_point(|r| *r < band.start);
+    let to = rows.partition_point(|r| *r < band.end);
+    let mut runs: Vec<Range<u32>> = Vec::new();
+    for &row in &rows[from..to] {
+        match runs.last_mut() {
+            Some(run) if run.end == row => run.end += 1,
+            _ => runs.push(row..row + 1),
+        }
+    }
+    runs
 }
 
 #[cfg(test)]
@@ -151,6 +226,15 @@ mod tests {
     use super::*;
     use crate::fit::PixelFit;
     use std::mem::size_of;
+
+    #[test]
+    fn a_bands_wanted_rows_come_in_runs() {
+        let rows = [1, 2, 3, 7, 8, 20];
+        assert_eq!(runs_within(&rows, 2..10), vec![2..4, 7..9]);
+        assert_eq!(runs_within(&rows, 0..2), vec![1..2]);
+        assert_eq!(runs_within(&rows, 9..20), vec![]);
+        assert_eq!(runs_within(&rows, 20..21), vec![20..21]);
+    }
 
     /// What stays for the whole frame fits in the bytes a band height is chosen by: the
     /// fits (each with its highlight), the maps (normal, albedo, residual, lights used,

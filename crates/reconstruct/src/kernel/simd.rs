@@ -1733,14 +1733,7 @@ mod tests {
             let (f0, sigma) = (0.05, 0.12);
             let mut batch = Batch::new(lights.len());
             let pixels = noisy_pixels(model, &lights, &frame, [f0, sigma], &mut rng);
-            let observations: Vec<Observation<'_>> = pixels
-                .iter()
-                .map(|(responses, _, _)| Observation {
-                    responses,
-                    lights: &lights,
-                    view: DVec3::Z,
-                })
-                .collect();
+            let observations = observations_of(&pixels, &lights);
             for (obs, (_, _, start)) in observations.iter().zip(&pixels) {
                 batch.push(obs, 0xffff, *start);
             }
@@ -1844,6 +1837,21 @@ mod tests {
             .collect()
     }
 
+    /// The observations of [`noisy_pixels`], seen from straight above.
+    fn observations_of<'a>(
+        pixels: &'a [(Vec<f32>, DVec3, Params)],
+        lights: &'a [DVec3],
+    ) -> Vec<Observation<'a>> {
+        pixels
+            .iter()
+            .map(|(responses, _, _)| Observation {
+                responses,
+                lights,
+                view: DVec3::Z,
+            })
+            .collect()
+    }
+
     /// Started at its minimum, a fit stops at once: the step from there is predicted to
     /// gain nothing, so it ends whether or not the rounding rejects it (raising the
     /// damping until it gave up took 5 to 7 evaluations a pixel here). In the lanes and
@@ -1861,14 +1869,7 @@ mod tests {
                 prior: None,
             };
             let pixels = noisy_pixels(model, &lights, &frame, [0.05, 0.12], &mut rng);
-            let observations: Vec<Observation<'_>> = pixels
-                .iter()
-                .map(|(responses, _, _)| Observation {
-                    responses,
-                    lights: &lights,
-                    view: DVec3::Z,
-                })
-                .collect();
+            let observations = observations_of(&pixels, &lights);
             for free in [4, 2] {
                 let f64_fit = |obs: &Observation<'_>, start: Params, stop: Stop| {
                     let pixel = Pixel::new(obs, 0xffff);

@@ -122,11 +122,17 @@ impl Method for PaintingsFit {
         let t = Instant::now();
         let total = bands.pixel_count();
         listener.stage(Stage::Fit { done: 0, total });
-        // The highlight pixels' observations, for the pools after the fit: in bands, two
-        // visits of the frames fewer.
-        let keep = fit::Keep {
-            pixels: &correct::is_highlight,
-            max_bytes: total * correct::KEPT_HIGHLIGHT_BYTES_PER_PIXEL,
+        // The highlight pixels' observations, for the §5.3 pools after the fit: in bands,
+        // two visits of the frames fewer.
+        let keep = match recipe.glossy {
+            GlossyRegion::None => fit::Keep {
+                pixels: &|_| false,
+                max_bytes: 0,
+            },
+            _ => fit::Keep {
+                pixels: &correct::is_highlight,
+                max_bytes: total * correct::KEPT_HIGHLIGHT_BYTES_PER_PIXEL,
+            },
         };
         let (mut stack_fit, highlights) = fit::fit_stack_reporting(
             bands,

@@ -83,9 +83,9 @@ impl Bands for TiledStack {
         Some(*self.tiling.lock().unwrap_or_else(|e| e.into_inner()))
     }
 
-    /// Each band is read and normalised on a thread of its own while the band before it
-    /// is worked on, so reading overlaps the fit: at most two bands are in memory, and the
-    /// next band's frames while it is normalised.
+    /// Each band's frames are read on a thread of its own while the band before it is
+    /// worked on, so reading overlaps the fit: at most a band's responses are in memory,
+    /// its frames while it is normalised, and the next band's frames.
     fn visit(
         &self,
         f: &mut dyn FnMut(&Accumulator, usize) -> Result<(), ReconstructError>,
@@ -128,32 +128,29 @@ impl TiledStack {
             .filter(|runs| !runs.is_empty())
             .collect();
         std::thread::scope(|scope| {
-            // A rendezvous: the reader holds its next accumulator until the last is done
-            // with.
+            // The frames' rows are read on a thread of their own; the visit normalises
+            // each band itself, on its own pool (the reader's normalising went to rayon's
+            // global pool, the capture's in the daemon, and there waited for the band
+            // being worked on all the same). A rendezvous: the reader holds its next band
+            // until the last is done with.
             let (ready, next) = std::sync::mpsc::sync_channel(0);
             scope.spawn(move || {
                 for runs in bands {
                     let span = runs[0].start..runs[runs.len() - 1].end;
-                    let read = match self.read_frames(span.clone()) {
-                        Ok(read) => read,
-                        Err(e) => {
-                            // Gone or not, the visit stops here.
-                            let _ = ready.send((span.start, Err(e)));
-                            return;
-                        }
-                    };
-                    for run in runs {
-                        let band = self.normalise(&read, &span, run.clone());
-                        let failed = band.is_err();
-                        // Gone: the visit stopped at an error.
-                        if ready.send((run.start, band)).is_err() || failed {
-                            return;
-                        }
+                    let read = self.read_frames(span.clone());
+                    let failed = read.is_err();
+                    // Gone: the visit stopped at an error.
+                    if ready.send((span, runs, read)).is_err() || failed {
+                        return;
                     }
                 }
             });
-            for (top, band) in next {
-                f(&band?, top as usize * cam.width as usize)?;
+            for (span, runs, read) in next {
+                let read = read?;
+                for run in runs {
+                    let band = self.normalise(&read, &span, run.clone())?;
+                    f(&band, run.start as usize * cam.width as usize)?;
+                }
             }
             Ok(())
         })

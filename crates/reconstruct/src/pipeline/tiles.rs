@@ -147,9 +147,13 @@ impl TiledStack {
             });
             for (span, runs, read) in next {
                 let read = read?;
-                for run in runs {
-                    let band = self.normalise(&read, &span, run.clone())?;
-                    f(&band, run.start as usize * cam.width as usize)?;
+                let normalised = (runs.iter())
+                    .map(|run| Ok((run.start, self.normalise(&read, &span, run.clone())?)))
+                    .collect::<Result<Vec<_>, ReconstructError>>()?;
+                // The frames are gone before the band is worked on.
+                drop(read);
+                for (top, band) in normalised {
+                    f(&band, top as usize * cam.width as usize)?;
                 }
             }
             Ok(())

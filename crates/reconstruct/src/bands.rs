@@ -243,14 +243,7 @@ impl PixelSet {
         let mut sorted = pixels.to_vec();
         sorted.sort_unstable();
         sorted.dedup();
-        let n = bands.geometry().lights.len();
-        let mut set = PixelSet {
-            lights: n,
-            pixels: Vec::with_capacity(sorted.len()),
-            views: Vec::with_capacity(sorted.len()),
-            directions: Vec::with_capacity(sorted.len() * n),
-            responses: Vec::with_capacity(sorted.len() * n * 3),
-        };
+        let mut set = PixelSet::new(bands.geometry().lights.len());
         let width = bands.geometry().camera.width as usize;
         let mut rows: Vec<u32> = sorted.iter().map(|p| (p / width) as u32).collect();
         rows.dedup();

@@ -1167,11 +1167,7 @@ pub fn fit_stack<B: Bands + ?Sized>(
     bands: &B,
     options: &FitOptions,
 ) -> Result<StackFit, ReconstructError> {
-    let keep = Keep {
-        pixels: &|_| false,
-        max_bytes: 0,
-    };
-    fit_stack_reporting(bands, options, &|_, _| {}, &|| false, &keep).map(|(fit, _)| fit)
+    fit_stack_reporting(bands, options, &|_, _| {}, &|| false, &Keep::NOTHING).map(|(fit, _)| fit)
 }
 
 /// How many progress reports a whole fit makes (one each hundredth of the pixels).
@@ -1184,6 +1180,14 @@ pub struct Keep<'a> {
     pub pixels: &'a (dyn Fn(&PixelFit) -> bool + Sync),
     /// More than this and none are kept.
     pub max_bytes: usize,
+}
+
+impl Keep<'_> {
+    /// No pixel's observations.
+    pub const NOTHING: Keep<'static> = Keep {
+        pixels: &|_| false,
+        max_bytes: 0,
+    };
 }
 
 /// [`fit_stack`], telling `progress` (pixels fitted, of how many) every hundredth of the
@@ -1211,9 +1215,8 @@ pub fn fit_stack_reporting<B: Bands + ?Sized>(
     let fitted = std::sync::atomic::AtomicUsize::new(0);
     let stopped = std::sync::atomic::AtomicBool::new(false);
     let mut fits = Vec::new();
-    let lights = bands.geometry().lights.len();
-    let max_kept = keep.max_bytes / PixelSet::bytes_per_pixel(lights);
-    let mut kept = Some(PixelSet::new(lights));
+    let max_kept = keep.max_bytes / PixelSet::bytes_per_pixel(count);
+    let mut kept = Some(PixelSet::new(count));
     bands.visit(&mut |band, first| {
         band.check_complete()?;
         let pixels: Vec<usize> = (0..band.geometry().camera.pixel_count()).collect();

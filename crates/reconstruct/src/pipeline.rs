@@ -197,9 +197,9 @@ pub fn band_rows_within(geometry: &StackGeometry, budget: u64) -> Option<u32> {
     if kept + 2 * row_bytes * cam.height as u64 <= budget {
         return None;
     }
-    // Three bands' worth at once: one worked on, and the next being read, its frames' rows
-    // beside its responses (`TiledStack::visit`). Too little even for the kept state: the
-    // smallest bands, and let the system decide.
+    // Three bands' worth at once: a band's frames' rows and its responses while the visit
+    // normalises it, and the next band's frames being read (`TiledStack::visit`). Too
+    // little even for the kept state: the smallest bands, and let the system decide.
     let rows = budget.saturating_sub(kept) / (3 * row_bytes).max(1);
     Some((rows as u32).clamp(MIN_BAND_ROWS, cam.height))
 }

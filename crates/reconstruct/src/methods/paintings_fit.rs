@@ -125,10 +125,7 @@ impl Method for PaintingsFit {
         // The highlight pixels' observations, for the §5.3 pools after the fit: in bands,
         // two visits of the frames fewer.
         let keep = match recipe.glossy {
-            GlossyRegion::None => fit::Keep {
-                pixels: &|_| false,
-                max_bytes: 0,
-            },
+            GlossyRegion::None => fit::Keep::NOTHING,
             _ => fit::Keep {
                 pixels: &correct::is_highlight,
                 max_bytes: total * correct::KEPT_HIGHLIGHT_BYTES_PER_PIXEL,

@@ -178,9 +178,8 @@ impl TiledStack {
 
     /// Rows `run` (within `span`, the rows `read` holds) of every frame, normalised into
     /// an accumulator of their own: every frame's rows in one pass over the responses (a
-    /// pass for a few frames at a time, as `load_stack` takes whole frames, read and
-    /// wrote every pixel's responses once per pass: measured at paper size in bands of
-    /// 128 rows, normalising took 4.6 s over the visits, against 3.2 s in one pass).
+    /// pass for a few frames at a time read and wrote every pixel's responses once per
+    /// pass, as it did for whole frames in `load_stack`).
     fn normalise(
         &self,
         read: &[ReadFrame],
